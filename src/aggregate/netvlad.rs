@@ -1,0 +1,360 @@
+//! NetVLAD, initialised as DVGB does with `vladv2=False`: k-means centroids of sampled,
+//! L2-normalised local features, and a softmax sharpness `alpha` from their spread.
+
+use anyhow::{ensure, Result};
+use faer::MatRef;
+use serde::{Deserialize, Serialize};
+
+use super::kmeans::kmeans;
+use super::{l2_normalize, matmul, matmul_abt, NORM_EPS};
+use crate::model::FeatureMap;
+use crate::rng::Rng;
+
+/// Locations DVGB samples from each image for clustering.
+const LOCATIONS_PER_IMAGE: usize = 100;
+
+/// Factor on `alpha · x̂·ĉ_k` in the soft assignment. The specification we implement asks
+/// for 2α (as in the `vladv2` parameterisation, `2α·c`); DVGB's `vladv2=False` conv uses α.
+const ASSIGNMENT_SCALE: f32 = 2.0;
+
+/// Divides `v` by `max(‖v‖, 1e-12)`, as `F.normalize` (used for local and VLAD rows).
+fn normalize_rows(data: &mut [f32], dim: usize) {
+    data.chunks_exact_mut(dim).for_each(l2_normalize);
+}
+
+/// Samples about `total` L2-normalised local features for clustering, as DVGB does: 100
+/// random locations from each of `ceil(total/100)` random maps (all maps if fewer; all
+/// locations of a map with fewer than 100), truncated to `total`. Returns the row-major
+/// n×C sample and C. Maps with a channel count other than the first map's, or with no
+/// locations, are skipped ([`super::AggregatorSpec::build`] rejects them first).
+pub fn sample_local_features(maps: &[FeatureMap], total: usize, seed: u64) -> (Vec<f32>, usize) {
+    let channels = maps.first().map_or(0, |m| m.channels);
+    let mut rng = Rng::new(seed);
+    let images = rng.sample_indices(maps.len(), total.div_ceil(LOCATIONS_PER_IMAGE));
+    let mut out = Vec::with_capacity(total.min(images.len() * LOCATIONS_PER_IMAGE) * channels);
+    for &i in &images {
+        let map = &maps[i];
+        if map.channels != channels || map.data.len() != channels * map.locations() {
+            continue;
+        }
+        for loc in rng.sample_indices(map.locations(), LOCATIONS_PER_IMAGE) {
+            let mut x = map.local(loc);
+            l2_normalize(&mut x);
+            out.extend(x);
+        }
+    }
+    out.truncate(total * channels);
+    (out, channels)
+}
+
+/// A fitted NetVLAD layer.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct NetVlad {
+    /// Number of clusters K.
+    pub clusters: usize,
+    /// Local feature dimension C.
+    pub channels: usize,
+    /// K×C row-major k-means centroids (unnormalised): the residual anchors.
+    pub centroids: Vec<f32>,
+    /// Softmax sharpness; assignment logits are `ASSIGNMENT_SCALE · alpha · x̂·ĉ_k`.
+    pub alpha: f32,
+}
+
+impl NetVlad {
+    /// Fits on `sample` (n×`channels`, row-major; normalised here if it is not yet):
+    /// k-means for the centroids, then `alpha = −ln(0.01) / mean(top1 − top2)` of the
+    /// normalised-centroid dot products. With one cluster the assignment is always 1 and
+    /// alpha is set to 1.
+    pub fn fit(
+        sample: &[f32],
+        channels: usize,
+        clusters: usize,
+        iters: usize,
+        seed: u64,
+    ) -> Result<NetVlad> {
+        ensure!(channels > 0, "NetVLAD needs channels > 0");
+        ensure!(clusters >= 1, "NetVLAD needs clusters >= 1, got {clusters}");
+        ensure!(
+            sample.len() % channels == 0,
+            "NetVLAD sample has {} values, not a multiple of {channels} channels",
+            sample.len()
+        );
+        let n = sample.len() / channels;
+        ensure!(
+            n >= clusters,
+            "NetVLAD needs at least {clusters} sampled features (one per cluster), got {n}"
+        );
+        let mut x = sample.to_vec();
+        normalize_rows(&mut x, channels);
+        let centroids = kmeans(&x, channels, clusters, iters, seed)?;
+        let alpha = if clusters == 1 {
+            1.0
+        } else {
+            let mut chat = centroids.clone();
+            normalize_rows(&mut chat, channels);
+            let dots = matmul_abt(&x, n, channels, &chat, clusters);
+            let gap: f64 = dots
+                .chunks_exact(clusters)
+                .map(|row| {
+                    let (mut top1, mut top2) = (f32::NEG_INFINITY, f32::NEG_INFINITY);
+                    for &d in row {
+                        if d > top1 {
+                            (top1, top2) = (d, top1);
+                        } else if d > top2 {
+                            top2 = d;
+                        }
+                    }
+                    f64::from(top1 - top2)
+                })
+                .sum::<f64>()
+                / n as f64;
+            ensure!(
+                gap > 1e-12,
+                "NetVLAD cannot set alpha: sampled features are equally close to their two nearest \
+                 centroids (mean gap {gap:e}); the training maps are degenerate"
+            );
+            (-(0.01f64.ln()) / gap) as f32
+        };
+        Ok(NetVlad {
+            clusters,
+            channels,
+            centroids,
+            alpha,
+        })
+    }
+
+    /// The L2-normalised K·C descriptor of `map`: soft-assigned residuals of its
+    /// normalised locals to the centroids, intra-normalised per cluster, k-major.
+    pub fn forward(&self, map: &FeatureMap) -> Result<Vec<f32>> {
+        let (k, c, l) = (self.clusters, self.channels, map.locations());
+        ensure!(
+            map.channels == c,
+            "feature map has {} channels but NetVLAD was fitted on {c}",
+            map.channels
+        );
+        ensure!(
+            l > 0 && map.data.len() == c * l,
+            "feature map is empty or inconsistent: nothing to aggregate"
+        );
+        ensure!(
+            k >= 1 && self.centroids.len() == k * c,
+            "NetVLAD has {} centroid values, expected {k}×{c}",
+            self.centroids.len()
+        );
+        let mut x = map.locals_row_major();
+        normalize_rows(&mut x, c);
+        let mut chat = self.centroids.clone();
+        normalize_rows(&mut chat, c);
+        // L×K soft assignment, softmax over clusters (max subtracted for stability).
+        let mut a = matmul_abt(&x, l, c, &chat, k);
+        let scale = ASSIGNMENT_SCALE * self.alpha;
+        for row in a.chunks_exact_mut(k) {
+            let top = row.iter().fold(f32::NEG_INFINITY, |m, &v| m.max(v));
+            let mut sum = 0.0;
+            for v in row.iter_mut() {
+                *v = (scale * (*v - top)).exp();
+                sum += *v;
+            }
+            row.iter_mut().for_each(|v| *v /= sum);
+        }
+        // V_k = Σ_l a_lk x̂_l − (Σ_l a_lk) c_k, the first term as one K×C product.
+        let mut v = matmul(
+            MatRef::from_row_major_slice(&a, l, k).transpose(),
+            MatRef::from_row_major_slice(&x, l, c),
+        );
+        let mut mass = vec![0.0f32; k];
+        for row in a.chunks_exact(k) {
+            mass.iter_mut().zip(row).for_each(|(m, w)| *m += w);
+        }
+        for ((vk, ck), m) in v
+            .chunks_exact_mut(c)
+            .zip(self.centroids.chunks_exact(c))
+            .zip(&mass)
+        {
+            vk.iter_mut().zip(ck).for_each(|(a, b)| *a -= m * b);
+            let norm = vk.iter().map(|x| x * x).sum::<f32>().sqrt().max(NORM_EPS);
+            vk.iter_mut().for_each(|x| *x /= norm);
+        }
+        l2_normalize(&mut v);
+        Ok(v)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::super::tests::{assert_close, random_map};
+    use super::*;
+
+    fn unit(v: &[f64]) -> Vec<f64> {
+        let n = v.iter().map(|x| x * x).sum::<f64>().sqrt().max(1e-12);
+        v.iter().map(|x| x / n).collect()
+    }
+
+    /// The NetVLAD formula, loop by loop in f64.
+    fn naive_forward(vlad: &NetVlad, map: &FeatureMap) -> Vec<f64> {
+        let (k, c) = (vlad.clusters, vlad.channels);
+        let cent: Vec<Vec<f64>> = vlad
+            .centroids
+            .chunks(c)
+            .map(|r| r.iter().map(|&v| v as f64).collect())
+            .collect();
+        let chat: Vec<Vec<f64>> = cent.iter().map(|r| unit(r)).collect();
+        let mut out = vec![0.0; k * c];
+        for loc in 0..map.locations() {
+            let x = unit(&map.local(loc).iter().map(|&v| v as f64).collect::<Vec<_>>());
+            let logits: Vec<f64> = (0..k)
+                .map(|j| 2.0 * vlad.alpha as f64 * (0..c).map(|i| x[i] * chat[j][i]).sum::<f64>())
+                .collect();
+            let z: f64 = logits.iter().map(|v| v.exp()).sum();
+            for j in 0..k {
+                for i in 0..c {
+                    out[j * c + i] += logits[j].exp() / z * (x[i] - cent[j][i]);
+                }
+            }
+        }
+        let intra: Vec<f64> = out.chunks(c).flat_map(unit).collect();
+        unit(&intra)
+    }
+
+    fn fitted(c: usize, k: usize) -> (NetVlad, Vec<FeatureMap>) {
+        let maps: Vec<_> = (0..6).map(|s| random_map(c, 5, 6, 40 + s)).collect();
+        let (sample, ch) = sample_local_features(&maps, 1000, 3);
+        (NetVlad::fit(&sample, ch, k, 50, 5).unwrap(), maps)
+    }
+
+    #[test]
+    fn forward_matches_naive_formula() {
+        let (vlad, maps) = fitted(8, 5);
+        for map in maps
+            .iter()
+            .take(2)
+            .chain([&random_map(8, 3, 7, 1), &random_map(8, 1, 1, 2)])
+        {
+            let v = vlad.forward(map).unwrap();
+            assert_eq!(v.len(), 40);
+            assert_close(&v, &naive_forward(&vlad, map), 1e-5);
+        }
+    }
+
+    #[test]
+    fn forward_hand_computed_one_location() {
+        // One cluster: assignment 1, V = x̂ − c. x = (3,4) → x̂ = (0.6,0.8), c = (0.6,0) →
+        // V = (0,0.8) → intra/L2 → (0,1). Two clusters far apart with a huge alpha: the
+        // location goes to its own cluster only; the other's residual is 0 times anything.
+        let map = FeatureMap::new(2, 1, 1, vec![3.0, 4.0]).unwrap();
+        let one = NetVlad {
+            clusters: 1,
+            channels: 2,
+            centroids: vec![0.6, 0.0],
+            alpha: 1.0,
+        };
+        assert_close(&one.forward(&map).unwrap(), &[0.0, 1.0], 1e-6);
+        let two = NetVlad {
+            clusters: 2,
+            channels: 2,
+            centroids: vec![0.0, 1.0, -1.0, 0.0],
+            alpha: 100.0,
+        };
+        // Cluster 0 (ĉ=(0,1), dot 0.8) wins over cluster 1 (dot −0.6): V_0 = (0.6,−0.2)/√0.4.
+        let s = 0.4f64.sqrt();
+        assert_close(
+            &two.forward(&map).unwrap(),
+            &[0.6 / s, -0.2 / s, 0.0, 0.0],
+            1e-5,
+        );
+    }
+
+    #[test]
+    fn alpha_matches_naive_formula() {
+        let maps: Vec<_> = (0..6).map(|s| random_map(8, 5, 6, 40 + s)).collect();
+        let (sample, c) = sample_local_features(&maps, 1000, 3);
+        let vlad = NetVlad::fit(&sample, c, 5, 50, 5).unwrap();
+        let chat: Vec<Vec<f64>> = vlad
+            .centroids
+            .chunks(c)
+            .map(|r| unit(&r.iter().map(|&v| v as f64).collect::<Vec<_>>()))
+            .collect();
+        let mut gap = 0.0;
+        for x in sample.chunks(c) {
+            let mut dots: Vec<f64> = chat
+                .iter()
+                .map(|h| h.iter().zip(x).map(|(a, &b)| a * b as f64).sum())
+                .collect();
+            dots.sort_by(|a, b| b.partial_cmp(a).unwrap());
+            gap += dots[0] - dots[1];
+        }
+        let want = -(0.01f64.ln()) / (gap / (sample.len() / c) as f64);
+        assert!(
+            (vlad.alpha as f64 - want).abs() < 1e-4 * want,
+            "{} vs {want}",
+            vlad.alpha
+        );
+    }
+
+    #[test]
+    fn descriptor_ignores_location_order() {
+        let (vlad, maps) = fitted(8, 5);
+        let map = &maps[0];
+        let mut order: Vec<usize> = (0..map.locations()).collect();
+        Rng::new(9).shuffle(&mut order);
+        let hw = map.locations();
+        let mut data = vec![0.0; map.data.len()];
+        for (dst, &src) in order.iter().enumerate() {
+            for ch in 0..8 {
+                data[ch * hw + dst] = map.data[ch * hw + src];
+            }
+        }
+        assert_ne!(data, map.data);
+        let shuffled = FeatureMap::new(8, map.height, map.width, data).unwrap();
+        let (a, b) = (vlad.forward(map).unwrap(), vlad.forward(&shuffled).unwrap());
+        a.iter()
+            .zip(&b)
+            .for_each(|(x, y)| assert!((x - y).abs() < 1e-6));
+    }
+
+    #[test]
+    fn sampling_follows_dvgb() {
+        let maps: Vec<_> = (0..5).map(|s| random_map(3, 10, 12, s)).collect();
+        // 250 → 3 images × 100 locations, truncated to 250; every row is a unit vector
+        // equal to the normalised local of some map.
+        let (s, c) = sample_local_features(&maps, 250, 1);
+        assert_eq!((s.len(), c), (250 * 3, 3));
+        for row in s.chunks(3) {
+            assert!((row.iter().map(|v| v * v).sum::<f32>() - 1.0).abs() < 1e-5);
+        }
+        // More asked than available: all 5 maps, 100 of 120 locations each.
+        assert_eq!(sample_local_features(&maps, 10_000, 1).0.len(), 500 * 3);
+        // Small maps give all their locations (3×4=12 each).
+        let small: Vec<_> = (0..2).map(|s| random_map(3, 3, 4, s)).collect();
+        assert_eq!(sample_local_features(&small, 50_000, 1).0.len(), 24 * 3);
+        assert_eq!(
+            sample_local_features(&maps, 300, 7),
+            sample_local_features(&maps, 300, 7)
+        );
+    }
+
+    #[test]
+    fn errors_name_their_cause() {
+        let e = |r: Result<NetVlad>| r.unwrap_err().to_string();
+        assert!(e(NetVlad::fit(&[1.0; 6], 3, 4, 10, 0)).contains("at least 4 sampled features"));
+        assert!(e(NetVlad::fit(&[1.0; 6], 0, 1, 10, 0)).contains("channels > 0"));
+        assert!(e(NetVlad::fit(&[1.0; 6], 3, 0, 10, 0)).contains("clusters >= 1"));
+        assert!(e(NetVlad::fit(&[1.0; 7], 3, 1, 10, 0)).contains("not a multiple of 3"));
+        assert!(e(NetVlad::fit(&[1.0; 12], 3, 2, 10, 0)).contains("cannot set alpha"));
+        let (vlad, _) = fitted(8, 5);
+        let r = vlad.forward(&random_map(4, 2, 2, 0));
+        assert!(r
+            .unwrap_err()
+            .to_string()
+            .contains("4 channels but NetVLAD was fitted on 8"));
+        let broken = NetVlad {
+            centroids: vec![0.0; 3],
+            ..vlad
+        };
+        assert!(broken
+            .forward(&random_map(8, 2, 2, 0))
+            .unwrap_err()
+            .to_string()
+            .contains("centroid values"));
+    }
+}

@@ -1,0 +1,64 @@
+//! `vgloc eval`: Recall@N of a query folder against a database.
+
+use super::index::DatasetArgs;
+use crate::dataset::{load_images, Role};
+use crate::eval::run::{evaluate, EvalOptions, Evaluation};
+use crate::eval::{parse_recall_list, write_predictions, DEFAULT_THRESHOLD_M};
+use crate::index::Database;
+use crate::query::Pipeline;
+use anyhow::{bail, Context, Result};
+use clap::Args;
+use std::path::PathBuf;
+
+/// `vgloc eval` arguments.
+#[derive(Debug, Clone, Args)]
+pub struct EvalArgs {
+    /// Database file written by `vgloc index`.
+    #[arg(long)]
+    pub db: PathBuf,
+    /// Query images: a dataset root, a split folder or a bare folder.
+    #[arg(long)]
+    pub queries: PathBuf,
+    /// Positive radius in metres.
+    #[arg(long, default_value_t = DEFAULT_THRESHOLD_M)]
+    pub threshold: f64,
+    /// N values of Recall@N, comma-separated.
+    #[arg(long, default_value = "1,5,10,20")]
+    pub recall: String,
+    /// Write the results as JSON.
+    #[arg(long, value_name = "OUT.json")]
+    pub json: Option<PathBuf>,
+    /// Write per-query predictions as CSV.
+    #[arg(long, value_name = "OUT.csv")]
+    pub predictions: Option<PathBuf>,
+    /// Use this model file instead of the path recorded in the database (same hash required).
+    #[arg(long)]
+    pub model: Option<PathBuf>,
+    #[command(flatten)]
+    pub dataset: DatasetArgs,
+}
+
+/// Runs `vgloc eval`, printing the table on stdout.
+pub fn run(a: EvalArgs) -> Result<Evaluation> {
+    if !(a.threshold.is_finite() && a.threshold > 0.0) {
+        bail!("--threshold must be a positive number of metres (got {})", a.threshold);
+    }
+    let opts = EvalOptions {
+        threshold_m: a.threshold,
+        recall_at: parse_recall_list(&a.recall)?,
+        extract: a.dataset.extract("queries"),
+    };
+    let db = Database::load(&a.db)?;
+    let queries = load_images(&a.queries, Role::Queries, &a.dataset.load())?;
+    let pipeline = Pipeline::open(db.meta.pipeline.clone(), a.model.as_deref())?;
+    let ev = evaluate(&db, &pipeline, &queries, &opts)?;
+    print!("{}", ev.report.table());
+    if let Some(path) = &a.json {
+        let text = serde_json::to_string_pretty(&ev.report)?;
+        std::fs::write(path, text + "\n").with_context(|| format!("writing {}", path.display()))?;
+    }
+    if let Some(path) = &a.predictions {
+        write_predictions(path, &queries, &db.meta.records, &ev.results, &ev.positives)?;
+    }
+    Ok(ev)
+}

@@ -1,0 +1,190 @@
+//! `vgloc index`: describe a database folder and write the descriptor database.
+
+use crate::aggregate::{AggregatorKind, AggregatorSpec, L2Mode};
+use crate::dataset::{load_images, LoadOptions, Role};
+use crate::index::{Database, Metric};
+use crate::model::{ChannelOrder, ModelCard, OutputKind, Preprocess};
+use crate::query::build::{build_database, BuildOptions};
+use crate::query::extract::ExtractOptions;
+use anyhow::{Context, Result};
+use clap::Args;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+/// Preprocessing flags; each overrides the model's sidecar (`M.json` next to `M.onnx`).
+#[derive(Debug, Clone, Args, Default)]
+pub struct PreprocessArgs {
+    /// Network input size, height then width.
+    #[arg(long, num_args = 2, value_names = ["H", "W"])]
+    pub resize: Option<Vec<usize>>,
+    /// Per-channel mean of the normalisation (pixels in [0, 1]).
+    #[arg(long, num_args = 3, value_names = ["R", "G", "B"], allow_negative_numbers = true)]
+    pub mean: Option<Vec<f32>>,
+    /// Per-channel standard deviation of the normalisation.
+    #[arg(long, num_args = 3, value_names = ["R", "G", "B"])]
+    pub std: Option<Vec<f32>>,
+    /// Channel order the model expects.
+    #[arg(long, value_parser = ["rgb", "bgr"])]
+    pub channel_order: Option<String>,
+    /// What the model outputs, when there is no sidecar.
+    #[arg(long, value_parser = ["feature_map", "descriptor"])]
+    pub model_output: Option<String>,
+}
+
+impl PreprocessArgs {
+    /// The model card: the sidecar if present (else ImageNet defaults at 480×640), with flags applied.
+    pub fn card_for(&self, model: &Path) -> Result<ModelCard> {
+        let mut card = match ModelCard::load_for(model)? {
+            Some(c) => c,
+            None => {
+                tracing::warn!(
+                    "no sidecar {} : using ImageNet mean/std at 480×640 unless flags say otherwise",
+                    ModelCard::sidecar_path(model).display()
+                );
+                ModelCard {
+                    name: model.file_stem().and_then(|s| s.to_str()).unwrap_or("model").to_string(),
+                    preprocess: Preprocess::default(),
+                    output: OutputKind::FeatureMap,
+                    channels: None,
+                    stride: None,
+                    provenance: None,
+                    weights_sha256: None,
+                }
+            }
+        };
+        let p = &mut card.preprocess;
+        if let Some(r) = &self.resize {
+            (p.height, p.width) = (r[0], r[1]);
+        }
+        if let Some(m) = &self.mean {
+            p.mean = [m[0], m[1], m[2]];
+        }
+        if let Some(s) = &self.std {
+            p.std = [s[0], s[1], s[2]];
+        }
+        if let Some(o) = &self.channel_order {
+            p.channel_order = o.parse::<ChannelOrder>()?;
+        }
+        if let Some(o) = &self.model_output {
+            card.output = if o == "descriptor" { OutputKind::Descriptor } else { OutputKind::FeatureMap };
+        }
+        card.preprocess.validate()?;
+        Ok(card)
+    }
+}
+
+/// Aggregation flags.
+#[derive(Debug, Clone, Args)]
+pub struct AggregatorArgs {
+    /// Aggregation of the feature map into a global descriptor.
+    #[arg(long, value_parser = ["gem", "mac", "spoc", "rmac", "netvlad"])]
+    pub aggregator: String,
+    /// NetVLAD clusters.
+    #[arg(long, default_value_t = 64)]
+    pub clusters: usize,
+    /// GeM power.
+    #[arg(long, default_value_t = 3.0)]
+    pub gem_p: f32,
+    /// L2 normalisation of local features for the pooling aggregators.
+    #[arg(long, default_value = "before_pool", value_parser = ["before_pool", "after_pool", "none"])]
+    pub l2: String,
+    /// Reduce descriptors to D dimensions with whitened PCA fitted on the database.
+    #[arg(long, value_name = "D")]
+    pub pca: Option<usize>,
+    /// Local features sampled to fit NetVLAD's k-means.
+    #[arg(long, default_value_t = 50_000)]
+    pub netvlad_sample: usize,
+    /// k-means iterations for NetVLAD.
+    #[arg(long, default_value_t = 100)]
+    pub kmeans_iters: usize,
+    /// Seed of the NetVLAD sampling and k-means.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+}
+
+impl AggregatorArgs {
+    /// The aggregator specification these flags describe.
+    pub fn spec(&self) -> Result<AggregatorSpec> {
+        Ok(AggregatorSpec {
+            kind: self.aggregator.parse::<AggregatorKind>()?,
+            gem_p: self.gem_p,
+            l2: self.l2.parse::<L2Mode>()?,
+            clusters: self.clusters,
+            kmeans_iters: self.kmeans_iters,
+            sample_size: self.netvlad_sample,
+            seed: self.seed,
+        })
+    }
+}
+
+/// Dataset reading flags.
+#[derive(Debug, Clone, Args)]
+pub struct DatasetArgs {
+    /// Split used when a dataset root (ROOT/images/SPLIT/...) is given.
+    #[arg(long, default_value = "test")]
+    pub split: String,
+    /// Skip files whose names are not @east@north@... geotags (with a warning).
+    #[arg(long)]
+    pub skip_bad_names: bool,
+    /// Images per backbone batch.
+    #[arg(long, default_value_t = 8)]
+    pub batch_size: usize,
+}
+
+impl DatasetArgs {
+    /// Loading options.
+    pub fn load(&self) -> LoadOptions {
+        LoadOptions { split: self.split.clone(), skip_bad_names: self.skip_bad_names }
+    }
+    /// Extraction options with a progress label.
+    pub fn extract(&self, label: &str) -> ExtractOptions {
+        ExtractOptions { batch_size: self.batch_size, progress: label.into(), ..Default::default() }
+    }
+}
+
+/// `vgloc index` arguments.
+#[derive(Debug, Clone, Args)]
+pub struct IndexArgs {
+    /// ONNX backbone.
+    #[arg(long)]
+    pub model: PathBuf,
+    #[command(flatten)]
+    pub preprocess: PreprocessArgs,
+    #[command(flatten)]
+    pub aggregator: AggregatorArgs,
+    /// Database images: a dataset root, a split folder or a bare folder.
+    #[arg(long)]
+    pub database: PathBuf,
+    #[command(flatten)]
+    pub dataset: DatasetArgs,
+    /// Similarity: inner product (ip) or L2.
+    #[arg(long, default_value = "ip", value_parser = ["ip", "l2"])]
+    pub metric: String,
+    /// Output database file.
+    #[arg(long)]
+    pub out: PathBuf,
+}
+
+/// Runs `vgloc index`.
+pub fn run(a: IndexArgs) -> Result<Database> {
+    let card = a.preprocess.card_for(&a.model)?;
+    let records = load_images(&a.database, Role::Database, &a.dataset.load())?;
+    let opts = BuildOptions {
+        aggregator: a.aggregator.spec()?,
+        pca_dim: a.aggregator.pca,
+        metric: a.metric.parse::<Metric>()?,
+        extract: a.dataset.extract(""),
+    };
+    let t = Instant::now();
+    let db = build_database(&a.model, card, records, &opts)?;
+    db.save(&a.out).with_context(|| format!("saving {}", a.out.display()))?;
+    eprintln!(
+        "indexed {} images (dim {}, {:.2} MB) in {:.1} s → {}",
+        db.len(),
+        db.meta.dim,
+        db.memory_bytes() as f64 / 1e6,
+        t.elapsed().as_secs_f64(),
+        a.out.display()
+    );
+    Ok(db)
+}

@@ -1,0 +1,68 @@
+//! The `vgloc` command line. Each subcommand has its own argument struct and file; shared
+//! groups of flags (model preprocessing, extraction) are flattened structs, not a global bag.
+
+mod demo;
+mod eval;
+mod index;
+pub mod models;
+mod synth;
+
+use anyhow::Result;
+use clap::{Parser, Subcommand};
+
+/// Visual geo-localization: build descriptor databases of geotagged images and find where
+/// photos were taken.
+#[derive(Debug, Parser)]
+#[command(name = "vgloc", version, about)]
+pub struct Cli {
+    /// Log format on stderr.
+    #[arg(long, global = true, default_value = "human", value_parser = ["human", "json"])]
+    pub log_format: String,
+    /// Worker threads for the backbone and search (0: all cores).
+    #[arg(long, global = true, default_value_t = 0)]
+    pub threads: usize,
+    /// The command.
+    #[command(subcommand)]
+    pub command: Command,
+}
+
+/// Subcommands.
+#[derive(Debug, Subcommand)]
+pub enum Command {
+    /// Generate the synthetic city (a geotagged street dataset).
+    Synth(synth::SynthArgs),
+    /// Describe database images with a model and write a descriptor database.
+    Index(index::IndexArgs),
+    /// Measure Recall@N of a query folder against a database.
+    Eval(eval::EvalArgs),
+    /// Run the whole pipeline on the synthetic city and print the results.
+    Demo(demo::DemoArgs),
+    /// Import, build and inspect backbone models.
+    #[command(subcommand)]
+    Models(models::ModelsCommand),
+}
+
+fn init_logging(format: &str) {
+    let filter = tracing_subscriber::EnvFilter::try_from_env("VGLOC_LOG")
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
+    let builder = tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr);
+    let _ = if format == "json" { builder.json().try_init() } else { builder.try_init() };
+}
+
+/// Parses the process arguments and runs the command.
+pub fn main() -> Result<()> {
+    let cli = Cli::parse();
+    init_logging(&cli.log_format);
+    crate::model::tract::init_threads(cli.threads);
+    if cli.threads > 0 {
+        // Also size rayon's pool (decoding, aggregation, search); ignore if already built.
+        let _ = rayon::ThreadPoolBuilder::new().num_threads(cli.threads).build_global();
+    }
+    match cli.command {
+        Command::Synth(a) => synth::run(a),
+        Command::Index(a) => index::run(a).map(|_| ()),
+        Command::Eval(a) => eval::run(a).map(|_| ()),
+        Command::Demo(a) => demo::run(a),
+        Command::Models(c) => models::run(c),
+    }
+}

@@ -1,0 +1,192 @@
+//! Datasets of geotagged images: the `ROOT/images/{train,val,test}/{database,queries}` layout
+//! or a bare folder, file names parsed by [`geotag`], positives by distance in [`positives`].
+
+pub mod geotag;
+pub mod positives;
+
+pub use geotag::{GeoTag, GeoTagError, UtmZone};
+pub use positives::positives_within;
+
+use anyhow::{bail, Context, Result};
+use serde::{Deserialize, Serialize};
+use std::path::{Path, PathBuf};
+
+/// Image file extensions read from dataset folders (lower-case).
+pub const IMAGE_EXTENSIONS: [&str; 4] = ["jpg", "jpeg", "png", "webp"];
+
+/// One geotagged image.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ImageRecord {
+    /// Path as found on disk.
+    pub path: PathBuf,
+    /// Position and metadata from the file name.
+    pub tag: GeoTag,
+}
+
+/// Which half of a split folder to read.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Role {
+    /// `database/`: the geotagged reference images.
+    Database,
+    /// `queries/`: the images to localise.
+    Queries,
+}
+
+impl Role {
+    fn folder(self) -> &'static str {
+        match self {
+            Role::Database => "database",
+            Role::Queries => "queries",
+        }
+    }
+}
+
+/// How to read a folder of images.
+#[derive(Debug, Clone)]
+pub struct LoadOptions {
+    /// Split used when a dataset root is given (`train`, `val` or `test`).
+    pub split: String,
+    /// Skip (with a warning) files whose names are not geotags, instead of failing.
+    pub skip_bad_names: bool,
+}
+
+impl Default for LoadOptions {
+    fn default() -> Self {
+        LoadOptions { split: "test".into(), skip_bad_names: false }
+    }
+}
+
+/// Resolves `dir` to the folder that holds the images: a dataset root (`dir/images/SPLIT/ROLE`),
+/// a split folder (`dir/ROLE`), or `dir` itself.
+pub fn resolve_folder(dir: &Path, role: Role, split: &str) -> Result<PathBuf> {
+    if !dir.is_dir() {
+        bail!("{} is not a directory", dir.display());
+    }
+    for candidate in [dir.join("images").join(split).join(role.folder()), dir.join(role.folder())] {
+        if candidate.is_dir() {
+            return Ok(candidate);
+        }
+    }
+    Ok(dir.to_path_buf())
+}
+
+/// All image files under `dir`, recursively, sorted by path so that runs are reproducible.
+pub fn list_images(dir: &Path) -> Result<Vec<PathBuf>> {
+    let mut out = Vec::new();
+    let mut stack = vec![dir.to_path_buf()];
+    while let Some(d) = stack.pop() {
+        let entries = std::fs::read_dir(&d).with_context(|| format!("reading directory {}", d.display()))?;
+        for entry in entries {
+            let path = entry?.path();
+            if path.is_dir() {
+                stack.push(path);
+            } else if path
+                .extension()
+                .and_then(|e| e.to_str())
+                .is_some_and(|e| IMAGE_EXTENSIONS.contains(&e.to_ascii_lowercase().as_str()))
+            {
+                out.push(path);
+            }
+        }
+    }
+    out.sort();
+    Ok(out)
+}
+
+/// Reads the geotagged images of `dir` for `role`. A name that is not a geotag is an error
+/// naming the file, or a warning and a skip under `skip_bad_names`.
+pub fn load_images(dir: &Path, role: Role, opts: &LoadOptions) -> Result<Vec<ImageRecord>> {
+    let folder = resolve_folder(dir, role, &opts.split)?;
+    let mut records = Vec::new();
+    let mut skipped = 0usize;
+    for path in list_images(&folder)? {
+        let name = path.file_name().and_then(|n| n.to_str()).unwrap_or_default();
+        match GeoTag::parse_file_name(name) {
+            Ok(tag) => records.push(ImageRecord { path, tag }),
+            Err(e) if opts.skip_bad_names => {
+                skipped += 1;
+                tracing::warn!("skipping {}: {e}", path.display());
+            }
+            Err(e) => bail!("{}: {e} (use --skip-bad-names to skip such files)", path.display()),
+        }
+    }
+    if records.is_empty() {
+        bail!(
+            "no geotagged images (.jpg/.jpeg/.png/.webp named @east@north@...) in {}{}",
+            folder.display(),
+            if skipped > 0 { format!(" ({skipped} skipped for bad names)") } else { String::new() }
+        );
+    }
+    tracing::info!("{} {} images from {}", records.len(), role.folder(), folder.display());
+    Ok(records)
+}
+
+/// Refuses to compare images from different UTM zones (distances across zones are
+/// meaningless in metres), or a mix of zoned and zone-less names.
+pub fn check_same_zone<'a>(records: impl IntoIterator<Item = &'a ImageRecord>) -> Result<Option<UtmZone>> {
+    let mut first: Option<(&ImageRecord, Option<u8>)> = None;
+    for r in records {
+        let zone = r.tag.zone.map(|z| z.number);
+        match first {
+            None => first = Some((r, zone)),
+            Some((f, z)) if z != zone => bail!(
+                "images are in different UTM zones ({} is in {}, {} is in {}): distances across zones \
+                 are not metres; split the dataset by zone",
+                f.path.display(),
+                z.map_or("no zone".into(), |n| n.to_string()),
+                r.path.display(),
+                zone.map_or("no zone".into(), |n| n.to_string()),
+            ),
+            _ => {}
+        }
+    }
+    Ok(first.and_then(|(r, _)| r.tag.zone))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn touch(dir: &Path, name: &str) {
+        std::fs::create_dir_all(dir).unwrap();
+        std::fs::write(dir.join(name), b"x").unwrap();
+    }
+
+    #[test]
+    fn reads_the_standard_layout_and_bare_folders() {
+        let tmp = std::env::temp_dir().join(format!("vgloc-ds-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&tmp);
+        let db = tmp.join("images/test/database/sub");
+        touch(&db, "@1@2@33@T@@@.jpg");
+        touch(&tmp.join("images/test/database"), "@3@4@33@T@@@.PNG");
+        touch(&tmp.join("images/test/database"), "notes.txt");
+        touch(&tmp.join("images/test/queries"), "@5@6@33@T@@@.jpg");
+        let opts = LoadOptions::default();
+        let recs = load_images(&tmp, Role::Database, &opts).unwrap();
+        assert_eq!(recs.len(), 2);
+        let q = load_images(&tmp, Role::Queries, &opts).unwrap();
+        assert_eq!(q[0].tag.east, 5.0);
+        // A bare folder is read as is.
+        let bare = load_images(&tmp.join("images/test/queries"), Role::Database, &opts).unwrap();
+        assert_eq!(bare.len(), 1);
+        // A bad name fails and names the file, or is skipped on request.
+        touch(&tmp.join("images/test/queries"), "holiday.jpg");
+        let e = load_images(&tmp, Role::Queries, &opts).unwrap_err().to_string();
+        assert!(e.contains("holiday.jpg") && e.contains("--skip-bad-names"), "{e}");
+        let skip = LoadOptions { skip_bad_names: true, ..Default::default() };
+        assert_eq!(load_images(&tmp, Role::Queries, &skip).unwrap().len(), 1);
+        std::fs::remove_dir_all(&tmp).unwrap();
+    }
+
+    #[test]
+    fn mixing_zones_is_refused() {
+        let rec = |name: &str| ImageRecord { path: name.into(), tag: GeoTag::parse_file_name(name).unwrap() };
+        let a = [rec("@1@2@33@T@@@.jpg"), rec("@1@2@33@U@@@.jpg")];
+        assert_eq!(check_same_zone(&a).unwrap().unwrap().number, 33);
+        let b = [rec("@1@2@33@T@@@.jpg"), rec("@1@2@32@T@@@.jpg")];
+        let e = check_same_zone(&b).unwrap_err().to_string();
+        assert!(e.contains("different UTM zones") && e.contains("@32@"), "{e}");
+        let c = [rec("@1@2@33@T@@@.jpg"), rec("@1@2@@@@@.jpg")];
+        assert!(check_same_zone(&c).is_err());
+    }
+}

@@ -1,0 +1,159 @@
+//! Exact k-NN: scores of a block of queries against a block of database rows come from one
+//! faer matrix product; blocks run in parallel and their top-k lists are merged.
+
+use super::Metric;
+use anyhow::{bail, Result};
+use faer::linalg::matmul::matmul;
+use faer::{Accum, MatMut, MatRef, Par};
+use rayon::prelude::*;
+
+/// One search hit.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+pub struct Neighbor {
+    /// Row of the database.
+    pub index: usize,
+    /// Inner product (higher is closer) or squared L2 distance (lower is closer).
+    pub score: f32,
+}
+
+/// Database rows per block: large enough for an efficient product, small enough for cache.
+const DB_BLOCK: usize = 4096;
+/// Queries per block: bounds the score buffer to QUERY_BLOCK × DB_BLOCK floats.
+const QUERY_BLOCK: usize = 256;
+
+/// Keeps the `k` best `(key, index)` pairs (higher key is better; ties by lower index).
+fn keep_top(cands: &mut Vec<(f32, usize)>, k: usize) {
+    let better = |a: &(f32, usize), b: &(f32, usize)| b.0.total_cmp(&a.0).then(a.1.cmp(&b.1));
+    if cands.len() > k {
+        cands.select_nth_unstable_by(k, better);
+        cands.truncate(k);
+    }
+    cands.sort_unstable_by(better);
+}
+
+/// The `k` nearest database rows of each query. `database` is `n×dim` row-major, `queries`
+/// `nq×dim`. Results are ordered best first; ties are broken by the lower row index.
+pub fn search(database: &[f32], dim: usize, queries: &[f32], k: usize, metric: Metric) -> Result<Vec<Vec<Neighbor>>> {
+    if dim == 0 || database.len() % dim != 0 || queries.len() % dim != 0 {
+        bail!("descriptor sizes do not match dimension {dim}");
+    }
+    let (n, nq) = (database.len() / dim, queries.len() / dim);
+    let k = k.min(n);
+    if nq == 0 || k == 0 {
+        return Ok(vec![Vec::new(); nq]);
+    }
+    // For L2, rank by 2·q·x − ‖x‖² (= ‖q‖² − ‖q−x‖²), which keeps one product for both metrics.
+    let db_norms: Vec<f32> = match metric {
+        Metric::L2 => database.chunks(dim).map(|r| r.iter().map(|v| v * v).sum()).collect(),
+        Metric::InnerProduct => Vec::new(),
+    };
+    let q_blocks: Vec<usize> = (0..nq).step_by(QUERY_BLOCK).collect();
+    let d_blocks: Vec<usize> = (0..n).step_by(DB_BLOCK).collect();
+    let jobs: Vec<(usize, usize)> = q_blocks.iter().flat_map(|&q| d_blocks.iter().map(move |&d| (q, d))).collect();
+    let partial: Vec<(usize, Vec<Vec<(f32, usize)>>)> = jobs
+        .par_iter()
+        .map(|&(q0, d0)| {
+            let (qn, dn) = ((nq - q0).min(QUERY_BLOCK), (n - d0).min(DB_BLOCK));
+            let qm = MatRef::from_row_major_slice(&queries[q0 * dim..(q0 + qn) * dim], qn, dim);
+            let dm = MatRef::from_row_major_slice(&database[d0 * dim..(d0 + dn) * dim], dn, dim);
+            let mut scores = vec![0f32; qn * dn];
+            let out = MatMut::from_row_major_slice_mut(&mut scores, qn, dn);
+            let (alpha, par) = (if metric == Metric::L2 { 2.0 } else { 1.0 }, Par::Seq);
+            matmul(out, Accum::Replace, qm, dm.transpose(), alpha, par);
+            let tops = scores
+                .chunks(dn)
+                .map(|row| {
+                    let mut c: Vec<(f32, usize)> = match metric {
+                        Metric::InnerProduct => row.iter().enumerate().map(|(j, &s)| (s, d0 + j)).collect(),
+                        Metric::L2 => row.iter().enumerate().map(|(j, &s)| (s - db_norms[d0 + j], d0 + j)).collect(),
+                    };
+                    keep_top(&mut c, k);
+                    c
+                })
+                .collect();
+            (q0, tops)
+        })
+        .collect();
+    let mut merged: Vec<Vec<(f32, usize)>> = vec![Vec::with_capacity(k * d_blocks.len()); nq];
+    for (q0, tops) in partial {
+        for (i, t) in tops.into_iter().enumerate() {
+            merged[q0 + i].extend(t);
+        }
+    }
+    Ok(merged
+        .into_iter()
+        .enumerate()
+        .map(|(qi, mut c)| {
+            keep_top(&mut c, k);
+            let q_norm: f32 = match metric {
+                Metric::L2 => queries[qi * dim..(qi + 1) * dim].iter().map(|v| v * v).sum(),
+                Metric::InnerProduct => 0.0,
+            };
+            c.into_iter()
+                .map(|(key, index)| Neighbor {
+                    index,
+                    score: match metric {
+                        Metric::InnerProduct => key,
+                        Metric::L2 => (q_norm - key).max(0.0),
+                    },
+                })
+                .collect()
+        })
+        .collect())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::rng::Rng;
+
+    fn brute(db: &[f32], dim: usize, q: &[f32], k: usize, metric: Metric) -> Vec<usize> {
+        let mut s: Vec<(f64, usize)> = db
+            .chunks(dim)
+            .enumerate()
+            .map(|(i, r)| {
+                let v: f64 = match metric {
+                    Metric::InnerProduct => -r.iter().zip(q).map(|(a, b)| (*a as f64) * (*b as f64)).sum::<f64>(),
+                    Metric::L2 => r.iter().zip(q).map(|(a, b)| ((*a - *b) as f64).powi(2)).sum(),
+                };
+                (v, i)
+            })
+            .collect();
+        s.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+        s.into_iter().take(k).map(|x| x.1).collect()
+    }
+
+    #[test]
+    fn matches_brute_force_across_blocks_and_metrics() {
+        let mut rng = Rng::new(11);
+        let dim = 24;
+        // More rows than one block and more queries than one query block.
+        let n = DB_BLOCK + 517;
+        let nq = QUERY_BLOCK + 9;
+        let db: Vec<f32> = (0..n * dim).map(|_| rng.normal()).collect();
+        let q: Vec<f32> = (0..nq * dim).map(|_| rng.normal()).collect();
+        for metric in [Metric::InnerProduct, Metric::L2] {
+            let got = search(&db, dim, &q, 10, metric).unwrap();
+            for (qi, hits) in got.iter().enumerate() {
+                let want = brute(&db, dim, &q[qi * dim..(qi + 1) * dim], 10, metric);
+                assert_eq!(hits.iter().map(|h| h.index).collect::<Vec<_>>(), want, "{metric:?} query {qi}");
+            }
+            if metric == Metric::L2 {
+                let d0: f32 = db[got[0][0].index * dim..][..dim].iter().zip(&q[..dim]).map(|(a, b)| (a - b) * (a - b)).sum();
+                assert!((got[0][0].score - d0).abs() < 1e-3 * d0.max(1.0));
+            }
+        }
+    }
+
+    #[test]
+    fn edge_cases() {
+        let db = [1.0, 0.0, 0.0, 1.0, 0.7, 0.7];
+        let hits = search(&db, 2, &[1.0, 0.1], 100, Metric::InnerProduct).unwrap();
+        assert_eq!(hits[0].iter().map(|h| h.index).collect::<Vec<_>>(), vec![2, 0, 1]);
+        assert!(search(&db, 2, &[1.0, 0.0], 0, Metric::L2).unwrap()[0].is_empty());
+        assert!(search(&db, 4, &[1.0, 0.0], 1, Metric::L2).is_err());
+        // Ties keep the lower index first.
+        let tie = search(&[1.0, 1.0, 1.0], 1, &[1.0], 2, Metric::InnerProduct).unwrap();
+        assert_eq!(tie[0].iter().map(|h| h.index).collect::<Vec<_>>(), vec![0, 1]);
+    }
+}

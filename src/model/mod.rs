@@ -1,0 +1,82 @@
+//! Backbones: an ONNX network that turns a preprocessed image into a feature map
+//! (C×H×W local features) or directly into a global descriptor.
+//!
+//! The runtime sits behind the [`Backbone`] trait so that another engine can be added
+//! without touching the rest of the pipeline; [`tract::TractBackbone`] is the default.
+
+pub mod info;
+pub mod onnx_build;
+pub mod preprocess;
+pub mod pth;
+pub mod tract;
+pub mod zoo;
+
+pub use preprocess::{ChannelOrder, ModelCard, OutputKind, Preprocess};
+
+/// Local features of one image, channel-major (`data[c * h * w + y * w + x]`), as an
+/// ONNX `N×C×H×W` output is laid out for each batch item.
+#[derive(Debug, Clone, PartialEq)]
+pub struct FeatureMap {
+    /// Number of channels C (the local feature dimension).
+    pub channels: usize,
+    /// Height H in feature cells.
+    pub height: usize,
+    /// Width W in feature cells.
+    pub width: usize,
+    /// `C*H*W` values.
+    pub data: Vec<f32>,
+}
+
+impl FeatureMap {
+    /// Wraps `data`; fails if its length is not `c*h*w`.
+    pub fn new(channels: usize, height: usize, width: usize, data: Vec<f32>) -> anyhow::Result<Self> {
+        anyhow::ensure!(
+            data.len() == channels * height * width,
+            "feature map has {} values, expected {channels}×{height}×{width}",
+            data.len()
+        );
+        Ok(FeatureMap { channels, height, width, data })
+    }
+
+    /// Number of spatial locations H*W.
+    pub fn locations(&self) -> usize {
+        self.height * self.width
+    }
+
+    /// The C-dimensional local feature at spatial location `loc` (row-major y*W+x).
+    pub fn local(&self, loc: usize) -> Vec<f32> {
+        let hw = self.locations();
+        (0..self.channels).map(|c| self.data[c * hw + loc]).collect()
+    }
+
+    /// All local features as a row-major `(H*W)×C` matrix.
+    pub fn locals_row_major(&self) -> Vec<f32> {
+        let hw = self.locations();
+        let mut out = vec![0.0; hw * self.channels];
+        for c in 0..self.channels {
+            for l in 0..hw {
+                out[l * self.channels + c] = self.data[c * hw + l];
+            }
+        }
+        out
+    }
+}
+
+/// What a backbone produced for one image.
+#[derive(Debug, Clone, PartialEq)]
+pub enum BackboneOutput {
+    /// Local features, to be aggregated.
+    FeatureMap(FeatureMap),
+    /// A final global descriptor (the model includes its own aggregation).
+    Descriptor(Vec<f32>),
+}
+
+/// A network that maps a batch of preprocessed images to per-image outputs.
+pub trait Backbone: Send + Sync {
+    /// How images must be prepared for this network.
+    fn preprocess(&self) -> &Preprocess;
+    /// Runs the network on `batch` images laid out as `N×3×H×W` in `input`.
+    fn run(&self, input: &[f32], batch: usize) -> anyhow::Result<Vec<BackboneOutput>>;
+    /// A short name for logs and metrics.
+    fn name(&self) -> &str;
+}

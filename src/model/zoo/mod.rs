@@ -1,0 +1,279 @@
+//! Built-in backbones, written as ONNX + sidecar by `vgloc models build|import`.
+//!
+//! * [`tiny`]: a small random CNN for tests and demos;
+//! * [`resnet`], [`vgg`]: the torchvision architectures used by the deep visual
+//!   geo-localization benchmark (ResNet-18/50/101 cut after `layer3` = conv4 or `layer4` =
+//!   conv5, VGG-16 convolutional features), random He weights or a torchvision state dict;
+//! * [`efficientnet`]: EfficientNet-Lite0/1/2 with the pretrained weights published on PyPI.
+
+pub mod efficientnet;
+pub mod resnet;
+pub mod tiny;
+pub mod vgg;
+
+pub use efficientnet::{import_efficientnet, ImportOptions, LiteVariant};
+
+use crate::model::onnx_build::{save_model, BatchNorm, Conv2d};
+use crate::model::pth::{StateDict, Tensor};
+use crate::model::ModelCard;
+use crate::rng::Rng;
+use anyhow::{bail, Context, Result};
+use sha2::{Digest, Sha256};
+use std::path::{Path, PathBuf};
+use tract_onnx::pb::ModelProto;
+
+/// A model ready to be written: the graph and its sidecar.
+#[derive(Debug, Clone)]
+pub struct BuiltModel {
+    /// The ONNX graph.
+    pub model: ModelProto,
+    /// The sidecar (`card.name` is the file stem).
+    pub card: ModelCard,
+}
+
+impl BuiltModel {
+    /// Writes `dir/NAME.onnx` and `dir/NAME.json`; returns the `.onnx` path.
+    pub fn save(&self, dir: &Path) -> Result<PathBuf> {
+        let path = dir.join(format!("{}.onnx", self.card.name));
+        save_model(&self.model, &path)?;
+        self.card.save(&path)?;
+        Ok(path)
+    }
+}
+
+/// The architectures `vgloc models build` knows.
+pub const ARCHITECTURES: [&str; 8] = [
+    "tiny",
+    "vgg16",
+    "resnet18-conv4",
+    "resnet18-conv5",
+    "resnet50-conv4",
+    "resnet50-conv5",
+    "resnet101-conv4",
+    "resnet101-conv5",
+];
+
+/// An architecture for `vgloc models build`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Arch {
+    /// [`tiny`].
+    Tiny,
+    /// VGG-16 convolutional features without the last max pool.
+    Vgg16,
+    /// ResNet-`depth` (18, 50 or 101) cut after `layer3` (`conv5 == false`) or `layer4`.
+    ResNet {
+        /// 18, 50 or 101.
+        depth: usize,
+        /// Keep `layer4` (conv5_x).
+        conv5: bool,
+    },
+}
+
+impl std::str::FromStr for Arch {
+    type Err = anyhow::Error;
+    fn from_str(s: &str) -> Result<Self> {
+        let lower = s.to_ascii_lowercase();
+        let arch = match lower.as_str() {
+            "tiny" => Arch::Tiny,
+            "vgg16" => Arch::Vgg16,
+            other => match other.strip_prefix("resnet").and_then(|r| r.split_once("-conv")) {
+                Some((d @ ("18" | "50" | "101"), c @ ("4" | "5"))) => {
+                    Arch::ResNet { depth: d.parse()?, conv5: c == "5" }
+                }
+                _ => bail!("unknown architecture {s:?}; known: {}", ARCHITECTURES.join(", ")),
+            },
+        };
+        Ok(arch)
+    }
+}
+
+impl Arch {
+    /// The canonical name (also the default file stem).
+    pub fn name(&self) -> String {
+        match self {
+            Arch::Tiny => "tiny".into(),
+            Arch::Vgg16 => "vgg16".into(),
+            Arch::ResNet { depth, conv5 } => format!("resnet{depth}-conv{}", if *conv5 { 5 } else { 4 }),
+        }
+    }
+}
+
+/// Options of `vgloc models build`.
+#[derive(Debug, Clone, PartialEq, Eq, Default)]
+pub struct BuildOptions {
+    /// A torchvision state dict (`.pth`); random He weights when `None`.
+    pub weights: Option<PathBuf>,
+    /// Input size (height, width); `None`: the architecture's default (120×160 for `tiny`,
+    /// 480×640 — the benchmark's resolution — for ResNet and VGG).
+    pub size: Option<(usize, usize)>,
+    /// Seed of the random weights.
+    pub seed: u64,
+}
+
+/// Builds `arch` in memory.
+pub fn build(arch: Arch, opts: &BuildOptions) -> Result<BuiltModel> {
+    let loaded = match &opts.weights {
+        Some(p) => Some((crate::model::pth::load_pth(p)?, p.clone(), sha256_file(p)?)),
+        None => None,
+    };
+    let mut params = match &loaded {
+        Some((sd, ..)) => Params::from_state_dict(sd),
+        None => Params::Random(Rng::new(opts.seed)),
+    };
+    let mut built = match arch {
+        Arch::Tiny => {
+            if opts.weights.is_some() {
+                bail!("tiny has no pretrained weights; leave out --weights");
+            }
+            let (h, w) = opts.size.unwrap_or(tiny::TINY_SIZE);
+            tiny::tiny_model(opts.seed, h, w)
+        }
+        Arch::Vgg16 => vgg::build_vgg16(&mut params, opts.size.unwrap_or((480, 640)))?,
+        Arch::ResNet { depth, conv5 } => resnet::build_resnet(&mut params, depth, conv5, opts.size.unwrap_or((480, 640)))?,
+    };
+    if let Some((_, path, sha)) = loaded {
+        built.card.provenance = Some(format!("torchvision state dict {}", path.display()));
+        built.card.weights_sha256 = Some(sha);
+    } else if arch != Arch::Tiny {
+        built.card.provenance = Some(format!("random weights, seed {}", opts.seed));
+    }
+    built.card.preprocess.validate()?;
+    Ok(built)
+}
+
+/// Builds `arch` and writes it into `out_dir`; returns the `.onnx` path.
+pub fn build_to(arch: Arch, opts: &BuildOptions, out_dir: &Path) -> Result<PathBuf> {
+    build(arch, opts)?.save(out_dir)
+}
+
+/// Hex SHA-256 of a file.
+pub fn sha256_file(path: &Path) -> Result<String> {
+    let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
+    Ok(Sha256::digest(&bytes).iter().map(|b| format!("{b:02x}")).collect())
+}
+
+/// The download cache: `$VGLOC_CACHE`, else `~/.cache/vgloc`.
+pub fn cache_dir() -> Result<PathBuf> {
+    if let Some(d) = std::env::var_os("VGLOC_CACHE").filter(|d| !d.is_empty()) {
+        return Ok(PathBuf::from(d));
+    }
+    match std::env::var_os("HOME").filter(|d| !d.is_empty()) {
+        Some(h) => Ok(PathBuf::from(h).join(".cache").join("vgloc")),
+        None => bail!("neither VGLOC_CACHE nor HOME is set: set VGLOC_CACHE to a cache folder"),
+    }
+}
+
+/// Where layer parameters come from: random He initialisation or a loaded state dict.
+pub enum Params<'a> {
+    /// He-normal convolutions, identity batch norms, zero biases.
+    Random(Rng),
+    /// A state dict, with the key prefix (`module.`, `backbone.`…) to strip.
+    Loaded {
+        /// The state dict.
+        sd: &'a StateDict,
+        /// Prefix prepended to every key looked up.
+        prefix: String,
+    },
+}
+
+impl<'a> Params<'a> {
+    /// Wraps a state dict; a common prefix of its keys (DataParallel's `module.`, a nested
+    /// `state_dict.` / `model_state_dict.`) is detected from where `conv1.weight`,
+    /// `features.0.weight` or `_conv_stem.weight` are found.
+    pub fn from_state_dict(sd: &'a StateDict) -> Self {
+        let anchors = ["conv1.weight", "features.0.weight", "_conv_stem.weight", "0.0.weight"];
+        let prefix = sd
+            .keys()
+            .filter_map(|k| anchors.iter().find_map(|a| k.strip_suffix(a)))
+            .min_by_key(|p| p.len())
+            .unwrap_or("")
+            .to_string();
+        Params::Loaded { sd, prefix }
+    }
+
+    /// The tensor `key` (after the prefix), checked to have `shape`.
+    pub fn tensor(&self, key: &str, shape: &[usize]) -> Result<Option<&'a Tensor>> {
+        let Params::Loaded { sd, prefix } = self else { return Ok(None) };
+        let full = format!("{prefix}{key}");
+        let Some(t) = sd.get(&full) else {
+            bail!("state dict has no key {full:?} (expected shape {shape:?}); it has {} keys", sd.len())
+        };
+        if t.shape != shape {
+            bail!("state dict key {full:?} has shape {:?}, expected {shape:?}", t.shape);
+        }
+        if !t.is_float() {
+            bail!("state dict key {full:?} holds {} values, expected floating point", t.dtype);
+        }
+        Ok(Some(t))
+    }
+
+    /// Whether the state dict has `key` (always false for random weights).
+    pub fn has(&self, key: &str) -> bool {
+        matches!(self, Params::Loaded { sd, prefix } if sd.contains_key(&format!("{prefix}{key}")))
+    }
+
+    /// Convolution `key.weight` `[out, in/group, k, k]` (+ `key.bias` when `bias`).
+    pub fn conv(&mut self, key: &str, out: usize, inp: usize, k: usize, group: usize, bias: bool) -> Result<Conv2d> {
+        let shape = [out, inp / group, k, k];
+        if let Params::Random(rng) = self {
+            let mut c = Conv2d::he(rng, out, inp, k, group);
+            c.bias = bias.then(|| vec![0.0; out]);
+            return Ok(c);
+        }
+        let w = self.tensor(&format!("{key}.weight"), &shape)?.map(|t| t.data.clone()).unwrap_or_default();
+        let b = if bias {
+            Some(self.tensor(&format!("{key}.bias"), &[out])?.map(|t| t.data.clone()).unwrap_or_default())
+        } else {
+            None
+        };
+        Conv2d::new(shape, w, b)
+    }
+
+    /// Batch norm `key.{weight,bias,running_mean,running_var}` over `c` channels.
+    pub fn bn(&mut self, key: &str, c: usize, eps: f32) -> Result<BatchNorm> {
+        if let Params::Random(_) = self {
+            return Ok(BatchNorm::identity(c, eps));
+        }
+        let get = |s: &str| -> Result<Vec<f32>> {
+            Ok(self.tensor(&format!("{key}.{s}"), &[c])?.map(|t| t.data.clone()).unwrap_or_default())
+        };
+        Ok(BatchNorm { gamma: get("weight")?, beta: get("bias")?, mean: get("running_mean")?, var: get("running_var")?, eps })
+    }
+
+    /// Linear layer `key.weight` `[out, inp]` + `key.bias` (random: He weights, zero bias).
+    pub fn linear(&mut self, key: &str, out: usize, inp: usize) -> Result<(Vec<f32>, Vec<f32>)> {
+        if let Params::Random(rng) = self {
+            let std = (2.0 / inp as f32).sqrt();
+            return Ok(((0..out * inp).map(|_| rng.normal() * std).collect(), vec![0.0; out]));
+        }
+        let w = self.tensor(&format!("{key}.weight"), &[out, inp])?.map(|t| t.data.clone()).unwrap_or_default();
+        let b = self.tensor(&format!("{key}.bias"), &[out])?.map(|t| t.data.clone()).unwrap_or_default();
+        Ok((w, b))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn architecture_names_round_trip_and_unknown_ones_are_listed() {
+        for name in ARCHITECTURES {
+            assert_eq!(name.parse::<Arch>().unwrap().name(), name);
+        }
+        let err = "resnet34-conv4".parse::<Arch>().unwrap_err().to_string();
+        assert!(err.contains("unknown architecture") && err.contains("resnet101-conv5"), "{err}");
+    }
+
+    #[test]
+    fn state_dict_errors_name_key_and_shapes() {
+        let mut sd = StateDict::new();
+        sd.insert("module.conv1.weight".into(), Tensor::new(vec![2, 3, 1, 1], vec![0.0; 6]));
+        let mut p = Params::from_state_dict(&sd);
+        assert!(p.conv("conv1", 2, 3, 1, 1, false).is_ok());
+        let e = p.conv("conv1", 4, 3, 1, 1, false).unwrap_err().to_string();
+        assert!(e.contains("module.conv1.weight") && e.contains("[2, 3, 1, 1]") && e.contains("[4, 3, 1, 1]"), "{e}");
+        let e = p.bn("bn1", 2, 1e-5).unwrap_err().to_string();
+        assert!(e.contains("module.bn1.weight"), "{e}");
+    }
+}

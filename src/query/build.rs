@@ -1,0 +1,86 @@
+//! Building a database: fit the aggregator (NetVLAD needs local features from database
+//! images), describe every database image, optionally fit PCA, keep the metadata.
+
+use super::extract::{for_each_output, ExtractOptions};
+use super::{load_backbone, ModelRef, Pipeline, PipelineConfig};
+use crate::aggregate::{pca::Pca, AggregatorSpec};
+use crate::dataset::{check_same_zone, ImageRecord};
+use crate::index::{Database, DbMeta, Metric};
+use crate::model::{BackboneOutput, ModelCard};
+use crate::rng::Rng;
+use anyhow::{bail, Context, Result};
+use std::path::{Path, PathBuf};
+
+/// Local features DVGB samples per image when fitting NetVLAD.
+const NETVLAD_FEATURES_PER_IMAGE: usize = 100;
+
+/// What to build.
+#[derive(Debug, Clone)]
+pub struct BuildOptions {
+    /// Aggregation to use for feature maps.
+    pub aggregator: AggregatorSpec,
+    /// PCA output dimension (whitened), if any.
+    pub pca_dim: Option<usize>,
+    /// Similarity of the database.
+    pub metric: Metric,
+    /// Extraction settings.
+    pub extract: ExtractOptions,
+}
+
+/// Describes `records` with the model at `model_path` and returns the database.
+pub fn build_database(model_path: &Path, card: ModelCard, records: Vec<ImageRecord>, opts: &BuildOptions) -> Result<Database> {
+    if records.is_empty() {
+        bail!("the database folder has no images");
+    }
+    check_same_zone(&records)?;
+    let (backbone, sha256) = load_backbone(model_path, card.clone())?;
+    let paths: Vec<PathBuf> = records.iter().map(|r| r.path.clone()).collect();
+    let aggregator = match card.output {
+        crate::model::OutputKind::Descriptor => None,
+        crate::model::OutputKind::FeatureMap => {
+            let spec = &opts.aggregator;
+            let training = if spec.needs_training() {
+                // As DVGB: ~sample_size features, 100 from each of ceil(sample/100) random images.
+                let images = spec.sample_size.div_ceil(NETVLAD_FEATURES_PER_IMAGE).max(1);
+                let mut pick = Rng::new(spec.seed).sample_indices(paths.len(), images);
+                pick.sort_unstable();
+                let subset: Vec<PathBuf> = pick.iter().map(|&i| paths[i].clone()).collect();
+                let mut maps = Vec::with_capacity(subset.len());
+                let eo = ExtractOptions { progress: "clustering".into(), ..opts.extract.clone() };
+                for_each_output(backbone.as_ref(), &subset, &eo, |_, out| {
+                    if let BackboneOutput::FeatureMap(fm) = out {
+                        maps.push(fm);
+                    }
+                    Ok(())
+                })?;
+                maps
+            } else {
+                Vec::new()
+            };
+            Some(spec.build(&training).context("fitting the aggregator")?)
+        }
+    };
+    let model = ModelRef { path: absolute(model_path), sha256, card };
+    let mut pipeline = Pipeline::new(PipelineConfig { model, aggregator, pca: None }, backbone);
+    let eo = ExtractOptions { progress: "database".into(), ..opts.extract.clone() };
+    let mut descriptors = pipeline.describe_paths(&paths, &eo)?;
+    let mut dim = descriptors.len() / records.len();
+    if let Some(out_dim) = opts.pca_dim {
+        let pca = Pca::fit(&descriptors, dim, out_dim, true).context("fitting PCA on the database descriptors")?;
+        descriptors = pca.apply_batch(&descriptors, records.len());
+        dim = out_dim;
+        pipeline.config.pca = Some(pca);
+    }
+    let meta = DbMeta {
+        vgloc_version: env!("CARGO_PKG_VERSION").to_string(),
+        pipeline: pipeline.config,
+        metric: opts.metric,
+        dim,
+        records,
+    };
+    Database::new(meta, descriptors)
+}
+
+fn absolute(p: &Path) -> PathBuf {
+    std::fs::canonicalize(p).unwrap_or_else(|_| p.to_path_buf())
+}

@@ -1,0 +1,119 @@
+//! Image decoding with limits: the pixel count is checked from the header before any pixel
+//! is decoded, so a decompression bomb costs nothing.
+
+use image::{ImageReader, Limits, RgbImage};
+use std::io::Cursor;
+use std::path::Path;
+use thiserror::Error;
+
+/// Default cap on decoded pixels (width × height): 40 MP covers phone photos.
+pub const DEFAULT_MAX_PIXELS: u64 = 40_000_000;
+
+/// Why an image could not be decoded.
+#[derive(Debug, Error)]
+pub enum DecodeError {
+    /// No bytes at all.
+    #[error("empty image")]
+    Empty,
+    /// Not JPEG, PNG or WebP.
+    #[error("unsupported or unrecognised image format (expected JPEG, PNG or WebP)")]
+    UnknownFormat,
+    /// The header declares more pixels than allowed.
+    #[error("image of {width}×{height} pixels exceeds the limit of {max} pixels")]
+    TooLarge {
+        /// Declared width.
+        width: u32,
+        /// Declared height.
+        height: u32,
+        /// Limit in pixels.
+        max: u64,
+    },
+    /// The data is truncated or corrupt.
+    #[error("corrupt or truncated image: {0}")]
+    Corrupt(String),
+}
+
+/// Decodes JPEG/PNG/WebP bytes to RGB, refusing images over `max_pixels` before decoding.
+pub fn decode_image(bytes: &[u8], max_pixels: u64) -> Result<RgbImage, DecodeError> {
+    if bytes.is_empty() {
+        return Err(DecodeError::Empty);
+    }
+    let reader = || {
+        ImageReader::new(Cursor::new(bytes))
+            .with_guessed_format()
+            .map_err(|e| DecodeError::Corrupt(e.to_string()))
+    };
+    let probe = reader()?;
+    let format = probe.format().ok_or(DecodeError::UnknownFormat)?;
+    if !matches!(format, image::ImageFormat::Jpeg | image::ImageFormat::Png | image::ImageFormat::WebP) {
+        return Err(DecodeError::UnknownFormat);
+    }
+    let (width, height) = probe.into_dimensions().map_err(|e| DecodeError::Corrupt(e.to_string()))?;
+    if width == 0 || height == 0 {
+        return Err(DecodeError::Corrupt(format!("image has size {width}×{height}")));
+    }
+    if width as u64 * height as u64 > max_pixels {
+        return Err(DecodeError::TooLarge { width, height, max: max_pixels });
+    }
+    let mut r = reader()?;
+    let mut limits = Limits::default();
+    // RGBA16 is the widest decode buffer: 8 bytes per pixel, plus codec working memory.
+    limits.max_alloc = Some(max_pixels.saturating_mul(8).saturating_add(64 << 20));
+    r.limits(limits);
+    let img = r.decode().map_err(|e| DecodeError::Corrupt(e.to_string()))?;
+    Ok(img.into_rgb8())
+}
+
+/// Reads and decodes an image file; errors name the file.
+pub fn open_image(path: &Path, max_pixels: u64) -> anyhow::Result<RgbImage> {
+    let bytes = std::fs::read(path).map_err(|e| anyhow::anyhow!("reading {}: {e}", path.display()))?;
+    decode_image(&bytes, max_pixels).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn png(w: u32, h: u32) -> Vec<u8> {
+        let mut out = Vec::new();
+        RgbImage::new(w, h).write_to(&mut Cursor::new(&mut out), image::ImageFormat::Png).unwrap();
+        out
+    }
+
+    #[test]
+    fn decodes_and_refuses_bad_input() {
+        assert_eq!(decode_image(&png(4, 3), 100).unwrap().dimensions(), (4, 3));
+        assert!(matches!(decode_image(&[], 100), Err(DecodeError::Empty)));
+        assert!(matches!(decode_image(b"hello world, not an image", 100), Err(DecodeError::UnknownFormat)));
+        assert!(matches!(decode_image(&png(20, 10), 100), Err(DecodeError::TooLarge { width: 20, height: 10, .. })));
+        let mut truncated = png(64, 64);
+        truncated.truncate(truncated.len() / 2);
+        assert!(matches!(decode_image(&truncated, 1 << 20), Err(DecodeError::Corrupt(_))));
+    }
+
+    fn crc32(data: &[u8]) -> u32 {
+        let mut c = 0xFFFF_FFFFu32;
+        for &b in data {
+            c ^= b as u32;
+            for _ in 0..8 {
+                c = if c & 1 != 0 { 0xEDB8_8320 ^ (c >> 1) } else { c >> 1 };
+            }
+        }
+        !c
+    }
+
+    #[test]
+    fn header_claiming_huge_size_is_refused_before_decoding() {
+        // A PNG whose IHDR says 100000×100000: refused from the header alone.
+        let mut bytes = png(1, 1);
+        bytes[16..20].copy_from_slice(&100_000u32.to_be_bytes());
+        bytes[20..24].copy_from_slice(&100_000u32.to_be_bytes());
+        // Keep the chunk CRC valid so that only the size is wrong.
+        let crc = crc32(&bytes[12..29]);
+        bytes[29..33].copy_from_slice(&crc.to_be_bytes());
+        match decode_image(&bytes, DEFAULT_MAX_PIXELS) {
+            Err(DecodeError::TooLarge { width: 100_000, height: 100_000, .. }) => {}
+            other => panic!("unexpected {other:?}"),
+        }
+    }
+}

@@ -1,0 +1,69 @@
+//! Batched extraction over image files: decoding in parallel, the backbone on whole
+//! batches, a progress bar on stderr.
+
+use super::decode::{open_image, DEFAULT_MAX_PIXELS};
+use crate::model::{Backbone, BackboneOutput};
+use anyhow::Result;
+use indicatif::{ProgressBar, ProgressStyle};
+use rayon::prelude::*;
+use std::path::PathBuf;
+
+/// How to run extraction.
+#[derive(Debug, Clone)]
+pub struct ExtractOptions {
+    /// Images per backbone call.
+    pub batch_size: usize,
+    /// Label of the progress bar (empty: no bar).
+    pub progress: String,
+    /// Largest accepted image, in pixels.
+    pub max_pixels: u64,
+}
+
+impl Default for ExtractOptions {
+    fn default() -> Self {
+        ExtractOptions { batch_size: 8, progress: String::new(), max_pixels: DEFAULT_MAX_PIXELS }
+    }
+}
+
+fn progress_bar(len: usize, label: &str) -> ProgressBar {
+    if label.is_empty() {
+        return ProgressBar::hidden();
+    }
+    let bar = ProgressBar::new(len as u64);
+    bar.set_style(
+        ProgressStyle::with_template("{msg:>12} [{bar:30}] {pos}/{len} {per_sec} eta {eta}")
+            .expect("valid template")
+            .progress_chars("=> "),
+    );
+    bar.set_message(label.to_string());
+    bar
+}
+
+/// Runs the backbone over `paths` in order, calling `f(index, output)` for each image.
+pub fn for_each_output(
+    backbone: &dyn Backbone,
+    paths: &[PathBuf],
+    opts: &ExtractOptions,
+    mut f: impl FnMut(usize, BackboneOutput) -> Result<()>,
+) -> Result<()> {
+    let p = backbone.preprocess().clone();
+    let bar = progress_bar(paths.len(), &opts.progress);
+    let batch = opts.batch_size.max(1);
+    for (b, chunk) in paths.chunks(batch).enumerate() {
+        let mut input = vec![0f32; chunk.len() * p.input_len()];
+        input
+            .par_chunks_mut(p.input_len())
+            .zip(chunk.par_iter())
+            .try_for_each(|(slot, path)| -> Result<()> {
+                let img = open_image(path, opts.max_pixels)?;
+                p.write_tensor(&img, slot);
+                Ok(())
+            })?;
+        for (i, out) in backbone.run(&input, chunk.len())?.into_iter().enumerate() {
+            f(b * batch + i, out)?;
+        }
+        bar.inc(chunk.len() as u64);
+    }
+    bar.finish_and_clear();
+    Ok(())
+}

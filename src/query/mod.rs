@@ -1,0 +1,141 @@
+//! The extraction pipeline: image → preprocessing → backbone → aggregation → PCA → unit
+//! descriptor. The same [`Pipeline`] describes database images at index time and queries at
+//! search time, from the [`PipelineConfig`] stored in the database.
+
+pub mod build;
+pub mod decode;
+pub mod extract;
+
+pub use decode::{decode_image, open_image, DecodeError, DEFAULT_MAX_PIXELS};
+
+use crate::aggregate::{l2_normalize, pca::Pca, Aggregator};
+use crate::model::tract::TractBackbone;
+use crate::model::{Backbone, BackboneOutput, ModelCard};
+use anyhow::{bail, Context, Result};
+use image::RgbImage;
+use serde::{Deserialize, Serialize};
+use sha2::{Digest, Sha256};
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+/// Identifies the model a database was built with.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ModelRef {
+    /// Path of the ONNX file at index time.
+    pub path: PathBuf,
+    /// SHA-256 of the ONNX file, checked when the database is used.
+    pub sha256: String,
+    /// Preprocessing and output description.
+    pub card: ModelCard,
+}
+
+/// Everything that turns an image into a database descriptor.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct PipelineConfig {
+    /// The backbone.
+    pub model: ModelRef,
+    /// Aggregation of feature maps (`None` when the model outputs descriptors).
+    pub aggregator: Option<Aggregator>,
+    /// Optional PCA fitted on the database descriptors.
+    pub pca: Option<Pca>,
+}
+
+impl PipelineConfig {
+    /// Descriptor dimension for backbone outputs of `channels` channels (or dimensions).
+    pub fn dim(&self, channels: usize) -> usize {
+        match (&self.pca, &self.aggregator) {
+            (Some(p), _) => p.out_dim,
+            (None, Some(a)) => a.output_dim(channels),
+            (None, None) => channels,
+        }
+    }
+}
+
+/// SHA-256 of a file, hex.
+pub fn sha256_file(path: &Path) -> Result<String> {
+    let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
+    Ok(Sha256::digest(&bytes).iter().map(|b| format!("{b:02x}")).collect())
+}
+
+/// Loads the backbone at `path` with `card`, returning it with the file's hash.
+pub fn load_backbone(path: &Path, card: ModelCard) -> Result<(Arc<dyn Backbone>, String)> {
+    let sha = sha256_file(path)?;
+    let backbone = TractBackbone::load(path, card)?;
+    Ok((Arc::new(backbone), sha))
+}
+
+/// A loaded pipeline, ready to describe images.
+pub struct Pipeline {
+    /// The configuration (stored with the database).
+    pub config: PipelineConfig,
+    backbone: Arc<dyn Backbone>,
+}
+
+impl Pipeline {
+    /// Joins a backbone with a fitted configuration.
+    pub fn new(config: PipelineConfig, backbone: Arc<dyn Backbone>) -> Self {
+        Pipeline { config, backbone }
+    }
+
+    /// Loads the model named in `config` (or `model_override`), refusing a file whose hash
+    /// differs from the one the database was built with.
+    pub fn open(config: PipelineConfig, model_override: Option<&Path>) -> Result<Self> {
+        let path = model_override.unwrap_or(&config.model.path).to_path_buf();
+        if !path.exists() {
+            bail!(
+                "model {} (used to build this database) is missing; pass --model PATH to point to it",
+                path.display()
+            );
+        }
+        let (backbone, sha) = load_backbone(&path, config.model.card.clone())?;
+        if sha != config.model.sha256 {
+            bail!(
+                "model {} has sha256 {sha}, but the database was built with {}: descriptors would not be comparable",
+                path.display(),
+                config.model.sha256
+            );
+        }
+        Ok(Pipeline { config, backbone })
+    }
+
+    /// The backbone.
+    pub fn backbone(&self) -> &Arc<dyn Backbone> {
+        &self.backbone
+    }
+
+    /// Turns one backbone output into a unit descriptor.
+    pub fn finish(&self, out: &BackboneOutput) -> Result<Vec<f32>> {
+        let mut d = match (out, &self.config.aggregator) {
+            (BackboneOutput::FeatureMap(fm), Some(agg)) => agg.aggregate(fm)?,
+            (BackboneOutput::FeatureMap(_), None) => bail!("the model outputs a feature map but no aggregator is set"),
+            (BackboneOutput::Descriptor(v), _) => {
+                let mut v = v.clone();
+                l2_normalize(&mut v);
+                v
+            }
+        };
+        if let Some(pca) = &self.config.pca {
+            d = pca.apply(&d)?;
+        }
+        Ok(d)
+    }
+
+    /// Describes one decoded image.
+    pub fn describe_image(&self, img: &RgbImage) -> Result<Vec<f32>> {
+        let p = self.backbone.preprocess();
+        let mut input = vec![0f32; p.input_len()];
+        p.write_tensor(img, &mut input);
+        let out = self.backbone.run(&input, 1)?;
+        self.finish(&out[0])
+    }
+
+    /// Describes image files in batches; returns `n × dim` descriptors.
+    pub fn describe_paths(&self, paths: &[PathBuf], opts: &extract::ExtractOptions) -> Result<Vec<f32>> {
+        let mut all = Vec::new();
+        extract::for_each_output(self.backbone.as_ref(), paths, opts, |_, out| {
+            all.extend(self.finish(&out)?);
+            Ok(())
+        })?;
+        Ok(all)
+    }
+}
