@@ -5,7 +5,10 @@ use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
 fn vgloc(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_vgloc")).args(args).output().expect("run vgloc")
+    Command::new(env!("CARGO_BIN_EXE_vgloc"))
+        .args(args)
+        .output()
+        .expect("run vgloc")
 }
 
 fn ok(args: &[&str]) -> String {
@@ -40,23 +43,55 @@ fn s(p: &Path) -> &str {
 fn synth_index_eval_end_to_end() {
     let dir = tmp("e2e");
     let city = dir.join("city");
-    ok(&["synth", "--out", s(&city), "--places", "30", "--size", "96", "128", "--seed", "5"]);
+    ok(&[
+        "synth",
+        "--out",
+        s(&city),
+        "--places",
+        "30",
+        "--size",
+        "96",
+        "128",
+        "--seed",
+        "5",
+    ]);
     let models = dir.join("models");
     ok(&["models", "build", "tiny", "--out", s(&models)]);
     let model = models.join("tiny.onnx");
     assert!(model.exists() && models.join("tiny.json").exists());
     for agg in ["gem", "netvlad"] {
         let db = dir.join(format!("{agg}.vgdb"));
-        let mut args = vec!["index", "--model", s(&model), "--aggregator", agg, "--database", s(&city), "--out", s(&db)];
+        let mut args = vec![
+            "index",
+            "--model",
+            s(&model),
+            "--aggregator",
+            agg,
+            "--database",
+            s(&city),
+            "--out",
+            s(&db),
+        ];
         args.extend(["--resize", "96", "128", "--clusters", "8"]);
         ok(&args);
         let json = dir.join(format!("{agg}.json"));
         let csv = dir.join(format!("{agg}.csv"));
         let table = ok(&[
-            "eval", "--db", s(&db), "--queries", s(&city), "--recall", "1,5", "--json", s(&json), "--predictions", s(&csv),
+            "eval",
+            "--db",
+            s(&db),
+            "--queries",
+            s(&city),
+            "--recall",
+            "1,5",
+            "--json",
+            s(&json),
+            "--predictions",
+            s(&csv),
         ]);
         assert!(table.contains("R@1") && table.contains("R@5"), "{table}");
-        let v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+        let v: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
         let r1 = v["recall_at"]["1"].as_f64().unwrap();
         let r5 = v["recall_at"]["5"].as_f64().unwrap();
         assert!((0.0..=100.0).contains(&r1) && r5 >= r1, "{v}");
@@ -64,12 +99,19 @@ fn synth_index_eval_end_to_end() {
         assert_eq!(nq, 30);
         assert!(v["num_database"].as_u64().unwrap() > 30);
         let dim = v["descriptor_dim"].as_u64().unwrap() as usize;
-        assert_eq!(v["db_memory_bytes"].as_u64().unwrap() as usize, dim * 4 * v["num_database"].as_u64().unwrap() as usize);
+        assert_eq!(
+            v["db_memory_bytes"].as_u64().unwrap() as usize,
+            dim * 4 * v["num_database"].as_u64().unwrap() as usize
+        );
         for key in ["extraction_ms_per_image", "matching_ms_per_query"] {
             assert!(v[key].as_f64().unwrap() > 0.0, "{key}: {v}");
         }
         let rows = std::fs::read_to_string(&csv).unwrap();
-        assert_eq!(rows.lines().count(), 1 + nq * 5, "one row per query and rank");
+        assert_eq!(
+            rows.lines().count(),
+            1 + nq * 5,
+            "one row per query and rank"
+        );
     }
     std::fs::remove_dir_all(&dir).unwrap();
 }
@@ -84,9 +126,21 @@ fn bad_input_gets_a_clear_error() {
     ok(&["models", "build", "tiny", "--out", s(&models)]);
     let model = models.join("tiny.onnx");
     let db = dir.join("x.vgdb");
-    let base = ["index", "--model", s(&model), "--aggregator", "gem", "--out", s(&db), "--database"];
+    let base = [
+        "index",
+        "--model",
+        s(&model),
+        "--aggregator",
+        "gem",
+        "--out",
+        s(&db),
+        "--database",
+    ];
     let e = fails(&[&base[..], &[s(&folder)]].concat());
-    assert!(e.contains("holiday.jpg") && e.contains("--skip-bad-names"), "{e}");
+    assert!(
+        e.contains("holiday.jpg") && e.contains("--skip-bad-names"),
+        "{e}"
+    );
     // Skipping leaves nothing: say so.
     let e = fails(&[&base[..], &[s(&folder), "--skip-bad-names"]].concat());
     assert!(e.contains("no geotagged images"), "{e}");
@@ -98,7 +152,17 @@ fn bad_input_gets_a_clear_error() {
     std::fs::write(&db, b"VGLOCDB\nrubbish").unwrap();
     let e = fails(&["eval", "--db", s(&db), "--queries", s(&folder)]);
     assert!(e.contains("truncated") || e.contains("checksum"), "{e}");
-    let e = fails(&["index", "--model", s(&dir.join("missing.onnx")), "--aggregator", "gem", "--database", s(&folder), "--out", s(&db)]);
+    let e = fails(&[
+        "index",
+        "--model",
+        s(&dir.join("missing.onnx")),
+        "--aggregator",
+        "gem",
+        "--database",
+        s(&folder),
+        "--out",
+        s(&db),
+    ]);
     assert!(e.contains("missing.onnx"), "{e}");
     std::fs::remove_dir_all(&dir).unwrap();
 }
@@ -106,12 +170,19 @@ fn bad_input_gets_a_clear_error() {
 /// Every `--flag` shown in the README for a subcommand exists in that subcommand's parser.
 #[test]
 fn readme_flags_exist() {
-    let readme = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/README.md")).unwrap();
+    let readme =
+        std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/README.md")).unwrap();
     let mut checked = 0;
     for line in readme.lines().map(str::trim) {
-        let Some(pos) = line.find("vgloc ") else { continue };
+        let Some(pos) = line.find("vgloc ") else {
+            continue;
+        };
         let words: Vec<&str> = line[pos + 6..].split_whitespace().collect();
-        let mut sub: Vec<&str> = words.iter().take_while(|w| w.chars().all(|c| c.is_ascii_lowercase() || c == '-')).copied().collect();
+        let mut sub: Vec<&str> = words
+            .iter()
+            .take_while(|w| w.chars().all(|c| c.is_ascii_lowercase() || c == '-'))
+            .copied()
+            .collect();
         sub.truncate(2);
         if sub.is_empty() {
             continue;
@@ -123,9 +194,16 @@ fn readme_flags_exist() {
         let help = ok(&[&sub[..], &["--help"]].concat());
         for flag in words.iter().filter(|w| w.starts_with("--")) {
             let flag = flag.trim_matches(|c: char| !(c.is_ascii_alphanumeric() || c == '-'));
-            assert!(help.contains(flag), "README shows `vgloc {} {flag}` but the parser has no such flag", sub.join(" "));
+            assert!(
+                help.contains(flag),
+                "README shows `vgloc {} {flag}` but the parser has no such flag",
+                sub.join(" ")
+            );
             checked += 1;
         }
     }
-    assert!(checked > 10, "only {checked} README flags found: is the README's usage section gone?");
+    assert!(
+        checked > 10,
+        "only {checked} README flags found: is the README's usage section gone?"
+    );
 }

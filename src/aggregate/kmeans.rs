@@ -104,7 +104,7 @@ fn reseed_empty(
 pub fn kmeans(data: &[f32], dim: usize, k: usize, iters: usize, seed: u64) -> Result<Vec<f32>> {
     ensure!(dim > 0, "k-means needs dim > 0");
     ensure!(
-        data.len() % dim == 0,
+        data.len().is_multiple_of(dim),
         "k-means data has {} values, not a multiple of dim {dim}",
         data.len()
     );
@@ -159,14 +159,23 @@ pub fn kmeans(data: &[f32], dim: usize, k: usize, iters: usize, seed: u64) -> Re
 mod tests {
     use super::*;
 
-    /// `per` points around each of `centres` (dim 3), noise ±0.05, in shuffled order.
-    fn blobs(centres: &[[f32; 3]], per: usize, seed: u64) -> Vec<f32> {
+    /// `per` points around each of `centres` (dim 3), noise ±0.05, in shuffled order, with
+    /// each point's centre index.
+    fn blobs(centres: &[[f32; 3]], per: usize, seed: u64) -> (Vec<f32>, Vec<usize>) {
         let mut rng = Rng::new(seed);
-        let mut pts: Vec<[f32; 3]> = (0..centres.len() * per)
-            .map(|i| centres[i % centres.len()].map(|c| c + rng.range_f32(-0.05, 0.05)))
+        let mut pts: Vec<([f32; 3], usize)> = (0..centres.len() * per)
+            .map(|i| {
+                (
+                    centres[i % centres.len()].map(|c| c + rng.range_f32(-0.05, 0.05)),
+                    i % centres.len(),
+                )
+            })
             .collect();
         rng.shuffle(&mut pts);
-        pts.concat()
+        (
+            pts.iter().flat_map(|p| p.0).collect(),
+            pts.iter().map(|p| p.1).collect(),
+        )
     }
 
     const CENTRES: [[f32; 3]; 4] = [
@@ -176,32 +185,58 @@ mod tests {
         [0.0, 0.0, 5.0],
     ];
 
-    #[test]
-    fn recovers_well_separated_clusters() {
-        let data = blobs(&CENTRES, 50, 1);
-        for seed in 0..5 {
-            let c = kmeans(&data, 3, 4, 100, seed).unwrap();
-            for want in CENTRES {
-                let best = c
-                    .chunks_exact(3)
-                    .map(|g| {
-                        g.iter()
-                            .zip(want)
-                            .map(|(a, b)| (a - b).powi(2))
-                            .sum::<f32>()
-                    })
-                    .fold(f32::INFINITY, f32::min);
-                assert!(
-                    best < 0.01,
-                    "seed {seed}: no centroid near {want:?} in {c:?}"
-                );
-            }
+    fn assert_recovers(c: &[f32], centres: &[[f32; 3]], seed: u64) {
+        for want in centres {
+            let best = c
+                .chunks_exact(3)
+                .map(|g| {
+                    g.iter()
+                        .zip(want)
+                        .map(|(a, b)| (a - b).powi(2))
+                        .sum::<f32>()
+                })
+                .fold(f32::INFINITY, f32::min);
+            assert!(
+                best < 1e-3,
+                "seed {seed}: no centroid near {want:?} in {c:?}"
+            );
         }
     }
 
     #[test]
+    fn recovers_well_separated_clusters() {
+        // Two blobs: Lloyd's recovers them from any start (a centroid that takes half a
+        // blob plus the other blob is pulled across to the other blob).
+        let (data, _) = blobs(&CENTRES[..2], 50, 1);
+        for seed in 0..10 {
+            assert_recovers(
+                &kmeans(&data, 3, 2, 100, seed).unwrap(),
+                &CENTRES[..2],
+                seed,
+            );
+        }
+        // Four blobs: random starts can leave two centroids in one blob (a local minimum,
+        // as in faiss); from every start with one point per blob it must find all four.
+        let (data, labels) = blobs(&CENTRES, 50, 1);
+        let mut tried = 0;
+        for seed in 0..200 {
+            let mut hit: Vec<usize> = Rng::new(seed)
+                .sample_indices(200, 4)
+                .iter()
+                .map(|&i| labels[i])
+                .collect();
+            hit.sort_unstable();
+            if hit == [0, 1, 2, 3] {
+                assert_recovers(&kmeans(&data, 3, 4, 100, seed).unwrap(), &CENTRES, seed);
+                tried += 1;
+            }
+        }
+        assert!(tried >= 5, "only {tried} starts with one point per blob");
+    }
+
+    #[test]
     fn deterministic_per_seed() {
-        let data = blobs(&CENTRES, 30, 2);
+        let (data, _) = blobs(&CENTRES, 30, 2);
         // Few iterations so that different random starts stay visibly different.
         let a = kmeans(&data, 3, 7, 1, 11).unwrap();
         assert_eq!(a, kmeans(&data, 3, 7, 1, 11).unwrap());

@@ -14,6 +14,7 @@ use std::fmt;
 use std::str::FromStr;
 
 use anyhow::{ensure, Result};
+use faer::linalg::matmul::matmul as faer_matmul;
 use faer::{Accum, MatMut, MatRef};
 use serde::{Deserialize, Serialize};
 
@@ -39,7 +40,7 @@ pub(crate) fn matmul(lhs: MatRef<'_, f32>, rhs: MatRef<'_, f32>) -> Vec<f32> {
     let mut out = vec![0.0f32; m * n];
     if m > 0 && n > 0 {
         let dst = MatMut::from_row_major_slice_mut(&mut out, m, n);
-        faer::linalg::matmul::matmul(
+        faer_matmul(
             dst,
             Accum::Replace,
             lhs,
@@ -65,52 +66,58 @@ pub(crate) fn matmul_abt(a: &[f32], m: usize, k: usize, b: &[f32], n: usize) -> 
 pub struct ParseNameError {
     what: &'static str,
     got: String,
-    valid: &'static str,
+    valid: String,
 }
 
-/// Where local features are L2-normalised around pooling. Whatever the mode, the final
-/// descriptor is L2-normalised too, so `AfterPool` and `None` give the same output; both
-/// are kept because they are DVGB's option names.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum L2Mode {
-    /// Normalise each local C-dim feature (over channels) before pooling.
-    #[default]
-    BeforePool,
-    /// Normalise the pooled vector.
-    AfterPool,
-    /// No normalisation around the pooling.
-    None,
-}
+/// A unit enum with serde/CLI names: `ALL`, `as_str`, `Display`, and a `FromStr` whose
+/// error lists the valid names.
+macro_rules! named_enum {
+    ($(#[$meta:meta])* $name:ident ($what:literal) { $($(#[$vmeta:meta])* $var:ident = $s:literal,)+ }) => {
+        $(#[$meta])*
+        #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+        pub enum $name { $($(#[$vmeta])* #[serde(rename = $s)] $var,)+ }
 
-impl L2Mode {
-    /// The serde/CLI name.
-    pub fn as_str(self) -> &'static str {
-        match self {
-            L2Mode::BeforePool => "before_pool",
-            L2Mode::AfterPool => "after_pool",
-            L2Mode::None => "none",
+        impl $name {
+            /// Every value, in declaration order.
+            pub const ALL: &'static [$name] = &[$($name::$var,)+];
+            /// The serde/CLI name.
+            pub fn as_str(self) -> &'static str {
+                match self { $($name::$var => $s,)+ }
+            }
         }
-    }
+
+        impl fmt::Display for $name {
+            fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+                f.write_str(self.as_str())
+            }
+        }
+
+        impl FromStr for $name {
+            type Err = ParseNameError;
+            fn from_str(s: &str) -> Result<Self, Self::Err> {
+                Self::ALL.iter().copied().find(|v| v.as_str() == s).ok_or_else(|| ParseNameError {
+                    what: $what,
+                    got: s.to_string(),
+                    valid: Self::ALL.iter().map(|v| v.as_str()).collect::<Vec<_>>().join(", "),
+                })
+            }
+        }
+    };
 }
 
-impl fmt::Display for L2Mode {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        f.write_str(self.as_str())
-    }
-}
-
-impl FromStr for L2Mode {
-    type Err = ParseNameError;
-    fn from_str(s: &str) -> Result<Self, Self::Err> {
-        [L2Mode::BeforePool, L2Mode::AfterPool, L2Mode::None]
-            .into_iter()
-            .find(|m| m.as_str() == s)
-            .ok_or_else(|| ParseNameError {
-                what: "L2 mode",
-                got: s.to_string(),
-                valid: "before_pool, after_pool, none",
-            })
+named_enum! {
+    /// Where local features are L2-normalised around pooling. Whatever the mode, the final
+    /// descriptor is L2-normalised too, so `AfterPool` and `None` give the same output; both
+    /// are kept because they are DVGB's option names.
+    #[derive(Default)]
+    L2Mode("L2 mode") {
+        /// Normalise each local C-dim feature (over channels) before pooling.
+        #[default]
+        BeforePool = "before_pool",
+        /// Normalise the pooled vector.
+        AfterPool = "after_pool",
+        /// No normalisation around the pooling.
+        None = "none",
     }
 }
 
@@ -145,7 +152,7 @@ pub enum Aggregator {
 }
 
 /// Checks that a map has locations and channels and that its data has the stated size.
-fn check_map(map: &FeatureMap) -> Result<()> {
+pub(crate) fn check_map(map: &FeatureMap) -> Result<()> {
     ensure!(
         map.channels > 0 && map.locations() > 0,
         "feature map is empty ({}×{}×{}): nothing to aggregate",
@@ -198,53 +205,19 @@ impl Aggregator {
     }
 }
 
-/// Which aggregation method the user asks for.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum AggregatorKind {
-    /// GeM pooling.
-    Gem,
-    /// Max pooling.
-    Mac,
-    /// Average pooling.
-    Spoc,
-    /// Regional max pooling.
-    Rmac,
-    /// NetVLAD (needs training maps).
-    Netvlad,
-}
-
-impl AggregatorKind {
-    /// The serde/CLI name.
-    pub fn as_str(self) -> &'static str {
-        match self {
-            AggregatorKind::Gem => "gem",
-            AggregatorKind::Mac => "mac",
-            AggregatorKind::Spoc => "spoc",
-            AggregatorKind::Rmac => "rmac",
-            AggregatorKind::Netvlad => "netvlad",
-        }
-    }
-}
-
-impl fmt::Display for AggregatorKind {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        f.write_str(self.as_str())
-    }
-}
-
-impl FromStr for AggregatorKind {
-    type Err = ParseNameError;
-    fn from_str(s: &str) -> Result<Self, Self::Err> {
-        use AggregatorKind::*;
-        [Gem, Mac, Spoc, Rmac, Netvlad]
-            .into_iter()
-            .find(|k| k.as_str() == s)
-            .ok_or_else(|| ParseNameError {
-                what: "aggregator",
-                got: s.to_string(),
-                valid: "gem, mac, spoc, rmac, netvlad",
-            })
+named_enum! {
+    /// Which aggregation method the user asks for.
+    AggregatorKind("aggregator") {
+        /// GeM pooling.
+        Gem = "gem",
+        /// Max pooling.
+        Mac = "mac",
+        /// Average pooling.
+        Spoc = "spoc",
+        /// Regional max pooling.
+        Rmac = "rmac",
+        /// NetVLAD (needs training maps).
+        Netvlad = "netvlad",
     }
 }
 
@@ -306,128 +279,84 @@ impl AggregatorSpec {
             AggregatorKind::Mac => Aggregator::Mac { l2 },
             AggregatorKind::Spoc => Aggregator::Spoc { l2 },
             AggregatorKind::Rmac => Aggregator::Rmac { l2 },
-            AggregatorKind::Netvlad => {
-                ensure!(
-                    self.clusters >= 1,
-                    "NetVLAD needs clusters >= 1, got {}",
-                    self.clusters
-                );
-                ensure!(
-                    !training_maps.is_empty(),
-                    "NetVLAD needs training feature maps (database images) to fit its clusters, got none"
-                );
-                for map in training_maps {
-                    check_map(map)?;
-                    ensure!(
-                        map.channels == training_maps[0].channels,
-                        "NetVLAD training maps disagree on channels: {} vs {}",
-                        map.channels,
-                        training_maps[0].channels
-                    );
-                }
-                let (sample, channels) =
-                    sample_local_features(training_maps, self.sample_size, self.seed);
-                Aggregator::Netvlad(NetVlad::fit(
-                    &sample,
-                    channels,
-                    self.clusters,
-                    self.kmeans_iters,
-                    self.seed,
-                )?)
-            }
+            AggregatorKind::Netvlad => Aggregator::Netvlad(NetVlad::fit_maps(
+                training_maps,
+                self.clusters,
+                self.kmeans_iters,
+                self.sample_size,
+                self.seed,
+            )?),
         })
     }
 }
 
 #[cfg(test)]
-pub(crate) mod tests {
+mod tests {
+    use super::pooling::tests::random_map;
     use super::*;
-    use crate::rng::Rng;
-
-    /// A random C×H×W map with values in [-1, 1).
-    pub(crate) fn random_map(c: usize, h: usize, w: usize, seed: u64) -> FeatureMap {
-        let mut rng = Rng::new(seed);
-        let data = (0..c * h * w).map(|_| rng.range_f32(-1.0, 1.0)).collect();
-        FeatureMap::new(c, h, w, data).unwrap()
-    }
-
-    pub(crate) fn assert_close(a: &[f32], b: &[f64], tol: f64) {
-        assert_eq!(a.len(), b.len());
-        for (i, (x, y)) in a.iter().zip(b).enumerate() {
-            assert!((*x as f64 - y).abs() <= tol, "index {i}: {x} vs {y}");
-        }
-    }
 
     fn err_of<T: fmt::Debug>(r: Result<T>) -> String {
         format!("{:#}", r.unwrap_err())
     }
 
-    #[test]
-    fn l2_normalize_scales_to_unit_and_keeps_zero() {
-        let mut v = [3.0, 4.0];
-        l2_normalize(&mut v);
-        assert_eq!(v, [0.6, 0.8]);
-        let mut z = [0.0; 3];
-        l2_normalize(&mut z);
-        assert_eq!(z, [0.0; 3]);
+    fn spec(kind: AggregatorKind) -> AggregatorSpec {
+        let (clusters, sample_size) = (2, 20);
+        AggregatorSpec {
+            kind,
+            clusters,
+            sample_size,
+            ..Default::default()
+        }
     }
 
     #[test]
-    fn names_parse_and_bad_names_list_valid_values() {
+    fn l2_normalize_and_names() {
+        let (mut v, mut z) = ([3.0, 4.0], [0.0; 3]);
+        l2_normalize(&mut v);
+        l2_normalize(&mut z);
+        assert_eq!((v, z), ([0.6, 0.8], [0.0; 3]));
         assert_eq!("after_pool".parse::<L2Mode>().unwrap(), L2Mode::AfterPool);
-        assert_eq!("none".parse::<L2Mode>().unwrap(), L2Mode::None);
         let e = "after".parse::<L2Mode>().unwrap_err().to_string();
         assert!(
             e.contains("'after'") && e.contains("before_pool, after_pool, none"),
             "{e}"
         );
-        assert_eq!(
-            "rmac".parse::<AggregatorKind>().unwrap(),
-            AggregatorKind::Rmac
-        );
+        assert_eq!("rmac".parse::<AggregatorKind>(), Ok(AggregatorKind::Rmac));
         let e = "vlad".parse::<AggregatorKind>().unwrap_err().to_string();
-        assert!(e.contains("'vlad'") && e.contains("netvlad"), "{e}");
+        assert!(
+            e.contains("'vlad'") && e.contains("gem, mac, spoc, rmac, netvlad"),
+            "{e}"
+        );
     }
 
     #[test]
     fn aggregator_json_is_tagged_and_round_trips() {
-        let a = Aggregator::Gem {
-            p: 3.0,
-            l2: L2Mode::BeforePool,
-        };
+        let a = spec(AggregatorKind::Gem).build(&[]).unwrap();
         let json = serde_json::to_string(&a).unwrap();
         assert_eq!(json, r#"{"kind":"gem","p":3.0,"l2":"before_pool"}"#);
         assert_eq!(serde_json::from_str::<Aggregator>(&json).unwrap(), a);
         assert_eq!(a.name(), "gem(p=3,l2=before_pool)");
         let maps: Vec<_> = (0..3).map(|s| random_map(4, 3, 3, s)).collect();
-        let spec = AggregatorSpec {
-            kind: AggregatorKind::Netvlad,
-            clusters: 2,
-            sample_size: 20,
-            ..Default::default()
-        };
-        assert!(spec.needs_training());
-        let v = spec.build(&maps).unwrap();
+        assert!(spec(AggregatorKind::Netvlad).needs_training());
+        let v = spec(AggregatorKind::Netvlad).build(&maps).unwrap();
         let json = serde_json::to_string(&v).unwrap();
         assert!(json.starts_with(r#"{"kind":"netvlad","#), "{json}");
         assert_eq!(serde_json::from_str::<Aggregator>(&json).unwrap(), v);
-        assert_eq!(v.name(), "netvlad(k=2)");
-        assert_eq!(v.output_dim(4), 8);
+        assert_eq!((v.name().as_str(), v.output_dim(4)), ("netvlad(k=2)", 8));
         assert_eq!(v.aggregate(&maps[0]).unwrap().len(), 8);
     }
 
     #[test]
-    fn every_aggregator_outputs_a_unit_vector_of_output_dim() {
+    fn every_pooling_outputs_a_unit_vector_of_output_dim() {
         let map = random_map(6, 3, 5, 9);
         for kind in ["gem", "mac", "spoc", "rmac"] {
-            for l2 in [L2Mode::BeforePool, L2Mode::AfterPool, L2Mode::None] {
-                let spec = AggregatorSpec {
-                    kind: kind.parse().unwrap(),
+            for &l2 in L2Mode::ALL {
+                let s = AggregatorSpec {
                     l2,
-                    ..Default::default()
+                    ..spec(kind.parse().unwrap())
                 };
-                assert!(!spec.needs_training());
-                let a = spec.build(&[]).unwrap();
+                assert!(!s.needs_training());
+                let a = s.build(&[]).unwrap();
                 let v = a.aggregate(&map).unwrap();
                 assert_eq!(v.len(), a.output_dim(6));
                 let norm: f32 = v.iter().map(|x| x * x).sum::<f32>().sqrt();
@@ -438,20 +367,16 @@ pub(crate) mod tests {
 
     #[test]
     fn error_paths_name_their_cause() {
-        let gem = |p| {
+        let gem = |gem_p| {
             AggregatorSpec {
-                gem_p: p,
-                ..Default::default()
+                gem_p,
+                ..spec(AggregatorKind::Gem)
             }
             .build(&[])
         };
         assert!(err_of(gem(0.0)).contains("GeM p must be finite and > 0, got 0"));
         assert!(err_of(gem(f32::NAN)).contains("GeM p"));
-        let vlad = AggregatorSpec {
-            kind: AggregatorKind::Netvlad,
-            clusters: 2,
-            ..Default::default()
-        };
+        let vlad = spec(AggregatorKind::Netvlad);
         assert!(err_of(vlad.build(&[])).contains("training feature maps"));
         let zero = AggregatorSpec {
             clusters: 0,
@@ -459,19 +384,18 @@ pub(crate) mod tests {
         };
         assert!(err_of(zero.build(&[random_map(2, 2, 2, 1)])).contains("clusters >= 1"));
         let mixed = [random_map(2, 2, 2, 1), random_map(3, 2, 2, 1)];
-        assert!(err_of(vlad.build(&mixed)).contains("disagree on channels"));
+        assert!(err_of(vlad.build(&mixed)).contains("disagree on channels: 3 vs 2"));
         let empty = FeatureMap::new(2, 0, 3, vec![]).unwrap();
-        assert!(err_of(vlad.build(&[empty.clone()])).contains("empty"));
+        assert!(err_of(vlad.build(std::slice::from_ref(&empty))).contains("empty"));
         let mac = Aggregator::Mac { l2: L2Mode::None };
         assert!(err_of(mac.aggregate(&empty)).contains("empty"));
         let bad = FeatureMap {
-            channels: 2,
-            height: 2,
-            width: 2,
             data: vec![0.0; 3],
+            ..random_map(2, 2, 2, 0)
         };
-        assert!(err_of(mac.aggregate(&bad)).contains("expected 2×2×2"));
+        assert!(err_of(mac.aggregate(&bad)).contains("has 3 values, expected 2×2×2"));
         let fitted = vlad.build(&[random_map(2, 4, 4, 1)]).unwrap();
-        assert!(err_of(fitted.aggregate(&random_map(3, 4, 4, 1))).contains("channels"));
+        let e = err_of(fitted.aggregate(&random_map(3, 4, 4, 1)));
+        assert!(e.contains("3 channels but NetVLAD was fitted on 2"), "{e}");
     }
 }

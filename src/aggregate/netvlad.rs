@@ -6,7 +6,7 @@ use faer::MatRef;
 use serde::{Deserialize, Serialize};
 
 use super::kmeans::kmeans;
-use super::{l2_normalize, matmul, matmul_abt, NORM_EPS};
+use super::{check_map, l2_normalize, matmul, matmul_abt, NORM_EPS};
 use crate::model::FeatureMap;
 use crate::rng::Rng;
 
@@ -75,7 +75,7 @@ impl NetVlad {
         ensure!(channels > 0, "NetVLAD needs channels > 0");
         ensure!(clusters >= 1, "NetVLAD needs clusters >= 1, got {clusters}");
         ensure!(
-            sample.len() % channels == 0,
+            sample.len().is_multiple_of(channels),
             "NetVLAD sample has {} values, not a multiple of {channels} channels",
             sample.len()
         );
@@ -121,6 +121,34 @@ impl NetVlad {
             centroids,
             alpha,
         })
+    }
+
+    /// Fits on local features sampled from `maps` (database feature maps) as DVGB does:
+    /// [`sample_local_features`] then [`NetVlad::fit`]. Fails if `maps` is empty, a map is
+    /// empty or inconsistent, or the maps disagree on channels.
+    pub fn fit_maps(
+        maps: &[FeatureMap],
+        clusters: usize,
+        iters: usize,
+        sample_size: usize,
+        seed: u64,
+    ) -> Result<NetVlad> {
+        ensure!(clusters >= 1, "NetVLAD needs clusters >= 1, got {clusters}");
+        ensure!(
+            !maps.is_empty(),
+            "NetVLAD needs training feature maps (database images) to fit its clusters, got none"
+        );
+        for map in maps {
+            check_map(map)?;
+            ensure!(
+                map.channels == maps[0].channels,
+                "NetVLAD training maps disagree on channels: {} vs {}",
+                map.channels,
+                maps[0].channels
+            );
+        }
+        let (sample, channels) = sample_local_features(maps, sample_size, seed);
+        NetVlad::fit(&sample, channels, clusters, iters, seed)
     }
 
     /// The L2-normalised K·C descriptor of `map`: soft-assigned residuals of its
@@ -182,7 +210,7 @@ impl NetVlad {
 
 #[cfg(test)]
 mod tests {
-    use super::super::tests::{assert_close, random_map};
+    use super::super::pooling::tests::{assert_close, random_map};
     use super::*;
 
     fn unit(v: &[f64]) -> Vec<f64> {

@@ -2,9 +2,9 @@
 //! database descriptors to shrink them.
 
 use anyhow::{ensure, Result};
+use faer::diag::Diag;
 use faer::dyn_stack::{MemBuffer, MemStack};
 use faer::linalg::svd::{svd, svd_scratch, ComputeSvdVectors};
-use faer::diag::Diag;
 use faer::Mat;
 use serde::{Deserialize, Serialize};
 
@@ -41,7 +41,7 @@ impl Pca {
     pub fn fit(descs: &[f32], d: usize, out_dim: usize, whiten: bool) -> Result<Pca> {
         ensure!(d > 0, "PCA needs input dimension d > 0");
         ensure!(
-            descs.len() % d == 0,
+            descs.len().is_multiple_of(d),
             "PCA input has {} values, not a multiple of d={d}",
             descs.len()
         );

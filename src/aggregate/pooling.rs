@@ -178,9 +178,23 @@ pub fn rmac(map: &FeatureMap, l2: L2Mode) -> Vec<f32> {
 }
 
 #[cfg(test)]
-mod tests {
-    use super::super::tests::{assert_close, random_map};
+pub(crate) mod tests {
     use super::*;
+    use crate::rng::Rng;
+
+    /// A random C×H×W map with values in [-1, 1).
+    pub(crate) fn random_map(c: usize, h: usize, w: usize, seed: u64) -> FeatureMap {
+        let mut rng = Rng::new(seed);
+        let data = (0..c * h * w).map(|_| rng.range_f32(-1.0, 1.0)).collect();
+        FeatureMap::new(c, h, w, data).unwrap()
+    }
+
+    pub(crate) fn assert_close(a: &[f32], b: &[f64], tol: f64) {
+        assert_eq!(a.len(), b.len());
+        for (i, (x, y)) in a.iter().zip(b).enumerate() {
+            assert!((*x as f64 - y).abs() <= tol, "index {i}: {x} vs {y}");
+        }
+    }
 
     /// Locals as f64 rows (one per location), L2-normalised for `before_pool`.
     fn locals(map: &FeatureMap, l2: L2Mode) -> Vec<Vec<f64>> {

@@ -41,7 +41,10 @@ pub struct EvalArgs {
 /// Runs `vgloc eval`, printing the table on stdout.
 pub fn run(a: EvalArgs) -> Result<Evaluation> {
     if !(a.threshold.is_finite() && a.threshold > 0.0) {
-        bail!("--threshold must be a positive number of metres (got {})", a.threshold);
+        bail!(
+            "--threshold must be a positive number of metres (got {})",
+            a.threshold
+        );
     }
     let opts = EvalOptions {
         threshold_m: a.threshold,

@@ -34,6 +34,12 @@ pub struct PreprocessArgs {
 impl PreprocessArgs {
     /// The model card: the sidecar if present (else ImageNet defaults at 480×640), with flags applied.
     pub fn card_for(&self, model: &Path) -> Result<ModelCard> {
+        if !model.is_file() {
+            anyhow::bail!(
+                "model {} does not exist (see `vgloc models import|build`)",
+                model.display()
+            );
+        }
         let mut card = match ModelCard::load_for(model)? {
             Some(c) => c,
             None => {
@@ -42,7 +48,11 @@ impl PreprocessArgs {
                     ModelCard::sidecar_path(model).display()
                 );
                 ModelCard {
-                    name: model.file_stem().and_then(|s| s.to_str()).unwrap_or("model").to_string(),
+                    name: model
+                        .file_stem()
+                        .and_then(|s| s.to_str())
+                        .unwrap_or("model")
+                        .to_string(),
                     preprocess: Preprocess::default(),
                     output: OutputKind::FeatureMap,
                     channels: None,
@@ -66,7 +76,11 @@ impl PreprocessArgs {
             p.channel_order = o.parse::<ChannelOrder>()?;
         }
         if let Some(o) = &self.model_output {
-            card.output = if o == "descriptor" { OutputKind::Descriptor } else { OutputKind::FeatureMap };
+            card.output = if o == "descriptor" {
+                OutputKind::Descriptor
+            } else {
+                OutputKind::FeatureMap
+            };
         }
         card.preprocess.validate()?;
         Ok(card)
@@ -134,11 +148,18 @@ pub struct DatasetArgs {
 impl DatasetArgs {
     /// Loading options.
     pub fn load(&self) -> LoadOptions {
-        LoadOptions { split: self.split.clone(), skip_bad_names: self.skip_bad_names }
+        LoadOptions {
+            split: self.split.clone(),
+            skip_bad_names: self.skip_bad_names,
+        }
     }
     /// Extraction options with a progress label.
     pub fn extract(&self, label: &str) -> ExtractOptions {
-        ExtractOptions { batch_size: self.batch_size, progress: label.into(), ..Default::default() }
+        ExtractOptions {
+            batch_size: self.batch_size,
+            progress: label.into(),
+            ..Default::default()
+        }
     }
 }
 
@@ -177,7 +198,8 @@ pub fn run(a: IndexArgs) -> Result<Database> {
     };
     let t = Instant::now();
     let db = build_database(&a.model, card, records, &opts)?;
-    db.save(&a.out).with_context(|| format!("saving {}", a.out.display()))?;
+    db.save(&a.out)
+        .with_context(|| format!("saving {}", a.out.display()))?;
     eprintln!(
         "indexed {} images (dim {}, {:.2} MB) in {:.1} s → {}",
         db.len(),

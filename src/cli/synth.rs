@@ -38,7 +38,12 @@ pub struct CityArgs {
 impl CityArgs {
     /// The generator configuration.
     pub fn config(&self) -> SynthConfig {
-        let mut cfg = SynthConfig { seed: self.seed, places: self.places, distractor_fraction: self.distractors, ..Default::default() };
+        let mut cfg = SynthConfig {
+            seed: self.seed,
+            places: self.places,
+            distractor_fraction: self.distractors,
+            ..Default::default()
+        };
         if let Some(s) = &self.size {
             (cfg.height, cfg.width) = (s[0], s[1]);
         }
@@ -49,6 +54,11 @@ impl CityArgs {
 /// Runs `vgloc synth`.
 pub fn run(a: SynthArgs) -> Result<()> {
     let s = generate(&a.city.config(), &a.out, a.overwrite)?;
-    println!("{} database and {} query images under {}", s.database, s.queries, s.root.display());
+    println!(
+        "{} database and {} query images under {}",
+        s.database,
+        s.queries,
+        s.root.display()
+    );
     Ok(())
 }

@@ -70,7 +70,11 @@ fn number(fields: &[&str], i: usize, name: &'static str) -> Result<Option<f64>, 
     };
     match text.parse::<f64>() {
         Ok(v) if v.is_finite() => Ok(Some(v)),
-        _ => Err(GeoTagError::Number { field: i + 1, name, value: text.to_string() }),
+        _ => Err(GeoTagError::Number {
+            field: i + 1,
+            name,
+            value: text.to_string(),
+        }),
     }
 }
 
@@ -91,15 +95,22 @@ impl GeoTag {
         let (Some(east), Some(north)) = (east, north) else {
             return Err(GeoTagError::Layout(base.to_string()));
         };
-        let zone = Self::parse_zone(fields.get(2).copied().unwrap_or(""), fields.get(3).copied().unwrap_or(""))?;
+        let zone = Self::parse_zone(
+            fields.get(2).copied().unwrap_or(""),
+            fields.get(3).copied().unwrap_or(""),
+        )?;
         let lat = number(&fields, 4, "latitude")?;
         let lon = number(&fields, 5, "longitude")?;
         match (lat, lon) {
-            (Some(la), Some(lo)) if !(-90.0..=90.0).contains(&la) || !(-180.0..=180.0).contains(&lo) => {
+            (Some(la), Some(lo))
+                if !(-90.0..=90.0).contains(&la) || !(-180.0..=180.0).contains(&lo) =>
+            {
                 return Err(GeoTagError::LatLon(format!("{la}, {lo}")))
             }
             (Some(_), None) | (None, Some(_)) => {
-                return Err(GeoTagError::LatLon("only one of latitude and longitude is given".into()))
+                return Err(GeoTagError::LatLon(
+                    "only one of latitude and longitude is given".into(),
+                ))
             }
             _ => {}
         }
@@ -108,7 +119,14 @@ impl GeoTag {
         if extra.last().is_some_and(|s| s.is_empty()) {
             extra.pop();
         }
-        Ok(GeoTag { east, north, zone, lat, lon, extra })
+        Ok(GeoTag {
+            east,
+            north,
+            zone,
+            lat,
+            lon,
+            extra,
+        })
     }
 
     fn parse_zone(number: &str, band: &str) -> Result<Option<UtmZone>, GeoTagError> {
@@ -117,15 +135,21 @@ impl GeoTag {
             if band.is_empty() {
                 return Ok(None);
             }
-            return Err(GeoTagError::Zone(format!("band {band} without a zone number")));
+            return Err(GeoTagError::Zone(format!(
+                "band {band} without a zone number"
+            )));
         }
-        let n: u8 = number.parse().map_err(|_| GeoTagError::Zone(number.to_string()))?;
+        let n: u8 = number
+            .parse()
+            .map_err(|_| GeoTagError::Zone(number.to_string()))?;
         if !(1..=60).contains(&n) {
             return Err(GeoTagError::Zone(number.to_string()));
         }
         let band = match band.chars().collect::<Vec<_>>().as_slice() {
             [] => None,
-            [c] if c.is_ascii_alphabetic() && !matches!(c.to_ascii_uppercase(), 'I' | 'O' | 'A' | 'B' | 'Y' | 'Z') => {
+            [c] if c.is_ascii_alphabetic()
+                && !matches!(c.to_ascii_uppercase(), 'I' | 'O' | 'A' | 'B' | 'Y' | 'Z') =>
+            {
                 Some(c.to_ascii_uppercase())
             }
             _ => return Err(GeoTagError::Zone(format!("{number}{band}"))),
@@ -140,7 +164,10 @@ impl GeoTag {
 
     /// Field `i` (1-based, as in the naming convention) as text, if present and non-empty.
     pub fn field(&self, i: usize) -> Option<&str> {
-        i.checked_sub(7).and_then(|j| self.extra.get(j)).map(String::as_str).filter(|s| !s.is_empty())
+        i.checked_sub(7)
+            .and_then(|j| self.extra.get(j))
+            .map(String::as_str)
+            .filter(|s| !s.is_empty())
     }
 }
 
@@ -150,9 +177,18 @@ mod tests {
 
     #[test]
     fn parses_full_and_minimal_names() {
-        let t = GeoTag::parse_file_name("x/@500123.45@4649876.50@33@T@41.9012345@12.4987654@p0007@@.jpg").unwrap();
+        let t = GeoTag::parse_file_name(
+            "x/@500123.45@4649876.50@33@T@41.9012345@12.4987654@p0007@@.jpg",
+        )
+        .unwrap();
         assert_eq!((t.east, t.north), (500123.45, 4649876.5));
-        assert_eq!(t.zone, Some(UtmZone { number: 33, band: Some('T') }));
+        assert_eq!(
+            t.zone,
+            Some(UtmZone {
+                number: 33,
+                band: Some('T')
+            })
+        );
         assert_eq!((t.lat, t.lon), (Some(41.9012345), Some(12.4987654)));
         assert_eq!(t.field(7), Some("p0007"));
         assert_eq!(t.field(8), None);

@@ -52,7 +52,10 @@ pub struct LoadOptions {
 
 impl Default for LoadOptions {
     fn default() -> Self {
-        LoadOptions { split: "test".into(), skip_bad_names: false }
+        LoadOptions {
+            split: "test".into(),
+            skip_bad_names: false,
+        }
     }
 }
 
@@ -62,7 +65,10 @@ pub fn resolve_folder(dir: &Path, role: Role, split: &str) -> Result<PathBuf> {
     if !dir.is_dir() {
         bail!("{} is not a directory", dir.display());
     }
-    for candidate in [dir.join("images").join(split).join(role.folder()), dir.join(role.folder())] {
+    for candidate in [
+        dir.join("images").join(split).join(role.folder()),
+        dir.join(role.folder()),
+    ] {
         if candidate.is_dir() {
             return Ok(candidate);
         }
@@ -75,7 +81,8 @@ pub fn list_images(dir: &Path) -> Result<Vec<PathBuf>> {
     let mut out = Vec::new();
     let mut stack = vec![dir.to_path_buf()];
     while let Some(d) = stack.pop() {
-        let entries = std::fs::read_dir(&d).with_context(|| format!("reading directory {}", d.display()))?;
+        let entries =
+            std::fs::read_dir(&d).with_context(|| format!("reading directory {}", d.display()))?;
         for entry in entries {
             let path = entry?.path();
             if path.is_dir() {
@@ -100,30 +107,47 @@ pub fn load_images(dir: &Path, role: Role, opts: &LoadOptions) -> Result<Vec<Ima
     let mut records = Vec::new();
     let mut skipped = 0usize;
     for path in list_images(&folder)? {
-        let name = path.file_name().and_then(|n| n.to_str()).unwrap_or_default();
+        let name = path
+            .file_name()
+            .and_then(|n| n.to_str())
+            .unwrap_or_default();
         match GeoTag::parse_file_name(name) {
             Ok(tag) => records.push(ImageRecord { path, tag }),
             Err(e) if opts.skip_bad_names => {
                 skipped += 1;
                 tracing::warn!("skipping {}: {e}", path.display());
             }
-            Err(e) => bail!("{}: {e} (use --skip-bad-names to skip such files)", path.display()),
+            Err(e) => bail!(
+                "{}: {e} (use --skip-bad-names to skip such files)",
+                path.display()
+            ),
         }
     }
     if records.is_empty() {
         bail!(
             "no geotagged images (.jpg/.jpeg/.png/.webp named @east@north@...) in {}{}",
             folder.display(),
-            if skipped > 0 { format!(" ({skipped} skipped for bad names)") } else { String::new() }
+            if skipped > 0 {
+                format!(" ({skipped} skipped for bad names)")
+            } else {
+                String::new()
+            }
         );
     }
-    tracing::info!("{} {} images from {}", records.len(), role.folder(), folder.display());
+    tracing::info!(
+        "{} {} images from {}",
+        records.len(),
+        role.folder(),
+        folder.display()
+    );
     Ok(records)
 }
 
 /// Refuses to compare images from different UTM zones (distances across zones are
 /// meaningless in metres), or a mix of zoned and zone-less names.
-pub fn check_same_zone<'a>(records: impl IntoIterator<Item = &'a ImageRecord>) -> Result<Option<UtmZone>> {
+pub fn check_same_zone<'a>(
+    records: impl IntoIterator<Item = &'a ImageRecord>,
+) -> Result<Option<UtmZone>> {
     let mut first: Option<(&ImageRecord, Option<u8>)> = None;
     for r in records {
         let zone = r.tag.zone.map(|z| z.number);
@@ -171,21 +195,35 @@ mod tests {
         assert_eq!(bare.len(), 1);
         // A bad name fails and names the file, or is skipped on request.
         touch(&tmp.join("images/test/queries"), "holiday.jpg");
-        let e = load_images(&tmp, Role::Queries, &opts).unwrap_err().to_string();
-        assert!(e.contains("holiday.jpg") && e.contains("--skip-bad-names"), "{e}");
-        let skip = LoadOptions { skip_bad_names: true, ..Default::default() };
+        let e = load_images(&tmp, Role::Queries, &opts)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("holiday.jpg") && e.contains("--skip-bad-names"),
+            "{e}"
+        );
+        let skip = LoadOptions {
+            skip_bad_names: true,
+            ..Default::default()
+        };
         assert_eq!(load_images(&tmp, Role::Queries, &skip).unwrap().len(), 1);
         std::fs::remove_dir_all(&tmp).unwrap();
     }
 
     #[test]
     fn mixing_zones_is_refused() {
-        let rec = |name: &str| ImageRecord { path: name.into(), tag: GeoTag::parse_file_name(name).unwrap() };
+        let rec = |name: &str| ImageRecord {
+            path: name.into(),
+            tag: GeoTag::parse_file_name(name).unwrap(),
+        };
         let a = [rec("@1@2@33@T@@@.jpg"), rec("@1@2@33@U@@@.jpg")];
         assert_eq!(check_same_zone(&a).unwrap().unwrap().number, 33);
         let b = [rec("@1@2@33@T@@@.jpg"), rec("@1@2@32@T@@@.jpg")];
         let e = check_same_zone(&b).unwrap_err().to_string();
-        assert!(e.contains("different UTM zones") && e.contains("@32@"), "{e}");
+        assert!(
+            e.contains("different UTM zones") && e.contains("@32@"),
+            "{e}"
+        );
         let c = [rec("@1@2@33@T@@@.jpg"), rec("@1@2@@@@@.jpg")];
         assert!(check_same_zone(&c).is_err());
     }

@@ -5,12 +5,18 @@ use super::ImageRecord;
 use std::collections::HashMap;
 
 /// For each query, the indices (ascending) of database images within `threshold` metres.
-pub fn positives_within(database: &[ImageRecord], queries: &[ImageRecord], threshold: f64) -> Vec<Vec<usize>> {
+pub fn positives_within(
+    database: &[ImageRecord],
+    queries: &[ImageRecord],
+    threshold: f64,
+) -> Vec<Vec<usize>> {
     let cell = threshold.max(1e-9);
     let key = |e: f64, n: f64| ((e / cell).floor() as i64, (n / cell).floor() as i64);
     let mut grid: HashMap<(i64, i64), Vec<usize>> = HashMap::new();
     for (i, r) in database.iter().enumerate() {
-        grid.entry(key(r.tag.east, r.tag.north)).or_default().push(i);
+        grid.entry(key(r.tag.east, r.tag.north))
+            .or_default()
+            .push(i);
     }
     queries
         .iter()
@@ -39,14 +45,23 @@ mod tests {
         let mut rng = crate::rng::Rng::new(3);
         let mk = |e: f32, n: f32| {
             let name = format!("@{e}@{n}@.jpg");
-            ImageRecord { path: name.clone().into(), tag: GeoTag::parse_file_name(&name).unwrap() }
+            ImageRecord {
+                path: name.clone().into(),
+                tag: GeoTag::parse_file_name(&name).unwrap(),
+            }
         };
-        let db: Vec<_> = (0..300).map(|_| mk(rng.range_f32(-200.0, 200.0), rng.range_f32(0.0, 300.0))).collect();
-        let q: Vec<_> = (0..50).map(|_| mk(rng.range_f32(-200.0, 200.0), rng.range_f32(0.0, 300.0))).collect();
+        let db: Vec<_> = (0..300)
+            .map(|_| mk(rng.range_f32(-200.0, 200.0), rng.range_f32(0.0, 300.0)))
+            .collect();
+        let q: Vec<_> = (0..50)
+            .map(|_| mk(rng.range_f32(-200.0, 200.0), rng.range_f32(0.0, 300.0)))
+            .collect();
         for t in [5.0, 25.0, 60.0] {
             let fast = positives_within(&db, &q, t);
             for (qi, qr) in q.iter().enumerate() {
-                let brute: Vec<usize> = (0..db.len()).filter(|&i| db[i].tag.distance(&qr.tag) <= t).collect();
+                let brute: Vec<usize> = (0..db.len())
+                    .filter(|&i| db[i].tag.distance(&qr.tag) <= t)
+                    .collect();
                 assert_eq!(fast[qi], brute);
             }
         }

@@ -20,7 +20,9 @@ pub const DEFAULT_RECALL_AT: [usize; 4] = [1, 5, 10, 20];
 pub fn parse_recall_list(s: &str) -> Result<Vec<usize>> {
     let mut ns = Vec::new();
     for part in s.split(',').map(str::trim).filter(|p| !p.is_empty()) {
-        let n: usize = part.parse().with_context(|| format!("recall value {part:?} is not a positive integer"))?;
+        let n: usize = part
+            .parse()
+            .with_context(|| format!("recall value {part:?} is not a positive integer"))?;
         if n == 0 {
             bail!("recall values must be ≥ 1 (got 0)");
         }
@@ -45,7 +47,14 @@ pub fn recall_at(predictions: &[Vec<usize>], positives: &[Vec<usize>], ns: &[usi
         .collect();
     let total = predictions.len().max(1) as f64;
     ns.iter()
-        .map(|&n| 100.0 * hits_first.iter().filter(|h| h.is_some_and(|r| r < n)).count() as f64 / total)
+        .map(|&n| {
+            100.0
+                * hits_first
+                    .iter()
+                    .filter(|h| h.is_some_and(|r| r < n))
+                    .count() as f64
+                / total
+        })
         .collect()
 }
 
@@ -80,12 +89,18 @@ impl EvalReport {
     /// A fixed-width table for terminals.
     pub fn table(&self) -> String {
         let mut s = String::new();
-        let mut rows: Vec<(usize, f64)> =
-            self.recall_at.iter().map(|(n, v)| (n.parse().unwrap_or(usize::MAX), *v)).collect();
+        let mut rows: Vec<(usize, f64)> = self
+            .recall_at
+            .iter()
+            .map(|(n, v)| (n.parse().unwrap_or(usize::MAX), *v))
+            .collect();
         rows.sort_by_key(|r| r.0);
         let header: Vec<String> = rows.iter().map(|(n, _)| format!("R@{n}")).collect();
         let values: Vec<String> = rows.iter().map(|(_, v)| format!("{v:.1}")).collect();
-        s += &format!("model {} · aggregator {} · dim {}\n", self.model, self.aggregator, self.descriptor_dim);
+        s += &format!(
+            "model {} · aggregator {} · dim {}\n",
+            self.model, self.aggregator, self.descriptor_dim
+        );
         s += &format!(
             "{} queries vs {} database images, positives within {} m",
             self.num_queries, self.num_database, self.threshold_m
@@ -122,7 +137,10 @@ pub fn write_predictions(
     writeln!(out, "query,query_east,query_north,num_positives,first_positive_rank,rank,prediction,pred_east,pred_north,distance_m,score,is_positive")?;
     let quote = |p: &Path| format!("\"{}\"", p.display().to_string().replace('"', "\"\""));
     for ((q, hits), pos) in queries.iter().zip(results).zip(positives) {
-        let first = hits.iter().position(|h| pos.binary_search(&h.index).is_ok()).map(|r| (r + 1).to_string());
+        let first = hits
+            .iter()
+            .position(|h| pos.binary_search(&h.index).is_ok())
+            .map(|r| (r + 1).to_string());
         for (rank, h) in hits.iter().enumerate() {
             let d = &database[h.index];
             writeln!(
@@ -163,8 +181,14 @@ mod tests {
     #[test]
     fn recall_lists_parse_and_refuse_junk() {
         assert_eq!(parse_recall_list("10, 1,5,5").unwrap(), vec![1, 5, 10]);
-        assert!(parse_recall_list("1,0").unwrap_err().to_string().contains("≥ 1"));
-        assert!(parse_recall_list("1,x").unwrap_err().to_string().contains("\"x\""));
+        assert!(parse_recall_list("1,0")
+            .unwrap_err()
+            .to_string()
+            .contains("≥ 1"));
+        assert!(parse_recall_list("1,x")
+            .unwrap_err()
+            .to_string()
+            .contains("\"x\""));
         assert!(parse_recall_list("").is_err());
     }
 }

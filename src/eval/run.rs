@@ -31,7 +31,12 @@ pub struct Evaluation {
 }
 
 /// Describes `queries` with `pipeline`, searches `db` and computes Recall@N.
-pub fn evaluate(db: &Database, pipeline: &Pipeline, queries: &[ImageRecord], opts: &EvalOptions) -> Result<Evaluation> {
+pub fn evaluate(
+    db: &Database,
+    pipeline: &Pipeline,
+    queries: &[ImageRecord],
+    opts: &EvalOptions,
+) -> Result<Evaluation> {
     check_same_zone(db.meta.records.iter().chain(queries))?;
     let paths: Vec<PathBuf> = queries.iter().map(|r| r.path.clone()).collect();
     let t0 = Instant::now();
@@ -42,11 +47,19 @@ pub fn evaluate(db: &Database, pipeline: &Pipeline, queries: &[ImageRecord], opt
     let results = db.search(&qdesc, k)?;
     let matching = t1.elapsed();
     let positives = positives_within(&db.meta.records, queries, opts.threshold_m);
-    let preds: Vec<Vec<usize>> = results.iter().map(|r| r.iter().map(|n| n.index).collect()).collect();
+    let preds: Vec<Vec<usize>> = results
+        .iter()
+        .map(|r| r.iter().map(|n| n.index).collect())
+        .collect();
     let recalls = recall_at(&preds, &positives, &opts.recall_at);
     let nq = queries.len().max(1) as f64;
     let report = EvalReport {
-        recall_at: opts.recall_at.iter().zip(&recalls).map(|(n, r)| (n.to_string(), *r)).collect(),
+        recall_at: opts
+            .recall_at
+            .iter()
+            .zip(&recalls)
+            .map(|(n, r)| (n.to_string(), *r))
+            .collect(),
         num_queries: queries.len(),
         num_database: db.len(),
         queries_without_positives: positives.iter().filter(|p| p.is_empty()).count(),
@@ -56,8 +69,22 @@ pub fn evaluate(db: &Database, pipeline: &Pipeline, queries: &[ImageRecord], opt
         matching_ms_per_query: matching.as_secs_f64() * 1e3 / nq,
         db_memory_bytes: db.memory_bytes(),
         model: db.meta.pipeline.model.card.name.clone(),
-        aggregator: db.meta.pipeline.aggregator.as_ref().map_or("none (model descriptor)".into(), |a| a.name())
-            + &db.meta.pipeline.pca.as_ref().map_or(String::new(), |p| format!(" + pca({})", p.out_dim)),
+        aggregator: db
+            .meta
+            .pipeline
+            .aggregator
+            .as_ref()
+            .map_or("none (model descriptor)".into(), |a| a.name())
+            + &db
+                .meta
+                .pipeline
+                .pca
+                .as_ref()
+                .map_or(String::new(), |p| format!(" + pca({})", p.out_dim)),
     };
-    Ok(Evaluation { report, results, positives })
+    Ok(Evaluation {
+        report,
+        results,
+        positives,
+    })
 }

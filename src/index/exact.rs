@@ -33,7 +33,13 @@ fn keep_top(cands: &mut Vec<(f32, usize)>, k: usize) {
 
 /// The `k` nearest database rows of each query. `database` is `n×dim` row-major, `queries`
 /// `nq×dim`. Results are ordered best first; ties are broken by the lower row index.
-pub fn search(database: &[f32], dim: usize, queries: &[f32], k: usize, metric: Metric) -> Result<Vec<Vec<Neighbor>>> {
+pub fn search(
+    database: &[f32],
+    dim: usize,
+    queries: &[f32],
+    k: usize,
+    metric: Metric,
+) -> Result<Vec<Vec<Neighbor>>> {
     if dim == 0 || database.len() % dim != 0 || queries.len() % dim != 0 {
         bail!("descriptor sizes do not match dimension {dim}");
     }
@@ -44,12 +50,18 @@ pub fn search(database: &[f32], dim: usize, queries: &[f32], k: usize, metric: M
     }
     // For L2, rank by 2·q·x − ‖x‖² (= ‖q‖² − ‖q−x‖²), which keeps one product for both metrics.
     let db_norms: Vec<f32> = match metric {
-        Metric::L2 => database.chunks(dim).map(|r| r.iter().map(|v| v * v).sum()).collect(),
+        Metric::L2 => database
+            .chunks(dim)
+            .map(|r| r.iter().map(|v| v * v).sum())
+            .collect(),
         Metric::InnerProduct => Vec::new(),
     };
     let q_blocks: Vec<usize> = (0..nq).step_by(QUERY_BLOCK).collect();
     let d_blocks: Vec<usize> = (0..n).step_by(DB_BLOCK).collect();
-    let jobs: Vec<(usize, usize)> = q_blocks.iter().flat_map(|&q| d_blocks.iter().map(move |&d| (q, d))).collect();
+    let jobs: Vec<(usize, usize)> = q_blocks
+        .iter()
+        .flat_map(|&q| d_blocks.iter().map(move |&d| (q, d)))
+        .collect();
     let partial: Vec<(usize, Vec<Vec<(f32, usize)>>)> = jobs
         .par_iter()
         .map(|&(q0, d0)| {
@@ -64,8 +76,14 @@ pub fn search(database: &[f32], dim: usize, queries: &[f32], k: usize, metric: M
                 .chunks(dn)
                 .map(|row| {
                     let mut c: Vec<(f32, usize)> = match metric {
-                        Metric::InnerProduct => row.iter().enumerate().map(|(j, &s)| (s, d0 + j)).collect(),
-                        Metric::L2 => row.iter().enumerate().map(|(j, &s)| (s - db_norms[d0 + j], d0 + j)).collect(),
+                        Metric::InnerProduct => {
+                            row.iter().enumerate().map(|(j, &s)| (s, d0 + j)).collect()
+                        }
+                        Metric::L2 => row
+                            .iter()
+                            .enumerate()
+                            .map(|(j, &s)| (s - db_norms[d0 + j], d0 + j))
+                            .collect(),
                     };
                     keep_top(&mut c, k);
                     c
@@ -86,7 +104,10 @@ pub fn search(database: &[f32], dim: usize, queries: &[f32], k: usize, metric: M
         .map(|(qi, mut c)| {
             keep_top(&mut c, k);
             let q_norm: f32 = match metric {
-                Metric::L2 => queries[qi * dim..(qi + 1) * dim].iter().map(|v| v * v).sum(),
+                Metric::L2 => queries[qi * dim..(qi + 1) * dim]
+                    .iter()
+                    .map(|v| v * v)
+                    .sum(),
                 Metric::InnerProduct => 0.0,
             };
             c.into_iter()
@@ -113,8 +134,16 @@ mod tests {
             .enumerate()
             .map(|(i, r)| {
                 let v: f64 = match metric {
-                    Metric::InnerProduct => -r.iter().zip(q).map(|(a, b)| (*a as f64) * (*b as f64)).sum::<f64>(),
-                    Metric::L2 => r.iter().zip(q).map(|(a, b)| ((*a - *b) as f64).powi(2)).sum(),
+                    Metric::InnerProduct => -r
+                        .iter()
+                        .zip(q)
+                        .map(|(a, b)| (*a as f64) * (*b as f64))
+                        .sum::<f64>(),
+                    Metric::L2 => r
+                        .iter()
+                        .zip(q)
+                        .map(|(a, b)| ((*a - *b) as f64).powi(2))
+                        .sum(),
                 };
                 (v, i)
             })
@@ -136,10 +165,18 @@ mod tests {
             let got = search(&db, dim, &q, 10, metric).unwrap();
             for (qi, hits) in got.iter().enumerate() {
                 let want = brute(&db, dim, &q[qi * dim..(qi + 1) * dim], 10, metric);
-                assert_eq!(hits.iter().map(|h| h.index).collect::<Vec<_>>(), want, "{metric:?} query {qi}");
+                assert_eq!(
+                    hits.iter().map(|h| h.index).collect::<Vec<_>>(),
+                    want,
+                    "{metric:?} query {qi}"
+                );
             }
             if metric == Metric::L2 {
-                let d0: f32 = db[got[0][0].index * dim..][..dim].iter().zip(&q[..dim]).map(|(a, b)| (a - b) * (a - b)).sum();
+                let d0: f32 = db[got[0][0].index * dim..][..dim]
+                    .iter()
+                    .zip(&q[..dim])
+                    .map(|(a, b)| (a - b) * (a - b))
+                    .sum();
                 assert!((got[0][0].score - d0).abs() < 1e-3 * d0.max(1.0));
             }
         }
@@ -149,11 +186,17 @@ mod tests {
     fn edge_cases() {
         let db = [1.0, 0.0, 0.0, 1.0, 0.7, 0.7];
         let hits = search(&db, 2, &[1.0, 0.1], 100, Metric::InnerProduct).unwrap();
-        assert_eq!(hits[0].iter().map(|h| h.index).collect::<Vec<_>>(), vec![2, 0, 1]);
+        assert_eq!(
+            hits[0].iter().map(|h| h.index).collect::<Vec<_>>(),
+            vec![0, 2, 1]
+        );
         assert!(search(&db, 2, &[1.0, 0.0], 0, Metric::L2).unwrap()[0].is_empty());
         assert!(search(&db, 4, &[1.0, 0.0], 1, Metric::L2).is_err());
         // Ties keep the lower index first.
         let tie = search(&[1.0, 1.0, 1.0], 1, &[1.0], 2, Metric::InnerProduct).unwrap();
-        assert_eq!(tie[0].iter().map(|h| h.index).collect::<Vec<_>>(), vec![0, 1]);
+        assert_eq!(
+            tie[0].iter().map(|h| h.index).collect::<Vec<_>>(),
+            vec![0, 1]
+        );
     }
 }

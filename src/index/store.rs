@@ -53,7 +53,10 @@ impl Database {
             meta.records.len(),
             meta.dim
         );
-        ensure!(descriptors.iter().all(|v| v.is_finite()), "descriptors contain NaN or inf");
+        ensure!(
+            descriptors.iter().all(|v| v.is_finite()),
+            "descriptors contain NaN or inf"
+        );
         Ok(Database { meta, descriptors })
     }
 
@@ -80,7 +83,13 @@ impl Database {
             queries.len(),
             self.meta.dim
         );
-        super::search(&self.descriptors, self.meta.dim, queries, k, self.meta.metric)
+        super::search(
+            &self.descriptors,
+            self.meta.dim,
+            queries,
+            k,
+            self.meta.metric,
+        )
     }
 
     /// Writes the file atomically (temporary file in the same folder, then rename).
@@ -115,7 +124,8 @@ impl Database {
 
     /// Reads and verifies a database file.
     pub fn load(path: &Path) -> Result<Self> {
-        let bytes = std::fs::read(path).with_context(|| format!("reading database {}", path.display()))?;
+        let bytes =
+            std::fs::read(path).with_context(|| format!("reading database {}", path.display()))?;
         Self::from_bytes(&bytes).with_context(|| format!("database {}", path.display()))
     }
 
@@ -133,13 +143,117 @@ impl Database {
             bail!("checksum mismatch: the file is corrupt or truncated");
         }
         let header_len = u64::from_le_bytes(body[12..20].try_into().expect("8 bytes")) as usize;
-        let header_end = 20usize.checked_add(header_len).filter(|&e| e + 8 <= body.len());
+        let header_end = 20usize
+            .checked_add(header_len)
+            .filter(|&e| e + 8 <= body.len());
         let header_end = header_end.context("header length points past the end of the file")?;
-        let meta: DbMeta = serde_json::from_slice(&body[20..header_end]).context("parsing the header")?;
-        let count = u64::from_le_bytes(body[header_end..header_end + 8].try_into().expect("8 bytes")) as usize;
+        let meta: DbMeta =
+            serde_json::from_slice(&body[20..header_end]).context("parsing the header")?;
+        let count = u64::from_le_bytes(
+            body[header_end..header_end + 8]
+                .try_into()
+                .expect("8 bytes"),
+        ) as usize;
         let data = &body[header_end + 8..];
-        ensure!(Some(data.len()) == count.checked_mul(4), "descriptor block has the wrong size");
-        let descriptors = data.chunks_exact(4).map(|c| f32::from_le_bytes(c.try_into().expect("4 bytes"))).collect();
+        ensure!(
+            Some(data.len()) == count.checked_mul(4),
+            "descriptor block has the wrong size"
+        );
+        let descriptors = data
+            .chunks_exact(4)
+            .map(|c| f32::from_le_bytes(c.try_into().expect("4 bytes")))
+            .collect();
         Database::new(meta, descriptors)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::aggregate::Aggregator;
+    use crate::aggregate::L2Mode;
+    use crate::dataset::GeoTag;
+    use crate::model::{ModelCard, OutputKind, Preprocess};
+    use crate::query::ModelRef;
+
+    fn sample_db() -> Database {
+        let card = ModelCard {
+            name: "m".into(),
+            preprocess: Preprocess::default(),
+            output: OutputKind::FeatureMap,
+            channels: Some(2),
+            stride: None,
+            provenance: None,
+            weights_sha256: None,
+        };
+        let pipeline = PipelineConfig {
+            model: ModelRef {
+                path: "m.onnx".into(),
+                sha256: "ab".into(),
+                card,
+            },
+            aggregator: Some(Aggregator::Gem {
+                p: 3.0,
+                l2: L2Mode::BeforePool,
+            }),
+            pca: None,
+        };
+        let records = ["@1@2@33@T@@@.jpg", "@3@4@33@T@@@.jpg", "@5@6@33@T@@@.jpg"]
+            .iter()
+            .map(|n| ImageRecord {
+                path: n.into(),
+                tag: GeoTag::parse_file_name(n).unwrap(),
+            })
+            .collect();
+        let meta = DbMeta {
+            vgloc_version: "t".into(),
+            pipeline,
+            metric: Metric::InnerProduct,
+            dim: 2,
+            records,
+        };
+        Database::new(meta, vec![1.0, 0.0, 0.0, 1.0, 0.6, 0.8]).unwrap()
+    }
+
+    #[test]
+    fn round_trips_and_searches() {
+        let path = std::env::temp_dir().join(format!("vgloc-store-{}.vgdb", std::process::id()));
+        let db = sample_db();
+        db.save(&path).unwrap();
+        let back = Database::load(&path).unwrap();
+        assert_eq!(back.descriptors, db.descriptors);
+        assert_eq!(back.meta.records, db.meta.records);
+        assert_eq!(back.memory_bytes(), 3 * 2 * 4);
+        let hits = back.search(&[0.0, 1.0], 2).unwrap();
+        assert_eq!(
+            hits[0].iter().map(|h| h.index).collect::<Vec<_>>(),
+            vec![1, 2]
+        );
+        assert!(back.search(&[0.0, 1.0, 2.0], 1).is_err());
+        std::fs::remove_file(&path).unwrap();
+    }
+
+    #[test]
+    fn refuses_corrupt_truncated_and_foreign_files() {
+        let mut bytes = Vec::new();
+        let path = std::env::temp_dir().join(format!("vgloc-store-c-{}.vgdb", std::process::id()));
+        sample_db().save(&path).unwrap();
+        bytes.extend(std::fs::read(&path).unwrap());
+        std::fs::remove_file(&path).unwrap();
+        let err = |b: &[u8]| Database::from_bytes(b).unwrap_err().to_string();
+        let mut flipped = bytes.clone();
+        let mid = flipped.len() / 2;
+        flipped[mid] ^= 1;
+        assert!(err(&flipped).contains("checksum"));
+        assert!(err(&bytes[..bytes.len() - 5]).contains("checksum"));
+        assert!(err(&bytes[..10]).contains("truncated"));
+        assert!(err(b"PK\x03\x04 something else").contains("bad magic"));
+        let mut future = bytes.clone();
+        future[8] = 9;
+        assert!(err(&future).contains("version 9"));
+        // Mismatched sizes are refused at construction.
+        let mut meta = sample_db().meta;
+        meta.dim = 4;
+        assert!(Database::new(meta, vec![0.0; 6]).is_err());
     }
 }

@@ -29,13 +29,23 @@ pub struct FeatureMap {
 
 impl FeatureMap {
     /// Wraps `data`; fails if its length is not `c*h*w`.
-    pub fn new(channels: usize, height: usize, width: usize, data: Vec<f32>) -> anyhow::Result<Self> {
+    pub fn new(
+        channels: usize,
+        height: usize,
+        width: usize,
+        data: Vec<f32>,
+    ) -> anyhow::Result<Self> {
         anyhow::ensure!(
             data.len() == channels * height * width,
             "feature map has {} values, expected {channels}×{height}×{width}",
             data.len()
         );
-        Ok(FeatureMap { channels, height, width, data })
+        Ok(FeatureMap {
+            channels,
+            height,
+            width,
+            data,
+        })
     }
 
     /// Number of spatial locations H*W.
@@ -46,7 +56,9 @@ impl FeatureMap {
     /// The C-dimensional local feature at spatial location `loc` (row-major y*W+x).
     pub fn local(&self, loc: usize) -> Vec<f32> {
         let hw = self.locations();
-        (0..self.channels).map(|c| self.data[c * hw + loc]).collect()
+        (0..self.channels)
+            .map(|c| self.data[c * hw + loc])
+            .collect()
     }
 
     /// All local features as a row-major `(H*W)×C` matrix.

@@ -20,9 +20,10 @@ use anyhow::{ensure, Context, Result};
 use prost::Message;
 use std::path::Path;
 use tract_onnx::pb::{
-    attribute_proto::AttributeType, tensor_proto::DataType, tensor_shape_proto::dimension::Value as DimValue,
-    tensor_shape_proto::Dimension, type_proto, AttributeProto, GraphProto, ModelProto, NodeProto, OperatorSetIdProto,
-    TensorProto, TensorShapeProto, TypeProto, ValueInfoProto,
+    attribute_proto::AttributeType, tensor_proto::DataType,
+    tensor_shape_proto::dimension::Value as DimValue, tensor_shape_proto::Dimension, type_proto,
+    AttributeProto, GraphProto, ModelProto, NodeProto, OperatorSetIdProto, TensorProto,
+    TensorShapeProto, TypeProto, ValueInfoProto,
 };
 
 /// ONNX operator set the builder targets.
@@ -47,8 +48,18 @@ pub struct InputShape {
 
 impl InputShape {
     /// An `N×C×H×W` input.
-    pub fn nchw(batch: Option<usize>, channels: usize, height: Option<usize>, width: Option<usize>) -> Self {
-        InputShape { batch, channels, height, width }
+    pub fn nchw(
+        batch: Option<usize>,
+        channels: usize,
+        height: Option<usize>,
+        width: Option<usize>,
+    ) -> Self {
+        InputShape {
+            batch,
+            channels,
+            height,
+            width,
+        }
     }
 }
 
@@ -80,12 +91,22 @@ pub struct ConvSpec {
 impl ConvSpec {
     /// Symmetric explicit padding `pad` on every side (PyTorch's `padding=pad`).
     pub fn new(kernel: usize, stride: usize, pad: usize) -> Self {
-        ConvSpec { kernel, stride, padding: Padding::Explicit([pad; 4]), group: 1 }
+        ConvSpec {
+            kernel,
+            stride,
+            padding: Padding::Explicit([pad; 4]),
+            group: 1,
+        }
     }
 
     /// TensorFlow "SAME" padding.
     pub fn same(kernel: usize, stride: usize) -> Self {
-        ConvSpec { kernel, stride, padding: Padding::SameUpper, group: 1 }
+        ConvSpec {
+            kernel,
+            stride,
+            padding: Padding::SameUpper,
+            group: 1,
+        }
     }
 
     /// The same geometry with `group` groups.
@@ -116,22 +137,51 @@ impl Conv2d {
     /// Wraps weights, checking the length against the shape.
     pub fn new(shape: [usize; 4], weight: Vec<f32>, bias: Option<Vec<f32>>) -> Result<Self> {
         let [o, i, kh, kw] = shape;
-        ensure!(weight.len() == o * i * kh * kw, "conv weight has {} values, shape {shape:?} needs {}", weight.len(), o * i * kh * kw);
+        ensure!(
+            weight.len() == o * i * kh * kw,
+            "conv weight has {} values, shape {shape:?} needs {}",
+            weight.len(),
+            o * i * kh * kw
+        );
         if let Some(b) = &bias {
-            ensure!(b.len() == o, "conv bias has {} values, expected {o}", b.len());
+            ensure!(
+                b.len() == o,
+                "conv bias has {} values, expected {o}",
+                b.len()
+            );
         }
-        Ok(Conv2d { out_channels: o, in_per_group: i, kh, kw, weight, bias })
+        Ok(Conv2d {
+            out_channels: o,
+            in_per_group: i,
+            kh,
+            kw,
+            weight,
+            bias,
+        })
     }
 
     /// All-zero weights, no bias; `in_channels` is the full input channel count.
     pub fn zeros(out: usize, in_channels: usize, kh: usize, kw: usize, group: usize) -> Self {
         let i = in_channels / group.max(1);
-        Conv2d { out_channels: out, in_per_group: i, kh, kw, weight: vec![0.0; out * i * kh * kw], bias: None }
+        Conv2d {
+            out_channels: out,
+            in_per_group: i,
+            kh,
+            kw,
+            weight: vec![0.0; out * i * kh * kw],
+            bias: None,
+        }
     }
 
     /// He (Kaiming) normal initialisation, std = sqrt(2 / fan_in), zero bias; `in_channels` is
     /// the full input channel count.
-    pub fn he(rng: &mut crate::rng::Rng, out: usize, in_channels: usize, k: usize, group: usize) -> Self {
+    pub fn he(
+        rng: &mut crate::rng::Rng,
+        out: usize,
+        in_channels: usize,
+        k: usize,
+        group: usize,
+    ) -> Self {
         let mut c = Conv2d::zeros(out, in_channels, k, k, group);
         let std = (2.0 / (c.in_per_group * k * k) as f32).sqrt();
         c.weight.iter_mut().for_each(|w| *w = rng.normal() * std);
@@ -141,12 +191,18 @@ impl Conv2d {
     /// Folds an eval-mode batch norm that follows this convolution into its weights and bias.
     pub fn fold_bn(&mut self, bn: &BatchNorm) -> Result<()> {
         let o = self.out_channels;
-        ensure!(bn.gamma.len() == o, "batch norm has {} channels, the convolution before it {o}", bn.gamma.len());
+        ensure!(
+            bn.gamma.len() == o,
+            "batch norm has {} channels, the convolution before it {o}",
+            bn.gamma.len()
+        );
         let per = self.weight.len() / o;
         let bias = self.bias.get_or_insert_with(|| vec![0.0; o]);
         for c in 0..o {
             let scale = bn.gamma[c] / (bn.var[c] + bn.eps).sqrt();
-            self.weight[c * per..(c + 1) * per].iter_mut().for_each(|w| *w *= scale);
+            self.weight[c * per..(c + 1) * per]
+                .iter_mut()
+                .for_each(|w| *w *= scale);
             bias[c] = (bias[c] - bn.mean[c]) * scale + bn.beta[c];
         }
         Ok(())
@@ -171,7 +227,13 @@ pub struct BatchNorm {
 impl BatchNorm {
     /// The identity transform over `c` channels (PyTorch's freshly initialised batch norm).
     pub fn identity(c: usize, eps: f32) -> Self {
-        BatchNorm { gamma: vec![1.0; c], beta: vec![0.0; c], mean: vec![0.0; c], var: vec![1.0; c], eps }
+        BatchNorm {
+            gamma: vec![1.0; c],
+            beta: vec![0.0; c],
+            mean: vec![0.0; c],
+            var: vec![1.0; c],
+            eps,
+        }
     }
 }
 
@@ -185,27 +247,43 @@ pub struct Builder {
 }
 
 fn attr(name: &str, ty: AttributeType) -> AttributeProto {
-    AttributeProto { name: name.into(), r#type: ty as i32, ..Default::default() }
+    AttributeProto {
+        name: name.into(),
+        r#type: ty as i32,
+        ..Default::default()
+    }
 }
 
 /// An integer attribute.
 pub fn attr_int(name: &str, v: i64) -> AttributeProto {
-    AttributeProto { i: v, ..attr(name, AttributeType::Int) }
+    AttributeProto {
+        i: v,
+        ..attr(name, AttributeType::Int)
+    }
 }
 
 /// An integer-list attribute.
 pub fn attr_ints(name: &str, v: &[i64]) -> AttributeProto {
-    AttributeProto { ints: v.to_vec(), ..attr(name, AttributeType::Ints) }
+    AttributeProto {
+        ints: v.to_vec(),
+        ..attr(name, AttributeType::Ints)
+    }
 }
 
 /// A float attribute.
 pub fn attr_float(name: &str, v: f32) -> AttributeProto {
-    AttributeProto { f: v, ..attr(name, AttributeType::Float) }
+    AttributeProto {
+        f: v,
+        ..attr(name, AttributeType::Float)
+    }
 }
 
 /// A string attribute.
 pub fn attr_string(name: &str, v: &str) -> AttributeProto {
-    AttributeProto { s: v.as_bytes().to_vec(), ..attr(name, AttributeType::String) }
+    AttributeProto {
+        s: v.as_bytes().to_vec(),
+        ..attr(name, AttributeType::String)
+    }
 }
 
 fn dim(v: Option<usize>, sym: &str) -> Dimension {
@@ -213,18 +291,33 @@ fn dim(v: Option<usize>, sym: &str) -> Dimension {
         Some(n) => DimValue::DimValue(n as i64),
         None => DimValue::DimParam(sym.into()),
     };
-    Dimension { value: Some(value), ..Default::default() }
+    Dimension {
+        value: Some(value),
+        ..Default::default()
+    }
 }
 
 fn value_info(name: &str, dims: Vec<Dimension>) -> ValueInfoProto {
-    let tensor = type_proto::Tensor { elem_type: DataType::Float as i32, shape: Some(TensorShapeProto { dim: dims }) };
-    let ty = TypeProto { value: Some(type_proto::Value::TensorType(tensor)), ..Default::default() };
-    ValueInfoProto { name: name.into(), r#type: Some(ty), ..Default::default() }
+    let tensor = type_proto::Tensor {
+        elem_type: DataType::Float as i32,
+        shape: Some(TensorShapeProto { dim: dims }),
+    };
+    let ty = TypeProto {
+        value: Some(type_proto::Value::TensorType(tensor)),
+        ..Default::default()
+    };
+    ValueInfoProto {
+        name: name.into(),
+        r#type: Some(ty),
+        ..Default::default()
+    }
 }
 
 fn pad_attrs(padding: Padding, attrs: &mut Vec<AttributeProto>) {
     match padding {
-        Padding::Explicit([t, l, b, r]) => attrs.push(attr_ints("pads", &[t as i64, l as i64, b as i64, r as i64])),
+        Padding::Explicit([t, l, b, r]) => {
+            attrs.push(attr_ints("pads", &[t as i64, l as i64, b as i64, r as i64]))
+        }
         Padding::SameUpper => attrs.push(attr_string("auto_pad", "SAME_UPPER")),
         Padding::Valid => attrs.push(attr_string("auto_pad", "VALID")),
     }
@@ -233,9 +326,23 @@ fn pad_attrs(padding: Padding, attrs: &mut Vec<AttributeProto>) {
 impl Builder {
     /// A new graph named `name` with one float input of shape `input`.
     pub fn new(name: &str, input: InputShape) -> Self {
-        let dims = vec![dim(input.batch, "N"), dim(Some(input.channels), "C"), dim(input.height, "H"), dim(input.width, "W")];
-        let graph = GraphProto { name: name.into(), input: vec![value_info(INPUT_NAME, dims)], ..Default::default() };
-        Builder { graph, input, counter: 0, relu6_bounds: false }
+        let dims = vec![
+            dim(input.batch, "N"),
+            dim(Some(input.channels), "C"),
+            dim(input.height, "H"),
+            dim(input.width, "W"),
+        ];
+        let graph = GraphProto {
+            name: name.into(),
+            input: vec![value_info(INPUT_NAME, dims)],
+            ..Default::default()
+        };
+        Builder {
+            graph,
+            input,
+            counter: 0,
+            relu6_bounds: false,
+        }
     }
 
     /// Name of the graph input value.
@@ -255,7 +362,11 @@ impl Builder {
 
     /// Adds a float initializer `name` with `dims` and returns its name.
     pub fn initializer(&mut self, name: &str, dims: &[usize], data: Vec<f32>) -> String {
-        debug_assert_eq!(dims.iter().product::<usize>(), data.len(), "initializer {name}");
+        debug_assert_eq!(
+            dims.iter().product::<usize>(),
+            data.len(),
+            "initializer {name}"
+        );
         let raw: Vec<u8> = data.iter().flat_map(|v| v.to_le_bytes()).collect();
         self.graph.initializer.push(TensorProto {
             name: name.into(),
@@ -269,7 +380,13 @@ impl Builder {
 
     /// Adds a node `op` reading `inputs` and returns the name of its single output
     /// (derived from `label`, made unique).
-    pub fn node(&mut self, op: &str, label: &str, inputs: &[&str], attribute: Vec<AttributeProto>) -> String {
+    pub fn node(
+        &mut self,
+        op: &str,
+        label: &str,
+        inputs: &[&str],
+        attribute: Vec<AttributeProto>,
+    ) -> String {
         self.counter += 1;
         let name = format!("{label}_{}", self.counter);
         self.graph.node.push(NodeProto {
@@ -285,12 +402,20 @@ impl Builder {
 
     /// A convolution layer `label` (its initializers are `label.weight` / `label.bias`).
     pub fn conv(&mut self, label: &str, x: &str, conv: &Conv2d, spec: &ConvSpec) -> String {
-        debug_assert_eq!((conv.kh, conv.kw), (spec.kernel, spec.kernel), "conv {label}");
+        debug_assert_eq!(
+            (conv.kh, conv.kw),
+            (spec.kernel, spec.kernel),
+            "conv {label}"
+        );
         let shape = [conv.out_channels, conv.in_per_group, conv.kh, conv.kw];
         let w = self.initializer(&format!("{label}.weight"), &shape, conv.weight.clone());
         let mut inputs = vec![x.to_string(), w];
         if let Some(b) = &conv.bias {
-            inputs.push(self.initializer(&format!("{label}.bias"), &[conv.out_channels], b.clone()));
+            inputs.push(self.initializer(
+                &format!("{label}.bias"),
+                &[conv.out_channels],
+                b.clone(),
+            ));
         }
         let s = spec.stride as i64;
         let mut attrs = vec![
@@ -305,22 +430,41 @@ impl Builder {
     }
 
     /// A convolution followed by a batch norm folded into it.
-    pub fn conv_bn(&mut self, label: &str, x: &str, conv: &Conv2d, bn: &BatchNorm, spec: &ConvSpec) -> Result<String> {
+    pub fn conv_bn(
+        &mut self,
+        label: &str,
+        x: &str,
+        conv: &Conv2d,
+        bn: &BatchNorm,
+        spec: &ConvSpec,
+    ) -> Result<String> {
         let mut folded = conv.clone();
-        folded.fold_bn(bn).with_context(|| format!("layer {label}"))?;
+        folded
+            .fold_bn(bn)
+            .with_context(|| format!("layer {label}"))?;
         Ok(self.conv(label, x, &folded, spec))
     }
 
     /// An explicit `BatchNormalization` node (for graphs that keep batch norm unfolded).
     pub fn batch_norm(&mut self, label: &str, x: &str, bn: &BatchNorm) -> String {
         let c = bn.gamma.len();
-        let names: Vec<String> = [("scale", &bn.gamma), ("B", &bn.beta), ("mean", &bn.mean), ("var", &bn.var)]
-            .into_iter()
-            .map(|(n, v)| self.initializer(&format!("{label}.{n}"), &[c], v.clone()))
-            .collect();
+        let names: Vec<String> = [
+            ("scale", &bn.gamma),
+            ("B", &bn.beta),
+            ("mean", &bn.mean),
+            ("var", &bn.var),
+        ]
+        .into_iter()
+        .map(|(n, v)| self.initializer(&format!("{label}.{n}"), &[c], v.clone()))
+        .collect();
         let mut inputs = vec![x];
         inputs.extend(names.iter().map(String::as_str));
-        self.node("BatchNormalization", label, &inputs, vec![attr_float("epsilon", bn.eps)])
+        self.node(
+            "BatchNormalization",
+            label,
+            &inputs,
+            vec![attr_float("epsilon", bn.eps)],
+        )
     }
 
     /// `max(x, 0)`.
@@ -346,7 +490,10 @@ impl Builder {
     /// Max pooling with a square window.
     pub fn max_pool(&mut self, x: &str, kernel: usize, stride: usize, padding: Padding) -> String {
         let (k, s) = (kernel as i64, stride as i64);
-        let mut attrs = vec![attr_ints("kernel_shape", &[k, k]), attr_ints("strides", &[s, s])];
+        let mut attrs = vec![
+            attr_ints("kernel_shape", &[k, k]),
+            attr_ints("strides", &[s, s]),
+        ];
         pad_attrs(padding, &mut attrs);
         self.node("MaxPool", "maxpool", &[x], attrs)
     }
@@ -362,7 +509,14 @@ impl Builder {
     }
 
     /// A fully connected layer `label`: `y = x · Wᵀ + b` with `weight` `[out, in]` (PyTorch `Linear`).
-    pub fn linear(&mut self, label: &str, x: &str, weight: Vec<f32>, bias: Vec<f32>, shape: [usize; 2]) -> String {
+    pub fn linear(
+        &mut self,
+        label: &str,
+        x: &str,
+        weight: Vec<f32>,
+        bias: Vec<f32>,
+        shape: [usize; 2],
+    ) -> String {
         let w = self.initializer(&format!("{label}.weight"), &shape, weight);
         let b = self.initializer(&format!("{label}.bias"), &[shape[0]], bias);
         self.node("Gemm", label, &[x, &w, &b], vec![attr_int("transB", 1)])
@@ -371,7 +525,12 @@ impl Builder {
     /// Declares `x` as the graph output `output`, rank 4 (`N×C×h×w`, `channels` if known) or,
     /// for [`Self::output_2d`], rank 2.
     pub fn output(&mut self, x: &str, channels: Option<usize>) {
-        let dims = vec![dim(self.input.batch, "N"), dim(channels, "C_out"), dim(None, "H_out"), dim(None, "W_out")];
+        let dims = vec![
+            dim(self.input.batch, "N"),
+            dim(channels, "C_out"),
+            dim(None, "H_out"),
+            dim(None, "W_out"),
+        ];
         self.finish_output(x, dims);
     }
 
@@ -400,14 +559,21 @@ impl Builder {
 
     /// Number of float parameters in the initializers so far.
     pub fn param_count(&self) -> usize {
-        self.graph.initializer.iter().map(|t| t.raw_data.len() / 4).sum()
+        self.graph
+            .initializer
+            .iter()
+            .map(|t| t.raw_data.len() / 4)
+            .sum()
     }
 
     /// The finished model (IR version 7, opset 13).
     pub fn finish(self) -> ModelProto {
         ModelProto {
             ir_version: 7,
-            opset_import: vec![OperatorSetIdProto { domain: String::new(), version: OPSET }],
+            opset_import: vec![OperatorSetIdProto {
+                domain: String::new(),
+                version: OPSET,
+            }],
             producer_name: "vgloc".into(),
             producer_version: env!("CARGO_PKG_VERSION").into(),
             graph: Some(self.graph),
@@ -426,11 +592,13 @@ pub fn save_model(model: &ModelProto, path: &Path) -> Result<()> {
     if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     }
-    std::fs::write(path, model.encode_to_vec()).with_context(|| format!("writing {}", path.display()))
+    std::fs::write(path, model.encode_to_vec())
+        .with_context(|| format!("writing {}", path.display()))
 }
 
 /// Reads a binary ONNX file into its protobuf form.
 pub fn load_model(path: &Path) -> Result<ModelProto> {
     let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
-    ModelProto::decode(bytes.as_slice()).with_context(|| format!("{} is not an ONNX model", path.display()))
+    ModelProto::decode(bytes.as_slice())
+        .with_context(|| format!("{} is not an ONNX model", path.display()))
 }

@@ -68,7 +68,11 @@ pub const MAX_INPUT_SIDE: usize = 8192;
 impl Preprocess {
     /// Checks sizes and statistics, so that a bad sidecar or flag fails before any work.
     pub fn validate(&self) -> Result<()> {
-        if self.height == 0 || self.width == 0 || self.height > MAX_INPUT_SIDE || self.width > MAX_INPUT_SIDE {
+        if self.height == 0
+            || self.width == 0
+            || self.height > MAX_INPUT_SIDE
+            || self.width > MAX_INPUT_SIDE
+        {
             bail!(
                 "input size {}×{} is out of range (1..={MAX_INPUT_SIDE} per side)",
                 self.height,
@@ -96,7 +100,12 @@ impl Preprocess {
         let img = if img.width() as usize == self.width && img.height() as usize == self.height {
             img
         } else {
-            resized = image::imageops::resize(img, self.width as u32, self.height as u32, FilterType::Triangle);
+            resized = image::imageops::resize(
+                img,
+                self.width as u32,
+                self.height as u32,
+                FilterType::Triangle,
+            );
             &resized
         };
         let hw = self.height * self.width;
@@ -160,9 +169,10 @@ impl ModelCard {
         if !path.exists() {
             return Ok(None);
         }
-        let text = std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
-        let card: ModelCard =
-            serde_json::from_str(&text).with_context(|| format!("parsing model sidecar {}", path.display()))?;
+        let text = std::fs::read_to_string(&path)
+            .with_context(|| format!("reading {}", path.display()))?;
+        let card: ModelCard = serde_json::from_str(&text)
+            .with_context(|| format!("parsing model sidecar {}", path.display()))?;
         card.preprocess
             .validate()
             .with_context(|| format!("model sidecar {}", path.display()))?;
@@ -186,7 +196,13 @@ mod tests {
         let mut img = RgbImage::new(2, 1);
         img.put_pixel(0, 0, image::Rgb([255, 0, 51]));
         img.put_pixel(1, 0, image::Rgb([0, 255, 102]));
-        let mut p = Preprocess { height: 1, width: 2, mean: [0.5; 3], std: [0.5; 3], ..Default::default() };
+        let mut p = Preprocess {
+            height: 1,
+            width: 2,
+            mean: [0.5; 3],
+            std: [0.5; 3],
+            ..Default::default()
+        };
         let mut t = vec![0.0; p.input_len()];
         p.write_tensor(&img, &mut t);
         // R plane, G plane, B plane; (v/255 - 0.5) / 0.5.
@@ -196,14 +212,27 @@ mod tests {
         }
         p.channel_order = ChannelOrder::Bgr;
         p.write_tensor(&img, &mut t);
-        assert!((t[0] - -0.6).abs() < 1e-6 && (t[4] - -1.0).abs() < 1e-6, "{t:?}");
+        assert!(
+            (t[0] - -0.6).abs() < 1e-6 && (t[4] - 1.0).abs() < 1e-6,
+            "{t:?}"
+        );
     }
 
     #[test]
     fn validation_names_the_problem() {
-        let p = Preprocess { height: 0, ..Default::default() };
-        assert!(p.validate().unwrap_err().to_string().contains("out of range"));
-        let p = Preprocess { std: [0.0, 1.0, 1.0], ..Default::default() };
+        let p = Preprocess {
+            height: 0,
+            ..Default::default()
+        };
+        assert!(p
+            .validate()
+            .unwrap_err()
+            .to_string()
+            .contains("out of range"));
+        let p = Preprocess {
+            std: [0.0, 1.0, 1.0],
+            ..Default::default()
+        };
         assert!(p.validate().unwrap_err().to_string().contains("std"));
         assert!("xyz".parse::<ChannelOrder>().is_err());
     }

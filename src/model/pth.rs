@@ -29,12 +29,19 @@ pub struct Tensor {
 impl Tensor {
     /// A `FloatStorage` tensor.
     pub fn new(shape: Vec<usize>, data: Vec<f32>) -> Self {
-        Tensor { shape, data, dtype: "FloatStorage".into() }
+        Tensor {
+            shape,
+            data,
+            dtype: "FloatStorage".into(),
+        }
     }
 
     /// Whether it was stored as a floating-point type (float/double/half/bfloat16).
     pub fn is_float(&self) -> bool {
-        matches!(self.dtype.as_str(), "FloatStorage" | "DoubleStorage" | "HalfStorage" | "BFloat16Storage")
+        matches!(
+            self.dtype.as_str(),
+            "FloatStorage" | "DoubleStorage" | "HalfStorage" | "BFloat16Storage"
+        )
     }
 }
 
@@ -58,11 +65,18 @@ pub fn parse_pth(bytes: &[u8]) -> Result<StateDict> {
     if bytes.get(257..262) == Some(b"ustar") {
         bail!("this is the tar checkpoint layout of PyTorch < 0.4, which is not supported; re-save it with a recent torch.save");
     }
-    if bytes.first() != Some(&0x80) {
+    if bytes.is_empty() {
+        bail!("empty file: not a PyTorch checkpoint");
+    }
+    if bytes[0] != 0x80 {
         let head: Vec<String> = bytes.iter().take(8).map(|b| format!("{b:02x}")).collect();
         bail!("not a PyTorch checkpoint: it starts with bytes [{}], neither a pickle nor a zip archive", head.join(" "));
     }
-    let mut r = Reader { b: bytes, pos: 0, elems: HashMap::new() };
+    let mut r = Reader {
+        b: bytes,
+        pos: 0,
+        elems: HashMap::new(),
+    };
     match unpickle(&mut r).context("magic-number pickle")? {
         Val::BigInt(m) if m == LEGACY_MAGIC => {}
         _ => bail!("a pickle, but not a PyTorch checkpoint (no legacy magic number)"),
@@ -72,108 +86,162 @@ pub fn parse_pth(bytes: &[u8]) -> Result<StateDict> {
         v => bail!("unsupported legacy protocol version {v:?} (expected 1001)"),
     }
     if let Val::Dict(d) = unpickle(&mut r).context("sys-info pickle")? {
-        if d.borrow().iter().any(|(k, v)| matches!((k, v), (Val::Str(k), Val::Bool(false)) if k == "little_endian")) {
+        if d.borrow()
+            .iter()
+            .any(|(k, v)| matches!((k, v), (Val::Str(k), Val::Bool(false)) if k == "little_endian"))
+        {
             bail!("big-endian checkpoints are not supported");
         }
     }
     let main = unpickle(&mut r).context("main pickle")?;
     let keys = match unpickle(&mut r).context("storage-key pickle")? {
-        Val::List(l) => l.borrow().iter().map(|v| v.as_str().map(str::to_string)).collect::<Result<Vec<_>>>()?,
+        Val::List(l) => l
+            .borrow()
+            .iter()
+            .map(|v| v.as_str().map(str::to_string))
+            .collect::<Result<Vec<_>>>()?,
         _ => bail!("storage-key pickle is not a list"),
     };
     let mut storages = HashMap::new();
     for key in keys {
-        let n = u64::from_le_bytes(r.take(8).with_context(|| format!("size of storage {key}"))?.try_into()?);
-        let elem = r.elems.get(&key).copied().ok_or_else(|| anyhow!("storage {key} is not used by any tensor"))?;
-        let len = usize::try_from(n).ok().and_then(|n| n.checked_mul(elem)).ok_or_else(|| anyhow!("storage {key} is too large"))?;
-        let data = r.take(len).with_context(|| format!("data of storage {key} ({n} elements)"))?;
+        let n = u64::from_le_bytes(
+            r.take(8)
+                .with_context(|| format!("size of storage {key}"))?
+                .try_into()?,
+        );
+        let elem = r
+            .elems
+            .get(&key)
+            .copied()
+            .ok_or_else(|| anyhow!("storage {key} is not used by any tensor"))?;
+        let len = usize::try_from(n)
+            .ok()
+            .and_then(|n| n.checked_mul(elem))
+            .ok_or_else(|| anyhow!("storage {key} is too large"))?;
+        let data = r
+            .take(len)
+            .with_context(|| format!("data of storage {key} ({n} elements)"))?;
         storages.insert(key, data);
     }
-    to_state_dict(&main, &|key| storages.get(key).copied().ok_or_else(|| anyhow!("storage {key} has no data")))
+    to_state_dict(&main, &|key| {
+        storages
+            .get(key)
+            .copied()
+            .ok_or_else(|| anyhow!("storage {key} has no data"))
+    })
 }
 
 fn parse_zip_checkpoint(bytes: &[u8]) -> Result<StateDict> {
     let entries = zip_entries(bytes).context("reading the zip checkpoint layout")?;
-    let (pkl_name, pkl) = entries
+    let get = |name: &str| -> Option<Result<&[u8]>> {
+        let e = entries.iter().find(|e| e.name == name)?;
+        Some(match (e.method, bytes.get(e.data.clone())) {
+            (0, Some(d)) => Ok(d),
+            (0, None) => Err(anyhow!("zip entry {name} reaches past the end of the file (truncated?)")),
+            (m, _) => Err(anyhow!("zip entry {name} is compressed (method {m}); PyTorch stores its entries uncompressed")),
+        })
+    };
+    let pkl_name = entries
         .iter()
-        .find(|(n, _)| n == "data.pkl" || n.ends_with("/data.pkl"))
+        .map(|e| e.name.as_str())
+        .find(|n| *n == "data.pkl" || n.ends_with("/data.pkl"));
+    let pkl_name = pkl_name
         .ok_or_else(|| anyhow!("zip archive without data.pkl: not a PyTorch checkpoint"))?;
     let prefix = &pkl_name[..pkl_name.len() - "data.pkl".len()];
-    if let Some((_, b)) = entries.iter().find(|(n, _)| *n == format!("{prefix}byteorder")) {
-        if b.starts_with(b"big") {
-            bail!("big-endian checkpoints are not supported");
-        }
+    if get(&format!("{prefix}byteorder"))
+        .transpose()?
+        .is_some_and(|b| b.starts_with(b"big"))
+    {
+        bail!("big-endian checkpoints are not supported");
     }
-    let mut r = Reader { b: pkl, pos: 0, elems: HashMap::new() };
+    let pkl = get(pkl_name).context("no data.pkl")??;
+    let mut r = Reader {
+        b: pkl,
+        pos: 0,
+        elems: HashMap::new(),
+    };
     let main = unpickle(&mut r).context("data.pkl")?;
     let lookup = |key: &str| -> Result<&[u8]> {
         let name = format!("{prefix}data/{key}");
-        entries.iter().find(|(n, _)| *n == name).map(|(_, b)| *b).ok_or_else(|| anyhow!("zip archive has no {name}"))
+        get(&name).ok_or_else(|| anyhow!("zip archive has no {name}"))?
     };
     to_state_dict(&main, &lookup)
 }
 
-fn le16(b: &[u8], at: usize) -> Result<usize> {
-    Ok(u16::from_le_bytes(b.get(at..at + 2).ok_or_else(|| anyhow!("truncated zip"))?.try_into()?) as usize)
+/// Reads a little-endian integer of `n` bytes at `at`; 8-byte values must lie within the file.
+fn le(b: &[u8], at: usize, n: usize) -> Result<usize> {
+    let s = at
+        .checked_add(n)
+        .and_then(|e| b.get(at..e))
+        .ok_or_else(|| anyhow!("truncated zip (at byte {at})"))?;
+    let v = s.iter().rev().fold(0u64, |a, &x| (a << 8) | x as u64);
+    usize::try_from(v)
+        .ok()
+        .filter(|&v| n < 8 || v <= b.len())
+        .ok_or_else(|| anyhow!("zip offset {v} out of range"))
 }
 
-fn le32(b: &[u8], at: usize) -> Result<usize> {
-    Ok(u32::from_le_bytes(b.get(at..at + 4).ok_or_else(|| anyhow!("truncated zip"))?.try_into()?) as usize)
+struct ZipEntry {
+    name: String,
+    method: usize,
+    data: std::ops::Range<usize>,
 }
 
-fn le64(b: &[u8], at: usize) -> Result<usize> {
-    let v = u64::from_le_bytes(b.get(at..at + 8).ok_or_else(|| anyhow!("truncated zip"))?.try_into()?);
-    usize::try_from(v).map_err(|_| anyhow!("zip offset out of range"))
-}
-
-/// Names and contents of the stored (uncompressed) entries of a zip archive (zip64 aware).
-fn zip_entries(b: &[u8]) -> Result<Vec<(String, &[u8])>> {
-    let eocd = (0..b.len().saturating_sub(21)).rev().find(|&i| b[i..].starts_with(b"PK\x05\x06"));
-    let eocd = eocd.ok_or_else(|| anyhow!("no end-of-central-directory record (truncated zip?)"))?;
-    let (mut count, mut cd) = (le16(b, eocd + 10)?, le32(b, eocd + 16)?);
-    if cd == 0xFFFF_FFFF || count == 0xFFFF {
-        let loc = eocd.checked_sub(20).filter(|&l| b[l..].starts_with(b"PK\x06\x07")).ok_or_else(|| anyhow!("bad zip64 locator"))?;
-        let rec = le64(b, loc + 8)?;
-        if !b.get(rec..).is_some_and(|s| s.starts_with(b"PK\x06\x06")) {
+/// The entries of a zip archive from its central directory (zip64 aware).
+fn zip_entries(b: &[u8]) -> Result<Vec<ZipEntry>> {
+    let eocd = (0..b.len().saturating_sub(21))
+        .rev()
+        .find(|&i| b[i..].starts_with(b"PK\x05\x06"));
+    let eocd =
+        eocd.ok_or_else(|| anyhow!("no end-of-central-directory record (truncated zip?)"))?;
+    let (mut count, mut p) = (le(b, eocd + 10, 2)?, le(b, eocd + 16, 4)?);
+    if p == 0xFFFF_FFFF || count == 0xFFFF {
+        let loc = eocd
+            .checked_sub(20)
+            .filter(|&l| b[l..].starts_with(b"PK\x06\x07"))
+            .ok_or_else(|| anyhow!("bad zip64 locator"))?;
+        let rec = le(b, loc + 8, 8)?;
+        if !b[rec..].starts_with(b"PK\x06\x06") {
             bail!("bad zip64 end-of-central-directory record");
         }
-        (count, cd) = (le64(b, rec + 32)?, le64(b, rec + 48)?);
+        (count, p) = (le(b, rec + 32, 8)?, le(b, rec + 48, 8)?);
     }
     let mut out = Vec::new();
-    let mut p = cd;
     for _ in 0..count {
         if !b.get(p..).is_some_and(|s| s.starts_with(b"PK\x01\x02")) {
             bail!("corrupt zip central directory at byte {p}");
         }
-        let (method, mut size, name_len, extra_len, comment_len) =
-            (le16(b, p + 10)?, le32(b, p + 20)?, le16(b, p + 28)?, le16(b, p + 30)?, le16(b, p + 32)?);
-        let mut local = le32(b, p + 42)?;
-        let name = String::from_utf8_lossy(b.get(p + 46..p + 46 + name_len).ok_or_else(|| anyhow!("truncated zip"))?).into_owned();
+        let (method, name_len, extra_len, comment_len) = (
+            le(b, p + 10, 2)?,
+            le(b, p + 28, 2)?,
+            le(b, p + 30, 2)?,
+            le(b, p + 32, 2)?,
+        );
+        // Uncompressed size, compressed size, local header offset; 0xFFFFFFFF: in the zip64 extra field.
+        let mut fields = [le(b, p + 24, 4)?, le(b, p + 20, 4)?, le(b, p + 42, 4)?];
+        let name = b
+            .get(p + 46..p + 46 + name_len)
+            .ok_or_else(|| anyhow!("truncated zip"))?;
+        let name = String::from_utf8_lossy(name).into_owned();
         let (mut e, end) = (p + 46 + name_len, p + 46 + name_len + extra_len);
         while e + 4 <= end {
-            let (id, len) = (le16(b, e)?, le16(b, e + 2)?);
+            let (id, len) = (le(b, e, 2)?, le(b, e + 2, 2)?);
             if id == 1 {
                 let mut f = e + 4;
-                for field in [0usize, 1, 2] {
-                    let v = [le32(b, p + 24)?, size, local][field];
-                    if v == 0xFFFF_FFFF {
-                        let x = le64(b, f)?;
-                        f += 8;
-                        match field {
-                            1 => size = x,
-                            2 => local = x,
-                            _ => {}
-                        }
-                    }
+                for v in fields.iter_mut().filter(|v| **v == 0xFFFF_FFFF) {
+                    *v = le(b, f, 8)?;
+                    f += 8;
                 }
             }
             e += 4 + len;
         }
-        if method != 0 {
-            bail!("zip entry {name} is compressed (method {method}); PyTorch writes stored entries only");
-        }
-        let data = local + 30 + le16(b, local + 26)? + le16(b, local + 28)?;
-        out.push((name, b.get(data..data + size).ok_or_else(|| anyhow!("zip entry data out of range (truncated file?)"))?));
+        let [_, size, local] = fields;
+        let start = local + 30 + le(b, local + 26, 2)? + le(b, local + 28, 2)?;
+        out.push(ZipEntry {
+            name,
+            method,
+            data: start..start + size,
+        });
         p = end + comment_len;
     }
     Ok(out)
@@ -185,9 +253,9 @@ enum Val {
     Bool(bool),
     Int(i64),
     BigInt(Vec<u8>),
-    Float(f64),
     Str(String),
-    Bytes(Vec<u8>),
+    /// A float or byte string: never needed by a state dict, kept opaque.
+    Opaque,
     Tuple(Rc<Vec<Val>>),
     List(Rc<RefCell<Vec<Val>>>),
     Dict(Rc<RefCell<Vec<(Val, Val)>>>),
@@ -239,11 +307,15 @@ impl Val {
         if cap == 0 {
             return 0;
         }
-        let inner = |it: &mut dyn Iterator<Item = &Val>| it.map(|v| v.depth(cap - 1)).max().unwrap_or(0);
+        let inner =
+            |it: &mut dyn Iterator<Item = &Val>| it.map(|v| v.depth(cap - 1)).max().unwrap_or(0);
         1 + match self {
             Val::Tuple(t) => inner(&mut t.iter()),
             Val::List(l) => l.try_borrow().map(|l| inner(&mut l.iter())).unwrap_or(cap),
-            Val::Dict(d) => d.try_borrow().map(|d| inner(&mut d.iter().flat_map(|(k, v)| [k, v]))).unwrap_or(cap),
+            Val::Dict(d) => d
+                .try_borrow()
+                .map(|d| inner(&mut d.iter().flat_map(|(k, v)| [k, v])))
+                .unwrap_or(cap),
             _ => 0,
         }
     }
@@ -259,30 +331,32 @@ fn elem_size(dtype: &str) -> Result<usize> {
     })
 }
 
-fn decode(dtype: &str, b: &[u8]) -> f32 {
-    let a = |n: usize| -> [u8; 8] {
-        let mut x = [0u8; 8];
-        x[..n].copy_from_slice(&b[..n]);
-        x
-    };
+fn half(b: &[u8]) -> f32 {
+    let h = u16::from_le_bytes([b[0], b[1]]) as u32;
+    let (sign, exp, man) = ((h & 0x8000) << 16, (h >> 10) & 0x1f, h & 0x3ff);
+    match exp {
+        0 => (if sign != 0 { -1.0 } else { 1.0 }) * man as f32 * 2f32.powi(-24),
+        31 => f32::from_bits(sign | 0x7f80_0000 | (man << 13)),
+        _ => f32::from_bits(sign | ((exp + 112) << 23) | (man << 13)),
+    }
+}
+
+/// Converter of one little-endian element of `dtype` to f32 (`elem_size` has checked the name).
+fn decoder(dtype: &str) -> fn(&[u8]) -> f32 {
     match dtype {
-        "FloatStorage" => f32::from_le_bytes([b[0], b[1], b[2], b[3]]),
-        "DoubleStorage" => f64::from_le_bytes(a(8)) as f32,
-        "LongStorage" => i64::from_le_bytes(a(8)) as f32,
-        "IntStorage" => i32::from_le_bytes([b[0], b[1], b[2], b[3]]) as f32,
-        "ShortStorage" => i16::from_le_bytes([b[0], b[1]]) as f32,
-        "BFloat16Storage" => f32::from_bits((u16::from_le_bytes([b[0], b[1]]) as u32) << 16),
-        "HalfStorage" => {
-            let h = u16::from_le_bytes([b[0], b[1]]) as u32;
-            let (sign, exp, man) = ((h & 0x8000) << 16, (h >> 10) & 0x1f, h & 0x3ff);
-            match exp {
-                0 => (if sign != 0 { -1.0 } else { 1.0 }) * man as f32 * 2f32.powi(-24),
-                31 => f32::from_bits(sign | 0x7f80_0000 | (man << 13)),
-                _ => f32::from_bits(sign | ((exp + 112) << 23) | (man << 13)),
-            }
+        "FloatStorage" => |b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]),
+        "DoubleStorage" => {
+            |b| f64::from_le_bytes([b[0], b[1], b[2], b[3], b[4], b[5], b[6], b[7]]) as f32
         }
-        "CharStorage" => b[0] as i8 as f32,
-        _ => b[0] as f32,
+        "LongStorage" => {
+            |b| i64::from_le_bytes([b[0], b[1], b[2], b[3], b[4], b[5], b[6], b[7]]) as f32
+        }
+        "IntStorage" => |b| i32::from_le_bytes([b[0], b[1], b[2], b[3]]) as f32,
+        "ShortStorage" => |b| i16::from_le_bytes([b[0], b[1]]) as f32,
+        "BFloat16Storage" => |b| f32::from_bits((u16::from_le_bytes([b[0], b[1]]) as u32) << 16),
+        "HalfStorage" => half,
+        "CharStorage" => |b| b[0] as i8 as f32,
+        _ => |b| b[0] as f32,
     }
 }
 
@@ -290,21 +364,36 @@ fn materialize(t: &TensorRef, storage: &[u8]) -> Result<Tensor> {
     let es = elem_size(&t.dtype)?;
     let avail = storage.len() / es;
     if t.shape.len() != t.stride.len() {
-        bail!("tensor has {} sizes but {} strides", t.shape.len(), t.stride.len());
+        bail!(
+            "tensor has {} sizes but {} strides",
+            t.shape.len(),
+            t.stride.len()
+        );
     }
-    let numel = t.shape.iter().try_fold(1usize, |a, &d| a.checked_mul(d)).filter(|&n| n <= 1 << 32);
+    let numel = t
+        .shape
+        .iter()
+        .try_fold(1usize, |a, &d| a.checked_mul(d))
+        .filter(|&n| n <= 1 << 32);
     let numel = numel.ok_or_else(|| anyhow!("tensor of shape {:?} is too large", t.shape))?;
     if numel > 0 {
-        let last = t.shape.iter().zip(&t.stride).try_fold(t.offset, |a, (&d, &s)| a.checked_add((d - 1).checked_mul(s)?));
+        let last = t
+            .shape
+            .iter()
+            .zip(&t.stride)
+            .try_fold(t.offset, |a, (&d, &s)| {
+                a.checked_add((d - 1).checked_mul(s)?)
+            });
         if last.is_none_or(|l| l >= avail) {
             bail!("tensor of shape {:?} (offset {}, strides {:?}) reaches past its storage of {avail} elements", t.shape, t.offset, t.stride);
         }
     }
+    let dec = decoder(&t.dtype);
     let mut data = Vec::with_capacity(numel);
     let mut idx = vec![0usize; t.shape.len()];
     for _ in 0..numel {
         let off = t.offset + idx.iter().zip(&t.stride).map(|(i, s)| i * s).sum::<usize>();
-        data.push(decode(&t.dtype, &storage[off * es..off * es + es]));
+        data.push(dec(&storage[off * es..off * es + es]));
         for d in (0..idx.len()).rev() {
             idx[d] += 1;
             if idx[d] < t.shape[d] {
@@ -313,11 +402,21 @@ fn materialize(t: &TensorRef, storage: &[u8]) -> Result<Tensor> {
             idx[d] = 0;
         }
     }
-    Ok(Tensor { shape: t.shape.clone(), data, dtype: t.dtype.clone() })
+    Ok(Tensor {
+        shape: t.shape.clone(),
+        data,
+        dtype: t.dtype.clone(),
+    })
 }
 
 fn to_state_dict<'a>(root: &Val, storage: &dyn Fn(&str) -> Result<&'a [u8]>) -> Result<StateDict> {
-    fn walk<'a>(v: &Val, prefix: &str, out: &mut StateDict, st: &dyn Fn(&str) -> Result<&'a [u8]>, depth: usize) -> Result<()> {
+    fn walk<'a>(
+        v: &Val,
+        prefix: &str,
+        out: &mut StateDict,
+        st: &dyn Fn(&str) -> Result<&'a [u8]>,
+        depth: usize,
+    ) -> Result<()> {
         let Val::Dict(d) = v else { return Ok(()) };
         if depth > 8 {
             return Ok(());
@@ -331,7 +430,10 @@ fn to_state_dict<'a>(root: &Val, storage: &dyn Fn(&str) -> Result<&'a [u8]>) -> 
             match v {
                 Val::Tensor(t) => {
                     let bytes = st(&t.key)?;
-                    out.insert(name.clone(), materialize(t, bytes).with_context(|| format!("tensor {name}"))?);
+                    out.insert(
+                        name.clone(),
+                        materialize(t, bytes).with_context(|| format!("tensor {name}"))?,
+                    );
                 }
                 Val::Dict(_) => walk(v, &format!("{name}."), out, st, depth + 1)?,
                 _ => {}
@@ -342,7 +444,10 @@ fn to_state_dict<'a>(root: &Val, storage: &dyn Fn(&str) -> Result<&'a [u8]>) -> 
     let mut out = StateDict::new();
     match root {
         Val::Dict(_) => walk(root, "", &mut out, storage, 0)?,
-        v => bail!("the checkpoint holds a {}, not a state dict (save model.state_dict(), not the model)", v.kind()),
+        v => bail!(
+            "the checkpoint holds a {}, not a state dict (save model.state_dict(), not the model)",
+            v.kind()
+        ),
     }
     if out.is_empty() {
         bail!("the checkpoint's dict holds no tensors: not a state dict");
@@ -359,8 +464,17 @@ struct Reader<'a> {
 
 impl<'a> Reader<'a> {
     fn take(&mut self, n: usize) -> Result<&'a [u8]> {
-        let s = self.pos.checked_add(n).and_then(|e| self.b.get(self.pos..e));
-        let s = s.ok_or_else(|| anyhow!("truncated: needed {n} bytes at byte {} of {}", self.pos, self.b.len()))?;
+        let s = self
+            .pos
+            .checked_add(n)
+            .and_then(|e| self.b.get(self.pos..e));
+        let s = s.ok_or_else(|| {
+            anyhow!(
+                "truncated file: needed {n} bytes at byte {} of {}",
+                self.pos,
+                self.b.len()
+            )
+        })?;
         self.pos += n;
         Ok(s)
     }
@@ -372,10 +486,219 @@ impl<'a> Reader<'a> {
     }
     fn line(&mut self) -> Result<String> {
         let rest = &self.b[self.pos..];
-        let n = rest.iter().position(|&c| c == b'\n').ok_or_else(|| anyhow!("truncated: unterminated GLOBAL at byte {}", self.pos))?;
+        let n = rest
+            .iter()
+            .position(|&c| c == b'\n')
+            .ok_or_else(|| anyhow!("truncated file: unterminated GLOBAL at byte {}", self.pos))?;
         let s = String::from_utf8(rest[..n].to_vec())?;
         self.pos += n + 1;
         Ok(s)
     }
 }
 
+/// Runs one pickle up to its STOP opcode.
+fn unpickle(r: &mut Reader) -> Result<Val> {
+    let mut stack: Vec<Val> = Vec::new();
+    let mut marks: Vec<usize> = Vec::new();
+    let mut memo: HashMap<usize, Val> = HashMap::new();
+    loop {
+        let at = r.pos;
+        let op = r.u8()?;
+        let under =
+            || anyhow!("malformed pickle: stack underflow at opcode 0x{op:02x} (byte {at})");
+        let pop = |stack: &mut Vec<Val>| stack.pop().ok_or_else(under);
+        let mut since_mark = |stack: &mut Vec<Val>| -> Result<Vec<Val>> {
+            let m = marks
+                .pop()
+                .filter(|&m| m <= stack.len())
+                .ok_or_else(under)?;
+            Ok(stack.split_off(m))
+        };
+        let v = match op {
+            0x80 => {
+                let p = r.u8()?;
+                if p > 5 {
+                    bail!("unsupported pickle protocol {p}");
+                }
+                continue;
+            }
+            0x95 => {
+                r.take(8)?;
+                continue;
+            }
+            b'.' => return pop(&mut stack),
+            b'(' => {
+                marks.push(stack.len());
+                continue;
+            }
+            b'}' => Val::Dict(Rc::default()),
+            b']' => Val::List(Rc::default()),
+            b')' => Val::Tuple(Rc::default()),
+            b'N' => Val::None,
+            0x88 => Val::Bool(true),
+            0x89 => Val::Bool(false),
+            b'J' => Val::Int(i32::from_le_bytes(r.take(4)?.try_into()?) as i64),
+            b'K' => Val::Int(r.u8()? as i64),
+            b'M' => Val::Int(u16::from_le_bytes(r.take(2)?.try_into()?) as i64),
+            0x8a => {
+                let n = r.u8()? as usize;
+                let b = r.take(n)?;
+                if n <= 8 {
+                    let fill = if b.last().is_some_and(|&x| x & 0x80 != 0) { 0xff } else { 0 };
+                    let mut x = [fill; 8];
+                    x[..n].copy_from_slice(b);
+                    Val::Int(i64::from_le_bytes(x))
+                } else {
+                    Val::BigInt(b.to_vec())
+                }
+            }
+            b'G' => {
+                r.take(8)?;
+                Val::Opaque
+            }
+            b'X' | 0x8c | b'U' | b'T' | b'C' | b'B' => {
+                let n = if matches!(op, 0x8c | b'U' | b'C') { r.u8()? as usize } else { r.u32()? };
+                let b = r.take(n)?;
+                match op {
+                    b'X' | 0x8c => Val::Str(String::from_utf8(b.to_vec()).map_err(|_| anyhow!("invalid UTF-8 string at byte {at}"))?),
+                    _ => Val::Opaque,
+                }
+            }
+            b'q' | b'r' | 0x94 => {
+                let idx = match op {
+                    b'q' => r.u8()? as usize,
+                    b'r' => r.u32()?,
+                    _ => memo.len(),
+                };
+                let top = stack.last().ok_or_else(under)?.clone();
+                memo.insert(idx, top);
+                continue;
+            }
+            b'h' | b'j' => {
+                let idx = if op == b'h' { r.u8()? as usize } else { r.u32()? };
+                memo.get(&idx).cloned().ok_or_else(|| anyhow!("malformed pickle: memo entry {idx} read before written (byte {at})"))?
+            }
+            b'c' => Val::Global(format!("{}.{}", r.line()?, r.line()?).into()),
+            0x93 => {
+                let name = pop(&mut stack)?;
+                let module = pop(&mut stack)?;
+                Val::Global(format!("{}.{}", module.as_str()?, name.as_str()?).into())
+            }
+            b't' | 0x85 | 0x86 | 0x87 => {
+                let items = match op {
+                    b't' => since_mark(&mut stack)?,
+                    _ => {
+                        let n = (op - 0x84) as usize;
+                        stack.len().checked_sub(n).map(|at| stack.split_off(at)).ok_or_else(under)?
+                    }
+                };
+                if items.iter().any(|v| v.depth(MAX_DEPTH) >= MAX_DEPTH) {
+                    bail!("pickle nesting too deep at byte {at}");
+                }
+                Val::Tuple(Rc::new(items))
+            }
+            b'0' => {
+                pop(&mut stack)?;
+                continue;
+            }
+            b'Q' => {
+                let pid = pop(&mut stack)?;
+                let Val::Tuple(t) = &pid else { bail!("persistent id is a {}, not a storage tuple", pid.kind()) };
+                match t.as_slice() {
+                    [Val::Str(tag), Val::Global(ty), key, _loc, _numel, rest @ ..] if tag == "storage" && rest.len() <= 1 => {
+                        let dtype = ty.strip_prefix("torch.").unwrap_or(ty).to_string();
+                        let key = key.as_str()?.to_string();
+                        r.elems.insert(key.clone(), elem_size(&dtype)?);
+                        let offset = match rest.first() {
+                            Some(Val::Tuple(view)) => view.get(1).ok_or_else(|| anyhow!("bad storage view"))?.as_usize()?,
+                            _ => 0,
+                        };
+                        Val::Storage(Rc::new((dtype, key, offset)))
+                    }
+                    _ => bail!("unsupported persistent id at byte {at} (not a torch storage reference)"),
+                }
+            }
+            b'R' | 0x81 => {
+                let args = pop(&mut stack)?;
+                let f = pop(&mut stack)?;
+                reduce(&f, &args).with_context(|| format!("at byte {at}"))?
+            }
+            b'b' => {
+                pop(&mut stack)?; // state: dict attributes (`_metadata`, ...), not needed
+                continue;
+            }
+            b's' | b'u' => {
+                let items = if op == b's' {
+                    let v = pop(&mut stack)?;
+                    vec![pop(&mut stack)?, v]
+                } else {
+                    since_mark(&mut stack)?
+                };
+                let Some(Val::Dict(d)) = stack.last() else { bail!("malformed pickle: SETITEM(S) on a non-dict at byte {at}") };
+                if items.len() % 2 == 1 || items.iter().any(|v| v.depth(MAX_DEPTH) >= MAX_DEPTH) {
+                    bail!("malformed pickle: bad SETITEMS at byte {at}");
+                }
+                let mut d = d.try_borrow_mut().map_err(|_| anyhow!("cyclic pickle at byte {at}"))?;
+                let mut it = items.into_iter();
+                while let (Some(k), Some(v)) = (it.next(), it.next()) {
+                    d.push((k, v));
+                }
+                continue;
+            }
+            b'a' | b'e' => {
+                let items = if op == b'a' { vec![pop(&mut stack)?] } else { since_mark(&mut stack)? };
+                let Some(Val::List(l)) = stack.last() else { bail!("malformed pickle: APPEND(S) on a non-list at byte {at}") };
+                if items.iter().any(|v| v.depth(MAX_DEPTH) >= MAX_DEPTH) {
+                    bail!("pickle nesting too deep at byte {at}");
+                }
+                l.try_borrow_mut().map_err(|_| anyhow!("cyclic pickle at byte {at}"))?.extend(items);
+                continue;
+            }
+            other => bail!("unsupported pickle opcode 0x{other:02x} at byte {at} (not a PyTorch state dict, or a corrupt file)"),
+        };
+        stack.push(v);
+    }
+}
+
+/// Applies a callable met in a pickle; only what state dicts use is known.
+fn reduce(f: &Val, args: &Val) -> Result<Val> {
+    let Val::Global(name) = f else {
+        bail!("REDUCE on a {}", f.kind())
+    };
+    let Val::Tuple(a) = args else {
+        bail!(
+            "REDUCE of {name} with a {} instead of an argument tuple",
+            args.kind()
+        )
+    };
+    Ok(match (&**name, a.as_slice()) {
+        ("collections.OrderedDict", []) => Val::Dict(Rc::default()),
+        (
+            "torch._utils._rebuild_tensor_v2" | "torch._utils._rebuild_tensor",
+            [st, off, size, stride, ..],
+        ) => {
+            let Val::Storage(s) = st else {
+                bail!("{name}: first argument is a {}, not a storage", st.kind())
+            };
+            let (shape, stride) = (size.usizes()?, stride.usizes()?);
+            let offset =
+                s.2.checked_add(off.as_usize()?)
+                    .ok_or_else(|| anyhow!("{name}: storage offset overflows"))?;
+            Val::Tensor(Rc::new(TensorRef {
+                dtype: s.0.clone(),
+                key: s.1.clone(),
+                offset,
+                shape,
+                stride,
+            }))
+        }
+        (
+            "torch._utils._rebuild_parameter" | "torch._utils._rebuild_parameter_with_state",
+            [data, ..],
+        ) => data.clone(),
+        (n, _) if n.starts_with("torch._utils._rebuild") => {
+            bail!("unsupported tensor kind {n} (quantized or sparse?)")
+        }
+        (n, _) => Val::Object(n.into()),
+    })
+}

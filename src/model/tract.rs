@@ -6,7 +6,6 @@ use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 use std::sync::{Arc, Mutex, Once};
 use tract_onnx::prelude::*;
-use tract_onnx::tract_core::internal::DimLike;
 
 type Plan = Arc<TypedRunnableModel>;
 
@@ -25,11 +24,15 @@ static EXECUTOR: Once = Once::new();
 pub fn init_threads(threads: usize) {
     EXECUTOR.call_once(|| {
         let n = if threads == 0 {
-            std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1)
+            std::thread::available_parallelism()
+                .map(|n| n.get())
+                .unwrap_or(1)
         } else {
             threads
         };
-        tract_linalg::multithread::set_default_executor(tract_linalg::multithread::Executor::multithread(n));
+        tract_linalg::multithread::set_default_executor(
+            tract_linalg::multithread::Executor::multithread(n),
+        );
     });
 }
 
@@ -45,9 +48,17 @@ impl TractBackbone {
             .with_context(|| format!("loading ONNX model {}", path.display()))?;
         let inputs = model.input_outlets()?.len();
         if inputs != 1 {
-            bail!("model {} has {inputs} inputs; vgloc needs exactly one image input", path.display());
+            bail!(
+                "model {} has {inputs} inputs; vgloc needs exactly one image input",
+                path.display()
+            );
         }
-        let backbone = TractBackbone { card, path: path.to_path_buf(), model, plans: Mutex::new(HashMap::new()) };
+        let backbone = TractBackbone {
+            card,
+            path: path.to_path_buf(),
+            model,
+            plans: Mutex::new(HashMap::new()),
+        };
         backbone.plan(1)?;
         Ok(backbone)
     }
@@ -81,11 +92,20 @@ impl TractBackbone {
                 )
             })?;
         let out = typed.output_fact(0).map_err(|e| anyhow::anyhow!("{e}"))?;
-        let dims: Vec<Option<usize>> = out.shape.iter().map(|d| d.as_i64().and_then(|v| usize::try_from(v).ok())).collect();
+        let dims: Vec<Option<usize>> = out
+            .shape
+            .iter()
+            .map(|d| d.as_i64().and_then(|v| usize::try_from(v).ok()))
+            .collect();
         check_output_shape(&dims, batch, self.card.output)
             .with_context(|| format!("model {}", self.path.display()))?;
-        let plan = typed.into_runnable().map_err(|e| anyhow::anyhow!("{e:?}"))?;
-        self.plans.lock().expect("plan cache poisoned").insert(batch, plan.clone());
+        let plan = typed
+            .into_runnable()
+            .map_err(|e| anyhow::anyhow!("{e:?}"))?;
+        self.plans
+            .lock()
+            .expect("plan cache poisoned")
+            .insert(batch, plan.clone());
         Ok(plan)
     }
 }
@@ -96,7 +116,10 @@ fn check_output_shape(dims: &[Option<usize>], batch: usize, kind: OutputKind) ->
         OutputKind::FeatureMap => 4,
         OutputKind::Descriptor => 2,
     };
-    let shown: Vec<String> = dims.iter().map(|d| d.map_or("?".into(), |v| v.to_string())).collect();
+    let shown: Vec<String> = dims
+        .iter()
+        .map(|d| d.map_or("?".into(), |v| v.to_string()))
+        .collect();
     if dims.len() != expected || dims.iter().any(|d| d.is_none()) || dims[0] != Some(batch) {
         bail!(
             "output shape [{}] does not fit: expected {} for a batch of {batch}",
@@ -125,15 +148,23 @@ impl Backbone for TractBackbone {
     fn run(&self, input: &[f32], batch: usize) -> Result<Vec<BackboneOutput>> {
         let p = &self.card.preprocess;
         if batch == 0 || input.len() != batch * p.input_len() {
-            bail!("input has {} values, expected {batch}×3×{}×{}", input.len(), p.height, p.width);
+            bail!(
+                "input has {} values, expected {batch}×3×{}×{}",
+                input.len(),
+                p.height,
+                p.width
+            );
         }
         let plan = self.plan(batch)?;
-        let tensor = Tensor::from_shape(&[batch, 3, p.height, p.width], input).map_err(|e| anyhow::anyhow!("{e}"))?;
+        let tensor = Tensor::from_shape(&[batch, 3, p.height, p.width], input)
+            .map_err(|e| anyhow::anyhow!("{e}"))?;
         let outputs = plan
             .run(tvec![tensor.into_tvalue()])
             .map_err(|e| anyhow::anyhow!("{e:?}"))
             .context("running the model")?;
-        let out = outputs[0].to_plain_array_view::<f32>().map_err(|e| anyhow::anyhow!("{e}"))?;
+        let out = outputs[0]
+            .to_plain_array_view::<f32>()
+            .map_err(|e| anyhow::anyhow!("{e}"))?;
         let shape = out.shape().to_vec();
         let data: Vec<f32> = out.iter().copied().collect();
         if data.iter().any(|v| !v.is_finite()) {
@@ -161,7 +192,12 @@ mod tests {
 
     #[test]
     fn output_shapes_are_checked_against_the_declared_kind() {
-        assert!(check_output_shape(&[Some(2), Some(8), Some(3), Some(4)], 2, OutputKind::FeatureMap).is_ok());
+        assert!(check_output_shape(
+            &[Some(2), Some(8), Some(3), Some(4)],
+            2,
+            OutputKind::FeatureMap
+        )
+        .is_ok());
         let e = check_output_shape(&[Some(2), Some(8)], 2, OutputKind::FeatureMap).unwrap_err();
         assert!(e.to_string().contains("N×C×H×W"), "{e}");
         assert!(check_output_shape(&[Some(1), Some(8)], 2, OutputKind::Descriptor).is_err());

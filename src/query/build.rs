@@ -28,7 +28,12 @@ pub struct BuildOptions {
 }
 
 /// Describes `records` with the model at `model_path` and returns the database.
-pub fn build_database(model_path: &Path, card: ModelCard, records: Vec<ImageRecord>, opts: &BuildOptions) -> Result<Database> {
+pub fn build_database(
+    model_path: &Path,
+    card: ModelCard,
+    records: Vec<ImageRecord>,
+    opts: &BuildOptions,
+) -> Result<Database> {
     if records.is_empty() {
         bail!("the database folder has no images");
     }
@@ -46,7 +51,10 @@ pub fn build_database(model_path: &Path, card: ModelCard, records: Vec<ImageReco
                 pick.sort_unstable();
                 let subset: Vec<PathBuf> = pick.iter().map(|&i| paths[i].clone()).collect();
                 let mut maps = Vec::with_capacity(subset.len());
-                let eo = ExtractOptions { progress: "clustering".into(), ..opts.extract.clone() };
+                let eo = ExtractOptions {
+                    progress: "clustering".into(),
+                    ..opts.extract.clone()
+                };
                 for_each_output(backbone.as_ref(), &subset, &eo, |_, out| {
                     if let BackboneOutput::FeatureMap(fm) = out {
                         maps.push(fm);
@@ -60,13 +68,28 @@ pub fn build_database(model_path: &Path, card: ModelCard, records: Vec<ImageReco
             Some(spec.build(&training).context("fitting the aggregator")?)
         }
     };
-    let model = ModelRef { path: absolute(model_path), sha256, card };
-    let mut pipeline = Pipeline::new(PipelineConfig { model, aggregator, pca: None }, backbone);
-    let eo = ExtractOptions { progress: "database".into(), ..opts.extract.clone() };
+    let model = ModelRef {
+        path: absolute(model_path),
+        sha256,
+        card,
+    };
+    let mut pipeline = Pipeline::new(
+        PipelineConfig {
+            model,
+            aggregator,
+            pca: None,
+        },
+        backbone,
+    );
+    let eo = ExtractOptions {
+        progress: "database".into(),
+        ..opts.extract.clone()
+    };
     let mut descriptors = pipeline.describe_paths(&paths, &eo)?;
     let mut dim = descriptors.len() / records.len();
     if let Some(out_dim) = opts.pca_dim {
-        let pca = Pca::fit(&descriptors, dim, out_dim, true).context("fitting PCA on the database descriptors")?;
+        let pca = Pca::fit(&descriptors, dim, out_dim, true)
+            .context("fitting PCA on the database descriptors")?;
         descriptors = pca.apply_batch(&descriptors, records.len());
         dim = out_dim;
         pipeline.config.pca = Some(pca);

@@ -45,28 +45,42 @@ pub fn decode_image(bytes: &[u8], max_pixels: u64) -> Result<RgbImage, DecodeErr
     };
     let probe = reader()?;
     let format = probe.format().ok_or(DecodeError::UnknownFormat)?;
-    if !matches!(format, image::ImageFormat::Jpeg | image::ImageFormat::Png | image::ImageFormat::WebP) {
+    if !matches!(
+        format,
+        image::ImageFormat::Jpeg | image::ImageFormat::Png | image::ImageFormat::WebP
+    ) {
         return Err(DecodeError::UnknownFormat);
     }
-    let (width, height) = probe.into_dimensions().map_err(|e| DecodeError::Corrupt(e.to_string()))?;
+    let (width, height) = probe
+        .into_dimensions()
+        .map_err(|e| DecodeError::Corrupt(e.to_string()))?;
     if width == 0 || height == 0 {
-        return Err(DecodeError::Corrupt(format!("image has size {width}×{height}")));
+        return Err(DecodeError::Corrupt(format!(
+            "image has size {width}×{height}"
+        )));
     }
     if width as u64 * height as u64 > max_pixels {
-        return Err(DecodeError::TooLarge { width, height, max: max_pixels });
+        return Err(DecodeError::TooLarge {
+            width,
+            height,
+            max: max_pixels,
+        });
     }
     let mut r = reader()?;
     let mut limits = Limits::default();
     // RGBA16 is the widest decode buffer: 8 bytes per pixel, plus codec working memory.
     limits.max_alloc = Some(max_pixels.saturating_mul(8).saturating_add(64 << 20));
     r.limits(limits);
-    let img = r.decode().map_err(|e| DecodeError::Corrupt(e.to_string()))?;
+    let img = r
+        .decode()
+        .map_err(|e| DecodeError::Corrupt(e.to_string()))?;
     Ok(img.into_rgb8())
 }
 
 /// Reads and decodes an image file; errors name the file.
 pub fn open_image(path: &Path, max_pixels: u64) -> anyhow::Result<RgbImage> {
-    let bytes = std::fs::read(path).map_err(|e| anyhow::anyhow!("reading {}: {e}", path.display()))?;
+    let bytes =
+        std::fs::read(path).map_err(|e| anyhow::anyhow!("reading {}: {e}", path.display()))?;
     decode_image(&bytes, max_pixels).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))
 }
 
@@ -76,7 +90,9 @@ mod tests {
 
     fn png(w: u32, h: u32) -> Vec<u8> {
         let mut out = Vec::new();
-        RgbImage::new(w, h).write_to(&mut Cursor::new(&mut out), image::ImageFormat::Png).unwrap();
+        RgbImage::new(w, h)
+            .write_to(&mut Cursor::new(&mut out), image::ImageFormat::Png)
+            .unwrap();
         out
     }
 
@@ -84,11 +100,24 @@ mod tests {
     fn decodes_and_refuses_bad_input() {
         assert_eq!(decode_image(&png(4, 3), 100).unwrap().dimensions(), (4, 3));
         assert!(matches!(decode_image(&[], 100), Err(DecodeError::Empty)));
-        assert!(matches!(decode_image(b"hello world, not an image", 100), Err(DecodeError::UnknownFormat)));
-        assert!(matches!(decode_image(&png(20, 10), 100), Err(DecodeError::TooLarge { width: 20, height: 10, .. })));
+        assert!(matches!(
+            decode_image(b"hello world, not an image", 100),
+            Err(DecodeError::UnknownFormat)
+        ));
+        assert!(matches!(
+            decode_image(&png(20, 10), 100),
+            Err(DecodeError::TooLarge {
+                width: 20,
+                height: 10,
+                ..
+            })
+        ));
         let mut truncated = png(64, 64);
         truncated.truncate(truncated.len() / 2);
-        assert!(matches!(decode_image(&truncated, 1 << 20), Err(DecodeError::Corrupt(_))));
+        assert!(matches!(
+            decode_image(&truncated, 1 << 20),
+            Err(DecodeError::Corrupt(_))
+        ));
     }
 
     fn crc32(data: &[u8]) -> u32 {
@@ -96,7 +125,11 @@ mod tests {
         for &b in data {
             c ^= b as u32;
             for _ in 0..8 {
-                c = if c & 1 != 0 { 0xEDB8_8320 ^ (c >> 1) } else { c >> 1 };
+                c = if c & 1 != 0 {
+                    0xEDB8_8320 ^ (c >> 1)
+                } else {
+                    c >> 1
+                };
             }
         }
         !c
@@ -112,7 +145,11 @@ mod tests {
         let crc = crc32(&bytes[12..29]);
         bytes[29..33].copy_from_slice(&crc.to_be_bytes());
         match decode_image(&bytes, DEFAULT_MAX_PIXELS) {
-            Err(DecodeError::TooLarge { width: 100_000, height: 100_000, .. }) => {}
+            Err(DecodeError::TooLarge {
+                width: 100_000,
+                height: 100_000,
+                ..
+            }) => {}
             other => panic!("unexpected {other:?}"),
         }
     }

@@ -21,7 +21,11 @@ pub struct ExtractOptions {
 
 impl Default for ExtractOptions {
     fn default() -> Self {
-        ExtractOptions { batch_size: 8, progress: String::new(), max_pixels: DEFAULT_MAX_PIXELS }
+        ExtractOptions {
+            batch_size: 8,
+            progress: String::new(),
+            max_pixels: DEFAULT_MAX_PIXELS,
+        }
     }
 }
 

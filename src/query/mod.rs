@@ -54,7 +54,10 @@ impl PipelineConfig {
 /// SHA-256 of a file, hex.
 pub fn sha256_file(path: &Path) -> Result<String> {
     let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
-    Ok(Sha256::digest(&bytes).iter().map(|b| format!("{b:02x}")).collect())
+    Ok(Sha256::digest(&bytes)
+        .iter()
+        .map(|b| format!("{b:02x}"))
+        .collect())
 }
 
 /// Loads the backbone at `path` with `card`, returning it with the file's hash.
@@ -107,7 +110,9 @@ impl Pipeline {
     pub fn finish(&self, out: &BackboneOutput) -> Result<Vec<f32>> {
         let mut d = match (out, &self.config.aggregator) {
             (BackboneOutput::FeatureMap(fm), Some(agg)) => agg.aggregate(fm)?,
-            (BackboneOutput::FeatureMap(_), None) => bail!("the model outputs a feature map but no aggregator is set"),
+            (BackboneOutput::FeatureMap(_), None) => {
+                bail!("the model outputs a feature map but no aggregator is set")
+            }
             (BackboneOutput::Descriptor(v), _) => {
                 let mut v = v.clone();
                 l2_normalize(&mut v);
@@ -115,7 +120,14 @@ impl Pipeline {
             }
         };
         if let Some(pca) = &self.config.pca {
-            d = pca.apply(&d)?;
+            if d.len() != pca.in_dim {
+                bail!(
+                    "descriptor of dimension {} does not fit the PCA fitted on dimension {}",
+                    d.len(),
+                    pca.in_dim
+                );
+            }
+            d = pca.apply(&d);
         }
         Ok(d)
     }
@@ -130,7 +142,11 @@ impl Pipeline {
     }
 
     /// Describes image files in batches; returns `n × dim` descriptors.
-    pub fn describe_paths(&self, paths: &[PathBuf], opts: &extract::ExtractOptions) -> Result<Vec<f32>> {
+    pub fn describe_paths(
+        &self,
+        paths: &[PathBuf],
+        opts: &extract::ExtractOptions,
+    ) -> Result<Vec<f32>> {
         let mut all = Vec::new();
         extract::for_each_output(self.backbone.as_ref(), paths, opts, |_, out| {
             all.extend(self.finish(&out)?);

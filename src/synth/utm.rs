@@ -99,7 +99,11 @@ impl Utm {
             xi += al * (k * xi_p).sin() * (k * eta_p).cosh();
             eta += al * (k * xi_p).cos() * (k * eta_p).sinh();
         }
-        let north0 = if lat >= 0.0 { 0.0 } else { FALSE_NORTHING_SOUTH };
+        let north0 = if lat >= 0.0 {
+            0.0
+        } else {
+            FALSE_NORTHING_SOUTH
+        };
         Utm {
             easting: FALSE_EASTING + K0 * a * eta,
             northing: north0 + K0 * a * xi,
@@ -112,7 +116,9 @@ impl Utm {
 /// The UTM latitude band letter of a latitude (clamped to the C..X bands).
 pub fn band_letter(lat: f64) -> char {
     const BANDS: &[u8] = b"CDEFGHJKLMNPQRSTUVWX";
-    let i = ((lat + 80.0) / 8.0).floor().clamp(0.0, (BANDS.len() - 1) as f64) as usize;
+    let i = ((lat + 80.0) / 8.0)
+        .floor()
+        .clamp(0.0, (BANDS.len() - 1) as f64) as usize;
     BANDS[i] as char
 }
 
@@ -131,7 +137,10 @@ mod tests {
             letter: 'T',
         };
         let (lat, lon) = p.to_lat_lon();
-        let (want_lat, want_lon) = (43.0 + 38.0 / 60.0 + 33.24 / 3600.0, -(79.0 + 23.0 / 60.0 + 13.7 / 3600.0));
+        let (want_lat, want_lon) = (
+            43.0 + 38.0 / 60.0 + 33.24 / 3600.0,
+            -(79.0 + 23.0 / 60.0 + 13.7 / 3600.0),
+        );
         assert!((lat - want_lat).abs() < 2e-5, "lat {lat} vs {want_lat}");
         assert!((lon - want_lon).abs() < 2e-5, "lon {lon} vs {want_lon}");
         // The central meridian at the equator is exact.
@@ -147,11 +156,20 @@ mod tests {
 
     #[test]
     fn forward_and_inverse_round_trip() {
-        for &(lat, lon) in &[(41.9, 12.5), (41.89, 12.49), (45.0, 17.9), (-33.9, 18.4), (60.0, 14.0)] {
+        for &(lat, lon) in &[
+            (41.9f64, 12.5f64),
+            (41.89, 12.49),
+            (45.0, 17.9),
+            (-33.9, 18.4),
+            (60.0, 14.0),
+        ] {
             let zone = ((lon + 180.0) / 6.0).floor() as u8 + 1;
             let u = Utm::from_lat_lon(lat, lon, zone);
             let (la, lo) = u.to_lat_lon();
-            assert!((la - lat).abs() < 1e-8 && (lo - lon).abs() < 1e-8, "{lat},{lon} -> {u:?} -> {la},{lo}");
+            assert!(
+                (la - lat).abs() < 1e-8 && (lo - lon).abs() < 1e-8,
+                "{lat},{lon} -> {u:?} -> {la},{lo}"
+            );
         }
         assert_eq!(band_letter(41.9), 'T');
         assert_eq!(band_letter(-33.9), 'H');

@@ -76,11 +76,18 @@ impl std::str::FromStr for Arch {
         let arch = match lower.as_str() {
             "tiny" => Arch::Tiny,
             "vgg16" => Arch::Vgg16,
-            other => match other.strip_prefix("resnet").and_then(|r| r.split_once("-conv")) {
-                Some((d @ ("18" | "50" | "101"), c @ ("4" | "5"))) => {
-                    Arch::ResNet { depth: d.parse()?, conv5: c == "5" }
-                }
-                _ => bail!("unknown architecture {s:?}; known: {}", ARCHITECTURES.join(", ")),
+            other => match other
+                .strip_prefix("resnet")
+                .and_then(|r| r.split_once("-conv"))
+            {
+                Some((d @ ("18" | "50" | "101"), c @ ("4" | "5"))) => Arch::ResNet {
+                    depth: d.parse()?,
+                    conv5: c == "5",
+                },
+                _ => bail!(
+                    "unknown architecture {s:?}; known: {}",
+                    ARCHITECTURES.join(", ")
+                ),
             },
         };
         Ok(arch)
@@ -93,7 +100,9 @@ impl Arch {
         match self {
             Arch::Tiny => "tiny".into(),
             Arch::Vgg16 => "vgg16".into(),
-            Arch::ResNet { depth, conv5 } => format!("resnet{depth}-conv{}", if *conv5 { 5 } else { 4 }),
+            Arch::ResNet { depth, conv5 } => {
+                format!("resnet{depth}-conv{}", if *conv5 { 5 } else { 4 })
+            }
         }
     }
 }
@@ -129,7 +138,9 @@ pub fn build(arch: Arch, opts: &BuildOptions) -> Result<BuiltModel> {
             tiny::tiny_model(opts.seed, h, w)
         }
         Arch::Vgg16 => vgg::build_vgg16(&mut params, opts.size.unwrap_or((480, 640)))?,
-        Arch::ResNet { depth, conv5 } => resnet::build_resnet(&mut params, depth, conv5, opts.size.unwrap_or((480, 640)))?,
+        Arch::ResNet { depth, conv5 } => {
+            resnet::build_resnet(&mut params, depth, conv5, opts.size.unwrap_or((480, 640)))?
+        }
     };
     if let Some((_, path, sha)) = loaded {
         built.card.provenance = Some(format!("torchvision state dict {}", path.display()));
@@ -149,7 +160,10 @@ pub fn build_to(arch: Arch, opts: &BuildOptions, out_dir: &Path) -> Result<PathB
 /// Hex SHA-256 of a file.
 pub fn sha256_file(path: &Path) -> Result<String> {
     let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
-    Ok(Sha256::digest(&bytes).iter().map(|b| format!("{b:02x}")).collect())
+    Ok(Sha256::digest(&bytes)
+        .iter()
+        .map(|b| format!("{b:02x}"))
+        .collect())
 }
 
 /// The download cache: `$VGLOC_CACHE`, else `~/.cache/vgloc`.
@@ -181,7 +195,12 @@ impl<'a> Params<'a> {
     /// `state_dict.` / `model_state_dict.`) is detected from where `conv1.weight`,
     /// `features.0.weight` or `_conv_stem.weight` are found.
     pub fn from_state_dict(sd: &'a StateDict) -> Self {
-        let anchors = ["conv1.weight", "features.0.weight", "_conv_stem.weight", "0.0.weight"];
+        let anchors = [
+            "conv1.weight",
+            "features.0.weight",
+            "_conv_stem.weight",
+            "0.0.weight",
+        ];
         let prefix = sd
             .keys()
             .filter_map(|k| anchors.iter().find_map(|a| k.strip_suffix(a)))
@@ -193,16 +212,27 @@ impl<'a> Params<'a> {
 
     /// The tensor `key` (after the prefix), checked to have `shape`.
     pub fn tensor(&self, key: &str, shape: &[usize]) -> Result<Option<&'a Tensor>> {
-        let Params::Loaded { sd, prefix } = self else { return Ok(None) };
+        let Params::Loaded { sd, prefix } = self else {
+            return Ok(None);
+        };
         let full = format!("{prefix}{key}");
         let Some(t) = sd.get(&full) else {
-            bail!("state dict has no key {full:?} (expected shape {shape:?}); it has {} keys", sd.len())
+            bail!(
+                "state dict has no key {full:?} (expected shape {shape:?}); it has {} keys",
+                sd.len()
+            )
         };
         if t.shape != shape {
-            bail!("state dict key {full:?} has shape {:?}, expected {shape:?}", t.shape);
+            bail!(
+                "state dict key {full:?} has shape {:?}, expected {shape:?}",
+                t.shape
+            );
         }
         if !t.is_float() {
-            bail!("state dict key {full:?} holds {} values, expected floating point", t.dtype);
+            bail!(
+                "state dict key {full:?} holds {} values, expected floating point",
+                t.dtype
+            );
         }
         Ok(Some(t))
     }
@@ -213,16 +243,31 @@ impl<'a> Params<'a> {
     }
 
     /// Convolution `key.weight` `[out, in/group, k, k]` (+ `key.bias` when `bias`).
-    pub fn conv(&mut self, key: &str, out: usize, inp: usize, k: usize, group: usize, bias: bool) -> Result<Conv2d> {
+    pub fn conv(
+        &mut self,
+        key: &str,
+        out: usize,
+        inp: usize,
+        k: usize,
+        group: usize,
+        bias: bool,
+    ) -> Result<Conv2d> {
         let shape = [out, inp / group, k, k];
         if let Params::Random(rng) = self {
             let mut c = Conv2d::he(rng, out, inp, k, group);
             c.bias = bias.then(|| vec![0.0; out]);
             return Ok(c);
         }
-        let w = self.tensor(&format!("{key}.weight"), &shape)?.map(|t| t.data.clone()).unwrap_or_default();
+        let w = self
+            .tensor(&format!("{key}.weight"), &shape)?
+            .map(|t| t.data.clone())
+            .unwrap_or_default();
         let b = if bias {
-            Some(self.tensor(&format!("{key}.bias"), &[out])?.map(|t| t.data.clone()).unwrap_or_default())
+            Some(
+                self.tensor(&format!("{key}.bias"), &[out])?
+                    .map(|t| t.data.clone())
+                    .unwrap_or_default(),
+            )
         } else {
             None
         };
@@ -235,19 +280,37 @@ impl<'a> Params<'a> {
             return Ok(BatchNorm::identity(c, eps));
         }
         let get = |s: &str| -> Result<Vec<f32>> {
-            Ok(self.tensor(&format!("{key}.{s}"), &[c])?.map(|t| t.data.clone()).unwrap_or_default())
+            Ok(self
+                .tensor(&format!("{key}.{s}"), &[c])?
+                .map(|t| t.data.clone())
+                .unwrap_or_default())
         };
-        Ok(BatchNorm { gamma: get("weight")?, beta: get("bias")?, mean: get("running_mean")?, var: get("running_var")?, eps })
+        Ok(BatchNorm {
+            gamma: get("weight")?,
+            beta: get("bias")?,
+            mean: get("running_mean")?,
+            var: get("running_var")?,
+            eps,
+        })
     }
 
     /// Linear layer `key.weight` `[out, inp]` + `key.bias` (random: He weights, zero bias).
     pub fn linear(&mut self, key: &str, out: usize, inp: usize) -> Result<(Vec<f32>, Vec<f32>)> {
         if let Params::Random(rng) = self {
             let std = (2.0 / inp as f32).sqrt();
-            return Ok(((0..out * inp).map(|_| rng.normal() * std).collect(), vec![0.0; out]));
+            return Ok((
+                (0..out * inp).map(|_| rng.normal() * std).collect(),
+                vec![0.0; out],
+            ));
         }
-        let w = self.tensor(&format!("{key}.weight"), &[out, inp])?.map(|t| t.data.clone()).unwrap_or_default();
-        let b = self.tensor(&format!("{key}.bias"), &[out])?.map(|t| t.data.clone()).unwrap_or_default();
+        let w = self
+            .tensor(&format!("{key}.weight"), &[out, inp])?
+            .map(|t| t.data.clone())
+            .unwrap_or_default();
+        let b = self
+            .tensor(&format!("{key}.bias"), &[out])?
+            .map(|t| t.data.clone())
+            .unwrap_or_default();
         Ok((w, b))
     }
 }
@@ -262,17 +325,28 @@ mod tests {
             assert_eq!(name.parse::<Arch>().unwrap().name(), name);
         }
         let err = "resnet34-conv4".parse::<Arch>().unwrap_err().to_string();
-        assert!(err.contains("unknown architecture") && err.contains("resnet101-conv5"), "{err}");
+        assert!(
+            err.contains("unknown architecture") && err.contains("resnet101-conv5"),
+            "{err}"
+        );
     }
 
     #[test]
     fn state_dict_errors_name_key_and_shapes() {
         let mut sd = StateDict::new();
-        sd.insert("module.conv1.weight".into(), Tensor::new(vec![2, 3, 1, 1], vec![0.0; 6]));
+        sd.insert(
+            "module.conv1.weight".into(),
+            Tensor::new(vec![2, 3, 1, 1], vec![0.0; 6]),
+        );
         let mut p = Params::from_state_dict(&sd);
         assert!(p.conv("conv1", 2, 3, 1, 1, false).is_ok());
         let e = p.conv("conv1", 4, 3, 1, 1, false).unwrap_err().to_string();
-        assert!(e.contains("module.conv1.weight") && e.contains("[2, 3, 1, 1]") && e.contains("[4, 3, 1, 1]"), "{e}");
+        assert!(
+            e.contains("module.conv1.weight")
+                && e.contains("[2, 3, 1, 1]")
+                && e.contains("[4, 3, 1, 1]"),
+            "{e}"
+        );
         let e = p.bn("bn1", 2, 1e-5).unwrap_err().to_string();
         assert!(e.contains("module.bn1.weight"), "{e}");
     }

@@ -24,7 +24,12 @@ pub fn tiny_builder(seed: u64, height: usize, width: usize) -> Builder {
     for (i, &c) in TINY_CHANNELS.iter().enumerate() {
         let mut conv = Conv2d::he(&mut rng, c, c_in, 3, 1);
         conv.bias = Some((0..c).map(|_| rng.range_f32(-0.1, 0.1)).collect());
-        x = b.conv(&format!("conv{}", i + 1), &x, &conv, &ConvSpec::new(3, 2, 1));
+        x = b.conv(
+            &format!("conv{}", i + 1),
+            &x,
+            &conv,
+            &ConvSpec::new(3, 2, 1),
+        );
         x = b.relu(&x);
         c_in = c;
     }
@@ -41,14 +46,21 @@ pub fn build_tiny(seed: u64) -> ModelProto {
 pub fn tiny_model(seed: u64, height: usize, width: usize) -> BuiltModel {
     let card = ModelCard {
         name: "tiny".into(),
-        preprocess: Preprocess { height, width, ..Default::default() },
+        preprocess: Preprocess {
+            height,
+            width,
+            ..Default::default()
+        },
         output: OutputKind::FeatureMap,
         channels: Some(TINY_CHANNELS[3]),
         stride: Some(TINY_STRIDE),
         provenance: Some(format!("random weights, seed {seed}")),
         weights_sha256: None,
     };
-    BuiltModel { model: tiny_builder(seed, height, width).finish(), card }
+    BuiltModel {
+        model: tiny_builder(seed, height, width).finish(),
+        card,
+    }
 }
 
 #[cfg(test)]
