@@ -15,4 +15,5 @@ pub mod index;
 pub mod model;
 pub mod query;
 pub mod rng;
+pub mod server;
 pub mod synth;

@@ -204,7 +204,7 @@ fn folded_batch_norm_relu6_add_and_pools_are_exact() {
         "max diff {}",
         max_diff(&got, &want)
     );
-    assert!(got.iter().all(|v| (0.0..=6.0).contains(v)) && got.iter().any(|&v| v == 6.0));
+    assert!(got.iter().all(|v| (0.0..=6.0).contains(v)) && got.contains(&6.0));
 }
 
 #[test]
@@ -390,6 +390,26 @@ fn torchvision_resnet_keys_map_and_batch_norm_is_folded() {
     }
     let (shape, out) = run(&built.model, &[1, 3, 64, 64], &random(3 * 64 * 64, 1));
     assert_eq!(shape, [1, 512, 2, 2]);
+    // The same weights in a DVGB training checkpoint: backbone = nn.Sequential(children).
+    let children = [
+        "conv1", "bn1", "relu", "maxpool", "layer1", "layer2", "layer3", "layer4",
+    ];
+    let mut dvgb = StateDict::new();
+    for (k, v) in &sd {
+        let (head, tail) = k.split_once('.').unwrap();
+        if let Some(i) = children.iter().position(|c| *c == head) {
+            let key = format!("model_state_dict.module.backbone.{i}.{tail}");
+            dvgb.insert(key, v.clone());
+        }
+    }
+    dvgb.insert(
+        "model_state_dict.module.aggregation.centroids".into(),
+        sd["fc.bias"].clone(),
+    );
+    let renamed = zoo::dvgb_to_torchvision(dvgb, "resnet18-conv5".parse().unwrap());
+    let again =
+        zoo::resnet::build_resnet(&mut Params::from_state_dict(&renamed), 18, true, (64, 64));
+    assert_eq!(again.unwrap().model, built.model);
     assert!(out.iter().all(|v| v.is_finite()));
 }
 
@@ -742,7 +762,8 @@ fn efficientnet_lite_matches_the_numpy_reference() {
     for (variant, channels) in variants.into_iter().zip(stage_channels) {
         let name = variant.name();
         let Some(pth_path) = lite_weights(variant) else {
-            eprintln!("SKIPPED {name}: weights not cached (run `vgloc models import {name}` or set VGLOC_EFFNET_LITE{}_PTH)", variant as usize);
+            let var = format!("VGLOC_EFFNET_LITE{}_PTH", variant as usize);
+            eprintln!("SKIPPED {name}: no weights (run `vgloc models import {name}` or set {var})");
             continue;
         };
         let fixture_file = fixture(&format!("effnet_lite{}_reference.json", variant as usize));
@@ -792,7 +813,11 @@ fn efficientnet_lite_matches_the_numpy_reference() {
             let sum: f64 = out.iter().map(|&v| v as f64).sum();
             let sum_sq: f64 = out.iter().map(|&v| (v as f64).powi(2)).sum();
             let max_abs = case["max_abs"].as_f64().unwrap();
-            eprintln!("{name} cut {cut} at {h}×{w}: max |tract − numpy| = {worst:.2e} (values up to {max_abs:.1}), sum {sum:.4} vs {}", case["sum"]);
+            let want_sum = &case["sum"];
+            eprintln!(
+                "{name} cut {cut} at {h}×{w}: max |tract − numpy| = {worst:.2e} \
+                 (values up to {max_abs:.1}), sum {sum:.4} vs {want_sum}"
+            );
             assert!(
                 worst < 1e-4 * max_abs.max(1.0),
                 "{name} cut {cut}: max diff {worst}"

@@ -2,9 +2,9 @@
 
 use super::index::DatasetArgs;
 use crate::dataset::{load_images, Role};
-use crate::eval::run::{evaluate, EvalOptions, Evaluation};
+use crate::eval::run::{evaluate_with, EvalOptions, Evaluation};
 use crate::eval::{parse_recall_list, write_predictions, DEFAULT_THRESHOLD_M};
-use crate::index::Database;
+use crate::index::{Database, SearchParams};
 use crate::query::Pipeline;
 use anyhow::{bail, Context, Result};
 use clap::Args;
@@ -34,6 +34,12 @@ pub struct EvalArgs {
     /// Use this model file instead of the path recorded in the database (same hash required).
     #[arg(long)]
     pub model: Option<PathBuf>,
+    /// Inverted lists visited per query (IVF / IMI indexes).
+    #[arg(long, default_value_t = SearchParams::default().nprobe)]
+    pub nprobe: usize,
+    /// Candidate list size of the HNSW search.
+    #[arg(long, default_value_t = SearchParams::default().ef_search)]
+    pub ef_search: usize,
     #[command(flatten)]
     pub dataset: DatasetArgs,
 }
@@ -54,7 +60,11 @@ pub fn run(a: EvalArgs) -> Result<Evaluation> {
     let db = Database::load(&a.db)?;
     let queries = load_images(&a.queries, Role::Queries, &a.dataset.load())?;
     let pipeline = Pipeline::open(db.meta.pipeline.clone(), a.model.as_deref())?;
-    let ev = evaluate(&db, &pipeline, &queries, &opts)?;
+    let params = SearchParams {
+        nprobe: a.nprobe,
+        ef_search: a.ef_search,
+    };
+    let ev = evaluate_with(&db, &pipeline, &queries, &opts, &params)?;
     print!("{}", ev.report.table());
     if let Some(path) = &a.json {
         let text = serde_json::to_string_pretty(&ev.report)?;

@@ -2,7 +2,7 @@
 
 use crate::aggregate::{AggregatorKind, AggregatorSpec, L2Mode};
 use crate::dataset::{load_images, LoadOptions, Role};
-use crate::index::{Database, Metric};
+use crate::index::{Database, IndexOptions, IndexSpec, Metric};
 use crate::model::{ChannelOrder, ModelCard, OutputKind, Preprocess};
 use crate::query::build::{build_database, BuildOptions};
 use crate::query::extract::ExtractOptions;
@@ -184,10 +184,24 @@ pub struct IndexArgs {
     /// Output database file.
     #[arg(long)]
     pub out: PathBuf,
+    /// Index type, as a FAISS factory string: Flat, IVF{nlist},Flat, PQ{M}, IVF{nlist},PQ{M},
+    /// IMI2x{bits},PQ{M} or HNSW{M}.
+    #[arg(long = "index", default_value = "Flat", value_name = "SPEC")]
+    pub index: String,
+    /// Split the database into S shards searched in parallel.
+    #[arg(long, default_value_t = 1, value_name = "S")]
+    pub shards: usize,
 }
 
 /// Runs `vgloc index`.
 pub fn run(a: IndexArgs) -> Result<Database> {
+    // Parsed before any image is described, so that a typo fails at once.
+    let index = IndexOptions {
+        spec: a.index.parse::<IndexSpec>()?,
+        shards: a.shards,
+        seed: a.aggregator.seed,
+    };
+    anyhow::ensure!(a.shards >= 1, "--shards must be at least 1");
     let card = a.preprocess.card_for(&a.model)?;
     let records = load_images(&a.database, Role::Database, &a.dataset.load())?;
     let opts = BuildOptions {
@@ -197,13 +211,15 @@ pub fn run(a: IndexArgs) -> Result<Database> {
         extract: a.dataset.extract(""),
     };
     let t = Instant::now();
-    let db = build_database(&a.model, card, records, &opts)?;
+    let db = build_database(&a.model, card, records, &opts)?.with_index(&index)?;
     db.save(&a.out)
         .with_context(|| format!("saving {}", a.out.display()))?;
     eprintln!(
-        "indexed {} images (dim {}, {:.2} MB) in {:.1} s → {}",
+        "indexed {} images (dim {}, {} × {} shards, {:.2} MB) in {:.1} s → {}",
         db.len(),
         db.meta.dim,
+        db.index_type(),
+        db.shards(),
         db.memory_bytes() as f64 / 1e6,
         t.elapsed().as_secs_f64(),
         a.out.display()

@@ -1,10 +1,14 @@
 //! The `vgloc` command line. Each subcommand has its own argument struct and file; shared
 //! groups of flags (model preprocessing, extraction) are flattened structs, not a global bag.
 
+mod bench;
+mod bench_report;
+mod db;
 mod demo;
 mod eval;
 mod index;
 pub mod models;
+mod serve;
 mod synth;
 
 use anyhow::Result;
@@ -40,6 +44,15 @@ pub enum Command {
     /// Import, build and inspect backbone models.
     #[command(subcommand)]
     Models(models::ModelsCommand),
+    /// Run the HTTP retrieval service: POST /localize answers ranked geotagged candidates.
+    Serve(serve::ServeArgs),
+    /// Add images to a database without rebuilding it (Flat, IVF, PQ, IVFPQ, IMI, HNSW).
+    Add(db::AddArgs),
+    /// Export database (and query) descriptors as .npy plus a metadata CSV.
+    Export(db::ExportArgs),
+    /// Benchmarks: `bench index` measures index types (optionally against FAISS).
+    #[command(subcommand)]
+    Bench(bench::BenchCommand),
 }
 
 fn init_logging(format: &str) {
@@ -72,5 +85,9 @@ pub fn main() -> Result<()> {
         Command::Eval(a) => eval::run(a).map(|_| ()),
         Command::Demo(a) => demo::run(a),
         Command::Models(c) => models::run(c),
+        Command::Serve(a) => serve::run(a),
+        Command::Add(a) => db::run_add(a).map(|_| ()),
+        Command::Export(a) => db::run_export(a),
+        Command::Bench(c) => bench::run(c),
     }
 }

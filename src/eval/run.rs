@@ -2,7 +2,7 @@
 
 use super::{recall_at, EvalReport};
 use crate::dataset::{check_same_zone, positives_within, ImageRecord};
-use crate::index::{Database, Neighbor};
+use crate::index::{Database, Neighbor, SearchParams};
 use crate::query::extract::ExtractOptions;
 use crate::query::Pipeline;
 use anyhow::Result;
@@ -37,6 +37,17 @@ pub fn evaluate(
     queries: &[ImageRecord],
     opts: &EvalOptions,
 ) -> Result<Evaluation> {
+    evaluate_with(db, pipeline, queries, opts, &SearchParams::default())
+}
+
+/// As [`evaluate`], with explicit search knobs (`nprobe`, `ef_search`).
+pub fn evaluate_with(
+    db: &Database,
+    pipeline: &Pipeline,
+    queries: &[ImageRecord],
+    opts: &EvalOptions,
+    params: &SearchParams,
+) -> Result<Evaluation> {
     check_same_zone(db.meta.records.iter().chain(queries))?;
     let paths: Vec<PathBuf> = queries.iter().map(|r| r.path.clone()).collect();
     let t0 = Instant::now();
@@ -44,7 +55,7 @@ pub fn evaluate(
     let extraction = t0.elapsed();
     let k = opts.recall_at.iter().copied().max().unwrap_or(1);
     let t1 = Instant::now();
-    let results = db.search(&qdesc, k)?;
+    let results = db.search_with(&qdesc, k, params)?;
     let matching = t1.elapsed();
     let positives = positives_within(&db.meta.records, queries, opts.threshold_m);
     let preds: Vec<Vec<usize>> = results

@@ -1,6 +1,8 @@
 //! Exact k-NN: scores of a block of queries against a block of database rows come from one
 //! faer matrix product; blocks run in parallel and their top-k lists are merged.
 
+use super::simd::dot;
+use super::topk::{merge, to_neighbors, TopK};
 use super::Metric;
 use anyhow::{bail, Result};
 use faer::linalg::matmul::matmul;
@@ -21,16 +23,6 @@ const DB_BLOCK: usize = 4096;
 /// Queries per block: bounds the score buffer to QUERY_BLOCK × DB_BLOCK floats.
 const QUERY_BLOCK: usize = 256;
 
-/// Keeps the `k` best `(key, index)` pairs (higher key is better; ties by lower index).
-fn keep_top(cands: &mut Vec<(f32, usize)>, k: usize) {
-    let better = |a: &(f32, usize), b: &(f32, usize)| b.0.total_cmp(&a.0).then(a.1.cmp(&b.1));
-    if cands.len() > k {
-        cands.select_nth_unstable_by(k, better);
-        cands.truncate(k);
-    }
-    cands.sort_unstable_by(better);
-}
-
 /// The `k` nearest database rows of each query. `database` is `n×dim` row-major, `queries`
 /// `nq×dim`. Results are ordered best first; ties are broken by the lower row index.
 pub fn search(
@@ -40,7 +32,50 @@ pub fn search(
     k: usize,
     metric: Metric,
 ) -> Result<Vec<Vec<Neighbor>>> {
-    if dim == 0 || database.len() % dim != 0 || queries.len() % dim != 0 {
+    let norms = match metric {
+        Metric::L2 => row_norms(database, dim.max(1)),
+        Metric::InnerProduct => Vec::new(),
+    };
+    Ok(scan(database, &norms, dim, queries, k, metric)?
+        .into_iter()
+        .map(|l| to_neighbors(l, metric))
+        .collect())
+}
+
+/// `alpha · A·Bᵀ` for row-major `A` (`ra×dim`) and `B` (`rb×dim`), on the calling thread
+/// (callers parallelise over blocks themselves).
+pub(crate) fn abt(a: &[f32], ra: usize, b: &[f32], rb: usize, dim: usize, alpha: f32) -> Vec<f32> {
+    let mut out = vec![0f32; ra * rb];
+    if ra > 0 && rb > 0 && dim > 0 {
+        let dst = MatMut::from_row_major_slice_mut(&mut out, ra, rb);
+        let (am, bm) = (
+            MatRef::from_row_major_slice(a, ra, dim),
+            MatRef::from_row_major_slice(b, rb, dim),
+        );
+        matmul(dst, Accum::Replace, am, bm.transpose(), alpha, Par::Seq);
+    }
+    out
+}
+
+/// Per-query `(distance, row)` lists.
+type Lists = Vec<Vec<(f32, u32)>>;
+
+/// Squared norms of the rows of `data` (needed by L2 scans; computed once at build).
+pub(crate) fn row_norms(data: &[f32], dim: usize) -> Vec<f32> {
+    data.chunks_exact(dim).map(|r| dot(r, r)).collect()
+}
+
+/// Exact top-`k` as internal `(distance, row)` lists (IP negated, L2 squared distance).
+/// `norms` are the rows' squared norms for L2 (ignored for IP).
+pub(crate) fn scan(
+    database: &[f32],
+    norms: &[f32],
+    dim: usize,
+    queries: &[f32],
+    k: usize,
+    metric: Metric,
+) -> Result<Vec<Vec<(f32, u32)>>> {
+    if dim == 0 || !database.len().is_multiple_of(dim) || !queries.len().is_multiple_of(dim) {
         bail!("descriptor sizes do not match dimension {dim}");
     }
     let (n, nq) = (database.len() / dim, queries.len() / dim);
@@ -48,21 +83,15 @@ pub fn search(
     if nq == 0 || k == 0 {
         return Ok(vec![Vec::new(); nq]);
     }
-    // For L2, rank by 2·q·x − ‖x‖² (= ‖q‖² − ‖q−x‖²), which keeps one product for both metrics.
-    let db_norms: Vec<f32> = match metric {
-        Metric::L2 => database
-            .chunks(dim)
-            .map(|r| r.iter().map(|v| v * v).sum())
-            .collect(),
-        Metric::InnerProduct => Vec::new(),
-    };
+    // For L2, rank by ‖x‖² − 2·q·x (= ‖q−x‖² − ‖q‖²), which keeps one product for both
+    // metrics; ‖q‖² is added back at the end.
     let q_blocks: Vec<usize> = (0..nq).step_by(QUERY_BLOCK).collect();
     let d_blocks: Vec<usize> = (0..n).step_by(DB_BLOCK).collect();
     let jobs: Vec<(usize, usize)> = q_blocks
         .iter()
         .flat_map(|&q| d_blocks.iter().map(move |&d| (q, d)))
         .collect();
-    let partial: Vec<(usize, Vec<Vec<(f32, usize)>>)> = jobs
+    let partial: Vec<(usize, Lists)> = jobs
         .par_iter()
         .map(|&(q0, d0)| {
             let (qn, dn) = ((nq - q0).min(QUERY_BLOCK), (n - d0).min(DB_BLOCK));
@@ -70,29 +99,31 @@ pub fn search(
             let dm = MatRef::from_row_major_slice(&database[d0 * dim..(d0 + dn) * dim], dn, dim);
             let mut scores = vec![0f32; qn * dn];
             let out = MatMut::from_row_major_slice_mut(&mut scores, qn, dn);
-            let (alpha, par) = (if metric == Metric::L2 { 2.0 } else { 1.0 }, Par::Seq);
-            matmul(out, Accum::Replace, qm, dm.transpose(), alpha, par);
+            let alpha = if metric == Metric::L2 { -2.0 } else { -1.0 };
+            matmul(out, Accum::Replace, qm, dm.transpose(), alpha, Par::Seq);
             let tops = scores
                 .chunks(dn)
                 .map(|row| {
-                    let mut c: Vec<(f32, usize)> = match metric {
+                    let mut t = TopK::new(k);
+                    match metric {
                         Metric::InnerProduct => {
-                            row.iter().enumerate().map(|(j, &s)| (s, d0 + j)).collect()
+                            for (j, &s) in row.iter().enumerate() {
+                                t.push(s, (d0 + j) as u32);
+                            }
                         }
-                        Metric::L2 => row
-                            .iter()
-                            .enumerate()
-                            .map(|(j, &s)| (s - db_norms[d0 + j], d0 + j))
-                            .collect(),
-                    };
-                    keep_top(&mut c, k);
-                    c
+                        Metric::L2 => {
+                            for (j, (&s, &nx)) in row.iter().zip(&norms[d0..d0 + dn]).enumerate() {
+                                t.push(s + nx, (d0 + j) as u32);
+                            }
+                        }
+                    }
+                    t.into_sorted()
                 })
                 .collect();
             (q0, tops)
         })
         .collect();
-    let mut merged: Vec<Vec<(f32, usize)>> = vec![Vec::with_capacity(k * d_blocks.len()); nq];
+    let mut merged: Vec<Vec<(f32, u32)>> = vec![Vec::with_capacity(k * d_blocks.len()); nq];
     for (q0, tops) in partial {
         for (i, t) in tops.into_iter().enumerate() {
             merged[q0 + i].extend(t);
@@ -101,24 +132,14 @@ pub fn search(
     Ok(merged
         .into_iter()
         .enumerate()
-        .map(|(qi, mut c)| {
-            keep_top(&mut c, k);
-            let q_norm: f32 = match metric {
-                Metric::L2 => queries[qi * dim..(qi + 1) * dim]
-                    .iter()
-                    .map(|v| v * v)
-                    .sum(),
-                Metric::InnerProduct => 0.0,
-            };
-            c.into_iter()
-                .map(|(key, index)| Neighbor {
-                    index,
-                    score: match metric {
-                        Metric::InnerProduct => key,
-                        Metric::L2 => (q_norm - key).max(0.0),
-                    },
-                })
-                .collect()
+        .map(|(qi, c)| {
+            let mut best = merge([c], k);
+            if metric == Metric::L2 {
+                let q = &queries[qi * dim..(qi + 1) * dim];
+                let qn = dot(q, q);
+                best.iter_mut().for_each(|b| b.0 = (b.0 + qn).max(0.0));
+            }
+            best
         })
         .collect())
 }

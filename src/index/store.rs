@@ -1,24 +1,36 @@
 //! The database file: everything needed to answer a query later — the pipeline that made
-//! the descriptors (model hash, aggregator state, PCA), the image metadata and the
-//! descriptors — versioned, checksummed and written atomically.
+//! the descriptors (model hash, aggregator state, PCA), the image metadata and the index
+//! structures (vectors or PQ codes, centroids, inverted lists, graphs) — versioned,
+//! checksummed and written atomically.
 //!
-//! Layout: `MAGIC` (8 bytes) · format version (u32 LE) · header length (u64 LE) ·
-//! header JSON · descriptor count (u64 LE) · `n × dim` f32 LE · SHA-256 of all before.
+//! Layout (version 2): `MAGIC` (8 bytes) · format version (u32 LE) · header length (u64 LE)
+//! · header JSON `{"meta": DbMeta, "index": IndexHeader}` · the index arrays (each a u64 LE
+//! element count and little-endian elements, in the order of `codec::write_index`) ·
+//! SHA-256 of all bytes before it. Version 1 files (a Flat database: header JSON `DbMeta`,
+//! count, `n × dim` f32) are still read.
+//!
+//! Loading reads the file in one go and checks the digest before parsing anything. It is not
+//! memory-mapped: the digest has to read every byte anyway, the arrays are rebuilt into
+//! per-list vectors and atomics (HNSW), and a mapping would need a new dependency plus care
+//! about the file changing under a running server.
 
-use super::{Metric, Neighbor};
-use crate::dataset::ImageRecord;
+use super::codec::{header, read_index, write_index, In, IndexHeader, Out};
+use super::{Index, IndexOptions, IndexSpec, Metric, Neighbor, SearchParams};
+use crate::dataset::{check_same_zone, ImageRecord};
 use crate::query::PipelineConfig;
 use anyhow::{bail, ensure, Context, Result};
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
-use std::io::Write;
+use std::io::BufWriter;
 use std::path::Path;
 
 const MAGIC: &[u8; 8] = b"VGLOCDB\n";
-/// Format version written by this build; older or newer files are refused.
-pub const FORMAT_VERSION: u32 = 1;
+/// Format version written by this build.
+pub const FORMAT_VERSION: u32 = 2;
+/// The older version this build still reads.
+const READS_V1: u32 = 1;
 
-/// The JSON header of a database file.
+/// The metadata part of the JSON header.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct DbMeta {
     /// vgloc version that wrote the file.
@@ -33,18 +45,34 @@ pub struct DbMeta {
     pub records: Vec<ImageRecord>,
 }
 
-/// A descriptor database held in RAM.
+#[derive(Serialize)]
+struct HeaderOut<'a> {
+    meta: &'a DbMeta,
+    index: IndexHeader,
+}
+
+#[derive(Deserialize)]
+struct HeaderIn {
+    meta: DbMeta,
+    index: IndexHeader,
+}
+
+/// A descriptor database held in RAM: metadata plus a searchable [`Index`].
 #[derive(Debug, Clone)]
 pub struct Database {
     /// Header: pipeline, metric, metadata.
     pub meta: DbMeta,
-    /// `records.len() × dim` row-major descriptors.
-    pub descriptors: Vec<f32>,
+    index: Index,
 }
 
 impl Database {
-    /// Builds a database, checking that descriptors and records agree.
+    /// A Flat (exact) database, checking that descriptors and records agree.
     pub fn new(meta: DbMeta, descriptors: Vec<f32>) -> Result<Self> {
+        Self::build(meta, descriptors, &IndexOptions::default())
+    }
+
+    /// A database with the index `opts` describes, trained on and filled with `descriptors`.
+    pub fn build(meta: DbMeta, descriptors: Vec<f32>, opts: &IndexOptions) -> Result<Self> {
         ensure!(meta.dim > 0, "descriptor dimension is 0");
         ensure!(
             descriptors.len() == meta.records.len() * meta.dim,
@@ -57,7 +85,16 @@ impl Database {
             descriptors.iter().all(|v| v.is_finite()),
             "descriptors contain NaN or inf"
         );
-        Ok(Database { meta, descriptors })
+        let index = Index::build(meta.dim, meta.metric, descriptors, opts)?;
+        Ok(Database { meta, index })
+    }
+
+    /// The same images under another index (trained on the current vectors; for a PQ
+    /// source these are reconstructions, so rebuild from images for full fidelity).
+    pub fn with_index(self, opts: &IndexOptions) -> Result<Self> {
+        let Database { meta, index } = self;
+        let data = index.into_vectors();
+        Self::build(meta, data, opts)
     }
 
     /// Number of database images.
@@ -70,51 +107,100 @@ impl Database {
         self.meta.records.is_empty()
     }
 
-    /// Bytes held in RAM by descriptors (the part that grows with N × d).
+    /// Bytes held in RAM by the search structures (vectors or codes, ids, centroids,
+    /// graphs, tables); the metadata records are not counted.
     pub fn memory_bytes(&self) -> usize {
-        self.descriptors.len() * std::mem::size_of::<f32>()
+        self.index.memory_bytes()
     }
 
-    /// The `k` nearest images of each of the `queries` (`nq × dim`).
+    /// The index spec, e.g. `IVF1024,PQ32` (for `/v1/info`; shards: [`Database::shards`]).
+    pub fn index_type(&self) -> String {
+        self.index.spec().to_string()
+    }
+
+    /// Number of shards searched in parallel.
+    pub fn shards(&self) -> usize {
+        self.index.num_shards()
+    }
+
+    /// The index.
+    pub fn index(&self) -> &Index {
+        &self.index
+    }
+
+    /// All descriptors in record order: exact for Flat, IVF-Flat and HNSW, PQ
+    /// reconstructions otherwise (see [`IndexSpec::stores_raw`]).
+    pub fn descriptors(&self) -> Vec<f32> {
+        self.index.reconstruct_all()
+    }
+
+    /// True when [`Database::descriptors`] returns the original vectors.
+    pub fn descriptors_exact(&self) -> bool {
+        self.index.spec().stores_raw()
+    }
+
+    /// The `k` nearest images of each of the `queries` (`nq × dim`), default knobs.
     pub fn search(&self, queries: &[f32], k: usize) -> Result<Vec<Vec<Neighbor>>> {
+        self.search_with(queries, k, &SearchParams::default())
+    }
+
+    /// The `k` nearest images of each query with explicit `nprobe` / `ef_search`.
+    pub fn search_with(
+        &self,
+        queries: &[f32],
+        k: usize,
+        params: &SearchParams,
+    ) -> Result<Vec<Vec<Neighbor>>> {
         ensure!(
-            queries.len() % self.meta.dim == 0,
+            queries.len().is_multiple_of(self.meta.dim),
             "query descriptors of {} values do not fit dimension {}",
             queries.len(),
             self.meta.dim
         );
-        super::search(
-            &self.descriptors,
-            self.meta.dim,
-            queries,
-            k,
-            self.meta.metric,
-        )
+        self.index.search(queries, k, params)
+    }
+
+    /// Adds images without retraining: `descriptors` (`records.len() × dim`, made by this
+    /// database's pipeline) are encoded with the trained quantizers / linked into the graph.
+    /// They get ids `len()..`; nothing changes when an error is returned.
+    pub fn add(&mut self, records: Vec<ImageRecord>, descriptors: &[f32]) -> Result<()> {
+        ensure!(
+            descriptors.len() == records.len() * self.meta.dim,
+            "{} descriptor values for {} images of dimension {}",
+            descriptors.len(),
+            records.len(),
+            self.meta.dim
+        );
+        check_same_zone(self.meta.records.iter().chain(&records))?;
+        self.index.add(descriptors)?;
+        self.meta.records.extend(records);
+        Ok(())
     }
 
     /// Writes the file atomically (temporary file in the same folder, then rename).
     pub fn save(&self, path: &Path) -> Result<()> {
-        let header = serde_json::to_vec(&self.meta)?;
-        let mut buf = Vec::with_capacity(header.len() + self.descriptors.len() * 4 + 64);
-        buf.extend_from_slice(MAGIC);
-        buf.extend_from_slice(&FORMAT_VERSION.to_le_bytes());
-        buf.extend_from_slice(&(header.len() as u64).to_le_bytes());
-        buf.extend_from_slice(&header);
-        buf.extend_from_slice(&(self.descriptors.len() as u64).to_le_bytes());
-        for v in &self.descriptors {
-            buf.extend_from_slice(&v.to_le_bytes());
-        }
-        let digest = Sha256::digest(&buf);
-        buf.extend_from_slice(&digest);
         if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
             std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
         }
         let tmp = path.with_extension(format!("tmp-{}", std::process::id()));
-        let write = || -> std::io::Result<()> {
-            let mut f = std::fs::File::create(&tmp)?;
-            f.write_all(&buf)?;
+        let write = || -> Result<()> {
+            let json = serde_json::to_vec(&HeaderOut {
+                meta: &self.meta,
+                index: header(&self.index),
+            })?;
+            let mut o = Out::new(BufWriter::with_capacity(
+                1 << 20,
+                std::fs::File::create(&tmp)?,
+            ));
+            o.bytes(MAGIC)?;
+            o.bytes(&FORMAT_VERSION.to_le_bytes())?;
+            o.u64(json.len() as u64)?;
+            o.bytes(&json)?;
+            write_index(&self.index, &mut o)?;
+            let f = o.finish()?.into_inner().map_err(|e| e.into_error())?;
             f.sync_all()?;
-            std::fs::rename(&tmp, path)
+            std::fs::rename(&tmp, path)?;
+            Ok(())
         };
         write().map_err(|e| {
             let _ = std::fs::remove_file(&tmp);
@@ -133,37 +219,64 @@ impl Database {
         if bytes.len() < 8 || &bytes[..8] != MAGIC {
             bail!("not a vgloc database (bad magic)");
         }
-        ensure!(bytes.len() >= 8 + 4 + 8 + 8 + 32, "file is truncated");
+        ensure!(bytes.len() >= 8 + 4 + 8 + 32, "file is truncated");
         let version = u32::from_le_bytes(bytes[8..12].try_into().expect("4 bytes"));
-        if version != FORMAT_VERSION {
-            bail!("format version {version} is not supported by this build (expects {FORMAT_VERSION}); rebuild the database with `vgloc index`");
+        if version != FORMAT_VERSION && version != READS_V1 {
+            bail!("format version {version} is not supported by this build (reads {READS_V1} and {FORMAT_VERSION}); rebuild the database with `vgloc index`");
         }
         let (body, digest) = bytes.split_at(bytes.len() - 32);
         if Sha256::digest(body).as_slice() != digest {
             bail!("checksum mismatch: the file is corrupt or truncated");
         }
-        let header_len = u64::from_le_bytes(body[12..20].try_into().expect("8 bytes")) as usize;
-        let header_end = 20usize
-            .checked_add(header_len)
-            .filter(|&e| e + 8 <= body.len());
-        let header_end = header_end.context("header length points past the end of the file")?;
-        let meta: DbMeta =
-            serde_json::from_slice(&body[20..header_end]).context("parsing the header")?;
-        let count = u64::from_le_bytes(
-            body[header_end..header_end + 8]
-                .try_into()
-                .expect("8 bytes"),
-        ) as usize;
-        let data = &body[header_end + 8..];
+        let mut r = In::new(body);
+        r.take(12, "preamble")?;
+        let header_len = r.u64("header length")? as usize;
+        let json = r.take(
+            header_len,
+            "header (its length points past the end of the file)",
+        )?;
+        let db = if version == READS_V1 {
+            let meta: DbMeta = serde_json::from_slice(json).context("parsing the header")?;
+            let count = r.u64("descriptor count")? as usize;
+            let data = r.take(
+                count.checked_mul(4).context("descriptor count overflows")?,
+                "descriptor block",
+            )?;
+            let desc = data
+                .chunks_exact(4)
+                .map(|c| f32::from_le_bytes(c.try_into().expect("4 bytes")))
+                .collect();
+            Database::new(meta, desc)?
+        } else {
+            let h: HeaderIn = serde_json::from_slice(json).context("parsing the header")?;
+            ensure!(
+                h.index.ntotal == h.meta.records.len(),
+                "the index holds {} vectors for {} records",
+                h.index.ntotal,
+                h.meta.records.len()
+            );
+            ensure!(h.meta.dim > 0, "descriptor dimension is 0");
+            let index = read_index(&h.index, h.meta.dim, h.meta.metric, &mut r)?;
+            Database {
+                meta: h.meta,
+                index,
+            }
+        };
         ensure!(
-            Some(data.len()) == count.checked_mul(4),
-            "descriptor block has the wrong size"
+            r.remaining() == 0,
+            "{} unexpected bytes after the index",
+            r.remaining()
         );
-        let descriptors = data
-            .chunks_exact(4)
-            .map(|c| f32::from_le_bytes(c.try_into().expect("4 bytes")))
-            .collect();
-        Database::new(meta, descriptors)
+        Ok(db)
+    }
+}
+
+impl From<IndexSpec> for IndexOptions {
+    fn from(spec: IndexSpec) -> Self {
+        IndexOptions {
+            spec,
+            ..Default::default()
+        }
     }
 }
 
@@ -221,7 +334,7 @@ mod tests {
         let db = sample_db();
         db.save(&path).unwrap();
         let back = Database::load(&path).unwrap();
-        assert_eq!(back.descriptors, db.descriptors);
+        assert_eq!(back.descriptors(), db.descriptors());
         assert_eq!(back.meta.records, db.meta.records);
         assert_eq!(back.memory_bytes(), 3 * 2 * 4);
         let hits = back.search(&[0.0, 1.0], 2).unwrap();

@@ -191,19 +191,18 @@ impl Conv2d {
     /// Folds an eval-mode batch norm that follows this convolution into its weights and bias.
     pub fn fold_bn(&mut self, bn: &BatchNorm) -> Result<()> {
         let o = self.out_channels;
+        let lens = [bn.gamma.len(), bn.beta.len(), bn.mean.len(), bn.var.len()];
         ensure!(
-            bn.gamma.len() == o,
-            "batch norm has {} channels, the convolution before it {o}",
-            bn.gamma.len()
+            o > 0 && !self.weight.is_empty() && lens.iter().all(|&n| n == o),
+            "batch norm has {lens:?} values, the convolution before it {o} channels"
         );
         let per = self.weight.len() / o;
         let bias = self.bias.get_or_insert_with(|| vec![0.0; o]);
-        for c in 0..o {
+        let chunks = self.weight.chunks_mut(per).zip(bias.iter_mut());
+        for (c, (w, b)) in chunks.enumerate() {
             let scale = bn.gamma[c] / (bn.var[c] + bn.eps).sqrt();
-            self.weight[c * per..(c + 1) * per]
-                .iter_mut()
-                .for_each(|w| *w *= scale);
-            bias[c] = (bias[c] - bn.mean[c]) * scale + bn.beta[c];
+            w.iter_mut().for_each(|w| *w *= scale);
+            *b = (*b - bn.mean[c]) * scale + bn.beta[c];
         }
         Ok(())
     }
@@ -508,7 +507,7 @@ impl Builder {
         self.node("Flatten", "flatten", &[x], vec![attr_int("axis", 1)])
     }
 
-    /// A fully connected layer `label`: `y = x · Wᵀ + b` with `weight` `[out, in]` (PyTorch `Linear`).
+    /// A fully connected layer `label`: `y = x · Wᵀ + b`, `weight` `[out, in]` (PyTorch `Linear`).
     pub fn linear(
         &mut self,
         label: &str,
@@ -601,4 +600,39 @@ pub fn load_model(path: &Path) -> Result<ModelProto> {
     let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
     ModelProto::decode(bytes.as_slice())
         .with_context(|| format!("{} is not an ONNX model", path.display()))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn batch_norm_folds_into_weights_and_bias() {
+        let mut c = Conv2d::new([2, 1, 1, 1], vec![2.0, 3.0], Some(vec![1.0, 0.0])).unwrap();
+        let bn = BatchNorm {
+            gamma: vec![2.0, 1.0],
+            beta: vec![0.5, -1.0],
+            mean: vec![1.0, 2.0],
+            var: vec![4.0, 1.0],
+            eps: 0.0,
+        };
+        c.fold_bn(&bn).unwrap();
+        // y = (w x + b - mean) / sqrt(var) * gamma + beta
+        assert_eq!(c.weight, [2.0, 3.0]);
+        assert_eq!(c.bias.unwrap(), [0.5, -3.0]);
+        assert!(Conv2d::new([2, 1, 1, 1], vec![0.0; 3], None).is_err());
+    }
+
+    #[test]
+    fn relu6_bounds_are_shared_and_output_is_renamed() {
+        let mut b = Builder::new("t", InputShape::nchw(None, 3, Some(4), Some(4)));
+        let x = b.input_name();
+        let y = b.relu6(&x);
+        let y = b.relu6(&y);
+        b.output(&y, Some(3));
+        let g = b.finish().graph.unwrap();
+        assert_eq!(g.initializer.len(), 2);
+        assert_eq!(g.node[1].output, ["output"]);
+        assert_eq!(g.output[0].name, "output");
+    }
 }

@@ -63,14 +63,20 @@ pub fn parse_pth(bytes: &[u8]) -> Result<StateDict> {
         return parse_zip_checkpoint(bytes);
     }
     if bytes.get(257..262) == Some(b"ustar") {
-        bail!("this is the tar checkpoint layout of PyTorch < 0.4, which is not supported; re-save it with a recent torch.save");
+        bail!(
+            "this is the tar checkpoint layout of PyTorch < 0.4, which is not supported; \
+             re-save it with a recent torch.save"
+        );
     }
     if bytes.is_empty() {
         bail!("empty file: not a PyTorch checkpoint");
     }
     if bytes[0] != 0x80 {
         let head: Vec<String> = bytes.iter().take(8).map(|b| format!("{b:02x}")).collect();
-        bail!("not a PyTorch checkpoint: it starts with bytes [{}], neither a pickle nor a zip archive", head.join(" "));
+        let head = head.join(" ");
+        bail!(
+            "not a PyTorch checkpoint: it starts with bytes [{head}], neither a pickle nor a zip"
+        );
     }
     let mut r = Reader {
         b: bytes,
@@ -137,8 +143,10 @@ fn parse_zip_checkpoint(bytes: &[u8]) -> Result<StateDict> {
         let e = entries.iter().find(|e| e.name == name)?;
         Some(match (e.method, bytes.get(e.data.clone())) {
             (0, Some(d)) => Ok(d),
-            (0, None) => Err(anyhow!("zip entry {name} reaches past the end of the file (truncated?)")),
-            (m, _) => Err(anyhow!("zip entry {name} is compressed (method {m}); PyTorch stores its entries uncompressed")),
+            (0, None) => Err(anyhow!("zip entry {name} reaches past the end of the file")),
+            (m, _) => Err(anyhow!(
+                "zip entry {name} is compressed (method {m}); PyTorch stores"
+            )),
         })
     };
     let pkl_name = entries
@@ -217,7 +225,7 @@ fn zip_entries(b: &[u8]) -> Result<Vec<ZipEntry>> {
             le(b, p + 30, 2)?,
             le(b, p + 32, 2)?,
         );
-        // Uncompressed size, compressed size, local header offset; 0xFFFFFFFF: in the zip64 extra field.
+        // Uncompressed size, compressed size, local header offset (0xFFFFFFFF: see zip64 extra).
         let mut fields = [le(b, p + 24, 4)?, le(b, p + 20, 4)?, le(b, p + 42, 4)?];
         let name = b
             .get(p + 46..p + 46 + name_len)
@@ -385,7 +393,11 @@ fn materialize(t: &TensorRef, storage: &[u8]) -> Result<Tensor> {
                 a.checked_add((d - 1).checked_mul(s)?)
             });
         if last.is_none_or(|l| l >= avail) {
-            bail!("tensor of shape {:?} (offset {}, strides {:?}) reaches past its storage of {avail} elements", t.shape, t.offset, t.stride);
+            let (shape, offset, stride) = (&t.shape, t.offset, &t.stride);
+            bail!(
+                "tensor of shape {shape:?} (offset {offset}, strides {stride:?}) reaches past \
+                 its storage of {avail} elements"
+            );
         }
     }
     let dec = decoder(&t.dtype);
@@ -498,165 +510,251 @@ impl<'a> Reader<'a> {
 
 /// Runs one pickle up to its STOP opcode.
 fn unpickle(r: &mut Reader) -> Result<Val> {
-    let mut stack: Vec<Val> = Vec::new();
-    let mut marks: Vec<usize> = Vec::new();
-    let mut memo: HashMap<usize, Val> = HashMap::new();
+    let mut vm = Vm {
+        r,
+        stack: Vec::new(),
+        marks: Vec::new(),
+        memo: HashMap::new(),
+        at: 0,
+        op: 0,
+    };
     loop {
-        let at = r.pos;
-        let op = r.u8()?;
-        let under =
-            || anyhow!("malformed pickle: stack underflow at opcode 0x{op:02x} (byte {at})");
-        let pop = |stack: &mut Vec<Val>| stack.pop().ok_or_else(under);
-        let mut since_mark = |stack: &mut Vec<Val>| -> Result<Vec<Val>> {
-            let m = marks
-                .pop()
-                .filter(|&m| m <= stack.len())
-                .ok_or_else(under)?;
-            Ok(stack.split_off(m))
+        vm.at = vm.r.pos;
+        vm.op = vm.r.u8()?;
+        if vm.op == b'.' {
+            return vm.pop();
+        }
+        if let Some(v) = vm.step()? {
+            vm.stack.push(v);
+        }
+    }
+}
+
+/// The pickle machine: a stack, marks into it, and the memo.
+struct Vm<'r, 'a> {
+    r: &'r mut Reader<'a>,
+    stack: Vec<Val>,
+    marks: Vec<usize>,
+    memo: HashMap<usize, Val>,
+    /// Position and value of the opcode being run, for error messages.
+    at: usize,
+    op: u8,
+}
+
+impl Vm<'_, '_> {
+    fn malformed(&self, what: &str) -> anyhow::Error {
+        anyhow!(
+            "malformed pickle: {what} at opcode 0x{:02x} (byte {})",
+            self.op,
+            self.at
+        )
+    }
+
+    fn pop(&mut self) -> Result<Val> {
+        self.stack
+            .pop()
+            .ok_or_else(|| self.malformed("stack underflow"))
+    }
+
+    fn pop_n(&mut self, n: usize) -> Result<Vec<Val>> {
+        let start = self
+            .stack
+            .len()
+            .checked_sub(n)
+            .ok_or_else(|| self.malformed("stack underflow"))?;
+        Ok(self.stack.split_off(start))
+    }
+
+    fn since_mark(&mut self) -> Result<Vec<Val>> {
+        let m = self.marks.pop().filter(|&m| m <= self.stack.len());
+        let m = m.ok_or_else(|| self.malformed("missing MARK"))?;
+        let items = self.stack.split_off(m);
+        if items.iter().any(|v| v.depth(MAX_DEPTH) >= MAX_DEPTH) {
+            return Err(self.malformed("nesting too deep (or cyclic)"));
+        }
+        Ok(items)
+    }
+
+    fn int(&mut self, n: usize) -> Result<i64> {
+        let b = self.r.take(n)?;
+        if n > 8 {
+            return Err(self.malformed("integer too large"));
+        }
+        let fill = if b.last().is_some_and(|&x| x & 0x80 != 0) {
+            0xff
+        } else {
+            0
         };
-        let v = match op {
-            0x80 => {
-                let p = r.u8()?;
-                if p > 5 {
-                    bail!("unsupported pickle protocol {p}");
-                }
-                continue;
-            }
-            0x95 => {
-                r.take(8)?;
-                continue;
-            }
-            b'.' => return pop(&mut stack),
+        let mut x = [fill; 8];
+        x[..n].copy_from_slice(b);
+        Ok(i64::from_le_bytes(x))
+    }
+
+    /// One opcode; returns the value it pushes, if any.
+    fn step(&mut self) -> Result<Option<Val>> {
+        let v = match self.op {
+            0x80 => match self.r.u8()? {
+                0..=5 => return Ok(None),
+                p => bail!("unsupported pickle protocol {p}"),
+            },
+            0x95 => return self.r.take(8).map(|_| None), // FRAME
             b'(' => {
-                marks.push(stack.len());
-                continue;
+                self.marks.push(self.stack.len());
+                return Ok(None);
             }
             b'}' => Val::Dict(Rc::default()),
             b']' => Val::List(Rc::default()),
             b')' => Val::Tuple(Rc::default()),
             b'N' => Val::None,
-            0x88 => Val::Bool(true),
-            0x89 => Val::Bool(false),
-            b'J' => Val::Int(i32::from_le_bytes(r.take(4)?.try_into()?) as i64),
-            b'K' => Val::Int(r.u8()? as i64),
-            b'M' => Val::Int(u16::from_le_bytes(r.take(2)?.try_into()?) as i64),
+            0x88 | 0x89 => Val::Bool(self.op == 0x88),
+            b'J' => Val::Int(i32::from_le_bytes(self.r.take(4)?.try_into()?) as i64),
+            b'K' => Val::Int(self.r.u8()? as i64),
+            b'M' => Val::Int(u16::from_le_bytes(self.r.take(2)?.try_into()?) as i64),
             0x8a => {
-                let n = r.u8()? as usize;
-                let b = r.take(n)?;
-                if n <= 8 {
-                    let fill = if b.last().is_some_and(|&x| x & 0x80 != 0) { 0xff } else { 0 };
-                    let mut x = [fill; 8];
-                    x[..n].copy_from_slice(b);
-                    Val::Int(i64::from_le_bytes(x))
+                let n = self.r.u8()? as usize;
+                if n > 8 {
+                    Val::BigInt(self.r.take(n)?.to_vec())
                 } else {
-                    Val::BigInt(b.to_vec())
+                    Val::Int(self.int(n)?)
                 }
             }
-            b'G' => {
-                r.take(8)?;
-                Val::Opaque
-            }
+            b'G' => self.r.take(8).map(|_| Val::Opaque)?,
             b'X' | 0x8c | b'U' | b'T' | b'C' | b'B' => {
-                let n = if matches!(op, 0x8c | b'U' | b'C') { r.u8()? as usize } else { r.u32()? };
-                let b = r.take(n)?;
-                match op {
-                    b'X' | 0x8c => Val::Str(String::from_utf8(b.to_vec()).map_err(|_| anyhow!("invalid UTF-8 string at byte {at}"))?),
-                    _ => Val::Opaque,
+                let short = matches!(self.op, 0x8c | b'U' | b'C');
+                let n = if short {
+                    self.r.u8()? as usize
+                } else {
+                    self.r.u32()?
+                };
+                let b = self.r.take(n)?;
+                if matches!(self.op, b'X' | 0x8c) {
+                    let s = std::str::from_utf8(b).map_err(|_| self.malformed("invalid UTF-8"))?;
+                    Val::Str(s.to_string())
+                } else {
+                    Val::Opaque
                 }
             }
             b'q' | b'r' | 0x94 => {
-                let idx = match op {
-                    b'q' => r.u8()? as usize,
-                    b'r' => r.u32()?,
-                    _ => memo.len(),
+                let idx = match self.op {
+                    b'q' => self.r.u8()? as usize,
+                    b'r' => self.r.u32()?,
+                    _ => self.memo.len(),
                 };
-                let top = stack.last().ok_or_else(under)?.clone();
-                memo.insert(idx, top);
-                continue;
+                let top = self
+                    .stack
+                    .last()
+                    .ok_or_else(|| self.malformed("stack underflow"))?;
+                self.memo.insert(idx, top.clone());
+                return Ok(None);
             }
             b'h' | b'j' => {
-                let idx = if op == b'h' { r.u8()? as usize } else { r.u32()? };
-                memo.get(&idx).cloned().ok_or_else(|| anyhow!("malformed pickle: memo entry {idx} read before written (byte {at})"))?
-            }
-            b'c' => Val::Global(format!("{}.{}", r.line()?, r.line()?).into()),
-            0x93 => {
-                let name = pop(&mut stack)?;
-                let module = pop(&mut stack)?;
-                Val::Global(format!("{}.{}", module.as_str()?, name.as_str()?).into())
-            }
-            b't' | 0x85 | 0x86 | 0x87 => {
-                let items = match op {
-                    b't' => since_mark(&mut stack)?,
-                    _ => {
-                        let n = (op - 0x84) as usize;
-                        stack.len().checked_sub(n).map(|at| stack.split_off(at)).ok_or_else(under)?
-                    }
+                let idx = if self.op == b'h' {
+                    self.r.u8()? as usize
+                } else {
+                    self.r.u32()?
                 };
+                let v = self.memo.get(&idx).cloned();
+                v.ok_or_else(|| self.malformed(&format!("memo entry {idx} read before written")))?
+            }
+            b'c' => Val::Global(format!("{}.{}", self.r.line()?, self.r.line()?).into()),
+            0x93 => {
+                let pair = self.pop_n(2)?; // module, name
+                Val::Global(format!("{}.{}", pair[0].as_str()?, pair[1].as_str()?).into())
+            }
+            b't' => Val::Tuple(Rc::new(self.since_mark()?)),
+            0x85..=0x87 => {
+                let items = self.pop_n((self.op - 0x84) as usize)?;
                 if items.iter().any(|v| v.depth(MAX_DEPTH) >= MAX_DEPTH) {
-                    bail!("pickle nesting too deep at byte {at}");
+                    return Err(self.malformed("nesting too deep"));
                 }
                 Val::Tuple(Rc::new(items))
             }
-            b'0' => {
-                pop(&mut stack)?;
-                continue;
-            }
+            b'0' => return self.pop().map(|_| None),
             b'Q' => {
-                let pid = pop(&mut stack)?;
-                let Val::Tuple(t) = &pid else { bail!("persistent id is a {}, not a storage tuple", pid.kind()) };
-                match t.as_slice() {
-                    [Val::Str(tag), Val::Global(ty), key, _loc, _numel, rest @ ..] if tag == "storage" && rest.len() <= 1 => {
-                        let dtype = ty.strip_prefix("torch.").unwrap_or(ty).to_string();
-                        let key = key.as_str()?.to_string();
-                        r.elems.insert(key.clone(), elem_size(&dtype)?);
-                        let offset = match rest.first() {
-                            Some(Val::Tuple(view)) => view.get(1).ok_or_else(|| anyhow!("bad storage view"))?.as_usize()?,
-                            _ => 0,
-                        };
-                        Val::Storage(Rc::new((dtype, key, offset)))
-                    }
-                    _ => bail!("unsupported persistent id at byte {at} (not a torch storage reference)"),
-                }
+                let pid = self.pop()?;
+                self.persistent(&pid)
+                    .with_context(|| format!("persistent id at byte {}", self.at))?
             }
             b'R' | 0x81 => {
-                let args = pop(&mut stack)?;
-                let f = pop(&mut stack)?;
-                reduce(&f, &args).with_context(|| format!("at byte {at}"))?
+                let args = self.pop()?;
+                let f = self.pop()?;
+                reduce(&f, &args).with_context(|| format!("at byte {}", self.at))?
             }
-            b'b' => {
-                pop(&mut stack)?; // state: dict attributes (`_metadata`, ...), not needed
-                continue;
-            }
+            // BUILD: the state (dict attributes such as `_metadata`) is not needed.
+            b'b' => return self.pop().map(|_| None),
             b's' | b'u' => {
-                let items = if op == b's' {
-                    let v = pop(&mut stack)?;
-                    vec![pop(&mut stack)?, v]
+                let items = if self.op == b's' {
+                    self.pop_n(2)?
                 } else {
-                    since_mark(&mut stack)?
+                    self.since_mark()?
                 };
-                let Some(Val::Dict(d)) = stack.last() else { bail!("malformed pickle: SETITEM(S) on a non-dict at byte {at}") };
-                if items.len() % 2 == 1 || items.iter().any(|v| v.depth(MAX_DEPTH) >= MAX_DEPTH) {
-                    bail!("malformed pickle: bad SETITEMS at byte {at}");
-                }
-                let mut d = d.try_borrow_mut().map_err(|_| anyhow!("cyclic pickle at byte {at}"))?;
-                let mut it = items.into_iter();
-                while let (Some(k), Some(v)) = (it.next(), it.next()) {
-                    d.push((k, v));
-                }
-                continue;
+                self.set_items(items)?;
+                return Ok(None);
             }
             b'a' | b'e' => {
-                let items = if op == b'a' { vec![pop(&mut stack)?] } else { since_mark(&mut stack)? };
-                let Some(Val::List(l)) = stack.last() else { bail!("malformed pickle: APPEND(S) on a non-list at byte {at}") };
-                if items.iter().any(|v| v.depth(MAX_DEPTH) >= MAX_DEPTH) {
-                    bail!("pickle nesting too deep at byte {at}");
-                }
-                l.try_borrow_mut().map_err(|_| anyhow!("cyclic pickle at byte {at}"))?.extend(items);
-                continue;
+                let items = if self.op == b'a' {
+                    self.pop_n(1)?
+                } else {
+                    self.since_mark()?
+                };
+                let Some(Val::List(l)) = self.stack.last() else {
+                    return Err(self.malformed("APPEND on a non-list"));
+                };
+                let mut l = l
+                    .try_borrow_mut()
+                    .map_err(|_| self.malformed("cyclic list"))?;
+                l.extend(items);
+                return Ok(None);
             }
-            other => bail!("unsupported pickle opcode 0x{other:02x} at byte {at} (not a PyTorch state dict, or a corrupt file)"),
+            other => bail!(
+                "unsupported pickle opcode 0x{other:02x} at byte {}: not a state dict, or corrupt",
+                self.at
+            ),
         };
-        stack.push(v);
+        Ok(Some(v))
+    }
+
+    fn set_items(&mut self, items: Vec<Val>) -> Result<()> {
+        if items.len() % 2 == 1 || items.iter().any(|v| v.depth(MAX_DEPTH) >= MAX_DEPTH) {
+            return Err(self.malformed("bad SETITEMS"));
+        }
+        let Some(Val::Dict(d)) = self.stack.last() else {
+            return Err(self.malformed("SETITEM on a non-dict"));
+        };
+        let mut d = d
+            .try_borrow_mut()
+            .map_err(|_| self.malformed("cyclic dict"))?;
+        let mut it = items.into_iter();
+        while let (Some(k), Some(v)) = (it.next(), it.next()) {
+            d.push((k, v));
+        }
+        Ok(())
+    }
+
+    /// `('storage', torch.XStorage, key, location, numel[, view])`.
+    fn persistent(&mut self, pid: &Val) -> Result<Val> {
+        let Val::Tuple(t) = pid else {
+            bail!("a {}, not a storage tuple", pid.kind())
+        };
+        let [Val::Str(tag), Val::Global(ty), key, _location, _numel, rest @ ..] = t.as_slice()
+        else {
+            bail!("not a torch storage reference");
+        };
+        if tag != "storage" || rest.len() > 1 {
+            bail!("not a torch storage reference");
+        }
+        let dtype = ty.strip_prefix("torch.").unwrap_or(ty).to_string();
+        let key = key.as_str()?.to_string();
+        self.r.elems.insert(key.clone(), elem_size(&dtype)?);
+        // A legacy storage view: (view key, element offset, size).
+        let offset = match rest.first() {
+            Some(Val::Tuple(view)) => view
+                .get(1)
+                .ok_or_else(|| anyhow!("bad storage view"))?
+                .as_usize()?,
+            _ => 0,
+        };
+        Ok(Val::Storage(Rc::new((dtype, key, offset))))
     }
 }
 
@@ -701,4 +799,54 @@ fn reduce(f: &Val, args: &Val) -> Result<Val> {
         }
         (n, _) => Val::Object(n.into()),
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn run(bytes: &[u8]) -> Result<Val> {
+        unpickle(&mut Reader {
+            b: bytes,
+            pos: 0,
+            elems: HashMap::new(),
+        })
+    }
+
+    #[test]
+    fn pickle_scalars_memo_and_containers() {
+        // {"a": (-1, -2, 300), "b": memo[1]} with LONG1, BININT, BININT2 and BINGET.
+        let p = b"\x80\x02}q\x00(X\x01\x00\x00\x00aq\x01J\xff\xff\xff\xff\x8a\x01\xfe\
+                  M,\x01\x87q\x02U\x01bh\x01u.";
+        let Val::Dict(d) = run(p).unwrap() else {
+            panic!("not a dict")
+        };
+        let d = d.borrow();
+        let Val::Tuple(t) = &d[0].1 else {
+            panic!("not a tuple")
+        };
+        assert!(matches!(
+            t.as_slice(),
+            [Val::Int(-1), Val::Int(-2), Val::Int(300)]
+        ));
+        assert!(matches!(&d[1].1, Val::Str(s) if s == "a"));
+        assert!(run(b"\x80\x02h\x05.")
+            .unwrap_err()
+            .to_string()
+            .contains("memo entry 5"));
+        let e = |p: &[u8]| run(p).unwrap_err().to_string();
+        assert!(e(b"\x80\x02t.").contains("missing MARK"));
+        assert!(e(b"\x80\x02K\x01a.").contains("APPEND on a non-list"));
+        assert!(e(b"\x80\x02s.").contains("stack underflow"));
+    }
+
+    #[test]
+    fn half_and_bfloat16_decode() {
+        assert_eq!(half(&[0x00, 0x3c]), 1.0);
+        assert_eq!(half(&[0x00, 0xc0]), -2.0);
+        assert_eq!(half(&[0x01, 0x00]), 2f32.powi(-24));
+        assert!(half(&[0x00, 0x7c]).is_infinite());
+        assert_eq!(decoder("BFloat16Storage")(&[0x80, 0x3f]), 1.0);
+        assert!(elem_size("ComplexFloatStorage").is_err());
+    }
 }

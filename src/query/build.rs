@@ -6,7 +6,7 @@ use super::{load_backbone, ModelRef, Pipeline, PipelineConfig};
 use crate::aggregate::{pca::Pca, AggregatorSpec};
 use crate::dataset::{check_same_zone, ImageRecord};
 use crate::index::{Database, DbMeta, Metric};
-use crate::model::{BackboneOutput, ModelCard};
+use crate::model::{BackboneOutput, FeatureMap, ModelCard};
 use crate::rng::Rng;
 use anyhow::{bail, Context, Result};
 use std::path::{Path, PathBuf};
@@ -55,9 +55,13 @@ pub fn build_database(
                     progress: "clustering".into(),
                     ..opts.extract.clone()
                 };
+                let mut rng = Rng::new(spec.seed ^ 0x5eed);
                 for_each_output(backbone.as_ref(), &subset, &eo, |_, out| {
                     if let BackboneOutput::FeatureMap(fm) = out {
-                        maps.push(fm);
+                        // Keep only the sampled locations: full maps of 500 images at
+                        // 480×640 would hold gigabytes for a few megabytes of samples.
+                        let locs = rng.sample_indices(fm.locations(), NETVLAD_FEATURES_PER_IMAGE);
+                        maps.push(keep_locations(&fm, &locs));
                     }
                     Ok(())
                 })?;
@@ -102,6 +106,21 @@ pub fn build_database(
         records,
     };
     Database::new(meta, descriptors)
+}
+
+/// A 1×n feature map of the given locations of `fm`.
+fn keep_locations(fm: &FeatureMap, locs: &[usize]) -> FeatureMap {
+    let hw = fm.locations();
+    let mut data = Vec::with_capacity(fm.channels * locs.len());
+    for c in 0..fm.channels {
+        data.extend(locs.iter().map(|&l| fm.data[c * hw + l]));
+    }
+    FeatureMap {
+        channels: fm.channels,
+        height: 1,
+        width: locs.len(),
+        data,
+    }
 }
 
 fn absolute(p: &Path) -> PathBuf {

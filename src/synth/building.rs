@@ -46,6 +46,7 @@ pub(crate) struct Building {
     pub shop: Option<Shop>,
 }
 
+/// Plaster and brick colours of a Mediterranean city.
 const FACADES: [Rgb; 14] = [
     [0.80, 0.62, 0.36],
     [0.72, 0.40, 0.26],
@@ -62,6 +63,7 @@ const FACADES: [Rgb; 14] = [
     [0.85, 0.66, 0.68],
     [0.78, 0.52, 0.30],
 ];
+/// Saturated sign and lettering colours.
 pub(crate) const SIGNS: [Rgb; 10] = [
     [0.80, 0.10, 0.10],
     [0.10, 0.25, 0.70],
@@ -82,6 +84,7 @@ const SHUTTERS: [Rgb; 5] = [
     [0.65, 0.30, 0.15],
 ];
 
+/// A random palette entry.
 pub(crate) fn pick(rng: &mut Rng, palette: &[Rgb]) -> Rgb {
     palette[rng.below(palette.len())]
 }

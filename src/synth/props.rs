@@ -7,6 +7,7 @@ use super::noise::{mul, tint, value};
 use super::photo::Conditions;
 use super::render::Camera;
 
+/// The part of an object a ray meets; heights in metres above the ground.
 pub(crate) enum Shape<'a> {
     Trunk {
         top: f32,
@@ -32,6 +33,7 @@ pub(crate) enum Shape<'a> {
     },
 }
 
+/// One object part met by a column's rays.
 pub(crate) struct Hit<'a> {
     /// Camera depth used for ordering (front surface) and for heights (centre).
     pub front: f32,

@@ -1,5 +1,5 @@
 //! The street renderer: a pinhole camera ray-cast against a 2.5D street (two façade
-//! planes, the ground and upright objects), with 2×2 supersampling.
+//! planes, the ground and upright objects), with adaptive 2×2 supersampling.
 //!
 //! Every ray of one image column shares its horizontal direction, so the wall and object
 //! intersections are found once per column; each sample then only picks its height.

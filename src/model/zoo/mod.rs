@@ -122,7 +122,10 @@ pub struct BuildOptions {
 /// Builds `arch` in memory.
 pub fn build(arch: Arch, opts: &BuildOptions) -> Result<BuiltModel> {
     let loaded = match &opts.weights {
-        Some(p) => Some((crate::model::pth::load_pth(p)?, p.clone(), sha256_file(p)?)),
+        Some(p) => {
+            let sd = dvgb_to_torchvision(crate::model::pth::load_pth(p)?, arch);
+            Some((sd, p.clone(), sha256_file(p)?))
+        }
         None => None,
     };
     let mut params = match &loaded {
@@ -155,6 +158,30 @@ pub fn build(arch: Arch, opts: &BuildOptions) -> Result<BuiltModel> {
 /// Builds `arch` and writes it into `out_dir`; returns the `.onnx` path.
 pub fn build_to(arch: Arch, opts: &BuildOptions, out_dir: &Path) -> Result<PathBuf> {
     build(arch, opts)?.save(out_dir)
+}
+
+/// Renames a deep-visual-geo-localization-benchmark checkpoint (its backbone is an
+/// `nn.Sequential` of torchvision's children: `[module.]backbone.N.*`, possibly nested under
+/// `model_state_dict.`) to torchvision's keys; other state dicts are returned unchanged.
+pub fn dvgb_to_torchvision(sd: StateDict, arch: Arch) -> StateDict {
+    let Some(prefix) = sd.keys().find_map(|k| k.strip_suffix("backbone.0.weight")) else {
+        return sd;
+    };
+    let full = format!("{prefix}backbone.");
+    let resnet = [
+        "conv1", "bn1", "relu", "maxpool", "layer1", "layer2", "layer3", "layer4",
+    ];
+    let rename = |k: &str| -> Option<String> {
+        let (idx, tail) = k.strip_prefix(&full)?.split_once('.')?;
+        let name = match arch {
+            Arch::Vgg16 => format!("features.{idx}"),
+            _ => resnet.get(idx.parse::<usize>().ok()?)?.to_string(),
+        };
+        Some(format!("{name}.{tail}"))
+    };
+    sd.iter()
+        .filter_map(|(k, v)| Some((rename(k)?, v.clone())))
+        .collect()
 }
 
 /// Hex SHA-256 of a file.
@@ -195,12 +222,7 @@ impl<'a> Params<'a> {
     /// `state_dict.` / `model_state_dict.`) is detected from where `conv1.weight`,
     /// `features.0.weight` or `_conv_stem.weight` are found.
     pub fn from_state_dict(sd: &'a StateDict) -> Self {
-        let anchors = [
-            "conv1.weight",
-            "features.0.weight",
-            "_conv_stem.weight",
-            "0.0.weight",
-        ];
+        let anchors = ["conv1.weight", "features.0.weight", "_conv_stem.weight"];
         let prefix = sd
             .keys()
             .filter_map(|k| anchors.iter().find_map(|a| k.strip_suffix(a)))
@@ -217,9 +239,11 @@ impl<'a> Params<'a> {
         };
         let full = format!("{prefix}{key}");
         let Some(t) = sd.get(&full) else {
+            let some: Vec<&str> = sd.keys().take(3).map(String::as_str).collect();
             bail!(
-                "state dict has no key {full:?} (expected shape {shape:?}); it has {} keys",
-                sd.len()
+                "state dict has no key {full:?} (expected shape {shape:?}); its {} keys: {}, …",
+                sd.len(),
+                some.join(", ")
             )
         };
         if t.shape != shape {

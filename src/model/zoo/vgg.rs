@@ -1,6 +1,6 @@
-//! torchvision VGG-16 convolutional features (`features.*`) without the last max pool, as in
-//! the deep visual geo-localization benchmark: 13 conv 3×3 + ReLU, four max pools, a
-//! 512-channel feature map at stride 16.
+//! torchvision VGG-16 convolutional features (`features.*`) as the deep visual
+//! geo-localization benchmark uses them: `features[:-2]`, i.e. 13 conv 3×3 with four max
+//! pools, without the last ReLU and max pool — a 512-channel feature map at stride 16.
 
 use super::{BuiltModel, Params};
 use crate::model::onnx_build::{Builder, ConvSpec, InputShape, Padding};
@@ -22,8 +22,8 @@ pub fn build_vgg16(p: &mut Params, size: (usize, usize)) -> Result<BuiltModel> {
     let mut x = b.input_name();
     let mut c_in = 3;
     let mut index = 0;
-    // The final max pool is dropped.
-    for &c in &VGG16_CFG[..VGG16_CFG.len() - 1] {
+    // The final max pool (and the ReLU before it) are dropped.
+    for (i, &c) in VGG16_CFG[..VGG16_CFG.len() - 1].iter().enumerate() {
         if c == 0 {
             x = b.max_pool(&x, 2, 2, Padding::Valid);
             index += 1;
@@ -31,7 +31,9 @@ pub fn build_vgg16(p: &mut Params, size: (usize, usize)) -> Result<BuiltModel> {
             let key = format!("features.{index}");
             let conv = p.conv(&key, c, c_in, 3, 1, true)?;
             x = b.conv(&key, &x, &conv, &ConvSpec::new(3, 1, 1));
-            x = b.relu(&x);
+            if i + 2 < VGG16_CFG.len() {
+                x = b.relu(&x);
+            }
             index += 2;
             c_in = c;
         }

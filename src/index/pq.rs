@@ -1,0 +1,340 @@
+//! Product quantization (Jégou et al. 2011) with 8-bit codes: the vector is cut into `m`
+//! sub-vectors, each replaced by the index of its nearest of 256 k-means centroids. Search
+//! is asymmetric (ADC): the query stays exact, a table of its distances to every centroid
+//! is built once, and a code's distance is the sum of `m` table lookups.
+
+use super::exact::abt;
+use super::topk::TopK;
+use crate::aggregate::kmeans::kmeans;
+use anyhow::{ensure, Result};
+use rayon::prelude::*;
+
+/// Centroids per sub-quantizer (8-bit codes).
+pub const KSUB: usize = 256;
+/// Training vectors per centroid kept by the sampler (FAISS's `max_points_per_centroid`).
+pub const MAX_POINTS_PER_CENTROID: usize = 256;
+/// Lloyd iterations (FAISS's default `niter`).
+pub const KMEANS_ITERS: usize = 25;
+
+/// A trained product quantizer.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ProductQuantizer {
+    /// Vector dimension.
+    pub dim: usize,
+    /// Sub-quantizers (code bytes per vector).
+    pub m: usize,
+    /// Dimension of each sub-vector.
+    pub dsub: usize,
+    /// `m × 256 × dsub` centroids.
+    pub centroids: Vec<f32>,
+    /// Derived at construction: `m × dsub × 256`, so a query table is a vectorisable
+    /// axpy over 256 contiguous floats per coordinate.
+    transposed: Vec<f32>,
+    /// `m × 256` squared centroid norms.
+    norms: Vec<f32>,
+}
+
+impl ProductQuantizer {
+    /// Wraps trained centroids (`m × 256 × dim/m`), e.g. read back from a file.
+    pub fn from_centroids(dim: usize, m: usize, centroids: Vec<f32>) -> Result<Self> {
+        ensure!(
+            m > 0 && dim.is_multiple_of(m),
+            "PQ: M={m} does not divide dimension {dim}"
+        );
+        ensure!(
+            centroids.len() == KSUB * dim,
+            "PQ: {} centroid values for dimension {dim}",
+            centroids.len()
+        );
+        let dsub = dim / m;
+        let mut transposed = vec![0f32; centroids.len()];
+        for q in 0..m {
+            for j in 0..KSUB {
+                for t in 0..dsub {
+                    transposed[(q * dsub + t) * KSUB + j] = centroids[(q * KSUB + j) * dsub + t];
+                }
+            }
+        }
+        let norms = centroids
+            .chunks_exact(dsub)
+            .map(|c| c.iter().map(|v| v * v).sum())
+            .collect();
+        Ok(ProductQuantizer {
+            dim,
+            m,
+            dsub,
+            centroids,
+            transposed,
+            norms,
+        })
+    }
+
+    /// Trains `m` sub-quantizers on the rows of `data` (`n × dim`, n ≥ 256).
+    pub fn train(data: &[f32], dim: usize, m: usize, seed: u64) -> Result<Self> {
+        ensure!(
+            m > 0 && dim.is_multiple_of(m),
+            "PQ: M={m} does not divide dimension {dim}"
+        );
+        let n = data.len() / dim;
+        ensure!(
+            n >= KSUB,
+            "PQ needs at least {KSUB} training vectors, got {n}"
+        );
+        let dsub = dim / m;
+        let subs: Vec<Result<Vec<f32>>> = (0..m)
+            .into_par_iter()
+            .map(|q| {
+                let sub: Vec<f32> = data
+                    .chunks_exact(dim)
+                    .flat_map(|r| r[q * dsub..(q + 1) * dsub].iter().copied())
+                    .collect();
+                kmeans(&sub, dsub, KSUB, KMEANS_ITERS, seed.wrapping_add(q as u64))
+            })
+            .collect();
+        let mut centroids = Vec::with_capacity(KSUB * dim);
+        for s in subs {
+            centroids.extend(s?);
+        }
+        Self::from_centroids(dim, m, centroids)
+    }
+
+    /// Codes of the rows of `x` (`n × dim` → `n × m` bytes).
+    pub fn encode(&self, x: &[f32]) -> Vec<u8> {
+        const BLOCK: usize = 2048;
+        let (dim, dsub) = (self.dim, self.dsub);
+        let blocks: Vec<Vec<u8>> = x
+            .par_chunks(BLOCK * dim)
+            .map(|block| {
+                let rows = block.len() / dim;
+                let mut codes = vec![0u8; rows * self.m];
+                for q in 0..self.m {
+                    let sub: Vec<f32> = block
+                        .chunks_exact(dim)
+                        .flat_map(|r| r[q * dsub..(q + 1) * dsub].iter().copied())
+                        .collect();
+                    let cents = &self.centroids[q * KSUB * dsub..(q + 1) * KSUB * dsub];
+                    let dots = abt(&sub, rows, cents, KSUB, dsub, -2.0);
+                    let norms = &self.norms[q * KSUB..(q + 1) * KSUB];
+                    for (i, row) in dots.chunks_exact(KSUB).enumerate() {
+                        let mut best = (f32::INFINITY, 0u8);
+                        for (j, (&d, &cn)) in row.iter().zip(norms).enumerate() {
+                            if d + cn < best.0 {
+                                best = (d + cn, j as u8);
+                            }
+                        }
+                        codes[i * self.m + q] = best.1;
+                    }
+                }
+                codes
+            })
+            .collect();
+        blocks.concat()
+    }
+
+    /// Reconstructions of `codes` (`n × m` bytes → `n × dim`).
+    pub fn decode(&self, codes: &[u8]) -> Vec<f32> {
+        let mut out = Vec::with_capacity(codes.len() / self.m * self.dim);
+        for code in codes.chunks_exact(self.m) {
+            for (q, &c) in code.iter().enumerate() {
+                let off = (q * KSUB + c as usize) * self.dsub;
+                out.extend_from_slice(&self.centroids[off..off + self.dsub]);
+            }
+        }
+        out
+    }
+
+    /// `out[q·256 + j] = −⟨x_q, c_qj⟩·scale`: inner-product table (negated, smaller is better).
+    pub fn ip_table(&self, x: &[f32], scale: f32, out: &mut [f32]) {
+        table(&self.transposed, x, self.m, self.dsub, -scale, out);
+    }
+
+    /// `out[q·256 + j] = ‖x_q − c_qj‖²`: squared-L2 table.
+    pub fn l2_table(&self, x: &[f32], out: &mut [f32]) {
+        table(&self.transposed, x, self.m, self.dsub, -2.0, out);
+        for (q, row) in out.chunks_exact_mut(KSUB).enumerate() {
+            let xq = &x[q * self.dsub..(q + 1) * self.dsub];
+            let xn: f32 = xq.iter().map(|v| v * v).sum();
+            for (o, &cn) in row.iter_mut().zip(&self.norms[q * KSUB..(q + 1) * KSUB]) {
+                *o += xn + cn;
+            }
+        }
+    }
+
+    /// Squared norms of the centroids (`m × 256`).
+    pub fn norms(&self) -> &[f32] {
+        &self.norms
+    }
+
+    /// Bytes of the codebooks (stored centroids and derived tables).
+    pub fn memory_bytes(&self) -> usize {
+        (self.centroids.len() + self.transposed.len() + self.norms.len()) * 4
+    }
+}
+
+/// `out[q·256 + j] = alpha · Σ_t x[q·dsub + t] · ct[(q·dsub + t)·256 + j]`.
+fn table(ct: &[f32], x: &[f32], m: usize, dsub: usize, alpha: f32, out: &mut [f32]) {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
+        // SAFETY: the CPU supports AVX2 and FMA (checked just above).
+        return unsafe { table_avx2(ct, x, m, dsub, alpha, out) };
+    }
+    table_body(ct, x, m, dsub, alpha, out)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn table_avx2(ct: &[f32], x: &[f32], m: usize, dsub: usize, alpha: f32, out: &mut [f32]) {
+    table_body(ct, x, m, dsub, alpha, out)
+}
+
+/// Inlined into each target-feature wrapper so the compiler vectorises it for that CPU.
+#[inline(always)]
+fn table_body(ct: &[f32], x: &[f32], m: usize, dsub: usize, alpha: f32, out: &mut [f32]) {
+    for q in 0..m {
+        let row: &mut [f32; KSUB] = (&mut out[q * KSUB..(q + 1) * KSUB])
+            .try_into()
+            .expect("256");
+        row.fill(0.0);
+        for t in 0..dsub {
+            let xv = x[q * dsub + t] * alpha;
+            let c: &[f32; KSUB] = ct[(q * dsub + t) * KSUB..][..KSUB].try_into().expect("256");
+            for j in 0..KSUB {
+                row[j] += xv * c[j];
+            }
+        }
+    }
+}
+
+/// Scans `codes` (`rows × m`), offering `bias + Σ_q tab[q][code_q]` for row `i` as id
+/// `ids(i)`. Four rows at a time keep four independent sums in flight.
+pub fn scan(
+    codes: &[u8],
+    m: usize,
+    tab: &[f32],
+    bias: f32,
+    topk: &mut TopK,
+    ids: impl Fn(usize) -> u32,
+) {
+    let (tab, _) = tab.as_chunks::<KSUB>();
+    let tab = &tab[..m];
+    match m {
+        8 => scan_fixed::<8>(codes, tab, bias, topk, ids),
+        16 => scan_fixed::<16>(codes, tab, bias, topk, ids),
+        32 => scan_fixed::<32>(codes, tab, bias, topk, ids),
+        64 => scan_fixed::<64>(codes, tab, bias, topk, ids),
+        _ => {
+            for (i, code) in codes.chunks_exact(m).enumerate() {
+                let d = code
+                    .iter()
+                    .zip(tab)
+                    .fold(bias, |s, (&c, t)| s + t[c as usize]);
+                topk.push(d, ids(i));
+            }
+        }
+    }
+}
+
+fn scan_fixed<const M: usize>(
+    codes: &[u8],
+    tab: &[[f32; KSUB]],
+    bias: f32,
+    topk: &mut TopK,
+    ids: impl Fn(usize) -> u32,
+) {
+    let tab: &[[f32; KSUB]; M] = tab.try_into().expect("M tables");
+    let (rows, _) = codes.as_chunks::<M>();
+    let mut quads = rows.chunks_exact(4);
+    for (b, quad) in quads.by_ref().enumerate() {
+        let mut s = [bias; 4];
+        for q in 0..M {
+            let t = &tab[q];
+            s[0] += t[quad[0][q] as usize];
+            s[1] += t[quad[1][q] as usize];
+            s[2] += t[quad[2][q] as usize];
+            s[3] += t[quad[3][q] as usize];
+        }
+        for (r, &d) in s.iter().enumerate() {
+            if d < topk.threshold() {
+                topk.push(d, ids(4 * b + r));
+            }
+        }
+    }
+    let done = rows.len() / 4 * 4;
+    for (r, code) in quads.remainder().iter().enumerate() {
+        let d = code
+            .iter()
+            .zip(tab)
+            .fold(bias, |s, (&c, t)| s + t[c as usize]);
+        topk.push(d, ids(done + r));
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::rng::Rng;
+
+    #[test]
+    fn tables_match_decoded_distances_and_codes_are_nearest() {
+        let mut rng = Rng::new(9);
+        let (dim, m, n) = (16, 4, 600);
+        let data: Vec<f32> = (0..n * dim).map(|_| rng.normal()).collect();
+        let pq = ProductQuantizer::train(&data, dim, m, 1).unwrap();
+        let codes = pq.encode(&data);
+        assert_eq!(codes.len(), n * m);
+        let rec = pq.decode(&codes);
+        // Quantization error is far below the data's variance.
+        let err: f32 = data
+            .iter()
+            .zip(&rec)
+            .map(|(a, b)| (a - b) * (a - b))
+            .sum::<f32>()
+            / n as f32;
+        assert!(err < 0.5 * dim as f32, "error {err}");
+        let q: Vec<f32> = (0..dim).map(|_| rng.normal()).collect();
+        let (mut ip, mut l2) = (vec![0f32; m * KSUB], vec![0f32; m * KSUB]);
+        pq.ip_table(&q, 1.0, &mut ip);
+        pq.l2_table(&q, &mut l2);
+        for i in [0, 17, 599] {
+            let r = &rec[i * dim..(i + 1) * dim];
+            let code = &codes[i * m..(i + 1) * m];
+            let want_ip: f32 = -r.iter().zip(&q).map(|(a, b)| a * b).sum::<f32>();
+            let want_l2: f32 = r.iter().zip(&q).map(|(a, b)| (a - b) * (a - b)).sum();
+            let got_ip: f32 = (0..m).map(|s| ip[s * KSUB + code[s] as usize]).sum();
+            let got_l2: f32 = (0..m).map(|s| l2[s * KSUB + code[s] as usize]).sum();
+            assert!((want_ip - got_ip).abs() < 1e-3 && (want_l2 - got_l2).abs() < 1e-3);
+            // Each sub-code is the nearest centroid of its sub-vector.
+            let x = &data[i * dim..(i + 1) * dim];
+            let mut t = vec![0f32; m * KSUB];
+            pq.l2_table(x, &mut t);
+            for s in 0..m {
+                let row = &t[s * KSUB..(s + 1) * KSUB];
+                let best = row.iter().cloned().fold(f32::INFINITY, f32::min);
+                assert!(row[code[s] as usize] <= best + 1e-4);
+            }
+        }
+        // The fixed-M scan and the generic one agree.
+        for mm in [4, 8] {
+            let pq = ProductQuantizer::train(&data, dim, mm, 2).unwrap();
+            let codes = pq.encode(&data);
+            let mut tab = vec![0f32; mm * KSUB];
+            pq.l2_table(&q, &mut tab);
+            let mut a = TopK::new(10);
+            scan(&codes, mm, &tab, 0.5, &mut a, |i| i as u32);
+            let mut b = TopK::new(10);
+            for (i, code) in codes.chunks_exact(mm).enumerate() {
+                b.push(
+                    0.5 + (0..mm)
+                        .map(|s| tab[s * KSUB + code[s] as usize])
+                        .sum::<f32>(),
+                    i as u32,
+                );
+            }
+            let (a, b) = (a.into_sorted(), b.into_sorted());
+            assert_eq!(
+                a.iter().map(|x| x.1).collect::<Vec<_>>(),
+                b.iter().map(|x| x.1).collect::<Vec<_>>()
+            );
+        }
+    }
+}

@@ -1,0 +1,256 @@
+//! Searching an [`Index`]: the exact scan for Flat, and (query, shard) jobs in parallel for
+//! the others — ADC scans of PQ codes, inverted-list scans after probing the coarse
+//! quantizer (with FAISS's precomputed L2 tables for residual PQ), HNSW graph searches.
+
+use super::ann::{Index, List, Shard};
+use super::coarse::Coarse;
+use super::exact::scan as exact_scan;
+use super::hnsw::Space;
+use super::pq::{self, KSUB};
+use super::simd::{dot, l2sq};
+use super::topk::{merge, to_neighbors, TopK};
+use super::{IndexSpec, Metric, Neighbor, SearchParams};
+use anyhow::{ensure, Result};
+use rayon::prelude::*;
+
+/// Largest precomputed IVFPQ L2 table (FAISS's `precomputed_table_max_bytes`).
+const MAX_TERM2_BYTES: usize = 1 << 31;
+
+/// (IMI), as FAISS's `use_precomputed_table`; derived from the trained parts, not stored.
+#[derive(Debug, Clone, Default)]
+pub(crate) enum Term2 {
+    #[default]
+    None,
+    Ivf(Vec<f32>),
+    Imi([Vec<f32>; 2]),
+}
+
+impl Index {
+    pub(crate) fn make_term2(&self) -> Term2 {
+        let (Some(c), Some(pq), Metric::L2) = (&self.coarse, &self.pq, self.metric) else {
+            return Term2::None;
+        };
+        // 2⟨c_q, p_qj⟩ + ‖p_qj‖² for every centroid row `c` of dimension `pq.dim` (or a half).
+        let table = |cents: &[f32], width: usize, sub0: usize, nsub: usize| -> Vec<f32> {
+            let rows = cents.len() / width;
+            let mut out = vec![0f32; rows * nsub * KSUB];
+            out.par_chunks_mut(nsub * KSUB)
+                .zip(cents.par_chunks(width))
+                .for_each(|(o, c)| {
+                    for (s, os) in o.chunks_exact_mut(KSUB).enumerate() {
+                        let q = sub0 + s;
+                        let cs = &c[s * pq.dsub..(s + 1) * pq.dsub];
+                        for (j, v) in os.iter_mut().enumerate() {
+                            let p = &pq.centroids[(q * KSUB + j) * pq.dsub..][..pq.dsub];
+                            *v = 2.0 * dot(cs, p) + pq.norms()[q * KSUB + j];
+                        }
+                    }
+                });
+            out
+        };
+        match c {
+            Coarse::Ivf { centroids, .. } => {
+                if c.nlist() * pq.m * KSUB * 4 > MAX_TERM2_BYTES {
+                    return Term2::None;
+                }
+                Term2::Ivf(table(centroids, self.dim, 0, pq.m))
+            }
+            Coarse::Imi { halves, .. } => {
+                let (h, mh) = (self.dim / 2, pq.m / 2);
+                Term2::Imi([table(&halves[0], h, 0, mh), table(&halves[1], h, mh, mh)])
+            }
+        }
+    }
+    /// The `k` nearest indexed vectors of each query (`nq × dim`), best first.
+    pub fn search(
+        &self,
+        queries: &[f32],
+        k: usize,
+        params: &SearchParams,
+    ) -> Result<Vec<Vec<Neighbor>>> {
+        Ok(self
+            .search_raw(queries, k, params)?
+            .into_iter()
+            .map(|l| to_neighbors(l, self.metric))
+            .collect())
+    }
+
+    /// As [`Index::search`], with internal distances (smaller is better, IP negated).
+    pub(crate) fn search_raw(
+        &self,
+        queries: &[f32],
+        k: usize,
+        params: &SearchParams,
+    ) -> Result<Vec<Vec<(f32, u32)>>> {
+        let dim = self.dim;
+        ensure!(
+            queries.len().is_multiple_of(dim),
+            "query descriptors of {} values do not fit dimension {dim}",
+            queries.len()
+        );
+        let nq = queries.len() / dim;
+        let k = k.min(self.ntotal);
+        if nq == 0 || k == 0 {
+            return Ok(vec![Vec::new(); nq]);
+        }
+        let s = self.shards.len() as u32;
+        let global = |si: usize, list: Vec<(f32, u32)>| -> Vec<(f32, u32)> {
+            list.into_iter()
+                .map(|(d, l)| (d, l * s + si as u32))
+                .collect()
+        };
+        if self.spec == IndexSpec::Flat {
+            let per_shard: Vec<Vec<Vec<(f32, u32)>>> = self
+                .shards
+                .par_iter()
+                .enumerate()
+                .map(|(si, sh)| match sh {
+                    Shard::Flat { data, norms } if !data.is_empty() => {
+                        Ok(exact_scan(data, norms, dim, queries, k, self.metric)?
+                            .into_iter()
+                            .map(|l| global(si, l))
+                            .collect())
+                    }
+                    _ => Ok(vec![Vec::new(); nq]),
+                })
+                .collect::<Result<_>>()?;
+            return Ok((0..nq)
+                .map(|qi| merge(per_shard.iter().map(|p| p[qi].clone()), k))
+                .collect());
+        }
+        let probes = match &self.coarse {
+            Some(c) => c.probe(queries, self.metric, params.nprobe.max(1))?,
+            None => Vec::new(),
+        };
+        let jobs: Vec<Vec<(f32, u32)>> = (0..nq * s as usize)
+            .into_par_iter()
+            .map(|j| {
+                let (qi, si) = (j / s as usize, j % s as usize);
+                let q = &queries[qi * dim..(qi + 1) * dim];
+                global(
+                    si,
+                    self.search_shard(
+                        &self.shards[si],
+                        q,
+                        probes.get(qi).map_or(&[][..], |p| p),
+                        k,
+                        params,
+                    ),
+                )
+            })
+            .collect();
+        Ok(jobs
+            .chunks(s as usize)
+            .map(|c| merge(c.iter().cloned(), k))
+            .collect())
+    }
+
+    /// Top-k of one query in one shard (local ids).
+    fn search_shard(
+        &self,
+        shard: &Shard,
+        q: &[f32],
+        probes: &[(f32, u32)],
+        k: usize,
+        params: &SearchParams,
+    ) -> Vec<(f32, u32)> {
+        let mut top = TopK::new(k);
+        let dim = self.dim;
+        match shard {
+            Shard::Flat { .. } => unreachable!("Flat is searched by the exact scan"),
+            Shard::Hnsw { data, graph } => {
+                return graph.search(
+                    Space {
+                        data,
+                        dim,
+                        metric: self.metric,
+                    },
+                    q,
+                    k,
+                    params.ef_search,
+                )
+            }
+            Shard::Pq { codes } => {
+                let pq = self.pq.as_ref().expect("PQ index has a quantizer");
+                let mut tab = vec![0f32; pq.m * KSUB];
+                match self.metric {
+                    Metric::InnerProduct => pq.ip_table(q, 1.0, &mut tab),
+                    Metric::L2 => pq.l2_table(q, &mut tab),
+                }
+                pq::scan(codes, pq.m, &tab, 0.0, &mut top, |i| i as u32);
+            }
+            Shard::IvfFlat(lists) => {
+                for &(_, l) in probes {
+                    let list = &lists[l as usize];
+                    for (row, &id) in list.data.chunks_exact(dim).zip(&list.ids) {
+                        let d = match self.metric {
+                            Metric::InnerProduct => -dot(q, row),
+                            Metric::L2 => l2sq(q, row),
+                        };
+                        top.push(d, id);
+                    }
+                }
+            }
+            Shard::IvfPq(lists) => self.scan_ivfpq(lists, q, probes, &mut top),
+        }
+        top.into_sorted()
+    }
+
+    fn scan_ivfpq(&self, lists: &[List<u8>], q: &[f32], probes: &[(f32, u32)], top: &mut TopK) {
+        let pq = self.pq.as_ref().expect("IVFPQ index has a quantizer");
+        let coarse = self
+            .coarse
+            .as_ref()
+            .expect("IVFPQ index has a coarse quantizer");
+        let (m, w) = (pq.m, pq.m * KSUB);
+        let mut q_tab = vec![0f32; w];
+        let mut tab = vec![0f32; w];
+        let mut cent = vec![0f32; self.dim];
+        match (self.metric, &self.term2) {
+            // ⟨q, c + r⟩ = ⟨q, c⟩ + Σ ⟨q_m, p_m⟩: one table for every list.
+            (Metric::InnerProduct, _) => pq.ip_table(q, 1.0, &mut q_tab),
+            (Metric::L2, Term2::None) => {}
+            (Metric::L2, _) => pq.ip_table(q, 2.0, &mut q_tab),
+        }
+        for &(d0, l) in probes {
+            let list = &lists[l as usize];
+            if list.ids.is_empty() {
+                continue;
+            }
+            let (table, bias) = match (self.metric, &self.term2) {
+                (Metric::InnerProduct, _) => (&q_tab, d0),
+                (Metric::L2, Term2::Ivf(t2)) => {
+                    add_into(&mut tab, &t2[l as usize * w..(l as usize + 1) * w], &q_tab);
+                    (&tab, d0)
+                }
+                (Metric::L2, Term2::Imi(t2)) => {
+                    let k = 1usize
+                        << (if let Coarse::Imi { bits, .. } = coarse {
+                            *bits
+                        } else {
+                            0
+                        });
+                    let (i, j, hw) = (l as usize / k, l as usize % k, w / 2);
+                    add_into(&mut tab[..hw], &t2[0][i * hw..(i + 1) * hw], &q_tab[..hw]);
+                    add_into(&mut tab[hw..], &t2[1][j * hw..(j + 1) * hw], &q_tab[hw..]);
+                    (&tab, d0)
+                }
+                (Metric::L2, Term2::None) => {
+                    coarse.centroid(l as usize, &mut cent);
+                    cent.iter_mut().zip(q).for_each(|(c, &v)| *c = v - *c);
+                    pq.l2_table(&cent, &mut tab);
+                    (&tab, 0.0)
+                }
+            };
+            let ids = &list.ids;
+            pq::scan(&list.data, m, table, bias, top, |i| ids[i]);
+        }
+    }
+}
+
+/// `out = a + b` elementwise.
+fn add_into(out: &mut [f32], a: &[f32], b: &[f32]) {
+    for ((o, x), y) in out.iter_mut().zip(a).zip(b) {
+        *o = x + y;
+    }
+}

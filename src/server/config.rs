@@ -1,0 +1,352 @@
+//! Service configuration: a TOML file (`config/default.toml` documents every key), then
+//! `VGLOC_*` environment variables, then command-line flags, each overriding the one before.
+
+use anyhow::{bail, Context, Result};
+use serde::{Deserialize, Serialize};
+use std::net::SocketAddr;
+use std::path::{Path, PathBuf};
+
+/// The configuration file read when none is named and it exists.
+pub const DEFAULT_CONFIG_PATH: &str = "config/default.toml";
+
+/// Everything `vgloc serve` needs to start.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ServerConfig {
+    /// Address to listen on (`127.0.0.1:0` picks a free port).
+    pub bind: String,
+    /// Descriptor database written by `vgloc index` (required).
+    pub db: Option<PathBuf>,
+    /// ONNX model to use instead of the path recorded in the database (same SHA-256).
+    pub model: Option<PathBuf>,
+    /// Request limits and backpressure.
+    pub limits: Limits,
+    /// Log output.
+    pub logging: Logging,
+}
+
+/// Limits that keep one request, or many, from taking the service down.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct Limits {
+    /// Largest request body (raw image or whole multipart form), in bytes.
+    pub max_body_bytes: usize,
+    /// Largest image, in pixels (width × height), checked from the header before decoding.
+    pub max_image_pixels: u64,
+    /// Wall-clock budget of one request, upload included, in milliseconds.
+    pub request_timeout_ms: u64,
+    /// Images decoded and described at the same time (0: one per CPU core).
+    pub max_concurrent: usize,
+    /// Requests admitted on top of `max_concurrent` that wait (or upload) for a slot;
+    /// past `max_concurrent + queue` a request gets 429 at once.
+    pub queue: usize,
+    /// Candidates returned when the request has no `k`.
+    pub default_k: usize,
+    /// Largest `k` a request may ask for (larger: 400).
+    pub max_k: usize,
+}
+
+/// Log format on stderr.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum LogFormat {
+    /// One readable line per event.
+    #[default]
+    Human,
+    /// One JSON object per event.
+    Json,
+}
+
+/// Logging settings.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct Logging {
+    /// `human` or `json`.
+    pub format: LogFormat,
+    /// A tracing filter such as `info` or `vgloc=debug,info` (`VGLOC_LOG` overrides it).
+    pub level: String,
+}
+
+impl Default for ServerConfig {
+    fn default() -> Self {
+        ServerConfig {
+            bind: "127.0.0.1:8080".into(),
+            db: None,
+            model: None,
+            limits: Limits::default(),
+            logging: Logging::default(),
+        }
+    }
+}
+
+impl Default for Limits {
+    fn default() -> Self {
+        Limits {
+            max_body_bytes: 16 << 20,
+            max_image_pixels: crate::query::DEFAULT_MAX_PIXELS,
+            request_timeout_ms: 30_000,
+            max_concurrent: 0,
+            queue: 32,
+            default_k: 10,
+            max_k: 100,
+        }
+    }
+}
+
+impl Default for Logging {
+    fn default() -> Self {
+        Logging {
+            format: LogFormat::Human,
+            level: "info".into(),
+        }
+    }
+}
+
+/// Values given on the command line; `None` keeps the file's or environment's value.
+#[derive(Debug, Clone, Default)]
+pub struct Overrides {
+    /// `--db`.
+    pub db: Option<PathBuf>,
+    /// `--model`.
+    pub model: Option<PathBuf>,
+    /// `--bind`.
+    pub bind: Option<String>,
+}
+
+fn env_value<T: std::str::FromStr>(
+    env: &dyn Fn(&str) -> Option<String>,
+    name: &str,
+    slot: &mut T,
+) -> Result<()>
+where
+    T::Err: std::fmt::Display,
+{
+    if let Some(v) = env(name) {
+        *slot = v
+            .trim()
+            .parse()
+            .map_err(|e| anyhow::anyhow!("environment variable {name}={v:?}: {e}"))?;
+    }
+    Ok(())
+}
+
+impl ServerConfig {
+    /// Parses TOML text; unknown keys are errors (a typo must not silently keep a default).
+    pub fn from_toml(text: &str) -> Result<Self> {
+        Ok(toml::from_str(text)?)
+    }
+
+    /// Reads a TOML file.
+    pub fn from_file(path: &Path) -> Result<Self> {
+        let text = std::fs::read_to_string(path)
+            .with_context(|| format!("reading configuration {}", path.display()))?;
+        Self::from_toml(&text).with_context(|| format!("configuration {}", path.display()))
+    }
+
+    /// Applies `VGLOC_*` variables looked up with `env` (a function, so tests need not
+    /// touch the process environment).
+    pub fn apply_env(&mut self, env: &dyn Fn(&str) -> Option<String>) -> Result<()> {
+        if let Some(v) = env("VGLOC_BIND") {
+            self.bind = v;
+        }
+        if let Some(v) = env("VGLOC_DB") {
+            self.db = Some(v.into());
+        }
+        if let Some(v) = env("VGLOC_MODEL") {
+            self.model = Some(v.into());
+        }
+        let l = &mut self.limits;
+        env_value(env, "VGLOC_MAX_BODY_BYTES", &mut l.max_body_bytes)?;
+        env_value(env, "VGLOC_MAX_IMAGE_PIXELS", &mut l.max_image_pixels)?;
+        env_value(env, "VGLOC_REQUEST_TIMEOUT_MS", &mut l.request_timeout_ms)?;
+        env_value(env, "VGLOC_MAX_CONCURRENT", &mut l.max_concurrent)?;
+        env_value(env, "VGLOC_QUEUE", &mut l.queue)?;
+        env_value(env, "VGLOC_DEFAULT_K", &mut l.default_k)?;
+        env_value(env, "VGLOC_MAX_K", &mut l.max_k)?;
+        if let Some(v) = env("VGLOC_LOG_FORMAT") {
+            self.logging.format = match v.trim() {
+                "human" => LogFormat::Human,
+                "json" => LogFormat::Json,
+                other => {
+                    bail!("environment variable VGLOC_LOG_FORMAT={other:?}: expected human or json")
+                }
+            };
+        }
+        if let Some(v) = env("VGLOC_LOG") {
+            self.logging.level = v;
+        }
+        Ok(())
+    }
+
+    /// Applies command-line flags.
+    pub fn apply_overrides(&mut self, o: &Overrides) {
+        if let Some(v) = &o.bind {
+            self.bind = v.clone();
+        }
+        if let Some(v) = &o.db {
+            self.db = Some(v.clone());
+        }
+        if let Some(v) = &o.model {
+            self.model = Some(v.clone());
+        }
+    }
+
+    /// File (named, or [`DEFAULT_CONFIG_PATH`] when it exists, else built-in defaults),
+    /// then environment, then flags; validated.
+    pub fn resolve(
+        file: Option<&Path>,
+        env: &dyn Fn(&str) -> Option<String>,
+        overrides: &Overrides,
+    ) -> Result<Self> {
+        let named = file
+            .map(Path::to_path_buf)
+            .or_else(|| env("VGLOC_CONFIG").map(PathBuf::from));
+        let mut cfg = match named {
+            Some(p) => Self::from_file(&p)?,
+            None if Path::new(DEFAULT_CONFIG_PATH).is_file() => {
+                Self::from_file(Path::new(DEFAULT_CONFIG_PATH))?
+            }
+            None => Self::default(),
+        };
+        cfg.apply_env(env)?;
+        cfg.apply_overrides(overrides);
+        cfg.validate()?;
+        Ok(cfg)
+    }
+
+    /// The listen address, parsed.
+    pub fn bind_addr(&self) -> Result<SocketAddr> {
+        self.bind.parse().with_context(|| {
+            format!(
+                "bind = {:?} is not an address such as 127.0.0.1:8080",
+                self.bind
+            )
+        })
+    }
+
+    /// Checks ranges and required keys; the error names the key.
+    pub fn validate(&self) -> Result<()> {
+        self.bind_addr()?;
+        if self.db.is_none() {
+            bail!("no database: set db in the configuration, VGLOC_DB or --db");
+        }
+        let l = &self.limits;
+        if l.max_body_bytes == 0 {
+            bail!("limits.max_body_bytes must be at least 1");
+        }
+        if l.max_image_pixels == 0 {
+            bail!("limits.max_image_pixels must be at least 1");
+        }
+        if l.request_timeout_ms == 0 {
+            bail!("limits.request_timeout_ms must be at least 1");
+        }
+        if l.max_k == 0 || l.max_k > 100_000 {
+            bail!(
+                "limits.max_k must be between 1 and 100000 (got {})",
+                l.max_k
+            );
+        }
+        if l.default_k == 0 || l.default_k > l.max_k {
+            bail!(
+                "limits.default_k must be between 1 and limits.max_k = {} (got {})",
+                l.max_k,
+                l.default_k
+            );
+        }
+        Ok(())
+    }
+}
+
+impl Limits {
+    /// `max_concurrent` with 0 resolved to the number of CPU cores.
+    pub fn concurrency(&self) -> usize {
+        if self.max_concurrent > 0 {
+            self.max_concurrent
+        } else {
+            std::thread::available_parallelism().map_or(1, |n| n.get())
+        }
+    }
+
+    /// The request budget.
+    pub fn timeout(&self) -> std::time::Duration {
+        std::time::Duration::from_millis(self.request_timeout_ms)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::collections::HashMap;
+
+    fn env_of(pairs: &[(&str, &str)]) -> impl Fn(&str) -> Option<String> {
+        let map: HashMap<String, String> = pairs
+            .iter()
+            .map(|(k, v)| (k.to_string(), v.to_string()))
+            .collect();
+        move |k| map.get(k).cloned()
+    }
+
+    #[test]
+    fn default_toml_parses_and_matches_the_built_in_defaults() {
+        let text = include_str!("../../config/default.toml");
+        let cfg = ServerConfig::from_toml(text).unwrap();
+        let expected = ServerConfig {
+            db: cfg.db.clone(),
+            model: cfg.model.clone(),
+            ..Default::default()
+        };
+        assert_eq!(cfg, expected);
+    }
+
+    #[test]
+    fn file_then_env_then_flags() {
+        let dir = std::env::temp_dir().join(format!("vgloc-srvcfg-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let file = dir.join("c.toml");
+        std::fs::write(
+            &file,
+            "bind = \"127.0.0.1:9000\"\ndb = \"a.vgdb\"\n[limits]\nmax_k = 50\nqueue = 3\n",
+        )
+        .unwrap();
+        let env = env_of(&[
+            ("VGLOC_DB", "b.vgdb"),
+            ("VGLOC_QUEUE", "7"),
+            ("VGLOC_LOG_FORMAT", "json"),
+        ]);
+        let flags = Overrides {
+            db: Some("c.vgdb".into()),
+            ..Default::default()
+        };
+        let cfg = ServerConfig::resolve(Some(&file), &env, &flags).unwrap();
+        assert_eq!(cfg.bind, "127.0.0.1:9000");
+        assert_eq!(cfg.db.as_deref(), Some(Path::new("c.vgdb")));
+        assert_eq!((cfg.limits.max_k, cfg.limits.queue), (50, 7));
+        assert_eq!(cfg.logging.format, LogFormat::Json);
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn bad_values_name_the_key() {
+        let e = ServerConfig::from_toml("[limits]\nmax_kk = 3\n").unwrap_err();
+        assert!(format!("{e:#}").contains("max_kk"), "{e:#}");
+        let mut cfg = ServerConfig {
+            db: Some("x".into()),
+            ..Default::default()
+        };
+        let e = cfg
+            .apply_env(&env_of(&[("VGLOC_MAX_K", "lots")]))
+            .unwrap_err();
+        assert!(e.to_string().contains("VGLOC_MAX_K"), "{e}");
+        cfg.limits.default_k = 500;
+        assert!(cfg
+            .validate()
+            .unwrap_err()
+            .to_string()
+            .contains("default_k"));
+        cfg.limits.default_k = 10;
+        cfg.bind = "localhost".into();
+        assert!(cfg.validate().unwrap_err().to_string().contains("bind"));
+        let none = ServerConfig::default();
+        assert!(none.validate().unwrap_err().to_string().contains("--db"));
+    }
+}

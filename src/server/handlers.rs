@@ -1,0 +1,314 @@
+//! Route handlers. `POST /localize` is built from reusable steps — [`parse_k`],
+//! [`read_image`], [`AppState::run_blocking`] — that a sequence endpoint or an add-images
+//! endpoint can share.
+
+use super::errors::ApiError;
+use super::service::{Candidate, Info, Service};
+use super::{config::Limits, AppState};
+use axum::body::Bytes;
+use axum::extract::{FromRequest, Multipart, Request, State};
+use axum::http::{header, HeaderMap, StatusCode};
+use axum::response::{IntoResponse, Response};
+use axum::Json;
+use serde::Serialize;
+use std::sync::Arc;
+use std::time::Instant;
+
+/// Body of a successful `POST /localize`.
+#[derive(Debug, Serialize)]
+pub struct LocalizeResponse {
+    /// Database images, best first.
+    pub candidates: Vec<Candidate>,
+    /// Position of the best candidate (`null` for an empty database).
+    pub estimate: Option<Estimate>,
+    /// Where the time went.
+    pub timings_ms: Timings,
+}
+
+/// The estimated position: the top-1 candidate's.
+#[derive(Debug, Serialize)]
+pub struct Estimate {
+    /// UTM easting in metres.
+    pub utm_east: f64,
+    /// UTM northing in metres.
+    pub utm_north: f64,
+}
+
+/// Milliseconds per stage; `total` also covers the upload and any wait for a slot.
+#[derive(Debug, Serialize)]
+pub struct Timings {
+    /// Decoding the image.
+    pub decode: f64,
+    /// Preprocessing, backbone, aggregation, PCA.
+    pub extract: f64,
+    /// Nearest-neighbour search.
+    #[serde(rename = "match")]
+    pub matching: f64,
+    /// The whole request, as seen by the server.
+    pub total: f64,
+}
+
+/// How the image travels in the body.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum BodyKind {
+    /// The body is the image.
+    Raw,
+    /// A `multipart/form-data` form with the image in field `image`.
+    Multipart,
+}
+
+/// Media types accepted as a raw image body.
+pub const IMAGE_TYPES: [&str; 3] = ["image/jpeg", "image/png", "image/webp"];
+
+/// Which kind of body `headers` announce, or 415.
+pub fn body_kind(headers: &HeaderMap) -> Result<BodyKind, ApiError> {
+    let raw = headers
+        .get(header::CONTENT_TYPE)
+        .and_then(|v| v.to_str().ok())
+        .unwrap_or("");
+    let media = raw
+        .split(';')
+        .next()
+        .unwrap_or("")
+        .trim()
+        .to_ascii_lowercase();
+    if IMAGE_TYPES.contains(&media.as_str()) {
+        Ok(BodyKind::Raw)
+    } else if media == "multipart/form-data" {
+        Ok(BodyKind::Multipart)
+    } else {
+        let got = if media.is_empty() {
+            "no Content-Type".to_string()
+        } else {
+            format!("Content-Type {media:?}")
+        };
+        Err(ApiError::new(
+            StatusCode::UNSUPPORTED_MEDIA_TYPE,
+            "unsupported_media_type",
+            format!(
+                "{got}: send the image as {} or as multipart/form-data with a field named \"image\"",
+                IMAGE_TYPES.join(", ")
+            ),
+        ))
+    }
+}
+
+/// The `k` of a query string: absent → `default_k`; 0, not a number or above `max_k` → 400.
+/// Unknown parameters are refused too, so that a typo (`K=5`) does not go unnoticed.
+pub fn parse_k(query: Option<&str>, limits: &Limits) -> Result<usize, ApiError> {
+    let mut k = None;
+    for pair in query.unwrap_or("").split('&').filter(|p| !p.is_empty()) {
+        let (key, value) = pair.split_once('=').unwrap_or((pair, ""));
+        if key != "k" {
+            let key: String = key.chars().take(40).collect();
+            return Err(ApiError::new(
+                StatusCode::BAD_REQUEST,
+                "unknown_parameter",
+                format!("unknown query parameter {key:?}; the only parameter is k"),
+            ));
+        }
+        if k.is_some() {
+            return Err(ApiError::bad_param("k is given more than once"));
+        }
+        let range = || format!("k must be an integer between 1 and {}", limits.max_k);
+        let shown: String = value.chars().take(40).collect();
+        let v: u64 = value
+            .parse()
+            .map_err(|_| ApiError::bad_param(format!("{}; got {shown:?}", range())))?;
+        if v == 0 {
+            return Err(ApiError::bad_param(format!("{}; got 0", range())));
+        }
+        if v > limits.max_k as u64 {
+            return Err(ApiError::bad_param(format!(
+                "k={v} exceeds the maximum k of {} (limits.max_k)",
+                limits.max_k
+            )));
+        }
+        k = Some(v as usize);
+    }
+    Ok(k.unwrap_or(limits.default_k))
+}
+
+/// The image bytes of a request whose body is `kind`: the body itself, or the first field
+/// named `image` of a multipart form. The body is read up to `max_body_bytes` (413 past it).
+pub async fn read_image(req: Request, kind: BodyKind, max_body: usize) -> Result<Bytes, ApiError> {
+    let (parts, body) = req.into_parts();
+    let bytes = super::limits::read_limited(body, max_body).await?;
+    if kind == BodyKind::Raw {
+        return Ok(bytes);
+    }
+    let bad = |e: String| ApiError::new(StatusCode::BAD_REQUEST, "bad_multipart", e);
+    let req = Request::from_parts(parts, axum::body::Body::from(bytes));
+    let mut form = Multipart::from_request(req, &()).await.map_err(|e| {
+        bad(format!(
+            "not a valid multipart/form-data request: {}",
+            e.body_text()
+        ))
+    })?;
+    while let Some(field) = form
+        .next_field()
+        .await
+        .map_err(|e| bad(format!("malformed multipart body: {}", e.body_text())))?
+    {
+        if field.name() == Some("image") {
+            return field
+                .bytes()
+                .await
+                .map_err(|e| bad(format!("reading field \"image\": {}", e.body_text())));
+        }
+    }
+    Err(ApiError::new(
+        StatusCode::BAD_REQUEST,
+        "missing_image",
+        "the multipart form has no field named \"image\"",
+    ))
+}
+
+/// `POST /localize`: one image in, ranked geotagged candidates out.
+pub async fn localize(State(st): State<AppState>, req: Request) -> Result<Response, ApiError> {
+    let started = Instant::now();
+    let svc = st.service()?;
+    let limits = &st.config.limits;
+    // Cheap checks first, so that a bad request gets its 4xx even under overload.
+    let k = parse_k(req.uri().query(), limits)?;
+    let kind = body_kind(req.headers())?;
+    super::limits::check_declared_length(req.headers(), limits.max_body_bytes)?;
+    let admitted = st.backpressure.admit(&st.metrics)?;
+    let work = async {
+        let bytes = read_image(req, kind, limits.max_body_bytes).await?;
+        let slot = st.backpressure.extraction_slot(&st.metrics).await?;
+        let max_pixels = limits.max_image_pixels;
+        let svc2 = svc.clone();
+        st.run_blocking((admitted, slot), move || {
+            let (d, times) = svc2.describe(&bytes, max_pixels)?;
+            let (candidates, match_ms) = svc2.candidates(&d, k)?;
+            Ok((candidates, times, match_ms))
+        })
+        .await
+    };
+    let (candidates, times, match_ms) = tokio::time::timeout(limits.timeout(), work)
+        .await
+        .map_err(|_| ApiError::timeout(limits.request_timeout_ms))??;
+    let total = started.elapsed().as_secs_f64() * 1e3;
+    let m = &st.metrics;
+    m.observe_ms("decode", times.decode);
+    m.observe_ms("extract", times.extract);
+    m.observe_ms("match", match_ms);
+    m.observe_ms("total", total);
+    let estimate = candidates.first().map(|c| Estimate {
+        utm_east: c.utm_east,
+        utm_north: c.utm_north,
+    });
+    Ok(Json(LocalizeResponse {
+        candidates,
+        estimate,
+        timings_ms: Timings {
+            decode: times.decode,
+            extract: times.extract,
+            matching: match_ms,
+            total,
+        },
+    })
+    .into_response())
+}
+
+#[derive(Serialize)]
+struct Status {
+    status: &'static str,
+}
+
+/// `GET /healthz`: the process answers.
+pub async fn healthz() -> Json<impl Serialize> {
+    Json(Status { status: "ok" })
+}
+
+/// `GET /readyz`: 200 once the model and database are loaded, 503 before and while draining.
+pub async fn readyz(State(st): State<AppState>) -> Result<Json<impl Serialize>, ApiError> {
+    st.service()?;
+    Ok(Json(Status { status: "ready" }))
+}
+
+/// Body of `GET /v1/info`.
+#[derive(Serialize)]
+pub struct InfoResponse {
+    /// Model and database facts.
+    #[serde(flatten)]
+    pub info: Info,
+    /// The request limits in force.
+    pub limits: Limits,
+}
+
+/// `GET /v1/info`: model, aggregator, descriptor dimension, database size, index type.
+pub async fn info(State(st): State<AppState>) -> Result<Json<InfoResponse>, ApiError> {
+    let svc: Arc<Service> = st.service()?;
+    let mut limits = st.config.limits.clone();
+    limits.max_concurrent = limits.concurrency();
+    Ok(Json(InfoResponse {
+        info: svc.info.clone(),
+        limits,
+    }))
+}
+
+/// `GET /metrics`: Prometheus text format.
+pub async fn metrics(State(st): State<AppState>) -> impl IntoResponse {
+    (
+        [(
+            header::CONTENT_TYPE,
+            "text/plain; version=0.0.4; charset=utf-8",
+        )],
+        st.metrics.render(),
+    )
+}
+
+/// Any path without a route: 404.
+pub async fn not_found(req: Request) -> ApiError {
+    let path: String = req.uri().path().chars().take(200).collect();
+    ApiError::new(
+        StatusCode::NOT_FOUND,
+        "not_found",
+        format!("no route for {path}; see openapi.yaml"),
+    )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn k_is_defaulted_capped_and_checked() {
+        let l = Limits::default();
+        assert_eq!(parse_k(None, &l).unwrap(), l.default_k);
+        assert_eq!(parse_k(Some("k=3"), &l).unwrap(), 3);
+        assert_eq!(parse_k(Some("k=100"), &l).unwrap(), 100);
+        for (q, code, needle) in [
+            ("k=0", "invalid_parameter", "between 1 and 100"),
+            ("k=101", "invalid_parameter", "maximum k of 100"),
+            ("k=-1", "invalid_parameter", "between 1 and 100"),
+            ("k=99999999999999999999999", "invalid_parameter", "between"),
+            ("k=", "invalid_parameter", "between"),
+            ("k=2&k=3", "invalid_parameter", "more than once"),
+            ("K=3", "unknown_parameter", "\"K\""),
+        ] {
+            let e = parse_k(Some(q), &l).unwrap_err();
+            assert_eq!((e.status, e.code), (StatusCode::BAD_REQUEST, code), "{q}");
+            assert!(e.message.contains(needle), "{q}: {}", e.message);
+        }
+    }
+
+    #[test]
+    fn content_types() {
+        let h = |v: &str| {
+            let mut m = HeaderMap::new();
+            m.insert(header::CONTENT_TYPE, v.parse().unwrap());
+            m
+        };
+        assert_eq!(body_kind(&h("image/JPEG")).unwrap(), BodyKind::Raw);
+        assert_eq!(
+            body_kind(&h("multipart/form-data; boundary=x")).unwrap(),
+            BodyKind::Multipart
+        );
+        let e = body_kind(&h("text/plain")).unwrap_err();
+        assert_eq!(e.status, StatusCode::UNSUPPORTED_MEDIA_TYPE);
+        assert!(body_kind(&HeaderMap::new()).is_err());
+    }
+}

@@ -1,0 +1,402 @@
+//! The retrieval service behind `vgloc serve`: axum on tokio, one model and one database
+//! loaded at start-up, `POST /localize` answering ranked geotagged candidates.
+//!
+//! - [`config`]: TOML, `VGLOC_*` variables and flags.
+//! - [`handlers`]: the routes; [`router`] lists them. A new endpoint (sequences, adding
+//!   images behind authentication) is one more `.route(...)` in [`router`] (or a merged
+//!   sub-router with its own auth layer) reusing [`handlers::read_image`],
+//!   [`AppState::run_blocking`] and [`errors::ApiError`].
+//! - [`limits`]: body limit, admission (429) and bounded concurrent extraction.
+//! - [`metrics`]: Prometheus series. [`service`]: the loaded model and database.
+//!
+//! The listener is bound before the model and database load, so `/healthz` answers at once
+//! and `/readyz` (and `/localize`) answer 503 until loading finishes.
+
+pub mod config;
+pub mod errors;
+pub mod handlers;
+pub mod limits;
+pub mod metrics;
+pub mod service;
+
+pub use config::ServerConfig;
+
+use anyhow::{Context, Result};
+use axum::extract::{DefaultBodyLimit, MatchedPath, Request, State};
+use axum::middleware::{self, Next};
+use axum::response::Response;
+use axum::routing::{get, post};
+use axum::Router;
+use errors::ApiError;
+use metrics::{GaugeGuard, Metrics};
+use service::Service;
+use std::future::Future;
+use std::net::SocketAddr;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, OnceLock};
+use std::time::Duration;
+
+/// Shared by every handler (cheap to clone).
+#[derive(Clone)]
+pub struct AppState(Arc<Shared>);
+
+/// The fields behind [`AppState`].
+pub struct Shared {
+    /// The configuration in force.
+    pub config: ServerConfig,
+    /// Prometheus series.
+    pub metrics: Metrics,
+    /// Admission and extraction slots.
+    pub backpressure: limits::Backpressure,
+    service: OnceLock<Arc<Service>>,
+    draining: AtomicBool,
+}
+
+impl std::ops::Deref for AppState {
+    type Target = Shared;
+    fn deref(&self) -> &Shared {
+        &self.0
+    }
+}
+
+impl AppState {
+    /// State for `config`, with nothing loaded yet.
+    pub fn new(config: ServerConfig) -> Self {
+        let backpressure =
+            limits::Backpressure::new(config.limits.concurrency(), config.limits.queue);
+        AppState(Arc::new(Shared {
+            config,
+            metrics: Metrics::new(),
+            backpressure,
+            service: OnceLock::new(),
+            draining: AtomicBool::new(false),
+        }))
+    }
+
+    /// The loaded service, or 503 while loading or draining.
+    pub fn service(&self) -> Result<Arc<Service>, ApiError> {
+        if self.draining.load(Ordering::Acquire) {
+            return Err(ApiError::not_ready("the server is shutting down"));
+        }
+        self.0
+            .service
+            .get()
+            .cloned()
+            .ok_or_else(|| ApiError::not_ready("the model and database are still loading"))
+    }
+
+    /// Installs the loaded service and publishes its gauges.
+    pub fn set_service(&self, svc: Service) {
+        let i = &svc.info;
+        let m = &self.metrics;
+        m.db_images.set(i.database_images as i64);
+        m.db_memory.set(i.database_memory_bytes as i64);
+        m.dim.set(i.descriptor_dim as i64);
+        m.info
+            .with_label_values(&[&i.model, &i.aggregator, &i.index_type, &i.version])
+            .set(1);
+        if self.0.service.set(Arc::new(svc)).is_ok() && !self.draining.load(Ordering::Acquire) {
+            m.ready.set(1);
+        }
+    }
+
+    /// Marks the server as draining: `/readyz` turns 503, in-flight requests go on.
+    pub fn begin_drain(&self) {
+        self.draining.store(true, Ordering::Release);
+        self.metrics.ready.set(0);
+    }
+
+    /// Runs CPU-heavy `f` on tokio's blocking pool, holding `permits` until it returns
+    /// (even if the request is cancelled or times out meanwhile, so the slot counts stay
+    /// true). A panic in `f` becomes a 500.
+    pub async fn run_blocking<T, P>(
+        &self,
+        permits: P,
+        f: impl FnOnce() -> Result<T, ApiError> + Send + 'static,
+    ) -> Result<T, ApiError>
+    where
+        T: Send + 'static,
+        P: Send + 'static,
+    {
+        tokio::task::spawn_blocking(move || {
+            let _held = permits;
+            f()
+        })
+        .await
+        .map_err(|e| ApiError::internal(format!("worker task failed: {e}")))?
+    }
+}
+
+/// Every route of the service (documented in `openapi.yaml`).
+pub const ROUTES: [(&str, &str); 5] = [
+    ("post", "/localize"),
+    ("get", "/healthz"),
+    ("get", "/readyz"),
+    ("get", "/metrics"),
+    ("get", "/v1/info"),
+];
+
+/// The router: routes, then the layers every route shares (metrics and JSON errors).
+pub fn router(state: AppState) -> Router {
+    let max_body = state.config.limits.max_body_bytes;
+    Router::new()
+        .route("/localize", post(handlers::localize))
+        .route("/healthz", get(handlers::healthz))
+        .route("/readyz", get(handlers::readyz))
+        .route("/metrics", get(handlers::metrics))
+        .route("/v1/info", get(handlers::info))
+        .fallback(handlers::not_found)
+        // Extractors such as Multipart apply this limit; `read_image` enforces the same one.
+        .layer(DefaultBodyLimit::max(max_body))
+        .layer(middleware::from_fn_with_state(state.clone(), observe))
+        .with_state(state)
+}
+
+/// Counts requests by route, method and status, tracks in-flight requests and turns any
+/// non-JSON error into the error envelope.
+async fn observe(State(st): State<AppState>, req: Request, next: Next) -> Response {
+    // The route template, not the raw path: unknown paths must not create new series.
+    let route = req
+        .extensions()
+        .get::<MatchedPath>()
+        .map_or_else(|| "unmatched".to_string(), |m| m.as_str().to_string());
+    let method: &'static str = match req.method().as_str() {
+        "GET" => "GET",
+        "POST" => "POST",
+        "PUT" => "PUT",
+        "DELETE" => "DELETE",
+        "HEAD" => "HEAD",
+        "OPTIONS" => "OPTIONS",
+        "PATCH" => "PATCH",
+        _ => "other",
+    };
+    let _in_flight = GaugeGuard::new(&st.metrics.in_flight);
+    let resp = errors::ensure_json(next.run(req).await).await;
+    st.metrics.count(&route, method, resp.status().as_u16());
+    resp
+}
+
+/// A bound, not yet running server.
+pub struct Server {
+    listener: std::net::TcpListener,
+    state: AppState,
+}
+
+impl Server {
+    /// Validates `config` and binds its address (port 0: any free port).
+    pub fn bind(config: ServerConfig) -> Result<Server> {
+        config.validate()?;
+        let addr = config.bind_addr()?;
+        let listener =
+            std::net::TcpListener::bind(addr).with_context(|| format!("binding {addr}"))?;
+        listener.set_nonblocking(true)?;
+        Ok(Server {
+            listener,
+            state: AppState::new(config),
+        })
+    }
+
+    /// The address actually bound.
+    pub fn local_addr(&self) -> SocketAddr {
+        self.listener
+            .local_addr()
+            .expect("a bound socket has an address")
+    }
+
+    /// The shared state.
+    pub fn state(&self) -> &AppState {
+        &self.state
+    }
+
+    /// Loads the model and database in the background and serves until `shutdown`
+    /// completes, then stops accepting and lets in-flight requests finish (for at most the
+    /// request timeout plus 5 s). Fails if loading fails.
+    pub async fn run(self, shutdown: impl Future<Output = ()> + Send + 'static) -> Result<()> {
+        let state = self.state.clone();
+        let listener = tokio::net::TcpListener::from_std(self.listener)?;
+        let (fail_tx, fail_rx) = tokio::sync::oneshot::channel::<anyhow::Error>();
+        let loader = {
+            let state = state.clone();
+            let cfg = state.config.clone();
+            tokio::task::spawn_blocking(move || {
+                let db = cfg.db.clone().expect("validated: db is set");
+                let t = std::time::Instant::now();
+                match Service::load(&db, cfg.model.as_deref()) {
+                    Ok(svc) => {
+                        tracing::info!(
+                            images = svc.info.database_images,
+                            dim = svc.info.descriptor_dim,
+                            model = %svc.info.model,
+                            secs = t.elapsed().as_secs_f32(),
+                            "model and database loaded; ready"
+                        );
+                        state.set_service(svc);
+                    }
+                    Err(e) => {
+                        let _ = fail_tx.send(e);
+                    }
+                }
+            })
+        };
+        let failure = Arc::new(std::sync::Mutex::new(None::<anyhow::Error>));
+        let drained = Arc::new(tokio::sync::Notify::new());
+        let stop = {
+            let (state, failure, drained) = (state.clone(), failure.clone(), drained.clone());
+            async move {
+                tokio::select! {
+                    _ = shutdown => tracing::info!("shutdown signal: finishing in-flight requests"),
+                    Ok(e) = fail_rx => {
+                        tracing::error!("start-up failed: {e:#}");
+                        *failure.lock().expect("not poisoned") = Some(e);
+                    }
+                }
+                state.begin_drain();
+                drained.notify_one();
+            }
+        };
+        let grace = state.config.limits.timeout() + Duration::from_secs(5);
+        let app = router(state.clone());
+        let serve = axum::serve(listener, app).with_graceful_shutdown(stop);
+        let deadline = async move {
+            drained.notified().await;
+            tokio::time::sleep(grace).await;
+        };
+        tokio::select! {
+            r = serve => r.context("serving")?,
+            _ = deadline => tracing::warn!(
+                in_flight = state.metrics.in_flight.get(),
+                "requests still running {} s after shutdown began; exiting anyway",
+                grace.as_secs()
+            ),
+        }
+        loader.abort();
+        if let Some(e) = failure.lock().expect("not poisoned").take() {
+            return Err(e);
+        }
+        Ok(())
+    }
+}
+
+/// Completes on SIGINT (Ctrl-C) or SIGTERM.
+pub async fn shutdown_signal() {
+    let ctrl_c = async {
+        let _ = tokio::signal::ctrl_c().await;
+    };
+    #[cfg(unix)]
+    let term = async {
+        match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+            Ok(mut s) => {
+                s.recv().await;
+            }
+            Err(_) => std::future::pending::<()>().await,
+        }
+    };
+    #[cfg(not(unix))]
+    let term = std::future::pending::<()>();
+    tokio::select! {
+        _ = ctrl_c => {},
+        _ = term => {},
+    }
+}
+
+thread_local! {
+    static LOG_GUARD: std::cell::RefCell<Option<tracing::dispatcher::DefaultGuard>> =
+        const { std::cell::RefCell::new(None) };
+}
+
+fn use_dispatch(d: &tracing::Dispatch) {
+    let guard = tracing::dispatcher::set_default(d);
+    LOG_GUARD.with(|g| *g.borrow_mut() = Some(guard));
+}
+
+/// Runs the service until SIGINT/SIGTERM. Prints `listening on http://ADDR` on stdout
+/// once bound. `log` (when given) becomes the log subscriber of the runtime's threads.
+pub fn run(config: ServerConfig, log: Option<tracing::Dispatch>) -> Result<()> {
+    if let Some(d) = &log {
+        use_dispatch(d);
+    }
+    let mut builder = tokio::runtime::Builder::new_multi_thread();
+    builder.enable_all().thread_name("vgloc-serve");
+    if let Some(d) = log {
+        builder.on_thread_start(move || use_dispatch(&d));
+    }
+    let rt = builder.build().context("starting the tokio runtime")?;
+    let server = Server::bind(config)?;
+    let addr = server.local_addr();
+    tracing::info!(%addr, "listening; loading the model and database");
+    {
+        use std::io::Write;
+        let mut out = std::io::stdout().lock();
+        writeln!(out, "listening on http://{addr}")?;
+        out.flush()?;
+    }
+    let result = rt.block_on(server.run(shutdown_signal()));
+    // Extractions of timed-out requests may still run; do not wait long for them.
+    rt.shutdown_timeout(Duration::from_secs(1));
+    tracing::info!("stopped");
+    result
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn call(agent: &ureq::Agent, method: &str, url: &str) -> (u16, serde_json::Value) {
+        let r = match method {
+            "GET" => agent.get(url).call(),
+            _ => agent
+                .post(url)
+                .header("Content-Type", "image/jpeg")
+                .send(&b"x"[..]),
+        };
+        let mut r = r.unwrap();
+        let v = serde_json::from_slice(&r.body_mut().read_to_vec().unwrap()).unwrap();
+        (r.status().as_u16(), v)
+    }
+
+    #[test]
+    fn not_ready_while_loading_and_while_draining() {
+        let cfg = ServerConfig {
+            bind: "127.0.0.1:0".into(),
+            db: Some("never-loaded.vgdb".into()),
+            ..Default::default()
+        };
+        let state = AppState::new(cfg);
+        let rt = tokio::runtime::Builder::new_multi_thread()
+            .worker_threads(1)
+            .enable_all()
+            .build()
+            .unwrap();
+        let listener = rt
+            .block_on(tokio::net::TcpListener::bind("127.0.0.1:0"))
+            .unwrap();
+        let addr = listener.local_addr().unwrap();
+        let app = router(state.clone());
+        rt.spawn(async move { axum::serve(listener, app).await });
+        let agent: ureq::Agent = ureq::Agent::config_builder()
+            .http_status_as_error(false)
+            .proxy(None)
+            .build()
+            .into();
+        let url = |p: &str| format!("http://{addr}{p}");
+        assert_eq!(call(&agent, "GET", &url("/healthz")).0, 200);
+        for (method, path) in [
+            ("GET", "/readyz"),
+            ("GET", "/v1/info"),
+            ("POST", "/localize"),
+        ] {
+            let (status, v) = call(&agent, method, &url(path));
+            assert_eq!(status, 503, "{path}");
+            assert_eq!(v["error"]["code"], "not_ready");
+            assert!(v["error"]["message"].as_str().unwrap().contains("loading"));
+        }
+        state.begin_drain();
+        let (status, v) = call(&agent, "GET", &url("/readyz"));
+        assert_eq!(status, 503);
+        assert!(v["error"]["message"]
+            .as_str()
+            .unwrap()
+            .contains("shutting down"));
+        assert_eq!(state.metrics.ready.get(), 0);
+    }
+}
