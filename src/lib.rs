@@ -15,5 +15,6 @@ pub mod index;
 pub mod model;
 pub mod query;
 pub mod rng;
+pub mod sequence;
 pub mod server;
 pub mod synth;

@@ -2,7 +2,8 @@
 
 use super::index::DatasetArgs;
 use crate::dataset::{load_images, Role};
-use crate::eval::run::{evaluate_with, EvalOptions, Evaluation};
+use crate::eval::run::{evaluate_with_method, EvalOptions, Evaluation};
+use crate::eval::test_time::{TestMethod, TestTimeOptions, DEFAULT_MAJORITY_WEIGHT};
 use crate::eval::{parse_recall_list, write_predictions, DEFAULT_THRESHOLD_M};
 use crate::index::{Database, SearchParams};
 use crate::query::Pipeline;
@@ -40,6 +41,13 @@ pub struct EvalArgs {
     /// Candidate list size of the HNSW search.
     #[arg(long, default_value_t = SearchParams::default().ef_search)]
     pub ef_search: usize,
+    /// Test-time method of the queries (thesis §4.7): hard_resize, single_query,
+    /// central_crop, five_crops, nearest_crop, majority_voting. The database is unaffected.
+    #[arg(long, default_value = "hard_resize")]
+    pub test_method: TestMethod,
+    /// Distance decrease per vote of majority_voting (DVGB's --majority_weight).
+    #[arg(long, default_value_t = DEFAULT_MAJORITY_WEIGHT)]
+    pub majority_weight: f32,
     #[command(flatten)]
     pub dataset: DatasetArgs,
 }
@@ -64,10 +72,17 @@ pub fn run(a: EvalArgs) -> Result<Evaluation> {
         nprobe: a.nprobe,
         ef_search: a.ef_search,
     };
-    let ev = evaluate_with(&db, &pipeline, &queries, &opts, &params)?;
-    print!("{}", ev.report.table());
+    if !(a.majority_weight.is_finite() && a.majority_weight >= 0.0) {
+        bail!("--majority-weight must be ≥ 0 (got {})", a.majority_weight);
+    }
+    let tt = TestTimeOptions {
+        method: a.test_method,
+        majority_weight: a.majority_weight,
+    };
+    let ev = evaluate_with_method(&db, &pipeline, &queries, &opts, &params, &tt)?;
+    print!("{}", ev.full().table());
     if let Some(path) = &a.json {
-        let text = serde_json::to_string_pretty(&ev.report)?;
+        let text = serde_json::to_string_pretty(&ev.full())?;
         std::fs::write(path, text + "\n").with_context(|| format!("writing {}", path.display()))?;
     }
     if let Some(path) = &a.predictions {

@@ -1,7 +1,12 @@
 //! Recall@N: the share of queries with at least one true positive (a database image within
 //! the distance threshold) among the first N retrieved, plus per-query predictions.
 
+pub mod cost;
+pub mod crops;
+pub mod describe;
+pub mod estimate;
 pub mod run;
+pub mod test_time;
 
 use crate::dataset::ImageRecord;
 use crate::index::Neighbor;
@@ -85,6 +90,40 @@ pub struct EvalReport {
     pub aggregator: String,
 }
 
+/// What `vgloc eval` adds to an [`EvalReport`]: the test method, localisation errors and
+/// costs. A separate struct (flattened into the same JSON object by [`FullReport`]) so that
+/// code building an `EvalReport` literal (the sequence evaluation) is unaffected.
+#[derive(Debug, Clone, Serialize)]
+pub struct MethodReport {
+    /// Test-time method of the queries (the database always uses `hard_resize`).
+    pub test_method: String,
+    /// Distance decrease per vote (`majority_voting` only).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub majority_weight: Option<f32>,
+    /// Localisation error of the top-1 and weighted position estimates.
+    pub localization: estimate::LocalizationReport,
+    /// Model FLOPs, parameters and size, and the database memory estimate.
+    pub cost: cost::CostReport,
+}
+
+/// An [`EvalReport`] and its [`MethodReport`] as one flat JSON object (`eval --json`).
+#[derive(Debug, Clone, Serialize)]
+pub struct FullReport<'a> {
+    /// Recall, sizes and timings.
+    #[serde(flatten)]
+    pub base: &'a EvalReport,
+    /// Test method, localisation and costs.
+    #[serde(flatten)]
+    pub method: &'a MethodReport,
+}
+
+impl FullReport<'_> {
+    /// Both tables, for terminals.
+    pub fn table(&self) -> String {
+        self.base.table() + &self.method.table(self.base)
+    }
+}
+
 impl EvalReport {
     /// A fixed-width table for terminals.
     pub fn table(&self) -> String {
@@ -117,6 +156,46 @@ impl EvalReport {
             self.extraction_ms_per_image,
             self.matching_ms_per_query,
             self.db_memory_bytes as f64 / 1e6
+        );
+        s
+    }
+}
+
+impl MethodReport {
+    /// Test method, localisation error and cost lines, after `base`'s table.
+    pub fn table(&self, base: &EvalReport) -> String {
+        let m = |v: Option<f64>| v.map_or("-".into(), |v| format!("{v:.1}"));
+        let l = &self.localization;
+        let c = &self.cost;
+        let mut s = format!("test method {}", self.test_method);
+        if let Some(w) = self.majority_weight {
+            s += &format!(" (weight {w})");
+        }
+        s += &format!(
+            "\nlocalisation error: top-1 median {} m, p90 {} m · weighted (top {}, {} m) median {} m, p90 {} m\n",
+            m(l.top1_median_m),
+            m(l.top1_p90_m),
+            l.weighted_k,
+            l.cluster_radius_m,
+            m(l.weighted_median_m),
+            m(l.weighted_p90_m)
+        );
+        let gf = |f: f64| format!("{:.2} GFLOPs", f / 1e9);
+        s += &format!(
+            "backbone at {}×{}: {} · {} params · {} MB · per query {} ({} backbone runs)\n",
+            c.input_size[0],
+            c.input_size[1],
+            c.backbone_flops.map_or("-".into(), |f| gf(f as f64)),
+            c.params
+                .map_or("-".into(), |p| format!("{:.2} M", p as f64 / 1e6)),
+            c.model_size_mb.map_or("-".into(), |v| format!("{v:.2}")),
+            c.query_flops_per_image.map_or("-".into(), gf),
+            c.backbone_runs_per_query
+        );
+        s += &format!(
+            "database memory {:.2} MB (N×d×4 estimate {:.2} MB)\n",
+            base.db_memory_bytes as f64 / 1e6,
+            c.db_memory_estimate_bytes as f64 / 1e6
         );
         s
     }

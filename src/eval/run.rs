@@ -1,13 +1,16 @@
 //! Evaluating a database against a query folder: describe queries, search, score.
 
-use super::{recall_at, EvalReport};
+use super::{recall_at, EvalReport, FullReport, MethodReport};
 use crate::dataset::{check_same_zone, positives_within, ImageRecord};
 use crate::index::{Database, Neighbor, SearchParams};
 use crate::query::extract::ExtractOptions;
 use crate::query::Pipeline;
 use anyhow::Result;
+use super::cost::cost_report;
+use super::describe::{describe_and_search, QueryDescriber};
+use super::estimate::{estimate, Candidate, LocalizationReport, DEFAULT_ESTIMATE_K};
+use super::test_time::{to_distance, TestMethod, TestTimeOptions};
 use std::path::PathBuf;
-use std::time::Instant;
 
 /// Evaluation settings.
 #[derive(Debug, Clone)]
@@ -28,6 +31,18 @@ pub struct Evaluation {
     pub results: Vec<Vec<Neighbor>>,
     /// Database positives of each query.
     pub positives: Vec<Vec<usize>>,
+    /// Test method, localisation errors and costs.
+    pub method: MethodReport,
+}
+
+impl Evaluation {
+    /// The report and the method report as one (for `--json` and the table).
+    pub fn full(&self) -> FullReport<'_> {
+        FullReport {
+            base: &self.report,
+            method: &self.method,
+        }
+    }
 }
 
 /// Describes `queries` with `pipeline`, searches `db` and computes Recall@N.
@@ -48,15 +63,23 @@ pub fn evaluate_with(
     opts: &EvalOptions,
     params: &SearchParams,
 ) -> Result<Evaluation> {
+    evaluate_with_method(db, pipeline, queries, opts, params, &TestTimeOptions::default())
+}
+
+/// As [`evaluate_with`], with a test-time method for the queries (thesis §4.7).
+pub fn evaluate_with_method(
+    db: &Database,
+    pipeline: &Pipeline,
+    queries: &[ImageRecord],
+    opts: &EvalOptions,
+    params: &SearchParams,
+    tt: &TestTimeOptions,
+) -> Result<Evaluation> {
     check_same_zone(db.meta.records.iter().chain(queries))?;
     let paths: Vec<PathBuf> = queries.iter().map(|r| r.path.clone()).collect();
-    let t0 = Instant::now();
-    let qdesc = pipeline.describe_paths(&paths, &opts.extract)?;
-    let extraction = t0.elapsed();
     let k = opts.recall_at.iter().copied().max().unwrap_or(1);
-    let t1 = Instant::now();
-    let results = db.search_with(&qdesc, k, params)?;
-    let matching = t1.elapsed();
+    let run = describe_and_search(db, pipeline, &paths, k, params, &opts.extract, tt)?;
+    let (results, extraction, matching) = (run.results, run.extraction, run.matching);
     let positives = positives_within(&db.meta.records, queries, opts.threshold_m);
     let preds: Vec<Vec<usize>> = results
         .iter()
@@ -93,9 +116,55 @@ pub fn evaluate_with(
                 .as_ref()
                 .map_or(String::new(), |p| format!(" + pca({})", p.out_dim)),
     };
+    let method = MethodReport {
+        test_method: tt.method.to_string(),
+        majority_weight: (tt.method == TestMethod::MajorityVoting).then_some(tt.majority_weight),
+        localization: localization(db, queries, &results, opts.threshold_m),
+        cost: cost_report(
+            pipeline.model_path(),
+            QueryDescriber::new(pipeline, tt.method).base_size(),
+            &run.runs,
+            queries.len(),
+            db.len(),
+            db.meta.dim,
+        ),
+    };
     Ok(Evaluation {
         report,
         results,
         positives,
+        method,
     })
+}
+
+/// Top-1 and weighted position errors of every query (cluster radius = the threshold).
+fn localization(
+    db: &Database,
+    queries: &[ImageRecord],
+    results: &[Vec<Neighbor>],
+    radius_m: f64,
+) -> LocalizationReport {
+    let metric = db.index().metric();
+    let pairs: Vec<_> = queries
+        .iter()
+        .zip(results)
+        .map(|(q, hits)| {
+            let shortlist: Vec<Candidate> = hits
+                .iter()
+                .map(|h| {
+                    let t = &db.meta.records[h.index].tag;
+                    Candidate {
+                        east: t.east,
+                        north: t.north,
+                        distance: to_distance(h.score, metric) as f64,
+                    }
+                })
+                .collect();
+            (
+                estimate(&shortlist, DEFAULT_ESTIMATE_K, radius_m),
+                (q.tag.east, q.tag.north),
+            )
+        })
+        .collect();
+    LocalizationReport::from_estimates(&pairs, DEFAULT_ESTIMATE_K, radius_m)
 }

@@ -101,7 +101,7 @@ impl Index {
         let seed = opts.seed;
         let coarse = match opts.spec {
             IndexSpec::IvfFlat { nlist } | IndexSpec::IvfPq { nlist, .. } => {
-                Some(Coarse::train_ivf(sample, dim, nlist, seed)?)
+                Some(Coarse::train_ivf(sample, dim, nlist, metric, seed)?)
             }
             IndexSpec::ImiPq { bits, .. } => Some(Coarse::train_imi(sample, dim, bits, seed)?),
             _ => None,

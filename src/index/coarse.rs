@@ -5,6 +5,9 @@
 
 use super::exact::{row_norms, scan};
 use super::pq::{KMEANS_ITERS, MAX_POINTS_PER_CENTROID};
+
+/// Lloyd iterations of the IVF quantizer (FAISS's `IndexIVF` sets `cp.niter = 10`).
+pub const IVF_KMEANS_ITERS: usize = 10;
 use super::Metric;
 use crate::aggregate::kmeans::kmeans;
 use crate::rng::Rng;
@@ -75,10 +78,28 @@ impl Coarse {
         }
     }
 
-    /// k-means with `nlist` centroids on `sample` (`n × dim`).
-    pub fn train_ivf(sample: &[f32], dim: usize, nlist: usize, seed: u64) -> Result<Self> {
+    /// k-means with `nlist` centroids on `sample` (`n × dim`), 10 iterations as FAISS's
+    /// `IndexIVF`. For inner product the centroids are normalised (FAISS's IVF uses
+    /// spherical k-means for IP): cells chosen by largest ⟨q, c⟩ are then the Voronoi cells
+    /// the k-means built, instead of being skewed towards long centroids.
+    pub fn train_ivf(
+        sample: &[f32],
+        dim: usize,
+        nlist: usize,
+        metric: Metric,
+        seed: u64,
+    ) -> Result<Self> {
         let s = training_sample(sample, dim, nlist, seed);
-        Ok(Self::ivf(dim, kmeans(&s, dim, nlist, KMEANS_ITERS, seed)?))
+        let mut c = kmeans(&s, dim, nlist, IVF_KMEANS_ITERS, seed)?;
+        if metric == Metric::InnerProduct {
+            for r in c.chunks_exact_mut(dim) {
+                let n = r.iter().map(|v| v * v).sum::<f32>().sqrt();
+                if n > 0.0 {
+                    r.iter_mut().for_each(|v| *v /= n);
+                }
+            }
+        }
+        Ok(Self::ivf(dim, c))
     }
 
     /// Two k-means of `2^bits` centroids on the halves of `sample`.
@@ -159,13 +180,27 @@ impl Coarse {
                         .flat_map(|r| r[i * h..(i + 1) * h].iter().copied())
                         .collect()
                 };
+                // Cells are ranked by L2 whatever the metric, as FAISS's MultiIndexQuantizer
+                // does: the half centroids come from L2 k-means and are not unit vectors.
                 // A cell among the nprobe best uses centroids among each half's nprobe best.
                 let per_half = nprobe.min(k);
-                let a = scan(&halves[0], &norms[0], h, &split(0), per_half, metric)?;
-                let b = scan(&halves[1], &norms[1], h, &split(1), per_half, metric)?;
+                let a = scan(&halves[0], &norms[0], h, &split(0), per_half, Metric::L2)?;
+                let b = scan(&halves[1], &norms[1], h, &split(1), per_half, Metric::L2)?;
                 Ok(a.iter()
                     .zip(&b)
-                    .map(|(a, b)| multi_sequence(a, b, nprobe, k as u32))
+                    .zip(queries.chunks_exact(*dim))
+                    .map(|((a, b), q)| {
+                        let mut cells = multi_sequence(a, b, nprobe, k as u32);
+                        if metric == Metric::InnerProduct {
+                            // −⟨q, c⟩ = (‖q − c‖² − ‖q‖² − ‖c‖²) / 2, the bias of the IP scan.
+                            let qn: f32 = q.iter().map(|v| v * v).sum();
+                            for c in &mut cells {
+                                let (i, j) = (c.1 as usize / k, c.1 as usize % k);
+                                c.0 = (c.0 - qn - norms[0][i] - norms[1][j]) / 2.0;
+                            }
+                        }
+                        cells
+                    })
                     .collect())
             }
         }
@@ -273,12 +308,17 @@ mod tests {
                     (d, l as u32)
                 })
                 .collect();
-            all.sort_by(|x, y| x.0.total_cmp(&y.0));
-            assert_eq!(
-                got.iter().map(|x| x.1).collect::<Vec<_>>(),
-                all[..10].iter().map(|x| x.1).collect::<Vec<_>>(),
-                "{metric:?}"
-            );
+            // Cells are ranked by L2 for both metrics...
+            if metric == Metric::L2 {
+                all.sort_by(|x, y| x.0.total_cmp(&y.0));
+                let want: Vec<u32> = all[..10].iter().map(|x| x.1).collect();
+                assert_eq!(got.iter().map(|x| x.1).collect::<Vec<_>>(), want);
+            }
+            // ...and carry their metric's distance.
+            for &(d, l) in &got {
+                let want = all.iter().find(|x| x.1 == l).unwrap().0;
+                assert!((want - d).abs() < 1e-4, "{metric:?}: {want} vs {d}");
+            }
         }
     }
 }

@@ -72,12 +72,19 @@ pub struct Pipeline {
     /// The configuration (stored with the database).
     pub config: PipelineConfig,
     backbone: Arc<dyn Backbone>,
+    /// The ONNX file the backbone was loaded from (for re-loading at another input size).
+    model_path: PathBuf,
 }
 
 impl Pipeline {
     /// Joins a backbone with a fitted configuration.
     pub fn new(config: PipelineConfig, backbone: Arc<dyn Backbone>) -> Self {
-        Pipeline { config, backbone }
+        let model_path = config.model.path.clone();
+        Pipeline {
+            config,
+            backbone,
+            model_path,
+        }
     }
 
     /// Loads the model named in `config` (or `model_override`), refusing a file whose hash
@@ -98,7 +105,39 @@ impl Pipeline {
                 config.model.sha256
             );
         }
-        Ok(Pipeline { config, backbone })
+        Ok(Pipeline {
+            config,
+            backbone,
+            model_path: path,
+        })
+    }
+
+    /// The ONNX file of the backbone (the `--model` override when one was given).
+    pub fn model_path(&self) -> &Path {
+        &self.model_path
+    }
+
+    /// The same pipeline with the backbone re-loaded for a `height × width` input (tract
+    /// compiles a plan per input shape). Used by test-time methods that feed queries at
+    /// another size than the database (single query, square crops). Refuses a model file
+    /// that changed since this pipeline was opened.
+    pub fn with_input_size(&self, height: usize, width: usize) -> Result<Pipeline> {
+        let mut card = self.config.model.card.clone();
+        card.preprocess.height = height;
+        card.preprocess.width = width;
+        let (backbone, sha) = load_backbone(&self.model_path, card)
+            .with_context(|| format!("loading the backbone at input size {height}×{width}"))?;
+        if sha != self.config.model.sha256 {
+            bail!(
+                "model {} changed since the pipeline was opened (sha256 {sha})",
+                self.model_path.display()
+            );
+        }
+        Ok(Pipeline {
+            config: self.config.clone(),
+            backbone,
+            model_path: self.model_path.clone(),
+        })
     }
 
     /// The backbone.

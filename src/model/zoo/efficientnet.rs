@@ -123,21 +123,22 @@ struct Block {
 
 fn blocks(sd: &StateDict) -> Result<Vec<Block>> {
     let shape = |k: &str| sd.get(k).map(|t| t.shape.clone());
+    let dim0 = |k: &str| sd.get(k).and_then(|t| t.shape.first().copied());
     let stem = shape("_conv_stem.weight")
         .context("state dict has no _conv_stem.weight: not an efficientnet_pytorch checkpoint")?;
-    let mut c_in = stem[0];
+    let mut c_in = stem.first().copied().unwrap_or_default();
     let mut out = Vec::new();
     while let Some(dw) = shape(&format!("_blocks.{}._depthwise_conv.weight", out.len())) {
         let i = out.len();
         let [c_mid, 1, kernel, k2] = dw[..] else {
             bail!("_blocks.{i}._depthwise_conv.weight has shape {dw:?}, expected [C, 1, k, k]")
         };
-        if kernel != k2 {
-            bail!("_blocks.{i}._depthwise_conv.weight has a non-square kernel {dw:?}");
+        if kernel != k2 || kernel == 0 || c_mid == 0 {
+            bail!("_blocks.{i}._depthwise_conv.weight has an empty or non-square kernel: {dw:?}");
         }
         let expand = sd.contains_key(&format!("_blocks.{i}._expand_conv.weight"));
         let proj_key = format!("_blocks.{i}._project_conv.weight");
-        let c_out = shape(&proj_key).with_context(|| format!("state dict has no {proj_key}"))?[0];
+        let c_out = dim0(&proj_key).with_context(|| format!("state dict has no {proj_key}"))?;
         if !expand && c_mid != c_in {
             bail!("block {i} has no expansion but {c_mid} depthwise channels for {c_in} inputs");
         }
@@ -304,20 +305,18 @@ pub fn build_efficientnet_lite(
             let c_last = blocks.last().map(|bl| bl.c_out).unwrap_or_default();
             let c_head = sd
                 .get("_conv_head.weight")
-                .map(|t| t.shape[0])
-                .context("state dict has no _conv_head.weight")?;
+                .and_then(|t| t.shape.first().copied());
+            let c_head = c_head.context("state dict has no _conv_head.weight")?;
             let conv = p.conv("_conv_head", c_head, c_last, 1, 1, false)?;
             let bn = p.bn("_bn1", c_head, BN_EPS)?;
             let y = b.conv_bn("_conv_head", &x, &conv, &bn, &ConvSpec::same(1, 1))?;
             x = b.relu6(&y);
-            (c_head, Some(32))
+            (c_head, stages.last().map(|s| s.stride))
         }
     };
     if cut == Cut::Logits {
-        let classes = sd
-            .get("_fc.weight")
-            .map(|t| t.shape[0])
-            .context("state dict has no _fc.weight")?;
+        let classes = sd.get("_fc.weight").and_then(|t| t.shape.first().copied());
+        let classes = classes.context("state dict has no _fc.weight")?;
         let (w, bias) = p.linear("_fc", classes, channels)?;
         let pooled = b.global_avg_pool(&x);
         let flat = b.flatten(&pooled);

@@ -276,7 +276,7 @@ impl<'a> Params<'a> {
         group: usize,
         bias: bool,
     ) -> Result<Conv2d> {
-        let shape = [out, inp / group, k, k];
+        let shape = [out, inp / group.max(1), k, k];
         if let Params::Random(rng) = self {
             let mut c = Conv2d::he(rng, out, inp, k, group);
             c.bias = bias.then(|| vec![0.0; out]);

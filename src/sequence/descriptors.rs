@@ -1,0 +1,469 @@
+//! Sequence descriptors from the frames' backbone outputs:
+//!
+//! - `seqvlad`: the pipeline's NetVLAD run once over the local features of all F frames
+//!   together (a 1×(F·H·W) map), so the soft assignments and residual sums cover every
+//!   location of the sequence; K·C dimensions for any F, and F = 1 is NetVLAD itself.
+//! - `cat`: the per-frame descriptors (any single-image aggregator) concatenated in frame
+//!   order, then L2-normalised; F·D dimensions, order-sensitive.
+//! - `mean`: the average of the per-frame descriptors, L2-normalised; D dimensions.
+//!
+//! NetVLAD is order-free in exact arithmetic, but its float sums over locations are not
+//! associative; SeqVLAD therefore concatenates the frames in a canonical order (by the bits
+//! of their feature maps), so that a reversed or shuffled sequence gives the very same bits.
+
+use super::windows::Sequences;
+use super::{SeqAggregator, SeqDatabase, SeqMeta};
+use crate::aggregate::{l2_normalize, Aggregator, AggregatorKind};
+use crate::dataset::check_same_zone;
+use crate::index::{Database, DbMeta};
+use crate::model::{BackboneOutput, FeatureMap, ModelCard, OutputKind};
+use crate::query::build::BuildOptions;
+use crate::query::extract::{for_each_output, ExtractOptions};
+use crate::query::{load_backbone, ModelRef, Pipeline, PipelineConfig};
+use crate::rng::Rng;
+use anyhow::{bail, ensure, Context, Result};
+use image::RgbImage;
+use std::cmp::Ordering;
+use std::path::{Path, PathBuf};
+
+/// Local features per image sampled to fit NetVLAD (as `query::build`, DVGB's 100).
+const NETVLAD_FEATURES_PER_IMAGE: usize = 100;
+
+/// What a sequence descriptor needs from one frame.
+#[derive(Debug, Clone, PartialEq)]
+pub enum FrameData {
+    /// The backbone's feature map (SeqVLAD).
+    Map(FeatureMap),
+    /// The frame's single-image descriptor (CAT, mean).
+    Descriptor(Vec<f32>),
+}
+
+/// Checks that `pipeline` can make `kind` descriptors.
+pub fn check_pipeline(pipeline: &Pipeline, kind: SeqAggregator) -> Result<()> {
+    if kind == SeqAggregator::Seqvlad {
+        ensure!(
+            pipeline.config.model.card.output == OutputKind::FeatureMap,
+            "seqvlad needs a model that outputs feature maps"
+        );
+        ensure!(
+            matches!(pipeline.config.aggregator, Some(Aggregator::Netvlad(_))),
+            "seqvlad runs the pipeline's NetVLAD over all frames: build with --aggregator netvlad (this pipeline has {})",
+            pipeline
+                .config
+                .aggregator
+                .as_ref()
+                .map_or("no aggregator".into(), |a| a.name())
+        );
+    }
+    Ok(())
+}
+
+/// Turns one backbone output into what `kind` keeps per frame.
+pub fn frame_data(
+    pipeline: &Pipeline,
+    kind: SeqAggregator,
+    out: BackboneOutput,
+) -> Result<FrameData> {
+    Ok(match (kind, out) {
+        (SeqAggregator::Seqvlad, BackboneOutput::FeatureMap(fm)) => FrameData::Map(fm),
+        (SeqAggregator::Seqvlad, BackboneOutput::Descriptor(_)) => {
+            bail!("seqvlad needs feature maps, but the model outputs descriptors")
+        }
+        (_, out) => FrameData::Descriptor(pipeline.finish(&out)?),
+    })
+}
+
+/// Runs the backbone over `paths` and keeps each frame's [`FrameData`].
+pub fn extract_frames(
+    pipeline: &Pipeline,
+    kind: SeqAggregator,
+    paths: &[PathBuf],
+    opts: &ExtractOptions,
+) -> Result<Vec<FrameData>> {
+    check_pipeline(pipeline, kind)?;
+    let mut out = Vec::with_capacity(paths.len());
+    for_each_output(pipeline.backbone().as_ref(), paths, opts, |_, o| {
+        out.push(frame_data(pipeline, kind, o)?);
+        Ok(())
+    })?;
+    Ok(out)
+}
+
+/// Total order of feature maps by shape, then by the bits of their values.
+fn bit_order(a: &FeatureMap, b: &FeatureMap) -> Ordering {
+    (a.channels, a.height, a.width)
+        .cmp(&(b.channels, b.height, b.width))
+        .then_with(|| {
+            a.data
+                .iter()
+                .map(|v| v.to_bits())
+                .cmp(b.data.iter().map(|v| v.to_bits()))
+        })
+}
+
+/// The 1×(ΣHW) map holding every location of `maps` (all with the same channels).
+pub fn concat_maps(maps: &[&FeatureMap]) -> Result<FeatureMap> {
+    ensure!(!maps.is_empty(), "a sequence needs at least one frame");
+    let c = maps[0].channels;
+    ensure!(
+        maps.iter().all(|m| m.channels == c),
+        "frames disagree on feature channels"
+    );
+    let total: usize = maps.iter().map(|m| m.locations()).sum();
+    let mut data = Vec::with_capacity(c * total);
+    for ch in 0..c {
+        for m in maps {
+            let hw = m.locations();
+            data.extend_from_slice(&m.data[ch * hw..(ch + 1) * hw]);
+        }
+    }
+    Ok(FeatureMap {
+        channels: c,
+        height: 1,
+        width: total,
+        data,
+    })
+}
+
+/// The descriptor of one sequence from its frames' data, in the given frame order.
+pub fn sequence_descriptor(
+    pipeline: &Pipeline,
+    kind: SeqAggregator,
+    frames: &[&FrameData],
+) -> Result<Vec<f32>> {
+    ensure!(!frames.is_empty(), "a sequence needs at least one frame");
+    match kind {
+        SeqAggregator::Seqvlad => {
+            let mut maps = frames
+                .iter()
+                .map(|f| match f {
+                    FrameData::Map(m) => Ok(m),
+                    FrameData::Descriptor(_) => bail!("seqvlad needs the frames' feature maps"),
+                })
+                .collect::<Result<Vec<_>>>()?;
+            maps.sort_by(|a, b| bit_order(a, b));
+            let all = concat_maps(&maps)?;
+            pipeline.finish(&BackboneOutput::FeatureMap(all))
+        }
+        SeqAggregator::Cat | SeqAggregator::Mean => {
+            let descs = frames
+                .iter()
+                .map(|f| match f {
+                    FrameData::Descriptor(d) => Ok(d.as_slice()),
+                    FrameData::Map(_) => bail!("{kind} needs the frames' descriptors"),
+                })
+                .collect::<Result<Vec<_>>>()?;
+            let d = descs[0].len();
+            ensure!(
+                descs.iter().all(|x| x.len() == d),
+                "frames disagree on descriptor size"
+            );
+            let mut v = if kind == SeqAggregator::Cat {
+                descs.concat()
+            } else {
+                let mut m = vec![0f32; d];
+                for x in &descs {
+                    m.iter_mut().zip(*x).for_each(|(a, b)| *a += b);
+                }
+                m
+            };
+            l2_normalize(&mut v);
+            Ok(v)
+        }
+    }
+}
+
+/// Describes a sequence of decoded frames (in the given order) with `pipeline`: the entry
+/// point for a service's `/localize-seq`.
+pub fn describe_sequence(
+    pipeline: &Pipeline,
+    kind: SeqAggregator,
+    frames: &[RgbImage],
+) -> Result<Vec<f32>> {
+    ensure!(!frames.is_empty(), "a sequence needs at least one frame");
+    check_pipeline(pipeline, kind)?;
+    let p = pipeline.backbone().preprocess();
+    let mut input = vec![0f32; p.input_len() * frames.len()];
+    for (slot, img) in input.chunks_exact_mut(p.input_len()).zip(frames) {
+        p.write_tensor(img, slot);
+    }
+    let data = pipeline
+        .backbone()
+        .run(&input, frames.len())?
+        .into_iter()
+        .map(|o| frame_data(pipeline, kind, o))
+        .collect::<Result<Vec<_>>>()?;
+    sequence_descriptor(pipeline, kind, &data.iter().collect::<Vec<_>>())
+}
+
+/// A 1×n feature map of the given locations of `fm` (as `query::build` keeps for fitting).
+fn keep_locations(fm: &FeatureMap, locs: &[usize]) -> FeatureMap {
+    let hw = fm.locations();
+    let mut data = Vec::with_capacity(fm.channels * locs.len());
+    for c in 0..fm.channels {
+        data.extend(locs.iter().map(|&l| fm.data[c * hw + l]));
+    }
+    FeatureMap {
+        channels: fm.channels,
+        height: 1,
+        width: locs.len(),
+        data,
+    }
+}
+
+/// Fits the per-frame aggregator exactly as `query::build::build_database` does on the same
+/// frames (same image and location draws), so that F = 1 reproduces single-image NetVLAD.
+fn fit_aggregator(
+    pipeline_backbone: &dyn crate::model::Backbone,
+    paths: &[PathBuf],
+    opts: &BuildOptions,
+) -> Result<Aggregator> {
+    let spec = &opts.aggregator;
+    let training = if spec.needs_training() {
+        let images = spec.sample_size.div_ceil(NETVLAD_FEATURES_PER_IMAGE).max(1);
+        let mut pick = Rng::new(spec.seed).sample_indices(paths.len(), images);
+        pick.sort_unstable();
+        let subset: Vec<PathBuf> = pick.iter().map(|&i| paths[i].clone()).collect();
+        let eo = ExtractOptions {
+            progress: "clustering".into(),
+            ..opts.extract.clone()
+        };
+        let mut rng = Rng::new(spec.seed ^ 0x5eed);
+        let mut maps = Vec::with_capacity(subset.len());
+        for_each_output(pipeline_backbone, &subset, &eo, |_, out| {
+            if let BackboneOutput::FeatureMap(fm) = out {
+                let locs = rng.sample_indices(fm.locations(), NETVLAD_FEATURES_PER_IMAGE);
+                maps.push(keep_locations(&fm, &locs));
+            }
+            Ok(())
+        })?;
+        maps
+    } else {
+        Vec::new()
+    };
+    spec.build(&training).context("fitting the aggregator")
+}
+
+/// Builds a sequence database: fits the per-frame aggregator on the frames (NetVLAD for
+/// `seqvlad`), describes every frame once, then every window; one database row per window,
+/// recorded by its centre frame, with the frames of each row in the [`SeqMeta`].
+pub fn build_sequence_database(
+    model_path: &Path,
+    card: ModelCard,
+    seqs: Sequences,
+    kind: SeqAggregator,
+    window: &super::WindowOptions,
+    opts: &BuildOptions,
+) -> Result<SeqDatabase> {
+    ensure!(
+        opts.pca_dim.is_none(),
+        "--pca is not supported with sequences yet"
+    );
+    if kind == SeqAggregator::Seqvlad {
+        ensure!(
+            opts.aggregator.kind == AggregatorKind::Netvlad,
+            "--seq-aggregator seqvlad needs --aggregator netvlad (got {})",
+            opts.aggregator.kind
+        );
+    }
+    check_same_zone(&seqs.frames)?;
+    let (backbone, sha256) = load_backbone(model_path, card.clone())?;
+    let paths: Vec<PathBuf> = seqs.frames.iter().map(|r| r.path.clone()).collect();
+    let aggregator = match card.output {
+        OutputKind::Descriptor => None,
+        OutputKind::FeatureMap => Some(fit_aggregator(backbone.as_ref(), &paths, opts)?),
+    };
+    let model = ModelRef {
+        path: std::fs::canonicalize(model_path).unwrap_or_else(|_| model_path.to_path_buf()),
+        sha256,
+        card,
+    };
+    let pipeline = Pipeline::new(
+        PipelineConfig {
+            model,
+            aggregator,
+            pca: None,
+        },
+        backbone,
+    );
+    let eo = ExtractOptions {
+        progress: "frames".into(),
+        ..opts.extract.clone()
+    };
+    let frames = extract_frames(&pipeline, kind, &paths, &eo)?;
+    let mut descriptors = Vec::new();
+    let mut dim = 0;
+    for w in &seqs.windows {
+        let d = sequence_descriptor(
+            &pipeline,
+            kind,
+            &w.iter().map(|&i| &frames[i]).collect::<Vec<_>>(),
+        )?;
+        dim = d.len();
+        descriptors.extend(d);
+    }
+    let records = (0..seqs.windows.len())
+        .map(|i| seqs.centre(i).clone())
+        .collect();
+    let meta = DbMeta {
+        vgloc_version: env!("CARGO_PKG_VERSION").to_string(),
+        pipeline: pipeline.config,
+        metric: opts.metric,
+        dim,
+        records,
+    };
+    let db = Database::new(meta, descriptors)?;
+    let seq = SeqMeta {
+        aggregator: kind,
+        window: window.clone(),
+        frames: seqs.frames,
+        sequences: seqs.windows,
+    };
+    Ok(SeqDatabase { db, seq })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::aggregate::NetVlad;
+    use crate::model::Backbone;
+
+    fn map(seed: u64, hw: (usize, usize)) -> FeatureMap {
+        let mut r = Rng::new(seed);
+        let n = 6 * hw.0 * hw.1;
+        FeatureMap::new(
+            6,
+            hw.0,
+            hw.1,
+            (0..n).map(|_| r.range_f32(-1.0, 1.0)).collect(),
+        )
+        .unwrap()
+    }
+
+    /// A pipeline around a fitted NetVLAD, with a backbone that is never run.
+    fn pipeline(agg: Aggregator) -> Pipeline {
+        struct Never(crate::model::Preprocess);
+        impl Backbone for Never {
+            fn preprocess(&self) -> &crate::model::Preprocess {
+                &self.0
+            }
+            fn run(&self, _: &[f32], _: usize) -> Result<Vec<BackboneOutput>> {
+                bail!("not run in this test")
+            }
+            fn name(&self) -> &str {
+                "never"
+            }
+        }
+        let card = ModelCard {
+            name: "none".into(),
+            preprocess: Default::default(),
+            output: OutputKind::FeatureMap,
+            channels: None,
+            stride: None,
+            provenance: None,
+            weights_sha256: None,
+        };
+        Pipeline::new(
+            PipelineConfig {
+                model: ModelRef {
+                    path: "none".into(),
+                    sha256: String::new(),
+                    card,
+                },
+                aggregator: Some(agg),
+                pca: None,
+            },
+            std::sync::Arc::new(Never(Default::default())),
+        )
+    }
+
+    fn vlad() -> NetVlad {
+        let maps: Vec<_> = (0..4).map(|s| map(s, (3, 4))).collect();
+        NetVlad::fit_maps(&maps, 4, 20, 1000, 1).unwrap()
+    }
+
+    #[test]
+    fn seqvlad_is_netvlad_over_all_locations_and_order_free_to_the_bit() {
+        let v = vlad();
+        let p = pipeline(Aggregator::Netvlad(v.clone()));
+        let frames: Vec<FrameData> = (10..13).map(|s| FrameData::Map(map(s, (3, 4)))).collect();
+        let refs: Vec<&FrameData> = frames.iter().collect();
+        let d = sequence_descriptor(&p, SeqAggregator::Seqvlad, &refs).unwrap();
+        assert_eq!(d.len(), 4 * 6);
+        // Same as NetVLAD's forward on the concatenated locations (up to float order).
+        let FrameData::Map(m0) = &frames[0] else {
+            unreachable!()
+        };
+        let direct = v
+            .forward(
+                &concat_maps(
+                    &refs
+                        .iter()
+                        .map(|f| match f {
+                            FrameData::Map(m) => m,
+                            _ => unreachable!(),
+                        })
+                        .collect::<Vec<_>>(),
+                )
+                .unwrap(),
+            )
+            .unwrap();
+        d.iter()
+            .zip(&direct)
+            .for_each(|(a, b)| assert!((a - b).abs() < 1e-5));
+        // F = 1 is NetVLAD, bit for bit.
+        let one = sequence_descriptor(&p, SeqAggregator::Seqvlad, &refs[..1]).unwrap();
+        assert_eq!(one, v.forward(m0).unwrap());
+        // Reversed and shuffled: identical bits.
+        let rev: Vec<&FrameData> = refs.iter().rev().copied().collect();
+        let shuf = vec![refs[1], refs[2], refs[0]];
+        assert_eq!(
+            sequence_descriptor(&p, SeqAggregator::Seqvlad, &rev).unwrap(),
+            d
+        );
+        assert_eq!(
+            sequence_descriptor(&p, SeqAggregator::Seqvlad, &shuf).unwrap(),
+            d
+        );
+        // Frames of another size still work (fixed K·C output).
+        let big = FrameData::Map(map(20, (5, 2)));
+        let mixed = sequence_descriptor(&p, SeqAggregator::Seqvlad, &[refs[0], &big]).unwrap();
+        assert_eq!(mixed.len(), 24);
+    }
+
+    #[test]
+    fn cat_keeps_order_and_mean_does_not() {
+        let p = pipeline(Aggregator::Mac {
+            l2: crate::aggregate::L2Mode::None,
+        });
+        let mut frames = Vec::new();
+        for s in 0..3u64 {
+            let mut v: Vec<f32> = (0..4)
+                .map(|i| (i as f32 + 1.0) * (s as f32 + 1.0) + s as f32)
+                .collect();
+            l2_normalize(&mut v);
+            frames.push(FrameData::Descriptor(v));
+        }
+        let refs: Vec<&FrameData> = frames.iter().collect();
+        let rev: Vec<&FrameData> = refs.iter().rev().copied().collect();
+        let cat = sequence_descriptor(&p, SeqAggregator::Cat, &refs).unwrap();
+        assert_eq!(cat.len(), 12);
+        let n: f32 = cat.iter().map(|x| x * x).sum();
+        assert!((n - 1.0).abs() < 1e-5);
+        assert_ne!(
+            sequence_descriptor(&p, SeqAggregator::Cat, &rev).unwrap(),
+            cat
+        );
+        let mean = sequence_descriptor(&p, SeqAggregator::Mean, &refs).unwrap();
+        assert_eq!(mean.len(), 4);
+        let mr = sequence_descriptor(&p, SeqAggregator::Mean, &rev).unwrap();
+        mean.iter()
+            .zip(&mr)
+            .for_each(|(a, b)| assert!((a - b).abs() < 1e-6));
+        // seqvlad on a non-NetVLAD pipeline is refused with the reason.
+        let e = check_pipeline(&p, SeqAggregator::Seqvlad)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("--aggregator netvlad"), "{e}");
+    }
+}

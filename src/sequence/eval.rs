@@ -1,0 +1,457 @@
+//! Evaluation of sequence retrieval (thesis §5.1):
+//!
+//! - `seq2seq`: query sequences against database sequences;
+//! - `im2seq`: single query images against database sequences;
+//! - `seq2im`: query sequences against a single-image database.
+//!
+//! A database row (sequence or image) is a positive for a query (sequence or image) when any
+//! of its frames is a positive of any query frame: within the distance threshold (25 m), or
+//! listed by a ground truth such as VPR-Bench's. `--order reverse|shuffle` reorders the
+//! frames of each query sequence before describing it, on the same database.
+
+use super::descriptors::{extract_frames, sequence_descriptor};
+use super::windows::{build_sequences, Sequences, WindowOptions};
+use super::{SeqAggregator, SeqMeta};
+use crate::dataset::{check_same_zone, positives_within, ImageRecord};
+use crate::eval::recall_at;
+use crate::index::{Database, SearchParams};
+use crate::query::extract::ExtractOptions;
+use crate::query::Pipeline;
+use crate::rng::Rng;
+use anyhow::{bail, ensure, Context, Result};
+use serde::Serialize;
+use std::collections::{BTreeMap, HashMap};
+use std::fmt;
+use std::path::PathBuf;
+use std::str::FromStr;
+use std::time::Instant;
+
+macro_rules! cli_enum {
+    ($(#[$m:meta])* $name:ident { $($(#[$vm:meta])* $var:ident = $s:literal,)+ }) => {
+        $(#[$m])*
+        #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+        pub enum $name { $($(#[$vm])* #[serde(rename = $s)] $var,)+ }
+        impl $name {
+            /// The CLI name.
+            pub fn as_str(self) -> &'static str { match self { $($name::$var => $s,)+ } }
+        }
+        impl fmt::Display for $name {
+            fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result { f.write_str(self.as_str()) }
+        }
+        impl FromStr for $name {
+            type Err = anyhow::Error;
+            fn from_str(s: &str) -> Result<Self> {
+                match s {
+                    $($s => Ok($name::$var),)+
+                    _ => bail!("unknown {} {s:?}: expected {}", stringify!($name).to_lowercase(), [$($s),+].join(", ")),
+                }
+            }
+        }
+    };
+}
+
+cli_enum! {
+    /// What is matched against what.
+    EvalMode {
+        /// Query sequences vs database sequences.
+        Seq2Seq = "seq2seq",
+        /// Single query images vs database sequences.
+        Im2Seq = "im2seq",
+        /// Query sequences vs single database images.
+        Seq2Im = "seq2im",
+    }
+}
+
+cli_enum! {
+    /// Frame order of the query sequences at evaluation.
+    Reorder {
+        /// As built.
+        Normal = "normal",
+        /// Last frame first.
+        Reverse = "reverse",
+        /// A seeded random permutation per sequence.
+        Shuffle = "shuffle",
+    }
+}
+
+/// Where the frame-level positives come from.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Truth {
+    /// Database frames within this many metres of the query frame.
+    Radius(f64),
+    /// Query file name → positive database file names (e.g. VPR-Bench's ground truth).
+    Lists(BTreeMap<String, Vec<String>>),
+}
+
+/// Evaluation settings.
+#[derive(Debug, Clone)]
+pub struct SeqEvalOptions {
+    /// What is matched against what.
+    pub mode: EvalMode,
+    /// Frame order of the query sequences.
+    pub order: Reorder,
+    /// Seed of `Reorder::Shuffle`.
+    pub seed: u64,
+    /// Frame-level positives.
+    pub truth: Truth,
+    /// N values of Recall@N.
+    pub recall_at: Vec<usize>,
+    /// Extraction of the query frames.
+    pub extract: ExtractOptions,
+    /// How query frames are cut into sequences (seq2seq, seq2im).
+    pub window: WindowOptions,
+    /// Sequence aggregator of the queries: for a sequence database it must be the
+    /// database's (`None`: take it); for seq2im it defaults to `seqvlad`.
+    pub aggregator: Option<SeqAggregator>,
+    /// Search knobs.
+    pub params: SearchParams,
+}
+
+/// The machine-readable result (`eval --json`). Its own type rather than
+/// [`crate::eval::EvalReport`], whose single-image fields do not all apply.
+#[derive(Debug, Clone, Serialize)]
+pub struct SeqEvalReport {
+    /// The mode.
+    pub mode: EvalMode,
+    /// Query frame order.
+    pub order: Reorder,
+    /// Sequence aggregator.
+    pub seq_aggregator: SeqAggregator,
+    /// Frames per query unit.
+    pub query_frames: usize,
+    /// Frames per database row.
+    pub database_frames: usize,
+    /// Recall@N in percent, keyed by N.
+    pub recall_at: BTreeMap<String, f64>,
+    /// Query sequences (or images, im2seq).
+    pub num_queries: usize,
+    /// Database rows (sequences, or images for seq2im).
+    pub num_database: usize,
+    /// Query units with no positive row.
+    pub queries_without_positives: usize,
+    /// Positive radius in metres; `None` when a ground-truth list decides.
+    pub threshold_m: Option<f64>,
+    /// Descriptor dimension.
+    pub descriptor_dim: usize,
+    /// Wall time of query description per query unit.
+    pub extraction_ms_per_query: f64,
+    /// Wall time of the search per query unit.
+    pub matching_ms_per_query: f64,
+    /// RAM held by the database index.
+    pub db_memory_bytes: usize,
+    /// Model name.
+    pub model: String,
+    /// Per-frame aggregator of the pipeline.
+    pub aggregator: String,
+}
+
+impl SeqEvalReport {
+    /// A fixed-width table for terminals.
+    pub fn table(&self) -> String {
+        let mut s = format!(
+            "{} · {} over {} · model {} · dim {}\n",
+            self.mode, self.seq_aggregator, self.aggregator, self.model, self.descriptor_dim
+        );
+        s +=
+            &format!(
+            "{} queries of {} frame(s) (order {}) vs {} database rows of {} frame(s), positives {}",
+            self.num_queries,
+            self.query_frames,
+            self.order,
+            self.num_database,
+            self.database_frames,
+            self.threshold_m
+                .map_or("from the ground truth lists".into(), |t| format!("within {t} m")),
+        );
+        if self.queries_without_positives > 0 {
+            s += &format!(" ({} queries have none)", self.queries_without_positives);
+        }
+        s += "\n";
+        let mut rows: Vec<(usize, f64)> = self
+            .recall_at
+            .iter()
+            .map(|(n, v)| (n.parse().unwrap_or(usize::MAX), *v))
+            .collect();
+        rows.sort_by_key(|r| r.0);
+        s += &rows
+            .iter()
+            .map(|(n, _)| format!("{:>7}", format!("R@{n}")))
+            .collect::<String>();
+        s += "\n";
+        s += &rows
+            .iter()
+            .map(|(_, v)| format!("{:>7}", format!("{v:.1}")))
+            .collect::<String>();
+        s += &format!(
+            "\nextraction {:.1} ms/query · matching {:.3} ms/query · database {:.2} MB\n",
+            self.extraction_ms_per_query,
+            self.matching_ms_per_query,
+            self.db_memory_bytes as f64 / 1e6
+        );
+        s
+    }
+}
+
+/// Everything an evaluation produced.
+#[derive(Debug, Clone)]
+pub struct SeqEvaluation {
+    /// Summary.
+    pub report: SeqEvalReport,
+    /// Ranked database rows of each query unit.
+    pub predictions: Vec<Vec<usize>>,
+    /// Positive database rows of each query unit (ascending).
+    pub positives: Vec<Vec<usize>>,
+    /// The query units (sequences, or one frame each for im2seq).
+    pub queries: Sequences,
+}
+
+/// Frame-level positives: for each query frame, the positive database frames (ascending).
+pub fn frame_positives(
+    db_frames: &[ImageRecord],
+    query_frames: &[ImageRecord],
+    truth: &Truth,
+) -> Result<Vec<Vec<usize>>> {
+    match truth {
+        Truth::Radius(r) => {
+            check_same_zone(db_frames.iter().chain(query_frames))?;
+            Ok(positives_within(db_frames, query_frames, *r))
+        }
+        Truth::Lists(lists) => {
+            let mut by_name: HashMap<String, usize> = HashMap::new();
+            for (i, f) in db_frames.iter().enumerate() {
+                let name = super::vprbench::file_name(&f.path);
+                if by_name.insert(name.clone(), i).is_some() {
+                    bail!("two database frames are named {name}: the ground truth's names are ambiguous");
+                }
+            }
+            query_frames
+                .iter()
+                .map(|q| {
+                    let name = super::vprbench::file_name(&q.path);
+                    let listed = lists
+                        .get(&name)
+                        .with_context(|| format!("query {name} is not in the ground truth"))?;
+                    // Listed frames the database does not hold (e.g. cut by windowing) are skipped.
+                    let mut v: Vec<usize> = listed
+                        .iter()
+                        .filter_map(|n| by_name.get(n).copied())
+                        .collect();
+                    v.sort_unstable();
+                    v.dedup();
+                    Ok(v)
+                })
+                .collect()
+        }
+    }
+}
+
+/// Unit-level positives: database row `r` is a positive of query unit `u` when a frame of
+/// `r` is a positive of a frame of `u`.
+pub fn unit_positives(
+    frame_pos: &[Vec<usize>],
+    query_units: &[Vec<usize>],
+    db_rows: &[Vec<usize>],
+    db_frames: usize,
+) -> Vec<Vec<usize>> {
+    let mut rows_of_frame: Vec<Vec<usize>> = vec![Vec::new(); db_frames];
+    for (r, frames) in db_rows.iter().enumerate() {
+        for &f in frames {
+            rows_of_frame[f].push(r);
+        }
+    }
+    query_units
+        .iter()
+        .map(|unit| {
+            let mut v: Vec<usize> = unit
+                .iter()
+                .flat_map(|&qf| &frame_pos[qf])
+                .flat_map(|&df| &rows_of_frame[df])
+                .copied()
+                .collect();
+            v.sort_unstable();
+            v.dedup();
+            v
+        })
+        .collect()
+}
+
+/// The frames of `unit` in the order `order` asks for (`index`: the unit's number, which
+/// seeds its shuffle).
+pub fn reorder(unit: &[usize], order: Reorder, seed: u64, index: usize) -> Vec<usize> {
+    let mut v = unit.to_vec();
+    match order {
+        Reorder::Normal => {}
+        Reorder::Reverse => v.reverse(),
+        Reorder::Shuffle => Rng::derive(seed, index as u64).shuffle(&mut v),
+    }
+    v
+}
+
+/// Describes the query units, searches `db` and scores them. `seq` is the database's
+/// [`SeqMeta`] (`None` for a single-image database, seq2im only).
+pub fn evaluate_sequences(
+    db: &Database,
+    seq: Option<&SeqMeta>,
+    pipeline: &Pipeline,
+    query_frames: Vec<ImageRecord>,
+    opts: &SeqEvalOptions,
+) -> Result<SeqEvaluation> {
+    let singles: Vec<Vec<usize>>;
+    let (db_frames, db_rows, kind): (&[ImageRecord], &[Vec<usize>], SeqAggregator) =
+        match (opts.mode, seq) {
+            (EvalMode::Seq2Seq | EvalMode::Im2Seq, Some(s)) => {
+                if let Some(k) = opts.aggregator.filter(|k| *k != s.aggregator) {
+                    bail!(
+                        "the database sequences are {} descriptors; queries cannot be described with {k}",
+                        s.aggregator
+                    );
+                }
+                (&s.frames, &s.sequences, s.aggregator)
+            }
+            (EvalMode::Seq2Seq | EvalMode::Im2Seq, None) => bail!(
+                "{} needs a sequence database (built with `vgloc index --seq-len F`); for a single-image database use --mode seq2im",
+                opts.mode
+            ),
+            (EvalMode::Seq2Im, None) => {
+                singles = (0..db.len()).map(|i| vec![i]).collect();
+                (
+                    &db.meta.records,
+                    &singles,
+                    opts.aggregator.unwrap_or(SeqAggregator::Seqvlad),
+                )
+            }
+            (EvalMode::Seq2Im, Some(_)) => bail!(
+                "seq2im matches query sequences against single images, but this database holds sequences: use --mode seq2seq"
+            ),
+        };
+    let db_f = db_rows.first().map_or(1, Vec::len);
+    let queries = match opts.mode {
+        EvalMode::Im2Seq => Sequences::singletons(query_frames),
+        _ => build_sequences(query_frames, &opts.window)?,
+    };
+    let qf = queries.windows.first().map_or(1, Vec::len);
+    if kind == SeqAggregator::Cat {
+        let single_db = if seq.is_some() { db_f } else { 1 };
+        ensure!(
+            qf == single_db,
+            "cat descriptors of {qf} query frames cannot be compared with cat descriptors of {single_db} database frames (dimensions differ): use seqvlad or mean, or the same sequence length"
+        );
+    }
+    let paths: Vec<PathBuf> = queries.frames.iter().map(|r| r.path.clone()).collect();
+    let t0 = Instant::now();
+    let frames = extract_frames(pipeline, kind, &paths, &opts.extract)?;
+    let mut qdesc = Vec::with_capacity(queries.windows.len() * db.meta.dim);
+    for (i, unit) in queries.windows.iter().enumerate() {
+        let order = reorder(unit, opts.order, opts.seed, i);
+        let d = sequence_descriptor(
+            pipeline,
+            kind,
+            &order.iter().map(|&f| &frames[f]).collect::<Vec<_>>(),
+        )?;
+        ensure!(
+            d.len() == db.meta.dim,
+            "query descriptors have {} dimensions, the database {}",
+            d.len(),
+            db.meta.dim
+        );
+        qdesc.extend(d);
+    }
+    let extraction = t0.elapsed();
+    let k = opts.recall_at.iter().copied().max().unwrap_or(1);
+    let t1 = Instant::now();
+    let results = db.search_with(&qdesc, k, &opts.params)?;
+    let matching = t1.elapsed();
+    let predictions: Vec<Vec<usize>> = results
+        .iter()
+        .map(|r| r.iter().map(|n| n.index).collect())
+        .collect();
+    let fpos = frame_positives(db_frames, &queries.frames, &opts.truth)?;
+    let positives = unit_positives(&fpos, &queries.windows, db_rows, db_frames.len());
+    let recalls = recall_at(&predictions, &positives, &opts.recall_at);
+    let nq = queries.windows.len().max(1) as f64;
+    let report = SeqEvalReport {
+        mode: opts.mode,
+        order: opts.order,
+        seq_aggregator: kind,
+        query_frames: qf,
+        database_frames: db_f,
+        recall_at: opts
+            .recall_at
+            .iter()
+            .zip(&recalls)
+            .map(|(n, r)| (n.to_string(), *r))
+            .collect(),
+        num_queries: queries.windows.len(),
+        num_database: db.len(),
+        queries_without_positives: positives.iter().filter(|p| p.is_empty()).count(),
+        threshold_m: match opts.truth {
+            Truth::Radius(r) => Some(r),
+            Truth::Lists(_) => None,
+        },
+        descriptor_dim: db.meta.dim,
+        extraction_ms_per_query: extraction.as_secs_f64() * 1e3 / nq,
+        matching_ms_per_query: matching.as_secs_f64() * 1e3 / nq,
+        db_memory_bytes: db.memory_bytes(),
+        model: db.meta.pipeline.model.card.name.clone(),
+        aggregator: db
+            .meta
+            .pipeline
+            .aggregator
+            .as_ref()
+            .map_or("none (model descriptor)".into(), |a| a.name()),
+    };
+    Ok(SeqEvaluation {
+        report,
+        predictions,
+        positives,
+        queries,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_sequence_is_positive_when_any_frame_pair_is() {
+        // Database frames 0..6 in rows of 3 (centres 1..4); query frame 0 sees db frame 5,
+        // query frame 1 sees nothing.
+        let rows: Vec<Vec<usize>> = (0..4).map(|c| vec![c, c + 1, c + 2]).collect();
+        let fpos = vec![vec![5], vec![]];
+        let pos = unit_positives(&fpos, &[vec![0, 1], vec![1]], &rows, 6);
+        assert_eq!(pos, vec![vec![3], vec![]]);
+        let pos = unit_positives(&[vec![2]], &[vec![0]], &rows, 6);
+        assert_eq!(pos, vec![vec![0, 1, 2]]);
+    }
+
+    #[test]
+    fn reorders_and_parses() {
+        assert_eq!(reorder(&[1, 2, 3], Reorder::Reverse, 0, 0), [3, 2, 1]);
+        let s = reorder(&[1, 2, 3, 4, 5, 6], Reorder::Shuffle, 7, 3);
+        assert_eq!(s, reorder(&[1, 2, 3, 4, 5, 6], Reorder::Shuffle, 7, 3));
+        let mut sorted = s.clone();
+        sorted.sort();
+        assert_eq!(sorted, [1, 2, 3, 4, 5, 6]);
+        assert_eq!("im2seq".parse::<EvalMode>().unwrap(), EvalMode::Im2Seq);
+        let e = "seq".parse::<EvalMode>().unwrap_err().to_string();
+        assert!(e.contains("seq2seq, im2seq, seq2im"), "{e}");
+        assert!("sideways".parse::<Reorder>().is_err());
+    }
+
+    #[test]
+    fn ground_truth_lists_map_by_file_name() {
+        let rec = |p: &str| ImageRecord {
+            path: p.into(),
+            tag: crate::dataset::GeoTag::parse_file_name("@0@0@.jpg").unwrap(),
+        };
+        let db = [rec("ref/0.jpg"), rec("ref/1.jpg"), rec("ref/2.jpg")];
+        let q = [rec("query/0.jpg")];
+        let lists = BTreeMap::from([("0.jpg".to_string(), vec!["2.jpg".into(), "9.jpg".into()])]);
+        let p = frame_positives(&db, &q, &Truth::Lists(lists)).unwrap();
+        assert_eq!(p, vec![vec![2]]);
+        let e = frame_positives(&db, &[rec("query/5.jpg")], &Truth::Lists(BTreeMap::new()))
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("5.jpg"), "{e}");
+    }
+}

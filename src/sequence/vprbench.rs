@@ -1,0 +1,550 @@
+//! The VPR-Bench dataset layout: `ROOT/ref/` (database frames), `ROOT/query/` (query
+//! frames), both named by frame number (`0000000.jpg`, not geotags), and
+//! `ROOT/ground_truth_new.npy`, a numpy object array of shape (Q, 2) whose rows are
+//! `(query_index, [positive ref indices])`, indices into the name-sorted folders.
+//!
+//! `np.save` writes an object array as the `.npy` header followed by a pickle of the whole
+//! array; [`read_ground_truth`] parses both with a small pickle machine that knows the opcodes
+//! numpy and Python lists/ints use (protocols 2–4), without Python.
+
+use crate::dataset::{list_images, GeoTag, ImageRecord};
+use anyhow::{bail, ensure, Context, Result};
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+/// The ground-truth file name of the layout.
+pub const GROUND_TRUTH: &str = "ground_truth_new.npy";
+
+/// A VPR-Bench dataset: frames in name order and the positive lists of the ground truth.
+#[derive(Debug, Clone)]
+pub struct VprBench {
+    /// `ref/` images, name-sorted; their tags are placeholders (position 0, 0).
+    pub refs: Vec<ImageRecord>,
+    /// `query/` images, name-sorted, placeholder tags.
+    pub queries: Vec<ImageRecord>,
+    /// For each query index, the ascending positive ref indices.
+    pub positives: Vec<Vec<usize>>,
+}
+
+/// Whether `dir` has the VPR-Bench layout (`ref/`, `query/` and the ground truth).
+pub fn is_vprbench(dir: &Path) -> bool {
+    dir.join("ref").is_dir() && dir.join("query").is_dir() && dir.join(GROUND_TRUTH).is_file()
+}
+
+/// Records with a placeholder position for frames whose names are not geotags.
+fn placeholder_records(dir: &Path) -> Result<Vec<ImageRecord>> {
+    let paths = list_images(dir)?;
+    ensure!(!paths.is_empty(), "no images in {}", dir.display());
+    Ok(paths
+        .into_iter()
+        .map(|path| ImageRecord {
+            path,
+            tag: GeoTag {
+                east: 0.0,
+                north: 0.0,
+                zone: None,
+                lat: None,
+                lon: None,
+                extra: Vec::new(),
+            },
+        })
+        .collect())
+}
+
+impl VprBench {
+    /// Reads `ROOT/ref`, `ROOT/query` and `ROOT/ground_truth_new.npy`, checking that every
+    /// index of the ground truth names an existing image.
+    pub fn load(root: &Path) -> Result<VprBench> {
+        ensure!(
+            is_vprbench(root),
+            "{} is not a VPR-Bench dataset (expected ref/, query/ and {GROUND_TRUTH})",
+            root.display()
+        );
+        let refs = placeholder_records(&root.join("ref"))?;
+        let queries = placeholder_records(&root.join("query"))?;
+        let gt_path = root.join(GROUND_TRUTH);
+        let rows = read_ground_truth(&gt_path)?;
+        let mut positives = vec![Vec::new(); queries.len()];
+        for (q, refs_of_q) in rows {
+            ensure!(
+                q < queries.len(),
+                "{}: query index {q} but query/ has {} images",
+                gt_path.display(),
+                queries.len()
+            );
+            for &r in &refs_of_q {
+                ensure!(
+                    r < refs.len(),
+                    "{}: query {q} lists ref {r} but ref/ has {} images",
+                    gt_path.display(),
+                    refs.len()
+                );
+            }
+            positives[q].extend(refs_of_q);
+        }
+        for p in &mut positives {
+            p.sort_unstable();
+            p.dedup();
+        }
+        Ok(VprBench {
+            refs,
+            queries,
+            positives,
+        })
+    }
+
+    /// The ground truth keyed by file name: query file name → positive ref file names.
+    pub fn by_name(&self) -> BTreeMap<String, Vec<String>> {
+        self.queries
+            .iter()
+            .zip(&self.positives)
+            .map(|(q, pos)| {
+                (
+                    file_name(&q.path),
+                    pos.iter().map(|&r| file_name(&self.refs[r].path)).collect(),
+                )
+            })
+            .collect()
+    }
+}
+
+/// The file name of `p` as a string (empty if none).
+pub(crate) fn file_name(p: &Path) -> String {
+    p.file_name()
+        .and_then(|n| n.to_str())
+        .unwrap_or_default()
+        .to_string()
+}
+
+/// Reads a VPR-Bench ground truth `.npy`: `(query_index, positive ref indices)` rows.
+pub fn read_ground_truth(path: &Path) -> Result<Vec<(usize, Vec<usize>)>> {
+    let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
+    parse_ground_truth(&bytes).with_context(|| format!("parsing {}", path.display()))
+}
+
+/// [`read_ground_truth`] on the file's bytes.
+pub fn parse_ground_truth(bytes: &[u8]) -> Result<Vec<(usize, Vec<usize>)>> {
+    let (descr, fortran, shape, body) = npy_header(bytes)?;
+    ensure!(
+        descr == "|O",
+        "expected a numpy object array (descr '|O'), got descr {descr:?}"
+    );
+    ensure!(!fortran, "Fortran-ordered object arrays are not supported");
+    let value = unpickle(body)?;
+    let (pshape, items) = ndarray_items(&value)?;
+    ensure!(
+        pshape == shape,
+        "the pickled array has shape {pshape:?} but the header says {shape:?}"
+    );
+    let rows = match shape.as_slice() {
+        [n, 2] => *n,
+        _ => bail!("expected shape (N, 2) of (query_index, positives) rows, got {shape:?}"),
+    };
+    ensure!(
+        items.len() == rows * 2,
+        "{} items for shape {shape:?}",
+        items.len()
+    );
+    let index = |v: &Val, row: usize| -> Result<usize> {
+        match v {
+            Val::Int(i) if *i >= 0 => Ok(*i as usize),
+            other => bail!("row {row}: expected a non-negative integer index, got {other:?}"),
+        }
+    };
+    items
+        .chunks_exact(2)
+        .enumerate()
+        .map(|(row, pair)| {
+            let q = index(&pair[0], row)?;
+            let pos = match &pair[1] {
+                Val::List(xs) | Val::Tuple(xs) => {
+                    xs.iter().map(|x| index(x, row)).collect::<Result<_>>()?
+                }
+                Val::Int(_) => vec![index(&pair[1], row)?],
+                other => bail!("row {row}: expected a list of ref indices, got {other:?}"),
+            };
+            Ok((q, pos))
+        })
+        .collect()
+}
+
+/// The `.npy` header: (descr, fortran_order, shape, bytes after the header).
+fn npy_header(b: &[u8]) -> Result<(String, bool, Vec<usize>, &[u8])> {
+    ensure!(
+        b.len() >= 10 && &b[..6] == b"\x93NUMPY",
+        "not a .npy file (bad magic)"
+    );
+    let (len, start) = match b[6] {
+        1 => (u16::from_le_bytes([b[8], b[9]]) as usize, 10),
+        2 | 3 => {
+            ensure!(b.len() >= 12, "truncated .npy header");
+            (u32::from_le_bytes([b[8], b[9], b[10], b[11]]) as usize, 12)
+        }
+        v => bail!(".npy format version {v} is not supported"),
+    };
+    ensure!(b.len() >= start + len, "truncated .npy header");
+    let header = std::str::from_utf8(&b[start..start + len]).context(".npy header is not text")?;
+    let value_of = |key: &str| -> Result<&str> {
+        let at = header
+            .find(&format!("'{key}'"))
+            .with_context(|| format!(".npy header has no '{key}': {header}"))?;
+        let rest = &header[at + key.len() + 2..];
+        let colon = rest.find(':').context("malformed .npy header")?;
+        Ok(rest[colon + 1..].trim_start())
+    };
+    let descr = value_of("descr")?;
+    let descr = descr
+        .strip_prefix('\'')
+        .and_then(|d| d.split('\'').next())
+        .context("malformed descr in .npy header")?
+        .to_string();
+    let fortran = value_of("fortran_order")?.starts_with("True");
+    let shape_text = value_of("shape")?;
+    let shape_text = shape_text
+        .strip_prefix('(')
+        .and_then(|s| s.split(')').next())
+        .context("malformed shape in .npy header")?;
+    let shape = shape_text
+        .split(',')
+        .map(str::trim)
+        .filter(|s| !s.is_empty())
+        .map(|s| s.parse::<usize>().context("malformed shape in .npy header"))
+        .collect::<Result<Vec<_>>>()?;
+    Ok((descr, fortran, shape, &b[start + len..]))
+}
+
+/// The values the pickle machine builds.
+#[derive(Debug, Clone, PartialEq)]
+enum Val {
+    None,
+    Bool(bool),
+    Int(i64),
+    Float(f64),
+    Bytes(Vec<u8>),
+    Str(String),
+    List(Vec<Val>),
+    Tuple(Vec<Val>),
+    Dict(Vec<(Val, Val)>),
+    Global(String, String),
+    /// `callable(*args)`, kept symbolic.
+    Reduce(Box<Val>, Box<Val>),
+    /// `obj.__setstate__(state)`, kept symbolic.
+    Build(Box<Val>, Box<Val>),
+    Mark,
+}
+
+/// The shape and flat items of a pickled `numpy.ndarray` of objects.
+fn ndarray_items(v: &Val) -> Result<(Vec<usize>, &[Val])> {
+    let Val::Build(obj, state) = v else {
+        bail!("the pickle is not a numpy array (no BUILD at the top)");
+    };
+    match obj.as_ref() {
+        Val::Reduce(f, _) if matches!(f.as_ref(), Val::Global(m, n) if m.starts_with("numpy") && n == "_reconstruct") =>
+            {}
+        other => bail!("the pickle is not a numpy array: {other:?}"),
+    }
+    // State: (version, shape, dtype, is_fortran, data).
+    let Val::Tuple(s) = state.as_ref() else {
+        bail!("unexpected numpy array state");
+    };
+    ensure!(
+        s.len() == 5,
+        "unexpected numpy array state of {} items",
+        s.len()
+    );
+    let shape = match &s[1] {
+        Val::Tuple(dims) => dims
+            .iter()
+            .map(|d| match d {
+                Val::Int(i) if *i >= 0 => Ok(*i as usize),
+                other => bail!("bad dimension {other:?}"),
+            })
+            .collect::<Result<Vec<_>>>()?,
+        other => bail!("bad array shape {other:?}"),
+    };
+    match &s[4] {
+        Val::List(items) => Ok((shape, items)),
+        other => bail!("the array data is not a list of objects: {other:?}"),
+    }
+}
+
+struct Reader<'a> {
+    b: &'a [u8],
+    at: usize,
+}
+
+impl<'a> Reader<'a> {
+    fn take(&mut self, n: usize) -> Result<&'a [u8]> {
+        ensure!(self.at + n <= self.b.len(), "pickle is truncated");
+        let s = &self.b[self.at..self.at + n];
+        self.at += n;
+        Ok(s)
+    }
+    fn u8(&mut self) -> Result<u8> {
+        Ok(self.take(1)?[0])
+    }
+    fn u32(&mut self) -> Result<u32> {
+        Ok(u32::from_le_bytes(self.take(4)?.try_into().expect("4")))
+    }
+    fn line(&mut self) -> Result<String> {
+        let rest = &self.b[self.at..];
+        let end = rest
+            .iter()
+            .position(|&c| c == b'\n')
+            .context("pickle is truncated (no newline)")?;
+        self.at += end + 1;
+        Ok(String::from_utf8_lossy(&rest[..end]).into_owned())
+    }
+}
+
+/// Runs the pickle in `b` and returns the value left by STOP.
+fn unpickle(b: &[u8]) -> Result<Val> {
+    let mut r = Reader { b, at: 0 };
+    let mut stack: Vec<Val> = Vec::new();
+    let mut memo: BTreeMap<u32, Val> = BTreeMap::new();
+    fn pop(stack: &mut Vec<Val>) -> Result<Val> {
+        stack.pop().context("pickle stack underflow")
+    }
+    fn pop_mark(stack: &mut Vec<Val>) -> Result<Vec<Val>> {
+        let m = stack
+            .iter()
+            .rposition(|v| *v == Val::Mark)
+            .context("pickle MARK missing")?;
+        let items = stack.split_off(m + 1);
+        stack.pop();
+        Ok(items)
+    }
+    fn extend(target: &mut Val, items: Vec<Val>) -> Result<()> {
+        match target {
+            Val::List(xs) => {
+                xs.extend(items);
+                Ok(())
+            }
+            other => bail!("APPEND to a non-list {other:?}"),
+        }
+    }
+    loop {
+        let op = r.u8()?;
+        match op {
+            0x80 => {
+                r.u8()?;
+            } // PROTO
+            0x95 => {
+                r.take(8)?;
+            } // FRAME
+            b'.' => return pop(&mut stack),
+            b'(' => stack.push(Val::Mark),
+            b'N' => stack.push(Val::None),
+            0x88 => stack.push(Val::Bool(true)),
+            0x89 => stack.push(Val::Bool(false)),
+            b'K' => stack.push(Val::Int(r.u8()? as i64)),
+            b'M' => {
+                let v = u16::from_le_bytes(r.take(2)?.try_into().expect("2"));
+                stack.push(Val::Int(v as i64));
+            }
+            b'J' => stack.push(Val::Int(r.u32()? as i32 as i64)),
+            0x8a => {
+                // LONG1: little-endian two's complement of n bytes.
+                let n = r.u8()? as usize;
+                let bytes = r.take(n)?;
+                ensure!(n <= 8, "integer too large for this reader");
+                let mut v: i64 = 0;
+                for (i, &byte) in bytes.iter().enumerate() {
+                    v |= (byte as i64) << (8 * i);
+                }
+                if n > 0 && n < 8 && bytes[n - 1] & 0x80 != 0 {
+                    v -= 1i64 << (8 * n);
+                }
+                stack.push(Val::Int(v));
+            }
+            b'G' => {
+                let v = f64::from_be_bytes(r.take(8)?.try_into().expect("8"));
+                stack.push(Val::Float(v));
+            }
+            b'U' | b'C' => {
+                let n = r.u8()? as usize;
+                stack.push(Val::Bytes(r.take(n)?.to_vec()));
+            }
+            b'T' | b'B' => {
+                let n = r.u32()? as usize;
+                stack.push(Val::Bytes(r.take(n)?.to_vec()));
+            }
+            0x8c => {
+                let n = r.u8()? as usize;
+                stack.push(Val::Str(String::from_utf8_lossy(r.take(n)?).into_owned()));
+            }
+            b'X' => {
+                let n = r.u32()? as usize;
+                stack.push(Val::Str(String::from_utf8_lossy(r.take(n)?).into_owned()));
+            }
+            b'c' => {
+                let module = r.line()?;
+                let name = r.line()?;
+                stack.push(Val::Global(module, name));
+            }
+            0x93 => {
+                let name = pop(&mut stack)?;
+                let module = pop(&mut stack)?;
+                match (module, name) {
+                    (Val::Str(m), Val::Str(n)) => stack.push(Val::Global(m, n)),
+                    other => bail!("STACK_GLOBAL on {other:?}"),
+                }
+            }
+            b'q' => {
+                let i = r.u8()? as u32;
+                memo.insert(i, stack.last().context("memo of empty stack")?.clone());
+            }
+            b'r' => {
+                let i = r.u32()?;
+                memo.insert(i, stack.last().context("memo of empty stack")?.clone());
+            }
+            0x94 => {
+                let i = memo.len() as u32;
+                memo.insert(i, stack.last().context("memo of empty stack")?.clone());
+            }
+            b'h' => {
+                let i = r.u8()? as u32;
+                stack.push(memo.get(&i).context("unknown memo key")?.clone());
+            }
+            b'j' => {
+                let i = r.u32()?;
+                stack.push(memo.get(&i).context("unknown memo key")?.clone());
+            }
+            b')' => stack.push(Val::Tuple(Vec::new())),
+            b']' => stack.push(Val::List(Vec::new())),
+            b'}' => stack.push(Val::Dict(Vec::new())),
+            0x85 => {
+                let a = pop(&mut stack)?;
+                stack.push(Val::Tuple(vec![a]));
+            }
+            0x86 => {
+                let b2 = pop(&mut stack)?;
+                let a = pop(&mut stack)?;
+                stack.push(Val::Tuple(vec![a, b2]));
+            }
+            0x87 => {
+                let c = pop(&mut stack)?;
+                let b2 = pop(&mut stack)?;
+                let a = pop(&mut stack)?;
+                stack.push(Val::Tuple(vec![a, b2, c]));
+            }
+            b't' => {
+                let items = pop_mark(&mut stack)?;
+                stack.push(Val::Tuple(items));
+            }
+            b'l' => {
+                let items = pop_mark(&mut stack)?;
+                stack.push(Val::List(items));
+            }
+            b'a' => {
+                let v = pop(&mut stack)?;
+                extend(stack.last_mut().context("APPEND on empty stack")?, vec![v])?;
+            }
+            b'e' => {
+                let items = pop_mark(&mut stack)?;
+                extend(stack.last_mut().context("APPENDS on empty stack")?, items)?;
+            }
+            b's' | b'u' => {
+                let items = if op == b's' {
+                    let v = pop(&mut stack)?;
+                    let k = pop(&mut stack)?;
+                    vec![k, v]
+                } else {
+                    pop_mark(&mut stack)?
+                };
+                match stack.last_mut() {
+                    Some(Val::Dict(d)) => {
+                        let mut it = items.into_iter();
+                        while let (Some(k), Some(v)) = (it.next(), it.next()) {
+                            d.push((k, v));
+                        }
+                    }
+                    other => bail!("SETITEM on a non-dict {other:?}"),
+                }
+            }
+            b'R' | 0x81 => {
+                let args = pop(&mut stack)?;
+                let f = pop(&mut stack)?;
+                stack.push(Val::Reduce(Box::new(f), Box::new(args)));
+            }
+            b'b' => {
+                let state = pop(&mut stack)?;
+                let obj = pop(&mut stack)?;
+                stack.push(Val::Build(Box::new(obj), Box::new(state)));
+            }
+            b'0' => {
+                pop(&mut stack)?;
+            }
+            other => bail!(
+                "pickle opcode 0x{other:02x} at byte {} is not supported by this reader",
+                r.at - 1
+            ),
+        }
+    }
+}
+
+/// The `query/` and `ref/` folders of a VPR-Bench root, for messages.
+pub fn folders(root: &Path) -> (PathBuf, PathBuf) {
+    (root.join("query"), root.join("ref"))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The bytes `np.save` writes for `np.array([[0, [0, 1]], [1, [1, 2, 300]]], dtype=object)`
+    /// (built by hand from the corridor file's opcodes, with a BININT2 for 300).
+    fn sample_npy() -> Vec<u8> {
+        let mut header = b"{'descr': '|O', 'fortran_order': False, 'shape': (2, 2), }".to_vec();
+        while (10 + header.len() + 1) % 64 != 0 {
+            header.push(b' ');
+        }
+        header.push(b'\n');
+        let mut b = b"\x93NUMPY\x01\x00".to_vec();
+        b.extend((header.len() as u16).to_le_bytes());
+        b.extend(header);
+        b.extend_from_slice(
+            b"\x80\x02cnumpy.core.multiarray\n_reconstruct\nq\x01cnumpy\nndarray\nq\x02K\x00\x85U\x01b\x87Rq\x03(K\x01K\x02K\x02\x86cnumpy\ndtype\nq\x04U\x02O8K\x00K\x01\x87Rq\x05(K\x03U\x01|NNNJ\xff\xff\xff\xffJ\xff\xff\xff\xffK?tb\x89]q\x06(K\x00]q\x07(K\x00K\x01eK\x01]q\x08(K\x01K\x02M\x2c\x01eetb.",
+        );
+        b
+    }
+
+    #[test]
+    fn parses_an_object_array_of_positive_lists() {
+        let rows = parse_ground_truth(&sample_npy()).unwrap();
+        assert_eq!(rows, vec![(0, vec![0, 1]), (1, vec![1, 2, 300])]);
+    }
+
+    #[test]
+    fn refuses_other_arrays_and_truncation() {
+        let mut b = sample_npy();
+        let e = parse_ground_truth(&b[..b.len() - 5])
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("truncated"), "{e}");
+        let at = b.windows(4).position(|w| w == b"'|O'").unwrap();
+        b[at + 2] = b'f';
+        let e = parse_ground_truth(&b).unwrap_err().to_string();
+        assert!(e.contains("object array"), "{e}");
+        assert!(parse_ground_truth(b"hello")
+            .unwrap_err()
+            .to_string()
+            .contains("magic"));
+    }
+
+    #[test]
+    fn reads_the_corridor_ground_truth_when_present() {
+        let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/data/corridor");
+        if !is_vprbench(&root) {
+            eprintln!("SKIP: {} is absent", root.display());
+            return;
+        }
+        let d = VprBench::load(&root).unwrap();
+        assert_eq!((d.refs.len(), d.queries.len()), (111, 111));
+        // Positives are the refs within ±2 frames of the query index.
+        for (q, pos) in d.positives.iter().enumerate() {
+            let want: Vec<usize> = (q.saturating_sub(2)..=(q + 2).min(110)).collect();
+            assert_eq!(pos, &want, "query {q}");
+        }
+    }
+}
