@@ -17,6 +17,8 @@ const FAISS_SCRIPT: &str = include_str!("../../bench/faiss_bench.py");
 pub enum BenchCommand {
     /// Index types on .npy descriptors: QPS, recall of the exact top-k, build time, memory.
     Index(BenchIndexArgs),
+    /// A grid (TOML) of models × aggregators × PCA × test methods × datasets → JSON, CSV, Markdown.
+    Run(super::bench_run::BenchRunArgs),
 }
 
 /// `vgloc bench index` arguments (worker threads: the global `--threads`).
@@ -77,6 +79,7 @@ pub struct BenchIndexArgs {
 pub fn run(c: BenchCommand) -> Result<()> {
     match c {
         BenchCommand::Index(a) => run_index(a).map(|_| ()),
+        BenchCommand::Run(a) => super::bench_run::run(a),
     }
 }
 

@@ -50,6 +50,8 @@ pub struct EvalArgs {
     pub majority_weight: f32,
     #[command(flatten)]
     pub dataset: DatasetArgs,
+    #[command(flatten)]
+    pub seq: super::seq::SeqEvalArgs,
 }
 
 /// Runs `vgloc eval`, printing the table on stdout.
@@ -59,6 +61,9 @@ pub fn run(a: EvalArgs) -> Result<Evaluation> {
             "--threshold must be a positive number of metres (got {})",
             a.threshold
         );
+    }
+    if !(a.majority_weight.is_finite() && a.majority_weight >= 0.0) {
+        bail!("--majority-weight must be ≥ 0 (got {})", a.majority_weight);
     }
     let opts = EvalOptions {
         threshold_m: a.threshold,
@@ -72,9 +77,6 @@ pub fn run(a: EvalArgs) -> Result<Evaluation> {
         nprobe: a.nprobe,
         ef_search: a.ef_search,
     };
-    if !(a.majority_weight.is_finite() && a.majority_weight >= 0.0) {
-        bail!("--majority-weight must be ≥ 0 (got {})", a.majority_weight);
-    }
     let tt = TestTimeOptions {
         method: a.test_method,
         majority_weight: a.majority_weight,

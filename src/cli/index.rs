@@ -191,10 +191,15 @@ pub struct IndexArgs {
     /// Split the database into S shards searched in parallel.
     #[arg(long, default_value_t = 1, value_name = "S")]
     pub shards: usize,
+    #[command(flatten)]
+    pub seq: super::seq::SeqIndexArgs,
 }
 
 /// Runs `vgloc index`.
 pub fn run(a: IndexArgs) -> Result<Database> {
+    if a.seq.wanted()? {
+        return super::seq::run_index(a);
+    }
     // Parsed before any image is described, so that a typo fails at once.
     let index = IndexOptions {
         spec: a.index.parse::<IndexSpec>()?,
@@ -215,7 +220,7 @@ pub fn run(a: IndexArgs) -> Result<Database> {
     db.save(&a.out)
         .with_context(|| format!("saving {}", a.out.display()))?;
     eprintln!(
-        "indexed {} images (dim {}, {} × {} shards, {:.2} MB) in {:.1} s → {}",
+        "indexed {} images (dim {}, index {}, {} shard(s), {:.2} MB) in {:.1} s → {}",
         db.len(),
         db.meta.dim,
         db.index_type(),

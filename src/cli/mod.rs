@@ -2,12 +2,14 @@
 //! groups of flags (model preprocessing, extraction) are flattened structs, not a global bag.
 
 mod bench;
+mod bench_run;
 mod bench_report;
 mod db;
 mod demo;
 mod eval;
 mod index;
 pub mod models;
+mod seq;
 mod serve;
 mod synth;
 
@@ -82,6 +84,7 @@ pub fn main() -> Result<()> {
     match cli.command {
         Command::Synth(a) => synth::run(a),
         Command::Index(a) => index::run(a).map(|_| ()),
+        Command::Eval(a) if seq::is_seq_eval(&a) => seq::run_eval(a),
         Command::Eval(a) => eval::run(a).map(|_| ()),
         Command::Demo(a) => demo::run(a),
         Command::Models(c) => models::run(c),

@@ -143,7 +143,9 @@ mod tests {
         // With k = 5 the (0,20) candidate joins: east 10/7, north 4·20/7.
         let e = estimate(&list, 5, 25.0).unwrap();
         assert_eq!(e.support, 3);
-        assert!((e.weighted.0 - 10.0 / 7.0).abs() < 1e-4 && (e.weighted.1 - 80.0 / 7.0).abs() < 1e-4);
+        assert!(
+            (e.weighted.0 - 10.0 / 7.0).abs() < 1e-4 && (e.weighted.1 - 80.0 / 7.0).abs() < 1e-4
+        );
         assert!(estimate(&[], 5, 25.0).is_none());
     }
 

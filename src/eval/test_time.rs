@@ -137,7 +137,11 @@ pub fn from_distance(distance: f32, metric: Metric) -> f32 {
 
 /// Sorts `(distance, crop, rank, neighbour)` entries by distance (ties: crop, then rank),
 /// keeps the first entry of each database image and returns the best `k`.
-fn unique_best(mut all: Vec<(f32, usize, usize, usize)>, k: usize, metric: Metric) -> Vec<Neighbor> {
+fn unique_best(
+    mut all: Vec<(f32, usize, usize, usize)>,
+    k: usize,
+    metric: Metric,
+) -> Vec<Neighbor> {
     all.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)).then(a.2.cmp(&b.2)));
     let mut seen = std::collections::HashSet::new();
     all.into_iter()
@@ -265,7 +269,10 @@ mod tests {
         assert_eq!(ids(&r), vec![2, 4, 7]);
         assert_eq!(r[0].score, 0.20);
         // k = 4 ≠ 20 and a list length of 3: no reshape assumption.
-        assert_eq!(ids(&nearest_crop(&crops_a(), 4, Metric::L2)), vec![2, 4, 7, 1]);
+        assert_eq!(
+            ids(&nearest_crop(&crops_a(), 4, Metric::L2)),
+            vec![2, 4, 7, 1]
+        );
         assert_eq!(nearest_crop(&crops_a(), 50, Metric::L2).len(), 5);
         assert!(nearest_crop(&[], 3, Metric::L2).is_empty());
     }
@@ -298,9 +305,15 @@ mod tests {
         for (n, want) in r.iter().zip([0.04, 0.19, 0.36]) {
             assert!((n.score - want).abs() < 1e-5, "{r:?}");
         }
-        assert_eq!(ids(&majority_voting(&lists, 5, 0.1, Metric::L2)), vec![7, 4, 2, 1, 9]);
+        assert_eq!(
+            ids(&majority_voting(&lists, 5, 0.1, Metric::L2)),
+            vec![7, 4, 2, 1, 9]
+        );
         // No weight: the nearest-crop ranking.
-        assert_eq!(ids(&majority_voting(&lists, 3, 0.0, Metric::L2)), vec![4, 7, 2]);
+        assert_eq!(
+            ids(&majority_voting(&lists, 3, 0.0, Metric::L2)),
+            vec![4, 7, 2]
+        );
         assert_eq!(ids(&nearest_crop(&lists, 3, Metric::L2)), vec![4, 7, 2]);
     }
 
@@ -347,8 +360,14 @@ mod tests {
         for m in TestMethod::ALL {
             assert_eq!(m.name().parse::<TestMethod>().unwrap(), m);
         }
-        assert_eq!("maj_voting".parse::<TestMethod>().unwrap(), TestMethod::MajorityVoting);
-        assert_eq!("five-crops".parse::<TestMethod>().unwrap(), TestMethod::FiveCrops);
+        assert_eq!(
+            "maj_voting".parse::<TestMethod>().unwrap(),
+            TestMethod::MajorityVoting
+        );
+        assert_eq!(
+            "five-crops".parse::<TestMethod>().unwrap(),
+            TestMethod::FiveCrops
+        );
         let e = "ten_crops".parse::<TestMethod>().unwrap_err().to_string();
         assert!(e.contains("majority_voting"), "{e}");
     }

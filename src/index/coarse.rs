@@ -8,6 +8,9 @@ use super::pq::{KMEANS_ITERS, MAX_POINTS_PER_CENTROID};
 
 /// Lloyd iterations of the IVF quantizer (FAISS's `IndexIVF` sets `cp.niter = 10`).
 pub const IVF_KMEANS_ITERS: usize = 10;
+/// Of those, spherical ones for inner product (FAISS's IP IVF runs spherical k-means; the
+/// crate's k-means is Euclidean, so it runs the first iterations).
+const SPHERICAL_STEPS: usize = 6;
 use super::Metric;
 use crate::aggregate::kmeans::kmeans;
 use crate::rng::Rng;
@@ -90,14 +93,15 @@ impl Coarse {
         seed: u64,
     ) -> Result<Self> {
         let s = training_sample(sample, dim, nlist, seed);
-        let mut c = kmeans(&s, dim, nlist, IVF_KMEANS_ITERS, seed)?;
-        if metric == Metric::InnerProduct {
-            for r in c.chunks_exact_mut(dim) {
-                let n = r.iter().map(|v| v * v).sum::<f32>().sqrt();
-                if n > 0.0 {
-                    r.iter_mut().for_each(|v| *v /= n);
-                }
-            }
+        if metric == Metric::L2 {
+            return Ok(Self::ivf(dim, kmeans(&s, dim, nlist, IVF_KMEANS_ITERS, seed)?));
+        }
+        // IP: L2 k-means gives the start, spherical steps make the cells the IP-Voronoi
+        // cells of unit centroids (10 iterations in all, like FAISS).
+        let mut c = kmeans(&s, dim, nlist, IVF_KMEANS_ITERS - SPHERICAL_STEPS, seed)?;
+        normalize_rows(&mut c, dim);
+        for _ in 0..SPHERICAL_STEPS {
+            spherical_step(&s, dim, &mut c)?;
         }
         Ok(Self::ivf(dim, c))
     }
@@ -217,6 +221,35 @@ impl Coarse {
             }
         }
     }
+}
+
+fn normalize_rows(c: &mut [f32], dim: usize) {
+    for r in c.chunks_exact_mut(dim) {
+        let n = r.iter().map(|v| v * v).sum::<f32>().sqrt();
+        if n > 0.0 {
+            r.iter_mut().for_each(|v| *v /= n);
+        }
+    }
+}
+
+/// One Lloyd step of spherical k-means: assign by largest ⟨x, c⟩, average, normalise.
+fn spherical_step(x: &[f32], dim: usize, c: &mut [f32]) -> Result<()> {
+    let labels = scan(c, &[], dim, x, 1, Metric::InnerProduct)?;
+    let k = c.len() / dim;
+    let mut sums = vec![0f64; k * dim];
+    let mut counts = vec![0usize; k];
+    for (r, l) in x.chunks_exact(dim).zip(&labels) {
+        let j = l[0].1 as usize;
+        counts[j] += 1;
+        sums[j * dim..(j + 1) * dim].iter_mut().zip(r).for_each(|(s, &v)| *s += f64::from(v));
+    }
+    for j in (0..k).filter(|&j| counts[j] > 0) {
+        for (o, &s) in c[j * dim..(j + 1) * dim].iter_mut().zip(&sums[j * dim..(j + 1) * dim]) {
+            *o = s as f32;
+        }
+    }
+    normalize_rows(c, dim);
+    Ok(())
 }
 
 /// The `n` smallest sums `a[i] + b[j]` of two sorted lists, as cells `i·k + j` (ids are

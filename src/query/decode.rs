@@ -66,6 +66,11 @@ pub fn decode_image(bytes: &[u8], max_pixels: u64) -> Result<RgbImage, DecodeErr
             max: max_pixels,
         });
     }
+    if format == image::ImageFormat::Jpeg && !jpeg_is_complete(bytes) {
+        return Err(DecodeError::Corrupt(
+            "the JPEG data ends before its end-of-image marker (truncated file or upload?)".into(),
+        ));
+    }
     let mut r = reader()?;
     let mut limits = Limits::default();
     // RGBA16 is the widest decode buffer: 8 bytes per pixel, plus codec working memory.
@@ -75,6 +80,55 @@ pub fn decode_image(bytes: &[u8], max_pixels: u64) -> Result<RgbImage, DecodeErr
         .decode()
         .map_err(|e| DecodeError::Corrupt(e.to_string()))?;
     Ok(img.into_rgb8())
+}
+
+/// False for JPEG data that ends before its end-of-image marker. The JPEG decoder fills a
+/// truncated scan with grey instead of failing, and a client whose upload was cut must
+/// hear so rather than get candidates for half an image. Walks the marker segments (an
+/// EXIF thumbnail's own end marker sits inside a skipped segment), then each scan's
+/// entropy-coded data up to the next marker. Anything that is not JPEG passes.
+fn jpeg_is_complete(b: &[u8]) -> bool {
+    if !b.starts_with(&[0xFF, 0xD8]) {
+        return true;
+    }
+    let mut i = 2;
+    loop {
+        // Like libjpeg, skip stray bytes and fill bytes up to the marker code.
+        while i < b.len() && b[i] != 0xFF {
+            i += 1;
+        }
+        while i < b.len() && b[i] == 0xFF {
+            i += 1;
+        }
+        let Some(&marker) = b.get(i) else {
+            return false;
+        };
+        i += 1;
+        match marker {
+            0xD9 => return true,
+            0x01 | 0xD0..=0xD7 => continue,
+            _ => {}
+        }
+        let Some(len) = b
+            .get(i..i + 2)
+            .map(|l| u16::from_be_bytes([l[0], l[1]]) as usize)
+        else {
+            return false;
+        };
+        i += len;
+        if marker == 0xDA {
+            // Entropy-coded data: 0xFF is followed by a stuffed 0x00 or a restart marker,
+            // anything else is the next marker.
+            loop {
+                match b.get(i..i + 2) {
+                    None => return false,
+                    Some([0xFF, n]) if *n == 0x00 || (0xD0..=0xD7).contains(n) => i += 2,
+                    Some([0xFF, _]) => break,
+                    Some(_) => i += 1,
+                }
+            }
+        }
+    }
 }
 
 /// Reads and decodes an image file; errors name the file.
@@ -152,5 +206,28 @@ mod tests {
             }) => {}
             other => panic!("unexpected {other:?}"),
         }
+    }
+
+    fn jpeg(w: u32, h: u32) -> Vec<u8> {
+        let img =
+            image::RgbImage::from_fn(w, h, |x, y| image::Rgb([(x * 7) as u8, (y * 5) as u8, 90]));
+        let mut out = Vec::new();
+        image::codecs::jpeg::JpegEncoder::new_with_quality(&mut out, 90)
+            .encode_image(&img)
+            .unwrap();
+        out
+    }
+
+    #[test]
+    fn truncated_jpegs_are_caught() {
+        let full = jpeg(64, 48);
+        assert!(jpeg_is_complete(&full));
+        // Bytes after the end marker are tolerated, as decoders do.
+        assert!(jpeg_is_complete(&[full.as_slice(), b"trailer"].concat()));
+        for cut in [3, 20, full.len() / 2, full.len() - 1] {
+            assert!(!jpeg_is_complete(&full[..cut]), "cut at {cut}");
+        }
+        assert!(jpeg_is_complete(b"\x89PNG anything"));
+        assert!(jpeg_is_complete(b""));
     }
 }

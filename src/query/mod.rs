@@ -14,7 +14,6 @@ use crate::model::{Backbone, BackboneOutput, ModelCard};
 use anyhow::{bail, Context, Result};
 use image::RgbImage;
 use serde::{Deserialize, Serialize};
-use sha2::{Digest, Sha256};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
@@ -51,18 +50,9 @@ impl PipelineConfig {
     }
 }
 
-/// SHA-256 of a file, hex.
-pub fn sha256_file(path: &Path) -> Result<String> {
-    let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
-    Ok(Sha256::digest(&bytes)
-        .iter()
-        .map(|b| format!("{b:02x}"))
-        .collect())
-}
-
 /// Loads the backbone at `path` with `card`, returning it with the file's hash.
 pub fn load_backbone(path: &Path, card: ModelCard) -> Result<(Arc<dyn Backbone>, String)> {
-    let sha = sha256_file(path)?;
+    let sha = crate::model::zoo::sha256_file(path)?;
     let backbone = TractBackbone::load(path, card)?;
     Ok((Arc::new(backbone), sha))
 }

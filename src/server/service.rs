@@ -4,7 +4,7 @@
 
 use super::errors::ApiError;
 use crate::index::{Database, Metric};
-use crate::query::{decode_image, DecodeError, Pipeline};
+use crate::query::{decode_image, Pipeline};
 use anyhow::{ensure, Context, Result};
 use serde::Serialize;
 use std::path::Path;
@@ -83,55 +83,6 @@ pub struct StageTimes {
     pub extract: f64,
 }
 
-/// False for JPEG data that ends before its end-of-image marker. The JPEG decoder fills a
-/// truncated scan with grey instead of failing, and a client whose upload was cut must
-/// hear so rather than get candidates for half an image. Walks the marker segments (an
-/// EXIF thumbnail's own end marker sits inside a skipped segment), then each scan's
-/// entropy-coded data up to the next marker. Anything that is not JPEG passes.
-pub fn jpeg_is_complete(b: &[u8]) -> bool {
-    if !b.starts_with(&[0xFF, 0xD8]) {
-        return true;
-    }
-    let mut i = 2;
-    loop {
-        // Like libjpeg, skip stray bytes and fill bytes up to the marker code.
-        while i < b.len() && b[i] != 0xFF {
-            i += 1;
-        }
-        while i < b.len() && b[i] == 0xFF {
-            i += 1;
-        }
-        let Some(&marker) = b.get(i) else {
-            return false;
-        };
-        i += 1;
-        match marker {
-            0xD9 => return true,
-            0x01 | 0xD0..=0xD7 => continue,
-            _ => {}
-        }
-        let Some(len) = b
-            .get(i..i + 2)
-            .map(|l| u16::from_be_bytes([l[0], l[1]]) as usize)
-        else {
-            return false;
-        };
-        i += len;
-        if marker == 0xDA {
-            // Entropy-coded data: 0xFF is followed by a stuffed 0x00 or a restart marker,
-            // anything else is the next marker.
-            loop {
-                match b.get(i..i + 2) {
-                    None => return false,
-                    Some([0xFF, n]) if *n == 0x00 || (0xD0..=0xD7).contains(n) => i += 2,
-                    Some([0xFF, _]) => break,
-                    Some(_) => i += 1,
-                }
-            }
-        }
-    }
-}
-
 fn ms(since: Instant) -> f64 {
     since.elapsed().as_secs_f64() * 1e3
 }
@@ -186,12 +137,6 @@ impl Service {
         max_pixels: u64,
     ) -> Result<(Vec<f32>, StageTimes), ApiError> {
         let t = Instant::now();
-        if !jpeg_is_complete(bytes) {
-            return Err(DecodeError::Corrupt(
-                "the JPEG data ends before its end-of-image marker (truncated upload?)".into(),
-            )
-            .into());
-        }
         let img = decode_image(bytes, max_pixels)?;
         let decode = ms(t);
         let t = Instant::now();
@@ -241,33 +186,5 @@ impl Service {
             })
             .collect();
         Ok((out, ms(t)))
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    fn jpeg(w: u32, h: u32) -> Vec<u8> {
-        let img =
-            image::RgbImage::from_fn(w, h, |x, y| image::Rgb([(x * 7) as u8, (y * 5) as u8, 90]));
-        let mut out = Vec::new();
-        image::codecs::jpeg::JpegEncoder::new_with_quality(&mut out, 90)
-            .encode_image(&img)
-            .unwrap();
-        out
-    }
-
-    #[test]
-    fn truncated_jpegs_are_caught() {
-        let full = jpeg(64, 48);
-        assert!(jpeg_is_complete(&full));
-        // Bytes after the end marker are tolerated, as decoders do.
-        assert!(jpeg_is_complete(&[full.as_slice(), b"trailer"].concat()));
-        for cut in [3, 20, full.len() / 2, full.len() - 1] {
-            assert!(!jpeg_is_complete(&full[..cut]), "cut at {cut}");
-        }
-        assert!(jpeg_is_complete(b"\x89PNG anything"));
-        assert!(jpeg_is_complete(b""));
     }
 }

@@ -1,0 +1,467 @@
+//! `vgloc bench run --grid GRID.toml --out DIR`: every combination of models × aggregators
+//! × PCA dims × test methods × datasets, one row each with its exact configuration, the git
+//! commit and the machine, written as JSON, CSV and a Markdown table. Rows are appended to
+//! `DIR/results.jsonl` as they finish, so an interrupted run resumes where it stopped.
+
+use crate::aggregate::{AggregatorKind, AggregatorSpec};
+use crate::dataset::{load_images, LoadOptions, Role};
+use crate::eval::run::{evaluate_with_method, EvalOptions};
+use crate::eval::test_time::{TestMethod, TestTimeOptions, DEFAULT_MAJORITY_WEIGHT};
+use crate::index::{Metric, SearchParams};
+use crate::model::ModelCard;
+use crate::query::build::{build_database, BuildOptions};
+use crate::query::extract::ExtractOptions;
+use crate::query::Pipeline;
+use anyhow::{ensure, Context, Result};
+use clap::Args;
+use serde::{Deserialize, Serialize};
+use std::collections::{BTreeMap, HashSet};
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+/// `vgloc bench run` arguments.
+#[derive(Debug, Clone, Args)]
+pub struct BenchRunArgs {
+    /// The grid (TOML; paths in it are relative to its folder).
+    #[arg(long, value_name = "GRID.toml")]
+    pub grid: PathBuf,
+    /// Output folder: results.jsonl (resume log), results.json, results.csv, results.md.
+    #[arg(long)]
+    pub out: PathBuf,
+}
+
+/// A backbone of the grid.
+#[derive(Debug, Clone, Deserialize)]
+pub struct GridModel {
+    /// ONNX file with its sidecar.
+    pub path: PathBuf,
+    /// Input size `[H, W]` overriding the sidecar's.
+    pub resize: Option<[usize; 2]>,
+}
+
+/// A dataset of the grid: a folder with `database/` and `queries/` (or a dataset root).
+#[derive(Debug, Clone, Deserialize)]
+pub struct GridDataset {
+    /// Name in the tables.
+    pub name: String,
+    /// The folder.
+    pub root: PathBuf,
+}
+
+fn default_aggregators() -> Vec<String> {
+    vec!["gem".into()]
+}
+fn default_pca() -> Vec<usize> {
+    vec![0]
+}
+fn default_methods() -> Vec<String> {
+    vec!["hard_resize".into()]
+}
+fn default_recall() -> Vec<usize> {
+    vec![1, 5, 10, 20]
+}
+fn default_threshold() -> f64 {
+    25.0
+}
+fn default_weight() -> f32 {
+    DEFAULT_MAJORITY_WEIGHT
+}
+
+/// The grid file.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Grid {
+    /// Backbones.
+    pub models: Vec<GridModel>,
+    /// Datasets.
+    pub datasets: Vec<GridDataset>,
+    /// Aggregators (`gem`, `netvlad`, ...), DVGB defaults otherwise.
+    #[serde(default = "default_aggregators")]
+    pub aggregators: Vec<String>,
+    /// PCA output dimensions; 0 = no PCA.
+    #[serde(default = "default_pca")]
+    pub pca_dims: Vec<usize>,
+    /// Test-time methods.
+    #[serde(default = "default_methods")]
+    pub test_methods: Vec<String>,
+    /// N values of Recall@N.
+    #[serde(default = "default_recall")]
+    pub recall: Vec<usize>,
+    /// Positive radius in metres.
+    #[serde(default = "default_threshold")]
+    pub threshold_m: f64,
+    /// Weight of majority voting.
+    #[serde(default = "default_weight")]
+    pub majority_weight: f32,
+    /// Seed of NetVLAD's sampling and k-means.
+    #[serde(default)]
+    pub seed: u64,
+}
+
+/// One result row: the configuration, where it ran, and its figures.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct Row {
+    /// Unique configuration key (resume).
+    pub key: String,
+    /// Dataset name.
+    pub dataset: String,
+    /// Model name and its file's SHA-256.
+    pub model: String,
+    /// SHA-256 of the ONNX file.
+    pub model_sha256: String,
+    /// Database input size.
+    pub input_size: [usize; 2],
+    /// Aggregator description.
+    pub aggregator: String,
+    /// PCA dimension (0: none).
+    pub pca_dim: usize,
+    /// Test-time method.
+    pub test_method: String,
+    /// Majority-voting weight.
+    pub majority_weight: f32,
+    /// NetVLAD seed.
+    pub seed: u64,
+    /// Recall@N in percent.
+    pub recall_at: BTreeMap<String, f64>,
+    /// Queries and database images.
+    pub num_queries: usize,
+    /// Database images.
+    pub num_database: usize,
+    /// Descriptor dimension.
+    pub descriptor_dim: usize,
+    /// Localisation errors (m).
+    pub top1_median_m: Option<f64>,
+    /// 90th percentile of the top-1 error.
+    pub top1_p90_m: Option<f64>,
+    /// Median of the weighted estimate's error.
+    pub weighted_median_m: Option<f64>,
+    /// Backbone GFLOPs per database image and per query (with the test method).
+    pub backbone_gflops: Option<f64>,
+    /// Backbone GFLOPs per query.
+    pub query_gflops: Option<f64>,
+    /// Backbone parameters.
+    pub params: Option<u64>,
+    /// Model size (2^20 bytes).
+    pub model_size_mb: Option<f64>,
+    /// Database memory, measured and N×d×4.
+    pub db_memory_bytes: usize,
+    /// Table 4.4's estimate.
+    pub db_memory_estimate_bytes: usize,
+    /// Timings.
+    pub extraction_ms_per_image: f64,
+    /// Search (and merge) per query.
+    pub matching_ms_per_query: f64,
+    /// Describing the database and building the index, seconds.
+    pub index_build_s: f64,
+    /// `git describe --always --dirty` of the working tree.
+    pub git_commit: String,
+    /// Host, CPU and thread count.
+    pub machine: String,
+}
+
+fn command_line(cmd: &str, args: &[&str]) -> Option<String> {
+    let out = std::process::Command::new(cmd).args(args).output().ok()?;
+    out.status
+        .success()
+        .then(|| String::from_utf8_lossy(&out.stdout).trim().to_string())
+}
+
+/// Host, CPU model, cores and OS, for the rows.
+fn machine() -> String {
+    let cpu = std::fs::read_to_string("/proc/cpuinfo")
+        .ok()
+        .and_then(|s| {
+            s.lines()
+                .find(|l| l.starts_with("model name"))
+                .and_then(|l| l.split(':').nth(1))
+                .map(|s| s.trim().to_string())
+        })
+        .unwrap_or_else(|| std::env::consts::ARCH.to_string());
+    let threads = std::thread::available_parallelism().map_or(1, |n| n.get());
+    let host = command_line("uname", &["-n"]).unwrap_or_else(|| "unknown".into());
+    format!(
+        "{host} · {cpu} · {threads} threads · {}",
+        std::env::consts::OS
+    )
+}
+
+fn rel(base: &Path, p: &Path) -> PathBuf {
+    if p.is_absolute() {
+        p.to_path_buf()
+    } else {
+        base.join(p)
+    }
+}
+
+/// Runs `vgloc bench run`.
+pub fn run(a: BenchRunArgs) -> Result<()> {
+    let text = std::fs::read_to_string(&a.grid)
+        .with_context(|| format!("reading {}", a.grid.display()))?;
+    let grid: Grid =
+        toml::from_str(&text).with_context(|| format!("parsing {}", a.grid.display()))?;
+    let base = a.grid.parent().unwrap_or(Path::new("."));
+    let methods: Vec<TestMethod> = grid
+        .test_methods
+        .iter()
+        .map(|m| m.parse())
+        .collect::<Result<_>>()?;
+    let kinds: Vec<AggregatorKind> = grid
+        .aggregators
+        .iter()
+        .map(|k| {
+            k.parse::<AggregatorKind>()
+                .map_err(|e| anyhow::anyhow!("aggregator {k:?}: {e}"))
+        })
+        .collect::<Result<_>>()?;
+    ensure!(
+        !grid.recall.is_empty() && !grid.recall.contains(&0),
+        "recall values must be ≥ 1"
+    );
+    std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
+    let log = a.out.join("results.jsonl");
+    let mut rows: Vec<Row> = match std::fs::read_to_string(&log) {
+        Ok(s) => s
+            .lines()
+            .filter(|l| !l.trim().is_empty())
+            .map(serde_json::from_str)
+            .collect::<Result<_, _>>()
+            .with_context(|| format!("reading the resume log {}", log.display()))?,
+        Err(_) => Vec::new(),
+    };
+    let done: HashSet<String> = rows.iter().map(|r| r.key.clone()).collect();
+    let mut out = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(&log)?;
+    let (git, host) = (
+        command_line("git", &["describe", "--always", "--dirty"])
+            .unwrap_or_else(|| "unknown".into()),
+        machine(),
+    );
+    let total =
+        grid.datasets.len() * grid.models.len() * kinds.len() * grid.pca_dims.len() * methods.len();
+    let mut i = 0;
+    for ds in &grid.datasets {
+        let root = rel(base, &ds.root);
+        let lo = LoadOptions::default();
+        let db_records = load_images(&root, Role::Database, &lo)?;
+        let queries = load_images(&root, Role::Queries, &lo)?;
+        for m in &grid.models {
+            let path = rel(base, &m.path);
+            let mut card = ModelCard::load_for(&path)?
+                .with_context(|| format!("{} has no sidecar", path.display()))?;
+            if let Some([h, w]) = m.resize {
+                (card.preprocess.height, card.preprocess.width) = (h, w);
+            }
+            for &kind in &kinds {
+                for &pca in &grid.pca_dims {
+                    let spec = AggregatorSpec {
+                        kind,
+                        seed: grid.seed,
+                        ..Default::default()
+                    };
+                    let key = |method: TestMethod| {
+                        format!(
+                            "{}|{}|{}x{}|{}|pca{}|{}|w{}|s{}",
+                            ds.name,
+                            card.name,
+                            card.preprocess.height,
+                            card.preprocess.width,
+                            grid.aggregators[kinds.iter().position(|k| *k == kind).unwrap_or(0)],
+                            pca,
+                            method,
+                            grid.majority_weight,
+                            grid.seed
+                        )
+                    };
+                    if methods.iter().all(|&m| done.contains(&key(m))) {
+                        i += methods.len();
+                        eprintln!("[{i}/{total}] already done: {}", key(methods[0]));
+                        continue;
+                    }
+                    let t0 = Instant::now();
+                    let opts = BuildOptions {
+                        aggregator: spec,
+                        pca_dim: (pca > 0).then_some(pca),
+                        metric: Metric::InnerProduct,
+                        extract: ExtractOptions::default(),
+                    };
+                    let db = build_database(&path, card.clone(), db_records.clone(), &opts)?;
+                    let build_s = t0.elapsed().as_secs_f64();
+                    let pipeline = Pipeline::open(db.meta.pipeline.clone(), None)?;
+                    for &method in &methods {
+                        i += 1;
+                        let k = key(method);
+                        if done.contains(&k) {
+                            continue;
+                        }
+                        let eo = EvalOptions {
+                            threshold_m: grid.threshold_m,
+                            recall_at: grid.recall.clone(),
+                            extract: ExtractOptions::default(),
+                        };
+                        let tt = TestTimeOptions {
+                            method,
+                            majority_weight: grid.majority_weight,
+                        };
+                        let ev = evaluate_with_method(
+                            &db,
+                            &pipeline,
+                            &queries,
+                            &eo,
+                            &SearchParams::default(),
+                            &tt,
+                        )?;
+                        let (r, mr) = (&ev.report, &ev.method);
+                        let row = Row {
+                            key: k.clone(),
+                            dataset: ds.name.clone(),
+                            model: card.name.clone(),
+                            model_sha256: db.meta.pipeline.model.sha256.clone(),
+                            input_size: mr.cost.input_size,
+                            aggregator: r.aggregator.clone(),
+                            pca_dim: pca,
+                            test_method: method.to_string(),
+                            majority_weight: grid.majority_weight,
+                            seed: grid.seed,
+                            recall_at: r.recall_at.clone(),
+                            num_queries: r.num_queries,
+                            num_database: r.num_database,
+                            descriptor_dim: r.descriptor_dim,
+                            top1_median_m: mr.localization.top1_median_m,
+                            top1_p90_m: mr.localization.top1_p90_m,
+                            weighted_median_m: mr.localization.weighted_median_m,
+                            backbone_gflops: mr.cost.backbone_flops.map(|f| f as f64 / 1e9),
+                            query_gflops: mr.cost.query_flops_per_image.map(|f| f / 1e9),
+                            params: mr.cost.params,
+                            model_size_mb: mr.cost.model_size_mb,
+                            db_memory_bytes: r.db_memory_bytes,
+                            db_memory_estimate_bytes: mr.cost.db_memory_estimate_bytes,
+                            extraction_ms_per_image: r.extraction_ms_per_image,
+                            matching_ms_per_query: r.matching_ms_per_query,
+                            index_build_s: build_s,
+                            git_commit: git.clone(),
+                            machine: host.clone(),
+                        };
+                        writeln!(out, "{}", serde_json::to_string(&row)?)?;
+                        out.flush()?;
+                        let first = grid
+                            .recall
+                            .iter()
+                            .min()
+                            .map(|n| n.to_string())
+                            .unwrap_or_default();
+                        eprintln!(
+                            "[{i}/{total}] {k}: R@{first} {:.1}",
+                            r.recall_at.get(&first).copied().unwrap_or(0.0)
+                        );
+                        rows.push(row);
+                    }
+                }
+            }
+        }
+    }
+    write_all(&a.out, &rows, &grid.recall)?;
+    println!("{} rows → {}", rows.len(), a.out.display());
+    Ok(())
+}
+
+fn opt(v: Option<f64>, digits: usize) -> String {
+    v.map_or(String::new(), |v| format!("{v:.digits$}"))
+}
+
+/// Writes `results.json`, `results.csv` and `results.md` (all rows, in run order).
+fn write_all(dir: &Path, rows: &[Row], recall: &[usize]) -> Result<()> {
+    std::fs::write(
+        dir.join("results.json"),
+        serde_json::to_string_pretty(rows)? + "\n",
+    )?;
+    let r_at = |r: &Row, n: usize| r.recall_at.get(&n.to_string()).copied();
+    let mut csv = String::from(
+        "dataset,model,input_h,input_w,aggregator,pca_dim,test_method,majority_weight,",
+    );
+    csv += &recall.iter().map(|n| format!("R@{n},")).collect::<String>();
+    csv += "top1_median_m,top1_p90_m,weighted_median_m,descriptor_dim,backbone_gflops,query_gflops,params,model_size_mb,db_memory_bytes,db_memory_estimate_bytes,extraction_ms_per_image,matching_ms_per_query,index_build_s,num_queries,num_database,model_sha256,git_commit,machine\n";
+    let q = |s: &str| format!("\"{}\"", s.replace('"', "\"\""));
+    for r in rows {
+        csv += &format!(
+            "{},{},{},{},{},{},{},{},",
+            q(&r.dataset),
+            q(&r.model),
+            r.input_size[0],
+            r.input_size[1],
+            q(&r.aggregator),
+            r.pca_dim,
+            r.test_method,
+            r.majority_weight
+        );
+        csv += &recall
+            .iter()
+            .map(|&n| opt(r_at(r, n), 2) + ",")
+            .collect::<String>();
+        csv += &format!(
+            "{},{},{},{},{},{},{},{},{},{},{:.3},{:.4},{:.2},{},{},{},{},{}\n",
+            opt(r.top1_median_m, 2),
+            opt(r.top1_p90_m, 2),
+            opt(r.weighted_median_m, 2),
+            r.descriptor_dim,
+            opt(r.backbone_gflops, 4),
+            opt(r.query_gflops, 4),
+            r.params.map_or(String::new(), |p| p.to_string()),
+            opt(r.model_size_mb, 3),
+            r.db_memory_bytes,
+            r.db_memory_estimate_bytes,
+            r.extraction_ms_per_image,
+            r.matching_ms_per_query,
+            r.index_build_s,
+            r.num_queries,
+            r.num_database,
+            r.model_sha256,
+            q(&r.git_commit),
+            q(&r.machine)
+        );
+    }
+    std::fs::write(dir.join("results.csv"), csv)?;
+    let mut md = String::from("| dataset | model | aggregator | method | dim |");
+    md += &recall
+        .iter()
+        .map(|n| format!(" R@{n} |"))
+        .collect::<String>();
+    md += " median err (m) | p90 err (m) | GFLOPs/query | params (M) | size (MB) | DB (MB, N×d×4) | extract (ms/img) | match (ms/q) |\n|";
+    md += &"---|".repeat(5 + recall.len() + 8);
+    md += "\n";
+    for r in rows {
+        md += &format!(
+            "| {} | {} {}×{} | {} | {} | {} |",
+            r.dataset,
+            r.model,
+            r.input_size[0],
+            r.input_size[1],
+            r.aggregator,
+            r.test_method,
+            r.descriptor_dim
+        );
+        md += &recall
+            .iter()
+            .map(|&n| format!(" {} |", opt(r_at(r, n), 1)))
+            .collect::<String>();
+        md += &format!(
+            " {} | {} | {} | {} | {} | {:.2} ({:.2}) | {:.1} | {:.3} |\n",
+            opt(r.top1_median_m, 1),
+            opt(r.top1_p90_m, 1),
+            opt(r.query_gflops, 3),
+            opt(r.params.map(|p| p as f64 / 1e6), 2),
+            opt(r.model_size_mb, 2),
+            r.db_memory_bytes as f64 / 1e6,
+            r.db_memory_estimate_bytes as f64 / 1e6,
+            r.extraction_ms_per_image,
+            r.matching_ms_per_query
+        );
+    }
+    if let Some(r) = rows.first() {
+        md += &format!("\ncommit `{}` · {}\n", r.git_commit, r.machine);
+    }
+    std::fs::write(dir.join("results.md"), md)?;
+    Ok(())
+}

@@ -1,0 +1,261 @@
+//! Sequence flags of `vgloc index` (`--seq-len F [--seq-stride S] --seq-aggregator
+//! seqvlad|cat|mean`) and `vgloc eval` (`--mode seq2seq|im2seq|seq2im [--order
+//! normal|reverse|shuffle]`), and the runs they trigger ([`crate::sequence`]).
+//!
+//! A folder with the VPR-Bench layout (`ref/`, `query/`, `ground_truth_new.npy`) is read as
+//! such: `index --database ROOT` describes `ROOT/ref`, `eval --queries ROOT` reads
+//! `ROOT/query` and takes its positives from the ground truth instead of distances.
+
+use super::eval::EvalArgs;
+use super::index::IndexArgs;
+use crate::dataset::{load_images, ImageRecord, Role};
+use crate::eval::parse_recall_list;
+use crate::index::{Database, IndexOptions, IndexSpec, Metric, SearchParams};
+use crate::query::build::BuildOptions;
+use crate::query::Pipeline;
+use crate::sequence::eval::{evaluate_sequences, EvalMode, Reorder, SeqEvalOptions, Truth};
+use crate::sequence::vprbench::{is_vprbench, VprBench};
+use crate::sequence::{
+    build_sequence_database, build_sequences, load_sidecar, sidecar_path, FrameOrder,
+    SeqAggregator, WindowOptions,
+};
+use anyhow::{bail, ensure, Context, Result};
+use clap::Args;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+/// How frames are ordered and cut into sequences.
+#[derive(Debug, Clone, Args, Default)]
+pub struct SeqWindowArgs {
+    /// Sequences of F frames (odd): centred windows over the ordered frames of each route.
+    #[arg(long, value_name = "F")]
+    pub seq_len: Option<usize>,
+    /// Frames between the centres of consecutive windows [default: 1].
+    #[arg(long, value_name = "S")]
+    pub seq_stride: Option<usize>,
+    /// Order frames by this 1-based field of the @...@ name (7 = first after lat/lon)
+    /// instead of by file name.
+    #[arg(long, value_name = "N", conflicts_with = "seq_list")]
+    pub seq_order_field: Option<usize>,
+    /// Order frames by a CSV list, one `path[,route]` per line (unlisted frames are left out).
+    #[arg(long, value_name = "CSV")]
+    pub seq_list: Option<PathBuf>,
+    /// Routes (windows never cross one) by this 1-based name field [default: the folder,
+    /// or the list's second column].
+    #[arg(long, value_name = "N")]
+    pub seq_group_field: Option<usize>,
+    /// Also start a new route where consecutive frames are more than M metres apart.
+    #[arg(long, value_name = "M")]
+    pub seq_max_gap: Option<f64>,
+}
+
+impl SeqWindowArgs {
+    /// Window options with F = `len`.
+    pub fn window(&self, len: usize) -> WindowOptions {
+        WindowOptions {
+            len,
+            stride: self.seq_stride.unwrap_or(1),
+            order: match (&self.seq_list, self.seq_order_field) {
+                (Some(p), _) => FrameOrder::List(p.clone()),
+                (None, Some(f)) => FrameOrder::Field(f),
+                (None, None) => FrameOrder::Name,
+            },
+            group_field: self.seq_group_field,
+            max_gap_m: self.seq_max_gap,
+        }
+    }
+
+    fn any_set(&self) -> bool {
+        self.seq_len.is_some()
+            || self.seq_stride.is_some()
+            || self.seq_order_field.is_some()
+            || self.seq_list.is_some()
+            || self.seq_group_field.is_some()
+            || self.seq_max_gap.is_some()
+    }
+}
+
+/// Sequence flags of `vgloc index`.
+#[derive(Debug, Clone, Args, Default)]
+pub struct SeqIndexArgs {
+    #[command(flatten)]
+    pub window: SeqWindowArgs,
+    /// How a sequence's frames become one descriptor (with --seq-len) [default: seqvlad].
+    #[arg(long, value_parser = ["seqvlad", "cat", "mean"])]
+    pub seq_aggregator: Option<String>,
+}
+
+impl SeqIndexArgs {
+    /// Whether `vgloc index` should build a sequence database; refuses sequence flags
+    /// without `--seq-len`.
+    pub fn wanted(&self) -> Result<bool> {
+        if self.window.seq_len.is_none() && (self.window.any_set() || self.seq_aggregator.is_some())
+        {
+            bail!("sequence flags (--seq-stride, --seq-aggregator, ...) need --seq-len F");
+        }
+        Ok(self.window.seq_len.is_some())
+    }
+}
+
+/// Sequence flags of `vgloc eval`.
+#[derive(Debug, Clone, Args, Default)]
+pub struct SeqEvalArgs {
+    /// Sequence matching: query sequences vs database sequences, single query images vs
+    /// database sequences, or query sequences vs single database images [default: seq2seq
+    /// for a sequence database].
+    #[arg(long, value_parser = ["seq2seq", "im2seq", "seq2im"])]
+    pub mode: Option<String>,
+    /// Frame order of the query sequences (same database): tests order sensitivity.
+    #[arg(long, default_value = "normal", value_parser = ["normal", "reverse", "shuffle"])]
+    pub order: String,
+    /// Seed of --order shuffle.
+    #[arg(long, default_value_t = 0)]
+    pub order_seed: u64,
+    #[command(flatten)]
+    pub window: SeqWindowArgs,
+    /// Sequence aggregator of the queries (seq2im; a sequence database fixes its own)
+    /// [default: seqvlad].
+    #[arg(long, value_parser = ["seqvlad", "cat", "mean"])]
+    pub seq_aggregator: Option<String>,
+}
+
+/// Whether `vgloc eval` is a sequence evaluation: `--mode` given, or the database has a
+/// sequence sidecar.
+pub fn is_seq_eval(a: &EvalArgs) -> bool {
+    a.seq.mode.is_some() || sidecar_path(&a.db).is_file()
+}
+
+/// Database frames: VPR-Bench's `ref/`, or the geotagged images of the folder.
+fn database_frames(dir: &Path, a: &IndexArgs) -> Result<Vec<ImageRecord>> {
+    if is_vprbench(dir) {
+        let d = VprBench::load(dir)?;
+        eprintln!(
+            "VPR-Bench layout: {} reference frames from {}",
+            d.refs.len(),
+            dir.join("ref").display()
+        );
+        return Ok(d.refs);
+    }
+    load_images(dir, Role::Database, &a.dataset.load())
+}
+
+/// `vgloc index --seq-len F ...`: a sequence database plus its sidecar.
+pub fn run_index(a: IndexArgs) -> Result<Database> {
+    let len = a.seq.window.seq_len.context("--seq-len is required")?;
+    let window = a.seq.window.window(len);
+    window.validate()?;
+    let kind: SeqAggregator = a
+        .seq
+        .seq_aggregator
+        .as_deref()
+        .unwrap_or("seqvlad")
+        .parse()?;
+    let index = IndexOptions {
+        spec: a.index.parse::<IndexSpec>()?,
+        shards: a.shards,
+        seed: a.aggregator.seed,
+    };
+    ensure!(a.shards >= 1, "--shards must be at least 1");
+    let card = a.preprocess.card_for(&a.model)?;
+    let frames = database_frames(&a.database, &a)?;
+    let seqs = build_sequences(frames, &window)?;
+    let opts = BuildOptions {
+        aggregator: a.aggregator.spec()?,
+        pca_dim: a.aggregator.pca,
+        metric: a.metric.parse::<Metric>()?,
+        extract: a.dataset.extract(""),
+    };
+    let t = Instant::now();
+    let (nframes, routes) = (seqs.frames.len(), seqs.routes);
+    let mut sdb = build_sequence_database(&a.model, card, seqs, kind, &window, &opts)?;
+    sdb.db = sdb.db.with_index(&index)?;
+    sdb.save(&a.out)
+        .with_context(|| format!("saving {}", a.out.display()))?;
+    eprintln!(
+        "indexed {} {kind} sequences ({}; {nframes} frames, {routes} routes; dim {}, {} × {} shards, {:.2} MB) in {:.1} s → {} (+ {})",
+        sdb.db.len(),
+        window.describe(),
+        sdb.db.meta.dim,
+        sdb.db.index_type(),
+        sdb.db.shards(),
+        sdb.db.memory_bytes() as f64 / 1e6,
+        t.elapsed().as_secs_f64(),
+        a.out.display(),
+        sidecar_path(&a.out).display()
+    );
+    Ok(sdb.db)
+}
+
+/// `vgloc eval --mode ...`: sequence Recall@N, printed as a table.
+pub fn run_eval(a: EvalArgs) -> Result<()> {
+    if !(a.threshold.is_finite() && a.threshold > 0.0) {
+        bail!(
+            "--threshold must be a positive number of metres (got {})",
+            a.threshold
+        );
+    }
+    let db = Database::load(&a.db)?;
+    let seq = load_sidecar(&a.db, &db)?;
+    let mode: EvalMode = match (&a.seq.mode, &seq) {
+        (Some(m), _) => m.parse()?,
+        (None, Some(_)) => EvalMode::Seq2Seq,
+        (None, None) => bail!("--mode is needed for a single-image database (seq2im)"),
+    };
+    let len = match (a.seq.window.seq_len, &seq, mode) {
+        (_, _, EvalMode::Im2Seq) => 1,
+        (Some(f), _, _) => f,
+        (None, Some(s), _) => s.window.len,
+        (None, None, EvalMode::Seq2Im) => {
+            bail!("seq2im needs --seq-len F for the query sequences")
+        }
+        // seq2seq on a single-image database: refused below, naming the cause.
+        (None, None, _) => 1,
+    };
+    let (frames, truth) = if is_vprbench(&a.queries) {
+        let d = VprBench::load(&a.queries)?;
+        let truth = Truth::Lists(d.by_name());
+        eprintln!(
+            "VPR-Bench layout: {} query frames, positives from {}",
+            d.queries.len(),
+            a.queries
+                .join(crate::sequence::vprbench::GROUND_TRUTH)
+                .display()
+        );
+        (d.queries, truth)
+    } else {
+        (
+            load_images(&a.queries, Role::Queries, &a.dataset.load())?,
+            Truth::Radius(a.threshold),
+        )
+    };
+    let opts = SeqEvalOptions {
+        mode,
+        order: a.seq.order.parse::<Reorder>()?,
+        seed: a.seq.order_seed,
+        truth,
+        recall_at: parse_recall_list(&a.recall)?,
+        extract: a.dataset.extract("queries"),
+        window: a.seq.window.window(len),
+        aggregator: a
+            .seq
+            .seq_aggregator
+            .as_deref()
+            .map(str::parse::<SeqAggregator>)
+            .transpose()?,
+        params: SearchParams {
+            nprobe: a.nprobe,
+            ef_search: a.ef_search,
+        },
+    };
+    let pipeline = Pipeline::open(db.meta.pipeline.clone(), a.model.as_deref())?;
+    let ev = evaluate_sequences(&db, seq.as_ref(), &pipeline, frames, &opts)?;
+    print!("{}", ev.report.table());
+    if let Some(path) = &a.json {
+        let text = serde_json::to_string_pretty(&ev.report)?;
+        std::fs::write(path, text + "\n").with_context(|| format!("writing {}", path.display()))?;
+    }
+    if a.predictions.is_some() {
+        eprintln!("note: --predictions is not written for sequence evaluations yet");
+    }
+    Ok(())
+}

@@ -1,0 +1,166 @@
+//! `vgloc eval --test-method M` for every method on a small synthetic city with the tiny
+//! random model: each run succeeds and its JSON carries the test method, the localisation
+//! errors and the cost report.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+fn vgloc(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_vgloc"))
+        .args(args)
+        .output()
+        .expect("run vgloc")
+}
+
+fn ok(args: &[&str]) -> String {
+    let out = vgloc(args);
+    assert!(
+        out.status.success(),
+        "vgloc {args:?} failed:\n{}\n{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    String::from_utf8_lossy(&out.stdout).into_owned()
+}
+
+fn tmp(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("vgloc-tt-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+fn s(p: &Path) -> &str {
+    p.to_str().unwrap()
+}
+
+#[test]
+fn every_test_method_evaluates_and_reports_costs() {
+    let dir = tmp("methods");
+    let city = dir.join("city");
+    ok(&[
+        "synth",
+        "--out",
+        s(&city),
+        "--places",
+        "20",
+        "--size",
+        "96",
+        "128",
+        "--seed",
+        "3",
+    ]);
+    let models = dir.join("models");
+    ok(&["models", "build", "tiny", "--out", s(&models)]);
+    let db = dir.join("gem.vgdb");
+    // The database input (64×96) differs from the images (96×128), so single_query (64×85)
+    // and the square crops (64×64) run the backbone at other shapes than the database.
+    ok(&[
+        "index",
+        "--model",
+        s(&models.join("tiny.onnx")),
+        "--aggregator",
+        "gem",
+        "--database",
+        s(&city),
+        "--out",
+        s(&db),
+        "--resize",
+        "64",
+        "96",
+    ]);
+    let methods = [
+        ("hard_resize", 1.0, [64, 96]),
+        ("single_query", 1.0, [64, 85]),
+        ("central_crop", 1.0, [64, 96]),
+        ("five_crops", 5.0, [64, 64]),
+        ("nearest_crop", 5.0, [64, 64]),
+        ("majority_voting", 5.0, [64, 64]),
+    ];
+    let mut base_flops = 0.0;
+    for (method, runs, shape) in methods {
+        let json = dir.join(format!("{method}.json"));
+        let table = ok(&[
+            "eval",
+            "--db",
+            s(&db),
+            "--queries",
+            s(&city),
+            "--recall",
+            "1,3,7",
+            "--test-method",
+            method,
+            "--majority-weight",
+            "0.05",
+            "--json",
+            s(&json),
+        ]);
+        assert!(table.contains(&format!("test method {method}")), "{table}");
+        assert!(table.contains("localisation error"), "{table}");
+        let v: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+        assert_eq!(v["test_method"], method);
+        assert_eq!(
+            v["majority_weight"].is_number(),
+            method == "majority_voting",
+            "{v}"
+        );
+        for n in ["1", "3", "7"] {
+            let r = v["recall_at"][n].as_f64().unwrap();
+            assert!((0.0..=100.0).contains(&r), "{v}");
+        }
+        let loc = &v["localization"];
+        assert!(loc["top1_median_m"].as_f64().unwrap() >= 0.0, "{v}");
+        assert!(loc["weighted_p90_m"].as_f64().unwrap() >= 0.0, "{v}");
+        let cost = &v["cost"];
+        assert_eq!(cost["input_size"], serde_json::json!([64, 96]));
+        assert_eq!(cost["backbone_runs_per_query"].as_f64(), Some(runs), "{v}");
+        assert!(cost["params"].as_u64().unwrap() > 0, "{v}");
+        assert!(cost["model_size_mb"].as_f64().unwrap() > 0.0, "{v}");
+        // Table 4.4's N × d × 4.
+        let (n, d) = (
+            v["num_database"].as_u64().unwrap(),
+            v["descriptor_dim"].as_u64().unwrap(),
+        );
+        assert_eq!(cost["db_memory_estimate_bytes"].as_u64(), Some(n * d * 4));
+        let flops = cost["backbone_flops"].as_f64().unwrap();
+        let per_query = cost["query_flops_per_image"].as_f64().unwrap();
+        if method == "hard_resize" {
+            base_flops = flops;
+            assert_eq!(per_query, flops);
+        }
+        // A convolutional backbone's FLOPs scale with the pixels it sees (±5% for borders).
+        let expect = base_flops * runs * (shape[0] * shape[1]) as f64 / (64.0 * 96.0);
+        assert!(
+            (per_query / expect - 1.0).abs() < 0.05,
+            "{method}: {per_query} vs {expect}"
+        );
+    }
+}
+
+#[test]
+fn unknown_test_methods_and_bad_weights_are_refused() {
+    let out = vgloc(&[
+        "eval",
+        "--db",
+        "x.vgdb",
+        "--queries",
+        "q",
+        "--test-method",
+        "ten_crops",
+    ]);
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("majority_voting"), "{err}");
+    let out = vgloc(&[
+        "eval",
+        "--db",
+        "x.vgdb",
+        "--queries",
+        "q",
+        "--majority-weight=-1",
+    ]);
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("--majority-weight"), "{err}");
+}
