@@ -71,12 +71,20 @@ def main():
     out = {"faiss_version": faiss.__version__, "jobs": []}
     for j, job in enumerate(jobs):
         spec = job["spec"]
-        t0 = time.perf_counter()
-        index = faiss.index_factory(xb.shape[1], spec, metric)
-        index.train(xb)
-        index.add(xb)
-        build_s = time.perf_counter() - t0
-        res = {"spec": spec, "build_s": build_s, "memory_bytes": memory_bytes(index), "runs": []}
+        # FAISS's MultiIndexQuantizer is L2-only; on unit descriptors L2 ranks like IP.
+        m = faiss.METRIC_L2 if spec.startswith("IMI") else metric
+        try:
+            t0 = time.perf_counter()
+            index = faiss.index_factory(xb.shape[1], spec, m)
+            index.train(xb)
+            index.add(xb)
+            build_s = time.perf_counter() - t0
+        except RuntimeError as e:
+            print(f"faiss  {spec}: {e}", flush=True)
+            out["jobs"].append({"spec": spec, "error": str(e).splitlines()[-1], "runs": []})
+            continue
+        res = {"spec": spec, "build_s": build_s, "memory_bytes": memory_bytes(index), "runs": [],
+               "metric": "l2" if m == faiss.METRIC_L2 else "ip"}
         for r, knob in enumerate(job["knobs"]):
             set_knobs(index, spec, knob)
             ids, secs = time_search(index, xq, args.k, args.batch, args.min_time)

@@ -296,6 +296,14 @@ fn cli_builds_and_evaluates_sequences() {
         (si["query_frames"].as_u64(), si["database_frames"].as_u64()),
         (Some(5), Some(1))
     );
+    // Rewriting the sequence database as a single-image one drops its stale sidecar.
+    let side = PathBuf::from(format!("{}.seq.json", db.display()));
+    assert!(side.is_file());
+    let mut args: Vec<&str> = vec!["index"];
+    args.extend(common[..12].iter().map(String::as_str));
+    args.extend(["--out", db.to_str().unwrap()]);
+    let (ok, _, err) = vg(&args);
+    assert!(ok && !side.exists(), "{err}");
     // Errors a user can hit.
     let (ok, _, err) = index(&["--seq-len", "4"], &dir.join("x.vgdb"));
     assert!(!ok && err.contains("odd"), "{err}");

@@ -164,3 +164,60 @@ fn unknown_test_methods_and_bad_weights_are_refused() {
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("--majority-weight"), "{err}");
 }
+
+#[test]
+fn bench_run_writes_the_tables_and_resumes() {
+    let dir = tmp("bench");
+    let city = dir.join("city");
+    ok(&[
+        "synth",
+        "--out",
+        s(&city),
+        "--places",
+        "12",
+        "--size",
+        "64",
+        "96",
+        "--seed",
+        "4",
+    ]);
+    let models = dir.join("models");
+    ok(&["models", "build", "tiny", "--out", s(&models)]);
+    // Paths relative to the grid file.
+    let grid = dir.join("grid.toml");
+    std::fs::write(
+        &grid,
+        "models = [{ path = \"models/tiny.onnx\", resize = [64, 96] }]\n\
+         datasets = [{ name = \"city\", root = \"city/images/test\" }]\n\
+         aggregators = [\"gem\"]\n\
+         pca_dims = [0, 16]\n\
+         index_specs = [\"Flat\", \"PQ4\"]\n\
+         test_methods = [\"hard_resize\", \"majority_voting\"]\n\
+         recall = [1, 3]\n",
+    )
+    .unwrap();
+    let out = dir.join("out");
+    ok(&["bench", "run", "--grid", s(&grid), "--out", s(&out)]);
+    let rows: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("results.json")).unwrap()).unwrap();
+    let rows = rows.as_array().unwrap();
+    assert_eq!(rows.len(), 8);
+    assert!(rows.iter().any(|r| r["test_method"] == "majority_voting"
+        && r["pca_dim"] == 16
+        && r["index_spec"] == "PQ4"));
+    assert!(rows
+        .iter()
+        .all(|r| !r["git_commit"].as_str().unwrap().is_empty()));
+    let csv = std::fs::read_to_string(out.join("results.csv")).unwrap();
+    assert_eq!(csv.lines().count(), 9);
+    assert!(csv.lines().next().unwrap().contains("R@1,R@3"), "{csv}");
+    let md = std::fs::read_to_string(out.join("results.md")).unwrap();
+    assert!(md.contains("| majority_voting |"), "{md}");
+    // A second run finds every row in results.jsonl and recomputes nothing.
+    let log = std::fs::read_to_string(out.join("results.jsonl")).unwrap();
+    ok(&["bench", "run", "--grid", s(&grid), "--out", s(&out)]);
+    assert_eq!(
+        std::fs::read_to_string(out.join("results.jsonl")).unwrap(),
+        log
+    );
+}

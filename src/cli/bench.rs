@@ -14,6 +14,7 @@ const FAISS_SCRIPT: &str = include_str!("../../bench/faiss_bench.py");
 
 /// `vgloc bench` subcommands.
 #[derive(Debug, Subcommand)]
+#[allow(clippy::large_enum_variant)] // parsed once per process: boxing would buy nothing
 pub enum BenchCommand {
     /// Index types on .npy descriptors: QPS, recall of the exact top-k, build time, memory.
     Index(BenchIndexArgs),
@@ -70,6 +71,9 @@ pub struct BenchIndexArgs {
     /// Python with faiss-cpu and numpy (default: .venv-bench/bin/python if present, else python3).
     #[arg(long)]
     pub python: Option<PathBuf>,
+    /// Size of the buffer of the memory-bandwidth probe, MiB (0: skip the probe).
+    #[arg(long, default_value_t = 512)]
+    pub membw_mib: usize,
     /// Write all rows as JSON.
     #[arg(long, value_name = "OUT.json")]
     pub json: Option<PathBuf>,
@@ -197,7 +201,7 @@ pub fn run_index(a: BenchIndexArgs) -> Result<Report> {
         .map(|l| l.into_iter().map(|h| h.index).collect())
         .collect();
     let positives = geo_positives(&a.database, &a.queries, nq, a.threshold)?;
-    let mut report = Report::new(n, nq, dim, &a.metric, a.k, a.batch, threads, membw());
+    let mut report = Report::new(n, nq, dim, &a.metric, a.k, a.batch, threads, membw(a.membw_mib));
     for job in &jobs {
         let spec: IndexSpec = job.spec.parse()?;
         let t = Instant::now();
@@ -359,6 +363,13 @@ fn faiss(
         .context("FAISS results have no jobs")?
     {
         let spec = job["spec"].as_str().unwrap_or_default();
+        if let Some(e) = job["error"].as_str() {
+            eprintln!("FAISS could not build {spec}: {e}");
+            continue;
+        }
+        if job["metric"].as_str().is_some_and(|m| m != a.metric) {
+            eprintln!("note: FAISS ran {spec} with metric {} (it has no {} version)", job["metric"], a.metric);
+        }
         for run in job["runs"].as_array().context("FAISS job has no runs")? {
             let ids = npy::read_i64(&dir.join(run["ids"].as_str().unwrap_or_default()))?;
             let rows: Vec<Vec<i64>> = ids

@@ -8,16 +8,19 @@ use std::time::Instant;
 /// Memory bandwidth of this machine with the benchmark's threads.
 #[derive(Debug, Clone, Copy, Serialize)]
 pub struct Membw {
-    /// Bytes read per second by a parallel sum over a 512 MiB buffer, in GB/s.
+    /// Bytes read per second by a parallel sum over a buffer (512 MiB by default), in GB/s.
     pub read_gbps: f64,
-    /// Bytes copied per second by a parallel `memcpy` of 256 MiB (each byte is read and
+    /// Bytes copied per second by a parallel `memcpy` of half of it (each byte is read and
     /// written, so the traffic is twice this), in GB/s.
     pub copy_gbps: f64,
 }
 
-/// Measures [`Membw`] (best of 5 passes each).
-pub fn membw() -> Membw {
-    let src: Vec<u64> = (0..64u64 << 20).collect();
+/// Measures [`Membw`] over `mib` MiB (best of 5 passes each); zeros when `mib` is 0.
+pub fn membw(mib: usize) -> Membw {
+    if mib == 0 {
+        return Membw { read_gbps: 0.0, copy_gbps: 0.0 };
+    }
+    let src: Vec<u64> = (0..(mib as u64) << 17).collect();
     let best = |f: &mut dyn FnMut()| {
         (0..5)
             .map(|_| {

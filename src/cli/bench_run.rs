@@ -7,7 +7,7 @@ use crate::aggregate::{AggregatorKind, AggregatorSpec};
 use crate::dataset::{load_images, LoadOptions, Role};
 use crate::eval::run::{evaluate_with_method, EvalOptions};
 use crate::eval::test_time::{TestMethod, TestTimeOptions, DEFAULT_MAJORITY_WEIGHT};
-use crate::index::{Metric, SearchParams};
+use crate::index::{Database, IndexOptions, IndexSpec, Metric, SearchParams};
 use crate::model::ModelCard;
 use crate::query::build::{build_database, BuildOptions};
 use crate::query::extract::ExtractOptions;
@@ -19,6 +19,9 @@ use std::collections::{BTreeMap, HashSet};
 use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
+
+mod report;
+use report::write_all;
 
 /// `vgloc bench run` arguments.
 #[derive(Debug, Clone, Args)]
@@ -55,6 +58,9 @@ fn default_aggregators() -> Vec<String> {
 fn default_pca() -> Vec<usize> {
     vec![0]
 }
+fn default_specs() -> Vec<String> {
+    vec!["Flat".into()]
+}
 fn default_methods() -> Vec<String> {
     vec!["hard_resize".into()]
 }
@@ -79,6 +85,9 @@ pub struct Grid {
     /// Aggregators (`gem`, `netvlad`, ...), DVGB defaults otherwise.
     #[serde(default = "default_aggregators")]
     pub aggregators: Vec<String>,
+    /// Index specs (`Flat`, `IVF64,Flat`, `PQ16`, `HNSW32`, ...), trained on the database.
+    #[serde(default = "default_specs")]
+    pub index_specs: Vec<String>,
     /// PCA output dimensions; 0 = no PCA.
     #[serde(default = "default_pca")]
     pub pca_dims: Vec<usize>,
@@ -116,6 +125,9 @@ pub struct Row {
     pub aggregator: String,
     /// PCA dimension (0: none).
     pub pca_dim: usize,
+    /// Index spec.
+    #[serde(default)]
+    pub index_spec: String,
     /// Test-time method.
     pub test_method: String,
     /// Majority-voting weight.
@@ -152,7 +164,10 @@ pub struct Row {
     pub extraction_ms_per_image: f64,
     /// Search (and merge) per query.
     pub matching_ms_per_query: f64,
-    /// Describing the database and building the index, seconds.
+    /// Describing the database images (and fitting NetVLAD / PCA), seconds.
+    #[serde(default)]
+    pub describe_db_s: f64,
+    /// Training and filling the index from the descriptors, seconds.
     pub index_build_s: f64,
     /// `git describe --always --dirty` of the working tree.
     pub git_commit: String,
@@ -239,8 +254,14 @@ pub fn run(a: BenchRunArgs) -> Result<()> {
             .unwrap_or_else(|| "unknown".into()),
         machine(),
     );
+    let specs: Vec<IndexSpec> = grid
+        .index_specs
+        .iter()
+        .map(|s| s.parse())
+        .collect::<Result<_>>()?;
+    let per_build = specs.len() * methods.len();
     let total =
-        grid.datasets.len() * grid.models.len() * kinds.len() * grid.pca_dims.len() * methods.len();
+        grid.datasets.len() * grid.models.len() * kinds.len() * grid.pca_dims.len() * per_build;
     let mut i = 0;
     for ds in &grid.datasets {
         let root = rel(base, &ds.root);
@@ -261,9 +282,9 @@ pub fn run(a: BenchRunArgs) -> Result<()> {
                         seed: grid.seed,
                         ..Default::default()
                     };
-                    let key = |method: TestMethod| {
+                    let key = |spec: &IndexSpec, method: TestMethod| {
                         format!(
-                            "{}|{}|{}x{}|{}|pca{}|{}|w{}|s{}",
+                            "{}|{}|{}x{}|{}|pca{}|{spec}|{}|w{}|s{}",
                             ds.name,
                             card.name,
                             card.preprocess.height,
@@ -275,9 +296,14 @@ pub fn run(a: BenchRunArgs) -> Result<()> {
                             grid.seed
                         )
                     };
-                    if methods.iter().all(|&m| done.contains(&key(m))) {
-                        i += methods.len();
-                        eprintln!("[{i}/{total}] already done: {}", key(methods[0]));
+                    let all = || {
+                        specs
+                            .iter()
+                            .flat_map(|s| methods.iter().map(move |&m| (s, m)))
+                    };
+                    if all().all(|(s, m)| done.contains(&key(s, m))) {
+                        i += per_build;
+                        eprintln!("[{i}/{total}] already done: {}", key(&specs[0], methods[0]));
                         continue;
                     }
                     let t0 = Instant::now();
@@ -287,15 +313,30 @@ pub fn run(a: BenchRunArgs) -> Result<()> {
                         metric: Metric::InnerProduct,
                         extract: ExtractOptions::default(),
                     };
-                    let db = build_database(&path, card.clone(), db_records.clone(), &opts)?;
-                    let build_s = t0.elapsed().as_secs_f64();
-                    let pipeline = Pipeline::open(db.meta.pipeline.clone(), None)?;
-                    for &method in &methods {
+                    let flat = build_database(&path, card.clone(), db_records.clone(), &opts)?;
+                    let describe_s = t0.elapsed().as_secs_f64();
+                    let pipeline = Pipeline::open(flat.meta.pipeline.clone(), None)?;
+                    let mut current: Option<(IndexSpec, Database, f64)> = None;
+                    for (spec, method) in all() {
                         i += 1;
-                        let k = key(method);
+                        let k = key(spec, method);
                         if done.contains(&k) {
                             continue;
                         }
+                        // Specs come in order: one index per spec, shared by its methods.
+                        if current.as_ref().is_none_or(|c| c.0 != *spec) {
+                            let t1 = Instant::now();
+                            let io = IndexOptions {
+                                spec: *spec,
+                                shards: 1,
+                                seed: grid.seed,
+                            };
+                            let db = Database::new(flat.meta.clone(), flat.descriptors())?
+                                .with_index(&io)?;
+                            current = Some((*spec, db, t1.elapsed().as_secs_f64()));
+                        }
+                        let (_, db, build_s) = current.as_ref().expect("built above");
+                        let build_s = *build_s;
                         let eo = EvalOptions {
                             threshold_m: grid.threshold_m,
                             recall_at: grid.recall.clone(),
@@ -306,7 +347,7 @@ pub fn run(a: BenchRunArgs) -> Result<()> {
                             majority_weight: grid.majority_weight,
                         };
                         let ev = evaluate_with_method(
-                            &db,
+                            db,
                             &pipeline,
                             &queries,
                             &eo,
@@ -322,6 +363,7 @@ pub fn run(a: BenchRunArgs) -> Result<()> {
                             input_size: mr.cost.input_size,
                             aggregator: r.aggregator.clone(),
                             pca_dim: pca,
+                            index_spec: spec.to_string(),
                             test_method: method.to_string(),
                             majority_weight: grid.majority_weight,
                             seed: grid.seed,
@@ -340,6 +382,7 @@ pub fn run(a: BenchRunArgs) -> Result<()> {
                             db_memory_estimate_bytes: mr.cost.db_memory_estimate_bytes,
                             extraction_ms_per_image: r.extraction_ms_per_image,
                             matching_ms_per_query: r.matching_ms_per_query,
+                            describe_db_s: describe_s,
                             index_build_s: build_s,
                             git_commit: git.clone(),
                             machine: host.clone(),
@@ -364,104 +407,5 @@ pub fn run(a: BenchRunArgs) -> Result<()> {
     }
     write_all(&a.out, &rows, &grid.recall)?;
     println!("{} rows → {}", rows.len(), a.out.display());
-    Ok(())
-}
-
-fn opt(v: Option<f64>, digits: usize) -> String {
-    v.map_or(String::new(), |v| format!("{v:.digits$}"))
-}
-
-/// Writes `results.json`, `results.csv` and `results.md` (all rows, in run order).
-fn write_all(dir: &Path, rows: &[Row], recall: &[usize]) -> Result<()> {
-    std::fs::write(
-        dir.join("results.json"),
-        serde_json::to_string_pretty(rows)? + "\n",
-    )?;
-    let r_at = |r: &Row, n: usize| r.recall_at.get(&n.to_string()).copied();
-    let mut csv = String::from(
-        "dataset,model,input_h,input_w,aggregator,pca_dim,test_method,majority_weight,",
-    );
-    csv += &recall.iter().map(|n| format!("R@{n},")).collect::<String>();
-    csv += "top1_median_m,top1_p90_m,weighted_median_m,descriptor_dim,backbone_gflops,query_gflops,params,model_size_mb,db_memory_bytes,db_memory_estimate_bytes,extraction_ms_per_image,matching_ms_per_query,index_build_s,num_queries,num_database,model_sha256,git_commit,machine\n";
-    let q = |s: &str| format!("\"{}\"", s.replace('"', "\"\""));
-    for r in rows {
-        csv += &format!(
-            "{},{},{},{},{},{},{},{},",
-            q(&r.dataset),
-            q(&r.model),
-            r.input_size[0],
-            r.input_size[1],
-            q(&r.aggregator),
-            r.pca_dim,
-            r.test_method,
-            r.majority_weight
-        );
-        csv += &recall
-            .iter()
-            .map(|&n| opt(r_at(r, n), 2) + ",")
-            .collect::<String>();
-        csv += &format!(
-            "{},{},{},{},{},{},{},{},{},{},{:.3},{:.4},{:.2},{},{},{},{},{}\n",
-            opt(r.top1_median_m, 2),
-            opt(r.top1_p90_m, 2),
-            opt(r.weighted_median_m, 2),
-            r.descriptor_dim,
-            opt(r.backbone_gflops, 4),
-            opt(r.query_gflops, 4),
-            r.params.map_or(String::new(), |p| p.to_string()),
-            opt(r.model_size_mb, 3),
-            r.db_memory_bytes,
-            r.db_memory_estimate_bytes,
-            r.extraction_ms_per_image,
-            r.matching_ms_per_query,
-            r.index_build_s,
-            r.num_queries,
-            r.num_database,
-            r.model_sha256,
-            q(&r.git_commit),
-            q(&r.machine)
-        );
-    }
-    std::fs::write(dir.join("results.csv"), csv)?;
-    let mut md = String::from("| dataset | model | aggregator | method | dim |");
-    md += &recall
-        .iter()
-        .map(|n| format!(" R@{n} |"))
-        .collect::<String>();
-    md += " median err (m) | p90 err (m) | GFLOPs/query | params (M) | size (MB) | DB (MB, N×d×4) | extract (ms/img) | match (ms/q) |\n|";
-    md += &"---|".repeat(5 + recall.len() + 8);
-    md += "\n";
-    for r in rows {
-        md += &format!(
-            "| {} | {} {}×{} | {} | {} | {} |",
-            r.dataset,
-            r.model,
-            r.input_size[0],
-            r.input_size[1],
-            r.aggregator,
-            r.test_method,
-            r.descriptor_dim
-        );
-        md += &recall
-            .iter()
-            .map(|&n| format!(" {} |", opt(r_at(r, n), 1)))
-            .collect::<String>();
-        md += &format!(
-            " {} | {} | {} | {} | {} | {:.2} ({:.2}) | {:.1} | {:.3} |\n",
-            opt(r.top1_median_m, 1),
-            opt(r.top1_p90_m, 1),
-            opt(r.query_gflops, 3),
-            opt(r.params.map(|p| p as f64 / 1e6), 2),
-            opt(r.model_size_mb, 2),
-            r.db_memory_bytes as f64 / 1e6,
-            r.db_memory_estimate_bytes as f64 / 1e6,
-            r.extraction_ms_per_image,
-            r.matching_ms_per_query
-        );
-    }
-    if let Some(r) = rows.first() {
-        md += &format!("\ncommit `{}` · {}\n", r.git_commit, r.machine);
-    }
-    std::fs::write(dir.join("results.md"), md)?;
     Ok(())
 }

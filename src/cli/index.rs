@@ -219,6 +219,7 @@ pub fn run(a: IndexArgs) -> Result<Database> {
     let db = build_database(&a.model, card, records, &opts)?.with_index(&index)?;
     db.save(&a.out)
         .with_context(|| format!("saving {}", a.out.display()))?;
+    super::seq::remove_stale_sidecar(&a.out);
     eprintln!(
         "indexed {} images (dim {}, index {}, {} shard(s), {:.2} MB) in {:.1} s → {}",
         db.len(),

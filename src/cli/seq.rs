@@ -125,6 +125,15 @@ pub fn is_seq_eval(a: &EvalArgs) -> bool {
     a.seq.mode.is_some() || sidecar_path(&a.db).is_file()
 }
 
+/// Removes the sequence sidecar of a database just rewritten as a single-image one, so
+/// that `eval` does not take it for a sequence database.
+pub fn remove_stale_sidecar(db: &Path) {
+    let side = sidecar_path(db);
+    if side.is_file() && std::fs::remove_file(&side).is_ok() {
+        tracing::info!("removed the stale sequence sidecar {}", side.display());
+    }
+}
+
 /// Database frames: VPR-Bench's `ref/`, or the geotagged images of the folder.
 fn database_frames(dir: &Path, a: &IndexArgs) -> Result<Vec<ImageRecord>> {
     if is_vprbench(dir) {

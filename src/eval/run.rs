@@ -1,15 +1,15 @@
 //! Evaluating a database against a query folder: describe queries, search, score.
 
+use super::cost::cost_report;
+use super::describe::describe_and_search;
+use super::estimate::{estimate, Candidate, LocalizationReport, DEFAULT_ESTIMATE_K};
+use super::test_time::{to_distance, TestMethod, TestTimeOptions};
 use super::{recall_at, EvalReport, FullReport, MethodReport};
 use crate::dataset::{check_same_zone, positives_within, ImageRecord};
 use crate::index::{Database, Neighbor, SearchParams};
 use crate::query::extract::ExtractOptions;
 use crate::query::Pipeline;
 use anyhow::Result;
-use super::cost::cost_report;
-use super::describe::{describe_and_search, QueryDescriber};
-use super::estimate::{estimate, Candidate, LocalizationReport, DEFAULT_ESTIMATE_K};
-use super::test_time::{to_distance, TestMethod, TestTimeOptions};
 use std::path::PathBuf;
 
 /// Evaluation settings.
@@ -63,7 +63,14 @@ pub fn evaluate_with(
     opts: &EvalOptions,
     params: &SearchParams,
 ) -> Result<Evaluation> {
-    evaluate_with_method(db, pipeline, queries, opts, params, &TestTimeOptions::default())
+    evaluate_with_method(
+        db,
+        pipeline,
+        queries,
+        opts,
+        params,
+        &TestTimeOptions::default(),
+    )
 }
 
 /// As [`evaluate_with`], with a test-time method for the queries (thesis §4.7).
@@ -122,7 +129,10 @@ pub fn evaluate_with_method(
         localization: localization(db, queries, &results, opts.threshold_m),
         cost: cost_report(
             pipeline.model_path(),
-            QueryDescriber::new(pipeline, tt.method).base_size(),
+            {
+                let p = pipeline.backbone().preprocess();
+                (p.height, p.width)
+            },
             &run.runs,
             queries.len(),
             db.len(),

@@ -1,7 +1,7 @@
 //! Hierarchical navigable small world graph (Malkov & Yashunin 2018), built as FAISS's
 //! `IndexHNSWFlat` builds it: levels drawn with `mL = 1/ln M`, `M` links on upper levels and
 //! `2M` on level 0, neighbours chosen with the diversity heuristic, `efConstruction = 40`,
-//! nodes inserted highest level first and in parallel within a level under per-node locks.
+//! nodes inserted highest level first and in parallel within a level under node locks.
 //!
 //! Written here rather than taken from a crate so that the graph lives in our file format,
 //! shares the SIMD distances and the metric handling of the other indexes, and supports
@@ -24,6 +24,8 @@ use std::sync::Mutex;
 const NONE: u32 = u32::MAX;
 /// FAISS's default `efConstruction`.
 pub const EF_CONSTRUCTION: usize = 40;
+/// Number of striped node locks used while inserting.
+const LOCK_STRIPES: usize = 1 << 14;
 /// Levels are capped (a level above this has probability < M^-16).
 const MAX_LEVEL: u8 = 16;
 
@@ -211,7 +213,9 @@ impl Hnsw {
         // Highest level first, so that upper levels exist when lower nodes look for them.
         let mut order: Vec<u32> = (n0 as u32..n as u32).collect();
         order.sort_by_key(|&i| (Reverse(self.levels[i as usize]), i));
-        let locks: Vec<Mutex<()>> = (0..n).map(|_| Mutex::new(())).collect();
+        // Striped node locks: one is held at a time, so stripes cannot deadlock, and adding
+        // one image to a large graph does not allocate a lock per node.
+        let locks: Vec<Mutex<()>> = (0..n.min(LOCK_STRIPES)).map(|_| Mutex::new(())).collect();
         let mut start = 0;
         while start < order.len() {
             let level = self.levels[order[start] as usize];
@@ -265,7 +269,7 @@ impl Hnsw {
 
     /// Adds `dest` to `src`'s links, re-running the heuristic when the list is full.
     fn link(&self, space: Space<'_>, src: u32, dest: u32, level: usize, locks: &[Mutex<()>]) {
-        let _g = locks[src as usize]
+        let _g = locks[src as usize % locks.len()]
             .lock()
             .unwrap_or_else(|e| e.into_inner());
         let slots = self.slots(src, level);

@@ -496,7 +496,7 @@ mod tests {
     /// (built by hand from the corridor file's opcodes, with a BININT2 for 300).
     fn sample_npy() -> Vec<u8> {
         let mut header = b"{'descr': '|O', 'fortran_order': False, 'shape': (2, 2), }".to_vec();
-        while (10 + header.len() + 1) % 64 != 0 {
+        while !(10 + header.len() + 1).is_multiple_of(64) {
             header.push(b' ');
         }
         header.push(b'\n');
