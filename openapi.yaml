@@ -35,6 +35,12 @@ paths:
         `limits.queue` more requests wait (or upload) for a slot; beyond that a request is
         refused at once with 429. The whole request must finish within
         `limits.request_timeout_ms` (504).
+
+        On a sequence database (started on a database with a `DB.seq.json` sidecar), the
+        image is matched as a one-frame query sequence (im2seq): `seqvlad` and `mean`
+        databases answer with candidates that are database sequences, each given by its
+        centre frame (`id` is the sequence's row, `path` its centre frame); a `cat`
+        database of F > 1 frames cannot match one image and answers 409 `needs_sequence`.
       parameters:
         - name: k
           in: query
@@ -92,6 +98,14 @@ paths:
             application/json:
               schema:
                 $ref: "#/components/schemas/Error"
+        "409":
+          description: |
+            `needs_sequence`: the loaded database is a `cat` sequence database of F > 1
+            frames; send F frames to `POST /localize-seq`.
+          content:
+            application/json:
+              schema:
+                $ref: "#/components/schemas/Error"
         "413":
           description: |
             `payload_too_large`: the body is over `limits.max_body_bytes` (declared or
@@ -111,6 +125,130 @@ paths:
                 $ref: "#/components/schemas/Error"
         "422":
           description: "`corrupt_image`: a JPEG/PNG/WebP that is truncated or corrupt."
+          content:
+            application/json:
+              schema:
+                $ref: "#/components/schemas/Error"
+        "429":
+          description: "`overloaded`: every admission slot (`max_concurrent + queue`) is taken."
+          headers:
+            Retry-After:
+              description: Seconds to wait before retrying.
+              schema:
+                type: integer
+          content:
+            application/json:
+              schema:
+                $ref: "#/components/schemas/Error"
+        "500":
+          $ref: "#/components/responses/Internal"
+        "503":
+          $ref: "#/components/responses/NotReady"
+        "504":
+          description: "`timeout`: the request took longer than `limits.request_timeout_ms`."
+          content:
+            application/json:
+              schema:
+                $ref: "#/components/schemas/Error"
+  /localize-seq:
+    post:
+      operationId: localizeSeq
+      summary: Localize a sequence of consecutive frames
+      description: |
+        Needs a server started on a sequence database (`vgloc index --seq-len F`, which
+        writes the `DB.seq.json` sidecar); on a single-image database the answer is 409
+        `not_a_sequence_database`.
+
+        The body is a `multipart/form-data` form with one part named `frame` per frame, in
+        frame order (other parts are ignored); 1 to `limits.max_seq_frames` (16 by
+        default) frames. How many frames a query may have depends on the database's
+        sequence aggregator (`GET /v1/info` → `sequence`): `seqvlad` and `mean` take any
+        number (the descriptor has a fixed size), `cat` exactly the database's sequence
+        length F (its descriptor concatenates F frames); otherwise 400
+        `wrong_frame_count`, whose message gives the expected and the given count.
+        Frames may differ in size: each is resized to the network input, as single
+        images are. Each frame is checked like the image of `POST /localize` (format from
+        the bytes, pixel count from the header before decoding); an error about one frame
+        names it in the message, numbered from 1 in part order (`frame 3 of 5: ...`).
+
+        Order of checks: `k` and other query parameters (400), sequence database (409),
+        Content-Type (415), declared Content-Length (413), admission (429), the upload
+        (413 past `limits.max_body_bytes`, for the whole form), the number of frames (400),
+        decoding each frame (400/413/415/422), description and search. A sequence takes
+        one extraction slot. The whole request must finish within
+        `limits.request_timeout_ms` (504).
+      parameters:
+        - name: k
+          in: query
+          required: false
+          description: |
+            Number of database sequences to return; as for `POST /localize` (default
+            `limits.default_k`, 1 to `limits.max_k`, otherwise 400).
+          schema:
+            type: integer
+            minimum: 1
+            maximum: 100
+            default: 10
+      requestBody:
+        required: true
+        content:
+          multipart/form-data:
+            schema:
+              type: object
+              required: [frame]
+              properties:
+                frame:
+                  type: array
+                  description: The frames (JPEG, PNG or WebP), one part each, in frame order.
+                  items:
+                    type: string
+                    contentMediaType: application/octet-stream
+      responses:
+        "200":
+          description: Ranked database sequences.
+          content:
+            application/json:
+              schema:
+                $ref: "#/components/schemas/LocalizeSeqResponse"
+        "400":
+          description: |
+            `invalid_parameter`, `unknown_parameter` (as for `/localize`), `bad_multipart`
+            (not a valid form, or no boundary), `missing_frames` (no part named `frame`),
+            `too_many_frames` (more than `limits.max_seq_frames`), `wrong_frame_count` (a
+            `cat` database needs exactly F frames), `empty_body` (a frame part without
+            bytes; the message names the frame), `bad_request`, `body_read_error`.
+          content:
+            application/json:
+              schema:
+                $ref: "#/components/schemas/Error"
+        "409":
+          description: |
+            `not_a_sequence_database`: the loaded database has no `.seq.json` sidecar; use
+            `POST /localize`, or start the server on a sequence database.
+          content:
+            application/json:
+              schema:
+                $ref: "#/components/schemas/Error"
+        "413":
+          description: |
+            `payload_too_large`: the whole form is over `limits.max_body_bytes`.
+            `image_too_large`: a frame's header declares more than
+            `limits.max_image_pixels` pixels (the message names the frame).
+          content:
+            application/json:
+              schema:
+                $ref: "#/components/schemas/Error"
+        "415":
+          description: |
+            `unsupported_media_type`: the Content-Type is not `multipart/form-data`.
+            `unsupported_image_format`: a frame is not JPEG, PNG or WebP (the message names
+            the frame).
+          content:
+            application/json:
+              schema:
+                $ref: "#/components/schemas/Error"
+        "422":
+          description: "`corrupt_image`: a frame is truncated or corrupt (the message names the frame)."
           content:
             application/json:
               schema:
@@ -172,7 +310,9 @@ paths:
         Text exposition format 0.0.4. Series:
         `vgloc_http_requests_total{route,method,status}` (route is the route template, or
         `unmatched`), `vgloc_stage_duration_seconds{stage}` histogram with stages
-        `decode`, `extract`, `match`, `total` (answered localizations),
+        `decode`, `extract`, `match`, `total` (answered `POST /localize`),
+        `vgloc_seq_stage_duration_seconds{stage}` (the same stages for answered
+        `POST /localize-seq`, one observation per sequence),
         `vgloc_http_requests_in_flight`, `vgloc_localize_admitted`,
         `vgloc_extractions_running`, `vgloc_ready`, `vgloc_database_images`,
         `vgloc_database_memory_bytes`, `vgloc_descriptor_dim` and
@@ -256,15 +396,20 @@ components:
                 - internal
                 - invalid_parameter
                 - method_not_allowed
+                - missing_frames
                 - missing_image
+                - needs_sequence
+                - not_a_sequence_database
                 - not_found
                 - not_ready
                 - overloaded
                 - payload_too_large
                 - timeout
+                - too_many_frames
                 - unknown_parameter
                 - unsupported_image_format
                 - unsupported_media_type
+                - wrong_frame_count
                 - error
               description: Stable machine-readable code (`error` for an unexpected status).
             message:
@@ -331,6 +476,76 @@ components:
           description: |
             Similarity: inner product for `metric = inner_product` (higher is closer, 1 for
             an identical image), squared L2 distance for `metric = l2` (lower is closer).
+    LocalizeSeqResponse:
+      type: object
+      additionalProperties: false
+      required: [candidates, estimate, timings_ms]
+      properties:
+        candidates:
+          type: array
+          description: Database sequences, best first; at most k.
+          items:
+            $ref: "#/components/schemas/SeqCandidate"
+        estimate:
+          description: The centre frame's position of the top-1 sequence (null for an empty database).
+          oneOf:
+            - $ref: "#/components/schemas/Estimate"
+            - type: "null"
+        timings_ms:
+          $ref: "#/components/schemas/Timings"
+    SeqCandidate:
+      type: object
+      additionalProperties: false
+      required: [rank, id, score, utm_east, utm_north, utm_zone, centre_path, frames]
+      description: One database sequence; its position is its centre frame's.
+      properties:
+        rank:
+          type: integer
+          minimum: 1
+        id:
+          type: integer
+          minimum: 0
+          description: Row of the sequence in the database.
+        score:
+          type: number
+          description: Similarity of the sequence descriptors, as `Candidate.score`.
+        utm_east:
+          type: number
+          description: UTM easting of the centre frame in metres.
+        utm_north:
+          type: number
+          description: UTM northing of the centre frame in metres.
+        utm_zone:
+          type: [string, "null"]
+        lat:
+          type: number
+          description: WGS84 latitude of the centre frame; only when its file name has one.
+        lon:
+          type: number
+          description: WGS84 longitude of the centre frame; only when its file name has one.
+        centre_path:
+          type: string
+          description: Path of the centre frame.
+        frames:
+          type: array
+          description: Every frame of the sequence, in frame order.
+          items:
+            $ref: "#/components/schemas/SeqFrame"
+    SeqFrame:
+      type: object
+      additionalProperties: false
+      required: [id, path, utm_east, utm_north]
+      properties:
+        id:
+          type: integer
+          minimum: 0
+          description: Index of the frame among the database frames (the `.seq.json` sidecar).
+        path:
+          type: string
+        utm_east:
+          type: number
+        utm_north:
+          type: number
     Estimate:
       type: object
       additionalProperties: false
@@ -405,6 +620,25 @@ components:
         database_memory_bytes:
           type: integer
           description: Bytes of descriptors held in RAM.
+        sequence:
+          type: object
+          additionalProperties: false
+          required: [aggregator, frames_per_sequence, query_frames, database_frames]
+          description: |
+            Only for a sequence database (rows are sequences; `database_images` counts
+            sequences).
+          properties:
+            aggregator:
+              type: string
+              enum: [seqvlad, cat, mean]
+            frames_per_sequence:
+              type: integer
+              description: Frames per database sequence F.
+            query_frames:
+              type: string
+              description: "What `POST /localize-seq` accepts: `exactly F` (cat) or `1 or more`."
+            database_frames:
+              type: integer
         limits:
           $ref: "#/components/schemas/Limits"
     Limits:
@@ -418,6 +652,7 @@ components:
         - queue
         - default_k
         - max_k
+        - max_seq_frames
       description: The `[limits]` section in force (max_concurrent resolved to a number).
       properties:
         max_body_bytes:
@@ -433,4 +668,6 @@ components:
         default_k:
           type: integer
         max_k:
+          type: integer
+        max_seq_frames:
           type: integer

@@ -191,7 +191,7 @@ fn bench_run_writes_the_tables_and_resumes() {
          datasets = [{ name = \"city\", root = \"city/images/test\" }]\n\
          aggregators = [\"gem\"]\n\
          pca_dims = [0, 16]\n\
-         index_specs = [\"Flat\", \"PQ4\"]\n\
+         index_specs = [\"Flat\", \"IVF2,Flat\"]\n\
          test_methods = [\"hard_resize\", \"majority_voting\"]\n\
          recall = [1, 3]\n",
     )
@@ -204,7 +204,7 @@ fn bench_run_writes_the_tables_and_resumes() {
     assert_eq!(rows.len(), 8);
     assert!(rows.iter().any(|r| r["test_method"] == "majority_voting"
         && r["pca_dim"] == 16
-        && r["index_spec"] == "PQ4"));
+        && r["index_spec"] == "IVF2,Flat"));
     assert!(rows
         .iter()
         .all(|r| !r["git_commit"].as_str().unwrap().is_empty()));

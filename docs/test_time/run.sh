@@ -17,6 +17,7 @@ datasets = [
 ]
 aggregators = ["gem", "netvlad"]
 pca_dims = [0]
+index_specs = ["Flat"]
 test_methods = ["hard_resize", "single_query", "central_crop", "five_crops", "nearest_crop", "majority_voting"]
 recall = [1, 5, 10, 20]
 threshold_m = 25.0

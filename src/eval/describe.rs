@@ -105,6 +105,8 @@ pub fn describe_and_search(
     extract: &ExtractOptions,
     tt: &TestTimeOptions,
 ) -> Result<QueryRun> {
+    // Plan compilation is set-up, not per-query extraction time.
+    crate::query::extract::warm_up(pipeline.backbone().as_ref(), paths.len(), extract)?;
     let t0 = Instant::now();
     let mut describer = QueryDescriber::new(pipeline, tt.method);
     let per_query: Vec<Vec<Vec<f32>>> = if tt.method == TestMethod::HardResize {

@@ -86,7 +86,8 @@ pub(crate) fn scan(
     // For L2, rank by ‖x‖² − 2·q·x (= ‖q−x‖² − ‖q‖²), which keeps one product for both
     // metrics; ‖q‖² is added back at the end.
     let q_blocks: Vec<usize> = (0..nq).step_by(QUERY_BLOCK).collect();
-    let d_blocks: Vec<usize> = (0..n).step_by(DB_BLOCK).collect();
+    let db_block: usize = std::env::var("VGLOC_DBB").ok().and_then(|v| v.parse().ok()).unwrap_or(DB_BLOCK);
+    let d_blocks: Vec<usize> = (0..n).step_by(db_block).collect();
     let jobs: Vec<(usize, usize)> = q_blocks
         .iter()
         .flat_map(|&q| d_blocks.iter().map(move |&d| (q, d)))
@@ -94,29 +95,22 @@ pub(crate) fn scan(
     let partial: Vec<(usize, Lists)> = jobs
         .par_iter()
         .map(|&(q0, d0)| {
-            let (qn, dn) = ((nq - q0).min(QUERY_BLOCK), (n - d0).min(DB_BLOCK));
+            let (qn, dn) = ((nq - q0).min(QUERY_BLOCK), (n - d0).min(db_block));
             let qm = MatRef::from_row_major_slice(&queries[q0 * dim..(q0 + qn) * dim], qn, dim);
             let dm = MatRef::from_row_major_slice(&database[d0 * dim..(d0 + dn) * dim], dn, dim);
             let mut scores = vec![0f32; qn * dn];
             let out = MatMut::from_row_major_slice_mut(&mut scores, qn, dn);
             let alpha = if metric == Metric::L2 { -2.0 } else { -1.0 };
             matmul(out, Accum::Replace, qm, dm.transpose(), alpha, Par::Seq);
+            let nx = &norms[d0.min(norms.len())..(d0 + dn).min(norms.len())];
             let tops = scores
-                .chunks(dn)
+                .chunks_mut(dn)
                 .map(|row| {
-                    let mut t = TopK::new(k);
-                    match metric {
-                        Metric::InnerProduct => {
-                            for (j, &s) in row.iter().enumerate() {
-                                t.push(s, (d0 + j) as u32);
-                            }
-                        }
-                        Metric::L2 => {
-                            for (j, (&s, &nx)) in row.iter().zip(&norms[d0..d0 + dn]).enumerate() {
-                                t.push(s + nx, (d0 + j) as u32);
-                            }
-                        }
+                    if metric == Metric::L2 {
+                        row.iter_mut().zip(nx).for_each(|(s, &n)| *s += n);
                     }
+                    let mut t = TopK::new(k);
+                    t.push_slice(row, d0 as u32);
                     t.into_sorted()
                 })
                 .collect();

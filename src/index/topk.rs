@@ -47,6 +47,25 @@ impl TopK {
         }
     }
 
+    /// Offers `dists[i]` as id `first + i` for every `i`. Blocks of 32 with no value under
+    /// the threshold are skipped after one vectorised comparison, which is most of them once
+    /// the list has filled: that keeps selection cheap next to the distance computation.
+    pub fn push_slice(&mut self, dists: &[f32], first: u32) {
+        let mut chunks = dists.chunks_exact(32);
+        let mut id = first;
+        for c in chunks.by_ref() {
+            if any_below(c, self.worst) {
+                for (j, &d) in c.iter().enumerate() {
+                    self.push(d, id + j as u32);
+                }
+            }
+            id += 32;
+        }
+        for (j, &d) in chunks.remainder().iter().enumerate() {
+            self.push(d, id + j as u32);
+        }
+    }
+
     fn shrink(&mut self) {
         let k = self.k;
         self.buf.select_nth_unstable_by(k - 1, cmp);
@@ -64,6 +83,12 @@ impl TopK {
         self.buf.truncate(self.k);
         self.buf
     }
+}
+
+/// Whether any value of `c` is below `t` (no early exit, so it vectorises).
+#[inline]
+fn any_below(c: &[f32], t: f32) -> bool {
+    c.iter().fold(false, |a, &d| a | (d < t))
 }
 
 /// Merges per-shard sorted lists (local ids already mapped to global ids) into the best `k`.
@@ -111,7 +136,10 @@ mod tests {
                 .collect();
             want.sort_by(cmp);
             want.truncate(k);
+            let mut u = TopK::new(k);
+            u.push_slice(&vals, 0);
             assert_eq!(t.into_sorted(), want);
+            assert_eq!(u.into_sorted(), want);
         }
         assert!(TopK::new(0).into_sorted().is_empty());
         let m = merge(vec![vec![(1.0, 4), (3.0, 1)], vec![(1.0, 2), (2.0, 9)]], 3);

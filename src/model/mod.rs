@@ -91,4 +91,9 @@ pub trait Backbone: Send + Sync {
     fn run(&self, input: &[f32], batch: usize) -> anyhow::Result<Vec<BackboneOutput>>;
     /// A short name for logs and metrics.
     fn name(&self) -> &str;
+    /// Prepares whatever a call with `batch` images needs (e.g. compiles a plan), so that
+    /// timed runs measure inference and not set-up.
+    fn warm_up(&self, _batch: usize) -> anyhow::Result<()> {
+        Ok(())
+    }
 }

@@ -145,6 +145,10 @@ impl Backbone for TractBackbone {
         &self.card.name
     }
 
+    fn warm_up(&self, batch: usize) -> Result<()> {
+        self.plan(batch).map(|_| ())
+    }
+
     fn run(&self, input: &[f32], batch: usize) -> Result<Vec<BackboneOutput>> {
         let p = &self.card.preprocess;
         if batch == 0 || input.len() != batch * p.input_len() {

@@ -43,6 +43,17 @@ fn progress_bar(len: usize, label: &str) -> ProgressBar {
     bar
 }
 
+/// Prepares the backbone for the batch sizes [`for_each_output`] will use on `n` images.
+pub fn warm_up(backbone: &dyn Backbone, n: usize, opts: &ExtractOptions) -> Result<()> {
+    let batch = opts.batch_size.max(1);
+    for b in [batch.min(n), n % batch] {
+        if b > 0 {
+            backbone.warm_up(b)?;
+        }
+    }
+    Ok(())
+}
+
 /// Runs the backbone over `paths` in order, calling `f(index, output)` for each image.
 pub fn for_each_output(
     backbone: &dyn Backbone,

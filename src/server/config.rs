@@ -44,6 +44,8 @@ pub struct Limits {
     pub default_k: usize,
     /// Largest `k` a request may ask for (larger: 400).
     pub max_k: usize,
+    /// Most `frame` parts one `POST /localize-seq` may send (more: 400).
+    pub max_seq_frames: usize,
 }
 
 /// Log format on stderr.
@@ -89,6 +91,7 @@ impl Default for Limits {
             queue: 32,
             default_k: 10,
             max_k: 100,
+            max_seq_frames: 16,
         }
     }
 }
@@ -163,6 +166,7 @@ impl ServerConfig {
         env_value(env, "VGLOC_QUEUE", &mut l.queue)?;
         env_value(env, "VGLOC_DEFAULT_K", &mut l.default_k)?;
         env_value(env, "VGLOC_MAX_K", &mut l.max_k)?;
+        env_value(env, "VGLOC_MAX_SEQ_FRAMES", &mut l.max_seq_frames)?;
         if let Some(v) = env("VGLOC_LOG_FORMAT") {
             self.logging.format = match v.trim() {
                 "human" => LogFormat::Human,
@@ -246,6 +250,12 @@ impl ServerConfig {
                 l.max_k
             );
         }
+        if l.max_seq_frames == 0 || l.max_seq_frames > 1024 {
+            bail!(
+                "limits.max_seq_frames must be between 1 and 1024 (got {})",
+                l.max_seq_frames
+            );
+        }
         if l.default_k == 0 || l.default_k > l.max_k {
             bail!(
                 "limits.default_k must be between 1 and limits.max_k = {} (got {})",
@@ -311,6 +321,7 @@ mod tests {
         let env = env_of(&[
             ("VGLOC_DB", "b.vgdb"),
             ("VGLOC_QUEUE", "7"),
+            ("VGLOC_MAX_SEQ_FRAMES", "5"),
             ("VGLOC_LOG_FORMAT", "json"),
         ]);
         let flags = Overrides {
@@ -322,6 +333,7 @@ mod tests {
         assert_eq!(cfg.db.as_deref(), Some(Path::new("c.vgdb")));
         assert_eq!((cfg.limits.max_k, cfg.limits.queue), (50, 7));
         assert_eq!(cfg.logging.format, LogFormat::Json);
+        assert_eq!(cfg.limits.max_seq_frames, 5);
         std::fs::remove_dir_all(&dir).unwrap();
     }
 

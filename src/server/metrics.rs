@@ -23,6 +23,9 @@ pub struct Metrics {
     pub requests: IntCounterVec,
     /// `vgloc_stage_duration_seconds{stage}`: time per localization stage.
     pub stages: HistogramVec,
+    /// `vgloc_seq_stage_duration_seconds{stage}`: the same stages for `POST /localize-seq`
+    /// (a whole sequence of frames per observation).
+    pub seq_stages: HistogramVec,
     /// `vgloc_http_requests_in_flight`: requests being handled now.
     pub in_flight: IntGauge,
     /// `vgloc_localize_admitted`: localization requests holding a slot (uploading, queued
@@ -61,10 +64,20 @@ impl Metrics {
             &["stage"],
         )
         .expect("valid metric");
+        let seq_stages = HistogramVec::new(
+            HistogramOpts::new(
+                "vgloc_seq_stage_duration_seconds",
+                "Time spent per sequence localization stage (POST /localize-seq)",
+            )
+            .buckets(LATENCY_BUCKETS.to_vec()),
+            &["stage"],
+        )
+        .expect("valid metric");
         let gauge = |name: &str, help: &str| IntGauge::new(name, help).expect("valid metric");
         let m = Metrics {
             requests,
             stages,
+            seq_stages,
             in_flight: gauge("vgloc_http_requests_in_flight", "Requests being handled"),
             admitted: gauge(
                 "vgloc_localize_admitted",
@@ -91,6 +104,7 @@ impl Metrics {
         let r = &m.registry;
         r.register(Box::new(m.requests.clone())).expect("unique");
         r.register(Box::new(m.stages.clone())).expect("unique");
+        r.register(Box::new(m.seq_stages.clone())).expect("unique");
         for g in [
             &m.in_flight,
             &m.admitted,
@@ -107,6 +121,7 @@ impl Metrics {
         // see all four from the start.
         for s in STAGES {
             m.stages.with_label_values(&[s]);
+            m.seq_stages.with_label_values(&[s]);
         }
         m
     }
@@ -121,6 +136,13 @@ impl Metrics {
     /// Records the time of `stage`, in milliseconds.
     pub fn observe_ms(&self, stage: &str, ms: f64) {
         self.stages.with_label_values(&[stage]).observe(ms / 1e3);
+    }
+
+    /// Records the time of `stage` of a `POST /localize-seq`, in milliseconds.
+    pub fn observe_seq_ms(&self, stage: &str, ms: f64) {
+        self.seq_stages
+            .with_label_values(&[stage])
+            .observe(ms / 1e3);
     }
 
     /// The text exposition format.

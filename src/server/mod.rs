@@ -128,8 +128,9 @@ impl AppState {
 }
 
 /// Every route of the service (documented in `openapi.yaml`).
-pub const ROUTES: [(&str, &str); 5] = [
+pub const ROUTES: [(&str, &str); 6] = [
     ("post", "/localize"),
+    ("post", "/localize-seq"),
     ("get", "/healthz"),
     ("get", "/readyz"),
     ("get", "/metrics"),
@@ -141,6 +142,7 @@ pub fn router(state: AppState) -> Router {
     let max_body = state.config.limits.max_body_bytes;
     Router::new()
         .route("/localize", post(handlers::localize))
+        .route("/localize-seq", post(handlers::localize_seq))
         .route("/healthz", get(handlers::healthz))
         .route("/readyz", get(handlers::readyz))
         .route("/metrics", get(handlers::metrics))
@@ -230,6 +232,18 @@ impl Server {
                             secs = t.elapsed().as_secs_f32(),
                             "model and database loaded; ready"
                         );
+                        if let Some(s) = &svc.seq {
+                            let max = cfg.limits.max_seq_frames;
+                            if s.aggregator == crate::sequence::SeqAggregator::Cat
+                                && s.window.len > max
+                            {
+                                tracing::warn!(
+                                    "cat sequences have {} frames but limits.max_seq_frames = {max}: \
+                                     POST /localize-seq cannot succeed; raise max_seq_frames",
+                                    s.window.len
+                                );
+                            }
+                        }
                         state.set_service(svc);
                     }
                     Err(e) => {
@@ -384,6 +398,7 @@ mod tests {
             ("GET", "/readyz"),
             ("GET", "/v1/info"),
             ("POST", "/localize"),
+            ("POST", "/localize-seq"),
         ] {
             let (status, v) = call(&agent, method, &url(path));
             assert_eq!(status, 503, "{path}");

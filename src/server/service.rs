@@ -5,7 +5,11 @@
 use super::errors::ApiError;
 use crate::index::{Database, Metric};
 use crate::query::{decode_image, Pipeline};
+use crate::sequence::descriptors::check_pipeline;
+use crate::sequence::{describe_sequence, load_sidecar, SeqAggregator, SeqMeta};
 use anyhow::{ensure, Context, Result};
+use axum::http::StatusCode;
+use image::RgbImage;
 use serde::Serialize;
 use std::path::Path;
 use std::time::Instant;
@@ -16,8 +20,63 @@ pub struct Service {
     pub db: Database,
     /// The pipeline the database was built with.
     pub pipeline: Pipeline,
+    /// The frames of each row, when the database is a sequence database (`DB.seq.json`).
+    pub seq: Option<SeqMeta>,
     /// What `GET /v1/info` reports.
     pub info: Info,
+}
+
+/// What `GET /v1/info` reports about a sequence database.
+#[derive(Debug, Clone, Serialize)]
+pub struct SeqInfo {
+    /// `seqvlad`, `cat` or `mean`.
+    pub aggregator: String,
+    /// Frames per database sequence F.
+    pub frames_per_sequence: usize,
+    /// Frames a query sequence may have: exactly F for `cat`, otherwise 1 or more.
+    pub query_frames: String,
+    /// Database frames behind the sequences.
+    pub database_frames: usize,
+}
+
+/// One ranked database sequence.
+#[derive(Debug, Clone, Serialize)]
+pub struct SeqCandidate {
+    /// 1 for the best match.
+    pub rank: usize,
+    /// Row of the sequence in the database.
+    pub id: usize,
+    /// Similarity, as for single images.
+    pub score: f32,
+    /// UTM easting of the centre frame, in metres.
+    pub utm_east: f64,
+    /// UTM northing of the centre frame, in metres.
+    pub utm_north: f64,
+    /// UTM zone of the centre frame.
+    pub utm_zone: Option<String>,
+    /// WGS84 latitude of the centre frame, when its file name has one.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub lat: Option<f64>,
+    /// WGS84 longitude of the centre frame, when its file name has one.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub lon: Option<f64>,
+    /// Path of the centre frame.
+    pub centre_path: String,
+    /// Every frame of the sequence, in frame order.
+    pub frames: Vec<SeqFrame>,
+}
+
+/// One frame of a database sequence.
+#[derive(Debug, Clone, Serialize)]
+pub struct SeqFrame {
+    /// Index of the frame among the database frames (`DB.seq.json`).
+    pub id: usize,
+    /// Image path as recorded when the database was built.
+    pub path: String,
+    /// UTM easting in metres.
+    pub utm_east: f64,
+    /// UTM northing in metres.
+    pub utm_north: f64,
 }
 
 /// Static facts about the loaded model and database.
@@ -43,6 +102,9 @@ pub struct Info {
     pub metric: String,
     /// Index type of the database, e.g. `Flat` (exact search) or `IVF1024,PQ32`.
     pub index_type: String,
+    /// Present for a sequence database (rows are sequences of frames).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub sequence: Option<SeqInfo>,
     /// Images in the database.
     pub database_images: usize,
     /// Descriptor bytes held in RAM.
@@ -90,15 +152,26 @@ fn ms(since: Instant) -> f64 {
 impl Service {
     /// Loads the database and the model it was built with (`model` overrides the recorded
     /// path; the SHA-256 must match), then describes one blank image to compile the model
-    /// and check that its descriptors fit the database.
+    /// and check that its descriptors fit the database. For a sequence database (one with
+    /// a `DB.seq.json` sidecar) the warm-up is one sequence of F blank frames described as
+    /// the database's sequences were (a `cat` descriptor has F times the per-image size).
     pub fn load(db_path: &Path, model: Option<&Path>) -> Result<Service> {
         let db = Database::load(db_path)?;
+        let seq = load_sidecar(db_path, &db)?;
         let pipeline = Pipeline::open(db.meta.pipeline.clone(), model)?;
         let p = pipeline.backbone().preprocess().clone();
         let blank = image::RgbImage::new(p.width as u32, p.height as u32);
-        let d = pipeline
-            .describe_image(&blank)
-            .context("describing a warm-up image")?;
+        let d = match &seq {
+            None => pipeline
+                .describe_image(&blank)
+                .context("describing a warm-up image")?,
+            Some(s) => {
+                check_pipeline(&pipeline, s.aggregator)?;
+                let frames = vec![blank; s.window.len.max(1)];
+                describe_sequence(&pipeline, s.aggregator, &frames)
+                    .context("describing a warm-up sequence")?
+            }
+        };
         ensure!(
             d.len() == db.meta.dim,
             "the model gives descriptors of dimension {} but the database holds dimension {}",
@@ -126,8 +199,138 @@ impl Service {
             index_type: db.index_type(),
             database_images: db.len(),
             database_memory_bytes: db.memory_bytes(),
+            sequence: seq.as_ref().map(|s| SeqInfo {
+                aggregator: s.aggregator.to_string(),
+                frames_per_sequence: s.window.len,
+                query_frames: match s.aggregator {
+                    SeqAggregator::Cat => format!("exactly {}", s.window.len),
+                    _ => "1 or more".into(),
+                },
+                database_frames: s.frames.len(),
+            }),
         };
-        Ok(Service { db, pipeline, info })
+        Ok(Service {
+            db,
+            pipeline,
+            seq,
+            info,
+        })
+    }
+
+    /// The sidecar of a sequence database, or 409 `not_a_sequence_database`.
+    pub fn seq_meta(&self) -> Result<&SeqMeta, ApiError> {
+        self.seq.as_ref().ok_or_else(|| {
+            ApiError::new(
+                StatusCode::CONFLICT,
+                "not_a_sequence_database",
+                "the loaded database is a single-image database (it has no .seq.json sidecar): \
+                 POST /localize-seq needs a server started on a database built with \
+                 `vgloc index --seq-len F`; use POST /localize for single images",
+            )
+        })
+    }
+
+    /// Checks that `n` query frames can be matched against this sequence database:
+    /// `seqvlad` and `mean` take any number, `cat` exactly the database's F (400
+    /// `wrong_frame_count` otherwise).
+    pub fn check_frame_count(&self, n: usize) -> Result<(), ApiError> {
+        let s = self.seq_meta()?;
+        if s.aggregator == SeqAggregator::Cat && n != s.window.len {
+            return Err(ApiError::new(
+                StatusCode::BAD_REQUEST,
+                "wrong_frame_count",
+                format!(
+                    "expected exactly {f} frames (a cat sequence database of {f}-frame sequences: \
+                     its descriptors concatenate F frames), got {n}",
+                    f = s.window.len
+                ),
+            ));
+        }
+        Ok(())
+    }
+
+    /// Decodes every frame (at most `max_pixels` each; an error names the 1-based frame)
+    /// and describes them as one sequence. CPU-heavy.
+    pub fn describe_frames(
+        &self,
+        frames: &[axum::body::Bytes],
+        max_pixels: u64,
+    ) -> Result<(Vec<f32>, StageTimes), ApiError> {
+        let kind = self.seq_meta()?.aggregator;
+        let t = Instant::now();
+        let images = frames
+            .iter()
+            .enumerate()
+            .map(|(i, b)| {
+                decode_image(b, max_pixels).map_err(|e| {
+                    let mut err = ApiError::from(e);
+                    err.message = format!("frame {} of {}: {}", i + 1, frames.len(), err.message);
+                    err
+                })
+            })
+            .collect::<Result<Vec<RgbImage>, ApiError>>()?;
+        let decode = ms(t);
+        let t = Instant::now();
+        let d = describe_sequence(&self.pipeline, kind, &images)
+            .map_err(|e| ApiError::internal(format!("describing the sequence: {e:#}")))?;
+        Ok((
+            d,
+            StageTimes {
+                decode,
+                extract: ms(t),
+            },
+        ))
+    }
+
+    /// The `k` best database sequences for one sequence descriptor, best first.
+    pub fn seq_candidates(
+        &self,
+        descriptor: &[f32],
+        k: usize,
+    ) -> Result<(Vec<SeqCandidate>, f64), ApiError> {
+        let s = self.seq_meta()?;
+        let t = Instant::now();
+        let hits = self
+            .db
+            .search(descriptor, k)
+            .map_err(|e| ApiError::internal(format!("searching: {e:#}")))?;
+        let out = hits
+            .into_iter()
+            .next()
+            .unwrap_or_default()
+            .into_iter()
+            .enumerate()
+            .filter_map(|(i, n)| {
+                let r = self.db.meta.records.get(n.index)?;
+                let frames = s
+                    .sequences
+                    .get(n.index)?
+                    .iter()
+                    .filter_map(|&f| {
+                        let fr = s.frames.get(f)?;
+                        Some(SeqFrame {
+                            id: f,
+                            path: fr.path.display().to_string(),
+                            utm_east: fr.tag.east,
+                            utm_north: fr.tag.north,
+                        })
+                    })
+                    .collect();
+                Some(SeqCandidate {
+                    rank: i + 1,
+                    id: n.index,
+                    score: n.score,
+                    utm_east: r.tag.east,
+                    utm_north: r.tag.north,
+                    utm_zone: r.tag.zone.map(|z| z.to_string()),
+                    lat: r.tag.lat,
+                    lon: r.tag.lon,
+                    centre_path: r.path.display().to_string(),
+                    frames,
+                })
+            })
+            .collect();
+        Ok((out, ms(t)))
     }
 
     /// Decodes `bytes` (at most `max_pixels`) and describes the image. CPU-heavy.
@@ -140,10 +343,12 @@ impl Service {
         let img = decode_image(bytes, max_pixels)?;
         let decode = ms(t);
         let t = Instant::now();
-        let d = self
-            .pipeline
-            .describe_image(&img)
-            .map_err(|e| ApiError::internal(format!("describing the image: {e:#}")))?;
+        let d = match &self.seq {
+            None => self.pipeline.describe_image(&img),
+            // A sequence database: the image is a one-frame sequence (im2seq).
+            Some(s) => describe_sequence(&self.pipeline, s.aggregator, std::slice::from_ref(&img)),
+        }
+        .map_err(|e| ApiError::internal(format!("describing the image: {e:#}")))?;
         Ok((
             d,
             StageTimes {
