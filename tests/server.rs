@@ -1067,6 +1067,17 @@ fn a_database_sequence_comes_back_at_rank_1() {
     assert!(m.contains("route=\"/localize-seq\",status=\"200\""), "{m}");
 }
 
+/// name, query string, Content-Type, body, status, code, words the message must contain.
+type SeqBadCase<'a> = (
+    &'a str,
+    &'a str,
+    Option<&'a str>,
+    Vec<u8>,
+    u16,
+    &'a str,
+    Vec<&'a str>,
+);
+
 #[test]
 fn bad_sequences_get_the_documented_error_and_the_server_keeps_answering() {
     let (_, sdb) = seq_fixture();
@@ -1082,8 +1093,7 @@ fn bad_sequences_get_the_documented_error_and_the_server_keeps_answering() {
     let (ct_two, two) = frames_form(&good[..2]);
     let (ct_bad, bad) = frames_form(&corrupt);
     let (ct_garb, garb) = frames_form(&garbage);
-    // name, query, Content-Type, body, status, code, words the message must contain.
-    let cases: Vec<(&str, &str, Option<&str>, Vec<u8>, u16, &str, Vec<&str>)> = vec![
+    let cases: Vec<SeqBadCase> = vec![
         (
             "no frames",
             "",
