@@ -1,62 +1,17 @@
 //! End-to-end runs of the real `vgloc` binary: synthetic city → tiny ONNX model run by
 //! tract → index → eval, and the errors a user gets for bad input.
 
-use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
+mod common;
 
-fn vgloc(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_vgloc"))
-        .args(args)
-        .output()
-        .expect("run vgloc")
-}
-
-fn ok(args: &[&str]) -> String {
-    let out = vgloc(args);
-    assert!(
-        out.status.success(),
-        "vgloc {args:?} failed:\n{}\n{}",
-        String::from_utf8_lossy(&out.stdout),
-        String::from_utf8_lossy(&out.stderr)
-    );
-    String::from_utf8_lossy(&out.stdout).into_owned()
-}
-
-fn fails(args: &[&str]) -> String {
-    let out = vgloc(args);
-    assert!(!out.status.success(), "vgloc {args:?} should fail");
-    String::from_utf8_lossy(&out.stderr).into_owned()
-}
-
-fn tmp(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("vgloc-cli-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).unwrap();
-    d
-}
-
-fn s(p: &Path) -> &str {
-    p.to_str().unwrap()
-}
+use common::{build_tiny, fails, ok, s, synth, tmp};
 
 #[test]
 fn synth_index_eval_end_to_end() {
     let dir = tmp("e2e");
     let city = dir.join("city");
-    ok(&[
-        "synth",
-        "--out",
-        s(&city),
-        "--places",
-        "30",
-        "--size",
-        "96",
-        "128",
-        "--seed",
-        "5",
-    ]);
+    synth(&city, "30", ["96", "128"], "5");
     let models = dir.join("models");
-    ok(&["models", "build", "tiny", "--out", s(&models)]);
+    build_tiny(&models);
     let model = models.join("tiny.onnx");
     assert!(model.exists() && models.join("tiny.json").exists());
     for agg in ["gem", "netvlad"] {
@@ -123,7 +78,7 @@ fn bad_input_gets_a_clear_error() {
     std::fs::create_dir_all(&folder).unwrap();
     std::fs::write(folder.join("holiday.jpg"), b"not really").unwrap();
     let models = dir.join("models");
-    ok(&["models", "build", "tiny", "--out", s(&models)]);
+    build_tiny(&models);
     let model = models.join("tiny.onnx");
     let db = dir.join("x.vgdb");
     let base = [
@@ -187,8 +142,8 @@ fn readme_flags_exist() {
         if sub.is_empty() {
             continue;
         }
-        // `models import` and such are two-word subcommands; others are one word.
-        if sub[0] != "models" {
+        // `models import`, `bench run` are two-word subcommands; others are one word.
+        if sub[0] != "models" && sub[0] != "bench" {
             sub.truncate(1);
         }
         let help = ok(&[&sub[..], &["--help"]].concat());

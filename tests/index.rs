@@ -359,17 +359,54 @@ fn cli_index_add_eval_export_and_bench() {
     let dir = tmp("cli");
     let s = |p: &std::path::Path| p.to_str().unwrap().to_string();
     let (city, models, db) = (dir.join("city"), dir.join("models"), dir.join("db.vgdb"));
-    vgloc(&["synth", "--out", &s(&city), "--places", "12", "--size", "96", "128", "--seed", "2"]);
+    vgloc(&[
+        "synth",
+        "--out",
+        &s(&city),
+        "--places",
+        "12",
+        "--size",
+        "96",
+        "128",
+        "--seed",
+        "2",
+    ]);
     vgloc(&["models", "build", "tiny", "--out", &s(&models)]);
     let model = s(&models.join("tiny.onnx"));
     let index = |spec: &str, shards: &str| {
         vgloc(&[
-            "index", "--model", &model, "--aggregator", "gem", "--resize", "96", "128", "--database", &s(&city),
-            "--out", &s(&db), "--index", spec, "--shards", shards,
+            "index",
+            "--model",
+            &model,
+            "--aggregator",
+            "gem",
+            "--resize",
+            "96",
+            "128",
+            "--database",
+            &s(&city),
+            "--out",
+            &s(&db),
+            "--index",
+            spec,
+            "--shards",
+            shards,
         ])
     };
     let e = std::process::Command::new(env!("CARGO_BIN_EXE_vgloc"))
-        .args(["index", "--model", &model, "--aggregator", "gem", "--database", &s(&city), "--out", &s(&db), "--index", "IVF,Flat"])
+        .args([
+            "index",
+            "--model",
+            &model,
+            "--aggregator",
+            "gem",
+            "--database",
+            &s(&city),
+            "--out",
+            &s(&db),
+            "--index",
+            "IVF,Flat",
+        ])
         .output()
         .unwrap();
     assert!(!e.status.success() && String::from_utf8_lossy(&e.stderr).contains("HNSW{M}"));
@@ -380,37 +417,91 @@ fn cli_index_add_eval_export_and_bench() {
     let out = vgloc(&["add", "--db", &s(&db), "--images", &s(&queries)]);
     assert!(out.contains("added 12 images"), "{out}");
     let back = Database::load(&db).unwrap();
-    assert_eq!((back.len(), back.index_type(), back.shards()), (n0 + 12, "HNSW8".into(), 2));
+    assert_eq!(
+        (back.len(), back.index_type(), back.shards()),
+        (n0 + 12, "HNSW8".into(), 2)
+    );
     // Adding the same folder again skips every image.
     assert!(vgloc(&["add", "--db", &s(&db), "--images", &s(&queries)]).contains("added 0 images"));
     // Each query now finds itself: Recall@1 is 100 %.
     let json = dir.join("eval.json");
-    vgloc(&["eval", "--db", &s(&db), "--queries", &s(&city), "--ef-search", "32", "--nprobe", "2", "--json", &s(&json)]);
-    let v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    vgloc(&[
+        "eval",
+        "--db",
+        &s(&db),
+        "--queries",
+        &s(&city),
+        "--ef-search",
+        "32",
+        "--nprobe",
+        "2",
+        "--json",
+        &s(&json),
+    ]);
+    let v: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
     assert_eq!(v["recall_at"]["1"].as_f64(), Some(100.0), "{v}");
-    assert_eq!(v["db_memory_bytes"].as_u64(), Some(back.memory_bytes() as u64));
+    assert_eq!(
+        v["db_memory_bytes"].as_u64(),
+        Some(back.memory_bytes() as u64)
+    );
 
     let exp = dir.join("export");
-    vgloc(&["export", "--db", &s(&db), "--queries", &s(&city), "--out", &s(&exp)]);
+    vgloc(&[
+        "export",
+        "--db",
+        &s(&db),
+        "--queries",
+        &s(&city),
+        "--out",
+        &s(&exp),
+    ]);
     let arr = vgloc::index::npy::read_f32(&exp.join("database.npy")).unwrap();
     assert_eq!((arr.rows, arr.cols), (back.len(), back.meta.dim));
     assert_eq!(arr.data, back.descriptors());
     let csv = std::fs::read_to_string(exp.join("database.csv")).unwrap();
     assert!(csv.starts_with("index,path,utm_east,utm_north,utm_zone,lat,lon\n"));
     assert_eq!(csv.lines().count(), back.len() + 1);
-    assert_eq!(vgloc::index::npy::read_f32(&exp.join("queries.npy")).unwrap().rows, 12);
+    assert_eq!(
+        vgloc::index::npy::read_f32(&exp.join("queries.npy"))
+            .unwrap()
+            .rows,
+        12
+    );
 
     let bench = dir.join("bench.json");
     vgloc(&[
-        "--threads", "2", "bench", "index", "--database", &s(&exp.join("database.npy")), "--queries",
-        &s(&exp.join("queries.npy")), "--spec", "Flat", "--spec", "IVF4,Flat", "--nprobe", "1,4", "--min-time", "0.01",
-        "--membw-mib", "8", "--json", &s(&bench),
+        "--threads",
+        "2",
+        "bench",
+        "index",
+        "--database",
+        &s(&exp.join("database.npy")),
+        "--queries",
+        &s(&exp.join("queries.npy")),
+        "--spec",
+        "Flat",
+        "--spec",
+        "IVF4,Flat",
+        "--nprobe",
+        "1,4",
+        "--min-time",
+        "0.01",
+        "--membw-mib",
+        "8",
+        "--json",
+        &s(&bench),
     ]);
-    let v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&bench).unwrap()).unwrap();
+    let v: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&bench).unwrap()).unwrap();
     let rows = v["rows"].as_array().unwrap();
     assert_eq!(rows.len(), 3);
     assert_eq!(rows[0]["recall_at_k"].as_f64(), Some(1.0));
-    assert_eq!(rows[2]["recall_at_k"].as_f64(), Some(1.0), "nprobe = nlist is exact");
+    assert_eq!(
+        rows[2]["recall_at_k"].as_f64(),
+        Some(1.0),
+        "nprobe = nlist is exact"
+    );
     // Positions come from the exported CSVs: geographic recall is reported, 100 % at R@1.
     assert_eq!(rows[0]["geo_recall_at_1"].as_f64(), Some(100.0));
     assert!(v["membw"]["read_gbps"].as_f64().unwrap() > 0.0);

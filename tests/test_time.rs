@@ -2,56 +2,17 @@
 //! random model: each run succeeds and its JSON carries the test method, the localisation
 //! errors and the cost report.
 
-use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
+mod common;
 
-fn vgloc(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_vgloc"))
-        .args(args)
-        .output()
-        .expect("run vgloc")
-}
-
-fn ok(args: &[&str]) -> String {
-    let out = vgloc(args);
-    assert!(
-        out.status.success(),
-        "vgloc {args:?} failed:\n{}\n{}",
-        String::from_utf8_lossy(&out.stdout),
-        String::from_utf8_lossy(&out.stderr)
-    );
-    String::from_utf8_lossy(&out.stdout).into_owned()
-}
-
-fn tmp(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("vgloc-tt-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).unwrap();
-    d
-}
-
-fn s(p: &Path) -> &str {
-    p.to_str().unwrap()
-}
+use common::{build_tiny, fails, ok, s, synth, tmp};
 
 #[test]
 fn every_test_method_evaluates_and_reports_costs() {
     let dir = tmp("methods");
     let city = dir.join("city");
-    ok(&[
-        "synth",
-        "--out",
-        s(&city),
-        "--places",
-        "20",
-        "--size",
-        "96",
-        "128",
-        "--seed",
-        "3",
-    ]);
+    synth(&city, "20", ["96", "128"], "3");
     let models = dir.join("models");
-    ok(&["models", "build", "tiny", "--out", s(&models)]);
+    build_tiny(&models);
     let db = dir.join("gem.vgdb");
     // The database input (64×96) differs from the images (96×128), so single_query (64×85)
     // and the square crops (64×64) run the backbone at other shapes than the database.
@@ -140,7 +101,7 @@ fn every_test_method_evaluates_and_reports_costs() {
 
 #[test]
 fn unknown_test_methods_and_bad_weights_are_refused() {
-    let out = vgloc(&[
+    let err = fails(&[
         "eval",
         "--db",
         "x.vgdb",
@@ -149,10 +110,8 @@ fn unknown_test_methods_and_bad_weights_are_refused() {
         "--test-method",
         "ten_crops",
     ]);
-    assert!(!out.status.success());
-    let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("majority_voting"), "{err}");
-    let out = vgloc(&[
+    let err = fails(&[
         "eval",
         "--db",
         "x.vgdb",
@@ -160,8 +119,6 @@ fn unknown_test_methods_and_bad_weights_are_refused() {
         "q",
         "--majority-weight=-1",
     ]);
-    assert!(!out.status.success());
-    let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("--majority-weight"), "{err}");
 }
 
@@ -169,20 +126,9 @@ fn unknown_test_methods_and_bad_weights_are_refused() {
 fn bench_run_writes_the_tables_and_resumes() {
     let dir = tmp("bench");
     let city = dir.join("city");
-    ok(&[
-        "synth",
-        "--out",
-        s(&city),
-        "--places",
-        "12",
-        "--size",
-        "64",
-        "96",
-        "--seed",
-        "4",
-    ]);
+    synth(&city, "12", ["64", "96"], "4");
     let models = dir.join("models");
-    ok(&["models", "build", "tiny", "--out", s(&models)]);
+    build_tiny(&models);
     // Paths relative to the grid file.
     let grid = dir.join("grid.toml");
     std::fs::write(

@@ -201,7 +201,16 @@ pub fn run_index(a: BenchIndexArgs) -> Result<Report> {
         .map(|l| l.into_iter().map(|h| h.index).collect())
         .collect();
     let positives = geo_positives(&a.database, &a.queries, nq, a.threshold)?;
-    let mut report = Report::new(n, nq, dim, &a.metric, a.k, a.batch, threads, membw(a.membw_mib));
+    let mut report = Report::new(
+        n,
+        nq,
+        dim,
+        &a.metric,
+        a.k,
+        a.batch,
+        threads,
+        membw(a.membw_mib),
+    );
     for job in &jobs {
         let spec: IndexSpec = job.spec.parse()?;
         let t = Instant::now();
@@ -368,7 +377,10 @@ fn faiss(
             continue;
         }
         if job["metric"].as_str().is_some_and(|m| m != a.metric) {
-            eprintln!("note: FAISS ran {spec} with metric {} (it has no {} version)", job["metric"], a.metric);
+            eprintln!(
+                "note: FAISS ran {spec} with metric {} (it has no {} version)",
+                job["metric"], a.metric
+            );
         }
         for run in job["runs"].as_array().context("FAISS job has no runs")? {
             let ids = npy::read_i64(&dir.join(run["ids"].as_str().unwrap_or_default()))?;

@@ -18,7 +18,10 @@ pub struct Membw {
 /// Measures [`Membw`] over `mib` MiB (best of 5 passes each); zeros when `mib` is 0.
 pub fn membw(mib: usize) -> Membw {
     if mib == 0 {
-        return Membw { read_gbps: 0.0, copy_gbps: 0.0 };
+        return Membw {
+            read_gbps: 0.0,
+            copy_gbps: 0.0,
+        };
     }
     let src: Vec<u64> = (0..(mib as u64) << 17).collect();
     let best = |f: &mut dyn FnMut()| {

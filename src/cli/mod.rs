@@ -2,8 +2,8 @@
 //! groups of flags (model preprocessing, extraction) are flattened structs, not a global bag.
 
 mod bench;
-mod bench_run;
 mod bench_report;
+mod bench_run;
 mod db;
 mod demo;
 mod eval;

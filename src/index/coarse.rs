@@ -8,9 +8,6 @@ use super::pq::{KMEANS_ITERS, MAX_POINTS_PER_CENTROID};
 
 /// Lloyd iterations of the IVF quantizer (FAISS's `IndexIVF` sets `cp.niter = 10`).
 pub const IVF_KMEANS_ITERS: usize = 10;
-/// Of those, spherical ones for inner product (FAISS's IP IVF runs spherical k-means; the
-/// crate's k-means is Euclidean, so it runs the first iterations).
-const SPHERICAL_STEPS: usize = 6;
 use super::Metric;
 use crate::aggregate::kmeans::kmeans;
 use crate::rng::Rng;
@@ -82,9 +79,8 @@ impl Coarse {
     }
 
     /// k-means with `nlist` centroids on `sample` (`n × dim`), 10 iterations as FAISS's
-    /// `IndexIVF`. For inner product the centroids are normalised (FAISS's IVF uses
-    /// spherical k-means for IP): cells chosen by largest ⟨q, c⟩ are then the Voronoi cells
-    /// the k-means built, instead of being skewed towards long centroids.
+    /// `IndexIVF`; spherical for inner product, as FAISS's IVF (unit centroids, so that cells
+    /// are not skewed towards long centroids).
     pub fn train_ivf(
         sample: &[f32],
         dim: usize,
@@ -96,11 +92,13 @@ impl Coarse {
         if metric == Metric::L2 {
             return Ok(Self::ivf(dim, kmeans(&s, dim, nlist, IVF_KMEANS_ITERS, seed)?));
         }
-        // IP: L2 k-means gives the start, spherical steps make the cells the IP-Voronoi
-        // cells of unit centroids (10 iterations in all, like FAISS).
-        let mut c = kmeans(&s, dim, nlist, IVF_KMEANS_ITERS - SPHERICAL_STEPS, seed)?;
+        // IP: spherical k-means as FAISS's IVF runs it (`cp.spherical` for inner product) —
+        // random initial centroids (the crate's k-means with 0 iterations), then Lloyd steps
+        // that assign by largest ⟨x, c⟩ and renormalise, so that cells picked by largest
+        // ⟨q, c⟩ are the cells the clustering built.
+        let mut c = kmeans(&s, dim, nlist, 0, seed)?;
         normalize_rows(&mut c, dim);
-        for _ in 0..SPHERICAL_STEPS {
+        for _ in 0..IVF_KMEANS_ITERS {
             spherical_step(&s, dim, &mut c)?;
         }
         Ok(Self::ivf(dim, c))

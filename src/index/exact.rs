@@ -85,39 +85,42 @@ pub(crate) fn scan(
     }
     // For L2, rank by ‖x‖² − 2·q·x (= ‖q−x‖² − ‖q‖²), which keeps one product for both
     // metrics; ‖q‖² is added back at the end.
+    // Jobs are (query block, database range); a range is scanned block by block with one
+    // top-k per query, so its threshold tightens early and most scores are skipped.
     let q_blocks: Vec<usize> = (0..nq).step_by(QUERY_BLOCK).collect();
-    let db_block: usize = std::env::var("VGLOC_DBB").ok().and_then(|v| v.parse().ok()).unwrap_or(DB_BLOCK);
-    let d_blocks: Vec<usize> = (0..n).step_by(db_block).collect();
+    let n_blocks = n.div_ceil(DB_BLOCK);
+    let ranges = n_blocks.min(2 * rayon::current_num_threads()).max(1);
     let jobs: Vec<(usize, usize)> = q_blocks
         .iter()
-        .flat_map(|&q| d_blocks.iter().map(move |&d| (q, d)))
+        .flat_map(|&q| (0..ranges).map(move |r| (q, r)))
         .collect();
     let partial: Vec<(usize, Lists)> = jobs
         .par_iter()
-        .map(|&(q0, d0)| {
-            let (qn, dn) = ((nq - q0).min(QUERY_BLOCK), (n - d0).min(db_block));
+        .map(|&(q0, r)| {
+            let qn = (nq - q0).min(QUERY_BLOCK);
             let qm = MatRef::from_row_major_slice(&queries[q0 * dim..(q0 + qn) * dim], qn, dim);
-            let dm = MatRef::from_row_major_slice(&database[d0 * dim..(d0 + dn) * dim], dn, dim);
-            let mut scores = vec![0f32; qn * dn];
-            let out = MatMut::from_row_major_slice_mut(&mut scores, qn, dn);
+            let mut tops: Vec<TopK> = (0..qn).map(|_| TopK::new(k)).collect();
+            let mut scores = vec![0f32; qn * DB_BLOCK.min(n)];
             let alpha = if metric == Metric::L2 { -2.0 } else { -1.0 };
-            matmul(out, Accum::Replace, qm, dm.transpose(), alpha, Par::Seq);
-            let nx = &norms[d0.min(norms.len())..(d0 + dn).min(norms.len())];
-            let tops = scores
-                .chunks_mut(dn)
-                .map(|row| {
+            for b in (r * n_blocks / ranges)..((r + 1) * n_blocks / ranges) {
+                let (d0, dn) = (b * DB_BLOCK, (n - b * DB_BLOCK).min(DB_BLOCK));
+                let dm =
+                    MatRef::from_row_major_slice(&database[d0 * dim..(d0 + dn) * dim], dn, dim);
+                let out = MatMut::from_row_major_slice_mut(&mut scores[..qn * dn], qn, dn);
+                matmul(out, Accum::Replace, qm, dm.transpose(), alpha, Par::Seq);
+                for (row, t) in scores[..qn * dn].chunks_mut(dn).zip(&mut tops) {
                     if metric == Metric::L2 {
-                        row.iter_mut().zip(nx).for_each(|(s, &n)| *s += n);
+                        row.iter_mut()
+                            .zip(&norms[d0..d0 + dn])
+                            .for_each(|(s, &x)| *s += x);
                     }
-                    let mut t = TopK::new(k);
                     t.push_slice(row, d0 as u32);
-                    t.into_sorted()
-                })
-                .collect();
-            (q0, tops)
+                }
+            }
+            (q0, tops.into_iter().map(TopK::into_sorted).collect())
         })
         .collect();
-    let mut merged: Vec<Vec<(f32, u32)>> = vec![Vec::with_capacity(k * d_blocks.len()); nq];
+    let mut merged: Vec<Vec<(f32, u32)>> = vec![Vec::with_capacity(k * ranges); nq];
     for (q0, tops) in partial {
         for (i, t) in tops.into_iter().enumerate() {
             merged[q0 + i].extend(t);

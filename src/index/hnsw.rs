@@ -10,7 +10,7 @@
 //! plain load, so search pays nothing for it.
 
 use super::coarse::OrdF32;
-use super::simd::{dot, l2sq};
+use super::simd::{dot, dot4, l2sq, l2sq4};
 use super::Metric;
 use crate::rng::Rng;
 use rayon::prelude::*;
@@ -121,6 +121,25 @@ impl Space<'_> {
     #[inline]
     fn to(&self, q: &[f32], i: u32) -> f32 {
         dist(self.metric, q, self.row(i))
+    }
+    /// Distances to a batch of nodes, four at a time (four memory streams in flight hide
+    /// more latency than one; FAISS's `distances_batch_4`), calling `f(node, distance)`.
+    #[inline]
+    fn each(&self, q: &[f32], ids: &[u32], mut f: impl FnMut(u32, f32)) {
+        let mut quads = ids.chunks_exact(4);
+        for c in quads.by_ref() {
+            let rows = [self.row(c[0]), self.row(c[1]), self.row(c[2]), self.row(c[3])];
+            let d = match self.metric {
+                Metric::InnerProduct => dot4(q, rows).map(|v| -v),
+                Metric::L2 => l2sq4(q, rows),
+            };
+            for (&i, &d) in c.iter().zip(&d) {
+                f(i, d);
+            }
+        }
+        for &i in quads.remainder() {
+            f(i, self.to(q, i));
+        }
     }
 }
 
@@ -316,8 +335,13 @@ impl Hnsw {
     fn greedy(&self, space: Space<'_>, q: &[f32], ep: &mut u32, d_ep: &mut f32, level: usize) {
         loop {
             let before = *ep;
+            let mut nbs = [0u32; 256];
+            let mut n = 0;
             self.for_neighbors(before, level, |nb| {
-                let d = space.to(q, nb);
+                nbs[n] = nb;
+                n += 1;
+            });
+            space.each(q, &nbs[..n], |nb, d| {
                 if d < *d_ep {
                     (*d_ep, *ep) = (d, nb);
                 }
@@ -351,11 +375,15 @@ impl Hnsw {
                 if best.len() >= ef && d > best.peek().map_or(f32::INFINITY, |b| b.0 .0) {
                     break;
                 }
+                let mut fresh = [0u32; 512];
+                let mut n = 0;
                 self.for_neighbors(c, level, |nb| {
-                    if !vis.insert(nb) {
-                        return;
+                    if vis.insert(nb) {
+                        fresh[n] = nb;
+                        n += 1;
                     }
-                    let dn = space.to(q, nb);
+                });
+                space.each(q, &fresh[..n], |nb, dn| {
                     if best.len() < ef || dn < best.peek().map_or(f32::INFINITY, |b| b.0 .0) {
                         cand.push(Reverse((OrdF32(dn), nb)));
                         best.push((OrdF32(dn), nb));

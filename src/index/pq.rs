@@ -27,9 +27,6 @@ pub struct ProductQuantizer {
     pub dsub: usize,
     /// `m × 256 × dsub` centroids.
     pub centroids: Vec<f32>,
-    /// Derived at construction: `m × dsub × 256`, so a query table is a vectorisable
-    /// axpy over 256 contiguous floats per coordinate.
-    transposed: Vec<f32>,
     /// `m × 256` squared centroid norms.
     norms: Vec<f32>,
 }
@@ -47,14 +44,6 @@ impl ProductQuantizer {
             centroids.len()
         );
         let dsub = dim / m;
-        let mut transposed = vec![0f32; centroids.len()];
-        for q in 0..m {
-            for j in 0..KSUB {
-                for t in 0..dsub {
-                    transposed[(q * dsub + t) * KSUB + j] = centroids[(q * KSUB + j) * dsub + t];
-                }
-            }
-        }
         let norms = centroids
             .chunks_exact(dsub)
             .map(|c| c.iter().map(|v| v * v).sum())
@@ -64,7 +53,6 @@ impl ProductQuantizer {
             m,
             dsub,
             centroids,
-            transposed,
             norms,
         })
     }
@@ -145,19 +133,48 @@ impl ProductQuantizer {
 
     /// `out[q·256 + j] = −⟨x_q, c_qj⟩·scale`: inner-product table (negated, smaller is better).
     pub fn ip_table(&self, x: &[f32], scale: f32, out: &mut [f32]) {
-        table(&self.transposed, x, self.m, self.dsub, -scale, out);
+        out.copy_from_slice(&self.query_tables(x, false, scale));
     }
 
     /// `out[q·256 + j] = ‖x_q − c_qj‖²`: squared-L2 table.
     pub fn l2_table(&self, x: &[f32], out: &mut [f32]) {
-        table(&self.transposed, x, self.m, self.dsub, -2.0, out);
-        for (q, row) in out.chunks_exact_mut(KSUB).enumerate() {
-            let xq = &x[q * self.dsub..(q + 1) * self.dsub];
-            let xn: f32 = xq.iter().map(|v| v * v).sum();
-            for (o, &cn) in row.iter_mut().zip(&self.norms[q * KSUB..(q + 1) * KSUB]) {
-                *o += xn + cn;
+        out.copy_from_slice(&self.query_tables(x, true, 1.0));
+    }
+
+    /// Tables of a batch of queries (`nq × dim` → `nq × m × 256`): `−scale·⟨x_q, c_qj⟩`, or
+    /// `‖x_q − c_qj‖²` when `l2`. One matrix product per sub-quantizer reads each codebook
+    /// once per batch instead of once per query, which matters for large `dim × 256`
+    /// codebooks (FAISS's `compute_distance_tables` does the same with BLAS).
+    pub fn query_tables(&self, x: &[f32], l2: bool, scale: f32) -> Vec<f32> {
+        let (dim, dsub, m) = (self.dim, self.dsub, self.m);
+        let nq = x.len() / dim;
+        let alpha = if l2 { -2.0 } else { -scale };
+        let per_sub: Vec<Vec<f32>> = (0..m)
+            .into_par_iter()
+            .map(|q| {
+                let sub: Vec<f32> = x
+                    .chunks_exact(dim)
+                    .flat_map(|r| r[q * dsub..(q + 1) * dsub].iter().copied())
+                    .collect();
+                let cents = &self.centroids[q * KSUB * dsub..(q + 1) * KSUB * dsub];
+                let mut t = abt(&sub, nq, cents, KSUB, dsub, alpha);
+                if l2 {
+                    let norms = &self.norms[q * KSUB..(q + 1) * KSUB];
+                    for (row, xs) in t.chunks_exact_mut(KSUB).zip(sub.chunks_exact(dsub)) {
+                        let xn: f32 = xs.iter().map(|v| v * v).sum();
+                        row.iter_mut().zip(norms).for_each(|(o, &cn)| *o += xn + cn);
+                    }
+                }
+                t
+            })
+            .collect();
+        let mut out = vec![0f32; nq * m * KSUB];
+        for (q, t) in per_sub.iter().enumerate() {
+            for (i, row) in t.chunks_exact(KSUB).enumerate() {
+                out[(i * m + q) * KSUB..(i * m + q + 1) * KSUB].copy_from_slice(row);
             }
         }
+        out
     }
 
     /// Squared norms of the centroids (`m × 256`).
@@ -165,43 +182,9 @@ impl ProductQuantizer {
         &self.norms
     }
 
-    /// Bytes of the codebooks (stored centroids and derived tables).
+    /// Bytes of the codebooks (centroids and their norms).
     pub fn memory_bytes(&self) -> usize {
-        (self.centroids.len() + self.transposed.len() + self.norms.len()) * 4
-    }
-}
-
-/// `out[q·256 + j] = alpha · Σ_t x[q·dsub + t] · ct[(q·dsub + t)·256 + j]`.
-fn table(ct: &[f32], x: &[f32], m: usize, dsub: usize, alpha: f32, out: &mut [f32]) {
-    #[cfg(target_arch = "x86_64")]
-    if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
-        // SAFETY: the CPU supports AVX2 and FMA (checked just above).
-        return unsafe { table_avx2(ct, x, m, dsub, alpha, out) };
-    }
-    table_body(ct, x, m, dsub, alpha, out)
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma")]
-unsafe fn table_avx2(ct: &[f32], x: &[f32], m: usize, dsub: usize, alpha: f32, out: &mut [f32]) {
-    table_body(ct, x, m, dsub, alpha, out)
-}
-
-/// Inlined into each target-feature wrapper so the compiler vectorises it for that CPU.
-#[inline(always)]
-fn table_body(ct: &[f32], x: &[f32], m: usize, dsub: usize, alpha: f32, out: &mut [f32]) {
-    for q in 0..m {
-        let row: &mut [f32; KSUB] = (&mut out[q * KSUB..(q + 1) * KSUB])
-            .try_into()
-            .expect("256");
-        row.fill(0.0);
-        for t in 0..dsub {
-            let xv = x[q * dsub + t] * alpha;
-            let c: &[f32; KSUB] = ct[(q * dsub + t) * KSUB..][..KSUB].try_into().expect("256");
-            for j in 0..KSUB {
-                row[j] += xv * c[j];
-            }
-        }
+        (self.centroids.len() + self.norms.len()) * 4
     }
 }
 
@@ -311,6 +294,21 @@ mod tests {
                 let row = &t[s * KSUB..(s + 1) * KSUB];
                 let best = row.iter().cloned().fold(f32::INFINITY, f32::min);
                 assert!(row[code[s] as usize] <= best + 1e-4);
+            }
+        }
+        // Batched tables equal the per-query ones.
+        let two: Vec<f32> = q.iter().chain(&data[..dim]).copied().collect();
+        for (l2, scale) in [(false, 1.0), (false, 2.0), (true, 1.0)] {
+            let t = pq.query_tables(&two, l2, scale);
+            for (i, x) in two.chunks_exact(dim).enumerate() {
+                let mut want = vec![0f32; m * KSUB];
+                if l2 {
+                    pq.l2_table(x, &mut want);
+                } else {
+                    pq.ip_table(x, scale, &mut want);
+                }
+                let got = &t[i * m * KSUB..(i + 1) * m * KSUB];
+                assert!(got.iter().zip(&want).all(|(a, b)| (a - b).abs() < 1e-4));
             }
         }
         // The fixed-M scan and the generic one agree.

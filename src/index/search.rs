@@ -7,11 +7,24 @@ use super::coarse::Coarse;
 use super::exact::scan as exact_scan;
 use super::hnsw::Space;
 use super::pq::{self, KSUB};
-use super::simd::{dot, l2sq};
+use super::simd::{dot, dot4, l2sq, l2sq4};
 use super::topk::{merge, to_neighbors, TopK};
 use super::{IndexSpec, Metric, Neighbor, SearchParams};
 use anyhow::{ensure, Result};
 use rayon::prelude::*;
+
+/// Queries whose PQ tables are built together (bounds their memory to 256 × m × 1 KiB).
+const QUERY_CHUNK: usize = 256;
+
+/// What one (query, shard) job reads.
+struct Job<'a> {
+    /// The query.
+    q: &'a [f32],
+    /// Its probed lists with their coarse distances (IVF / IMI).
+    probes: &'a [(f32, u32)],
+    /// Its shared PQ table (`m × 256`), or empty.
+    table: &'a [f32],
+}
 
 /// Largest precomputed IVFPQ L2 table (FAISS's `precomputed_table_max_bytes`).
 const MAX_TERM2_BYTES: usize = 1 << 31;
@@ -118,42 +131,59 @@ impl Index {
                 .map(|qi| merge(per_shard.iter().map(|p| p[qi].clone()), k))
                 .collect());
         }
-        let probes = match &self.coarse {
-            Some(c) => c.probe(queries, self.metric, params.nprobe.max(1))?,
-            None => Vec::new(),
-        };
-        let jobs: Vec<Vec<(f32, u32)>> = (0..nq * s as usize)
-            .into_par_iter()
-            .map(|j| {
-                let (qi, si) = (j / s as usize, j % s as usize);
-                let q = &queries[qi * dim..(qi + 1) * dim];
-                global(
-                    si,
-                    self.search_shard(
-                        &self.shards[si],
+        // Query chunks bound the batched PQ tables (chunk × m × 256 floats).
+        let mut out = Vec::with_capacity(nq);
+        for qc in queries.chunks(QUERY_CHUNK * dim) {
+            let cnq = qc.len() / dim;
+            let probes = match &self.coarse {
+                Some(c) => c.probe(qc, self.metric, params.nprobe.max(1))?,
+                None => Vec::new(),
+            };
+            let tables = self.query_tables(qc);
+            let w = tables.len() / cnq;
+            let jobs: Vec<Vec<(f32, u32)>> = (0..cnq * s as usize)
+                .into_par_iter()
+                .map(|j| {
+                    let (qi, si) = (j / s as usize, j % s as usize);
+                    let q = &qc[qi * dim..(qi + 1) * dim];
+                    let job = Job {
                         q,
-                        probes.get(qi).map_or(&[][..], |p| p),
-                        k,
-                        params,
-                    ),
-                )
-            })
-            .collect();
-        Ok(jobs
-            .chunks(s as usize)
-            .map(|c| merge(c.iter().cloned(), k))
-            .collect())
+                        probes: probes.get(qi).map_or(&[][..], |p| p),
+                        table: &tables[qi * w..(qi + 1) * w],
+                    };
+                    global(si, self.search_shard(&self.shards[si], &job, k, params))
+                })
+                .collect();
+            out.extend(jobs.chunks(s as usize).map(|c| merge(c.iter().cloned(), k)));
+        }
+        Ok(out)
+    }
+
+    /// The PQ lookup tables every list of a query shares, for a chunk of queries (empty when
+    /// there are none: no PQ, or L2 residuals without a precomputed term).
+    fn query_tables(&self, qc: &[f32]) -> Vec<f32> {
+        let Some(pq) = &self.pq else {
+            return Vec::new();
+        };
+        match (self.spec, self.metric, &self.term2) {
+            (IndexSpec::Pq { .. }, Metric::L2, _) => pq.query_tables(qc, true, 1.0),
+            // ⟨q, c + r⟩ = ⟨q, c⟩ + Σ ⟨q_m, p_m⟩: one table for every list.
+            (_, Metric::InnerProduct, _) => pq.query_tables(qc, false, 1.0),
+            (_, Metric::L2, Term2::None) => Vec::new(),
+            // ‖q − c − r‖² = ‖q − c‖² + Σ (term2 − 2⟨q_m, p_m⟩).
+            (_, Metric::L2, _) => pq.query_tables(qc, false, 2.0),
+        }
     }
 
     /// Top-k of one query in one shard (local ids).
     fn search_shard(
         &self,
         shard: &Shard,
-        q: &[f32],
-        probes: &[(f32, u32)],
+        job: &Job<'_>,
         k: usize,
         params: &SearchParams,
     ) -> Vec<(f32, u32)> {
+        let (q, probes) = (job.q, job.probes);
         let mut top = TopK::new(k);
         let dim = self.dim;
         match shard {
@@ -172,17 +202,24 @@ impl Index {
             }
             Shard::Pq { codes } => {
                 let pq = self.pq.as_ref().expect("PQ index has a quantizer");
-                let mut tab = vec![0f32; pq.m * KSUB];
-                match self.metric {
-                    Metric::InnerProduct => pq.ip_table(q, 1.0, &mut tab),
-                    Metric::L2 => pq.l2_table(q, &mut tab),
-                }
-                pq::scan(codes, pq.m, &tab, 0.0, &mut top, |i| i as u32);
+                pq::scan(codes, pq.m, job.table, 0.0, &mut top, |i| i as u32);
             }
             Shard::IvfFlat(lists) => {
                 for &(_, l) in probes {
                     let list = &lists[l as usize];
-                    for (row, &id) in list.data.chunks_exact(dim).zip(&list.ids) {
+                    let mut rows = list.data.chunks_exact(4 * dim);
+                    for (b, r) in rows.by_ref().enumerate() {
+                        let four = [0, 1, 2, 3].map(|i| &r[i * dim..(i + 1) * dim]);
+                        let d = match self.metric {
+                            Metric::InnerProduct => dot4(q, four).map(|v| -v),
+                            Metric::L2 => l2sq4(q, four),
+                        };
+                        for (i, &d) in d.iter().enumerate() {
+                            top.push(d, list.ids[4 * b + i]);
+                        }
+                    }
+                    let done = list.ids.len() / 4 * 4;
+                    for (row, &id) in rows.remainder().chunks_exact(dim).zip(&list.ids[done..]) {
                         let d = match self.metric {
                             Metric::InnerProduct => -dot(q, row),
                             Metric::L2 => l2sq(q, row),
@@ -191,37 +228,31 @@ impl Index {
                     }
                 }
             }
-            Shard::IvfPq(lists) => self.scan_ivfpq(lists, q, probes, &mut top),
+            Shard::IvfPq(lists) => self.scan_ivfpq(lists, job, &mut top),
         }
         top.into_sorted()
     }
 
-    fn scan_ivfpq(&self, lists: &[List<u8>], q: &[f32], probes: &[(f32, u32)], top: &mut TopK) {
+    fn scan_ivfpq(&self, lists: &[List<u8>], job: &Job<'_>, top: &mut TopK) {
+        let (q, probes, q_tab) = (job.q, job.probes, job.table);
         let pq = self.pq.as_ref().expect("IVFPQ index has a quantizer");
         let coarse = self
             .coarse
             .as_ref()
             .expect("IVFPQ index has a coarse quantizer");
         let (m, w) = (pq.m, pq.m * KSUB);
-        let mut q_tab = vec![0f32; w];
         let mut tab = vec![0f32; w];
         let mut cent = vec![0f32; self.dim];
-        match (self.metric, &self.term2) {
-            // ⟨q, c + r⟩ = ⟨q, c⟩ + Σ ⟨q_m, p_m⟩: one table for every list.
-            (Metric::InnerProduct, _) => pq.ip_table(q, 1.0, &mut q_tab),
-            (Metric::L2, Term2::None) => {}
-            (Metric::L2, _) => pq.ip_table(q, 2.0, &mut q_tab),
-        }
         for &(d0, l) in probes {
             let list = &lists[l as usize];
             if list.ids.is_empty() {
                 continue;
             }
             let (table, bias) = match (self.metric, &self.term2) {
-                (Metric::InnerProduct, _) => (&q_tab, d0),
+                (Metric::InnerProduct, _) => (q_tab, d0),
                 (Metric::L2, Term2::Ivf(t2)) => {
-                    add_into(&mut tab, &t2[l as usize * w..(l as usize + 1) * w], &q_tab);
-                    (&tab, d0)
+                    add_into(&mut tab, &t2[l as usize * w..(l as usize + 1) * w], q_tab);
+                    (&tab[..], d0)
                 }
                 (Metric::L2, Term2::Imi(t2)) => {
                     let k = 1usize
@@ -233,13 +264,13 @@ impl Index {
                     let (i, j, hw) = (l as usize / k, l as usize % k, w / 2);
                     add_into(&mut tab[..hw], &t2[0][i * hw..(i + 1) * hw], &q_tab[..hw]);
                     add_into(&mut tab[hw..], &t2[1][j * hw..(j + 1) * hw], &q_tab[hw..]);
-                    (&tab, d0)
+                    (&tab[..], d0)
                 }
                 (Metric::L2, Term2::None) => {
                     coarse.centroid(l as usize, &mut cent);
                     cent.iter_mut().zip(q).for_each(|(c, &v)| *c = v - *c);
                     pq.l2_table(&cent, &mut tab);
-                    (&tab, 0.0)
+                    (&tab[..], 0.0)
                 }
             };
             let ids = &list.ids;

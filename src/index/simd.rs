@@ -40,6 +40,31 @@ pub fn l2sq(a: &[f32], b: &[f32]) -> f32 {
     l2_portable(a, b)
 }
 
+/// `[q · r₀, …, q · r₃]`: four rows at a time load each query chunk once and keep four
+/// independent sums in flight (FAISS's `fvec_inner_product_batch_4`).
+#[inline]
+pub fn dot4(q: &[f32], r: [&[f32]; 4]) -> [f32; 4] {
+    debug_assert!(r.iter().all(|x| x.len() == q.len()));
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx512f") {
+        // SAFETY: the CPU supports AVX-512F (checked just above).
+        return unsafe { x86::dot4_avx512(q, r) };
+    }
+    r.map(|x| dot(q, x))
+}
+
+/// `[‖q − r₀‖², …, ‖q − r₃‖²]`, as [`dot4`].
+#[inline]
+pub fn l2sq4(q: &[f32], r: [&[f32]; 4]) -> [f32; 4] {
+    debug_assert!(r.iter().all(|x| x.len() == q.len()));
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx512f") {
+        // SAFETY: the CPU supports AVX-512F (checked just above).
+        return unsafe { x86::l2_4_avx512(q, r) };
+    }
+    r.map(|x| l2sq(q, x))
+}
+
 /// Eight independent accumulators let the compiler vectorise without reassociating.
 fn dot_portable(a: &[f32], b: &[f32]) -> f32 {
     let mut acc = [0f32; 8];
@@ -123,6 +148,43 @@ mod x86 {
             }
         };
     }
+
+    macro_rules! kernel512x4 {
+        ($name:ident, |$s:ident, $x:ident, $y:ident| $body:expr) => {
+            #[target_feature(enable = "avx512f")]
+            pub unsafe fn $name(q: &[f32], r: [&[f32]; 4]) -> [f32; 4] {
+                let n = r.iter().fold(q.len(), |m, x| m.min(x.len()));
+                let pq = q.as_ptr();
+                let pr = r.map(|x| x.as_ptr());
+                let mut acc = [_mm512_setzero_ps(); 4];
+                let mut i = 0;
+                // SAFETY (all loads): i + 16 ≤ n, or masked to the n − i valid lanes.
+                while i + 16 <= n {
+                    let $x = _mm512_loadu_ps(pq.add(i));
+                    for j in 0..4 {
+                        let ($s, $y) = (acc[j], _mm512_loadu_ps(pr[j].add(i)));
+                        acc[j] = $body;
+                    }
+                    i += 16;
+                }
+                if i < n {
+                    let mask: __mmask16 = (1u32 << (n - i)).wrapping_sub(1) as __mmask16;
+                    let $x = _mm512_maskz_loadu_ps(mask, pq.add(i));
+                    for j in 0..4 {
+                        let ($s, $y) = (acc[j], _mm512_maskz_loadu_ps(mask, pr[j].add(i)));
+                        acc[j] = $body;
+                    }
+                }
+                acc.map(|a| _mm512_reduce_add_ps(a))
+            }
+        };
+    }
+
+    kernel512x4!(dot4_avx512, |s, x, y| _mm512_fmadd_ps(x, y, s));
+    kernel512x4!(l2_4_avx512, |s, x, y| {
+        let d = _mm512_sub_ps(x, y);
+        _mm512_fmadd_ps(d, d, s)
+    });
 
     kernel512!(dot_avx512, |s, x, y| _mm512_fmadd_ps(x, y, s));
     kernel512!(l2_avx512, |s, x, y| {
@@ -218,6 +280,17 @@ mod tests {
             assert!((dot(&a, &b) as f64 - d).abs() < tol, "dot n={n}");
             assert!((l2sq(&a, &b) as f64 - l).abs() < tol, "l2 n={n}");
             assert!((dot_portable(&a, &b) as f64 - d).abs() < tol);
+            let four = [&b[..], &a[..], &b[..], &a[..]];
+            let (d4, l4) = (dot4(&a, four), l2sq4(&a, four));
+            let aa: f64 = a.iter().map(|x| (*x as f64).powi(2)).sum();
+            assert!(
+                (d4[0] as f64 - d).abs() < tol && (d4[1] as f64 - aa).abs() < tol,
+                "dot4 n={n}"
+            );
+            assert!(
+                (l4[2] as f64 - l).abs() < tol && l4[3].abs() < 1e-6,
+                "l2sq4 n={n}"
+            );
             assert!((l2_portable(&a, &b) as f64 - l).abs() < tol);
             #[cfg(target_arch = "x86_64")]
             if std::arch::is_x86_feature_detected!("avx2")

@@ -130,7 +130,7 @@ fn check_output_shape(dims: &[Option<usize>], batch: usize, kind: OutputKind) ->
             }
         );
     }
-    if dims.iter().any(|d| *d == Some(0)) {
+    if dims.contains(&Some(0)) {
         bail!("output shape [{}] is empty", shown.join(","));
     }
     Ok(())

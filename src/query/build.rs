@@ -3,10 +3,10 @@
 
 use super::extract::{for_each_output, ExtractOptions};
 use super::{load_backbone, ModelRef, Pipeline, PipelineConfig};
-use crate::aggregate::{pca::Pca, AggregatorSpec};
+use crate::aggregate::{pca::Pca, Aggregator, AggregatorSpec};
 use crate::dataset::{check_same_zone, ImageRecord};
 use crate::index::{Database, DbMeta, Metric};
-use crate::model::{BackboneOutput, FeatureMap, ModelCard};
+use crate::model::{Backbone, BackboneOutput, FeatureMap, ModelCard};
 use crate::rng::Rng;
 use anyhow::{bail, Context, Result};
 use std::path::{Path, PathBuf};
@@ -38,53 +38,8 @@ pub fn build_database(
         bail!("the database folder has no images");
     }
     check_same_zone(&records)?;
-    let (backbone, sha256) = load_backbone(model_path, card.clone())?;
     let paths: Vec<PathBuf> = records.iter().map(|r| r.path.clone()).collect();
-    let aggregator = match card.output {
-        crate::model::OutputKind::Descriptor => None,
-        crate::model::OutputKind::FeatureMap => {
-            let spec = &opts.aggregator;
-            let training = if spec.needs_training() {
-                // As DVGB: ~sample_size features, 100 from each of ceil(sample/100) random images.
-                let images = spec.sample_size.div_ceil(NETVLAD_FEATURES_PER_IMAGE).max(1);
-                let mut pick = Rng::new(spec.seed).sample_indices(paths.len(), images);
-                pick.sort_unstable();
-                let subset: Vec<PathBuf> = pick.iter().map(|&i| paths[i].clone()).collect();
-                let mut maps = Vec::with_capacity(subset.len());
-                let eo = ExtractOptions {
-                    progress: "clustering".into(),
-                    ..opts.extract.clone()
-                };
-                let mut rng = Rng::new(spec.seed ^ 0x5eed);
-                for_each_output(backbone.as_ref(), &subset, &eo, |_, out| {
-                    if let BackboneOutput::FeatureMap(fm) = out {
-                        // Keep only the sampled locations: full maps of 500 images at
-                        // 480×640 would hold gigabytes for a few megabytes of samples.
-                        let locs = rng.sample_indices(fm.locations(), NETVLAD_FEATURES_PER_IMAGE);
-                        maps.push(keep_locations(&fm, &locs));
-                    }
-                    Ok(())
-                })?;
-                maps
-            } else {
-                Vec::new()
-            };
-            Some(spec.build(&training).context("fitting the aggregator")?)
-        }
-    };
-    let model = ModelRef {
-        path: absolute(model_path),
-        sha256,
-        card,
-    };
-    let mut pipeline = Pipeline::new(
-        PipelineConfig {
-            model,
-            aggregator,
-            pca: None,
-        },
-        backbone,
-    );
+    let mut pipeline = fitted_pipeline(model_path, card, &paths, opts)?;
     let eo = ExtractOptions {
         progress: "database".into(),
         ..opts.extract.clone()
@@ -98,10 +53,88 @@ pub fn build_database(
         dim = out_dim;
         pipeline.config.pca = Some(pca);
     }
+    assemble(pipeline.config, opts.metric, dim, records, descriptors)
+}
+
+/// Loads the backbone at `model_path` and fits its aggregator on the images at `paths`
+/// (when the model gives feature maps): the pipeline a database of those images is
+/// described with (no PCA yet).
+pub(crate) fn fitted_pipeline(
+    model_path: &Path,
+    card: ModelCard,
+    paths: &[PathBuf],
+    opts: &BuildOptions,
+) -> Result<Pipeline> {
+    let (backbone, sha256) = load_backbone(model_path, card.clone())?;
+    let aggregator = match card.output {
+        crate::model::OutputKind::Descriptor => None,
+        crate::model::OutputKind::FeatureMap => {
+            Some(fit_aggregator(backbone.as_ref(), paths, opts)?)
+        }
+    };
+    let model = ModelRef {
+        path: absolute(model_path),
+        sha256,
+        card,
+    };
+    Ok(Pipeline::new(
+        PipelineConfig {
+            model,
+            aggregator,
+            pca: None,
+        },
+        backbone,
+    ))
+}
+
+/// Fits the aggregator of `opts` on local features of the images at `paths` (NetVLAD; an
+/// aggregator that needs no training is built as it is).
+pub(crate) fn fit_aggregator(
+    backbone: &dyn Backbone,
+    paths: &[PathBuf],
+    opts: &BuildOptions,
+) -> Result<Aggregator> {
+    let spec = &opts.aggregator;
+    let training = if spec.needs_training() {
+        // As DVGB: ~sample_size features, 100 from each of ceil(sample/100) random images.
+        let images = spec.sample_size.div_ceil(NETVLAD_FEATURES_PER_IMAGE).max(1);
+        let mut pick = Rng::new(spec.seed).sample_indices(paths.len(), images);
+        pick.sort_unstable();
+        let subset: Vec<PathBuf> = pick.iter().map(|&i| paths[i].clone()).collect();
+        let mut maps = Vec::with_capacity(subset.len());
+        let eo = ExtractOptions {
+            progress: "clustering".into(),
+            ..opts.extract.clone()
+        };
+        let mut rng = Rng::new(spec.seed ^ 0x5eed);
+        for_each_output(backbone, &subset, &eo, |_, out| {
+            if let BackboneOutput::FeatureMap(fm) = out {
+                // Keep only the sampled locations: full maps of 500 images at
+                // 480×640 would hold gigabytes for a few megabytes of samples.
+                let locs = rng.sample_indices(fm.locations(), NETVLAD_FEATURES_PER_IMAGE);
+                maps.push(keep_locations(&fm, &locs));
+            }
+            Ok(())
+        })?;
+        maps
+    } else {
+        Vec::new()
+    };
+    spec.build(&training).context("fitting the aggregator")
+}
+
+/// The database of `descriptors` (`dim` each, one per record) described by `pipeline`.
+pub(crate) fn assemble(
+    pipeline: PipelineConfig,
+    metric: Metric,
+    dim: usize,
+    records: Vec<ImageRecord>,
+    descriptors: Vec<f32>,
+) -> Result<Database> {
     let meta = DbMeta {
         vgloc_version: env!("CARGO_PKG_VERSION").to_string(),
-        pipeline: pipeline.config,
-        metric: opts.metric,
+        pipeline,
+        metric,
         dim,
         records,
     };

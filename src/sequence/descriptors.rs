@@ -15,19 +15,14 @@ use super::windows::Sequences;
 use super::{SeqAggregator, SeqDatabase, SeqMeta};
 use crate::aggregate::{l2_normalize, Aggregator, AggregatorKind};
 use crate::dataset::check_same_zone;
-use crate::index::{Database, DbMeta};
 use crate::model::{BackboneOutput, FeatureMap, ModelCard, OutputKind};
-use crate::query::build::BuildOptions;
+use crate::query::build::{assemble, fitted_pipeline, BuildOptions};
 use crate::query::extract::{for_each_output, ExtractOptions};
-use crate::query::{load_backbone, ModelRef, Pipeline, PipelineConfig};
-use crate::rng::Rng;
-use anyhow::{bail, ensure, Context, Result};
+use crate::query::Pipeline;
+use anyhow::{bail, ensure, Result};
 use image::RgbImage;
 use std::cmp::Ordering;
 use std::path::{Path, PathBuf};
-
-/// Local features per image sampled to fit NetVLAD (as `query::build`, DVGB's 100).
-const NETVLAD_FEATURES_PER_IMAGE: usize = 100;
 
 /// What a sequence descriptor needs from one frame.
 #[derive(Debug, Clone, PartialEq)]
@@ -196,54 +191,6 @@ pub fn describe_sequence(
     sequence_descriptor(pipeline, kind, &data.iter().collect::<Vec<_>>())
 }
 
-/// A 1×n feature map of the given locations of `fm` (as `query::build` keeps for fitting).
-fn keep_locations(fm: &FeatureMap, locs: &[usize]) -> FeatureMap {
-    let hw = fm.locations();
-    let mut data = Vec::with_capacity(fm.channels * locs.len());
-    for c in 0..fm.channels {
-        data.extend(locs.iter().map(|&l| fm.data[c * hw + l]));
-    }
-    FeatureMap {
-        channels: fm.channels,
-        height: 1,
-        width: locs.len(),
-        data,
-    }
-}
-
-/// Fits the per-frame aggregator exactly as `query::build::build_database` does on the same
-/// frames (same image and location draws), so that F = 1 reproduces single-image NetVLAD.
-fn fit_aggregator(
-    pipeline_backbone: &dyn crate::model::Backbone,
-    paths: &[PathBuf],
-    opts: &BuildOptions,
-) -> Result<Aggregator> {
-    let spec = &opts.aggregator;
-    let training = if spec.needs_training() {
-        let images = spec.sample_size.div_ceil(NETVLAD_FEATURES_PER_IMAGE).max(1);
-        let mut pick = Rng::new(spec.seed).sample_indices(paths.len(), images);
-        pick.sort_unstable();
-        let subset: Vec<PathBuf> = pick.iter().map(|&i| paths[i].clone()).collect();
-        let eo = ExtractOptions {
-            progress: "clustering".into(),
-            ..opts.extract.clone()
-        };
-        let mut rng = Rng::new(spec.seed ^ 0x5eed);
-        let mut maps = Vec::with_capacity(subset.len());
-        for_each_output(pipeline_backbone, &subset, &eo, |_, out| {
-            if let BackboneOutput::FeatureMap(fm) = out {
-                let locs = rng.sample_indices(fm.locations(), NETVLAD_FEATURES_PER_IMAGE);
-                maps.push(keep_locations(&fm, &locs));
-            }
-            Ok(())
-        })?;
-        maps
-    } else {
-        Vec::new()
-    };
-    spec.build(&training).context("fitting the aggregator")
-}
-
 /// Builds a sequence database: fits the per-frame aggregator on the frames (NetVLAD for
 /// `seqvlad`), describes every frame once, then every window; one database row per window,
 /// recorded by its centre frame, with the frames of each row in the [`SeqMeta`].
@@ -267,25 +214,11 @@ pub fn build_sequence_database(
         );
     }
     check_same_zone(&seqs.frames)?;
-    let (backbone, sha256) = load_backbone(model_path, card.clone())?;
+    // The per-frame aggregator is fitted exactly as `query::build::build_database` does
+    // on the same frames (same image and location draws), so that F = 1 reproduces
+    // single-image NetVLAD.
     let paths: Vec<PathBuf> = seqs.frames.iter().map(|r| r.path.clone()).collect();
-    let aggregator = match card.output {
-        OutputKind::Descriptor => None,
-        OutputKind::FeatureMap => Some(fit_aggregator(backbone.as_ref(), &paths, opts)?),
-    };
-    let model = ModelRef {
-        path: std::fs::canonicalize(model_path).unwrap_or_else(|_| model_path.to_path_buf()),
-        sha256,
-        card,
-    };
-    let pipeline = Pipeline::new(
-        PipelineConfig {
-            model,
-            aggregator,
-            pca: None,
-        },
-        backbone,
-    );
+    let pipeline = fitted_pipeline(model_path, card, &paths, opts)?;
     let eo = ExtractOptions {
         progress: "frames".into(),
         ..opts.extract.clone()
@@ -305,14 +238,7 @@ pub fn build_sequence_database(
     let records = (0..seqs.windows.len())
         .map(|i| seqs.centre(i).clone())
         .collect();
-    let meta = DbMeta {
-        vgloc_version: env!("CARGO_PKG_VERSION").to_string(),
-        pipeline: pipeline.config,
-        metric: opts.metric,
-        dim,
-        records,
-    };
-    let db = Database::new(meta, descriptors)?;
+    let db = assemble(pipeline.config, opts.metric, dim, records, descriptors)?;
     let seq = SeqMeta {
         aggregator: kind,
         window: window.clone(),
@@ -327,6 +253,8 @@ mod tests {
     use super::*;
     use crate::aggregate::NetVlad;
     use crate::model::Backbone;
+    use crate::query::{ModelRef, PipelineConfig};
+    use crate::rng::Rng;
 
     fn map(seed: u64, hw: (usize, usize)) -> FeatureMap {
         let mut r = Rng::new(seed);

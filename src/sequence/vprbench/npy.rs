@@ -1,120 +1,9 @@
-//! The VPR-Bench dataset layout: `ROOT/ref/` (database frames), `ROOT/query/` (query
-//! frames), both named by frame number (`0000000.jpg`, not geotags), and
-//! `ROOT/ground_truth_new.npy`, a numpy object array of shape (Q, 2) whose rows are
-//! `(query_index, [positive ref indices])`, indices into the name-sorted folders.
-//!
-//! `np.save` writes an object array as the `.npy` header followed by a pickle of the whole
-//! array; [`read_ground_truth`] parses both with a small pickle machine that knows the opcodes
-//! numpy and Python lists/ints use (protocols 2–4), without Python.
+//! The ground truth `.npy`: its header and the pickle of the object array, read without
+//! Python.
 
-use crate::dataset::{list_images, GeoTag, ImageRecord};
 use anyhow::{bail, ensure, Context, Result};
 use std::collections::BTreeMap;
-use std::path::{Path, PathBuf};
-
-/// The ground-truth file name of the layout.
-pub const GROUND_TRUTH: &str = "ground_truth_new.npy";
-
-/// A VPR-Bench dataset: frames in name order and the positive lists of the ground truth.
-#[derive(Debug, Clone)]
-pub struct VprBench {
-    /// `ref/` images, name-sorted; their tags are placeholders (position 0, 0).
-    pub refs: Vec<ImageRecord>,
-    /// `query/` images, name-sorted, placeholder tags.
-    pub queries: Vec<ImageRecord>,
-    /// For each query index, the ascending positive ref indices.
-    pub positives: Vec<Vec<usize>>,
-}
-
-/// Whether `dir` has the VPR-Bench layout (`ref/`, `query/` and the ground truth).
-pub fn is_vprbench(dir: &Path) -> bool {
-    dir.join("ref").is_dir() && dir.join("query").is_dir() && dir.join(GROUND_TRUTH).is_file()
-}
-
-/// Records with a placeholder position for frames whose names are not geotags.
-fn placeholder_records(dir: &Path) -> Result<Vec<ImageRecord>> {
-    let paths = list_images(dir)?;
-    ensure!(!paths.is_empty(), "no images in {}", dir.display());
-    Ok(paths
-        .into_iter()
-        .map(|path| ImageRecord {
-            path,
-            tag: GeoTag {
-                east: 0.0,
-                north: 0.0,
-                zone: None,
-                lat: None,
-                lon: None,
-                extra: Vec::new(),
-            },
-        })
-        .collect())
-}
-
-impl VprBench {
-    /// Reads `ROOT/ref`, `ROOT/query` and `ROOT/ground_truth_new.npy`, checking that every
-    /// index of the ground truth names an existing image.
-    pub fn load(root: &Path) -> Result<VprBench> {
-        ensure!(
-            is_vprbench(root),
-            "{} is not a VPR-Bench dataset (expected ref/, query/ and {GROUND_TRUTH})",
-            root.display()
-        );
-        let refs = placeholder_records(&root.join("ref"))?;
-        let queries = placeholder_records(&root.join("query"))?;
-        let gt_path = root.join(GROUND_TRUTH);
-        let rows = read_ground_truth(&gt_path)?;
-        let mut positives = vec![Vec::new(); queries.len()];
-        for (q, refs_of_q) in rows {
-            ensure!(
-                q < queries.len(),
-                "{}: query index {q} but query/ has {} images",
-                gt_path.display(),
-                queries.len()
-            );
-            for &r in &refs_of_q {
-                ensure!(
-                    r < refs.len(),
-                    "{}: query {q} lists ref {r} but ref/ has {} images",
-                    gt_path.display(),
-                    refs.len()
-                );
-            }
-            positives[q].extend(refs_of_q);
-        }
-        for p in &mut positives {
-            p.sort_unstable();
-            p.dedup();
-        }
-        Ok(VprBench {
-            refs,
-            queries,
-            positives,
-        })
-    }
-
-    /// The ground truth keyed by file name: query file name → positive ref file names.
-    pub fn by_name(&self) -> BTreeMap<String, Vec<String>> {
-        self.queries
-            .iter()
-            .zip(&self.positives)
-            .map(|(q, pos)| {
-                (
-                    file_name(&q.path),
-                    pos.iter().map(|&r| file_name(&self.refs[r].path)).collect(),
-                )
-            })
-            .collect()
-    }
-}
-
-/// The file name of `p` as a string (empty if none).
-pub(crate) fn file_name(p: &Path) -> String {
-    p.file_name()
-        .and_then(|n| n.to_str())
-        .unwrap_or_default()
-        .to_string()
-}
+use std::path::Path;
 
 /// Reads a VPR-Bench ground truth `.npy`: `(query_index, positive ref indices)` rows.
 pub fn read_ground_truth(path: &Path) -> Result<Vec<(usize, Vec<usize>)>> {
@@ -169,7 +58,7 @@ pub fn parse_ground_truth(bytes: &[u8]) -> Result<Vec<(usize, Vec<usize>)>> {
 }
 
 /// The `.npy` header: (descr, fortran_order, shape, bytes after the header).
-fn npy_header(b: &[u8]) -> Result<(String, bool, Vec<usize>, &[u8])> {
+pub(super) fn npy_header(b: &[u8]) -> Result<(String, bool, Vec<usize>, &[u8])> {
     ensure!(
         b.len() >= 10 && &b[..6] == b"\x93NUMPY",
         "not a .npy file (bad magic)"
@@ -215,7 +104,7 @@ fn npy_header(b: &[u8]) -> Result<(String, bool, Vec<usize>, &[u8])> {
 
 /// The values the pickle machine builds.
 #[derive(Debug, Clone, PartialEq)]
-enum Val {
+pub(super) enum Val {
     None,
     Bool(bool),
     Int(i64),
@@ -234,7 +123,7 @@ enum Val {
 }
 
 /// The shape and flat items of a pickled `numpy.ndarray` of objects.
-fn ndarray_items(v: &Val) -> Result<(Vec<usize>, &[Val])> {
+pub(super) fn ndarray_items(v: &Val) -> Result<(Vec<usize>, &[Val])> {
     let Val::Build(obj, state) = v else {
         bail!("the pickle is not a numpy array (no BUILD at the top)");
     };
@@ -268,25 +157,25 @@ fn ndarray_items(v: &Val) -> Result<(Vec<usize>, &[Val])> {
     }
 }
 
-struct Reader<'a> {
-    b: &'a [u8],
-    at: usize,
+pub(super) struct Reader<'a> {
+    pub(super) b: &'a [u8],
+    pub(super) at: usize,
 }
 
 impl<'a> Reader<'a> {
-    fn take(&mut self, n: usize) -> Result<&'a [u8]> {
+    pub(super) fn take(&mut self, n: usize) -> Result<&'a [u8]> {
         ensure!(self.at + n <= self.b.len(), "pickle is truncated");
         let s = &self.b[self.at..self.at + n];
         self.at += n;
         Ok(s)
     }
-    fn u8(&mut self) -> Result<u8> {
+    pub(super) fn u8(&mut self) -> Result<u8> {
         Ok(self.take(1)?[0])
     }
-    fn u32(&mut self) -> Result<u32> {
+    pub(super) fn u32(&mut self) -> Result<u32> {
         Ok(u32::from_le_bytes(self.take(4)?.try_into().expect("4")))
     }
-    fn line(&mut self) -> Result<String> {
+    pub(super) fn line(&mut self) -> Result<String> {
         let rest = &self.b[self.at..];
         let end = rest
             .iter()
@@ -298,7 +187,7 @@ impl<'a> Reader<'a> {
 }
 
 /// Runs the pickle in `b` and returns the value left by STOP.
-fn unpickle(b: &[u8]) -> Result<Val> {
+pub(super) fn unpickle(b: &[u8]) -> Result<Val> {
     let mut r = Reader { b, at: 0 };
     let mut stack: Vec<Val> = Vec::new();
     let mut memo: BTreeMap<u32, Val> = BTreeMap::new();
@@ -479,72 +368,6 @@ fn unpickle(b: &[u8]) -> Result<Val> {
                 "pickle opcode 0x{other:02x} at byte {} is not supported by this reader",
                 r.at - 1
             ),
-        }
-    }
-}
-
-/// The `query/` and `ref/` folders of a VPR-Bench root, for messages.
-pub fn folders(root: &Path) -> (PathBuf, PathBuf) {
-    (root.join("query"), root.join("ref"))
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    /// The bytes `np.save` writes for `np.array([[0, [0, 1]], [1, [1, 2, 300]]], dtype=object)`
-    /// (built by hand from the corridor file's opcodes, with a BININT2 for 300).
-    fn sample_npy() -> Vec<u8> {
-        let mut header = b"{'descr': '|O', 'fortran_order': False, 'shape': (2, 2), }".to_vec();
-        while !(10 + header.len() + 1).is_multiple_of(64) {
-            header.push(b' ');
-        }
-        header.push(b'\n');
-        let mut b = b"\x93NUMPY\x01\x00".to_vec();
-        b.extend((header.len() as u16).to_le_bytes());
-        b.extend(header);
-        b.extend_from_slice(
-            b"\x80\x02cnumpy.core.multiarray\n_reconstruct\nq\x01cnumpy\nndarray\nq\x02K\x00\x85U\x01b\x87Rq\x03(K\x01K\x02K\x02\x86cnumpy\ndtype\nq\x04U\x02O8K\x00K\x01\x87Rq\x05(K\x03U\x01|NNNJ\xff\xff\xff\xffJ\xff\xff\xff\xffK?tb\x89]q\x06(K\x00]q\x07(K\x00K\x01eK\x01]q\x08(K\x01K\x02M\x2c\x01eetb.",
-        );
-        b
-    }
-
-    #[test]
-    fn parses_an_object_array_of_positive_lists() {
-        let rows = parse_ground_truth(&sample_npy()).unwrap();
-        assert_eq!(rows, vec![(0, vec![0, 1]), (1, vec![1, 2, 300])]);
-    }
-
-    #[test]
-    fn refuses_other_arrays_and_truncation() {
-        let mut b = sample_npy();
-        let e = parse_ground_truth(&b[..b.len() - 5])
-            .unwrap_err()
-            .to_string();
-        assert!(e.contains("truncated"), "{e}");
-        let at = b.windows(4).position(|w| w == b"'|O'").unwrap();
-        b[at + 2] = b'f';
-        let e = parse_ground_truth(&b).unwrap_err().to_string();
-        assert!(e.contains("object array"), "{e}");
-        assert!(parse_ground_truth(b"hello")
-            .unwrap_err()
-            .to_string()
-            .contains("magic"));
-    }
-
-    #[test]
-    fn reads_the_corridor_ground_truth_when_present() {
-        let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/data/corridor");
-        if !is_vprbench(&root) {
-            eprintln!("SKIP: {} is absent", root.display());
-            return;
-        }
-        let d = VprBench::load(&root).unwrap();
-        assert_eq!((d.refs.len(), d.queries.len()), (111, 111));
-        // Positives are the refs within ±2 frames of the query index.
-        for (q, pos) in d.positives.iter().enumerate() {
-            let want: Vec<usize> = (q.saturating_sub(2)..=(q + 2).min(110)).collect();
-            assert_eq!(pos, &want, "query {q}");
         }
     }
 }

@@ -16,14 +16,20 @@
 //! b.save("demo.onnx").unwrap();
 //! ```
 
-use anyhow::{ensure, Context, Result};
+mod attrs;
+mod layers;
+
+pub use attrs::{attr_float, attr_int, attr_ints, attr_string};
+pub use layers::{BatchNorm, Conv2d, ConvSpec, InputShape, Padding};
+
+use attrs::{dim, pad_attrs, value_info};
+
+use anyhow::{Context, Result};
 use prost::Message;
 use std::path::Path;
 use tract_onnx::pb::{
-    attribute_proto::AttributeType, tensor_proto::DataType,
-    tensor_shape_proto::dimension::Value as DimValue, tensor_shape_proto::Dimension, type_proto,
-    AttributeProto, GraphProto, ModelProto, NodeProto, OperatorSetIdProto, TensorProto,
-    TensorShapeProto, TypeProto, ValueInfoProto,
+    tensor_proto::DataType, tensor_shape_proto::Dimension, AttributeProto, GraphProto, ModelProto,
+    NodeProto, OperatorSetIdProto, TensorProto,
 };
 
 /// ONNX operator set the builder targets.
@@ -33,209 +39,6 @@ pub const INPUT_NAME: &str = "input";
 /// Name of the graph output.
 pub const OUTPUT_NAME: &str = "output";
 
-/// Shape of the `input` tensor; `None` dimensions are symbolic (`N`, `H`, `W`).
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub struct InputShape {
-    /// Batch size, or symbolic `N`.
-    pub batch: Option<usize>,
-    /// Number of channels (3 for images).
-    pub channels: usize,
-    /// Height, or symbolic `H`.
-    pub height: Option<usize>,
-    /// Width, or symbolic `W`.
-    pub width: Option<usize>,
-}
-
-impl InputShape {
-    /// An `N×C×H×W` input.
-    pub fn nchw(
-        batch: Option<usize>,
-        channels: usize,
-        height: Option<usize>,
-        width: Option<usize>,
-    ) -> Self {
-        InputShape {
-            batch,
-            channels,
-            height,
-            width,
-        }
-    }
-}
-
-/// How a convolution or pooling pads its input.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Padding {
-    /// Explicit `[top, left, bottom, right]` pads.
-    Explicit([usize; 4]),
-    /// TensorFlow "SAME": output = ceil(in / stride), the odd pixel of padding at the end
-    /// (ONNX `auto_pad = SAME_UPPER`).
-    SameUpper,
-    /// No padding.
-    Valid,
-}
-
-/// Geometry of a 2-D convolution (square kernels and strides, as in every built-in model).
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub struct ConvSpec {
-    /// Kernel side.
-    pub kernel: usize,
-    /// Stride in both directions.
-    pub stride: usize,
-    /// Padding.
-    pub padding: Padding,
-    /// Number of groups (the channel count for a depthwise convolution).
-    pub group: usize,
-}
-
-impl ConvSpec {
-    /// Symmetric explicit padding `pad` on every side (PyTorch's `padding=pad`).
-    pub fn new(kernel: usize, stride: usize, pad: usize) -> Self {
-        ConvSpec {
-            kernel,
-            stride,
-            padding: Padding::Explicit([pad; 4]),
-            group: 1,
-        }
-    }
-
-    /// TensorFlow "SAME" padding.
-    pub fn same(kernel: usize, stride: usize) -> Self {
-        ConvSpec {
-            kernel,
-            stride,
-            padding: Padding::SameUpper,
-            group: 1,
-        }
-    }
-
-    /// The same geometry with `group` groups.
-    pub fn groups(mut self, group: usize) -> Self {
-        self.group = group;
-        self
-    }
-}
-
-/// Convolution weights in PyTorch/ONNX layout `[out, in / group, kh, kw]`, with an optional bias.
-#[derive(Debug, Clone, PartialEq)]
-pub struct Conv2d {
-    /// Output channels.
-    pub out_channels: usize,
-    /// Input channels per group.
-    pub in_per_group: usize,
-    /// Kernel height.
-    pub kh: usize,
-    /// Kernel width.
-    pub kw: usize,
-    /// `out * in_per_group * kh * kw` weights, row-major.
-    pub weight: Vec<f32>,
-    /// One bias per output channel, if any.
-    pub bias: Option<Vec<f32>>,
-}
-
-impl Conv2d {
-    /// Wraps weights, checking the length against the shape.
-    pub fn new(shape: [usize; 4], weight: Vec<f32>, bias: Option<Vec<f32>>) -> Result<Self> {
-        let [o, i, kh, kw] = shape;
-        ensure!(
-            weight.len() == o * i * kh * kw,
-            "conv weight has {} values, shape {shape:?} needs {}",
-            weight.len(),
-            o * i * kh * kw
-        );
-        if let Some(b) = &bias {
-            ensure!(
-                b.len() == o,
-                "conv bias has {} values, expected {o}",
-                b.len()
-            );
-        }
-        Ok(Conv2d {
-            out_channels: o,
-            in_per_group: i,
-            kh,
-            kw,
-            weight,
-            bias,
-        })
-    }
-
-    /// All-zero weights, no bias; `in_channels` is the full input channel count.
-    pub fn zeros(out: usize, in_channels: usize, kh: usize, kw: usize, group: usize) -> Self {
-        let i = in_channels / group.max(1);
-        Conv2d {
-            out_channels: out,
-            in_per_group: i,
-            kh,
-            kw,
-            weight: vec![0.0; out * i * kh * kw],
-            bias: None,
-        }
-    }
-
-    /// He (Kaiming) normal initialisation, std = sqrt(2 / fan_in), zero bias; `in_channels` is
-    /// the full input channel count.
-    pub fn he(
-        rng: &mut crate::rng::Rng,
-        out: usize,
-        in_channels: usize,
-        k: usize,
-        group: usize,
-    ) -> Self {
-        let mut c = Conv2d::zeros(out, in_channels, k, k, group);
-        let std = (2.0 / (c.in_per_group * k * k) as f32).sqrt();
-        c.weight.iter_mut().for_each(|w| *w = rng.normal() * std);
-        c
-    }
-
-    /// Folds an eval-mode batch norm that follows this convolution into its weights and bias.
-    pub fn fold_bn(&mut self, bn: &BatchNorm) -> Result<()> {
-        let o = self.out_channels;
-        let lens = [bn.gamma.len(), bn.beta.len(), bn.mean.len(), bn.var.len()];
-        ensure!(
-            o > 0 && !self.weight.is_empty() && lens.iter().all(|&n| n == o),
-            "batch norm has {lens:?} values, the convolution before it {o} channels"
-        );
-        let per = self.weight.len() / o;
-        let bias = self.bias.get_or_insert_with(|| vec![0.0; o]);
-        let chunks = self.weight.chunks_mut(per).zip(bias.iter_mut());
-        for (c, (w, b)) in chunks.enumerate() {
-            let scale = bn.gamma[c] / (bn.var[c] + bn.eps).sqrt();
-            w.iter_mut().for_each(|w| *w *= scale);
-            *b = (*b - bn.mean[c]) * scale + bn.beta[c];
-        }
-        Ok(())
-    }
-}
-
-/// Eval-mode batch normalisation parameters: `y = (x - mean) / sqrt(var + eps) * gamma + beta`.
-#[derive(Debug, Clone, PartialEq)]
-pub struct BatchNorm {
-    /// Scale (PyTorch `weight`).
-    pub gamma: Vec<f32>,
-    /// Shift (PyTorch `bias`).
-    pub beta: Vec<f32>,
-    /// Running mean.
-    pub mean: Vec<f32>,
-    /// Running variance.
-    pub var: Vec<f32>,
-    /// Variance epsilon.
-    pub eps: f32,
-}
-
-impl BatchNorm {
-    /// The identity transform over `c` channels (PyTorch's freshly initialised batch norm).
-    pub fn identity(c: usize, eps: f32) -> Self {
-        BatchNorm {
-            gamma: vec![1.0; c],
-            beta: vec![0.0; c],
-            mean: vec![0.0; c],
-            var: vec![1.0; c],
-            eps,
-        }
-    }
-}
-
 /// Builds one graph: a single `input`, a chain of nodes, a single `output`.
 #[derive(Debug, Clone)]
 pub struct Builder {
@@ -243,83 +46,6 @@ pub struct Builder {
     input: InputShape,
     counter: usize,
     relu6_bounds: bool,
-}
-
-fn attr(name: &str, ty: AttributeType) -> AttributeProto {
-    AttributeProto {
-        name: name.into(),
-        r#type: ty as i32,
-        ..Default::default()
-    }
-}
-
-/// An integer attribute.
-pub fn attr_int(name: &str, v: i64) -> AttributeProto {
-    AttributeProto {
-        i: v,
-        ..attr(name, AttributeType::Int)
-    }
-}
-
-/// An integer-list attribute.
-pub fn attr_ints(name: &str, v: &[i64]) -> AttributeProto {
-    AttributeProto {
-        ints: v.to_vec(),
-        ..attr(name, AttributeType::Ints)
-    }
-}
-
-/// A float attribute.
-pub fn attr_float(name: &str, v: f32) -> AttributeProto {
-    AttributeProto {
-        f: v,
-        ..attr(name, AttributeType::Float)
-    }
-}
-
-/// A string attribute.
-pub fn attr_string(name: &str, v: &str) -> AttributeProto {
-    AttributeProto {
-        s: v.as_bytes().to_vec(),
-        ..attr(name, AttributeType::String)
-    }
-}
-
-fn dim(v: Option<usize>, sym: &str) -> Dimension {
-    let value = match v {
-        Some(n) => DimValue::DimValue(n as i64),
-        None => DimValue::DimParam(sym.into()),
-    };
-    Dimension {
-        value: Some(value),
-        ..Default::default()
-    }
-}
-
-fn value_info(name: &str, dims: Vec<Dimension>) -> ValueInfoProto {
-    let tensor = type_proto::Tensor {
-        elem_type: DataType::Float as i32,
-        shape: Some(TensorShapeProto { dim: dims }),
-    };
-    let ty = TypeProto {
-        value: Some(type_proto::Value::TensorType(tensor)),
-        ..Default::default()
-    };
-    ValueInfoProto {
-        name: name.into(),
-        r#type: Some(ty),
-        ..Default::default()
-    }
-}
-
-fn pad_attrs(padding: Padding, attrs: &mut Vec<AttributeProto>) {
-    match padding {
-        Padding::Explicit([t, l, b, r]) => {
-            attrs.push(attr_ints("pads", &[t as i64, l as i64, b as i64, r as i64]))
-        }
-        Padding::SameUpper => attrs.push(attr_string("auto_pad", "SAME_UPPER")),
-        Padding::Valid => attrs.push(attr_string("auto_pad", "VALID")),
-    }
 }
 
 impl Builder {
@@ -603,36 +329,4 @@ pub fn load_model(path: &Path) -> Result<ModelProto> {
 }
 
 #[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn batch_norm_folds_into_weights_and_bias() {
-        let mut c = Conv2d::new([2, 1, 1, 1], vec![2.0, 3.0], Some(vec![1.0, 0.0])).unwrap();
-        let bn = BatchNorm {
-            gamma: vec![2.0, 1.0],
-            beta: vec![0.5, -1.0],
-            mean: vec![1.0, 2.0],
-            var: vec![4.0, 1.0],
-            eps: 0.0,
-        };
-        c.fold_bn(&bn).unwrap();
-        // y = (w x + b - mean) / sqrt(var) * gamma + beta
-        assert_eq!(c.weight, [2.0, 3.0]);
-        assert_eq!(c.bias.unwrap(), [0.5, -3.0]);
-        assert!(Conv2d::new([2, 1, 1, 1], vec![0.0; 3], None).is_err());
-    }
-
-    #[test]
-    fn relu6_bounds_are_shared_and_output_is_renamed() {
-        let mut b = Builder::new("t", InputShape::nchw(None, 3, Some(4), Some(4)));
-        let x = b.input_name();
-        let y = b.relu6(&x);
-        let y = b.relu6(&y);
-        b.output(&y, Some(3));
-        let g = b.finish().graph.unwrap();
-        assert_eq!(g.initializer.len(), 2);
-        assert_eq!(g.node[1].output, ["output"]);
-        assert_eq!(g.output[0].name, "output");
-    }
-}
+mod tests;
