@@ -90,7 +90,10 @@ impl Coarse {
     ) -> Result<Self> {
         let s = training_sample(sample, dim, nlist, seed);
         if metric == Metric::L2 {
-            return Ok(Self::ivf(dim, kmeans(&s, dim, nlist, IVF_KMEANS_ITERS, seed)?));
+            return Ok(Self::ivf(
+                dim,
+                kmeans(&s, dim, nlist, IVF_KMEANS_ITERS, seed)?,
+            ));
         }
         // IP: spherical k-means as FAISS's IVF runs it (`cp.spherical` for inner product) —
         // random initial centroids (the crate's k-means with 0 iterations), then Lloyd steps
@@ -239,10 +242,16 @@ fn spherical_step(x: &[f32], dim: usize, c: &mut [f32]) -> Result<()> {
     for (r, l) in x.chunks_exact(dim).zip(&labels) {
         let j = l[0].1 as usize;
         counts[j] += 1;
-        sums[j * dim..(j + 1) * dim].iter_mut().zip(r).for_each(|(s, &v)| *s += f64::from(v));
+        sums[j * dim..(j + 1) * dim]
+            .iter_mut()
+            .zip(r)
+            .for_each(|(s, &v)| *s += f64::from(v));
     }
     for j in (0..k).filter(|&j| counts[j] > 0) {
-        for (o, &s) in c[j * dim..(j + 1) * dim].iter_mut().zip(&sums[j * dim..(j + 1) * dim]) {
+        for (o, &s) in c[j * dim..(j + 1) * dim]
+            .iter_mut()
+            .zip(&sums[j * dim..(j + 1) * dim])
+        {
             *o = s as f32;
         }
     }

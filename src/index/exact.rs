@@ -20,6 +20,8 @@ pub struct Neighbor {
 
 /// Database rows per block: large enough for an efficient product, small enough for cache.
 const DB_BLOCK: usize = 4096;
+/// Database values per block (4 MiB of f32).
+const DB_BLOCK_FLOATS: usize = 1 << 20;
 /// Queries per block: bounds the score buffer to QUERY_BLOCK × DB_BLOCK floats.
 const QUERY_BLOCK: usize = 256;
 
@@ -87,9 +89,18 @@ pub(crate) fn scan(
     // metrics; ‖q‖² is added back at the end.
     // Jobs are (query block, database range); a range is scanned block by block with one
     // top-k per query, so its threshold tightens early and most scores are skipped.
-    let q_blocks: Vec<usize> = (0..nq).step_by(QUERY_BLOCK).collect();
-    let n_blocks = n.div_ceil(DB_BLOCK);
-    let ranges = n_blocks.min(2 * rayon::current_num_threads()).max(1);
+    // Blocks of about 4 MiB of database (4096 rows at dim 256, 146 at 7168): a block of
+    // 4096 NetVLAD rows would be 117 MB, two blocks for the whole database, one per thread.
+    let rows = (DB_BLOCK_FLOATS / dim).clamp(64, DB_BLOCK);
+    let n_blocks = n.div_ceil(rows);
+    let jobs_wanted = 2 * rayon::current_num_threads();
+    let ranges = n_blocks.min(jobs_wanted).max(1);
+    // A small database (e.g. a coarse quantizer's centroids) is one range: split the queries
+    // instead so that every thread has work.
+    let q_block = nq
+        .div_ceil(jobs_wanted.div_ceil(ranges))
+        .clamp(8, QUERY_BLOCK);
+    let q_blocks: Vec<usize> = (0..nq).step_by(q_block).collect();
     let jobs: Vec<(usize, usize)> = q_blocks
         .iter()
         .flat_map(|&q| (0..ranges).map(move |r| (q, r)))
@@ -97,13 +108,13 @@ pub(crate) fn scan(
     let partial: Vec<(usize, Lists)> = jobs
         .par_iter()
         .map(|&(q0, r)| {
-            let qn = (nq - q0).min(QUERY_BLOCK);
+            let qn = (nq - q0).min(q_block);
             let qm = MatRef::from_row_major_slice(&queries[q0 * dim..(q0 + qn) * dim], qn, dim);
             let mut tops: Vec<TopK> = (0..qn).map(|_| TopK::new(k)).collect();
-            let mut scores = vec![0f32; qn * DB_BLOCK.min(n)];
+            let mut scores = vec![0f32; qn * rows.min(n)];
             let alpha = if metric == Metric::L2 { -2.0 } else { -1.0 };
             for b in (r * n_blocks / ranges)..((r + 1) * n_blocks / ranges) {
-                let (d0, dn) = (b * DB_BLOCK, (n - b * DB_BLOCK).min(DB_BLOCK));
+                let (d0, dn) = (b * rows, (n - b * rows).min(rows));
                 let dm =
                     MatRef::from_row_major_slice(&database[d0 * dim..(d0 + dn) * dim], dn, dim);
                 let out = MatMut::from_row_major_slice_mut(&mut scores[..qn * dn], qn, dn);

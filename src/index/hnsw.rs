@@ -128,7 +128,12 @@ impl Space<'_> {
     fn each(&self, q: &[f32], ids: &[u32], mut f: impl FnMut(u32, f32)) {
         let mut quads = ids.chunks_exact(4);
         for c in quads.by_ref() {
-            let rows = [self.row(c[0]), self.row(c[1]), self.row(c[2]), self.row(c[3])];
+            let rows = [
+                self.row(c[0]),
+                self.row(c[1]),
+                self.row(c[2]),
+                self.row(c[3]),
+            ];
             let d = match self.metric {
                 Metric::InnerProduct => dot4(q, rows).map(|v| -v),
                 Metric::L2 => l2sq4(q, rows),

@@ -3,7 +3,8 @@
 //! - [`spec`]: FAISS-style factory strings (`Flat`, `IVF1024,Flat`, `PQ32`, `IVF1024,PQ32`,
 //!   `IMI2x8,PQ16`, `HNSW32`) parsed into an [`IndexSpec`].
 //! - [`ann`]: the [`Index`] those strings build — trained parts (coarse quantizer, PQ
-//!   codebooks) shared by `S` shards that are searched in parallel and merged.
+//!   codebooks) shared by `S` shards that are searched in parallel and merged (the search
+//!   itself is in `search.rs`; the file sections in `codec.rs`).
 //! - [`exact`] k-NN on a faer matrix product, [`pq`] product quantization with asymmetric
 //!   distance tables, [`coarse`] IVF and inverted multi-index quantizers, [`hnsw`] the graph.
 //! - [`store`]: the persistent database file (pipeline, metadata, index structures).
@@ -91,3 +92,14 @@ impl Default for IndexOptions {
         }
     }
 }
+
+/// One shard, seed 0.
+impl From<IndexSpec> for IndexOptions {
+    fn from(spec: IndexSpec) -> Self {
+        IndexOptions {
+            spec,
+            ..Default::default()
+        }
+    }
+}
+

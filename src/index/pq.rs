@@ -7,6 +7,8 @@ use super::exact::abt;
 use super::topk::TopK;
 use crate::aggregate::kmeans::kmeans;
 use anyhow::{ensure, Result};
+use faer::linalg::matmul::matmul;
+use faer::{Accum, MatMut, MatRef, Par};
 use rayon::prelude::*;
 
 /// Centroids per sub-quantizer (8-bit codes).
@@ -146,34 +148,45 @@ impl ProductQuantizer {
     /// once per batch instead of once per query, which matters for large `dim × 256`
     /// codebooks (FAISS's `compute_distance_tables` does the same with BLAS).
     pub fn query_tables(&self, x: &[f32], l2: bool, scale: f32) -> Vec<f32> {
-        let (dim, dsub, m) = (self.dim, self.dsub, self.m);
+        let (dim, dsub, m, w) = (self.dim, self.dsub, self.m, self.m * KSUB);
         let nq = x.len() / dim;
         let alpha = if l2 { -2.0 } else { -scale };
-        let per_sub: Vec<Vec<f32>> = (0..m)
-            .into_par_iter()
-            .map(|q| {
-                let sub: Vec<f32> = x
-                    .chunks_exact(dim)
-                    .flat_map(|r| r[q * dsub..(q + 1) * dsub].iter().copied())
-                    .collect();
-                let cents = &self.centroids[q * KSUB * dsub..(q + 1) * KSUB * dsub];
-                let mut t = abt(&sub, nq, cents, KSUB, dsub, alpha);
-                if l2 {
-                    let norms = &self.norms[q * KSUB..(q + 1) * KSUB];
-                    for (row, xs) in t.chunks_exact_mut(KSUB).zip(sub.chunks_exact(dsub)) {
-                        let xn: f32 = xs.iter().map(|v| v * v).sum();
-                        row.iter_mut().zip(norms).for_each(|(o, &cn)| *o += xn + cn);
+        let mut out = vec![0f32; nq * w];
+        // Rows of queries in parallel, each writing its own rows of `out`: per sub-quantizer,
+        // the sub-vectors are gathered and multiplied by the codebook.
+        let rows = nq.div_ceil(rayon::current_num_threads()).max(1);
+        out.par_chunks_mut(rows * w)
+            .zip(x.par_chunks(rows * dim))
+            .for_each(|(o, xc)| {
+                let r = xc.len() / dim;
+                let (mut sub, mut t) = (vec![0f32; r * dsub], vec![0f32; r * KSUB]);
+                for q in 0..m {
+                    for (s, xr) in sub.chunks_exact_mut(dsub).zip(xc.chunks_exact(dim)) {
+                        s.copy_from_slice(&xr[q * dsub..(q + 1) * dsub]);
+                    }
+                    let cents = &self.centroids[q * KSUB * dsub..(q + 1) * KSUB * dsub];
+                    let a = MatRef::from_row_major_slice(&sub, r, dsub);
+                    let b = MatRef::from_row_major_slice(cents, KSUB, dsub);
+                    let dst = MatMut::from_row_major_slice_mut(&mut t, r, KSUB);
+                    matmul(dst, Accum::Replace, a, b.transpose(), alpha, Par::Seq);
+                    for (row, tr) in o.chunks_exact_mut(w).zip(t.chunks_exact(KSUB)) {
+                        row[q * KSUB..(q + 1) * KSUB].copy_from_slice(tr);
                     }
                 }
-                t
-            })
-            .collect();
-        let mut out = vec![0f32; nq * m * KSUB];
-        for (q, t) in per_sub.iter().enumerate() {
-            for (i, row) in t.chunks_exact(KSUB).enumerate() {
-                out[(i * m + q) * KSUB..(i * m + q + 1) * KSUB].copy_from_slice(row);
-            }
-        }
+                if l2 {
+                    for (row, xr) in o.chunks_exact_mut(w).zip(xc.chunks_exact(dim)) {
+                        for (q, (t, xs)) in row
+                            .chunks_exact_mut(KSUB)
+                            .zip(xr.chunks_exact(dsub))
+                            .enumerate()
+                        {
+                            let xn: f32 = xs.iter().map(|v| v * v).sum();
+                            let norms = &self.norms[q * KSUB..(q + 1) * KSUB];
+                            t.iter_mut().zip(norms).for_each(|(o, &cn)| *o += xn + cn);
+                        }
+                    }
+                }
+            });
         out
     }
 

@@ -15,7 +15,7 @@
 //! about the file changing under a running server.
 
 use super::codec::{header, read_index, write_index, In, IndexHeader, Out};
-use super::{Index, IndexOptions, IndexSpec, Metric, Neighbor, SearchParams};
+use super::{Index, IndexOptions, Metric, Neighbor, SearchParams};
 use crate::dataset::{check_same_zone, ImageRecord};
 use crate::query::PipelineConfig;
 use anyhow::{bail, ensure, Context, Result};
@@ -129,7 +129,7 @@ impl Database {
     }
 
     /// All descriptors in record order: exact for Flat, IVF-Flat and HNSW, PQ
-    /// reconstructions otherwise (see [`IndexSpec::stores_raw`]).
+    /// reconstructions otherwise (see [`super::IndexSpec::stores_raw`]).
     pub fn descriptors(&self) -> Vec<f32> {
         self.index.reconstruct_all()
     }
@@ -271,14 +271,6 @@ impl Database {
     }
 }
 
-impl From<IndexSpec> for IndexOptions {
-    fn from(spec: IndexSpec) -> Self {
-        IndexOptions {
-            spec,
-            ..Default::default()
-        }
-    }
-}
 
 #[cfg(test)]
 mod tests {
