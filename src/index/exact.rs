@@ -20,6 +20,8 @@ pub struct Neighbor {
 
 /// Database rows per block: large enough for an efficient product, small enough for cache.
 const DB_BLOCK: usize = 4096;
+/// Multiply-adds under which a search runs on the calling thread.
+const SMALL_WORK: usize = 1 << 22;
 /// Database values per block (4 MiB of f32).
 const DB_BLOCK_FLOATS: usize = 1 << 20;
 /// Queries per block: bounds the score buffer to QUERY_BLOCK × DB_BLOCK floats.
@@ -105,32 +107,34 @@ pub(crate) fn scan(
         .iter()
         .flat_map(|&q| (0..ranges).map(move |r| (q, r)))
         .collect();
-    let partial: Vec<(usize, Lists)> = jobs
-        .par_iter()
-        .map(|&(q0, r)| {
-            let qn = (nq - q0).min(q_block);
-            let qm = MatRef::from_row_major_slice(&queries[q0 * dim..(q0 + qn) * dim], qn, dim);
-            let mut tops: Vec<TopK> = (0..qn).map(|_| TopK::new(k)).collect();
-            let mut scores = vec![0f32; qn * rows.min(n)];
-            let alpha = if metric == Metric::L2 { -2.0 } else { -1.0 };
-            for b in (r * n_blocks / ranges)..((r + 1) * n_blocks / ranges) {
-                let (d0, dn) = (b * rows, (n - b * rows).min(rows));
-                let dm =
-                    MatRef::from_row_major_slice(&database[d0 * dim..(d0 + dn) * dim], dn, dim);
-                let out = MatMut::from_row_major_slice_mut(&mut scores[..qn * dn], qn, dn);
-                matmul(out, Accum::Replace, qm, dm.transpose(), alpha, Par::Seq);
-                for (row, t) in scores[..qn * dn].chunks_mut(dn).zip(&mut tops) {
-                    if metric == Metric::L2 {
-                        row.iter_mut()
-                            .zip(&norms[d0..d0 + dn])
-                            .for_each(|(s, &x)| *s += x);
-                    }
-                    t.push_slice(row, d0 as u32);
+    let job = |&(q0, r): &(usize, usize)| -> (usize, Lists) {
+        let qn = (nq - q0).min(q_block);
+        let qm = MatRef::from_row_major_slice(&queries[q0 * dim..(q0 + qn) * dim], qn, dim);
+        let mut tops: Vec<TopK> = (0..qn).map(|_| TopK::new(k)).collect();
+        let mut scores = vec![0f32; qn * rows.min(n)];
+        let alpha = if metric == Metric::L2 { -2.0 } else { -1.0 };
+        for b in (r * n_blocks / ranges)..((r + 1) * n_blocks / ranges) {
+            let (d0, dn) = (b * rows, (n - b * rows).min(rows));
+            let dm = MatRef::from_row_major_slice(&database[d0 * dim..(d0 + dn) * dim], dn, dim);
+            let out = MatMut::from_row_major_slice_mut(&mut scores[..qn * dn], qn, dn);
+            matmul(out, Accum::Replace, qm, dm.transpose(), alpha, Par::Seq);
+            for (row, t) in scores[..qn * dn].chunks_mut(dn).zip(&mut tops) {
+                if metric == Metric::L2 {
+                    row.iter_mut()
+                        .zip(&norms[d0..d0 + dn])
+                        .for_each(|(s, &x)| *s += x);
                 }
+                t.push_slice(row, d0 as u32);
             }
-            (q0, tops.into_iter().map(TopK::into_sorted).collect())
-        })
-        .collect();
+        }
+        (q0, tops.into_iter().map(TopK::into_sorted).collect())
+    };
+    // Below ~4 M multiply-adds, waking other threads costs more than it saves.
+    let partial: Vec<(usize, Lists)> = if n * dim * nq < SMALL_WORK {
+        jobs.iter().map(job).collect()
+    } else {
+        jobs.par_iter().map(job).collect()
+    };
     let mut merged: Vec<Vec<(f32, u32)>> = vec![Vec::with_capacity(k * ranges); nq];
     for (q0, tops) in partial {
         for (i, t) in tops.into_iter().enumerate() {

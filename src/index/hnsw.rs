@@ -338,15 +338,12 @@ impl Hnsw {
     }
 
     fn greedy(&self, space: Space<'_>, q: &[f32], ep: &mut u32, d_ep: &mut f32, level: usize) {
+        let mut nbs = Vec::with_capacity(self.m);
         loop {
             let before = *ep;
-            let mut nbs = [0u32; 256];
-            let mut n = 0;
-            self.for_neighbors(before, level, |nb| {
-                nbs[n] = nb;
-                n += 1;
-            });
-            space.each(q, &nbs[..n], |nb, d| {
+            nbs.clear();
+            self.for_neighbors(before, level, |nb| nbs.push(nb));
+            space.each(q, &nbs, |nb, d| {
                 if d < *d_ep {
                     (*d_ep, *ep) = (d, nb);
                 }
@@ -370,7 +367,8 @@ impl Hnsw {
             let mut vis = v.borrow_mut();
             vis.reset(self.len());
             let mut cand: BinaryHeap<Reverse<(OrdF32, u32)>> = BinaryHeap::new();
-            let mut best: BinaryHeap<(OrdF32, u32)> = BinaryHeap::new();
+            let mut best: BinaryHeap<(OrdF32, u32)> = BinaryHeap::with_capacity(ef + 1);
+            let mut fresh: Vec<u32> = Vec::with_capacity(2 * self.m);
             for &(d, e) in entries {
                 vis.insert(e);
                 cand.push(Reverse((OrdF32(d), e)));
@@ -380,15 +378,13 @@ impl Hnsw {
                 if best.len() >= ef && d > best.peek().map_or(f32::INFINITY, |b| b.0 .0) {
                     break;
                 }
-                let mut fresh = [0u32; 512];
-                let mut n = 0;
+                fresh.clear();
                 self.for_neighbors(c, level, |nb| {
                     if vis.insert(nb) {
-                        fresh[n] = nb;
-                        n += 1;
+                        fresh.push(nb);
                     }
                 });
-                space.each(q, &fresh[..n], |nb, dn| {
+                space.each(q, &fresh, |nb, dn| {
                     if best.len() < ef || dn < best.peek().map_or(f32::INFINITY, |b| b.0 .0) {
                         cand.push(Reverse((OrdF32(dn), nb)));
                         best.push((OrdF32(dn), nb));

@@ -102,4 +102,3 @@ impl From<IndexSpec> for IndexOptions {
         }
     }
 }
-

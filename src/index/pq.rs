@@ -15,6 +15,8 @@ use rayon::prelude::*;
 pub const KSUB: usize = 256;
 /// Training vectors per centroid kept by the sampler (FAISS's `max_points_per_centroid`).
 pub const MAX_POINTS_PER_CENTROID: usize = 256;
+/// Sub-vectors shorter than this get their query tables from direct dot products.
+const SMALL_DSUB: usize = 16;
 /// Lloyd iterations (FAISS's default `niter`).
 pub const KMEANS_ITERS: usize = 25;
 
@@ -159,8 +161,21 @@ impl ProductQuantizer {
             .zip(x.par_chunks(rows * dim))
             .for_each(|(o, xc)| {
                 let r = xc.len() / dim;
+                if dsub < SMALL_DSUB || r < 4 {
+                    // Short sub-vectors or few queries: direct dot products beat a product
+                    // call per sub-quantizer (FAISS switches the same way).
+                    for (row, xr) in o.chunks_exact_mut(w).zip(xc.chunks_exact(dim)) {
+                        for (q, t) in row.chunks_exact_mut(KSUB).enumerate() {
+                            let xs = &xr[q * dsub..(q + 1) * dsub];
+                            let cents = &self.centroids[q * KSUB * dsub..(q + 1) * KSUB * dsub];
+                            for (tj, c) in t.iter_mut().zip(cents.chunks_exact(dsub)) {
+                                *tj = alpha * c.iter().zip(xs).map(|(a, b)| a * b).sum::<f32>();
+                            }
+                        }
+                    }
+                }
                 let (mut sub, mut t) = (vec![0f32; r * dsub], vec![0f32; r * KSUB]);
-                for q in 0..m {
+                for q in (0..m).filter(|_| dsub >= SMALL_DSUB && r >= 4) {
                     for (s, xr) in sub.chunks_exact_mut(dsub).zip(xc.chunks_exact(dim)) {
                         s.copy_from_slice(&xr[q * dsub..(q + 1) * dsub]);
                     }
