@@ -74,10 +74,14 @@ fn dist(metric: Metric, a: &[f32], b: &[f32]) -> f32 {
     }
 }
 
-/// Generation-stamped visited marks, one table per thread (as FAISS's `VisitedTable`).
+/// Generation-stamped visited marks, one table per thread (as FAISS's `VisitedTable`),
+/// with the search heaps, kept so that a query allocates nothing.
 struct Visited {
     marks: Vec<u8>,
     gen: u8,
+    cand: BinaryHeap<Reverse<(OrdF32, u32)>>,
+    best: BinaryHeap<(OrdF32, u32)>,
+    fresh: Vec<u32>,
 }
 
 impl Visited {
@@ -91,6 +95,15 @@ impl Visited {
             self.gen = 1;
         }
     }
+}
+
+/// The marks of a [`Visited`] borrowed apart from its heaps.
+struct Marks<'a> {
+    marks: &'a mut [u8],
+    gen: u8,
+}
+
+impl Marks<'_> {
     /// Marks `i`; true when it was not marked yet.
     #[inline]
     fn insert(&mut self, i: u32) -> bool {
@@ -102,7 +115,15 @@ impl Visited {
 }
 
 thread_local! {
-    static VISITED: RefCell<Visited> = const { RefCell::new(Visited { marks: Vec::new(), gen: 0 }) };
+    static VISITED: RefCell<Visited> = const {
+        RefCell::new(Visited {
+            marks: Vec::new(),
+            gen: 0,
+            cand: BinaryHeap::new(),
+            best: BinaryHeap::new(),
+            fresh: Vec::new(),
+        })
+    };
 }
 
 /// Vectors and metric the graph measures with.
@@ -364,11 +385,19 @@ impl Hnsw {
         level: usize,
     ) -> Vec<(f32, u32)> {
         VISITED.with(|v| {
-            let mut vis = v.borrow_mut();
-            vis.reset(self.len());
-            let mut cand: BinaryHeap<Reverse<(OrdF32, u32)>> = BinaryHeap::new();
-            let mut best: BinaryHeap<(OrdF32, u32)> = BinaryHeap::with_capacity(ef + 1);
-            let mut fresh: Vec<u32> = Vec::with_capacity(2 * self.m);
+            let mut guard = v.borrow_mut();
+            let scratch = &mut *guard;
+            scratch.reset(self.len());
+            let Visited {
+                marks,
+                gen,
+                cand,
+                best,
+                fresh,
+            } = scratch;
+            let mut vis = Marks { marks, gen: *gen };
+            cand.clear();
+            best.clear();
             for &(d, e) in entries {
                 vis.insert(e);
                 cand.push(Reverse((OrdF32(d), e)));
@@ -384,7 +413,7 @@ impl Hnsw {
                         fresh.push(nb);
                     }
                 });
-                space.each(q, &fresh, |nb, dn| {
+                space.each(q, fresh, |nb, dn| {
                     if best.len() < ef || dn < best.peek().map_or(f32::INFINITY, |b| b.0 .0) {
                         cand.push(Reverse((OrdF32(dn), nb)));
                         best.push((OrdF32(dn), nb));
@@ -394,7 +423,7 @@ impl Hnsw {
                     }
                 });
             }
-            let mut out: Vec<(f32, u32)> = best.into_iter().map(|(d, i)| (d.0, i)).collect();
+            let mut out: Vec<(f32, u32)> = best.drain().map(|(d, i)| (d.0, i)).collect();
             out.sort_by(super::topk::cmp);
             out
         })

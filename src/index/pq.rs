@@ -15,8 +15,6 @@ use rayon::prelude::*;
 pub const KSUB: usize = 256;
 /// Training vectors per centroid kept by the sampler (FAISS's `max_points_per_centroid`).
 pub const MAX_POINTS_PER_CENTROID: usize = 256;
-/// Sub-vectors shorter than this get their query tables from direct dot products.
-const SMALL_DSUB: usize = 16;
 /// Lloyd iterations (FAISS's default `niter`).
 pub const KMEANS_ITERS: usize = 25;
 
@@ -161,21 +159,8 @@ impl ProductQuantizer {
             .zip(x.par_chunks(rows * dim))
             .for_each(|(o, xc)| {
                 let r = xc.len() / dim;
-                if dsub < SMALL_DSUB || r < 4 {
-                    // Short sub-vectors or few queries: direct dot products beat a product
-                    // call per sub-quantizer (FAISS switches the same way).
-                    for (row, xr) in o.chunks_exact_mut(w).zip(xc.chunks_exact(dim)) {
-                        for (q, t) in row.chunks_exact_mut(KSUB).enumerate() {
-                            let xs = &xr[q * dsub..(q + 1) * dsub];
-                            let cents = &self.centroids[q * KSUB * dsub..(q + 1) * KSUB * dsub];
-                            for (tj, c) in t.iter_mut().zip(cents.chunks_exact(dsub)) {
-                                *tj = alpha * c.iter().zip(xs).map(|(a, b)| a * b).sum::<f32>();
-                            }
-                        }
-                    }
-                }
                 let (mut sub, mut t) = (vec![0f32; r * dsub], vec![0f32; r * KSUB]);
-                for q in (0..m).filter(|_| dsub >= SMALL_DSUB && r >= 4) {
+                for q in 0..m {
                     for (s, xr) in sub.chunks_exact_mut(dsub).zip(xc.chunks_exact(dim)) {
                         s.copy_from_slice(&xr[q * dsub..(q + 1) * dsub]);
                     }
@@ -234,12 +219,30 @@ pub fn scan(
         32 => scan_fixed::<32>(codes, tab, bias, topk, ids),
         64 => scan_fixed::<64>(codes, tab, bias, topk, ids),
         _ => {
-            for (i, code) in codes.chunks_exact(m).enumerate() {
+            // Four rows at a time, as in `scan_fixed`, for the other values of M.
+            let mut quads = codes.chunks_exact(4 * m);
+            for (b, quad) in quads.by_ref().enumerate() {
+                let (c0, rest) = quad.split_at(m);
+                let (c1, rest) = rest.split_at(m);
+                let (c2, c3) = rest.split_at(m);
+                let mut s = [bias; 4];
+                for (q, t) in tab.iter().enumerate() {
+                    s[0] += t[c0[q] as usize];
+                    s[1] += t[c1[q] as usize];
+                    s[2] += t[c2[q] as usize];
+                    s[3] += t[c3[q] as usize];
+                }
+                for (r, &d) in s.iter().enumerate() {
+                    topk.push(d, ids(4 * b + r));
+                }
+            }
+            let done = codes.len() / m / 4 * 4;
+            for (i, code) in quads.remainder().chunks_exact(m).enumerate() {
                 let d = code
                     .iter()
                     .zip(tab)
                     .fold(bias, |s, (&c, t)| s + t[c as usize]);
-                topk.push(d, ids(i));
+                topk.push(d, ids(done + i));
             }
         }
     }

@@ -151,10 +151,19 @@ impl Index {
                         probes: probes.get(qi).map_or(&[][..], |p| p),
                         table: &tables[qi * w..(qi + 1) * w],
                     };
-                    global(si, self.search_shard(&self.shards[si], &job, k, params))
+                    let local = self.search_shard(&self.shards[si], &job, k, params);
+                    if s == 1 {
+                        local
+                    } else {
+                        global(si, local)
+                    }
                 })
                 .collect();
-            out.extend(jobs.chunks(s as usize).map(|c| merge(c.iter().cloned(), k)));
+            if s == 1 {
+                out.extend(jobs);
+            } else {
+                out.extend(jobs.chunks(s as usize).map(|c| merge(c.iter().cloned(), k)));
+            }
         }
         Ok(out)
     }
@@ -241,8 +250,11 @@ impl Index {
             .as_ref()
             .expect("IVFPQ index has a coarse quantizer");
         let (m, w) = (pq.m, pq.m * KSUB);
-        let mut tab = vec![0f32; w];
-        let mut cent = vec![0f32; self.dim];
+        // Per-list tables are only built for L2 (allocated once per job, not per list).
+        let (mut tab, mut cent) = match self.metric {
+            Metric::L2 => (vec![0f32; w], vec![0f32; self.dim]),
+            Metric::InnerProduct => (Vec::new(), Vec::new()),
+        };
         for &(d0, l) in probes {
             let list = &lists[l as usize];
             if list.ids.is_empty() {
@@ -279,8 +291,25 @@ impl Index {
     }
 }
 
-/// `out = a + b` elementwise.
+/// `out = a + b` elementwise (once per probed list of an L2 IVFPQ search, so worth AVX2).
 fn add_into(out: &mut [f32], a: &[f32], b: &[f32]) {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") {
+        // SAFETY: the CPU supports AVX2 (checked just above).
+        return unsafe { add_into_avx2(out, a, b) };
+    }
+    add_body(out, a, b)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn add_into_avx2(out: &mut [f32], a: &[f32], b: &[f32]) {
+    add_body(out, a, b)
+}
+
+/// Inlined into each wrapper so that it is vectorised for that wrapper's features.
+#[inline(always)]
+fn add_body(out: &mut [f32], a: &[f32], b: &[f32]) {
     for ((o, x), y) in out.iter_mut().zip(a).zip(b) {
         *o = x + y;
     }
