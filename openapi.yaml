@@ -41,6 +41,14 @@ paths:
         databases answer with candidates that are database sequences, each given by its
         centre frame (`id` is the sequence's row, `path` its centre frame); a `cat`
         database of F > 1 frames cannot match one image and answers 409 `needs_sequence`.
+        Only `test_method=hard_resize` is available on a sequence database (409
+        `test_method_unsupported` otherwise).
+
+        `test_method` picks how the query is described and matched, exactly as
+        `vgloc eval --test-method` does (same crops, same merging, so the same ranking
+        for the same image). The backbone is compiled once per input size; the server
+        keeps the 8 most recently used sizes compiled (`single_query` gives one size per
+        aspect ratio), so a first request at a new size is slower.
       parameters:
         - name: k
           in: query
@@ -49,13 +57,47 @@ paths:
             Number of candidates to return (fewer if the database is smaller). Default
             `limits.default_k` (10). `k=0`, a non-integer or `k` above `limits.max_k`
             (100 by default) is refused with 400 `invalid_parameter`, whose message gives
-            the maximum; `k` is not silently capped. Any other query parameter is refused
-            with 400 `unknown_parameter`.
+            the maximum; `k` is not silently capped. Any query parameter other than `k`,
+            `test_method` and `majority_weight` is refused with 400 `unknown_parameter`.
           schema:
             type: integer
             minimum: 1
             maximum: 100
             default: 10
+        - name: test_method
+          in: query
+          required: false
+          description: |
+            Test-time method (thesis §4.7): `hard_resize` (resize to the database input
+            size), `single_query` (aspect ratio kept, shorter side = the database's
+            shorter side), `central_crop` (largest central crop with the database aspect
+            ratio), `five_crops` (mean descriptor of five square crops), `nearest_crop`
+            (five crops each retrieve, each image keeps its best score),
+            `majority_voting` (five crops each retrieve, candidates several crops agree on
+            are promoted). The spellings `vgloc eval` accepts (`maj_voting`,
+            `five_crops_mean`, dashes) work too; another value is 400
+            `invalid_parameter`, whose message lists the methods.
+          schema:
+            type: string
+            enum:
+              - hard_resize
+              - single_query
+              - central_crop
+              - five_crops
+              - nearest_crop
+              - majority_voting
+            default: hard_resize
+        - name: majority_weight
+          in: query
+          required: false
+          description: |
+            Distance decrease per vote of `majority_voting` (`vgloc eval
+            --majority-weight`), a finite number ≥ 0. Only with
+            `test_method=majority_voting` (400 `invalid_parameter` otherwise).
+          schema:
+            type: number
+            minimum: 0
+            default: 0.01
       requestBody:
         required: true
         content:
@@ -89,8 +131,11 @@ paths:
                 $ref: "#/components/schemas/LocalizeResponse"
         "400":
           description: |
-            `invalid_parameter` (k out of range or not an integer, k given twice),
-            `unknown_parameter`, `empty_body` (no image bytes), `bad_multipart` (not a valid
+            `invalid_parameter` (k out of range or not an integer, k given twice, an
+            unknown `test_method`, `majority_weight` negative or without
+            `majority_voting`), `unknown_parameter`, `aspect_ratio_too_large` (a
+            `test_method` other than `hard_resize` would scale the image, shorter side to
+            the database's, past 16 times the database's input pixels), `empty_body` (no image bytes), `bad_multipart` (not a valid
             form, or no boundary), `missing_image` (a form without an `image` field),
             `bad_request` (e.g. a Content-Length that is not a number), `body_read_error`
             (the upload broke off).
@@ -101,7 +146,8 @@ paths:
         "409":
           description: |
             `needs_sequence`: the loaded database is a `cat` sequence database of F > 1
-            frames; send F frames to `POST /localize-seq`.
+            frames; send F frames to `POST /localize-seq`. `test_method_unsupported`: a
+            `test_method` other than `hard_resize` on a sequence database.
           content:
             application/json:
               schema:
@@ -315,7 +361,11 @@ paths:
         `POST /localize-seq`, one observation per sequence),
         `vgloc_http_requests_in_flight`, `vgloc_localize_admitted`,
         `vgloc_extractions_running`, `vgloc_ready`, `vgloc_database_images`,
-        `vgloc_database_memory_bytes`, `vgloc_descriptor_dim` and
+        `vgloc_database_memory_bytes` (both follow `POST /v1/images`),
+        `vgloc_database_images_added` (images added since start), `vgloc_descriptor_dim`,
+        `vgloc_sized_pipelines` (backbones compiled for other input sizes held by the
+        test-time method cache), `vgloc_sized_pipeline_compilations` (such compilations
+        since start; steady while requests hit the cache) and
         `vgloc_model_info{model,aggregator,index_type,version}` (always 1).
       responses:
         "200":
@@ -328,6 +378,9 @@ paths:
     get:
       operationId: info
       summary: Model, database and limits
+      description: |
+        `database_images` and `database_memory_bytes` are live: they count the images
+        added with `POST /v1/images`.
       responses:
         "200":
           description: What is loaded.
@@ -337,8 +390,202 @@ paths:
                 $ref: "#/components/schemas/Info"
         "503":
           $ref: "#/components/responses/NotReady"
+  /v1/images:
+    post:
+      operationId: addImage
+      summary: Add one geotagged image to the loaded database (admin)
+      description: |
+        Needs `Authorization: Bearer TOKEN` (the token of `admin.token_file` or
+        `VGLOC_ADMIN_TOKEN`); with no token configured the answer is 403
+        `admin_disabled`. The image is described with the database's pipeline
+        (`hard_resize`) and added to the index without a rebuild (Flat, IVF, PQ, IVFPQ and
+        HNSW indexes take new vectors with their trained quantizers / graph). It is found
+        by the next `POST /localize` and kept in RAM: `POST /v1/snapshot` writes it to
+        disk. A sequence database answers 409 `sequence_database`.
+
+        The body is `multipart/form-data` with a part `image` (JPEG, PNG or WebP) and the
+        text fields below. The position is `utm_east` and `utm_north` (both, finite); or,
+        when neither is given, the `@utm_east@utm_north@zone@band@lat@lon@...` file-name
+        convention of the datasets, read from `name` or else from the file name of the
+        `image` part. The image is recorded as `uploaded/NAME` (default `uploaded/ROW.EXT`).
+        Its UTM zone must be the database's (400 `zone_mismatch`); a database whose names
+        carry a zone needs `utm_zone`.
+
+        Order of checks: token (403/401), readiness (503), sequence database (409), query
+        parameters (none allowed, 400), Content-Type (415), declared Content-Length (413),
+        admission (429), the upload (413 past `limits.max_body_bytes`), the fields (400),
+        decoding (400/413/415/422), description and insertion. The image takes an
+        extraction slot like a `POST /localize`, within `limits.request_timeout_ms` (504).
+      security:
+        - bearerAuth: []
+      requestBody:
+        required: true
+        content:
+          multipart/form-data:
+            schema:
+              type: object
+              required: [image]
+              properties:
+                image:
+                  type: string
+                  contentMediaType: application/octet-stream
+                  description: The photo (JPEG, PNG or WebP).
+                utm_east:
+                  type: number
+                  description: UTM easting in metres (with utm_north, unless the name carries the position).
+                utm_north:
+                  type: number
+                  description: UTM northing in metres.
+                utm_zone:
+                  type: string
+                  description: UTM zone such as `33T` or `33`.
+                lat:
+                  type: number
+                  description: WGS84 latitude (with lon).
+                lon:
+                  type: number
+                  description: WGS84 longitude (with lat).
+                name:
+                  type: string
+                  description: |
+                    File name to record (under `uploaded/`): no path separator, no `..`, no
+                    control character, at most 200 bytes.
+      responses:
+        "201":
+          description: The image was added.
+          content:
+            application/json:
+              schema:
+                $ref: "#/components/schemas/Added"
+        "400":
+          description: |
+            `invalid_field` (no position, only one of utm_east/utm_north, a number that is
+            not finite, a bad zone or lat/lon, a bad name, an unknown or repeated field),
+            `zone_mismatch` (the UTM zone differs from the database's), `missing_image`,
+            `bad_multipart`, `empty_body` (an empty image part), `unknown_parameter`,
+            `bad_request`, `body_read_error`. The database is unchanged.
+          content:
+            application/json:
+              schema:
+                $ref: "#/components/schemas/Error"
+        "401":
+          $ref: "#/components/responses/Unauthorized"
+        "403":
+          $ref: "#/components/responses/AdminDisabled"
+        "409":
+          description: "`sequence_database`: adding to a sequence database is not supported."
+          content:
+            application/json:
+              schema:
+                $ref: "#/components/schemas/Error"
+        "413":
+          description: "`payload_too_large` (the form) or `image_too_large` (the image's pixel count)."
+          content:
+            application/json:
+              schema:
+                $ref: "#/components/schemas/Error"
+        "415":
+          description: |
+            `unsupported_media_type`: the body is not `multipart/form-data`.
+            `unsupported_image_format`: the image is not JPEG, PNG or WebP.
+          content:
+            application/json:
+              schema:
+                $ref: "#/components/schemas/Error"
+        "422":
+          description: "`corrupt_image`: the image is truncated or corrupt (nothing is added)."
+          content:
+            application/json:
+              schema:
+                $ref: "#/components/schemas/Error"
+        "429":
+          description: "`overloaded`: every admission slot (`max_concurrent + queue`) is taken."
+          headers:
+            Retry-After:
+              description: Seconds to wait before retrying.
+              schema:
+                type: integer
+          content:
+            application/json:
+              schema:
+                $ref: "#/components/schemas/Error"
+        "500":
+          $ref: "#/components/responses/Internal"
+        "503":
+          $ref: "#/components/responses/NotReady"
+        "504":
+          description: "`timeout`: the request took longer than `limits.request_timeout_ms`."
+          content:
+            application/json:
+              schema:
+                $ref: "#/components/schemas/Error"
+  /v1/snapshot:
+    post:
+      operationId: snapshot
+      summary: Write the loaded database to disk (admin)
+      description: |
+        Needs `Authorization: Bearer TOKEN`, as `POST /v1/images`. Writes the database
+        held in RAM, added images included, to `admin.snapshot_path` (default: the file
+        the server loaded, which it replaces) atomically: a temporary file in the same
+        folder, synced, then renamed over the target, so a reader sees the old file or the
+        new one, never a partial one. Adds wait while the file is written; searches go
+        on. Snapshots run one at a time. The request body is ignored. No request timeout
+        applies (the write would go on anyway).
+      security:
+        - bearerAuth: []
+      responses:
+        "200":
+          description: The file was written.
+          content:
+            application/json:
+              schema:
+                $ref: "#/components/schemas/Snapshot"
+        "400":
+          description: "`unknown_parameter`: the endpoint takes no query parameters."
+          content:
+            application/json:
+              schema:
+                $ref: "#/components/schemas/Error"
+        "401":
+          $ref: "#/components/responses/Unauthorized"
+        "403":
+          $ref: "#/components/responses/AdminDisabled"
+        "409":
+          description: "`sequence_database`: a sequence database cannot change; there is nothing to snapshot."
+          content:
+            application/json:
+              schema:
+                $ref: "#/components/schemas/Error"
+        "500":
+          $ref: "#/components/responses/Internal"
+        "503":
+          $ref: "#/components/responses/NotReady"
 components:
+  securitySchemes:
+    bearerAuth:
+      type: http
+      scheme: bearer
+      description: |
+        The admin token: `admin.token_file` in the configuration, or `VGLOC_ADMIN_TOKEN`
+        (which wins). Compared in constant time; never logged.
   responses:
+    Unauthorized:
+      description: "`unauthorized`: no `Authorization: Bearer` header, or a wrong token."
+      headers:
+        WWW-Authenticate:
+          description: "`Bearer realm=\"vgloc\"`."
+          schema:
+            type: string
+      content:
+        application/json:
+          schema:
+            $ref: "#/components/schemas/Error"
+    AdminDisabled:
+      description: "`admin_disabled`: no admin token is configured, so the admin endpoints are off."
+      content:
+        application/json:
+          schema:
+            $ref: "#/components/schemas/Error"
     NotFound:
       description: "`not_found`: no route has this path (any path not listed here)."
       content:
@@ -387,6 +634,8 @@ components:
             code:
               type: string
               enum:
+                - admin_disabled
+                - aspect_ratio_too_large
                 - bad_multipart
                 - bad_request
                 - body_read_error
@@ -394,6 +643,7 @@ components:
                 - empty_body
                 - image_too_large
                 - internal
+                - invalid_field
                 - invalid_parameter
                 - method_not_allowed
                 - missing_frames
@@ -404,12 +654,16 @@ components:
                 - not_ready
                 - overloaded
                 - payload_too_large
+                - sequence_database
+                - test_method_unsupported
                 - timeout
                 - too_many_frames
+                - unauthorized
                 - unknown_parameter
                 - unsupported_image_format
                 - unsupported_media_type
                 - wrong_frame_count
+                - zone_mismatch
                 - error
               description: Stable machine-readable code (`error` for an unexpected status).
             message:
@@ -426,13 +680,23 @@ components:
     LocalizeResponse:
       type: object
       additionalProperties: false
-      required: [candidates, estimate, timings_ms]
+      required: [candidates, test_method, estimate, timings_ms]
       properties:
         candidates:
           type: array
           description: Best first; at most k.
           items:
             $ref: "#/components/schemas/Candidate"
+        test_method:
+          type: string
+          description: The test-time method used (the `test_method` parameter, canonical name).
+          enum:
+            - hard_resize
+            - single_query
+            - central_crop
+            - five_crops
+            - nearest_crop
+            - majority_voting
         estimate:
           description: The position of the top-1 candidate (null for an empty database).
           oneOf:
@@ -671,3 +935,44 @@ components:
           type: integer
         max_seq_frames:
           type: integer
+    Added:
+      type: object
+      additionalProperties: false
+      required: [id, path, utm_east, utm_north, utm_zone, database_images, database_memory_bytes]
+      properties:
+        id:
+          type: integer
+          minimum: 0
+          description: Row of the new image (the `id` `POST /localize` reports).
+        path:
+          type: string
+          description: The recorded path, `uploaded/NAME`.
+        utm_east:
+          type: number
+        utm_north:
+          type: number
+        utm_zone:
+          type: [string, "null"]
+        database_images:
+          type: integer
+          description: Images in the database now.
+        database_memory_bytes:
+          type: integer
+          description: Descriptor bytes held in RAM now.
+    Snapshot:
+      type: object
+      additionalProperties: false
+      required: [path, images, bytes, ms]
+      properties:
+        path:
+          type: string
+          description: The file written.
+        images:
+          type: integer
+          description: Images in the file.
+        bytes:
+          type: integer
+          description: Size of the file.
+        ms:
+          type: number
+          description: Time taken, in milliseconds.

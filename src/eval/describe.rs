@@ -11,25 +11,132 @@ use image::RgbImage;
 use rayon::prelude::*;
 use std::collections::{BTreeMap, HashMap};
 use std::path::PathBuf;
+use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
-/// Describes queries with a test method. Keeps one pipeline per input size, since the
-/// backbone is compiled per shape, and counts backbone runs per size (for FLOPs).
+/// Pipelines compiled for input sizes other than the database's, shared by describers (the
+/// backbone is compiled per input shape, which is expensive). Holds at most `capacity`
+/// sizes and evicts the least recently used one past it; a pipeline in use stays valid
+/// after eviction (it is reference-counted). Sizes are the only key: one cache serves one
+/// base pipeline.
+pub struct PipelineCache {
+    capacity: usize,
+    inner: Mutex<CacheState>,
+}
+
+#[derive(Default)]
+struct CacheState {
+    /// Pipeline and last use (a tick of `clock`) per `(height, width)`.
+    entries: HashMap<(usize, usize), (Arc<Pipeline>, u64)>,
+    clock: u64,
+    compiled: u64,
+}
+
+impl PipelineCache {
+    /// A cache of at most `capacity` (at least 1) sizes.
+    pub fn new(capacity: usize) -> Self {
+        PipelineCache {
+            capacity: capacity.max(1),
+            inner: Mutex::new(CacheState::default()),
+        }
+    }
+
+    /// A cache that never evicts (one evaluation run sees few sizes per query set).
+    pub fn unbounded() -> Self {
+        Self::new(usize::MAX)
+    }
+
+    fn state(&self) -> std::sync::MutexGuard<'_, CacheState> {
+        // The state stays consistent whatever panicked while it was held.
+        self.inner.lock().unwrap_or_else(|e| e.into_inner())
+    }
+
+    /// `base` compiled for `height × width`, compiled now when not cached. Compiling
+    /// happens outside the lock, so other sizes stay available meanwhile.
+    pub fn get(&self, base: &Pipeline, height: usize, width: usize) -> Result<Arc<Pipeline>> {
+        let key = (height, width);
+        {
+            let mut st = self.state();
+            st.clock += 1;
+            let now = st.clock;
+            if let Some((p, used)) = st.entries.get_mut(&key) {
+                *used = now;
+                return Ok(p.clone());
+            }
+        }
+        let compiled = Arc::new(base.with_input_size(height, width)?);
+        let mut st = self.state();
+        st.clock += 1;
+        st.compiled += 1;
+        let now = st.clock;
+        // Another thread may have compiled the same size meanwhile: keep the first.
+        if let Some((p, used)) = st.entries.get_mut(&key) {
+            *used = now;
+            return Ok(p.clone());
+        }
+        while st.entries.len() >= self.capacity {
+            let Some(oldest) = st
+                .entries
+                .iter()
+                .min_by_key(|(_, (_, u))| *u)
+                .map(|(k, _)| *k)
+            else {
+                break;
+            };
+            st.entries.remove(&oldest);
+        }
+        st.entries.insert(key, (compiled.clone(), now));
+        Ok(compiled)
+    }
+
+    /// Sizes cached now.
+    pub fn len(&self) -> usize {
+        self.state().entries.len()
+    }
+
+    /// True when no size is cached.
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    /// Pipelines compiled since the cache was made (evicted ones included).
+    pub fn compiled(&self) -> u64 {
+        self.state().compiled
+    }
+}
+
+enum CacheRef<'a> {
+    Own(PipelineCache),
+    Shared(&'a PipelineCache),
+}
+
+/// Describes queries with a test method. Gets one pipeline per input size from a
+/// [`PipelineCache`] (its own, or a shared one), and counts backbone runs per size (for FLOPs).
 pub struct QueryDescriber<'a> {
     base: &'a Pipeline,
     method: TestMethod,
-    sized: HashMap<(usize, usize), Pipeline>,
+    sized: CacheRef<'a>,
     /// Images run through the backbone, by input `(height, width)`.
     pub runs: BTreeMap<(usize, usize), usize>,
 }
 
 impl<'a> QueryDescriber<'a> {
-    /// A describer over `base`, the database's (hard-resize) pipeline.
+    /// A describer over `base`, the database's (hard-resize) pipeline, with its own cache.
     pub fn new(base: &'a Pipeline, method: TestMethod) -> Self {
+        Self::with_sized(base, method, CacheRef::Own(PipelineCache::unbounded()))
+    }
+
+    /// A describer over `base` that takes its sized pipelines from `cache` (shared between
+    /// describers, e.g. the requests of a server).
+    pub fn with_cache(base: &'a Pipeline, method: TestMethod, cache: &'a PipelineCache) -> Self {
+        Self::with_sized(base, method, CacheRef::Shared(cache))
+    }
+
+    fn with_sized(base: &'a Pipeline, method: TestMethod, sized: CacheRef<'a>) -> Self {
         QueryDescriber {
             base,
             method,
-            sized: HashMap::new(),
+            sized,
             runs: BTreeMap::new(),
         }
     }
@@ -44,14 +151,16 @@ impl<'a> QueryDescriber<'a> {
     fn run(&mut self, imgs: &[RgbImage]) -> Result<Vec<Vec<f32>>> {
         let (h, w) = (imgs[0].height() as usize, imgs[0].width() as usize);
         let size = (h, w);
+        let owned;
         let pipe = if size == self.base_size() {
             self.base
         } else {
-            if !self.sized.contains_key(&size) {
-                let p = self.base.with_input_size(h, w)?;
-                self.sized.insert(size, p);
-            }
-            &self.sized[&size]
+            let cache = match &self.sized {
+                CacheRef::Own(c) => c,
+                CacheRef::Shared(c) => *c,
+            };
+            owned = cache.get(self.base, h, w)?;
+            &*owned
         };
         let pre = pipe.backbone().preprocess();
         let mut input = vec![0f32; imgs.len() * pre.input_len()];

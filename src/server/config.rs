@@ -23,6 +23,67 @@ pub struct ServerConfig {
     pub limits: Limits,
     /// Log output.
     pub logging: Logging,
+    /// The authenticated endpoints (`POST /v1/images`, `POST /v1/snapshot`).
+    pub admin: Admin,
+}
+
+/// Settings of the admin endpoints, which change the loaded database.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct Admin {
+    /// File holding the bearer token (surrounding whitespace is trimmed). Without a token
+    /// (here or `VGLOC_ADMIN_TOKEN`) the admin endpoints answer 403.
+    pub token_file: Option<PathBuf>,
+    /// Where `POST /v1/snapshot` writes the database (default: the file it was loaded from).
+    pub snapshot_path: Option<PathBuf>,
+    /// The token itself: from `VGLOC_ADMIN_TOKEN`, or read from `token_file` when the
+    /// server binds. Never read from the TOML file, never serialized, never logged.
+    #[serde(skip)]
+    pub token: Option<Secret>,
+}
+
+/// A string kept out of `Debug` output and serialization.
+#[derive(Clone, PartialEq, Eq)]
+pub struct Secret(String);
+
+impl Secret {
+    /// Wraps `s`.
+    pub fn new(s: impl Into<String>) -> Self {
+        Secret(s.into())
+    }
+
+    /// The secret's bytes.
+    pub fn expose(&self) -> &[u8] {
+        self.0.as_bytes()
+    }
+}
+
+impl std::fmt::Debug for Secret {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("Secret(<redacted>)")
+    }
+}
+
+impl Admin {
+    /// Fills [`Admin::token`] from `token_file` unless a token is already set
+    /// (`VGLOC_ADMIN_TOKEN` wins over the file). An unreadable or empty file is an error.
+    pub fn resolve_token(&mut self) -> Result<()> {
+        if self.token.is_none() {
+            if let Some(f) = &self.token_file {
+                let text = std::fs::read_to_string(f).with_context(|| {
+                    format!("admin.token_file: reading the token from {}", f.display())
+                })?;
+                if text.trim().is_empty() {
+                    bail!("admin.token_file {} is empty", f.display());
+                }
+                self.token = Some(Secret::new(text.trim()));
+            }
+        }
+        if self.token.as_ref().is_some_and(|t| t.0.is_empty()) {
+            bail!("VGLOC_ADMIN_TOKEN is empty; unset it to disable the admin endpoints");
+        }
+        Ok(())
+    }
 }
 
 /// Limits that keep one request, or many, from taking the service down.
@@ -77,6 +138,7 @@ impl Default for ServerConfig {
             model: None,
             limits: Limits::default(),
             logging: Logging::default(),
+            admin: Admin::default(),
         }
     }
 }
@@ -178,6 +240,15 @@ impl ServerConfig {
         }
         if let Some(v) = env("VGLOC_LOG") {
             self.logging.level = v;
+        }
+        if let Some(v) = env("VGLOC_ADMIN_TOKEN_FILE") {
+            self.admin.token_file = Some(v.into());
+        }
+        if let Some(v) = env("VGLOC_ADMIN_TOKEN") {
+            self.admin.token = Some(Secret::new(v.trim()));
+        }
+        if let Some(v) = env("VGLOC_SNAPSHOT_PATH") {
+            self.admin.snapshot_path = Some(v.into());
         }
         Ok(())
     }
@@ -334,6 +405,32 @@ mod tests {
         assert_eq!((cfg.limits.max_k, cfg.limits.queue), (50, 7));
         assert_eq!(cfg.logging.format, LogFormat::Json);
         assert_eq!(cfg.limits.max_seq_frames, 5);
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn the_admin_token_comes_from_the_environment_before_the_file() {
+        let dir = std::env::temp_dir().join(format!("vgloc-srvtok-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let file = dir.join("token");
+        std::fs::write(&file, "from-file\n").unwrap();
+        let toml = format!("db = \"a.vgdb\"\n[admin]\ntoken_file = {:?}\n", file);
+        let mut cfg = ServerConfig::from_toml(&toml).unwrap();
+        cfg.apply_env(&env_of(&[])).unwrap();
+        cfg.admin.resolve_token().unwrap();
+        assert_eq!(cfg.admin.token, Some(Secret::new("from-file")));
+        assert!(!format!("{cfg:?}").contains("from-file"));
+        let mut cfg = ServerConfig::from_toml(&toml).unwrap();
+        cfg.apply_env(&env_of(&[("VGLOC_ADMIN_TOKEN", "from-env")]))
+            .unwrap();
+        cfg.admin.resolve_token().unwrap();
+        assert_eq!(cfg.admin.token, Some(Secret::new("from-env")));
+        std::fs::write(&file, " \n").unwrap();
+        let mut cfg = ServerConfig::from_toml(&toml).unwrap();
+        assert!(cfg.admin.resolve_token().is_err());
+        cfg.admin.token_file = Some(dir.join("missing"));
+        let e = cfg.admin.resolve_token().unwrap_err();
+        assert!(format!("{e:#}").contains("token_file"), "{e:#}");
         std::fs::remove_dir_all(&dir).unwrap();
     }
 

@@ -19,6 +19,8 @@ pub struct ApiError {
     pub message: String,
     /// Seconds for a `Retry-After` header (429, 503).
     pub retry_after: Option<u32>,
+    /// Adds `WWW-Authenticate: Bearer` (401).
+    pub bearer_challenge: bool,
 }
 
 #[derive(Serialize)]
@@ -40,6 +42,7 @@ impl ApiError {
             code,
             message: message.into(),
             retry_after: None,
+            bearer_challenge: false,
         }
     }
 
@@ -57,6 +60,14 @@ impl ApiError {
                 "overloaded",
                 format!("all {slots} request slots (limits.max_concurrent + limits.queue) are busy; retry later"),
             )
+        }
+    }
+
+    /// 401 with `WWW-Authenticate: Bearer`: no or a wrong admin token.
+    pub fn unauthorized(message: impl Into<String>) -> Self {
+        ApiError {
+            bearer_challenge: true,
+            ..Self::new(StatusCode::UNAUTHORIZED, "unauthorized", message)
         }
     }
 
@@ -111,6 +122,12 @@ impl IntoResponse for ApiError {
             r.headers_mut()
                 .insert(header::RETRY_AFTER, HeaderValue::from(s));
         }
+        if self.bearer_challenge {
+            r.headers_mut().insert(
+                header::WWW_AUTHENTICATE,
+                HeaderValue::from_static("Bearer realm=\"vgloc\""),
+            );
+        }
         r
     }
 }
@@ -140,6 +157,7 @@ impl From<DecodeError> for ApiError {
 fn code_for(status: StatusCode) -> &'static str {
     match status {
         StatusCode::BAD_REQUEST => "bad_request",
+        StatusCode::UNAUTHORIZED => "unauthorized",
         StatusCode::NOT_FOUND => "not_found",
         StatusCode::METHOD_NOT_ALLOWED => "method_not_allowed",
         StatusCode::PAYLOAD_TOO_LARGE => "payload_too_large",

@@ -3,6 +3,8 @@
 //! endpoint can share.
 
 use super::errors::ApiError;
+pub use super::params::parse_k;
+use super::params::parse_localize;
 use super::service::{Candidate, Info, SeqCandidate, Service};
 use super::{config::Limits, AppState};
 use axum::body::Bytes;
@@ -19,6 +21,8 @@ use std::time::Instant;
 pub struct LocalizeResponse {
     /// Database images, best first.
     pub candidates: Vec<Candidate>,
+    /// The test-time method the query was described and matched with.
+    pub test_method: &'static str,
     /// Position of the best candidate (`null` for an empty database).
     pub estimate: Option<Estimate>,
     /// Where the time went.
@@ -102,42 +106,6 @@ pub fn body_kind(headers: &HeaderMap) -> Result<BodyKind, ApiError> {
             ),
         ))
     }
-}
-
-/// The `k` of a query string: absent → `default_k`; 0, not a number or above `max_k` → 400.
-/// Unknown parameters are refused too, so that a typo (`K=5`) does not go unnoticed.
-pub fn parse_k(query: Option<&str>, limits: &Limits) -> Result<usize, ApiError> {
-    let mut k = None;
-    for pair in query.unwrap_or("").split('&').filter(|p| !p.is_empty()) {
-        let (key, value) = pair.split_once('=').unwrap_or((pair, ""));
-        if key != "k" {
-            let key: String = key.chars().take(40).collect();
-            return Err(ApiError::new(
-                StatusCode::BAD_REQUEST,
-                "unknown_parameter",
-                format!("unknown query parameter {key:?}; the only parameter is k"),
-            ));
-        }
-        if k.is_some() {
-            return Err(ApiError::bad_param("k is given more than once"));
-        }
-        let range = || format!("k must be an integer between 1 and {}", limits.max_k);
-        let shown: String = value.chars().take(40).collect();
-        let v: u64 = value
-            .parse()
-            .map_err(|_| ApiError::bad_param(format!("{}; got {shown:?}", range())))?;
-        if v == 0 {
-            return Err(ApiError::bad_param(format!("{}; got 0", range())));
-        }
-        if v > limits.max_k as u64 {
-            return Err(ApiError::bad_param(format!(
-                "k={v} exceeds the maximum k of {} (limits.max_k)",
-                limits.max_k
-            )));
-        }
-        k = Some(v as usize);
-    }
-    Ok(k.unwrap_or(limits.default_k))
 }
 
 /// The image bytes of a request whose body is `kind`: the body itself, or the first field
@@ -318,7 +286,9 @@ pub async fn localize(State(st): State<AppState>, req: Request) -> Result<Respon
     }
     let limits = &st.config.limits;
     // Cheap checks first, so that a bad request gets its 4xx even under overload.
-    let k = parse_k(req.uri().query(), limits)?;
+    let params = parse_localize(req.uri().query(), limits)?;
+    let (k, tt) = (params.k, params.test);
+    svc.check_test_method(tt.method)?;
     let kind = body_kind(req.headers())?;
     super::limits::check_declared_length(req.headers(), limits.max_body_bytes)?;
     let admitted = st.backpressure.admit(&st.metrics)?;
@@ -328,8 +298,8 @@ pub async fn localize(State(st): State<AppState>, req: Request) -> Result<Respon
         let max_pixels = limits.max_image_pixels;
         let svc2 = svc.clone();
         st.run_blocking((admitted, slot), move || {
-            let (d, times) = svc2.describe(&bytes, max_pixels)?;
-            let (candidates, match_ms) = svc2.candidates(&d, k)?;
+            let (d, times) = svc2.describe_with(&bytes, max_pixels, tt.method)?;
+            let (candidates, match_ms) = svc2.candidates_with(&d, k, &tt)?;
             Ok((candidates, times, match_ms))
         })
         .await
@@ -339,6 +309,8 @@ pub async fn localize(State(st): State<AppState>, req: Request) -> Result<Respon
         .map_err(|_| ApiError::timeout(limits.request_timeout_ms))??;
     let total = started.elapsed().as_secs_f64() * 1e3;
     let m = &st.metrics;
+    m.sized_pipelines.set(svc.sized.len() as i64);
+    m.sized_compiled.set(svc.sized.compiled() as i64);
     m.observe_ms("decode", times.decode);
     m.observe_ms("extract", times.extract);
     m.observe_ms("match", match_ms);
@@ -349,6 +321,7 @@ pub async fn localize(State(st): State<AppState>, req: Request) -> Result<Respon
     });
     Ok(Json(LocalizeResponse {
         candidates,
+        test_method: tt.method.name(),
         estimate,
         timings_ms: Timings {
             decode: times.decode,
@@ -392,7 +365,7 @@ pub async fn info(State(st): State<AppState>) -> Result<Json<InfoResponse>, ApiE
     let mut limits = st.config.limits.clone();
     limits.max_concurrent = limits.concurrency();
     Ok(Json(InfoResponse {
-        info: svc.info.clone(),
+        info: svc.info_now(),
         limits,
     }))
 }

@@ -41,6 +41,14 @@ pub struct Metrics {
     pub db_memory: IntGauge,
     /// `vgloc_descriptor_dim`.
     pub dim: IntGauge,
+    /// `vgloc_sized_pipelines`: backbones compiled for other input sizes (test-time
+    /// methods) held now.
+    pub sized_pipelines: IntGauge,
+    /// `vgloc_sized_pipeline_compilations`: such backbones compiled since start (grows only;
+    /// steady when repeated requests hit the cache).
+    pub sized_compiled: IntGauge,
+    /// `vgloc_database_images_added`: images added through `POST /v1/images` since start.
+    pub db_added: IntGauge,
     /// `vgloc_model_info{model,aggregator,index_type,version}`: always 1; the labels carry
     /// the information (the usual Prometheus "info" pattern).
     pub info: IntGaugeVec,
@@ -94,6 +102,18 @@ impl Metrics {
                 "Bytes of descriptors held in RAM",
             ),
             dim: gauge("vgloc_descriptor_dim", "Descriptor dimension"),
+            sized_pipelines: gauge(
+                "vgloc_sized_pipelines",
+                "Backbones compiled for other input sizes held in the cache",
+            ),
+            sized_compiled: gauge(
+                "vgloc_sized_pipeline_compilations",
+                "Backbones compiled for other input sizes since start",
+            ),
+            db_added: gauge(
+                "vgloc_database_images_added",
+                "Images added through POST /v1/images since start",
+            ),
             info: IntGaugeVec::new(
                 Opts::new("vgloc_model_info", "The loaded model, aggregator and index"),
                 &["model", "aggregator", "index_type", "version"],
@@ -113,6 +133,9 @@ impl Metrics {
             &m.db_images,
             &m.db_memory,
             &m.dim,
+            &m.sized_pipelines,
+            &m.sized_compiled,
+            &m.db_added,
         ] {
             r.register(Box::new(g.clone())).expect("unique");
         }

@@ -8,16 +8,24 @@
 //!   [`AppState::run_blocking`] and [`errors::ApiError`].
 //! - [`limits`]: body limit, admission (429) and bounded concurrent extraction.
 //! - [`metrics`]: Prometheus series. [`service`]: the loaded model and database.
+//! - [`params`]: query strings (`k`, `test_method`, `majority_weight`).
+//! - [`admin`]: `POST /v1/images` and `POST /v1/snapshot`, behind a bearer token;
+//!   [`upload`] reads their form, [`updates`] changes and saves the database.
 //!
 //! The listener is bound before the model and database load, so `/healthz` answers at once
 //! and `/readyz` (and `/localize`) answer 503 until loading finishes.
 
+pub mod admin;
 pub mod config;
 pub mod errors;
 pub mod handlers;
 pub mod limits;
 pub mod metrics;
+pub mod params;
+pub mod seq;
 pub mod service;
+pub mod updates;
+pub mod upload;
 
 pub use config::ServerConfig;
 
@@ -128,13 +136,15 @@ impl AppState {
 }
 
 /// Every route of the service (documented in `openapi.yaml`).
-pub const ROUTES: [(&str, &str); 6] = [
+pub const ROUTES: [(&str, &str); 8] = [
     ("post", "/localize"),
     ("post", "/localize-seq"),
     ("get", "/healthz"),
     ("get", "/readyz"),
     ("get", "/metrics"),
     ("get", "/v1/info"),
+    ("post", "/v1/images"),
+    ("post", "/v1/snapshot"),
 ];
 
 /// The router: routes, then the layers every route shares (metrics and JSON errors).
@@ -147,6 +157,8 @@ pub fn router(state: AppState) -> Router {
         .route("/readyz", get(handlers::readyz))
         .route("/metrics", get(handlers::metrics))
         .route("/v1/info", get(handlers::info))
+        .route("/v1/images", post(admin::add_image))
+        .route("/v1/snapshot", post(admin::snapshot))
         .fallback(handlers::not_found)
         // Extractors such as Multipart apply this limit; `read_image` enforces the same one.
         .layer(DefaultBodyLimit::max(max_body))
@@ -185,9 +197,15 @@ pub struct Server {
 }
 
 impl Server {
-    /// Validates `config` and binds its address (port 0: any free port).
+    /// Validates `config`, reads the admin token file (if any) and binds its address
+    /// (port 0: any free port).
     pub fn bind(config: ServerConfig) -> Result<Server> {
+        let mut config = config;
         config.validate()?;
+        config.admin.resolve_token()?;
+        if config.admin.token.is_none() {
+            tracing::info!("no admin token: POST /v1/images and /v1/snapshot answer 403");
+        }
         let addr = config.bind_addr()?;
         let listener =
             std::net::TcpListener::bind(addr).with_context(|| format!("binding {addr}"))?;

@@ -3,7 +3,11 @@
 //! handlers, never on the async runtime).
 
 use super::errors::ApiError;
-use crate::index::{Database, Metric};
+pub use super::seq::{SeqCandidate, SeqFrame, SeqInfo};
+use crate::eval::crops::shorter_side_size;
+use crate::eval::describe::{PipelineCache, QueryDescriber};
+use crate::eval::test_time::{merge_results, TestMethod, TestTimeOptions};
+use crate::index::{Database, Metric, Neighbor};
 use crate::query::{decode_image, Pipeline};
 use crate::sequence::descriptors::check_pipeline;
 use crate::sequence::{describe_sequence, load_sidecar, SeqAggregator, SeqMeta};
@@ -11,72 +15,35 @@ use anyhow::{ensure, Context, Result};
 use axum::http::StatusCode;
 use image::RgbImage;
 use serde::Serialize;
-use std::path::Path;
+use std::path::{Path, PathBuf};
+use std::sync::{Mutex, RwLock, RwLockReadGuard, RwLockWriteGuard};
 use std::time::Instant;
+
+/// Input sizes other than the database's kept compiled at once (test-time methods; a
+/// `single_query` of every aspect ratio would otherwise compile without bound).
+pub const SIZED_PIPELINES: usize = 8;
+
+/// Largest backbone input of the test-time methods, in multiples of the database's input
+/// pixels (an aspect ratio up to about 16 times the database's).
+pub const MAX_RESIZED_FACTOR: usize = 16;
 
 /// The loaded model and database.
 pub struct Service {
-    /// Descriptors and image metadata.
-    pub db: Database,
+    /// Descriptors and image metadata: searches take the read lock, `POST /v1/images`
+    /// the write lock, `POST /v1/snapshot` the read lock while it writes the file.
+    pub db: RwLock<Database>,
+    /// The file the database was loaded from.
+    pub db_path: PathBuf,
     /// The pipeline the database was built with.
     pub pipeline: Pipeline,
+    /// The backbone compiled for the other input sizes the test-time methods need.
+    pub sized: PipelineCache,
     /// The frames of each row, when the database is a sequence database (`DB.seq.json`).
     pub seq: Option<SeqMeta>,
-    /// What `GET /v1/info` reports.
+    /// What `GET /v1/info` reports, as loaded ([`Service::info_now`] has live counts).
     pub info: Info,
-}
-
-/// What `GET /v1/info` reports about a sequence database.
-#[derive(Debug, Clone, Serialize)]
-pub struct SeqInfo {
-    /// `seqvlad`, `cat` or `mean`.
-    pub aggregator: String,
-    /// Frames per database sequence F.
-    pub frames_per_sequence: usize,
-    /// Frames a query sequence may have: exactly F for `cat`, otherwise 1 or more.
-    pub query_frames: String,
-    /// Database frames behind the sequences.
-    pub database_frames: usize,
-}
-
-/// One ranked database sequence.
-#[derive(Debug, Clone, Serialize)]
-pub struct SeqCandidate {
-    /// 1 for the best match.
-    pub rank: usize,
-    /// Row of the sequence in the database.
-    pub id: usize,
-    /// Similarity, as for single images.
-    pub score: f32,
-    /// UTM easting of the centre frame, in metres.
-    pub utm_east: f64,
-    /// UTM northing of the centre frame, in metres.
-    pub utm_north: f64,
-    /// UTM zone of the centre frame.
-    pub utm_zone: Option<String>,
-    /// WGS84 latitude of the centre frame, when its file name has one.
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub lat: Option<f64>,
-    /// WGS84 longitude of the centre frame, when its file name has one.
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub lon: Option<f64>,
-    /// Path of the centre frame.
-    pub centre_path: String,
-    /// Every frame of the sequence, in frame order.
-    pub frames: Vec<SeqFrame>,
-}
-
-/// One frame of a database sequence.
-#[derive(Debug, Clone, Serialize)]
-pub struct SeqFrame {
-    /// Index of the frame among the database frames (`DB.seq.json`).
-    pub id: usize,
-    /// Image path as recorded when the database was built.
-    pub path: String,
-    /// UTM easting in metres.
-    pub utm_east: f64,
-    /// UTM northing in metres.
-    pub utm_north: f64,
+    /// Taken by snapshots, one at a time (they share a temporary file name).
+    pub(super) snapshot_lock: Mutex<()>,
 }
 
 /// Static facts about the loaded model and database.
@@ -145,7 +112,8 @@ pub struct StageTimes {
     pub extract: f64,
 }
 
-fn ms(since: Instant) -> f64 {
+/// Milliseconds since `since`.
+pub(super) fn ms(since: Instant) -> f64 {
     since.elapsed().as_secs_f64() * 1e3
 }
 
@@ -210,127 +178,51 @@ impl Service {
             }),
         };
         Ok(Service {
-            db,
+            db: RwLock::new(db),
+            db_path: db_path.to_path_buf(),
             pipeline,
+            sized: PipelineCache::new(SIZED_PIPELINES),
             seq,
             info,
+            snapshot_lock: Mutex::new(()),
         })
     }
 
-    /// The sidecar of a sequence database, or 409 `not_a_sequence_database`.
-    pub fn seq_meta(&self) -> Result<&SeqMeta, ApiError> {
-        self.seq.as_ref().ok_or_else(|| {
-            ApiError::new(
-                StatusCode::CONFLICT,
-                "not_a_sequence_database",
-                "the loaded database is a single-image database (it has no .seq.json sidecar): \
-                 POST /localize-seq needs a server started on a database built with \
-                 `vgloc index --seq-len F`; use POST /localize for single images",
-            )
-        })
+    /// The database, for reading (a panic while it was held cannot leave it half-updated:
+    /// [`Database::add`] changes nothing when it fails).
+    pub fn db(&self) -> RwLockReadGuard<'_, Database> {
+        self.db.read().unwrap_or_else(|e| e.into_inner())
     }
 
-    /// Checks that `n` query frames can be matched against this sequence database:
-    /// `seqvlad` and `mean` take any number, `cat` exactly the database's F (400
-    /// `wrong_frame_count` otherwise).
-    pub fn check_frame_count(&self, n: usize) -> Result<(), ApiError> {
-        let s = self.seq_meta()?;
-        if s.aggregator == SeqAggregator::Cat && n != s.window.len {
+    pub(super) fn db_mut(&self) -> RwLockWriteGuard<'_, Database> {
+        self.db.write().unwrap_or_else(|e| e.into_inner())
+    }
+
+    /// [`Service::info`] with the current image count and memory.
+    pub fn info_now(&self) -> Info {
+        let db = self.db();
+        Info {
+            database_images: db.len(),
+            database_memory_bytes: db.memory_bytes(),
+            ..self.info.clone()
+        }
+    }
+
+    /// 409 `test_method_unsupported` for a method other than `hard_resize` on a sequence
+    /// database (its descriptors are made from whole frames).
+    pub fn check_test_method(&self, method: TestMethod) -> Result<(), ApiError> {
+        if self.seq.is_some() && method != TestMethod::HardResize {
             return Err(ApiError::new(
-                StatusCode::BAD_REQUEST,
-                "wrong_frame_count",
+                StatusCode::CONFLICT,
+                "test_method_unsupported",
                 format!(
-                    "expected exactly {f} frames (a cat sequence database of {f}-frame sequences: \
-                     its descriptors concatenate F frames), got {n}",
-                    f = s.window.len
+                    "test_method={method} is not available on a sequence database (the loaded \
+                     one matches images as one-frame sequences, described with hard_resize only); \
+                     drop test_method or use a single-image database"
                 ),
             ));
         }
         Ok(())
-    }
-
-    /// Decodes every frame (at most `max_pixels` each; an error names the 1-based frame)
-    /// and describes them as one sequence. CPU-heavy.
-    pub fn describe_frames(
-        &self,
-        frames: &[axum::body::Bytes],
-        max_pixels: u64,
-    ) -> Result<(Vec<f32>, StageTimes), ApiError> {
-        let kind = self.seq_meta()?.aggregator;
-        let t = Instant::now();
-        let images = frames
-            .iter()
-            .enumerate()
-            .map(|(i, b)| {
-                decode_image(b, max_pixels).map_err(|e| {
-                    let mut err = ApiError::from(e);
-                    err.message = format!("frame {} of {}: {}", i + 1, frames.len(), err.message);
-                    err
-                })
-            })
-            .collect::<Result<Vec<RgbImage>, ApiError>>()?;
-        let decode = ms(t);
-        let t = Instant::now();
-        let d = describe_sequence(&self.pipeline, kind, &images)
-            .map_err(|e| ApiError::internal(format!("describing the sequence: {e:#}")))?;
-        Ok((
-            d,
-            StageTimes {
-                decode,
-                extract: ms(t),
-            },
-        ))
-    }
-
-    /// The `k` best database sequences for one sequence descriptor, best first.
-    pub fn seq_candidates(
-        &self,
-        descriptor: &[f32],
-        k: usize,
-    ) -> Result<(Vec<SeqCandidate>, f64), ApiError> {
-        let s = self.seq_meta()?;
-        let t = Instant::now();
-        let hits = self
-            .db
-            .search(descriptor, k)
-            .map_err(|e| ApiError::internal(format!("searching: {e:#}")))?;
-        let out = hits
-            .into_iter()
-            .next()
-            .unwrap_or_default()
-            .into_iter()
-            .enumerate()
-            .filter_map(|(i, n)| {
-                let r = self.db.meta.records.get(n.index)?;
-                let frames = s
-                    .sequences
-                    .get(n.index)?
-                    .iter()
-                    .filter_map(|&f| {
-                        let fr = s.frames.get(f)?;
-                        Some(SeqFrame {
-                            id: f,
-                            path: fr.path.display().to_string(),
-                            utm_east: fr.tag.east,
-                            utm_north: fr.tag.north,
-                        })
-                    })
-                    .collect();
-                Some(SeqCandidate {
-                    rank: i + 1,
-                    id: n.index,
-                    score: n.score,
-                    utm_east: r.tag.east,
-                    utm_north: r.tag.north,
-                    utm_zone: r.tag.zone.map(|z| z.to_string()),
-                    lat: r.tag.lat,
-                    lon: r.tag.lon,
-                    centre_path: r.path.display().to_string(),
-                    frames,
-                })
-            })
-            .collect();
-        Ok((out, ms(t)))
     }
 
     /// Decodes `bytes` (at most `max_pixels`) and describes the image. CPU-heavy.
@@ -358,25 +250,94 @@ impl Service {
         ))
     }
 
+    /// Decodes `bytes` (at most `max_pixels`) and describes the image with test method
+    /// `method`: one descriptor, or five for the per-crop methods (`nearest_crop`,
+    /// `majority_voting`). The crops and sizes are those of `vgloc eval --test-method`.
+    /// CPU-heavy.
+    pub fn describe_with(
+        &self,
+        bytes: &[u8],
+        max_pixels: u64,
+        method: TestMethod,
+    ) -> Result<(Vec<Vec<f32>>, StageTimes), ApiError> {
+        if method == TestMethod::HardResize {
+            let (d, times) = self.describe(bytes, max_pixels)?;
+            return Ok((vec![d], times));
+        }
+        self.check_test_method(method)?;
+        let t = Instant::now();
+        let img = decode_image(bytes, max_pixels)?;
+        let decode = ms(t);
+        self.check_resized_size(&img, method)?;
+        let t = Instant::now();
+        let d = QueryDescriber::with_cache(&self.pipeline, method, &self.sized)
+            .describe(&img)
+            .map_err(|e| ApiError::internal(format!("describing the image ({method}): {e:#}")))?;
+        Ok((
+            d,
+            StageTimes {
+                decode,
+                extract: ms(t),
+            },
+        ))
+    }
+
+    /// 400 `aspect_ratio_too_large` when the test-time methods would scale `img` (shorter
+    /// side to the database's) to more than [`MAX_RESIZED_FACTOR`] times the database's
+    /// input pixels: a very elongated image would otherwise make a huge backbone input.
+    fn check_resized_size(&self, img: &RgbImage, method: TestMethod) -> Result<(), ApiError> {
+        let p = self.pipeline.backbone().preprocess();
+        let (h, w) = (img.height() as usize, img.width() as usize);
+        let (rh, rw) = shorter_side_size(h, w, p.height.min(p.width));
+        let max = MAX_RESIZED_FACTOR * p.height * p.width;
+        if rh.saturating_mul(rw) > max {
+            return Err(ApiError::new(
+                StatusCode::BAD_REQUEST,
+                "aspect_ratio_too_large",
+                format!(
+                    "test_method={method} would scale this {w} × {h} image to {rw} × {rh} pixels, \
+                     over {MAX_RESIZED_FACTOR} × the database input of {} × {}; crop it to a \
+                     less elongated shape or use test_method=hard_resize",
+                    p.width, p.height
+                ),
+            ));
+        }
+        Ok(())
+    }
+
     /// The `k` best database images for one descriptor, best first, with the time taken.
     pub fn candidates(
         &self,
         descriptor: &[f32],
         k: usize,
     ) -> Result<(Vec<Candidate>, f64), ApiError> {
+        self.candidates_with(
+            std::slice::from_ref(&descriptor.to_vec()),
+            k,
+            &Default::default(),
+        )
+    }
+
+    /// The `k` best database images for the descriptors of one query (one per crop), merged
+    /// as `vgloc eval` merges them for `tt`'s method, with the time taken.
+    pub fn candidates_with(
+        &self,
+        descriptors: &[Vec<f32>],
+        k: usize,
+        tt: &TestTimeOptions,
+    ) -> Result<(Vec<Candidate>, f64), ApiError> {
         let t = Instant::now();
-        let hits = self
-            .db
-            .search(descriptor, k)
+        let db = self.db();
+        let flat: Vec<f32> = descriptors.iter().flatten().copied().collect();
+        let lists = db
+            .search(&flat, tt.method.search_depth(k))
             .map_err(|e| ApiError::internal(format!("searching: {e:#}")))?;
-        let out = hits
-            .into_iter()
-            .next()
-            .unwrap_or_default()
+        let merged: Vec<Neighbor> = merge_results(&lists, k, tt, db.index().metric());
+        let out = merged
             .into_iter()
             .enumerate()
             .filter_map(|(i, n)| {
-                let r = self.db.meta.records.get(n.index)?;
+                let r = db.meta.records.get(n.index)?;
                 Some(Candidate {
                     rank: i + 1,
                     id: n.index,

@@ -4,6 +4,13 @@
 //! Each test target uses only some of these.
 #![allow(dead_code)]
 
+/// The service tests' HTTP client, forms, raw sockets and metrics (`tests/server*.rs`).
+pub mod http;
+/// The service tests' fixture and servers.
+pub mod server;
+/// The service tests' check of answers against `openapi.yaml`.
+pub mod spec;
+
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 use vgloc::model::zoo::{import_efficientnet, ImportOptions, LiteVariant};

@@ -1,0 +1,191 @@
+//! Query-string parameters of the localization routes. Unknown parameters are refused, so
+//! that a typo (`K=5`, `test-metod=...`) does not go unnoticed.
+
+use super::config::Limits;
+use super::errors::ApiError;
+use crate::eval::test_time::{TestMethod, TestTimeOptions};
+use axum::http::StatusCode;
+
+/// What `POST /localize` takes in its query string.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct LocalizeParams {
+    /// Candidates to return.
+    pub k: usize,
+    /// Test-time method and majority weight (those of `vgloc eval --test-method`).
+    pub test: TestTimeOptions,
+}
+
+/// The `key=value` pairs of `query` (a key without `=` has an empty value).
+fn pairs(query: Option<&str>) -> impl Iterator<Item = (&str, &str)> {
+    query
+        .unwrap_or("")
+        .split('&')
+        .filter(|p| !p.is_empty())
+        .map(|p| p.split_once('=').unwrap_or((p, "")))
+}
+
+/// At most 40 characters of client text, for messages.
+fn shown(s: &str) -> String {
+    s.chars().take(40).collect()
+}
+
+fn unknown(key: &str, known: &str) -> ApiError {
+    ApiError::new(
+        StatusCode::BAD_REQUEST,
+        "unknown_parameter",
+        format!("unknown query parameter {:?}; {known}", shown(key)),
+    )
+}
+
+fn once<T>(slot: &Option<T>, key: &str) -> Result<(), ApiError> {
+    if slot.is_some() {
+        return Err(ApiError::bad_param(format!(
+            "{key} is given more than once"
+        )));
+    }
+    Ok(())
+}
+
+/// One `k` value: 0, not a number or above `max_k` → 400.
+fn k_value(value: &str, limits: &Limits) -> Result<usize, ApiError> {
+    let range = || format!("k must be an integer between 1 and {}", limits.max_k);
+    let v: u64 = value
+        .parse()
+        .map_err(|_| ApiError::bad_param(format!("{}; got {:?}", range(), shown(value))))?;
+    if v == 0 {
+        return Err(ApiError::bad_param(format!("{}; got 0", range())));
+    }
+    if v > limits.max_k as u64 {
+        return Err(ApiError::bad_param(format!(
+            "k={v} exceeds the maximum k of {} (limits.max_k)",
+            limits.max_k
+        )));
+    }
+    Ok(v as usize)
+}
+
+/// The `k` of a query string: absent → `default_k`; 0, not a number or above `max_k` → 400.
+/// Any other parameter is refused.
+pub fn parse_k(query: Option<&str>, limits: &Limits) -> Result<usize, ApiError> {
+    let mut k = None;
+    for (key, value) in pairs(query) {
+        if key != "k" {
+            return Err(unknown(key, "the only parameter is k"));
+        }
+        once(&k, "k")?;
+        k = Some(k_value(value, limits)?);
+    }
+    Ok(k.unwrap_or(limits.default_k))
+}
+
+/// `k`, `test_method` (default `hard_resize`; the names of `vgloc eval --test-method`) and
+/// `majority_weight` (≥ 0, only with `majority_voting`; default that of `vgloc eval`).
+pub fn parse_localize(query: Option<&str>, limits: &Limits) -> Result<LocalizeParams, ApiError> {
+    let (mut k, mut method, mut weight) = (None, None, None);
+    for (key, value) in pairs(query) {
+        match key {
+            "k" => {
+                once(&k, key)?;
+                k = Some(k_value(value, limits)?);
+            }
+            "test_method" => {
+                once(&method, key)?;
+                let m: TestMethod = value.parse().map_err(|e: anyhow::Error| {
+                    ApiError::bad_param(if value.chars().count() <= 40 {
+                        format!("test_method: {e}")
+                    } else {
+                        format!(
+                            "test_method: {:?}... is not a test method: expected one of {}",
+                            shown(value),
+                            TestMethod::ALL.map(TestMethod::name).join(", ")
+                        )
+                    })
+                })?;
+                method = Some(m);
+            }
+            "majority_weight" => {
+                once(&weight, key)?;
+                let w = value
+                    .parse::<f32>()
+                    .ok()
+                    .filter(|w| w.is_finite() && *w >= 0.0)
+                    .ok_or_else(|| {
+                        ApiError::bad_param(format!(
+                            "majority_weight must be a finite number ≥ 0; got {:?}",
+                            shown(value)
+                        ))
+                    })?;
+                weight = Some(w);
+            }
+            _ => {
+                return Err(unknown(
+                    key,
+                    "the parameters are k, test_method and majority_weight",
+                ))
+            }
+        }
+    }
+    let defaults = TestTimeOptions::default();
+    let method = method.unwrap_or(defaults.method);
+    if weight.is_some() && method != TestMethod::MajorityVoting {
+        return Err(ApiError::bad_param(format!(
+            "majority_weight applies only to test_method=majority_voting (test_method is {method})"
+        )));
+    }
+    Ok(LocalizeParams {
+        k: k.unwrap_or(limits.default_k),
+        test: TestTimeOptions {
+            method,
+            majority_weight: weight.unwrap_or(defaults.majority_weight),
+        },
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn test_methods_are_parsed_like_the_cli() {
+        let l = Limits::default();
+        let p = parse_localize(None, &l).unwrap();
+        assert_eq!((p.k, p.test), (l.default_k, TestTimeOptions::default()));
+        for m in TestMethod::ALL {
+            let p = parse_localize(Some(&format!("test_method={m}&k=4")), &l).unwrap();
+            assert_eq!((p.k, p.test.method), (4, m));
+        }
+        let p = parse_localize(Some("test_method=majority_voting&majority_weight=0.5"), &l);
+        assert_eq!(p.unwrap().test.majority_weight, 0.5);
+        for (q, code, needle) in [
+            (
+                "test_method=ten_crops",
+                "invalid_parameter",
+                "majority_voting",
+            ),
+            (
+                "test_method=five_crops&test_method=x",
+                "invalid_parameter",
+                "more than once",
+            ),
+            ("majority_weight=0.1", "invalid_parameter", "only to"),
+            (
+                "test_method=majority_voting&majority_weight=-1",
+                "invalid_parameter",
+                "≥ 0",
+            ),
+            (
+                "test_method=majority_voting&majority_weight=NaN",
+                "invalid_parameter",
+                "≥ 0",
+            ),
+            ("k=0&test_method=five_crops", "invalid_parameter", "between"),
+            ("testmethod=five_crops", "unknown_parameter", "test_method"),
+        ] {
+            let e = parse_localize(Some(q), &l).unwrap_err();
+            assert_eq!((e.status, e.code), (StatusCode::BAD_REQUEST, code), "{q}");
+            assert!(e.message.contains(needle), "{q}: {}", e.message);
+        }
+        let e = parse_k(Some("test_method=five_crops"), &l).unwrap_err();
+        assert_eq!(e.code, "unknown_parameter");
+    }
+}

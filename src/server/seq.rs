@@ -1,0 +1,182 @@
+//! The sequence side of the service: what `/v1/info` says about a sequence database and
+//! the synchronous steps of `POST /localize-seq` (checks, describing the frames, search).
+
+use super::errors::ApiError;
+use super::service::{ms, Service, StageTimes};
+use crate::query::decode_image;
+use crate::sequence::{describe_sequence, SeqAggregator, SeqMeta};
+use axum::http::StatusCode;
+use image::RgbImage;
+use serde::Serialize;
+use std::time::Instant;
+
+/// What `GET /v1/info` reports about a sequence database.
+#[derive(Debug, Clone, Serialize)]
+pub struct SeqInfo {
+    /// `seqvlad`, `cat` or `mean`.
+    pub aggregator: String,
+    /// Frames per database sequence F.
+    pub frames_per_sequence: usize,
+    /// Frames a query sequence may have: exactly F for `cat`, otherwise 1 or more.
+    pub query_frames: String,
+    /// Database frames behind the sequences.
+    pub database_frames: usize,
+}
+
+/// One ranked database sequence.
+#[derive(Debug, Clone, Serialize)]
+pub struct SeqCandidate {
+    /// 1 for the best match.
+    pub rank: usize,
+    /// Row of the sequence in the database.
+    pub id: usize,
+    /// Similarity, as for single images.
+    pub score: f32,
+    /// UTM easting of the centre frame, in metres.
+    pub utm_east: f64,
+    /// UTM northing of the centre frame, in metres.
+    pub utm_north: f64,
+    /// UTM zone of the centre frame.
+    pub utm_zone: Option<String>,
+    /// WGS84 latitude of the centre frame, when its file name has one.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub lat: Option<f64>,
+    /// WGS84 longitude of the centre frame, when its file name has one.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub lon: Option<f64>,
+    /// Path of the centre frame.
+    pub centre_path: String,
+    /// Every frame of the sequence, in frame order.
+    pub frames: Vec<SeqFrame>,
+}
+
+/// One frame of a database sequence.
+#[derive(Debug, Clone, Serialize)]
+pub struct SeqFrame {
+    /// Index of the frame among the database frames (`DB.seq.json`).
+    pub id: usize,
+    /// Image path as recorded when the database was built.
+    pub path: String,
+    /// UTM easting in metres.
+    pub utm_east: f64,
+    /// UTM northing in metres.
+    pub utm_north: f64,
+}
+
+impl Service {
+    /// The sidecar of a sequence database, or 409 `not_a_sequence_database`.
+    pub fn seq_meta(&self) -> Result<&SeqMeta, ApiError> {
+        self.seq.as_ref().ok_or_else(|| {
+            ApiError::new(
+                StatusCode::CONFLICT,
+                "not_a_sequence_database",
+                "the loaded database is a single-image database (it has no .seq.json sidecar): \
+                 POST /localize-seq needs a server started on a database built with \
+                 `vgloc index --seq-len F`; use POST /localize for single images",
+            )
+        })
+    }
+
+    /// Checks that `n` query frames can be matched against this sequence database:
+    /// `seqvlad` and `mean` take any number, `cat` exactly the database's F (400
+    /// `wrong_frame_count` otherwise).
+    pub fn check_frame_count(&self, n: usize) -> Result<(), ApiError> {
+        let s = self.seq_meta()?;
+        if s.aggregator == SeqAggregator::Cat && n != s.window.len {
+            return Err(ApiError::new(
+                StatusCode::BAD_REQUEST,
+                "wrong_frame_count",
+                format!(
+                    "expected exactly {f} frames (a cat sequence database of {f}-frame sequences: \
+                     its descriptors concatenate F frames), got {n}",
+                    f = s.window.len
+                ),
+            ));
+        }
+        Ok(())
+    }
+
+    /// Decodes every frame (at most `max_pixels` each; an error names the 1-based frame)
+    /// and describes them as one sequence. CPU-heavy.
+    pub fn describe_frames(
+        &self,
+        frames: &[axum::body::Bytes],
+        max_pixels: u64,
+    ) -> Result<(Vec<f32>, StageTimes), ApiError> {
+        let kind = self.seq_meta()?.aggregator;
+        let t = Instant::now();
+        let images = frames
+            .iter()
+            .enumerate()
+            .map(|(i, b)| {
+                decode_image(b, max_pixels).map_err(|e| {
+                    let mut err = ApiError::from(e);
+                    err.message = format!("frame {} of {}: {}", i + 1, frames.len(), err.message);
+                    err
+                })
+            })
+            .collect::<Result<Vec<RgbImage>, ApiError>>()?;
+        let decode = ms(t);
+        let t = Instant::now();
+        let d = describe_sequence(&self.pipeline, kind, &images)
+            .map_err(|e| ApiError::internal(format!("describing the sequence: {e:#}")))?;
+        Ok((
+            d,
+            StageTimes {
+                decode,
+                extract: ms(t),
+            },
+        ))
+    }
+
+    /// The `k` best database sequences for one sequence descriptor, best first.
+    pub fn seq_candidates(
+        &self,
+        descriptor: &[f32],
+        k: usize,
+    ) -> Result<(Vec<SeqCandidate>, f64), ApiError> {
+        let s = self.seq_meta()?;
+        let t = Instant::now();
+        let db = self.db();
+        let hits = db
+            .search(descriptor, k)
+            .map_err(|e| ApiError::internal(format!("searching: {e:#}")))?;
+        let out = hits
+            .into_iter()
+            .next()
+            .unwrap_or_default()
+            .into_iter()
+            .enumerate()
+            .filter_map(|(i, n)| {
+                let r = db.meta.records.get(n.index)?;
+                let frames = s
+                    .sequences
+                    .get(n.index)?
+                    .iter()
+                    .filter_map(|&f| {
+                        let fr = s.frames.get(f)?;
+                        Some(SeqFrame {
+                            id: f,
+                            path: fr.path.display().to_string(),
+                            utm_east: fr.tag.east,
+                            utm_north: fr.tag.north,
+                        })
+                    })
+                    .collect();
+                Some(SeqCandidate {
+                    rank: i + 1,
+                    id: n.index,
+                    score: n.score,
+                    utm_east: r.tag.east,
+                    utm_north: r.tag.north,
+                    utm_zone: r.tag.zone.map(|z| z.to_string()),
+                    lat: r.tag.lat,
+                    lon: r.tag.lon,
+                    centre_path: r.path.display().to_string(),
+                    frames,
+                })
+            })
+            .collect();
+        Ok((out, ms(t)))
+    }
+}

@@ -1,0 +1,324 @@
+//! The admin endpoints `POST /v1/images` and `POST /v1/snapshot`, through real HTTP on
+//! 127.0.0.1 with the tiny model and a small synthetic city: bearer-token checks, refused
+//! uploads that leave the database as it was, and sequence databases (409). Successful adds
+//! and snapshots: `tests/server_admin_add.rs`.
+
+mod common;
+
+use common::{http::*, server::*, spec::conforms};
+use std::path::PathBuf;
+use vgloc::index::Database;
+
+#[test]
+fn admin_endpoints_need_the_right_token() {
+    let f = fixture();
+    let jpeg = read(&f.queries[0]);
+    let zone = zone();
+    let mut parts = position("1000", "2000", &zone);
+    parts.push(Part::File("image", "q.jpg", &jpeg));
+    let (ct, body) = form(&parts);
+    // No token configured: 403 on both endpoints, whatever the header.
+    let off = start(test_config());
+    for path in ["/v1/images", "/v1/snapshot"] {
+        let auth = bearer();
+        let r = post_with(
+            off,
+            path,
+            &[("Content-Type", &ct), ("Authorization", &auth)],
+            &body,
+        );
+        assert_eq!(
+            (r.status, r.code().as_str()),
+            (403, "admin_disabled"),
+            "{}",
+            r.text()
+        );
+        assert!(
+            r.text().contains("configure an admin token"),
+            "{}",
+            r.text()
+        );
+        conforms("post", Some(path), &r);
+    }
+    let db = db_copy("auth", None);
+    let addr = admin_server(&db);
+    let n = images(addr);
+    for path in ["/v1/images", "/v1/snapshot"] {
+        for auth in [
+            None,
+            Some("Bearer wrong-token"),
+            Some("Bearer"),
+            Some("Basic czNjcmV0"),
+            Some(&format!("Bearer {TOKEN}x")[..]),
+        ] {
+            let mut h = vec![("Content-Type", ct.as_str())];
+            if let Some(a) = auth {
+                h.push(("Authorization", a));
+            }
+            let r = post_with(addr, path, &h, &body);
+            assert_eq!(
+                (r.status, r.code().as_str()),
+                (401, "unauthorized"),
+                "{auth:?}"
+            );
+            assert!(
+                r.header("www-authenticate")
+                    .is_some_and(|v| v.starts_with("Bearer")),
+                "{:?}",
+                r.headers
+            );
+            assert!(!r.text().contains(TOKEN));
+            conforms("post", Some(path), &r);
+        }
+    }
+    assert_eq!(images(addr), n, "refused requests add nothing");
+    let r = add(addr, &parts);
+    assert_eq!(r.status, 201, "{}", r.text());
+}
+
+#[test]
+fn bad_uploads_are_refused_and_change_nothing() {
+    let f = fixture();
+    let db = db_copy("bad", None);
+    let addr = admin_server(&db);
+    let n = images(addr);
+    let jpeg = read(&f.queries[1]);
+    let truncated = &jpeg[..jpeg.len() / 3];
+    let zone = zone();
+    let z = zone.clone().unwrap_or_default();
+    let cases: Vec<(Vec<Part>, u16, &str, &str)> = vec![
+        (
+            vec![Part::File("image", "plain.jpg", &jpeg)],
+            400,
+            "invalid_field",
+            "no position",
+        ),
+        (
+            vec![
+                Part::Text("utm_east", "5"),
+                Part::File("image", "a.jpg", &jpeg),
+            ],
+            400,
+            "invalid_field",
+            "both required",
+        ),
+        (
+            vec![
+                Part::Text("utm_east", "NaN"),
+                Part::Text("utm_north", "5"),
+                Part::Text("utm_zone", &z),
+                Part::File("image", "a.jpg", &jpeg),
+            ],
+            400,
+            "invalid_field",
+            "finite",
+        ),
+        (
+            vec![
+                Part::Text("utm_east", "5"),
+                Part::Text("utm_north", "inf"),
+                Part::File("image", "a.jpg", &jpeg),
+            ],
+            400,
+            "invalid_field",
+            "finite",
+        ),
+        (
+            vec![
+                Part::Text("utm_east", "5"),
+                Part::Text("utm_north", "5"),
+                Part::Text("utm_zone", &z),
+                Part::Text("name", "../../etc/passwd"),
+                Part::File("image", "a.jpg", &jpeg),
+            ],
+            400,
+            "invalid_field",
+            "path separator",
+        ),
+        (
+            vec![
+                Part::Text("utm_east", "5"),
+                Part::Text("utm_north", "5"),
+                Part::Text("utm_zone", &z),
+                Part::Text("name", "a\u{1}b.jpg"),
+                Part::File("image", "a.jpg", &jpeg),
+            ],
+            400,
+            "invalid_field",
+            "control",
+        ),
+        (
+            vec![
+                Part::Text("utm_east", "5"),
+                Part::Text("utm_north", "5"),
+                Part::Text("utm_zone", &z),
+                Part::Text("colour", "red"),
+                Part::File("image", "a.jpg", &jpeg),
+            ],
+            400,
+            "invalid_field",
+            "unknown field",
+        ),
+        (
+            vec![
+                Part::Text("utm_east", "5"),
+                Part::Text("utm_north", "5"),
+                Part::Text("utm_zone", &z),
+            ],
+            400,
+            "missing_image",
+            "image",
+        ),
+        (
+            vec![
+                Part::Text("utm_east", "5"),
+                Part::Text("utm_north", "5"),
+                Part::Text("utm_zone", "1"),
+                Part::File("image", "a.jpg", &jpeg),
+            ],
+            400,
+            "zone_mismatch",
+            "zone",
+        ),
+        (
+            vec![
+                Part::Text("utm_east", "5"),
+                Part::Text("utm_north", "5"),
+                Part::Text("utm_zone", &z),
+                Part::File("image", "a.jpg", truncated),
+            ],
+            422,
+            "corrupt_image",
+            "",
+        ),
+        (
+            vec![
+                Part::Text("utm_east", "5"),
+                Part::Text("utm_north", "5"),
+                Part::Text("utm_zone", &z),
+                Part::File("image", "a.jpg", b"not an image at all"),
+            ],
+            415,
+            "unsupported_image_format",
+            "",
+        ),
+    ];
+    for (parts, status, code, needle) in &cases {
+        let r = add(addr, parts);
+        assert_eq!(
+            (r.status, r.code().as_str()),
+            (*status, *code),
+            "{}",
+            r.text()
+        );
+        assert!(r.text().contains(needle), "{}", r.text());
+        assert_eq!(images(addr), n, "{code}: the database changed");
+    }
+    // Not a form.
+    let auth = bearer();
+    let r = post_with(
+        addr,
+        "/v1/images",
+        &[("Content-Type", "image/jpeg"), ("Authorization", &auth)],
+        &jpeg,
+    );
+    assert_eq!(
+        (r.status, r.code().as_str()),
+        (415, "unsupported_media_type")
+    );
+    conforms("post", Some("/v1/images"), &r);
+    let r = post_with(
+        addr,
+        "/v1/snapshot?force=1",
+        &[("Authorization", &auth)],
+        b"",
+    );
+    assert_eq!((r.status, r.code().as_str()), (400, "unknown_parameter"));
+    conforms("post", Some("/v1/snapshot"), &r);
+    assert_eq!(images(addr), n);
+    assert_eq!(
+        Database::load(&db).unwrap().len() as u64,
+        n,
+        "nothing was written"
+    );
+}
+
+/// A `mean` sequence database (F = 3) over the fixture's city.
+fn mean_seq_db() -> PathBuf {
+    use vgloc::aggregate::{AggregatorKind, AggregatorSpec};
+    use vgloc::dataset::{load_images, LoadOptions, Role};
+    use vgloc::query::build::BuildOptions;
+    use vgloc::sequence::{build_sequence_database, build_sequences};
+    use vgloc::sequence::{FrameOrder, SeqAggregator, WindowOptions};
+    let f = fixture();
+    let frames = load_images(&f.dir.join("city"), Role::Database, &LoadOptions::default()).unwrap();
+    let window = WindowOptions {
+        len: 3,
+        stride: 1,
+        order: FrameOrder::Field(7),
+        group_field: None,
+        max_gap_m: Some(40.0),
+    };
+    let seqs = build_sequences(frames, &window).unwrap();
+    let opts = BuildOptions {
+        aggregator: AggregatorSpec {
+            kind: AggregatorKind::Gem,
+            ..Default::default()
+        },
+        pca_dim: None,
+        metric: vgloc::index::Metric::InnerProduct,
+        extract: vgloc::query::extract::ExtractOptions::default(),
+    };
+    let sdb = build_sequence_database(
+        &f.model,
+        f.card.clone(),
+        seqs,
+        SeqAggregator::Mean,
+        &window,
+        &opts,
+    )
+    .unwrap();
+    let dir = f.dir.join("seq");
+    std::fs::create_dir_all(&dir).unwrap();
+    let path = dir.join("city-mean3.vgdb");
+    sdb.save(&path).unwrap();
+    path
+}
+
+#[test]
+fn a_sequence_database_refuses_adds_snapshots_and_crop_methods() {
+    let f = fixture();
+    let path = mean_seq_db();
+    let addr = admin_server(&path);
+    let n = images(addr);
+    let jpeg = read(&f.queries[0]);
+    let zone = zone();
+    let mut parts = position("1", "2", &zone);
+    parts.push(Part::File("image", "a.jpg", &jpeg));
+    let r = add(addr, &parts);
+    assert_eq!(
+        (r.status, r.code().as_str()),
+        (409, "sequence_database"),
+        "{}",
+        r.text()
+    );
+    assert!(r.text().contains("not supported"), "{}", r.text());
+    let auth = bearer();
+    let r = post_with(addr, "/v1/snapshot", &[("Authorization", &auth)], b"");
+    assert_eq!((r.status, r.code().as_str()), (409, "sequence_database"));
+    conforms("post", Some("/v1/snapshot"), &r);
+    let r = post(
+        addr,
+        "/localize?test_method=five_crops",
+        Some("image/jpeg"),
+        &jpeg,
+    );
+    assert_eq!(
+        (r.status, r.code().as_str()),
+        (409, "test_method_unsupported")
+    );
+    conforms("post", Some("/localize"), &r);
+    let v = localize_ok(addr, "?test_method=hard_resize&k=2", "image/jpeg", &jpeg);
+    assert_eq!(v["test_method"], "hard_resize");
+    assert_eq!(images(addr), n);
+}
