@@ -136,8 +136,8 @@ fn bench_run_writes_the_tables_and_resumes() {
         "models = [{ path = \"models/tiny.onnx\", resize = [64, 96] }]\n\
          datasets = [{ name = \"city\", root = \"city/images/test\" }]\n\
          aggregators = [\"gem\"]\n\
-         pca_dims = [0, 16]\n\
-         index_specs = [\"Flat\", \"IVF2,Flat\"]\n\
+         pca_dims = [0, 16, 5000]\n\
+         index_specs = [\"Flat\", \"IVF2,Flat\", \"PQ4\"]\n\
          test_methods = [\"hard_resize\", \"majority_voting\"]\n\
          recall = [1, 3]\n",
     )
@@ -159,6 +159,25 @@ fn bench_run_writes_the_tables_and_resumes() {
     assert!(csv.lines().next().unwrap().contains("R@1,R@3"), "{csv}");
     let md = std::fs::read_to_string(out.join("results.md")).unwrap();
     assert!(md.contains("| majority_voting |"), "{md}");
+    // PQ cannot train on 12 images and PCA 5000 exceeds them: skipped with the reason,
+    // the other rows still run.
+    let skipped: Vec<&str> = md.lines().filter(|l| l.starts_with("* `city|")).collect();
+    assert_eq!(skipped.len(), 10, "{md}");
+    assert!(skipped.iter().any(|l| l.contains("|PQ4|") && l.contains("256")), "{md}");
+    assert!(skipped.iter().any(|l| l.contains("pca5000") && l.contains("PCA")), "{md}");
+    // The figures: R@N curves of Flat without PCA (one line per method), recall vs time of
+    // hard_resize (one marker per row), recall vs dimension (full and PCA 16).
+    let svg = |name: &str| {
+        assert!(md.contains(&format!("]({name})")), "{md}");
+        std::fs::read_to_string(out.join(name)).unwrap()
+    };
+    let curves = svg("recall-at-n.svg");
+    assert_eq!(curves.matches("<polyline").count(), 2, "{curves}");
+    let times = svg("recall-vs-time.svg");
+    assert_eq!(times.matches("<circle").count(), 4, "{times}");
+    assert!(times.contains("IVF2,Flat ") && times.contains(" MB"), "{times}");
+    let dims = svg("recall-vs-dim.svg");
+    assert!(dims.contains(">PCA 16<") && dims.contains(">full<"), "{dims}");
     // A second run finds every row in results.jsonl and recomputes nothing.
     let log = std::fs::read_to_string(out.join("results.jsonl")).unwrap();
     ok(&["bench", "run", "--grid", s(&grid), "--out", s(&out)]);

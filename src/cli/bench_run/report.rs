@@ -1,6 +1,6 @@
 //! The files of `vgloc bench run`: all rows as JSON, CSV and a Markdown table.
 
-use super::Row;
+use super::{Row, Skip};
 use anyhow::Result;
 use std::path::Path;
 
@@ -8,8 +8,15 @@ fn opt(v: Option<f64>, digits: usize) -> String {
     v.map_or(String::new(), |v| format!("{v:.digits$}"))
 }
 
-/// Writes `results.json`, `results.csv` and `results.md` (all rows, in run order).
-pub(super) fn write_all(dir: &Path, rows: &[Row], recall: &[usize]) -> Result<()> {
+/// Writes `results.json`, `results.csv` and `results.md` (all rows, in run order; the
+/// skipped combinations and the `figures` at the end of the Markdown).
+pub(super) fn write_all(
+    dir: &Path,
+    rows: &[Row],
+    skips: &[Skip],
+    recall: &[usize],
+    figures: &[&str],
+) -> Result<()> {
     std::fs::write(
         dir.join("results.json"),
         serde_json::to_string_pretty(rows)? + "\n",
@@ -101,6 +108,18 @@ pub(super) fn write_all(dir: &Path, rows: &[Row], recall: &[usize]) -> Result<()
     }
     if let Some(r) = rows.first() {
         md += &format!("\ncommit `{}` · {}\n", r.git_commit, r.machine);
+    }
+    if !skips.is_empty() {
+        md += "\nSkipped (could not be built):\n\n";
+        for s in skips {
+            md += &format!("* `{}`: {}\n", s.key, s.skipped);
+        }
+    }
+    if !figures.is_empty() {
+        md += "\n";
+        for f in figures {
+            md += &format!("![{}]({f})\n", f.trim_end_matches(".svg"));
+        }
     }
     std::fs::write(dir.join("results.md"), md)?;
     Ok(())
