@@ -185,4 +185,13 @@ fn bench_run_writes_the_tables_and_resumes() {
         std::fs::read_to_string(out.join("results.jsonl")).unwrap(),
         log
     );
+    // A narrower grid on the same folder reports only its own rows.
+    let text = std::fs::read_to_string(&grid).unwrap();
+    std::fs::write(&grid, text.replace(", \"majority_voting\"", "")).unwrap();
+    ok(&["bench", "run", "--grid", s(&grid), "--out", s(&out)]);
+    let rows: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("results.json")).unwrap()).unwrap();
+    let rows = rows.as_array().unwrap();
+    assert_eq!(rows.len(), 4);
+    assert!(rows.iter().all(|r| r["test_method"] == "hard_resize"));
 }

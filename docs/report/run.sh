@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Reproduces docs/report/: `vgloc bench run` over {synthetic city, corridor} × {GeM,
-# NetVLAD-64} × PCA {none, 64} × index {Flat, IVF16,Flat, PQ16, HNSW16} × the six test
-# methods, with the ImageNet EfficientNet-Lite0 at its 120×160 input.
+# NetVLAD-64} × PCA {none, 64} × index {Flat, IVF16,Flat, PQ16, HNSW16} × test methods {hard_resize,
+# five_crops, majority_voting}, with the ImageNet EfficientNet-Lite0 at its 120×160 input.
 #
 #   docs/report/run.sh [WORK_DIR]     (from the repository root; resumes if interrupted)
 #
@@ -29,7 +29,7 @@ $DATASETS
 aggregators = ["gem", "netvlad"]
 pca_dims = [0, 64]
 index_specs = ["Flat", "IVF16,Flat", "PQ16", "HNSW16"]
-test_methods = ["hard_resize", "single_query", "central_crop", "five_crops", "nearest_crop", "majority_voting"]
+test_methods = ["hard_resize", "five_crops", "majority_voting"]
 recall = [1, 5, 10, 20]
 threshold_m = 25.0
 majority_weight = 0.01

@@ -77,6 +77,8 @@ struct Runner<'g> {
     rows: Vec<Row>,
     skips: Vec<Skip>,
     done: HashSet<String>,
+    /// Keys of this grid: rows of the log outside it (an older grid's) are not reported.
+    wanted: HashSet<String>,
     git: String,
     host: String,
     /// Combinations visited (done, skipped or run), for the progress lines.
@@ -175,6 +177,9 @@ impl Runner<'_> {
             .iter()
             .flat_map(|s| g.methods.iter().map(move |&m| (*s, m)))
             .map(|(s, m)| (s, m, b.key(&s, m, &g.grid)))
+            .inspect(|(_, _, k)| {
+                self.wanted.insert(k.clone());
+            })
             .filter(|(_, _, k)| !self.done.contains(k))
             .collect();
         let already = g.specs.len() * g.methods.len() - combos.len();
@@ -319,6 +324,7 @@ pub fn run(a: BenchRunArgs) -> Result<()> {
             .collect(),
         rows,
         skips,
+        wanted: HashSet::new(),
         git: command_line("git", &["describe", "--always", "--dirty"])
             .unwrap_or_else(|| "unknown".into()),
         host: machine(),
@@ -355,7 +361,20 @@ pub fn run(a: BenchRunArgs) -> Result<()> {
             }
         }
     }
-    let (rows, skips) = (&runner.rows, &runner.skips);
+    let wanted = &runner.wanted;
+    let rows: Vec<Row> = runner
+        .rows
+        .iter()
+        .filter(|r| wanted.contains(&r.key))
+        .cloned()
+        .collect();
+    let skips: Vec<Skip> = runner
+        .skips
+        .iter()
+        .filter(|s| wanted.contains(&s.key))
+        .cloned()
+        .collect();
+    let (rows, skips) = (&rows, &skips);
     let base = Baseline {
         spec: g.specs[0].to_string(),
         method: g.methods[0].to_string(),
