@@ -67,6 +67,17 @@ fn synth_index_eval_end_to_end() {
             1 + nq * 5,
             "one row per query and rank"
         );
+        // `vgloc eval ... | head -0`: the reader is gone before the table is printed.
+        let mut child = std::process::Command::new(env!("CARGO_BIN_EXE_vgloc"))
+            .args(["eval", "--db", s(&db), "--queries", s(&city)])
+            .stdout(std::process::Stdio::piped())
+            .stderr(std::process::Stdio::piped())
+            .spawn()
+            .unwrap();
+        drop(child.stdout.take());
+        let out = child.wait_with_output().unwrap();
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(out.status.success() && !err.contains("panicked"), "{err}");
     }
     std::fs::remove_dir_all(&dir).unwrap();
 }

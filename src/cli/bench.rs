@@ -251,7 +251,7 @@ pub fn run_index(a: BenchIndexArgs) -> Result<Report> {
         faiss(&a, &jobs, threads, &gt, positives.as_deref(), &mut report)?;
     }
     report.finish();
-    print_table(&report);
+    print_table(&report)?;
     if let Some(path) = &a.json {
         std::fs::write(path, serde_json::to_string_pretty(&report)? + "\n")
             .with_context(|| format!("writing {}", path.display()))?;

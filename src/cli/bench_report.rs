@@ -246,12 +246,12 @@ impl Report {
 }
 
 /// Prints all rows, then ours-vs-FAISS ratios for the combinations both ran.
-pub fn print_table(r: &Report) {
-    println!(
+pub fn print_table(r: &Report) -> std::io::Result<()> {
+    outln!(
         "{} × {} database, {} queries, k={}, batch {}, {} threads; memory read {:.1} GB/s, memcpy {:.1} GB/s",
         r.n, r.dim, r.nq, r.k, r.batch, r.threads, r.membw.read_gbps, r.membw.copy_gbps
-    );
-    println!(
+    )?;
+    outln!(
         "{:<6} {:<18} {:<12} {:>9} {:>10} {:>10} {:>9} {:>7} {:>7} {:>7} {:>7}",
         "engine",
         "spec",
@@ -264,10 +264,10 @@ pub fn print_table(r: &Report) {
         "1-R@1",
         "geoR@1",
         "geoR@5"
-    );
+    )?;
     for row in &r.rows {
         let geo = |v: Option<f64>| v.map_or("-".into(), |x| format!("{x:.1}"));
-        println!(
+        outln!(
             "{:<6} {:<18} {:<12} {:>9.2} {:>10.2} {:>10.0} {:>9.3} {:>7.3} {:>7.3} {:>7} {:>7}",
             row.engine,
             row.spec,
@@ -280,30 +280,30 @@ pub fn print_table(r: &Report) {
             row.nn_recall_at_1,
             geo(row.geo_recall_at_1),
             geo(row.geo_recall_at_5)
-        );
+        )?;
         if let Some(gbps) = row.scan_gbps {
-            println!(
+            outln!(
                 "{:<6} {:<18} scans {gbps:.1} GB/s = {:.0}% of the measured read bandwidth",
                 "",
                 "",
                 100.0 * gbps / r.membw.read_gbps
-            );
+            )?;
         }
     }
     let faiss: Vec<&Row> = r.rows.iter().filter(|x| x.engine == "faiss").collect();
     if faiss.is_empty() {
-        return;
+        return Ok(());
     }
-    println!(
+    outln!(
         "\nvgloc / FAISS: {:<18} {:<12} {:>8} {:>10} {:>9} {:>9}",
         "spec", "knob", "QPS ×", "build ×", "memory ×", "Δ1-R@1"
-    );
+    )?;
     for ours in r.rows.iter().filter(|x| x.engine == "vgloc") {
         if let Some(f) = faiss
             .iter()
             .find(|f| f.spec == ours.spec && f.knob() == ours.knob())
         {
-            println!(
+            outln!(
                 "{:<14} {:<18} {:<12} {:>8.2} {:>10.2} {:>9.2} {:>+9.3}",
                 "",
                 ours.spec,
@@ -312,10 +312,10 @@ pub fn print_table(r: &Report) {
                 f.build_s / ours.build_s,
                 ours.memory_bytes as f64 / f.memory_bytes.max(1) as f64,
                 ours.nn_recall_at_1 - f.nn_recall_at_1
-            );
+            )?;
         }
     }
-    println!(
+    outln!(
         "(QPS × and build ×: > 1 means vgloc is faster; memory ×: < 1 means vgloc is smaller)"
-    );
+    )
 }

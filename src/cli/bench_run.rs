@@ -388,6 +388,6 @@ pub fn run(a: BenchRunArgs) -> Result<()> {
             skips.len()
         );
     }
-    println!("{} rows → {}", rows.len(), a.out.display());
+    outln!("{} rows → {}", rows.len(), a.out.display())?;
     Ok(())
 }

@@ -160,10 +160,10 @@ pub fn run(a: DemoArgs) -> Result<()> {
             index_s,
         });
     }
-    println!("{}", table(&rows));
+    outln!("{}", table(&rows))?;
     let results = a.out.join("results.json");
     std::fs::write(&results, serde_json::to_string_pretty(&rows)? + "\n")?;
-    println!("details: {}", results.display());
+    outln!("details: {}", results.display())?;
     Ok(())
 }
 

@@ -82,7 +82,7 @@ pub fn run(a: EvalArgs) -> Result<Evaluation> {
         majority_weight: a.majority_weight,
     };
     let ev = evaluate_with_method(&db, &pipeline, &queries, &opts, &params, &tt)?;
-    print!("{}", ev.full().table());
+    out!("{}", ev.full().table())?;
     if let Some(path) = &a.json {
         let text = serde_json::to_string_pretty(&ev.full())?;
         std::fs::write(path, text + "\n").with_context(|| format!("writing {}", path.display()))?;

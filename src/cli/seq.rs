@@ -258,7 +258,7 @@ pub fn run_eval(a: EvalArgs) -> Result<()> {
     };
     let pipeline = Pipeline::open(db.meta.pipeline.clone(), a.model.as_deref())?;
     let ev = evaluate_sequences(&db, seq.as_ref(), &pipeline, frames, &opts)?;
-    print!("{}", ev.report.table());
+    out!("{}", ev.report.table())?;
     if let Some(path) = &a.json {
         let text = serde_json::to_string_pretty(&ev.report)?;
         std::fs::write(path, text + "\n").with_context(|| format!("writing {}", path.display()))?;

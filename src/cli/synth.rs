@@ -54,11 +54,11 @@ impl CityArgs {
 /// Runs `vgloc synth`.
 pub fn run(a: SynthArgs) -> Result<()> {
     let s = generate(&a.city.config(), &a.out, a.overwrite)?;
-    println!(
+    outln!(
         "{} database and {} query images under {}",
         s.database,
         s.queries,
         s.root.display()
-    );
+    )?;
     Ok(())
 }
