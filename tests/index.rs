@@ -507,3 +507,37 @@ fn cli_index_add_eval_export_and_bench() {
     assert!(v["membw"]["read_gbps"].as_f64().unwrap() > 0.0);
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+/// Memory as the issue states it: N × d × 4 bytes for Flat, N × M bytes of codes for PQ plus
+/// the codebook (256 × d floats) and its squared norms (256 × M floats); the vectors or codes
+/// of every other type are the same payload, with its structures on top.
+#[test]
+fn memory_is_the_payload_plus_stated_overhead() {
+    let data = clustered(N, 3);
+    let flat = Index::build(DIM, Metric::InnerProduct, data.clone(), &opts("Flat", 1)).unwrap();
+    assert_eq!(flat.payload_bytes(), N * DIM * 4);
+    assert_eq!(flat.memory_bytes(), N * DIM * 4);
+    for m in [8, 16] {
+        let pq = Index::build(
+            DIM,
+            Metric::InnerProduct,
+            data.clone(),
+            &opts(&format!("PQ{m}"), 1),
+        )
+        .unwrap();
+        assert_eq!(pq.payload_bytes(), N * m);
+        assert_eq!(pq.memory_bytes(), N * m + 256 * DIM * 4 + 256 * m * 4);
+    }
+    for (spec, payload) in [
+        ("IVF16,Flat", N * DIM * 4),
+        ("IVF16,PQ8", N * 8),
+        ("HNSW16", N * DIM * 4),
+    ] {
+        let ix = Index::build(DIM, Metric::L2, data.clone(), &opts(spec, 2)).unwrap();
+        assert_eq!(ix.payload_bytes(), payload, "{spec}");
+        assert!(
+            ix.memory_bytes() > payload,
+            "{spec}: ids, centroids or graph on top"
+        );
+    }
+}

@@ -293,6 +293,7 @@ impl Runner<'_> {
             model_size_mb: mr.cost.model_size_mb,
             db_memory_bytes: r.db_memory_bytes,
             db_memory_estimate_bytes: mr.cost.db_memory_estimate_bytes,
+            db_memory_payload_bytes: mr.cost.db_memory_payload_bytes,
             extraction_ms_per_image: r.extraction_ms_per_image,
             matching_ms_per_query: r.matching_ms_per_query,
             describe_db_s: timing.0,

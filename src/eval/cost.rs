@@ -1,6 +1,7 @@
 //! The cost side of an evaluation (thesis §1.1, Table 4.4): backbone FLOPs at the sizes
 //! actually run, parameters, model size and the database memory, next to Recall@N.
 
+use crate::index::Database;
 use crate::model::info::{model_info, ModelInfo};
 use serde::Serialize;
 use std::collections::{BTreeMap, HashMap};
@@ -30,21 +31,26 @@ pub struct CostReport {
     pub model_size_mb: Option<f64>,
     /// Table 4.4's estimate of the database memory: N × d × 4 bytes (float32 descriptors).
     pub db_memory_estimate_bytes: usize,
+    /// The measured memory's vectors (N × d × 4) or PQ codes (N × M bytes).
+    pub db_memory_payload_bytes: usize,
+    /// The rest of the measured memory: ids, norms, centroids, codebooks, graphs.
+    pub db_memory_overhead_bytes: usize,
     /// Why the model figures are missing, if they are.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub model_info_error: Option<String>,
 }
 
 /// Measures the model at `path` at the database size and at the query sizes in `runs`
-/// (backbone runs by `(height, width)` over `num_queries` queries).
+/// (backbone runs by `(height, width)` over `num_queries` queries), next to `db`'s memory.
 pub fn cost_report(
     path: &Path,
     input: (usize, usize),
     runs: &BTreeMap<(usize, usize), usize>,
     num_queries: usize,
-    num_database: usize,
-    dim: usize,
+    db: &Database,
 ) -> CostReport {
+    let (num_database, dim) = (db.len(), db.meta.dim);
+    let payload = db.index().payload_bytes();
     let mut cache: HashMap<(usize, usize), Result<ModelInfo, String>> = HashMap::new();
     let mut info_at = |size: (usize, usize)| -> Result<ModelInfo, String> {
         cache
@@ -79,6 +85,8 @@ pub fn cost_report(
         model_size_bytes: ok.map(|b| b.size_bytes),
         model_size_mb: ok.map(|b| b.size_mb),
         db_memory_estimate_bytes: num_database * dim * 4,
+        db_memory_payload_bytes: payload,
+        db_memory_overhead_bytes: db.memory_bytes().saturating_sub(payload),
         model_info_error: base.err(),
     }
 }

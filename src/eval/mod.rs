@@ -193,8 +193,10 @@ impl MethodReport {
             c.backbone_runs_per_query
         );
         s += &format!(
-            "database memory {:.2} MB (N×d×4 estimate {:.2} MB)\n",
+            "database memory {:.3} MB = {:.3} MB vectors/codes + {:.3} MB index structures (N×d×4 estimate {:.3} MB)\n",
             base.db_memory_bytes as f64 / 1e6,
+            c.db_memory_payload_bytes as f64 / 1e6,
+            c.db_memory_overhead_bytes as f64 / 1e6,
             c.db_memory_estimate_bytes as f64 / 1e6
         );
         s

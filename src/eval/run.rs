@@ -135,8 +135,7 @@ pub fn evaluate_with_method(
             },
             &run.runs,
             queries.len(),
-            db.len(),
-            db.meta.dim,
+            db,
         ),
     };
     Ok(Evaluation {

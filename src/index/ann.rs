@@ -264,6 +264,21 @@ impl Index {
         Ok(())
     }
 
+    /// Bytes of the stored vectors (N × d × 4) or PQ codes (N × M) alone: the part of
+    /// [`Index::memory_bytes`] that grows with every image at the descriptor's own size;
+    /// the rest is ids, norms, centroids, codebooks, graphs and tables.
+    pub fn payload_bytes(&self) -> usize {
+        self.shards
+            .iter()
+            .map(|s| match s {
+                Shard::Flat { data, .. } | Shard::Hnsw { data, .. } => data.len() * 4,
+                Shard::Pq { codes } => codes.len(),
+                Shard::IvfFlat(ls) => ls.iter().map(|l| l.data.len() * 4).sum(),
+                Shard::IvfPq(ls) => ls.iter().map(|l| l.data.len()).sum(),
+            })
+            .sum()
+    }
+
     /// Bytes held by the index: vectors or codes, ids, quantizers, graphs, tables.
     pub fn memory_bytes(&self) -> usize {
         let lists = |n: usize, ids: usize, data: usize| n * 48 + ids * 4 + data;

@@ -58,6 +58,9 @@ pub struct Row {
     pub db_memory_bytes: usize,
     /// Table 4.4's estimate.
     pub db_memory_estimate_bytes: usize,
+    /// Of `db_memory_bytes`: the vectors (N×d×4) or PQ codes (N×M).
+    #[serde(default)]
+    pub db_memory_payload_bytes: usize,
     /// Timings.
     pub extraction_ms_per_image: f64,
     /// Search (and merge) per query.

@@ -26,7 +26,7 @@ pub(super) fn write_all(
         "dataset,model,input_h,input_w,aggregator,pca_dim,index_spec,test_method,majority_weight,",
     );
     csv += &recall.iter().map(|n| format!("R@{n},")).collect::<String>();
-    csv += "top1_median_m,top1_p90_m,weighted_median_m,descriptor_dim,backbone_gflops,query_gflops,params,model_size_mb,db_memory_bytes,db_memory_estimate_bytes,extraction_ms_per_image,matching_ms_per_query,describe_db_s,index_build_s,num_queries,num_database,model_sha256,git_commit,machine\n";
+    csv += "top1_median_m,top1_p90_m,weighted_median_m,descriptor_dim,backbone_gflops,query_gflops,params,model_size_mb,db_memory_bytes,db_memory_payload_bytes,db_memory_estimate_bytes,extraction_ms_per_image,matching_ms_per_query,describe_db_s,index_build_s,num_queries,num_database,model_sha256,git_commit,machine\n";
     let q = |s: &str| format!("\"{}\"", s.replace('"', "\"\""));
     for r in rows {
         csv += &format!(
@@ -46,7 +46,7 @@ pub(super) fn write_all(
             .map(|&n| opt(r_at(r, n), 2) + ",")
             .collect::<String>();
         csv += &format!(
-            "{},{},{},{},{},{},{},{},{},{},{:.3},{:.4},{:.2},{:.2},{},{},{},{},{}\n",
+            "{},{},{},{},{},{},{},{},{},{},{},{:.3},{:.4},{:.2},{:.2},{},{},{},{},{}\n",
             opt(r.top1_median_m, 2),
             opt(r.top1_p90_m, 2),
             opt(r.weighted_median_m, 2),
@@ -56,6 +56,7 @@ pub(super) fn write_all(
             r.params.map_or(String::new(), |p| p.to_string()),
             opt(r.model_size_mb, 3),
             r.db_memory_bytes,
+            r.db_memory_payload_bytes,
             r.db_memory_estimate_bytes,
             r.extraction_ms_per_image,
             r.matching_ms_per_query,
@@ -74,7 +75,7 @@ pub(super) fn write_all(
         .iter()
         .map(|n| format!(" R@{n} |"))
         .collect::<String>();
-    md += " median err (m) | p90 err (m) | GFLOPs/query | params (M) | size (MB) | DB (MB, N×d×4) | extract (ms/img) | match (ms/q) |\n|";
+    md += " median err (m) | p90 err (m) | GFLOPs/query | params (M) | size (MB) | DB MB = codes + index (N×d×4) | extract (ms/img) | match (ms/q) |\n|";
     md += &"---|".repeat(6 + recall.len() + 8);
     md += "\n";
     for r in rows {
@@ -94,13 +95,15 @@ pub(super) fn write_all(
             .map(|&n| format!(" {} |", opt(r_at(r, n), 1)))
             .collect::<String>();
         md += &format!(
-            " {} | {} | {} | {} | {} | {:.2} ({:.2}) | {:.1} | {:.3} |\n",
+            " {} | {} | {} | {} | {} | {:.3} = {:.3} + {:.3} ({:.3}) | {:.1} | {:.3} |\n",
             opt(r.top1_median_m, 1),
             opt(r.top1_p90_m, 1),
             opt(r.query_gflops, 3),
             opt(r.params.map(|p| p as f64 / 1e6), 2),
             opt(r.model_size_mb, 2),
             r.db_memory_bytes as f64 / 1e6,
+            r.db_memory_payload_bytes as f64 / 1e6,
+            r.db_memory_bytes.saturating_sub(r.db_memory_payload_bytes) as f64 / 1e6,
             r.db_memory_estimate_bytes as f64 / 1e6,
             r.extraction_ms_per_image,
             r.matching_ms_per_query
