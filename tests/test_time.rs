@@ -163,8 +163,18 @@ fn bench_run_writes_the_tables_and_resumes() {
     // the other rows still run.
     let skipped: Vec<&str> = md.lines().filter(|l| l.starts_with("* `city|")).collect();
     assert_eq!(skipped.len(), 10, "{md}");
-    assert!(skipped.iter().any(|l| l.contains("|PQ4|") && l.contains("256")), "{md}");
-    assert!(skipped.iter().any(|l| l.contains("pca5000") && l.contains("PCA")), "{md}");
+    assert!(
+        skipped
+            .iter()
+            .any(|l| l.contains("|PQ4|") && l.contains("256")),
+        "{md}"
+    );
+    assert!(
+        skipped
+            .iter()
+            .any(|l| l.contains("pca5000") && l.contains("PCA")),
+        "{md}"
+    );
     // The figures: R@N curves of Flat without PCA (one line per method), recall vs time of
     // hard_resize (one marker per row), recall vs dimension (full and PCA 16).
     let svg = |name: &str| {
@@ -175,9 +185,15 @@ fn bench_run_writes_the_tables_and_resumes() {
     assert_eq!(curves.matches("<polyline").count(), 2, "{curves}");
     let times = svg("recall-vs-time.svg");
     assert_eq!(times.matches("<circle").count(), 4, "{times}");
-    assert!(times.contains("IVF2,Flat ") && times.contains(" MB"), "{times}");
+    assert!(
+        times.contains("IVF2,Flat ") && times.contains(" MB"),
+        "{times}"
+    );
     let dims = svg("recall-vs-dim.svg");
-    assert!(dims.contains(">PCA 16<") && dims.contains(">full<"), "{dims}");
+    assert!(
+        dims.contains(">PCA 16<") && dims.contains(">full<"),
+        "{dims}"
+    );
     // A second run finds every row in results.jsonl and recomputes nothing.
     let log = std::fs::read_to_string(out.join("results.jsonl")).unwrap();
     ok(&["bench", "run", "--grid", s(&grid), "--out", s(&out)]);

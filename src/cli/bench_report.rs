@@ -296,7 +296,12 @@ pub fn print_table(r: &Report) -> std::io::Result<()> {
     }
     outln!(
         "\nvgloc / FAISS: {:<18} {:<12} {:>8} {:>10} {:>9} {:>9}",
-        "spec", "knob", "QPS ×", "build ×", "memory ×", "Δ1-R@1"
+        "spec",
+        "knob",
+        "QPS ×",
+        "build ×",
+        "memory ×",
+        "Δ1-R@1"
     )?;
     for ours in r.rows.iter().filter(|x| x.engine == "vgloc") {
         if let Some(f) = faiss
@@ -315,7 +320,5 @@ pub fn print_table(r: &Report) -> std::io::Result<()> {
             )?;
         }
     }
-    outln!(
-        "(QPS × and build ×: > 1 means vgloc is faster; memory ×: < 1 means vgloc is smaller)"
-    )
+    outln!("(QPS × and build ×: > 1 means vgloc is faster; memory ×: < 1 means vgloc is smaller)")
 }
