@@ -245,44 +245,7 @@ fn bad_uploads_are_refused_and_change_nothing() {
 
 /// A `mean` sequence database (F = 3) over the fixture's city.
 fn mean_seq_db() -> PathBuf {
-    use vgloc::aggregate::{AggregatorKind, AggregatorSpec};
-    use vgloc::dataset::{load_images, LoadOptions, Role};
-    use vgloc::query::build::BuildOptions;
-    use vgloc::sequence::{build_sequence_database, build_sequences};
-    use vgloc::sequence::{FrameOrder, SeqAggregator, WindowOptions};
-    let f = fixture();
-    let frames = load_images(&f.dir.join("city"), Role::Database, &LoadOptions::default()).unwrap();
-    let window = WindowOptions {
-        len: 3,
-        stride: 1,
-        order: FrameOrder::Field(7),
-        group_field: None,
-        max_gap_m: Some(40.0),
-    };
-    let seqs = build_sequences(frames, &window).unwrap();
-    let opts = BuildOptions {
-        aggregator: AggregatorSpec {
-            kind: AggregatorKind::Gem,
-            ..Default::default()
-        },
-        pca_dim: None,
-        metric: vgloc::index::Metric::InnerProduct,
-        extract: vgloc::query::extract::ExtractOptions::default(),
-    };
-    let sdb = build_sequence_database(
-        &f.model,
-        f.card.clone(),
-        seqs,
-        SeqAggregator::Mean,
-        &window,
-        &opts,
-    )
-    .unwrap();
-    let dir = f.dir.join("seq");
-    std::fs::create_dir_all(&dir).unwrap();
-    let path = dir.join("city-mean3.vgdb");
-    sdb.save(&path).unwrap();
-    path
+    seq_database(vgloc::sequence::SeqAggregator::Mean, 3).0
 }
 
 #[test]

@@ -7,11 +7,6 @@ use common::{http::*, server::*, spec::*};
 use std::net::SocketAddr;
 use std::path::PathBuf;
 use std::sync::OnceLock;
-use vgloc::aggregate::{AggregatorKind, AggregatorSpec};
-use vgloc::dataset::{load_images, LoadOptions, Role};
-use vgloc::index::Metric;
-use vgloc::query::build::BuildOptions;
-use vgloc::query::extract::ExtractOptions;
 
 /// Frames per sequence of the sequence database.
 const SEQ_LEN: usize = 3;
@@ -23,45 +18,13 @@ const SEQ_MAX_FRAMES: usize = 5;
 /// and the exact frame count.
 fn seq_fixture() -> &'static (PathBuf, vgloc::sequence::SeqDatabase) {
     static S: OnceLock<(PathBuf, vgloc::sequence::SeqDatabase)> = OnceLock::new();
-    S.get_or_init(|| build_seq_db(vgloc::sequence::SeqAggregator::Cat))
+    S.get_or_init(|| seq_database(vgloc::sequence::SeqAggregator::Cat, SEQ_LEN))
 }
 
 /// A `mean` sequence database (F = 3) over the same city: any number of query frames.
 fn mean_fixture() -> &'static (PathBuf, vgloc::sequence::SeqDatabase) {
     static S: OnceLock<(PathBuf, vgloc::sequence::SeqDatabase)> = OnceLock::new();
-    S.get_or_init(|| build_seq_db(vgloc::sequence::SeqAggregator::Mean))
-}
-
-fn build_seq_db(kind: vgloc::sequence::SeqAggregator) -> (PathBuf, vgloc::sequence::SeqDatabase) {
-    {
-        use vgloc::sequence::WindowOptions;
-        use vgloc::sequence::{build_sequence_database, build_sequences, FrameOrder};
-        let f = fixture();
-        let frames =
-            load_images(&f.dir.join("city"), Role::Database, &LoadOptions::default()).unwrap();
-        let window = WindowOptions {
-            len: SEQ_LEN,
-            stride: 1,
-            order: FrameOrder::Field(7),
-            group_field: None,
-            max_gap_m: Some(40.0),
-        };
-        let seqs = build_sequences(frames, &window).unwrap();
-        let opts = BuildOptions {
-            aggregator: AggregatorSpec {
-                kind: AggregatorKind::Gem,
-                ..Default::default()
-            },
-            pca_dim: None,
-            metric: Metric::InnerProduct,
-            extract: ExtractOptions::default(),
-        };
-        let sdb =
-            build_sequence_database(&f.model, f.card.clone(), seqs, kind, &window, &opts).unwrap();
-        let path = f.dir.join(format!("city-{kind}{SEQ_LEN}.vgdb"));
-        sdb.save(&path).unwrap();
-        (path, sdb)
-    }
+    S.get_or_init(|| seq_database(vgloc::sequence::SeqAggregator::Mean, SEQ_LEN))
 }
 
 fn seq_server() -> SocketAddr {

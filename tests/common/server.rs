@@ -14,6 +14,8 @@ use vgloc::model::zoo::{build_to, Arch, BuildOptions as ModelOptions};
 use vgloc::model::ModelCard;
 use vgloc::query::build::{build_database, BuildOptions};
 use vgloc::query::extract::ExtractOptions;
+use vgloc::sequence::{build_sequence_database, build_sequences};
+use vgloc::sequence::{FrameOrder, SeqAggregator, SeqDatabase, WindowOptions};
 use vgloc::server::config::Secret;
 use vgloc::server::{Server, ServerConfig};
 use vgloc::synth::{generate, SynthConfig};
@@ -40,6 +42,46 @@ pub struct Fixture {
 }
 
 const PREFIX: &str = "vgloc-srvfix-";
+
+/// GeM per image, inner product, no PCA: how every fixture database is described.
+pub fn gem_options() -> BuildOptions {
+    BuildOptions {
+        aggregator: AggregatorSpec {
+            kind: AggregatorKind::Gem,
+            ..Default::default()
+        },
+        pca_dim: None,
+        metric: Metric::InnerProduct,
+        extract: ExtractOptions::default(),
+    }
+}
+
+/// A sequence database of `len`-frame windows (ordered by name field 7, split at gaps
+/// over 40 m) over the fixture's city, saved as `city-{kind}{len}.vgdb` in the fixture.
+pub fn seq_database(kind: SeqAggregator, len: usize) -> (PathBuf, SeqDatabase) {
+    let f = fixture();
+    let frames = load_images(&f.dir.join("city"), Role::Database, &LoadOptions::default()).unwrap();
+    let window = WindowOptions {
+        len,
+        stride: 1,
+        order: FrameOrder::Field(7),
+        group_field: None,
+        max_gap_m: Some(40.0),
+    };
+    let seqs = build_sequences(frames, &window).unwrap();
+    let sdb = build_sequence_database(
+        &f.model,
+        f.card.clone(),
+        seqs,
+        kind,
+        &window,
+        &gem_options(),
+    )
+    .unwrap();
+    let path = f.dir.join(format!("city-{kind}{len}.vgdb"));
+    sdb.save(&path).unwrap();
+    (path, sdb)
+}
 
 /// The fixture of this test binary.
 pub fn fixture() -> &'static Fixture {
@@ -76,16 +118,7 @@ pub fn fixture() -> &'static Fixture {
         (card.preprocess.height, card.preprocess.width) = (96, 128);
         let records = load_images(&city, Role::Database, &LoadOptions::default()).unwrap();
         let db_images = records.iter().map(|r| r.path.clone()).collect();
-        let opts = BuildOptions {
-            aggregator: AggregatorSpec {
-                kind: AggregatorKind::Gem,
-                ..Default::default()
-            },
-            pca_dim: None,
-            metric: Metric::InnerProduct,
-            extract: ExtractOptions::default(),
-        };
-        let db = build_database(&model, card.clone(), records, &opts).unwrap();
+        let db = build_database(&model, card.clone(), records, &gem_options()).unwrap();
         let db_path = dir.join("city.vgdb");
         db.save(&db_path).unwrap();
         let queries = load_images(&city, Role::Queries, &LoadOptions::default())
