@@ -58,7 +58,8 @@ paths:
             `limits.default_k` (10). `k=0`, a non-integer or `k` above `limits.max_k`
             (100 by default) is refused with 400 `invalid_parameter`, whose message gives
             the maximum; `k` is not silently capped. Any query parameter other than `k`,
-            `test_method` and `majority_weight` is refused with 400 `unknown_parameter`.
+            `test_method`, `majority_weight`, `nprobe` and `ef_search` is refused with 400
+            `unknown_parameter`.
           schema:
             type: integer
             minimum: 1
@@ -98,6 +99,8 @@ paths:
             type: number
             minimum: 0
             default: 0.01
+        - $ref: "#/components/parameters/nprobe"
+        - $ref: "#/components/parameters/ef_search"
       requestBody:
         required: true
         content:
@@ -235,6 +238,8 @@ paths:
             minimum: 1
             maximum: 100
             default: 10
+        - $ref: "#/components/parameters/nprobe"
+        - $ref: "#/components/parameters/ef_search"
       requestBody:
         required: true
         content:
@@ -561,6 +566,31 @@ paths:
         "503":
           $ref: "#/components/responses/NotReady"
 components:
+  parameters:
+    nprobe:
+      name: nprobe
+      in: query
+      required: false
+      description: |
+        Inverted lists visited per query by an IVF or IMI index (ignored by the others).
+        Default `search.nprobe` of the configuration (16); 1 to `search.max_nprobe`
+        (4096), otherwise 400 `invalid_parameter`. More lists: higher recall, slower.
+      schema:
+        type: integer
+        minimum: 1
+        default: 16
+    ef_search:
+      name: ef_search
+      in: query
+      required: false
+      description: |
+        Candidate list size of an HNSW search (ignored by the others; raised to `k` when
+        smaller). Default `search.ef_search` (64); 1 to `search.max_ef_search` (4096),
+        otherwise 400 `invalid_parameter`.
+      schema:
+        type: integer
+        minimum: 1
+        default: 64
   securitySchemes:
     bearerAuth:
       type: http
@@ -853,6 +883,7 @@ components:
         - database_images
         - database_memory_bytes
         - limits
+        - search
       properties:
         version:
           type: string
@@ -905,6 +936,20 @@ components:
               type: integer
         limits:
           $ref: "#/components/schemas/Limits"
+        search:
+          type: object
+          additionalProperties: false
+          required: [nprobe, ef_search, max_nprobe, max_ef_search]
+          description: The `[search]` section in force (defaults and maxima of a request's knobs).
+          properties:
+            nprobe:
+              type: integer
+            ef_search:
+              type: integer
+            max_nprobe:
+              type: integer
+            max_ef_search:
+              type: integer
     Limits:
       type: object
       additionalProperties: false

@@ -25,6 +25,45 @@ pub struct ServerConfig {
     pub logging: Logging,
     /// The authenticated endpoints (`POST /v1/images`, `POST /v1/snapshot`).
     pub admin: Admin,
+    /// Search knobs of approximate indexes: defaults and the most a request may ask for.
+    pub search: Search,
+}
+
+/// `nprobe` (IVF, IMI) and `ef_search` (HNSW) of the served database; a request may set
+/// its own (`/localize?nprobe=N&ef_search=N`) up to the maxima, which bound its CPU time.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct Search {
+    /// Inverted lists visited per query when the request names none.
+    pub nprobe: usize,
+    /// HNSW candidate list size when the request names none.
+    pub ef_search: usize,
+    /// Largest `nprobe` a request may ask for.
+    pub max_nprobe: usize,
+    /// Largest `ef_search` a request may ask for.
+    pub max_ef_search: usize,
+}
+
+impl Default for Search {
+    fn default() -> Self {
+        let p = crate::index::SearchParams::default();
+        Search {
+            nprobe: p.nprobe,
+            ef_search: p.ef_search,
+            max_nprobe: 4096,
+            max_ef_search: 4096,
+        }
+    }
+}
+
+impl Search {
+    /// The knobs of a request that names none.
+    pub fn defaults(&self) -> crate::index::SearchParams {
+        crate::index::SearchParams {
+            nprobe: self.nprobe,
+            ef_search: self.ef_search,
+        }
+    }
 }
 
 /// Settings of the admin endpoints, which change the loaded database.
@@ -139,6 +178,7 @@ impl Default for ServerConfig {
             limits: Limits::default(),
             logging: Logging::default(),
             admin: Admin::default(),
+            search: Search::default(),
         }
     }
 }
@@ -229,6 +269,11 @@ impl ServerConfig {
         env_value(env, "VGLOC_DEFAULT_K", &mut l.default_k)?;
         env_value(env, "VGLOC_MAX_K", &mut l.max_k)?;
         env_value(env, "VGLOC_MAX_SEQ_FRAMES", &mut l.max_seq_frames)?;
+        let q = &mut self.search;
+        env_value(env, "VGLOC_NPROBE", &mut q.nprobe)?;
+        env_value(env, "VGLOC_EF_SEARCH", &mut q.ef_search)?;
+        env_value(env, "VGLOC_MAX_NPROBE", &mut q.max_nprobe)?;
+        env_value(env, "VGLOC_MAX_EF_SEARCH", &mut q.max_ef_search)?;
         if let Some(v) = env("VGLOC_LOG_FORMAT") {
             self.logging.format = match v.trim() {
                 "human" => LogFormat::Human,
@@ -334,6 +379,18 @@ impl ServerConfig {
                 l.default_k
             );
         }
+        let q = &self.search;
+        for (key, v, max, max_key) in [
+            ("nprobe", q.nprobe, q.max_nprobe, "max_nprobe"),
+            ("ef_search", q.ef_search, q.max_ef_search, "max_ef_search"),
+        ] {
+            if max == 0 || max > 1 << 20 {
+                bail!("search.{max_key} must be between 1 and 1048576 (got {max})");
+            }
+            if v == 0 || v > max {
+                bail!("search.{key} must be between 1 and search.{max_key} = {max} (got {v})");
+            }
+        }
         Ok(())
     }
 }
@@ -355,107 +412,5 @@ impl Limits {
 }
 
 #[cfg(test)]
-mod tests {
-    use super::*;
-    use std::collections::HashMap;
-
-    fn env_of(pairs: &[(&str, &str)]) -> impl Fn(&str) -> Option<String> {
-        let map: HashMap<String, String> = pairs
-            .iter()
-            .map(|(k, v)| (k.to_string(), v.to_string()))
-            .collect();
-        move |k| map.get(k).cloned()
-    }
-
-    #[test]
-    fn default_toml_parses_and_matches_the_built_in_defaults() {
-        let text = include_str!("../../config/default.toml");
-        let cfg = ServerConfig::from_toml(text).unwrap();
-        let expected = ServerConfig {
-            db: cfg.db.clone(),
-            model: cfg.model.clone(),
-            ..Default::default()
-        };
-        assert_eq!(cfg, expected);
-    }
-
-    #[test]
-    fn file_then_env_then_flags() {
-        let dir = std::env::temp_dir().join(format!("vgloc-srvcfg-{}", std::process::id()));
-        std::fs::create_dir_all(&dir).unwrap();
-        let file = dir.join("c.toml");
-        std::fs::write(
-            &file,
-            "bind = \"127.0.0.1:9000\"\ndb = \"a.vgdb\"\n[limits]\nmax_k = 50\nqueue = 3\n",
-        )
-        .unwrap();
-        let env = env_of(&[
-            ("VGLOC_DB", "b.vgdb"),
-            ("VGLOC_QUEUE", "7"),
-            ("VGLOC_MAX_SEQ_FRAMES", "5"),
-            ("VGLOC_LOG_FORMAT", "json"),
-        ]);
-        let flags = Overrides {
-            db: Some("c.vgdb".into()),
-            ..Default::default()
-        };
-        let cfg = ServerConfig::resolve(Some(&file), &env, &flags).unwrap();
-        assert_eq!(cfg.bind, "127.0.0.1:9000");
-        assert_eq!(cfg.db.as_deref(), Some(Path::new("c.vgdb")));
-        assert_eq!((cfg.limits.max_k, cfg.limits.queue), (50, 7));
-        assert_eq!(cfg.logging.format, LogFormat::Json);
-        assert_eq!(cfg.limits.max_seq_frames, 5);
-        std::fs::remove_dir_all(&dir).unwrap();
-    }
-
-    #[test]
-    fn the_admin_token_comes_from_the_environment_before_the_file() {
-        let dir = std::env::temp_dir().join(format!("vgloc-srvtok-{}", std::process::id()));
-        std::fs::create_dir_all(&dir).unwrap();
-        let file = dir.join("token");
-        std::fs::write(&file, "from-file\n").unwrap();
-        let toml = format!("db = \"a.vgdb\"\n[admin]\ntoken_file = {:?}\n", file);
-        let mut cfg = ServerConfig::from_toml(&toml).unwrap();
-        cfg.apply_env(&env_of(&[])).unwrap();
-        cfg.admin.resolve_token().unwrap();
-        assert_eq!(cfg.admin.token, Some(Secret::new("from-file")));
-        assert!(!format!("{cfg:?}").contains("from-file"));
-        let mut cfg = ServerConfig::from_toml(&toml).unwrap();
-        cfg.apply_env(&env_of(&[("VGLOC_ADMIN_TOKEN", "from-env")]))
-            .unwrap();
-        cfg.admin.resolve_token().unwrap();
-        assert_eq!(cfg.admin.token, Some(Secret::new("from-env")));
-        std::fs::write(&file, " \n").unwrap();
-        let mut cfg = ServerConfig::from_toml(&toml).unwrap();
-        assert!(cfg.admin.resolve_token().is_err());
-        cfg.admin.token_file = Some(dir.join("missing"));
-        let e = cfg.admin.resolve_token().unwrap_err();
-        assert!(format!("{e:#}").contains("token_file"), "{e:#}");
-        std::fs::remove_dir_all(&dir).unwrap();
-    }
-
-    #[test]
-    fn bad_values_name_the_key() {
-        let e = ServerConfig::from_toml("[limits]\nmax_kk = 3\n").unwrap_err();
-        assert!(format!("{e:#}").contains("max_kk"), "{e:#}");
-        let mut cfg = ServerConfig {
-            db: Some("x".into()),
-            ..Default::default()
-        };
-        let e = cfg
-            .apply_env(&env_of(&[("VGLOC_MAX_K", "lots")]))
-            .unwrap_err();
-        assert!(e.to_string().contains("VGLOC_MAX_K"), "{e}");
-        cfg.limits.default_k = 500;
-        assert!(cfg
-            .validate()
-            .unwrap_err()
-            .to_string()
-            .contains("default_k"));
-        cfg.limits.default_k = 10;
-        cfg.bind = "localhost".into();
-        assert!(cfg.validate().unwrap_err().to_string().contains("bind"));
-        let none = ServerConfig::default();
-        assert!(none.validate().unwrap_err().to_string().contains("--db"));
-    }
-}
+#[path = "config_tests.rs"]
+mod tests;

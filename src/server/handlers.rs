@@ -4,9 +4,10 @@
 
 use super::errors::ApiError;
 pub use super::params::parse_k;
-use super::params::parse_localize;
+use super::params::{parse_localize, Route};
 use super::service::{Candidate, Info, SeqCandidate, Service};
-use super::{config::Limits, AppState};
+use super::config::{Limits, Search};
+use super::AppState;
 use axum::body::Bytes;
 use axum::extract::{FromRequest, Multipart, Request, State};
 use axum::http::{header, HeaderMap, StatusCode};
@@ -209,7 +210,13 @@ pub async fn localize_seq(State(st): State<AppState>, req: Request) -> Result<Re
     let svc = st.service()?;
     let limits = &st.config.limits;
     // Cheap checks first, so that a bad request gets its 4xx even under overload.
-    let k = parse_k(req.uri().query(), limits)?;
+    let params = parse_localize(
+        req.uri().query(),
+        limits,
+        &st.config.search,
+        Route::Sequence,
+    )?;
+    let (k, search) = (params.k, params.search);
     svc.seq_meta()?;
     if body_kind(req.headers()).ok() != Some(BodyKind::Multipart) {
         let got: String = req
@@ -236,7 +243,7 @@ pub async fn localize_seq(State(st): State<AppState>, req: Request) -> Result<Re
         let svc2 = svc.clone();
         st.run_blocking((admitted, slot), move || {
             let (d, times) = svc2.describe_frames(&frames, max_pixels)?;
-            let (candidates, match_ms) = svc2.seq_candidates(&d, k)?;
+            let (candidates, match_ms) = svc2.seq_candidates(&d, k, &search)?;
             Ok((candidates, times, match_ms))
         })
         .await
@@ -286,8 +293,8 @@ pub async fn localize(State(st): State<AppState>, req: Request) -> Result<Respon
     }
     let limits = &st.config.limits;
     // Cheap checks first, so that a bad request gets its 4xx even under overload.
-    let params = parse_localize(req.uri().query(), limits)?;
-    let (k, tt) = (params.k, params.test);
+    let params = parse_localize(req.uri().query(), limits, &st.config.search, Route::Image)?;
+    let (k, tt, search) = (params.k, params.test, params.search);
     svc.check_test_method(tt.method)?;
     let kind = body_kind(req.headers())?;
     super::limits::check_declared_length(req.headers(), limits.max_body_bytes)?;
@@ -299,7 +306,7 @@ pub async fn localize(State(st): State<AppState>, req: Request) -> Result<Respon
         let svc2 = svc.clone();
         st.run_blocking((admitted, slot), move || {
             let (d, times) = svc2.describe_with(&bytes, max_pixels, tt.method)?;
-            let (candidates, match_ms) = svc2.candidates_with(&d, k, &tt)?;
+            let (candidates, match_ms) = svc2.candidates_with(&d, k, &tt, &search)?;
             Ok((candidates, times, match_ms))
         })
         .await
@@ -357,6 +364,8 @@ pub struct InfoResponse {
     pub info: Info,
     /// The request limits in force.
     pub limits: Limits,
+    /// Default and largest `nprobe` / `ef_search` of a request.
+    pub search: Search,
 }
 
 /// `GET /v1/info`: model, aggregator, descriptor dimension, database size, index type.
@@ -367,6 +376,7 @@ pub async fn info(State(st): State<AppState>) -> Result<Json<InfoResponse>, ApiE
     Ok(Json(InfoResponse {
         info: svc.info_now(),
         limits,
+        search: st.config.search.clone(),
     }))
 }
 

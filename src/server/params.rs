@@ -1,9 +1,10 @@
 //! Query-string parameters of the localization routes. Unknown parameters are refused, so
 //! that a typo (`K=5`, `test-metod=...`) does not go unnoticed.
 
-use super::config::Limits;
+use super::config::{Limits, Search};
 use super::errors::ApiError;
 use crate::eval::test_time::{TestMethod, TestTimeOptions};
+use crate::index::SearchParams;
 use axum::http::StatusCode;
 
 /// What `POST /localize` takes in its query string.
@@ -13,6 +14,31 @@ pub struct LocalizeParams {
     pub k: usize,
     /// Test-time method and majority weight (those of `vgloc eval --test-method`).
     pub test: TestTimeOptions,
+    /// `nprobe` and `ef_search` (the server's `[search]` defaults unless given).
+    pub search: SearchParams,
+}
+
+/// Which route's parameters are parsed: `/localize-seq` takes no test method.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Route {
+    /// `POST /localize`: k, nprobe, ef_search, test_method, majority_weight.
+    Image,
+    /// `POST /localize-seq`: k, nprobe, ef_search.
+    Sequence,
+}
+
+/// A search knob of a request: an integer between 1 and its configured maximum.
+fn knob(key: &str, value: &str, max: usize) -> Result<usize, ApiError> {
+    value
+        .parse::<usize>()
+        .ok()
+        .filter(|v| (1..=max).contains(v))
+        .ok_or_else(|| {
+            ApiError::bad_param(format!(
+                "{key} must be an integer between 1 and {max} (search.max_{key}); got {:?}",
+                shown(value)
+            ))
+        })
 }
 
 /// The `key=value` pairs of `query` (a key without `=` has an empty value).
@@ -78,17 +104,33 @@ pub fn parse_k(query: Option<&str>, limits: &Limits) -> Result<usize, ApiError> 
     Ok(k.unwrap_or(limits.default_k))
 }
 
-/// `k`, `test_method` (default `hard_resize`; the names of `vgloc eval --test-method`) and
-/// `majority_weight` (≥ 0, only with `majority_voting`; default that of `vgloc eval`).
-pub fn parse_localize(query: Option<&str>, limits: &Limits) -> Result<LocalizeParams, ApiError> {
+/// `k`, `nprobe` and `ef_search` (defaults from `[search]`, at most its maxima) and, for
+/// [`Route::Image`], `test_method` (default `hard_resize`; the names of `vgloc eval
+/// --test-method`) and `majority_weight` (≥ 0, only with `majority_voting`; default that of
+/// `vgloc eval`).
+pub fn parse_localize(
+    query: Option<&str>,
+    limits: &Limits,
+    search: &Search,
+    route: Route,
+) -> Result<LocalizeParams, ApiError> {
     let (mut k, mut method, mut weight) = (None, None, None);
+    let (mut nprobe, mut ef) = (None, None);
     for (key, value) in pairs(query) {
         match key {
             "k" => {
                 once(&k, key)?;
                 k = Some(k_value(value, limits)?);
             }
-            "test_method" => {
+            "nprobe" => {
+                once(&nprobe, key)?;
+                nprobe = Some(knob(key, value, search.max_nprobe)?);
+            }
+            "ef_search" => {
+                once(&ef, key)?;
+                ef = Some(knob(key, value, search.max_ef_search)?);
+            }
+            "test_method" if route == Route::Image => {
                 once(&method, key)?;
                 let m: TestMethod = value.parse().map_err(|e: anyhow::Error| {
                     ApiError::bad_param(if value.chars().count() <= 40 {
@@ -103,7 +145,7 @@ pub fn parse_localize(query: Option<&str>, limits: &Limits) -> Result<LocalizePa
                 })?;
                 method = Some(m);
             }
-            "majority_weight" => {
+            "majority_weight" if route == Route::Image => {
                 once(&weight, key)?;
                 let w = value
                     .parse::<f32>()
@@ -117,12 +159,15 @@ pub fn parse_localize(query: Option<&str>, limits: &Limits) -> Result<LocalizePa
                     })?;
                 weight = Some(w);
             }
-            _ => {
-                return Err(unknown(
-                    key,
-                    "the parameters are k, test_method and majority_weight",
-                ))
-            }
+            _ => return Err(unknown(
+                key,
+                match route {
+                    Route::Image => {
+                        "the parameters are k, nprobe, ef_search, test_method and majority_weight"
+                    }
+                    Route::Sequence => "the parameters are k, nprobe and ef_search",
+                },
+            )),
         }
     }
     let defaults = TestTimeOptions::default();
@@ -138,6 +183,10 @@ pub fn parse_localize(query: Option<&str>, limits: &Limits) -> Result<LocalizePa
             method,
             majority_weight: weight.unwrap_or(defaults.majority_weight),
         },
+        search: SearchParams {
+            nprobe: nprobe.unwrap_or(search.nprobe),
+            ef_search: ef.unwrap_or(search.ef_search),
+        },
     })
 }
 
@@ -148,13 +197,20 @@ mod tests {
     #[test]
     fn test_methods_are_parsed_like_the_cli() {
         let l = Limits::default();
-        let p = parse_localize(None, &l).unwrap();
+        let (q, search) = (Search::default(), Search::default());
+        let p = parse_localize(None, &l, &Search::default(), Route::Image).unwrap();
         assert_eq!((p.k, p.test), (l.default_k, TestTimeOptions::default()));
         for m in TestMethod::ALL {
-            let p = parse_localize(Some(&format!("test_method={m}&k=4")), &l).unwrap();
+            let p = parse_localize(Some(&format!("test_method={m}&k=4")), &l, &q, Route::Image)
+                .unwrap();
             assert_eq!((p.k, p.test.method), (4, m));
         }
-        let p = parse_localize(Some("test_method=majority_voting&majority_weight=0.5"), &l);
+        let p = parse_localize(
+            Some("test_method=majority_voting&majority_weight=0.5"),
+            &l,
+            &q,
+            Route::Image,
+        );
         assert_eq!(p.unwrap().test.majority_weight, 0.5);
         for (q, code, needle) in [
             (
@@ -181,11 +237,40 @@ mod tests {
             ("k=0&test_method=five_crops", "invalid_parameter", "between"),
             ("testmethod=five_crops", "unknown_parameter", "test_method"),
         ] {
-            let e = parse_localize(Some(q), &l).unwrap_err();
+            let e = parse_localize(Some(q), &l, &search, Route::Image).unwrap_err();
             assert_eq!((e.status, e.code), (StatusCode::BAD_REQUEST, code), "{q}");
             assert!(e.message.contains(needle), "{q}: {}", e.message);
         }
         let e = parse_k(Some("test_method=five_crops"), &l).unwrap_err();
         assert_eq!(e.code, "unknown_parameter");
+    }
+
+    #[test]
+    fn search_knobs_default_to_the_config_and_are_bounded() {
+        let l = Limits::default();
+        let search = Search {
+            nprobe: 8,
+            ef_search: 32,
+            max_nprobe: 64,
+            max_ef_search: 128,
+        };
+        let p = parse_localize(None, &l, &search, Route::Sequence).unwrap();
+        assert_eq!((p.search.nprobe, p.search.ef_search), (8, 32));
+        let p = parse_localize(Some("nprobe=64&ef_search=5&k=2"), &l, &search, Route::Image);
+        let p = p.unwrap();
+        assert_eq!((p.k, p.search.nprobe, p.search.ef_search), (2, 64, 5));
+        for (q, needle) in [
+            ("nprobe=0", "between 1 and 64"),
+            ("nprobe=65", "search.max_nprobe"),
+            ("ef_search=abc", "between 1 and 128"),
+            ("nprobe=2&nprobe=3", "more than once"),
+        ] {
+            let e = parse_localize(Some(q), &l, &search, Route::Image).unwrap_err();
+            assert_eq!(e.code, "invalid_parameter", "{q}");
+            assert!(e.message.contains(needle), "{q}: {}", e.message);
+        }
+        // The sequence route has no test method.
+        let e = parse_localize(Some("test_method=five_crops"), &l, &search, Route::Sequence);
+        assert_eq!(e.unwrap_err().code, "unknown_parameter");
     }
 }

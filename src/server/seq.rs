@@ -3,6 +3,7 @@
 
 use super::errors::ApiError;
 use super::service::{ms, Service, StageTimes};
+use crate::index::SearchParams;
 use crate::query::decode_image;
 use crate::sequence::{describe_sequence, SeqAggregator, SeqMeta};
 use axum::http::StatusCode;
@@ -129,17 +130,19 @@ impl Service {
         ))
     }
 
-    /// The `k` best database sequences for one sequence descriptor, best first.
+    /// The `k` best database sequences for one sequence descriptor, best first (`params`:
+    /// the knobs of approximate indexes).
     pub fn seq_candidates(
         &self,
         descriptor: &[f32],
         k: usize,
+        params: &SearchParams,
     ) -> Result<(Vec<SeqCandidate>, f64), ApiError> {
         let s = self.seq_meta()?;
         let t = Instant::now();
         let db = self.db();
         let hits = db
-            .search(descriptor, k)
+            .search_with(descriptor, k, params)
             .map_err(|e| ApiError::internal(format!("searching: {e:#}")))?;
         let out = hits
             .into_iter()

@@ -7,7 +7,7 @@ pub use super::seq::{SeqCandidate, SeqFrame, SeqInfo};
 use crate::eval::crops::shorter_side_size;
 use crate::eval::describe::{PipelineCache, QueryDescriber};
 use crate::eval::test_time::{merge_results, TestMethod, TestTimeOptions};
-use crate::index::{Database, Metric, Neighbor};
+use crate::index::{Database, Metric, Neighbor, SearchParams};
 use crate::query::{decode_image, Pipeline};
 use crate::sequence::descriptors::check_pipeline;
 use crate::sequence::{describe_sequence, load_sidecar, SeqAggregator, SeqMeta};
@@ -305,32 +305,21 @@ impl Service {
         Ok(())
     }
 
-    /// The `k` best database images for one descriptor, best first, with the time taken.
-    pub fn candidates(
-        &self,
-        descriptor: &[f32],
-        k: usize,
-    ) -> Result<(Vec<Candidate>, f64), ApiError> {
-        self.candidates_with(
-            std::slice::from_ref(&descriptor.to_vec()),
-            k,
-            &Default::default(),
-        )
-    }
-
     /// The `k` best database images for the descriptors of one query (one per crop), merged
-    /// as `vgloc eval` merges them for `tt`'s method, with the time taken.
+    /// as `vgloc eval` merges them for `tt`'s method, with the time taken; `params` are the
+    /// knobs of approximate indexes.
     pub fn candidates_with(
         &self,
         descriptors: &[Vec<f32>],
         k: usize,
         tt: &TestTimeOptions,
+        params: &SearchParams,
     ) -> Result<(Vec<Candidate>, f64), ApiError> {
         let t = Instant::now();
         let db = self.db();
         let flat: Vec<f32> = descriptors.iter().flatten().copied().collect();
         let lists = db
-            .search(&flat, tt.method.search_depth(k))
+            .search_with(&flat, tt.method.search_depth(k), params)
             .map_err(|e| ApiError::internal(format!("searching: {e:#}")))?;
         let merged: Vec<Neighbor> = merge_results(&lists, k, tt, db.index().metric());
         let out = merged
