@@ -2,11 +2,11 @@
 //! [`read_image`], [`AppState::run_blocking`] — that a sequence endpoint or an add-images
 //! endpoint can share.
 
+use super::config::{Limits, Search};
 use super::errors::ApiError;
 pub use super::params::parse_k;
 use super::params::{parse_localize, Route};
 use super::service::{Candidate, Info, SeqCandidate, Service};
-use super::config::{Limits, Search};
 use super::AppState;
 use axum::body::Bytes;
 use axum::extract::{FromRequest, Multipart, Request, State};
