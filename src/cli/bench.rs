@@ -2,6 +2,8 @@
 //! descriptors, optionally with FAISS (`faiss-cpu` in a Python venv) on the same data,
 //! threads, batches and timing loop, in the same run.
 
+// Declared here so that registering the subcommand stays within this file.
+
 use super::bench_report::{membw, print_table, Report, Row};
 use crate::index::{npy, Index, IndexOptions, IndexSpec, Metric, SearchParams};
 use anyhow::{bail, ensure, Context, Result};
@@ -18,6 +20,8 @@ const FAISS_SCRIPT: &str = include_str!("../../bench/faiss_bench.py");
 pub enum BenchCommand {
     /// Index types on .npy descriptors: QPS, recall of the exact top-k, build time, memory.
     Index(BenchIndexArgs),
+    /// Backbone speed: ms/batch, ms/image, images/s of an ONNX model (optionally vs onnxruntime).
+    Extract(super::bench_extract::BenchExtractArgs),
     /// A grid (TOML) of models × aggregators × PCA × test methods × datasets → JSON, CSV, Markdown.
     Run(super::bench_run::BenchRunArgs),
 }
@@ -84,6 +88,7 @@ pub fn run(c: BenchCommand) -> Result<()> {
     match c {
         BenchCommand::Index(a) => run_index(a).map(|_| ()),
         BenchCommand::Run(a) => super::bench_run::run(a),
+        BenchCommand::Extract(a) => super::bench_extract::run(a).map(|_| ()),
     }
 }
 

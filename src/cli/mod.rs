@@ -19,6 +19,7 @@ macro_rules! outln {
 }
 
 mod bench;
+mod bench_extract;
 mod bench_report;
 mod bench_run;
 mod db;

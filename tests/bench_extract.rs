@@ -1,0 +1,103 @@
+//! `vgloc bench extract`: the JSON report of the tiny model is self-consistent, and bad
+//! input (model, size, Python) fails with a message that says what to do. No timing
+//! thresholds, and onnxruntime is not needed.
+
+mod common;
+
+use common::{build_tiny, fails, ok, s, tmp};
+use serde_json::Value;
+
+#[test]
+fn tiny_model_report_is_consistent() {
+    let dir = tmp("tiny");
+    build_tiny(&dir);
+    let model = dir.join("tiny.onnx");
+    let json = dir.join("r.json");
+    let out = ok(&[
+        "--threads",
+        "1",
+        "bench",
+        "extract",
+        "--model",
+        s(&model),
+        "--batch",
+        "2",
+        "--min-time",
+        "0.05",
+        "--json",
+        s(&json),
+    ]);
+    assert!(out.contains("ms/batch") && out.contains("vgloc"), "{out}");
+    let r: Value = serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    assert_eq!(r["batch"], 2);
+    assert_eq!(r["threads"], 1);
+    let input: Vec<u64> = r["input_shape"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| v.as_u64().unwrap())
+        .collect();
+    assert_eq!(input, [2, 3, 120, 160], "the tiny sidecar's size");
+    // The output shape is the one `models info` reports for one image, with batch 2.
+    let info: Value = serde_json::from_str(&ok(&["models", "info", s(&model), "--json"])).unwrap();
+    let mut expect = info["output_shape"].as_array().unwrap().clone();
+    expect[0] = Value::from(2);
+    assert_eq!(r["output_shape"].as_array().unwrap(), &expect);
+    let rows = r["rows"].as_array().unwrap();
+    assert_eq!(rows.len(), 1, "no onnxruntime row unless asked");
+    let row = &rows[0];
+    assert_eq!(row["engine"], "vgloc");
+    let f = |k: &str| row[k].as_f64().unwrap_or_else(|| panic!("{k} in {row}"));
+    assert!(row["runs"].as_u64().unwrap() >= 1);
+    assert!(f("ms_per_batch") > 0.0 && f("ms_per_batch_min") > 0.0);
+    assert!(f("ms_per_batch_min") <= f("ms_per_batch_median"));
+    assert!((f("ms_per_image") * 2.0 - f("ms_per_batch")).abs() < 1e-9 * f("ms_per_batch"));
+    assert!((f("images_per_s") * f("ms_per_image") - 1000.0).abs() < 1e-6);
+    assert!(f("load_s") >= 0.0 && f("compile_s") >= 0.0 && f("warmup_ms") > 0.0);
+    let gflops = r["gflops_per_image"].as_f64().unwrap();
+    assert!((gflops - info["flops"].as_f64().unwrap() * 1e-9).abs() < 1e-9);
+    assert!((f("gflops_per_s") - gflops * f("images_per_s")).abs() < 1e-6 * f("gflops_per_s"));
+    assert!(r["max_abs_output"].as_f64().unwrap() > 0.0);
+    assert!(r["max_abs_diff"].is_null());
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn bad_model_and_size_are_explained() {
+    let dir = tmp("bad");
+    let e = fails(&["bench", "extract", "--model", s(&dir.join("nope.onnx"))]);
+    assert!(e.contains("does not exist"), "{e}");
+    build_tiny(&dir);
+    let model = dir.join("tiny.onnx");
+    let e = fails(&[
+        "bench",
+        "extract",
+        "--model",
+        s(&model),
+        "--resize",
+        "0",
+        "64",
+    ]);
+    assert!(e.contains("out of range"), "{e}");
+    let e = fails(&["bench", "extract", "--model", s(&model), "--batch", "0"]);
+    assert!(e.contains("--batch"), "{e}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn missing_python_gives_the_install_hint() {
+    let dir = tmp("nopy");
+    build_tiny(&dir);
+    let e = fails(&[
+        "bench",
+        "extract",
+        "--model",
+        s(&dir.join("tiny.onnx")),
+        "--compare-onnxruntime",
+        "--python",
+        "/nonexistent/python",
+    ]);
+    assert!(e.contains("pip install onnxruntime numpy"), "{e}");
+    assert!(!e.contains("panicked"), "{e}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
