@@ -121,11 +121,7 @@ pub fn run(a: DemoArgs) -> Result<()> {
     let load = LoadOptions::default();
     let database = load_images(&city, Role::Database, &load)?;
     let queries = load_images(&city, Role::Queries, &load)?;
-    let extract = ExtractOptions {
-        batch_size: 8,
-        progress: String::new(),
-        ..Default::default()
-    };
+    let extract = ExtractOptions::default();
     let eval_opts = EvalOptions {
         threshold_m: DEFAULT_THRESHOLD_M,
         recall_at: DEFAULT_RECALL_AT.to_vec(),

@@ -140,8 +140,8 @@ pub struct DatasetArgs {
     /// Skip files whose names are not @east@north@... geotags (with a warning).
     #[arg(long)]
     pub skip_bad_names: bool,
-    /// Images per backbone batch.
-    #[arg(long, default_value_t = 8)]
+    /// Images per backbone call (tract is fastest per image at 1).
+    #[arg(long, default_value_t = crate::query::extract::DEFAULT_BATCH_SIZE)]
     pub batch_size: usize,
 }
 

@@ -231,7 +231,7 @@ pub fn describe_and_search(
         };
         let mut all = Vec::with_capacity(paths.len());
         // Decoding in parallel, the backbone (itself multithreaded) one query at a time.
-        for chunk in paths.chunks(extract.batch_size.max(1)) {
+        for chunk in paths.chunks(crate::query::extract::DECODE_GROUP) {
             let imgs: Vec<RgbImage> = chunk
                 .par_iter()
                 .map(|p| open_image(p, extract.max_pixels))

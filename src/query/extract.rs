@@ -1,5 +1,5 @@
-//! Batched extraction over image files: decoding in parallel, the backbone on whole
-//! batches, a progress bar on stderr.
+//! Extraction over image files: decoding groups of images in parallel, the backbone on
+//! batches of `batch_size`, a progress bar on stderr.
 
 use super::decode::{open_image, DEFAULT_MAX_PIXELS};
 use crate::model::{Backbone, BackboneOutput};
@@ -7,6 +7,14 @@ use anyhow::Result;
 use indicatif::{ProgressBar, ProgressStyle};
 use rayon::prelude::*;
 use std::path::PathBuf;
+
+/// Images per backbone call by default. One: tract runs a batch of 8 slower per image than
+/// single images (EfficientNet-Lite0 at 120×160, 2 threads: 16.5 vs 11.2 ms/image;
+/// ResNet-18 conv4: 32.7 vs 15.7; `vgloc bench extract --batch B`).
+pub const DEFAULT_BATCH_SIZE: usize = 1;
+
+/// Images decoded in parallel before they go through the backbone, whatever the batch.
+pub const DECODE_GROUP: usize = 8;
 
 /// How to run extraction.
 #[derive(Debug, Clone)]
@@ -22,7 +30,7 @@ pub struct ExtractOptions {
 impl Default for ExtractOptions {
     fn default() -> Self {
         ExtractOptions {
-            batch_size: 8,
+            batch_size: DEFAULT_BATCH_SIZE,
             progress: String::new(),
             max_pixels: DEFAULT_MAX_PIXELS,
         }
@@ -64,7 +72,9 @@ pub fn for_each_output(
     let p = backbone.preprocess().clone();
     let bar = progress_bar(paths.len(), &opts.progress);
     let batch = opts.batch_size.max(1);
-    for (b, chunk) in paths.chunks(batch).enumerate() {
+    // A whole number of batches per decoded group, so batches never straddle two groups.
+    let group = batch * DECODE_GROUP.div_ceil(batch);
+    for (g, chunk) in paths.chunks(group).enumerate() {
         let mut input = vec![0f32; chunk.len() * p.input_len()];
         input
             .par_chunks_mut(p.input_len())
@@ -74,8 +84,12 @@ pub fn for_each_output(
                 p.write_tensor(&img, slot);
                 Ok(())
             })?;
-        for (i, out) in backbone.run(&input, chunk.len())?.into_iter().enumerate() {
-            f(b * batch + i, out)?;
+        let per_batch = batch * p.input_len();
+        for (b, tensor) in input.chunks(per_batch).enumerate() {
+            let n = tensor.len() / p.input_len();
+            for (i, out) in backbone.run(tensor, n)?.into_iter().enumerate() {
+                f(g * group + b * batch + i, out)?;
+            }
         }
         bar.inc(chunk.len() as u64);
     }
