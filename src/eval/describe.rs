@@ -147,7 +147,7 @@ impl<'a> QueryDescriber<'a> {
         (p.height, p.width)
     }
 
-    /// Descriptors of `imgs`, all of one input size, with one backbone call.
+    /// Descriptors of `imgs`, all of one input size, one backbone call each.
     fn run(&mut self, imgs: &[RgbImage]) -> Result<Vec<Vec<f32>>> {
         let (h, w) = (imgs[0].height() as usize, imgs[0].width() as usize);
         let size = (h, w);
@@ -163,13 +163,18 @@ impl<'a> QueryDescriber<'a> {
             &*owned
         };
         let pre = pipe.backbone().preprocess();
-        let mut input = vec![0f32; imgs.len() * pre.input_len()];
-        for (img, slot) in imgs.iter().zip(input.chunks_mut(pre.input_len())) {
-            pre.write_tensor(img, slot);
+        let mut input = vec![0f32; pre.input_len()];
+        let mut out = Vec::with_capacity(imgs.len());
+        // One crop per backbone call: tract is faster per image unbatched (see
+        // `query::extract::DEFAULT_BATCH_SIZE`).
+        for img in imgs {
+            pre.write_tensor(img, &mut input);
+            for o in pipe.backbone().run(&input, 1)? {
+                out.push(pipe.finish(&o)?);
+            }
         }
-        let outs = pipe.backbone().run(&input, imgs.len())?;
         *self.runs.entry(size).or_default() += imgs.len();
-        outs.iter().map(|o| pipe.finish(o)).collect()
+        Ok(out)
     }
 
     /// The descriptors of one decoded query: five for the per-crop methods, else one.
