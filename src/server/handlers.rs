@@ -109,6 +109,25 @@ pub fn body_kind(headers: &HeaderMap) -> Result<BodyKind, ApiError> {
     }
 }
 
+/// A 400 `bad_multipart` with `message`.
+pub fn bad_multipart(message: String) -> ApiError {
+    ApiError::new(StatusCode::BAD_REQUEST, "bad_multipart", message)
+}
+
+/// The multipart form of `parts` over an already read `body`.
+pub async fn multipart_of(
+    parts: axum::http::request::Parts,
+    body: Bytes,
+) -> Result<Multipart, ApiError> {
+    let req = Request::from_parts(parts, axum::body::Body::from(body));
+    Multipart::from_request(req, &()).await.map_err(|e| {
+        bad_multipart(format!(
+            "not a valid multipart/form-data request: {}",
+            e.body_text()
+        ))
+    })
+}
+
 /// The image bytes of a request whose body is `kind`: the body itself, or the first field
 /// named `image` of a multipart form. The body is read up to `max_body_bytes` (413 past it).
 pub async fn read_image(req: Request, kind: BodyKind, max_body: usize) -> Result<Bytes, ApiError> {
@@ -117,14 +136,8 @@ pub async fn read_image(req: Request, kind: BodyKind, max_body: usize) -> Result
     if kind == BodyKind::Raw {
         return Ok(bytes);
     }
-    let bad = |e: String| ApiError::new(StatusCode::BAD_REQUEST, "bad_multipart", e);
-    let req = Request::from_parts(parts, axum::body::Body::from(bytes));
-    let mut form = Multipart::from_request(req, &()).await.map_err(|e| {
-        bad(format!(
-            "not a valid multipart/form-data request: {}",
-            e.body_text()
-        ))
-    })?;
+    let bad = bad_multipart;
+    let mut form = multipart_of(parts, bytes).await?;
     while let Some(field) = form
         .next_field()
         .await
@@ -154,14 +167,8 @@ pub async fn read_frames(
 ) -> Result<Vec<Bytes>, ApiError> {
     let (parts, body) = req.into_parts();
     let bytes = super::limits::read_limited(body, max_body).await?;
-    let bad = |e: String| ApiError::new(StatusCode::BAD_REQUEST, "bad_multipart", e);
-    let req = Request::from_parts(parts, axum::body::Body::from(bytes));
-    let mut form = Multipart::from_request(req, &()).await.map_err(|e| {
-        bad(format!(
-            "not a valid multipart/form-data request: {}",
-            e.body_text()
-        ))
-    })?;
+    let bad = bad_multipart;
+    let mut form = multipart_of(parts, bytes).await?;
     let mut frames = Vec::new();
     let mut count = 0usize;
     while let Some(field) = form

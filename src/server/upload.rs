@@ -5,7 +5,7 @@
 use super::errors::ApiError;
 use crate::dataset::GeoTag;
 use axum::body::Bytes;
-use axum::extract::{FromRequest, Multipart, Request};
+use axum::extract::Request;
 use axum::http::StatusCode;
 use std::collections::BTreeMap;
 
@@ -34,14 +34,8 @@ pub struct AddForm {
 pub async fn read_add_form(req: Request, max_body: usize) -> Result<AddForm, ApiError> {
     let (parts, body) = req.into_parts();
     let bytes = super::limits::read_limited(body, max_body).await?;
-    let bad = |e: String| ApiError::new(StatusCode::BAD_REQUEST, "bad_multipart", e);
-    let req = Request::from_parts(parts, axum::body::Body::from(bytes));
-    let mut multipart = Multipart::from_request(req, &()).await.map_err(|e| {
-        bad(format!(
-            "not a valid multipart/form-data request: {}",
-            e.body_text()
-        ))
-    })?;
+    let bad = super::handlers::bad_multipart;
+    let mut multipart = super::handlers::multipart_of(parts, bytes).await?;
     let mut form = AddForm::default();
     while let Some(field) = multipart
         .next_field()
