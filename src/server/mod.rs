@@ -23,6 +23,7 @@ pub mod limits;
 pub mod metrics;
 pub mod params;
 pub mod seq;
+pub mod seq_route;
 pub mod service;
 pub mod updates;
 pub mod upload;
@@ -152,7 +153,7 @@ pub fn router(state: AppState) -> Router {
     let max_body = state.config.limits.max_body_bytes;
     Router::new()
         .route("/localize", post(handlers::localize))
-        .route("/localize-seq", post(handlers::localize_seq))
+        .route("/localize-seq", post(seq_route::localize_seq))
         .route("/healthz", get(handlers::healthz))
         .route("/readyz", get(handlers::readyz))
         .route("/metrics", get(handlers::metrics))
