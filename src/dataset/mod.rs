@@ -134,12 +134,7 @@ pub fn load_images(dir: &Path, role: Role, opts: &LoadOptions) -> Result<Vec<Ima
             }
         );
     }
-    tracing::info!(
-        "{} {} images from {}",
-        records.len(),
-        role.folder(),
-        folder.display()
-    );
+    tracing::info!("{} images from {}", records.len(), folder.display());
     Ok(records)
 }
 
