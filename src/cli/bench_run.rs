@@ -156,12 +156,9 @@ impl Runner<'_> {
             row.key,
             row.recall_at.get(&n1.to_string()).copied().unwrap_or(0.0)
         );
-        let entry = LogEntry::Row(Box::new(row));
-        self.append(&entry)?;
-        if let LogEntry::Row(row) = entry {
-            self.done.insert(row.key.clone());
-            self.rows.push(*row);
-        }
+        self.append(&LogEntry::Row(Box::new(row.clone())))?;
+        self.done.insert(row.key.clone());
+        self.rows.push(row);
         Ok(())
     }
 

@@ -56,16 +56,6 @@ impl Default for Search {
     }
 }
 
-impl Search {
-    /// The knobs of a request that names none.
-    pub fn defaults(&self) -> crate::index::SearchParams {
-        crate::index::SearchParams {
-            nprobe: self.nprobe,
-            ef_search: self.ef_search,
-        }
-    }
-}
-
 /// Settings of the admin endpoints, which change the loaded database.
 #[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]

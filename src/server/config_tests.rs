@@ -109,7 +109,7 @@ fn search_knobs_come_from_file_and_environment_and_are_bounded() {
     assert_eq!((cfg.search.nprobe, cfg.search.ef_search), (4, 64));
     cfg.apply_env(&env_of(&[("VGLOC_EF_SEARCH", "200")]))
         .unwrap();
-    assert_eq!(cfg.search.defaults().ef_search, 200);
+    assert_eq!(cfg.search.ef_search, 200);
     cfg.validate().unwrap();
     for (nprobe, max, needle) in [
         (0, 4096, "search.nprobe"),

@@ -1,12 +1,11 @@
-//! Route handlers. `POST /localize` is built from reusable steps — [`parse_k`],
+//! Route handlers. `POST /localize` is built from reusable steps — [`parse_localize`],
 //! [`read_image`], [`AppState::run_blocking`] — that a sequence endpoint or an add-images
 //! endpoint can share.
 
 use super::config::{Limits, Search};
 use super::errors::ApiError;
-pub use super::params::parse_k;
 use super::params::{parse_localize, Route};
-use super::service::{Candidate, Info, Service};
+use super::service::{Candidate, Info, Service, StageTimes};
 use super::AppState;
 use axum::body::Bytes;
 use axum::extract::{FromRequest, Multipart, Request, State};
@@ -51,6 +50,28 @@ pub struct Timings {
     pub matching: f64,
     /// The whole request, as seen by the server.
     pub total: f64,
+}
+
+impl Timings {
+    /// The stages measured on the blocking thread, the search, and the whole request.
+    pub fn new(stages: &StageTimes, matching: f64, total: f64) -> Self {
+        Timings {
+            decode: stages.decode,
+            extract: stages.extract,
+            matching,
+            total,
+        }
+    }
+
+    /// `(stage label, ms)` as the `/metrics` histograms name them.
+    pub fn by_stage(&self) -> [(&'static str, f64); 4] {
+        [
+            ("decode", self.decode),
+            ("extract", self.extract),
+            ("match", self.matching),
+            ("total", self.total),
+        ]
+    }
 }
 
 /// How the image travels in the body.
@@ -186,14 +207,13 @@ pub async fn localize(State(st): State<AppState>, req: Request) -> Result<Respon
     let (candidates, times, match_ms) = tokio::time::timeout(limits.timeout(), work)
         .await
         .map_err(|_| ApiError::timeout(limits.request_timeout_ms))??;
-    let total = started.elapsed().as_secs_f64() * 1e3;
+    let timings = Timings::new(&times, match_ms, started.elapsed().as_secs_f64() * 1e3);
     let m = &st.metrics;
     m.sized_pipelines.set(svc.sized.len() as i64);
     m.sized_compiled.set(svc.sized.compiled() as i64);
-    m.observe_ms("decode", times.decode);
-    m.observe_ms("extract", times.extract);
-    m.observe_ms("match", match_ms);
-    m.observe_ms("total", total);
+    for (stage, ms) in timings.by_stage() {
+        m.observe_ms(stage, ms);
+    }
     let estimate = candidates.first().map(|c| Estimate {
         utm_east: c.utm_east,
         utm_north: c.utm_north,
@@ -202,12 +222,7 @@ pub async fn localize(State(st): State<AppState>, req: Request) -> Result<Respon
         candidates,
         test_method: tt.method.name(),
         estimate,
-        timings_ms: Timings {
-            decode: times.decode,
-            extract: times.extract,
-            matching: match_ms,
-            total,
-        },
+        timings_ms: timings,
     })
     .into_response())
 }
@@ -280,6 +295,9 @@ mod tests {
     #[test]
     fn k_is_defaulted_capped_and_checked() {
         let l = Limits::default();
+        let parse_k = |q: Option<&str>, l: &Limits| {
+            parse_localize(q, l, &Search::default(), Route::Sequence).map(|p| p.k)
+        };
         assert_eq!(parse_k(None, &l).unwrap(), l.default_k);
         assert_eq!(parse_k(Some("k=3"), &l).unwrap(), 3);
         assert_eq!(parse_k(Some("k=100"), &l).unwrap(), 100);

@@ -90,20 +90,6 @@ fn k_value(value: &str, limits: &Limits) -> Result<usize, ApiError> {
     Ok(v as usize)
 }
 
-/// The `k` of a query string: absent → `default_k`; 0, not a number or above `max_k` → 400.
-/// Any other parameter is refused.
-pub fn parse_k(query: Option<&str>, limits: &Limits) -> Result<usize, ApiError> {
-    let mut k = None;
-    for (key, value) in pairs(query) {
-        if key != "k" {
-            return Err(unknown(key, "the only parameter is k"));
-        }
-        once(&k, "k")?;
-        k = Some(k_value(value, limits)?);
-    }
-    Ok(k.unwrap_or(limits.default_k))
-}
-
 /// `k`, `nprobe` and `ef_search` (defaults from `[search]`, at most its maxima) and, for
 /// [`Route::Image`], `test_method` (default `hard_resize`; the names of `vgloc eval
 /// --test-method`) and `majority_weight` (≥ 0, only with `majority_voting`; default that of
@@ -241,7 +227,8 @@ mod tests {
             assert_eq!((e.status, e.code), (StatusCode::BAD_REQUEST, code), "{q}");
             assert!(e.message.contains(needle), "{q}: {}", e.message);
         }
-        let e = parse_k(Some("test_method=five_crops"), &l).unwrap_err();
+        let e = parse_localize(Some("test_method=five_crops"), &l, &search, Route::Sequence)
+            .unwrap_err();
         assert_eq!(e.code, "unknown_parameter");
     }
 

@@ -126,12 +126,10 @@ pub async fn localize_seq(State(st): State<AppState>, req: Request) -> Result<Re
     let (candidates, times, match_ms) = tokio::time::timeout(limits.timeout(), work)
         .await
         .map_err(|_| ApiError::timeout(limits.request_timeout_ms))??;
-    let total = started.elapsed().as_secs_f64() * 1e3;
-    let m = &st.metrics;
-    m.observe_seq_ms("decode", times.decode);
-    m.observe_seq_ms("extract", times.extract);
-    m.observe_seq_ms("match", match_ms);
-    m.observe_seq_ms("total", total);
+    let timings = Timings::new(&times, match_ms, started.elapsed().as_secs_f64() * 1e3);
+    for (stage, ms) in timings.by_stage() {
+        st.metrics.observe_seq_ms(stage, ms);
+    }
     let estimate = candidates.first().map(|c| Estimate {
         utm_east: c.utm_east,
         utm_north: c.utm_north,
@@ -139,12 +137,7 @@ pub async fn localize_seq(State(st): State<AppState>, req: Request) -> Result<Re
     Ok(Json(LocalizeSeqResponse {
         candidates,
         estimate,
-        timings_ms: Timings {
-            decode: times.decode,
-            extract: times.extract,
-            matching: match_ms,
-            total,
-        },
+        timings_ms: timings,
     })
     .into_response())
 }
