@@ -7,10 +7,10 @@ mod common;
 
 use common::{http::*, server::*, spec::conforms};
 use std::path::Path;
-use vgloc::eval::describe::describe_and_search;
-use vgloc::eval::test_time::{TestMethod, TestTimeOptions};
 use vgloc::index::SearchParams;
+use vgloc::query::describe::describe_and_search;
 use vgloc::query::extract::ExtractOptions;
+use vgloc::query::test_time::{TestMethod, TestTimeOptions};
 use vgloc::query::Pipeline;
 
 /// A query of another aspect ratio than the database's 96 × 128 (so that `single_query`,

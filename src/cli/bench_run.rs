@@ -9,11 +9,11 @@
 use crate::aggregate::AggregatorSpec;
 use crate::dataset::{load_images, ImageRecord, LoadOptions, Role};
 use crate::eval::run::{evaluate_with_method, EvalOptions, Evaluation};
-use crate::eval::test_time::{TestMethod, TestTimeOptions};
 use crate::index::{Database, IndexOptions, IndexSpec, Metric, SearchParams};
 use crate::model::ModelCard;
 use crate::query::build::{build_database, BuildOptions};
 use crate::query::extract::ExtractOptions;
+use crate::query::test_time::{TestMethod, TestTimeOptions};
 use crate::query::Pipeline;
 use anyhow::{Context, Result};
 use clap::Args;

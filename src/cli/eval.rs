@@ -3,9 +3,9 @@
 use super::index::DatasetArgs;
 use crate::dataset::{load_images, Role};
 use crate::eval::run::{evaluate_with_method, EvalOptions, Evaluation};
-use crate::eval::test_time::{TestMethod, TestTimeOptions, DEFAULT_MAJORITY_WEIGHT};
 use crate::eval::{parse_recall_list, write_predictions, DEFAULT_THRESHOLD_M};
 use crate::index::{Database, SearchParams};
+use crate::query::test_time::{TestMethod, TestTimeOptions, DEFAULT_MAJORITY_WEIGHT};
 use crate::query::Pipeline;
 use anyhow::{bail, Context, Result};
 use clap::Args;

@@ -2,11 +2,8 @@
 //! the distance threshold) among the first N retrieved, plus per-query predictions.
 
 pub mod cost;
-pub mod crops;
-pub mod describe;
 pub mod estimate;
 pub mod run;
-pub mod test_time;
 
 use crate::dataset::ImageRecord;
 use crate::index::Neighbor;

@@ -1,13 +1,13 @@
 //! Evaluating a database against a query folder: describe queries, search, score.
 
 use super::cost::cost_report;
-use super::describe::describe_and_search;
 use super::estimate::{estimate, Candidate, LocalizationReport, DEFAULT_ESTIMATE_K};
-use super::test_time::{to_distance, TestMethod, TestTimeOptions};
 use super::{recall_at, EvalReport, FullReport, MethodReport};
 use crate::dataset::{check_same_zone, positives_within, ImageRecord};
 use crate::index::{Database, Neighbor, SearchParams};
+use crate::query::describe::describe_and_search;
 use crate::query::extract::ExtractOptions;
+use crate::query::test_time::{to_distance, TestMethod, TestTimeOptions};
 use crate::query::Pipeline;
 use anyhow::Result;
 use std::path::PathBuf;

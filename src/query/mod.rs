@@ -3,8 +3,11 @@
 //! search time, from the [`PipelineConfig`] stored in the database.
 
 pub mod build;
+pub mod crops;
 pub mod decode;
+pub mod describe;
 pub mod extract;
+pub mod test_time;
 
 pub use decode::{decode_image, open_image, DecodeError, DEFAULT_MAX_PIXELS};
 

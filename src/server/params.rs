@@ -3,8 +3,8 @@
 
 use super::config::{Limits, Search};
 use super::errors::ApiError;
-use crate::eval::test_time::{TestMethod, TestTimeOptions};
 use crate::index::SearchParams;
+use crate::query::test_time::{TestMethod, TestTimeOptions};
 use axum::http::StatusCode;
 
 /// What `POST /localize` takes in its query string.

@@ -4,10 +4,10 @@
 
 use super::errors::ApiError;
 pub use super::seq::{SeqCandidate, SeqFrame, SeqInfo};
-use crate::eval::crops::shorter_side_size;
-use crate::eval::describe::{PipelineCache, QueryDescriber};
-use crate::eval::test_time::{merge_results, TestMethod, TestTimeOptions};
 use crate::index::{Database, Metric, Neighbor, SearchParams};
+use crate::query::crops::shorter_side_size;
+use crate::query::describe::{PipelineCache, QueryDescriber};
+use crate::query::test_time::{merge_results, TestMethod, TestTimeOptions};
 use crate::query::{decode_image, Pipeline};
 use crate::sequence::descriptors::check_pipeline;
 use crate::sequence::{describe_sequence, load_sidecar, SeqAggregator, SeqMeta};

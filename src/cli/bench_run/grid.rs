@@ -1,8 +1,8 @@
 //! The grid file of `vgloc bench run`: what to combine, parsed and checked before any work.
 
 use crate::aggregate::AggregatorKind;
-use crate::eval::test_time::{TestMethod, DEFAULT_MAJORITY_WEIGHT};
 use crate::index::IndexSpec;
+use crate::query::test_time::{TestMethod, DEFAULT_MAJORITY_WEIGHT};
 use anyhow::{ensure, Context, Result};
 use serde::Deserialize;
 use std::path::{Path, PathBuf};
