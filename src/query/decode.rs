@@ -9,6 +9,11 @@ use thiserror::Error;
 /// Default cap on decoded pixels (width × height): 40 MP covers phone photos.
 pub const DEFAULT_MAX_PIXELS: u64 = 40_000_000;
 
+/// Longest accepted image side. Resizing works a row or column at a time: a side of
+/// 40,000,000 pixels (a 116 KB PNG of 40 MP) makes the resampler ask for tens of GB,
+/// and an allocation failure aborts the process. 16384 covers panoramas and 200 MP photos.
+pub const MAX_IMAGE_SIDE: u32 = 16_384;
+
 /// Why an image could not be decoded.
 #[derive(Debug, Error)]
 pub enum DecodeError {
@@ -27,6 +32,16 @@ pub enum DecodeError {
         height: u32,
         /// Limit in pixels.
         max: u64,
+    },
+    /// A side is longer than [`MAX_IMAGE_SIDE`].
+    #[error(
+        "image of {width}×{height} pixels has a side over the limit of {MAX_IMAGE_SIDE} pixels"
+    )]
+    SideTooLong {
+        /// Declared width.
+        width: u32,
+        /// Declared height.
+        height: u32,
     },
     /// The data is truncated or corrupt.
     #[error("corrupt or truncated image: {0}")]
@@ -66,6 +81,7 @@ pub fn decode_image(bytes: &[u8], max_pixels: u64) -> Result<RgbImage, DecodeErr
             max: max_pixels,
         });
     }
+    check_shape(width, height)?;
     if format == image::ImageFormat::Jpeg && !jpeg_is_complete(bytes) {
         return Err(DecodeError::Corrupt(
             "the JPEG data ends before its end-of-image marker (truncated file or upload?)".into(),
@@ -80,6 +96,16 @@ pub fn decode_image(bytes: &[u8], max_pixels: u64) -> Result<RgbImage, DecodeErr
         .decode()
         .map_err(|e| DecodeError::Corrupt(e.to_string()))?;
     Ok(img.into_rgb8())
+}
+
+/// Refuses a declared size whose resizing would need far more memory than its pixels: the
+/// resampler's intermediate buffer is (longest side) × (network input side) floats, so
+/// the side is bounded as well as the pixel count.
+fn check_shape(width: u32, height: u32) -> Result<(), DecodeError> {
+    if width.max(height) > MAX_IMAGE_SIDE {
+        return Err(DecodeError::SideTooLong { width, height });
+    }
+    Ok(())
 }
 
 /// False for JPEG data that ends before its end-of-image marker. The JPEG decoder fills a
@@ -187,6 +213,19 @@ mod tests {
             }
         }
         !c
+    }
+
+    #[test]
+    fn long_sided_images_are_refused_from_the_header() {
+        assert!(matches!(
+            decode_image(&png(1, MAX_IMAGE_SIDE + 1), DEFAULT_MAX_PIXELS),
+            Err(DecodeError::SideTooLong { .. })
+        ));
+        let (w, h) = (MAX_IMAGE_SIDE, 1);
+        assert_eq!(
+            decode_image(&png(w, h), 1 << 20).unwrap().dimensions(),
+            (w, h)
+        );
     }
 
     #[test]

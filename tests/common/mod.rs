@@ -4,6 +4,8 @@
 //! Each test target uses only some of these.
 #![allow(dead_code)]
 
+/// The real server binary as a child process (requests that might kill it, its memory).
+pub mod child;
 /// The service tests' HTTP client, forms, raw sockets and metrics (`tests/server*.rs`).
 pub mod http;
 /// The service tests' fixture and servers.
