@@ -6,7 +6,7 @@ mod common;
 
 use common::{build_tiny, synth, tmp};
 use vgloc::dataset::{load_images, LoadOptions, Role};
-use vgloc::model::tract::TractBackbone;
+use vgloc::model::runtime::tract::TractBackbone;
 use vgloc::model::{BackboneOutput, ModelCard};
 use vgloc::query::extract::{for_each_output, warm_up, ExtractOptions, DECODE_GROUP};
 

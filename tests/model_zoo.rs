@@ -848,7 +848,7 @@ fn efficientnet_lite0_timing() {
     let Some(pth_path) = lite_weights(LiteVariant::Lite0) else {
         return;
     };
-    vgloc::model::tract::init_threads(0);
+    vgloc::model::runtime::tract::init_threads(0);
     let sd = pth::load_pth(&pth_path).unwrap();
     for (h, w) in [(120, 160), (480, 640)] {
         let built = eff::efficientnet_model(

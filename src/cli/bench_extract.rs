@@ -1,19 +1,24 @@
 //! `vgloc bench extract`: backbone inference speed (ms per batch and per image, images/s,
-//! GFLOP/s) of an ONNX model as the pipeline runs it, optionally side by side with
-//! onnxruntime (a Python venv) on the same file, input tensor, batch, threads and timing
-//! loop, with the largest difference between the two engines' outputs.
+//! GFLOP/s) of an ONNX model as the pipeline runs it, on each runtime (tract, and
+//! onnxruntime when its library is found), optionally side by side with Python onnxruntime
+//! (a venv) on the same file, input tensor, batch, threads and timing loop, with the largest
+//! difference of each engine's output from tract's. `--rounds` interleaves the engines so
+//! that a busy machine slows them alike; `--parallel` adds each runtime's throughput layout
+//! (`--threads` single-threaded runs at once).
 
 use crate::cli::index::PreprocessArgs;
-use crate::model::tract::TractBackbone;
-use crate::model::{Backbone, BackboneOutput};
+use crate::cli::runtime::RuntimeArgs;
+use crate::model::runtime::{library, RuntimeChoice, RuntimeKind, RuntimeOptions, Threads};
+use crate::model::{Backbone, BackboneOutput, ModelCard};
 use anyhow::{ensure, Context, Result};
 use clap::Args;
 use serde::Serialize;
 use std::path::PathBuf;
+use std::sync::Arc;
 use std::time::Instant;
 
 mod onnxruntime;
-use onnxruntime::{check_python, onnxruntime, python};
+use onnxruntime::{check_python, python, python_onnxruntime};
 
 /// `vgloc bench extract` arguments (intra-op threads: the global `--threads`).
 #[derive(Debug, Clone, Args)]
@@ -27,13 +32,23 @@ pub struct BenchExtractArgs {
     /// Images per run.
     #[arg(long, default_value_t = 1)]
     pub batch: usize,
-    /// Repeat runs until at least this many seconds were timed.
+    /// Repeat runs until at least this many seconds were timed (per engine and round).
     #[arg(long, default_value_t = 2.0)]
     pub min_time: f64,
+    /// Rounds: each times every engine once, in turn.
+    #[arg(long, default_value_t = 1)]
+    pub rounds: usize,
     /// Seed of the synthetic input batch.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
-    /// Also run the model with onnxruntime and print the ratio and the output difference.
+    /// Which vgloc runtimes to time: tract, onnxruntime, or auto (tract, and onnxruntime
+    /// when its library is found).
+    #[command(flatten)]
+    pub runtime: RuntimeArgs,
+    /// Also time each runtime's throughput layout: `--threads` single-threaded runs at once.
+    #[arg(long)]
+    pub parallel: bool,
+    /// Also run the model with Python onnxruntime and print the ratios and the output difference.
     #[arg(long)]
     pub compare_onnxruntime: bool,
     /// Python with onnxruntime and numpy (default: .venv-bench/bin/python if present, else python3).
@@ -47,18 +62,22 @@ pub struct BenchExtractArgs {
 /// One engine's timings.
 #[derive(Debug, Clone, Serialize)]
 pub struct EngineRow {
-    /// `vgloc` (tract) or `onnxruntime`.
+    /// `tract`, `onnxruntime` (vgloc's), `python-onnxruntime`; `×S` for S parallel runs.
     pub engine: String,
     /// Engine version, when known.
     pub version: Option<String>,
-    /// Seconds to load the model; for vgloc this includes the checks and the 1-image plan
-    /// that `TractBackbone::load` compiles, for onnxruntime the session's graph optimisation.
+    /// Runs at once (1, or `--threads` with `--parallel`).
+    pub streams: usize,
+    /// Intra-op threads of each run.
+    pub threads: usize,
+    /// Seconds to load the model (for tract this includes the checks and the 1-image plan,
+    /// for onnxruntime the session's graph optimisation); the first round's.
     pub load_s: f64,
-    /// Seconds to compile the plan of this batch size after loading (0 when already done).
+    /// Seconds to prepare this batch size after loading (0 when already done).
     pub compile_s: f64,
     /// The untimed first run, milliseconds.
     pub warmup_ms: f64,
-    /// Timed runs.
+    /// Timed runs (all rounds).
     pub runs: usize,
     /// Mean milliseconds per run of one batch.
     pub ms_per_batch: f64,
@@ -68,10 +87,16 @@ pub struct EngineRow {
     pub ms_per_batch_min: f64,
     /// `ms_per_batch / batch`.
     pub ms_per_image: f64,
-    /// `1000 / ms_per_image`.
+    /// Images per second: `1000 / ms_per_image` for one stream; images ÷ wall time for
+    /// parallel streams.
     pub images_per_s: f64,
     /// Counted FLOPs per second, in GFLOP/s, when the model's FLOPs are known.
     pub gflops_per_s: Option<f64>,
+    /// This row's median ÷ Python onnxruntime's median (< 1: faster), when compared.
+    pub median_over_python: Option<f64>,
+    /// Largest |this − tract| over all output values (`null` for tract itself, or when
+    /// tract was not run).
+    pub max_abs_diff: Option<f64>,
 }
 
 /// What `vgloc bench extract` measured.
@@ -83,26 +108,36 @@ pub struct ExtractReport {
     pub name: String,
     /// Input tensor shape `B×3×H×W`.
     pub input_shape: Vec<usize>,
-    /// Output tensor shape for the whole batch (vgloc's).
+    /// Output tensor shape for the whole batch.
     pub output_shape: Vec<usize>,
-    /// Intra-op threads of both engines.
+    /// Intra-op threads of the single-stream engines (`--threads`).
     pub threads: usize,
     /// Images per run.
     pub batch: usize,
     /// `--min-time`.
     pub min_time_s: f64,
+    /// `--rounds`.
+    pub rounds: usize,
     /// GFLOPs of one image at this input size (2 per multiply-add of Conv/MatMul/Gemm).
     pub gflops_per_image: Option<f64>,
-    /// vgloc first, then onnxruntime if compared.
+    /// The engines, in the order they ran in each round.
     pub rows: Vec<EngineRow>,
-    /// onnxruntime ms/batch ÷ vgloc ms/batch (> 1: vgloc faster).
-    pub ratio_ort_over_vgloc: Option<f64>,
-    /// The same ratio of the medians (steadier on a busy machine).
-    pub ratio_median_ort_over_vgloc: Option<f64>,
-    /// Largest |vgloc − onnxruntime| over all output values.
-    pub max_abs_diff: Option<f64>,
-    /// Largest |value| of vgloc's output, for scale.
+    /// Largest |value| of the first engine's output, for scale.
     pub max_abs_output: f64,
+}
+
+/// An engine being timed.
+struct Engine {
+    label: String,
+    version: Option<String>,
+    kind: Option<RuntimeKind>,
+    backbone: Option<Arc<dyn Backbone>>,
+    streams: usize,
+    threads: usize,
+    setup: (f64, f64, f64),
+    secs: Vec<f64>,
+    wall_s: f64,
+    output: Vec<f32>,
 }
 
 /// Per-run seconds → (mean, median, min), in milliseconds.
@@ -114,30 +149,32 @@ fn stats(secs: &[f64]) -> (f64, f64, f64) {
     (mean, (v[(n - 1) / 2] + v[n / 2]) / 2.0, v[0])
 }
 
-/// A row from per-run seconds; the same arithmetic for both engines.
-fn row(
-    engine: &str,
-    version: Option<String>,
-    setup: (f64, f64, f64),
-    secs: &[f64],
-    batch: usize,
-    gflops: Option<f64>,
-) -> EngineRow {
-    let (mean, median, min) = stats(secs);
+/// A row from an engine's per-run seconds; the same arithmetic for every engine.
+fn row(e: &Engine, batch: usize, gflops: Option<f64>) -> EngineRow {
+    let (mean, median, min) = stats(&e.secs);
     let ms_per_image = mean / batch as f64;
+    let images_per_s = if e.streams == 1 {
+        1e3 / ms_per_image
+    } else {
+        (e.secs.len() * batch) as f64 / e.wall_s
+    };
     EngineRow {
-        engine: engine.into(),
-        version,
-        load_s: setup.0,
-        compile_s: setup.1,
-        warmup_ms: setup.2,
-        runs: secs.len(),
+        engine: e.label.clone(),
+        version: e.version.clone(),
+        streams: e.streams,
+        threads: e.threads,
+        load_s: e.setup.0,
+        compile_s: e.setup.1,
+        warmup_ms: e.setup.2,
+        runs: e.secs.len(),
         ms_per_batch: mean,
         ms_per_batch_median: median,
         ms_per_batch_min: min,
         ms_per_image,
-        images_per_s: 1e3 / ms_per_image,
-        gflops_per_s: gflops.map(|g| g * 1e3 / ms_per_image),
+        images_per_s,
+        gflops_per_s: gflops.map(|g| g * images_per_s),
+        median_over_python: None,
+        max_abs_diff: None,
     }
 }
 
@@ -147,9 +184,75 @@ fn input_batch(len: usize, seed: u64) -> Vec<f32> {
     (0..len).map(|_| rng.normal()).collect()
 }
 
+/// The vgloc runtimes `--runtime` asks to time.
+fn runtimes(a: &BenchExtractArgs) -> Result<Vec<RuntimeKind>> {
+    Ok(match a.runtime.given()?.unwrap_or_default() {
+        RuntimeChoice::Tract => vec![RuntimeKind::Tract],
+        RuntimeChoice::Onnxruntime => vec![RuntimeKind::Onnxruntime],
+        RuntimeChoice::Auto => match library::open() {
+            Ok(_) => vec![RuntimeKind::Tract, RuntimeKind::Onnxruntime],
+            Err(e) => {
+                eprintln!("note: onnxruntime not timed: {e}");
+                vec![RuntimeKind::Tract]
+            }
+        },
+    })
+}
+
+/// Loads `card`'s model on `kind` with `threads` per run and runs it once.
+fn load_engine(
+    a: &BenchExtractArgs,
+    card: &ModelCard,
+    kind: RuntimeKind,
+    (streams, threads): (usize, usize),
+    input: &[f32],
+) -> Result<Engine> {
+    let choice = match kind {
+        RuntimeKind::Tract => RuntimeChoice::Tract,
+        RuntimeKind::Onnxruntime => RuntimeChoice::Onnxruntime,
+    };
+    let opts = RuntimeOptions {
+        choice,
+        threads: Threads::fixed(threads),
+    };
+    let b = a.batch;
+    // Set-up, not per-image time: parse + checks + plan(s), then one untimed run.
+    let t = Instant::now();
+    let backbone = crate::model::runtime::load(&a.model, card.clone(), &opts)?;
+    let load_s = t.elapsed().as_secs_f64();
+    let t = Instant::now();
+    backbone.warm_up(b)?;
+    let compile_s = t.elapsed().as_secs_f64();
+    let t = Instant::now();
+    let first = backbone.run(input, b)?;
+    let warmup_ms = t.elapsed().as_secs_f64() * 1e3;
+    let version = match kind {
+        RuntimeKind::Tract => "tract-onnx 0.23".to_string(),
+        RuntimeKind::Onnxruntime => format!("onnxruntime {}", library::open()?.version),
+    };
+    let label = if streams > 1 {
+        format!("{}×{streams}", kind.name())
+    } else {
+        kind.name().to_string()
+    };
+    Ok(Engine {
+        label,
+        version: Some(version),
+        kind: Some(kind),
+        backbone: Some(backbone),
+        streams,
+        threads,
+        setup: (load_s, compile_s, warmup_ms),
+        secs: Vec::new(),
+        wall_s: 0.0,
+        output: flatten(&first, b).1,
+    })
+}
+
 /// Runs `vgloc bench extract` and returns the report.
 pub fn run(a: BenchExtractArgs) -> Result<ExtractReport> {
     ensure!(a.batch > 0, "--batch must be positive");
+    ensure!(a.rounds > 0, "--rounds must be positive");
     ensure!(
         a.min_time.is_finite() && a.min_time >= 0.0,
         "--min-time must be a number of seconds ≥ 0"
@@ -171,34 +274,28 @@ pub fn run(a: BenchExtractArgs) -> Result<ExtractReport> {
     };
     let name = card.name.clone();
     eprintln!(
-        "{name}: input {}, {threads} threads, timing ≥ {} s per engine",
+        "{name}: input {}, {threads} threads, timing ≥ {} s per engine, {} round(s)",
         shape_str(&input_shape),
-        a.min_time
+        a.min_time,
+        a.rounds
     );
-
-    // Set-up, not per-image time: parse + checks + plan(s), then one untimed run.
-    let t = Instant::now();
-    let backbone = TractBackbone::load(&a.model, card)?;
-    let load_s = t.elapsed().as_secs_f64();
-    let t = Instant::now();
-    backbone.warm_up(b)?;
-    let compile_s = t.elapsed().as_secs_f64();
     let input = input_batch(b * p.input_len(), a.seed);
-    let t = Instant::now();
-    let first = backbone.run(&input, b)?;
-    let warmup_ms = t.elapsed().as_secs_f64() * 1e3;
-    let (output_shape, output) = flatten(&first, b);
-    let secs = time_runs(a.min_time, || backbone.run(&input, b).map(|_| ()))?;
-    let mut rows = vec![row(
-        "vgloc",
-        Some("tract-onnx 0.23".into()),
-        (load_s, compile_s, warmup_ms),
-        &secs,
-        b,
-        gflops,
-    )];
-    eprintln!("vgloc: {:.2} ms/batch", rows[0].ms_per_batch);
-    let max_abs_output = output.iter().fold(0f64, |m, v| m.max(v.abs() as f64));
+    let kinds = runtimes(&a)?;
+    let mut engines = Vec::new();
+    for &k in &kinds {
+        engines.push(load_engine(&a, &card, k, (1, threads), &input)?);
+    }
+    if a.parallel && threads > 1 {
+        for &k in &kinds {
+            engines.push(load_engine(&a, &card, k, (threads, 1), &input)?);
+        }
+    }
+    let first = engines[0].backbone.as_ref().expect("loaded");
+    let (output_shape, _) = flatten(&first.run(&input, b)?, b);
+    let max_abs_output = engines[0]
+        .output
+        .iter()
+        .fold(0f64, |m, v| m.max(v.abs() as f64));
     let mut report = ExtractReport {
         model: a.model.display().to_string(),
         name,
@@ -207,22 +304,65 @@ pub fn run(a: BenchExtractArgs) -> Result<ExtractReport> {
         threads,
         batch: b,
         min_time_s: a.min_time,
+        rounds: a.rounds,
         gflops_per_image: gflops,
         rows: Vec::new(),
-        ratio_ort_over_vgloc: None,
-        ratio_median_ort_over_vgloc: None,
-        max_abs_diff: None,
         max_abs_output,
     };
-    if a.compare_onnxruntime {
-        let (ort, diff) = onnxruntime(&a, &py, &report, &input, &output, gflops)?;
-        report.ratio_ort_over_vgloc = Some(ort.ms_per_batch / rows[0].ms_per_batch);
-        report.ratio_median_ort_over_vgloc =
-            Some(ort.ms_per_batch_median / rows[0].ms_per_batch_median);
-        report.max_abs_diff = Some(diff);
-        rows.push(ort);
+    let mut python_engine: Option<Engine> = None;
+    for round in 0..a.rounds {
+        for e in engines.iter_mut() {
+            let backbone = e.backbone.clone().expect("loaded");
+            let t = Instant::now();
+            let secs = time_streams(a.min_time, e.streams, || {
+                backbone.run(&input, b).map(|_| ())
+            })?;
+            e.wall_s += t.elapsed().as_secs_f64();
+            e.secs.extend(secs);
+            eprintln!(
+                "round {}: {} {:.2} ms/batch",
+                round + 1,
+                e.label,
+                stats(&e.secs).1
+            );
+        }
+        if a.compare_onnxruntime {
+            let run = python_onnxruntime(&a, &py, &report, &input)?;
+            let pe = python_engine.get_or_insert_with(|| Engine {
+                label: "python-onnxruntime".into(),
+                version: run.version.clone(),
+                kind: None,
+                backbone: None,
+                streams: 1,
+                threads,
+                setup: (run.load_s, 0.0, run.warmup_ms),
+                secs: Vec::new(),
+                wall_s: 0.0,
+                output: run.output.clone(),
+            });
+            pe.wall_s += run.secs.iter().sum::<f64>();
+            pe.secs.extend(run.secs);
+        }
     }
-    report.rows = rows;
+    engines.extend(python_engine);
+    let python_median = engines
+        .iter()
+        .find(|e| e.kind.is_none())
+        .map(|e| stats(&e.secs).1);
+    let tract_output = engines
+        .iter()
+        .find(|e| e.kind == Some(RuntimeKind::Tract) && e.streams == 1)
+        .map(|e| e.output.clone());
+    for e in &engines {
+        let mut r = row(e, b, gflops);
+        if e.kind.is_some() {
+            r.median_over_python = python_median.map(|m| r.ms_per_batch_median / m);
+        }
+        if e.kind != Some(RuntimeKind::Tract) {
+            r.max_abs_diff = tract_output.as_ref().map(|t| max_abs_diff(t, &e.output));
+        }
+        report.rows.push(r);
+    }
     print_table(&report)?;
     if let Some(path) = &a.json {
         std::fs::write(path, serde_json::to_string_pretty(&report)? + "\n")
@@ -231,8 +371,42 @@ pub fn run(a: BenchExtractArgs) -> Result<ExtractReport> {
     Ok(report)
 }
 
+fn max_abs_diff(a: &[f32], b: &[f32]) -> f64 {
+    if a.len() != b.len() {
+        return f64::INFINITY;
+    }
+    a.iter()
+        .zip(b)
+        .fold(0f64, |m, (x, y)| m.max((x - y).abs() as f64))
+}
+
+/// Runs `f` on `streams` threads at once until `min_time` seconds have passed (each at
+/// least once); the seconds of every run.
+fn time_streams(
+    min_time: f64,
+    streams: usize,
+    f: impl Fn() -> Result<()> + Sync,
+) -> Result<Vec<f64>> {
+    if streams <= 1 {
+        return time_runs(min_time, f);
+    }
+    std::thread::scope(|s| {
+        let handles: Vec<_> = (0..streams)
+            .map(|_| s.spawn(|| time_runs(min_time, &f)))
+            .collect();
+        let mut all = Vec::new();
+        for h in handles {
+            all.extend(
+                h.join()
+                    .map_err(|_| anyhow::anyhow!("a timing thread panicked"))??,
+            );
+        }
+        Ok(all)
+    })
+}
+
 /// Runs `f` until `min_time` seconds have passed (at least once); seconds of each run.
-fn time_runs(min_time: f64, mut f: impl FnMut() -> Result<()>) -> Result<Vec<f64>> {
+fn time_runs(min_time: f64, f: impl Fn() -> Result<()>) -> Result<Vec<f64>> {
     let (start, mut secs) = (Instant::now(), Vec::new());
     loop {
         let t = Instant::now();
@@ -271,38 +445,41 @@ fn shape_str(s: &[usize]) -> String {
 fn print_table(r: &ExtractReport) -> std::io::Result<()> {
     let gf = r.gflops_per_image.map_or("?".into(), |g| format!("{g:.2}"));
     outln!(
-        "{} ({}): input {}, output {}, {} threads, {gf} GFLOP/image",
+        "{} ({}): input {}, output {}, {} threads, {gf} GFLOP/image, {} round(s)",
         r.name,
         r.model,
         shape_str(&r.input_shape),
         shape_str(&r.output_shape),
-        r.threads
+        r.threads,
+        r.rounds
     )?;
-    outln!("engine        load s compile s  runs  ms/batch    median       min  ms/image images/s  GFLOP/s")?;
+    outln!("engine               thr load s  runs  ms/batch    median       min  ms/image images/s  GFLOP/s  ÷python  max|Δ| vs tract")?;
     for e in &r.rows {
         let gfs = e.gflops_per_s.map_or("-".into(), |g| format!("{g:.1}"));
+        let vs = e
+            .median_over_python
+            .map_or("-".into(), |v| format!("{v:.2}"));
+        let diff = e.max_abs_diff.map_or("-".into(), |d| format!("{d:.2e}"));
         outln!(
-            "{:<12} {:>7.2} {:>9.2} {:>5} {:>9.2} {:>9.2} {:>9.2} {:>9.2} {:>8.2} {:>8}",
+            "{:<20} {:>3} {:>6.2} {:>5} {:>9.2} {:>9.2} {:>9.2} {:>9.2} {:>8.2} {:>8} {:>8} {:>8}",
             e.engine,
+            e.threads,
             e.load_s,
-            e.compile_s,
             e.runs,
             e.ms_per_batch,
             e.ms_per_batch_median,
             e.ms_per_batch_min,
             e.ms_per_image,
             e.images_per_s,
-            gfs
+            gfs,
+            vs,
+            diff
         )?;
     }
-    if let (Some(ratio), Some(diff)) = (r.ratio_ort_over_vgloc, r.max_abs_diff) {
-        let med = r.ratio_median_ort_over_vgloc.unwrap_or(f64::NAN);
-        outln!("onnxruntime ms / vgloc ms: {ratio:.2} mean, {med:.2} median (> 1: vgloc faster)")?;
-        outln!(
-            "outputs: max |vgloc - onnxruntime| = {diff:.3e} (max |output| {:.3})",
-            r.max_abs_output
-        )?;
-    }
+    outln!(
+        "max |output| {:.3}; ÷python: median ms over Python onnxruntime's (< 1: faster)",
+        r.max_abs_output
+    )?;
     Ok(())
 }
 

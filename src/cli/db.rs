@@ -51,9 +51,11 @@ pub fn run_add(a: AddArgs) -> Result<Database> {
         );
     }
     if !records.is_empty() {
-        let pipeline = Pipeline::open(db.meta.pipeline.clone(), a.model.as_deref())?;
+        let eo = a.dataset.extract("new images")?;
+        let pipeline =
+            Pipeline::open_with(db.meta.pipeline.clone(), a.model.as_deref(), &eo.runtime)?;
         let paths: Vec<PathBuf> = records.iter().map(|r| r.path.clone()).collect();
-        let desc = pipeline.describe_paths(&paths, &a.dataset.extract("new images"))?;
+        let desc = pipeline.describe_paths(&paths, &eo)?;
         db.add(records.clone(), &desc)?;
     }
     let out = a.out.as_ref().unwrap_or(&a.db);
@@ -116,9 +118,11 @@ pub fn run_export(a: ExportArgs) -> Result<()> {
     );
     if let Some(dir) = &a.queries {
         let queries = load_images(dir, Role::Queries, &a.dataset.load())?;
-        let pipeline = Pipeline::open(db.meta.pipeline.clone(), a.model.as_deref())?;
+        let eo = a.dataset.extract("queries")?;
+        let pipeline =
+            Pipeline::open_with(db.meta.pipeline.clone(), a.model.as_deref(), &eo.runtime)?;
         let paths: Vec<PathBuf> = queries.iter().map(|r| r.path.clone()).collect();
-        let desc = pipeline.describe_paths(&paths, &a.dataset.extract("queries"))?;
+        let desc = pipeline.describe_paths(&paths, &eo)?;
         npy::write_f32(&a.out.join("queries.npy"), &desc, queries.len(), dim)?;
         write_csv(&a.out.join("queries.csv"), &queries)?;
         eprintln!(

@@ -31,6 +31,8 @@ pub struct DemoArgs {
     pub models: PathBuf,
     #[command(flatten)]
     pub city: CityArgs,
+    #[command(flatten)]
+    pub runtime: super::runtime::RuntimeArgs,
 }
 
 /// One row of the demo's result table.
@@ -121,7 +123,10 @@ pub fn run(a: DemoArgs) -> Result<()> {
     let load = LoadOptions::default();
     let database = load_images(&city, Role::Database, &load)?;
     let queries = load_images(&city, Role::Queries, &load)?;
-    let extract = ExtractOptions::default();
+    let extract = ExtractOptions {
+        runtime: a.runtime.batch()?,
+        ..Default::default()
+    };
     let eval_opts = EvalOptions {
         threshold_m: DEFAULT_THRESHOLD_M,
         recall_at: DEFAULT_RECALL_AT.to_vec(),
@@ -148,7 +153,7 @@ pub fn run(a: DemoArgs) -> Result<()> {
             label.replace([' ', '+'], "").to_lowercase()
         ));
         db.save(&file)?;
-        let pipeline = Pipeline::open(db.meta.pipeline.clone(), None)?;
+        let pipeline = Pipeline::open_with(db.meta.pipeline.clone(), None, &extract.runtime)?;
         let ev = evaluate(&db, &pipeline, &queries, &eval_opts)?;
         rows.push(DemoRow {
             run: label.to_string(),

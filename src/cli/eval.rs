@@ -68,11 +68,15 @@ pub fn run(a: EvalArgs) -> Result<Evaluation> {
     let opts = EvalOptions {
         threshold_m: a.threshold,
         recall_at: parse_recall_list(&a.recall)?,
-        extract: a.dataset.extract("queries"),
+        extract: a.dataset.extract("queries")?,
     };
     let db = Database::load(&a.db)?;
     let queries = load_images(&a.queries, Role::Queries, &a.dataset.load())?;
-    let pipeline = Pipeline::open(db.meta.pipeline.clone(), a.model.as_deref())?;
+    let pipeline = Pipeline::open_with(
+        db.meta.pipeline.clone(),
+        a.model.as_deref(),
+        &opts.extract.runtime,
+    )?;
     let params = SearchParams {
         nprobe: a.nprobe,
         ef_search: a.ef_search,

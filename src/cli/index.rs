@@ -143,6 +143,8 @@ pub struct DatasetArgs {
     /// Images per backbone call (tract is fastest per image at 1).
     #[arg(long, default_value_t = crate::query::extract::DEFAULT_BATCH_SIZE)]
     pub batch_size: usize,
+    #[command(flatten)]
+    pub runtime: super::runtime::RuntimeArgs,
 }
 
 impl DatasetArgs {
@@ -154,12 +156,13 @@ impl DatasetArgs {
         }
     }
     /// Extraction options with a progress label.
-    pub fn extract(&self, label: &str) -> ExtractOptions {
-        ExtractOptions {
+    pub fn extract(&self, label: &str) -> Result<ExtractOptions> {
+        Ok(ExtractOptions {
             batch_size: self.batch_size,
             progress: label.into(),
+            runtime: self.runtime.batch()?,
             ..Default::default()
-        }
+        })
     }
 }
 
@@ -213,7 +216,7 @@ pub fn run(a: IndexArgs) -> Result<Database> {
         aggregator: a.aggregator.spec()?,
         pca_dim: a.aggregator.pca,
         metric: a.metric.parse::<Metric>()?,
-        extract: a.dataset.extract(""),
+        extract: a.dataset.extract("")?,
     };
     let t = Instant::now();
     let db = build_database(&a.model, card, records, &opts)?.with_index(&index)?;

@@ -27,6 +27,7 @@ mod demo;
 mod eval;
 mod index;
 pub mod models;
+mod runtime;
 mod seq;
 mod serve;
 mod synth;
@@ -42,7 +43,8 @@ pub struct Cli {
     /// Log format on stderr.
     #[arg(long, global = true, default_value = "human", value_parser = ["human", "json"])]
     pub log_format: String,
-    /// Worker threads for the backbone and search (0: all cores).
+    /// Cores for the backbone and search (0: all): extraction runs this many images at a
+    /// time, a lone server request or `bench extract` this many intra-op threads.
     #[arg(long, global = true, default_value_t = 0)]
     pub threads: usize,
     /// The command.
@@ -73,6 +75,9 @@ pub enum Command {
     /// Benchmarks: `bench index` measures index types (optionally against FAISS).
     #[command(subcommand)]
     Bench(bench::BenchCommand),
+    /// Backbone runtimes: `runtime install onnxruntime` fetches the faster one.
+    #[command(subcommand)]
+    Runtime(runtime::RuntimeCommand),
 }
 
 fn init_logging(format: &str) {
@@ -92,7 +97,7 @@ fn init_logging(format: &str) {
 pub fn main() -> Result<()> {
     let cli = Cli::parse();
     init_logging(&cli.log_format);
-    crate::model::tract::init_threads(cli.threads);
+    crate::model::runtime::tract::init_threads(cli.threads);
     if cli.threads > 0 {
         // Also size rayon's pool (decoding, aggregation, search); ignore if already built.
         let _ = rayon::ThreadPoolBuilder::new()
@@ -110,5 +115,6 @@ pub fn main() -> Result<()> {
         Command::Add(a) => db::run_add(a).map(|_| ()),
         Command::Export(a) => db::run_export(a),
         Command::Bench(c) => bench::run(c),
+        Command::Runtime(c) => runtime::run(c),
     }
 }

@@ -172,7 +172,7 @@ pub fn run_index(a: IndexArgs) -> Result<Database> {
         aggregator: a.aggregator.spec()?,
         pca_dim: a.aggregator.pca,
         metric: a.metric.parse::<Metric>()?,
-        extract: a.dataset.extract(""),
+        extract: a.dataset.extract("")?,
     };
     let t = Instant::now();
     let (nframes, routes) = (seqs.frames.len(), seqs.routes);
@@ -243,7 +243,7 @@ pub fn run_eval(a: EvalArgs) -> Result<()> {
         seed: a.seq.order_seed,
         truth,
         recall_at: parse_recall_list(&a.recall)?,
-        extract: a.dataset.extract("queries"),
+        extract: a.dataset.extract("queries")?,
         window: a.seq.window.window(len),
         aggregator: a
             .seq
@@ -256,7 +256,11 @@ pub fn run_eval(a: EvalArgs) -> Result<()> {
             ef_search: a.ef_search,
         },
     };
-    let pipeline = Pipeline::open(db.meta.pipeline.clone(), a.model.as_deref())?;
+    let pipeline = Pipeline::open_with(
+        db.meta.pipeline.clone(),
+        a.model.as_deref(),
+        &opts.extract.runtime,
+    )?;
     let ev = evaluate_sequences(&db, seq.as_ref(), &pipeline, frames, &opts)?;
     out!("{}", ev.report.table())?;
     if let Some(path) = &a.json {

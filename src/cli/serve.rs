@@ -21,6 +21,9 @@ pub struct ServeArgs {
     /// Listen address such as 127.0.0.1:8080; port 0 picks a free one (VGLOC_BIND).
     #[arg(long)]
     pub bind: Option<String>,
+    /// The backbone runtime (`runtime` in the configuration, VGLOC_RUNTIME).
+    #[command(flatten)]
+    pub runtime: super::runtime::RuntimeArgs,
 }
 
 /// The subscriber for `logging` of the configuration, unless `--log-format` was given on
@@ -48,6 +51,7 @@ pub fn run(a: ServeArgs) -> Result<()> {
         db: a.db,
         model: a.model,
         bind: a.bind,
+        runtime: a.runtime.runtime.as_deref().map(str::parse).transpose()?,
     };
     let cfg = ServerConfig::resolve(a.config.as_deref(), &env, &overrides)?;
     let log = log_dispatch(&cfg);

@@ -92,6 +92,8 @@ pub struct EvalReport {
 /// code building an `EvalReport` literal (the sequence evaluation) is unaffected.
 #[derive(Debug, Clone, Serialize)]
 pub struct MethodReport {
+    /// The backbone runtime that described the queries (`tract` or `onnxruntime`).
+    pub runtime: String,
     /// Test-time method of the queries (the database always uses `hard_resize`).
     pub test_method: String,
     /// Distance decrease per vote (`majority_voting` only).
@@ -164,7 +166,10 @@ impl MethodReport {
         let m = |v: Option<f64>| v.map_or("-".into(), |v| format!("{v:.1}"));
         let l = &self.localization;
         let c = &self.cost;
-        let mut s = format!("test method {}", self.test_method);
+        let mut s = format!(
+            "runtime {} · test method {}",
+            self.runtime, self.test_method
+        );
         if let Some(w) = self.majority_weight {
             s += &format!(" (weight {w})");
         }

@@ -124,6 +124,7 @@ pub fn evaluate_with_method(
                 .map_or(String::new(), |p| format!(" + pca({})", p.out_dim)),
     };
     let method = MethodReport {
+        runtime: pipeline.backbone().runtime().name().to_string(),
         test_method: tt.method.to_string(),
         majority_weight: (tt.method == TestMethod::MajorityVoting).then_some(tt.majority_weight),
         localization: localization(db, queries, &results, opts.threshold_m),

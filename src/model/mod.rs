@@ -1,17 +1,18 @@
 //! Backbones: an ONNX network that turns a preprocessed image into a feature map
 //! (C×H×W local features) or directly into a global descriptor.
 //!
-//! The runtime sits behind the [`Backbone`] trait so that another engine can be added
-//! without touching the rest of the pipeline; [`tract::TractBackbone`] is the default.
+//! The engine sits behind the [`Backbone`] trait: [`runtime`] holds tract (built in) and
+//! onnxruntime (opened at run time), and picks one.
 
 pub mod info;
 pub mod onnx_build;
 pub mod preprocess;
 pub mod pth;
-pub mod tract;
+pub mod runtime;
 pub mod zoo;
 
 pub use preprocess::{ChannelOrder, ModelCard, OutputKind, Preprocess};
+pub use runtime::{Backbone, BackboneOutput};
 
 /// Local features of one image, channel-major (`data[c * h * w + y * w + x]`), as an
 /// ONNX `N×C×H×W` output is laid out for each batch item.
@@ -71,29 +72,5 @@ impl FeatureMap {
             }
         }
         out
-    }
-}
-
-/// What a backbone produced for one image.
-#[derive(Debug, Clone, PartialEq)]
-pub enum BackboneOutput {
-    /// Local features, to be aggregated.
-    FeatureMap(FeatureMap),
-    /// A final global descriptor (the model includes its own aggregation).
-    Descriptor(Vec<f32>),
-}
-
-/// A network that maps a batch of preprocessed images to per-image outputs.
-pub trait Backbone: Send + Sync {
-    /// How images must be prepared for this network.
-    fn preprocess(&self) -> &Preprocess;
-    /// Runs the network on `batch` images laid out as `N×3×H×W` in `input`.
-    fn run(&self, input: &[f32], batch: usize) -> anyhow::Result<Vec<BackboneOutput>>;
-    /// A short name for logs and metrics.
-    fn name(&self) -> &str;
-    /// Prepares whatever a call with `batch` images needs (e.g. compiles a plan), so that
-    /// timed runs measure inference and not set-up.
-    fn warm_up(&self, _batch: usize) -> anyhow::Result<()> {
-        Ok(())
     }
 }

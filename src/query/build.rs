@@ -65,7 +65,7 @@ pub(crate) fn fitted_pipeline(
     paths: &[PathBuf],
     opts: &BuildOptions,
 ) -> Result<Pipeline> {
-    let (backbone, sha256) = load_backbone(model_path, card.clone())?;
+    let (backbone, sha256) = load_backbone(model_path, card.clone(), &opts.extract.runtime)?;
     let aggregator = match card.output {
         crate::model::OutputKind::Descriptor => None,
         crate::model::OutputKind::FeatureMap => {
@@ -84,6 +84,7 @@ pub(crate) fn fitted_pipeline(
             pca: None,
         },
         backbone,
+        opts.extract.runtime,
     ))
 }
 

@@ -1,7 +1,11 @@
 //! Extraction over image files: decoding groups of images in parallel, the backbone on
-//! batches of `batch_size`, a progress bar on stderr.
+//! batches of `batch_size`, as many batches at a time as the cores allow at the backbone's
+//! threads per run (one each by default: tract and onnxruntime both describe more images
+//! per second as parallel single-threaded runs than as one multi-threaded run), a progress
+//! bar on stderr.
 
 use super::decode::{open_image, DEFAULT_MAX_PIXELS};
+use crate::model::runtime::RuntimeOptions;
 use crate::model::{Backbone, BackboneOutput};
 use anyhow::Result;
 use indicatif::{ProgressBar, ProgressStyle};
@@ -25,6 +29,8 @@ pub struct ExtractOptions {
     pub progress: String,
     /// Largest accepted image, in pixels.
     pub max_pixels: u64,
+    /// The backbone's runtime and threads.
+    pub runtime: RuntimeOptions,
 }
 
 impl Default for ExtractOptions {
@@ -33,6 +39,7 @@ impl Default for ExtractOptions {
             batch_size: DEFAULT_BATCH_SIZE,
             progress: String::new(),
             max_pixels: DEFAULT_MAX_PIXELS,
+            runtime: RuntimeOptions::default(),
         }
     }
 }
@@ -72,8 +79,11 @@ pub fn for_each_output(
     let p = backbone.preprocess().clone();
     let bar = progress_bar(paths.len(), &opts.progress);
     let batch = opts.batch_size.max(1);
-    // A whole number of batches per decoded group, so batches never straddle two groups.
-    let group = batch * DECODE_GROUP.div_ceil(batch);
+    // Batches run at once: the cores divided by the threads of one run.
+    let workers = (rayon::current_num_threads() / backbone.threads().per_run).max(1);
+    // A whole number of batches per decoded group, so batches never straddle two groups,
+    // and enough of them to keep every worker busy.
+    let group = batch * DECODE_GROUP.max(workers).div_ceil(batch);
     for (g, chunk) in paths.chunks(group).enumerate() {
         let mut input = vec![0f32; chunk.len() * p.input_len()];
         input
@@ -85,9 +95,19 @@ pub fn for_each_output(
                 Ok(())
             })?;
         let per_batch = batch * p.input_len();
-        for (b, tensor) in input.chunks(per_batch).enumerate() {
-            let n = tensor.len() / p.input_len();
-            for (i, out) in backbone.run(tensor, n)?.into_iter().enumerate() {
+        let run = |tensor: &[f32]| backbone.run(tensor, tensor.len() / p.input_len());
+        let outputs: Vec<Vec<BackboneOutput>> = if workers > 1 {
+            let tensors: Vec<&[f32]> = input.chunks(per_batch).collect();
+            tensors
+                .par_iter()
+                .with_max_len(1)
+                .map(|t| run(t))
+                .collect::<Result<_>>()?
+        } else {
+            input.chunks(per_batch).map(run).collect::<Result<_>>()?
+        };
+        for (b, outs) in outputs.into_iter().enumerate() {
+            for (i, out) in outs.into_iter().enumerate() {
                 f(g * group + b * batch + i, out)?;
             }
         }

@@ -12,7 +12,7 @@ pub mod test_time;
 pub use decode::{decode_image, open_image, DecodeError, DEFAULT_MAX_PIXELS};
 
 use crate::aggregate::{l2_normalize, pca::Pca, Aggregator};
-use crate::model::tract::TractBackbone;
+use crate::model::runtime::RuntimeOptions;
 use crate::model::{Backbone, BackboneOutput, ModelCard};
 use anyhow::{bail, Context, Result};
 use image::RgbImage;
@@ -53,11 +53,16 @@ impl PipelineConfig {
     }
 }
 
-/// Loads the backbone at `path` with `card`, returning it with the file's hash.
-pub fn load_backbone(path: &Path, card: ModelCard) -> Result<(Arc<dyn Backbone>, String)> {
+/// Loads the backbone at `path` with `card` on the runtime of `runtime`, returning it with
+/// the file's hash.
+pub fn load_backbone(
+    path: &Path,
+    card: ModelCard,
+    runtime: &RuntimeOptions,
+) -> Result<(Arc<dyn Backbone>, String)> {
     let sha = crate::model::zoo::sha256_file(path)?;
-    let backbone = TractBackbone::load(path, card)?;
-    Ok((Arc::new(backbone), sha))
+    let backbone = crate::model::runtime::load(path, card, runtime)?;
+    Ok((backbone, sha))
 }
 
 /// A loaded pipeline, ready to describe images.
@@ -67,22 +72,38 @@ pub struct Pipeline {
     backbone: Arc<dyn Backbone>,
     /// The ONNX file the backbone was loaded from (for re-loading at another input size).
     model_path: PathBuf,
+    /// The runtime it was loaded with (the same for re-loads).
+    runtime: RuntimeOptions,
 }
 
 impl Pipeline {
-    /// Joins a backbone with a fitted configuration.
-    pub fn new(config: PipelineConfig, backbone: Arc<dyn Backbone>) -> Self {
+    /// Joins a backbone with a fitted configuration (`runtime`: how to re-load it).
+    pub fn new(
+        config: PipelineConfig,
+        backbone: Arc<dyn Backbone>,
+        runtime: RuntimeOptions,
+    ) -> Self {
         let model_path = config.model.path.clone();
         Pipeline {
             config,
             backbone,
             model_path,
+            runtime,
         }
     }
 
-    /// Loads the model named in `config` (or `model_override`), refusing a file whose hash
-    /// differs from the one the database was built with.
+    /// [`Pipeline::open_with`] on the default runtime (`auto`, one thread per run).
     pub fn open(config: PipelineConfig, model_override: Option<&Path>) -> Result<Self> {
+        Self::open_with(config, model_override, &RuntimeOptions::default())
+    }
+
+    /// Loads the model named in `config` (or `model_override`) on `runtime`, refusing a file
+    /// whose hash differs from the one the database was built with.
+    pub fn open_with(
+        config: PipelineConfig,
+        model_override: Option<&Path>,
+        runtime: &RuntimeOptions,
+    ) -> Result<Self> {
         let path = model_override.unwrap_or(&config.model.path).to_path_buf();
         if !path.exists() {
             bail!(
@@ -90,7 +111,7 @@ impl Pipeline {
                 path.display()
             );
         }
-        let (backbone, sha) = load_backbone(&path, config.model.card.clone())?;
+        let (backbone, sha) = load_backbone(&path, config.model.card.clone(), runtime)?;
         if sha != config.model.sha256 {
             bail!(
                 "model {} has sha256 {sha}, but the database was built with {}: descriptors would not be comparable",
@@ -102,6 +123,7 @@ impl Pipeline {
             config,
             backbone,
             model_path: path,
+            runtime: *runtime,
         })
     }
 
@@ -118,7 +140,7 @@ impl Pipeline {
         let mut card = self.config.model.card.clone();
         card.preprocess.height = height;
         card.preprocess.width = width;
-        let (backbone, sha) = load_backbone(&self.model_path, card)
+        let (backbone, sha) = load_backbone(&self.model_path, card, &self.runtime)
             .with_context(|| format!("loading the backbone at input size {height}×{width}"))?;
         if sha != self.config.model.sha256 {
             bail!(
@@ -130,7 +152,13 @@ impl Pipeline {
             config: self.config.clone(),
             backbone,
             model_path: self.model_path.clone(),
+            runtime: self.runtime,
         })
+    }
+
+    /// The runtime options the backbone was loaded with.
+    pub fn runtime(&self) -> &RuntimeOptions {
+        &self.runtime
     }
 
     /// The backbone.

@@ -281,6 +281,12 @@ mod tests {
             fn name(&self) -> &str {
                 "never"
             }
+            fn runtime(&self) -> crate::model::runtime::RuntimeKind {
+                crate::model::runtime::RuntimeKind::Tract
+            }
+            fn threads(&self) -> crate::model::runtime::Threads {
+                Default::default()
+            }
         }
         let card = ModelCard {
             name: "none".into(),
@@ -302,6 +308,7 @@ mod tests {
                 pca: None,
             },
             std::sync::Arc::new(Never(Default::default())),
+            Default::default(),
         )
     }
 

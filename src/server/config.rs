@@ -6,6 +6,8 @@ use serde::{Deserialize, Serialize};
 use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
 
+use crate::model::runtime::{RuntimeChoice, RuntimeOptions, Threads};
+
 /// The configuration file read when none is named and it exists.
 pub const DEFAULT_CONFIG_PATH: &str = "config/default.toml";
 
@@ -19,6 +21,9 @@ pub struct ServerConfig {
     pub db: Option<PathBuf>,
     /// ONNX model to use instead of the path recorded in the database (same SHA-256).
     pub model: Option<PathBuf>,
+    /// Backbone runtime: `tract`, `onnxruntime` or `auto` (onnxruntime when its library is
+    /// found). Its threads follow `limits.max_concurrent` and `--threads`.
+    pub runtime: RuntimeChoice,
     /// Request limits and backpressure.
     pub limits: Limits,
     /// Log output.
@@ -165,6 +170,7 @@ impl Default for ServerConfig {
             bind: "127.0.0.1:8080".into(),
             db: None,
             model: None,
+            runtime: RuntimeChoice::Auto,
             limits: Limits::default(),
             logging: Logging::default(),
             admin: Admin::default(),
@@ -206,6 +212,8 @@ pub struct Overrides {
     pub model: Option<PathBuf>,
     /// `--bind`.
     pub bind: Option<String>,
+    /// `--runtime`.
+    pub runtime: Option<RuntimeChoice>,
 }
 
 fn env_value<T: std::str::FromStr>(
@@ -249,6 +257,11 @@ impl ServerConfig {
         }
         if let Some(v) = env("VGLOC_MODEL") {
             self.model = Some(v.into());
+        }
+        if let Some(v) = env("VGLOC_RUNTIME") {
+            self.runtime = v
+                .parse()
+                .map_err(|e| anyhow::anyhow!("environment variable VGLOC_RUNTIME={v:?}: {e}"))?;
         }
         let l = &mut self.limits;
         env_value(env, "VGLOC_MAX_BODY_BYTES", &mut l.max_body_bytes)?;
@@ -299,6 +312,9 @@ impl ServerConfig {
         if let Some(v) = &o.model {
             self.model = Some(v.clone());
         }
+        if let Some(v) = o.runtime {
+            self.runtime = v;
+        }
     }
 
     /// File (named, or [`DEFAULT_CONFIG_PATH`] when it exists, else built-in defaults),
@@ -322,6 +338,15 @@ impl ServerConfig {
         cfg.apply_overrides(overrides);
         cfg.validate()?;
         Ok(cfg)
+    }
+
+    /// The backbone runtime on `cores` cores (0: all): `limits.max_concurrent` extractions
+    /// at once share the cores, a lone request gets all of them.
+    pub fn runtime_options(&self, cores: usize) -> RuntimeOptions {
+        RuntimeOptions {
+            choice: self.runtime,
+            threads: Threads::server(cores, self.limits.concurrency()),
+        }
     }
 
     /// The listen address, parsed.

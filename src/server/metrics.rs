@@ -49,7 +49,7 @@ pub struct Metrics {
     pub sized_compiled: IntGauge,
     /// `vgloc_database_images_added`: images added through `POST /v1/images` since start.
     pub db_added: IntGauge,
-    /// `vgloc_model_info{model,aggregator,index_type,version}`: always 1; the labels carry
+    /// `vgloc_model_info{model,aggregator,index_type,version,runtime}`: always 1; the labels carry
     /// the information (the usual Prometheus "info" pattern).
     pub info: IntGaugeVec,
 }
@@ -116,7 +116,7 @@ impl Metrics {
             ),
             info: IntGaugeVec::new(
                 Opts::new("vgloc_model_info", "The loaded model, aggregator and index"),
-                &["model", "aggregator", "index_type", "version"],
+                &["model", "aggregator", "index_type", "version", "runtime"],
             )
             .expect("valid metric"),
             registry,
@@ -212,7 +212,7 @@ mod tests {
         m.count("/localize", "POST", 200);
         m.observe_ms("extract", 12.0);
         m.info
-            .with_label_values(&["tiny", "gem", "flat", "0"])
+            .with_label_values(&["tiny", "gem", "flat", "0", "tract"])
             .set(1);
         {
             let _g = GaugeGuard::new(&m.in_flight);
@@ -225,7 +225,7 @@ mod tests {
             "vgloc_stage_duration_seconds_bucket{stage=\"extract\",le=\"0.025\"} 1",
             "vgloc_stage_duration_seconds_count{stage=\"total\"} 0",
             "vgloc_http_requests_in_flight 0",
-            "vgloc_model_info{aggregator=\"gem\",index_type=\"flat\",model=\"tiny\",version=\"0\"} 1",
+            "vgloc_model_info{aggregator=\"gem\",index_type=\"flat\",model=\"tiny\",runtime=\"tract\",version=\"0\"} 1",
             "vgloc_descriptor_dim 0",
         ] {
             assert!(text.contains(s), "missing {s} in\n{text}");

@@ -102,7 +102,13 @@ impl AppState {
         m.db_memory.set(i.database_memory_bytes as i64);
         m.dim.set(i.descriptor_dim as i64);
         m.info
-            .with_label_values(&[&i.model, &i.aggregator, &i.index_type, &i.version])
+            .with_label_values(&[
+                &i.model,
+                &i.aggregator,
+                &i.index_type,
+                &i.version,
+                &i.runtime,
+            ])
             .set(1);
         if self.0.service.set(Arc::new(svc)).is_ok() && !self.draining.load(Ordering::Acquire) {
             m.ready.set(1);
@@ -242,12 +248,14 @@ impl Server {
             tokio::task::spawn_blocking(move || {
                 let db = cfg.db.clone().expect("validated: db is set");
                 let t = std::time::Instant::now();
-                match Service::load(&db, cfg.model.as_deref()) {
+                let runtime = cfg.runtime_options(rayon::current_num_threads());
+                match Service::load(&db, cfg.model.as_deref(), &runtime) {
                     Ok(svc) => {
                         tracing::info!(
                             images = svc.info.database_images,
                             dim = svc.info.descriptor_dim,
                             model = %svc.info.model,
+                            runtime = %svc.info.runtime,
                             secs = t.elapsed().as_secs_f32(),
                             "model and database loaded; ready"
                         );

@@ -5,6 +5,7 @@
 use super::errors::ApiError;
 pub use super::seq::{SeqCandidate, SeqFrame, SeqInfo};
 use crate::index::{Database, Metric, Neighbor, SearchParams};
+use crate::model::runtime::{RuntimeOptions, Threads};
 use crate::query::crops::shorter_side_size;
 use crate::query::describe::{PipelineCache, QueryDescriber};
 use crate::query::test_time::{merge_results, TestMethod, TestTimeOptions};
@@ -53,6 +54,10 @@ pub struct Info {
     pub version: String,
     /// Backbone name.
     pub model: String,
+    /// The runtime that runs it: `tract` or `onnxruntime`.
+    pub runtime: String,
+    /// Intra-op threads of one extraction while others run, and of a lone one.
+    pub runtime_threads: Threads,
     /// SHA-256 of the ONNX file.
     pub model_sha256: String,
     /// Network input height in pixels (images are resized to it).
@@ -123,10 +128,10 @@ impl Service {
     /// and check that its descriptors fit the database. For a sequence database (one with
     /// a `DB.seq.json` sidecar) the warm-up is one sequence of F blank frames described as
     /// the database's sequences were (a `cat` descriptor has F times the per-image size).
-    pub fn load(db_path: &Path, model: Option<&Path>) -> Result<Service> {
+    pub fn load(db_path: &Path, model: Option<&Path>, runtime: &RuntimeOptions) -> Result<Service> {
         let db = Database::load(db_path)?;
         let seq = load_sidecar(db_path, &db)?;
-        let pipeline = Pipeline::open(db.meta.pipeline.clone(), model)?;
+        let pipeline = Pipeline::open_with(db.meta.pipeline.clone(), model, runtime)?;
         let p = pipeline.backbone().preprocess().clone();
         let blank = image::RgbImage::new(p.width as u32, p.height as u32);
         let d = match &seq {
@@ -149,6 +154,8 @@ impl Service {
         let info = Info {
             version: env!("CARGO_PKG_VERSION").to_string(),
             model: pipeline.backbone().name().to_string(),
+            runtime: pipeline.backbone().runtime().name().to_string(),
+            runtime_threads: pipeline.backbone().threads(),
             model_sha256: pipeline.config.model.sha256.clone(),
             input_height: p.height,
             input_width: p.width,

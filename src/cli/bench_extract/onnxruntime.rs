@@ -1,14 +1,13 @@
-//! The onnxruntime side of `vgloc bench extract --compare-onnxruntime`: the bench venv's
-//! Python runs `bench/ort_bench.py` on the same file (re-declared at the run's input size),
+//! The Python onnxruntime side of `vgloc bench extract --compare-onnxruntime`: the bench
+//! venv's Python runs `bench/ort_bench.py` on the same file (re-declared at the run's input size),
 //! input tensor, batch, threads and timing loop, and hands back its timings and output.
 
-use super::{row, shape_str, BenchExtractArgs, EngineRow, ExtractReport};
+use super::{shape_str, BenchExtractArgs, ExtractReport};
 use crate::index::npy;
+use crate::model::runtime::onnxruntime::declare_input_shape;
 use anyhow::{bail, ensure, Context, Result};
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
-use tract_onnx::pb::tensor_shape_proto::{dimension, Dimension};
-use tract_onnx::pb::type_proto;
 
 /// The onnxruntime side, run by `--compare-onnxruntime`.
 const ORT_SCRIPT: &str = include_str!("../../../bench/ort_bench.py");
@@ -55,15 +54,27 @@ impl Drop for Scratch {
     }
 }
 
-/// The onnxruntime row and the largest output difference.
-pub(super) fn onnxruntime(
+/// One run of the Python side: its set-up, per-run seconds and output.
+pub(super) struct PythonRun {
+    /// `onnxruntime X.Y.Z`.
+    pub version: Option<String>,
+    /// Seconds to create the session.
+    pub load_s: f64,
+    /// The untimed first run, milliseconds.
+    pub warmup_ms: f64,
+    /// Seconds of each timed run.
+    pub secs: Vec<f64>,
+    /// Output values, row-major.
+    pub output: Vec<f32>,
+}
+
+/// Runs the model in Python onnxruntime with `r`'s input shape and threads for `a.min_time`.
+pub(super) fn python_onnxruntime(
     a: &BenchExtractArgs,
     py: &Path,
     r: &ExtractReport,
     input: &[f32],
-    output: &[f32],
-    gflops: Option<f64>,
-) -> Result<(EngineRow, f64)> {
+) -> Result<PythonRun> {
     let dir = Scratch(std::env::temp_dir().join(format!("vgloc-bench-ort-{}", std::process::id())));
     let dir = &dir.0;
     std::fs::create_dir_all(dir)?;
@@ -75,7 +86,7 @@ pub(super) fn onnxruntime(
     let dims: Vec<String> = r.input_shape.iter().map(|d| d.to_string()).collect();
     let model = with_input_shape(&a.model, &r.input_shape, &dir.join("model.onnx"))?;
     eprintln!(
-        "running onnxruntime with {} ({} threads)",
+        "running Python onnxruntime with {} ({} threads)",
         py.display(),
         r.threads
     );
@@ -109,63 +120,31 @@ pub(super) fn onnxruntime(
         serde_json::from_value(j["seconds"].clone()).context("onnxruntime JSON has no seconds")?;
     ensure!(!secs.is_empty(), "onnxruntime timed no run");
     let f = |k: &str| j[k].as_f64().unwrap_or(f64::NAN);
-    let setup = (f("load_s"), 0.0, f("warmup_s") * 1e3);
-    let version = j["version"].as_str().map(String::from);
-    let ort = row("onnxruntime", version, setup, &secs, r.batch, gflops);
     let theirs = npy::read_f32(&outp)?;
     let shape: Vec<usize> = serde_json::from_value(j["output_shape"].clone()).unwrap_or_default();
     ensure!(
-        shape == r.output_shape && theirs.data.len() == output.len(),
+        shape == r.output_shape,
         "onnxruntime's output shape {} differs from vgloc's {}",
         shape_str(&shape),
         shape_str(&r.output_shape)
     );
-    let diff = output
-        .iter()
-        .zip(&theirs.data)
-        .fold(0f64, |m, (x, y)| m.max((x - y).abs() as f64));
-    Ok((ort, diff))
+    Ok(PythonRun {
+        version: j["version"].as_str().map(String::from),
+        load_s: f("load_s"),
+        warmup_ms: f("warmup_s") * 1e3,
+        secs,
+        output: theirs.data,
+    })
 }
 
 /// `path` itself when its declared input fits `shape` (or is symbolic); else a copy at `out`
-/// that declares `shape` and leaves the other shapes to inference. onnxruntime refuses an
-/// input of another size than a fixed declared one, where tract takes the size as an input
-/// fact: this gives both the same graph at the same size.
+/// that declares `shape` (see [`declare_input_shape`]).
 fn with_input_shape(path: &Path, shape: &[usize], out: &Path) -> Result<PathBuf> {
     use prost::Message;
     let mut m = crate::model::onnx_build::load_model(path)?;
-    let graph = m.graph.as_mut().context("ONNX model has no graph")?;
-    let input = graph.input.first_mut().context("ONNX model has no input")?;
-    let Some(type_proto::Value::TensorType(t)) =
-        input.r#type.as_mut().and_then(|t| t.value.as_mut())
-    else {
-        bail!("the ONNX input is not a tensor");
-    };
-    let dims = &mut t.shape.get_or_insert_with(Default::default).dim;
-    let fits = dims.len() == shape.len()
-        && dims.iter().zip(shape).all(|(d, &s)| match d.value {
-            Some(dimension::Value::DimValue(v)) => v as usize == s,
-            _ => true,
-        });
-    if fits {
+    if !declare_input_shape(&mut m, shape)? {
         return Ok(path.to_path_buf());
     }
-    *dims = shape
-        .iter()
-        .map(|&s| Dimension {
-            value: Some(dimension::Value::DimValue(s as i64)),
-            ..Default::default()
-        })
-        .collect();
-    // Fixed output and intermediate shapes would contradict the new input size.
-    for o in &mut graph.output {
-        if let Some(type_proto::Value::TensorType(t)) =
-            o.r#type.as_mut().and_then(|t| t.value.as_mut())
-        {
-            t.shape = None;
-        }
-    }
-    graph.value_info.clear();
     std::fs::write(out, m.encode_to_vec()).with_context(|| format!("writing {}", out.display()))?;
     eprintln!(
         "note: {} declares another input size; onnxruntime runs a copy declaring {}",

@@ -1,10 +1,16 @@
-//! The default runtime: ONNX models optimised and run by tract, multithreaded.
+//! The built-in runtime: ONNX models optimised and run by tract. Plans are compiled per
+//! batch size; a run takes `Threads` from [`super::InFlight`]: one thread runs on the
+//! calling thread (the throughput layout: one plan per worker, batch-1 inputs in
+//! parallel), more take a private thread pool of that size from a [`super::Stock`].
 
-use super::{Backbone, BackboneOutput, FeatureMap, ModelCard, OutputKind, Preprocess};
+use super::{check_input, split_outputs, Backbone, BackboneOutput, InFlight, RuntimeKind};
+use super::{Stock, Threads};
+use crate::model::{ModelCard, Preprocess};
 use anyhow::{bail, Context, Result};
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 use std::sync::{Arc, Mutex, Once};
+use tract_linalg::multithread::{multithread_tract_scope, Executor};
 use tract_onnx::prelude::*;
 
 type Plan = Arc<TypedRunnableModel>;
@@ -16,31 +22,32 @@ pub struct TractBackbone {
     path: PathBuf,
     model: InferenceModel,
     plans: Mutex<HashMap<usize, Plan>>,
+    threads: Threads,
+    in_flight: InFlight,
+    pools: Stock<usize, Executor>,
 }
 
 static EXECUTOR: Once = Once::new();
 
-/// Sets tract's matrix-multiply thread pool once per process (`threads == 0`: all cores).
+/// Sets tract's default matrix-multiply thread pool once per process (`threads == 0`: all
+/// cores), used by tract code that runs outside a [`TractBackbone`] (model analysis).
 pub fn init_threads(threads: usize) {
     EXECUTOR.call_once(|| {
-        let n = if threads == 0 {
-            std::thread::available_parallelism()
-                .map(|n| n.get())
-                .unwrap_or(1)
-        } else {
-            threads
-        };
-        tract_linalg::multithread::set_default_executor(
-            tract_linalg::multithread::Executor::multithread(n),
-        );
+        tract_linalg::multithread::set_default_executor(Executor::multithread(super::resolve(
+            threads,
+        )));
     });
 }
 
 impl TractBackbone {
+    /// Loads `path` with one thread per run (see [`TractBackbone::load_with`]).
+    pub fn load(path: &Path, card: ModelCard) -> Result<Self> {
+        Self::load_with(path, card, Threads::default())
+    }
+
     /// Loads `path` with the preprocessing and output kind of `card`, checking at once that
     /// the model accepts a `1×3×H×W` input and returns something vgloc can use.
-    pub fn load(path: &Path, card: ModelCard) -> Result<Self> {
-        init_threads(0);
+    pub fn load_with(path: &Path, card: ModelCard, threads: Threads) -> Result<Self> {
         card.preprocess.validate()?;
         let model = tract_onnx::onnx()
             .model_for_path(path)
@@ -58,6 +65,9 @@ impl TractBackbone {
             path: path.to_path_buf(),
             model,
             plans: Mutex::new(HashMap::new()),
+            threads,
+            in_flight: InFlight::default(),
+            pools: Stock::new(),
         };
         backbone.plan(1)?;
         Ok(backbone)
@@ -97,7 +107,7 @@ impl TractBackbone {
             .iter()
             .map(|d| d.as_i64().and_then(|v| usize::try_from(v).ok()))
             .collect();
-        check_output_shape(&dims, batch, self.card.output)
+        super::check_output_shape(&dims, batch, self.card.output)
             .with_context(|| format!("model {}", self.path.display()))?;
         let plan = typed
             .into_runnable()
@@ -108,32 +118,24 @@ impl TractBackbone {
             .insert(batch, plan.clone());
         Ok(plan)
     }
-}
 
-/// Checks that an output shape matches the declared output kind for `batch` images.
-fn check_output_shape(dims: &[Option<usize>], batch: usize, kind: OutputKind) -> Result<()> {
-    let expected = match kind {
-        OutputKind::FeatureMap => 4,
-        OutputKind::Descriptor => 2,
-    };
-    let shown: Vec<String> = dims
-        .iter()
-        .map(|d| d.map_or("?".into(), |v| v.to_string()))
-        .collect();
-    if dims.len() != expected || dims.iter().any(|d| d.is_none()) || dims[0] != Some(batch) {
-        bail!(
-            "output shape [{}] does not fit: expected {} for a batch of {batch}",
-            shown.join(","),
-            match kind {
-                OutputKind::FeatureMap => "N×C×H×W (a feature map)",
-                OutputKind::Descriptor => "N×D (a descriptor)",
-            }
-        );
+    /// Runs `plan` with `threads` intra-op threads.
+    fn run_plan(&self, plan: &Plan, tensor: Tensor, threads: usize) -> Result<TVec<TValue>> {
+        let run = |exec: Executor| {
+            multithread_tract_scope(exec, || plan.run(tvec![tensor.into_tvalue()]))
+                .map_err(|e| anyhow::anyhow!("{e:?}"))
+                .context("running the model")
+        };
+        if threads <= 1 {
+            return run(Executor::SingleThread);
+        }
+        let pool = self
+            .pools
+            .take(threads, || Ok(Executor::multithread(threads)))?;
+        let out = run(pool.clone());
+        self.pools.give(threads, pool);
+        out
     }
-    if dims.contains(&Some(0)) {
-        bail!("output shape [{}] is empty", shown.join(","));
-    }
-    Ok(())
 }
 
 impl Backbone for TractBackbone {
@@ -145,67 +147,31 @@ impl Backbone for TractBackbone {
         &self.card.name
     }
 
+    fn runtime(&self) -> RuntimeKind {
+        RuntimeKind::Tract
+    }
+
+    fn threads(&self) -> Threads {
+        self.threads
+    }
+
     fn warm_up(&self, batch: usize) -> Result<()> {
         self.plan(batch).map(|_| ())
     }
 
     fn run(&self, input: &[f32], batch: usize) -> Result<Vec<BackboneOutput>> {
         let p = &self.card.preprocess;
-        if batch == 0 || input.len() != batch * p.input_len() {
-            bail!(
-                "input has {} values, expected {batch}×3×{}×{}",
-                input.len(),
-                p.height,
-                p.width
-            );
-        }
+        check_input(p, input, batch)?;
         let plan = self.plan(batch)?;
         let tensor = Tensor::from_shape(&[batch, 3, p.height, p.width], input)
             .map_err(|e| anyhow::anyhow!("{e}"))?;
-        let outputs = plan
-            .run(tvec![tensor.into_tvalue()])
-            .map_err(|e| anyhow::anyhow!("{e:?}"))
-            .context("running the model")?;
+        let (_slot, threads) = self.in_flight.enter(self.threads);
+        let outputs = self.run_plan(&plan, tensor, threads)?;
         let out = outputs[0]
             .to_plain_array_view::<f32>()
             .map_err(|e| anyhow::anyhow!("{e}"))?;
         let shape = out.shape().to_vec();
         let data: Vec<f32> = out.iter().copied().collect();
-        if data.iter().any(|v| !v.is_finite()) {
-            bail!("model produced non-finite values (NaN or inf)");
-        }
-        let per = data.len() / batch;
-        Ok(data
-            .chunks(per)
-            .map(|chunk| match self.card.output {
-                OutputKind::FeatureMap => BackboneOutput::FeatureMap(FeatureMap {
-                    channels: shape[1],
-                    height: shape[2],
-                    width: shape[3],
-                    data: chunk.to_vec(),
-                }),
-                OutputKind::Descriptor => BackboneOutput::Descriptor(chunk.to_vec()),
-            })
-            .collect())
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn output_shapes_are_checked_against_the_declared_kind() {
-        assert!(check_output_shape(
-            &[Some(2), Some(8), Some(3), Some(4)],
-            2,
-            OutputKind::FeatureMap
-        )
-        .is_ok());
-        let e = check_output_shape(&[Some(2), Some(8)], 2, OutputKind::FeatureMap).unwrap_err();
-        assert!(e.to_string().contains("N×C×H×W"), "{e}");
-        assert!(check_output_shape(&[Some(1), Some(8)], 2, OutputKind::Descriptor).is_err());
-        assert!(check_output_shape(&[Some(2), None], 2, OutputKind::Descriptor).is_err());
-        assert!(check_output_shape(&[Some(2), Some(0)], 2, OutputKind::Descriptor).is_err());
+        split_outputs(&shape, &data, batch, self.card.output)
     }
 }
