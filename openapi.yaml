@@ -873,6 +873,8 @@ components:
         - version
         - model
         - model_sha256
+        - runtime
+        - runtime_threads
         - input_height
         - input_width
         - aggregator
@@ -892,6 +894,24 @@ components:
           description: Backbone name.
         model_sha256:
           type: string
+        runtime:
+          type: string
+          enum: [tract, onnxruntime]
+          description: |
+            The engine that runs the backbone (`runtime` in the configuration, `VGLOC_RUNTIME`,
+            `--runtime`; `auto` resolves to onnxruntime when its library is found).
+        runtime_threads:
+          type: object
+          additionalProperties: false
+          required: [per_run, solo]
+          description: |
+            Intra-op threads of one extraction while others run (`per_run`: the cores divided
+            by `limits.max_concurrent`) and of a lone one (`solo`: all the cores).
+          properties:
+            per_run:
+              type: integer
+            solo:
+              type: integer
         input_height:
           type: integer
           description: Network input height; images are resized to it.

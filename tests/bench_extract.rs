@@ -24,10 +24,12 @@ fn tiny_model_report_is_consistent() {
         "2",
         "--min-time",
         "0.05",
+        "--runtime",
+        "tract",
         "--json",
         s(&json),
     ]);
-    assert!(out.contains("ms/batch") && out.contains("vgloc"), "{out}");
+    assert!(out.contains("ms/batch") && out.contains("tract"), "{out}");
     let r: Value = serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
     assert_eq!(r["batch"], 2);
     assert_eq!(r["threads"], 1);
@@ -44,9 +46,13 @@ fn tiny_model_report_is_consistent() {
     expect[0] = Value::from(2);
     assert_eq!(r["output_shape"].as_array().unwrap(), &expect);
     let rows = r["rows"].as_array().unwrap();
-    assert_eq!(rows.len(), 1, "no onnxruntime row unless asked");
+    assert_eq!(rows.len(), 1, "only tract with --runtime tract");
     let row = &rows[0];
-    assert_eq!(row["engine"], "vgloc");
+    assert_eq!(row["engine"], "tract");
+    assert_eq!(
+        (row["streams"].as_u64(), row["threads"].as_u64()),
+        (Some(1), Some(1))
+    );
     let f = |k: &str| row[k].as_f64().unwrap_or_else(|| panic!("{k} in {row}"));
     assert!(row["runs"].as_u64().unwrap() >= 1);
     assert!(f("ms_per_batch") > 0.0 && f("ms_per_batch_min") > 0.0);
@@ -58,7 +64,7 @@ fn tiny_model_report_is_consistent() {
     assert!((gflops - info["flops"].as_f64().unwrap() * 1e-9).abs() < 1e-9);
     assert!((f("gflops_per_s") - gflops * f("images_per_s")).abs() < 1e-6 * f("gflops_per_s"));
     assert!(r["max_abs_output"].as_f64().unwrap() > 0.0);
-    assert!(r["max_abs_diff"].is_null());
+    assert!(row["max_abs_diff"].is_null() && row["median_over_python"].is_null());
     let _ = std::fs::remove_dir_all(&dir);
 }
 
@@ -99,5 +105,51 @@ fn missing_python_gives_the_install_hint() {
     ]);
     assert!(e.contains("pip install onnxruntime numpy"), "{e}");
     assert!(!e.contains("panicked"), "{e}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// With onnxruntime's library present (VGLOC_ORT_LIB; CI installs it), `--runtime auto`
+/// times both runtimes on the same input, and `--parallel` adds the throughput layout.
+#[test]
+fn auto_times_both_runtimes_when_the_library_is_there() {
+    if vgloc::model::runtime::library::open().is_err() {
+        eprintln!("SKIP: no onnxruntime library (set VGLOC_ORT_LIB or run `vgloc runtime install onnxruntime`)");
+        return;
+    }
+    let dir = tmp("both");
+    build_tiny(&dir);
+    let json = dir.join("r.json");
+    let model = dir.join("tiny.onnx");
+    ok(&[
+        "--threads",
+        "2",
+        "bench",
+        "extract",
+        "--model",
+        s(&model),
+        "--min-time",
+        "0.05",
+        "--rounds",
+        "2",
+        "--parallel",
+        "--json",
+        s(&json),
+    ]);
+    let r: Value = serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    let rows = r["rows"].as_array().unwrap();
+    let engines: Vec<&str> = rows.iter().map(|r| r["engine"].as_str().unwrap()).collect();
+    assert_eq!(
+        engines,
+        ["tract", "onnxruntime", "tract×2", "onnxruntime×2"]
+    );
+    for row in rows {
+        assert!(row["runs"].as_u64().unwrap() >= 2, "two rounds: {row}");
+        if row["engine"] != "tract" {
+            let d = row["max_abs_diff"].as_f64().unwrap();
+            assert!(d <= 1e-4 * r["max_abs_output"].as_f64().unwrap(), "{row}");
+        }
+    }
+    assert_eq!(rows[2]["threads"], 1);
+    assert_eq!(rows[2]["streams"], 2);
     let _ = std::fs::remove_dir_all(&dir);
 }

@@ -94,8 +94,8 @@ pub struct EngineRow {
     pub gflops_per_s: Option<f64>,
     /// This row's median ÷ Python onnxruntime's median (< 1: faster), when compared.
     pub median_over_python: Option<f64>,
-    /// Largest |this − tract| over all output values (`null` for tract itself, or when
-    /// tract was not run).
+    /// Largest |this − tract| over all output values (`null` for single-stream tract, the
+    /// reference, or when tract was not run).
     pub max_abs_diff: Option<f64>,
 }
 
@@ -192,7 +192,7 @@ fn runtimes(a: &BenchExtractArgs) -> Result<Vec<RuntimeKind>> {
         RuntimeChoice::Auto => match library::open() {
             Ok(_) => vec![RuntimeKind::Tract, RuntimeKind::Onnxruntime],
             Err(e) => {
-                eprintln!("note: onnxruntime not timed: {e}");
+                eprintln!("note: using tract only, onnxruntime cannot be timed: {e}");
                 vec![RuntimeKind::Tract]
             }
         },
@@ -349,16 +349,17 @@ pub fn run(a: BenchExtractArgs) -> Result<ExtractReport> {
         .iter()
         .find(|e| e.kind.is_none())
         .map(|e| stats(&e.secs).1);
+    let is_reference = |e: &Engine| e.kind == Some(RuntimeKind::Tract) && e.streams == 1;
     let tract_output = engines
         .iter()
-        .find(|e| e.kind == Some(RuntimeKind::Tract) && e.streams == 1)
+        .find(|e| is_reference(e))
         .map(|e| e.output.clone());
     for e in &engines {
         let mut r = row(e, b, gflops);
         if e.kind.is_some() {
             r.median_over_python = python_median.map(|m| r.ms_per_batch_median / m);
         }
-        if e.kind != Some(RuntimeKind::Tract) {
+        if !is_reference(e) {
             r.max_abs_diff = tract_output.as_ref().map(|t| max_abs_diff(t, &e.output));
         }
         report.rows.push(r);

@@ -124,3 +124,36 @@ fn search_knobs_come_from_file_and_environment_and_are_bounded() {
     let e = ServerConfig::from_toml("[search]\nn_probe = 3\n").unwrap_err();
     assert!(format!("{e:#}").contains("n_probe"), "{e:#}");
 }
+
+#[test]
+fn the_runtime_comes_from_file_then_env_then_flag_and_a_typo_is_named() {
+    let cfg = ServerConfig::from_toml("db = \"a.vgdb\"\nruntime = \"tract\"\n").unwrap();
+    assert_eq!(cfg.runtime, RuntimeChoice::Tract);
+    let mut c = cfg.clone();
+    c.apply_env(&env_of(&[("VGLOC_RUNTIME", "onnxruntime")]))
+        .unwrap();
+    assert_eq!(c.runtime, RuntimeChoice::Onnxruntime);
+    c.apply_overrides(&Overrides {
+        runtime: Some(RuntimeChoice::Auto),
+        ..Default::default()
+    });
+    assert_eq!(c.runtime, RuntimeChoice::Auto);
+    let e = cfg
+        .clone()
+        .apply_env(&env_of(&[("VGLOC_RUNTIME", "torch")]))
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("VGLOC_RUNTIME") && e.contains("tract, onnxruntime or auto"),
+        "{e}"
+    );
+    let e = ServerConfig::from_toml("runtime = \"fast\"\n")
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("runtime"), "{e}");
+    // max_concurrent extractions share the cores; a lone one gets them all.
+    let mut c = cfg;
+    c.limits.max_concurrent = 2;
+    let t = c.runtime_options(8).threads;
+    assert_eq!((t.per_run, t.solo), (4, 8));
+}
