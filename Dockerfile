@@ -8,21 +8,31 @@
 # The database and the model it was built with are mounted, not baked in: /data/db.vgdb and
 # /models/model.onnx by default (VGLOC_DB, VGLOC_MODEL to change). The model's SHA-256 must
 # match the one recorded in the database. Limits: VGLOC_* variables (config/default.toml).
+# The backbone runs on onnxruntime (its library is in the image; VGLOC_RUNTIME=tract for
+# the built-in runtime); /v1/info says which.
 
-# ---- build: the same `cargo build --release` as CI
+# ---- build: the same `cargo build --release` as CI, then the onnxruntime library fetched
+# the way a user gets it (`vgloc runtime install onnxruntime`: the PyPI wheel's library)
 FROM rust:1.95-slim-bookworm AS build
+RUN apt-get update \
+    && apt-get install -y --no-install-recommends python3 python3-pip \
+    && rm -rf /var/lib/apt/lists/*
 WORKDIR /src
 COPY . .
 RUN cargo build --release --locked --bin vgloc \
     && strip target/release/vgloc
+RUN VGLOC_CACHE=/opt/vgloc-cache target/release/vgloc runtime install onnxruntime
 
 # ---- run: a slim image, a non-root user, no build tools
 FROM debian:bookworm-slim
 RUN useradd --system --uid 10001 --no-create-home --shell /usr/sbin/nologin vgloc \
     && mkdir -p /data /models /etc/vgloc
 COPY --from=build /src/target/release/vgloc /usr/local/bin/vgloc
+# The faster runtime: `runtime = "auto"` (config/default.toml) picks it up from VGLOC_ORT_LIB.
+COPY --from=build /opt/vgloc-cache/onnxruntime/libonnxruntime.so /usr/local/lib/vgloc/libonnxruntime.so
 COPY config/default.toml /etc/vgloc/config.toml
 ENV VGLOC_CONFIG=/etc/vgloc/config.toml \
+    VGLOC_ORT_LIB=/usr/local/lib/vgloc/libonnxruntime.so \
     VGLOC_BIND=0.0.0.0:8080 \
     VGLOC_DB=/data/db.vgdb \
     VGLOC_MODEL=/models/model.onnx \

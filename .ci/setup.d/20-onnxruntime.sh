@@ -1,0 +1,14 @@
+#!/usr/bin/env bash
+# The onnxruntime library for the runtime tests (tests/runtime.rs, tests/bench_extract.rs),
+# installed the way a user installs it, so that they run here instead of skipping. The
+# binary is built with the tests' profile (release), so `cargo test --release` reuses it.
+set -euo pipefail
+cd "$(dirname "$0")/../.."
+if ! python3 -m pip --version >/dev/null 2>&1; then
+    apt-get update -qq && apt-get install -y -qq python3-pip >/dev/null
+fi
+cargo build --release --bin vgloc
+lib=$(target/release/vgloc runtime install onnxruntime | tail -n 1)
+test -f "$lib"
+echo "export VGLOC_ORT_LIB=$lib" >> .ci/env
+echo "onnxruntime library: $lib"
