@@ -92,7 +92,8 @@ pub struct EngineRow {
     pub images_per_s: f64,
     /// Counted FLOPs per second, in GFLOP/s, when the model's FLOPs are known.
     pub gflops_per_s: Option<f64>,
-    /// This row's median ÷ Python onnxruntime's median (< 1: faster), when compared.
+    /// This row's median ÷ Python onnxruntime's median (< 1: faster), when compared (single
+    /// streams only: the same threads on the same input).
     pub median_over_python: Option<f64>,
     /// Largest |this − tract| over all output values (`null` for single-stream tract, the
     /// reference, or when tract was not run).
@@ -356,7 +357,7 @@ pub fn run(a: BenchExtractArgs) -> Result<ExtractReport> {
         .map(|e| e.output.clone());
     for e in &engines {
         let mut r = row(e, b, gflops);
-        if e.kind.is_some() {
+        if e.kind.is_some() && e.streams == 1 {
             r.median_over_python = python_median.map(|m| r.ms_per_batch_median / m);
         }
         if !is_reference(e) {

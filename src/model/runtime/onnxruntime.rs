@@ -89,6 +89,10 @@ impl OrtBackbone {
             .map_err(ort_err)?
             .with_inter_threads(1)
             .map_err(ort_err)?
+            // Where runs of different thread counts share the cores (a server), idle pool
+            // threads must not spin on cores another run needs.
+            .with_intra_op_spinning(self.threads.per_run == self.threads.solo)
+            .map_err(ort_err)?
             .commit_from_memory(&model.encode_to_vec())
             .map_err(ort_err)
             .with_context(|| {
