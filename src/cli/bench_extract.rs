@@ -8,16 +8,17 @@
 
 use crate::cli::index::PreprocessArgs;
 use crate::cli::runtime::RuntimeArgs;
-use crate::model::runtime::{library, RuntimeChoice, RuntimeKind, RuntimeOptions, Threads};
-use crate::model::{Backbone, BackboneOutput, ModelCard};
+use crate::model::runtime::RuntimeKind;
+use crate::model::BackboneOutput;
 use anyhow::{ensure, Context, Result};
 use clap::Args;
 use serde::Serialize;
 use std::path::PathBuf;
-use std::sync::Arc;
 use std::time::Instant;
 
+mod engines;
 mod onnxruntime;
+use engines::{load_engine, max_abs_diff, runtimes, time_streams, Engine};
 use onnxruntime::{check_python, python, python_onnxruntime};
 
 /// `vgloc bench extract` arguments (intra-op threads: the global `--threads`).
@@ -127,20 +128,6 @@ pub struct ExtractReport {
     pub max_abs_output: f64,
 }
 
-/// An engine being timed.
-struct Engine {
-    label: String,
-    version: Option<String>,
-    kind: Option<RuntimeKind>,
-    backbone: Option<Arc<dyn Backbone>>,
-    streams: usize,
-    threads: usize,
-    setup: (f64, f64, f64),
-    secs: Vec<f64>,
-    wall_s: f64,
-    output: Vec<f32>,
-}
-
 /// Per-run seconds → (mean, median, min), in milliseconds.
 fn stats(secs: &[f64]) -> (f64, f64, f64) {
     let mut v: Vec<f64> = secs.iter().map(|s| s * 1e3).collect();
@@ -183,71 +170,6 @@ fn row(e: &Engine, batch: usize, gflops: Option<f64>) -> EngineRow {
 fn input_batch(len: usize, seed: u64) -> Vec<f32> {
     let mut rng = crate::rng::Rng::new(seed);
     (0..len).map(|_| rng.normal()).collect()
-}
-
-/// The vgloc runtimes `--runtime` asks to time.
-fn runtimes(a: &BenchExtractArgs) -> Result<Vec<RuntimeKind>> {
-    Ok(match a.runtime.given()?.unwrap_or_default() {
-        RuntimeChoice::Tract => vec![RuntimeKind::Tract],
-        RuntimeChoice::Onnxruntime => vec![RuntimeKind::Onnxruntime],
-        RuntimeChoice::Auto => match library::open() {
-            Ok(_) => vec![RuntimeKind::Tract, RuntimeKind::Onnxruntime],
-            Err(e) => {
-                eprintln!("note: using tract only, onnxruntime cannot be timed: {e}");
-                vec![RuntimeKind::Tract]
-            }
-        },
-    })
-}
-
-/// Loads `card`'s model on `kind` with `threads` per run and runs it once.
-fn load_engine(
-    a: &BenchExtractArgs,
-    card: &ModelCard,
-    kind: RuntimeKind,
-    (streams, threads): (usize, usize),
-    input: &[f32],
-) -> Result<Engine> {
-    let choice = match kind {
-        RuntimeKind::Tract => RuntimeChoice::Tract,
-        RuntimeKind::Onnxruntime => RuntimeChoice::Onnxruntime,
-    };
-    let opts = RuntimeOptions {
-        choice,
-        threads: Threads::fixed(threads),
-    };
-    let b = a.batch;
-    // Set-up, not per-image time: parse + checks + plan(s), then one untimed run.
-    let t = Instant::now();
-    let backbone = crate::model::runtime::load(&a.model, card.clone(), &opts)?;
-    let load_s = t.elapsed().as_secs_f64();
-    let t = Instant::now();
-    backbone.warm_up(b)?;
-    let compile_s = t.elapsed().as_secs_f64();
-    let t = Instant::now();
-    let first = backbone.run(input, b)?;
-    let warmup_ms = t.elapsed().as_secs_f64() * 1e3;
-    let version = match kind {
-        RuntimeKind::Tract => "tract-onnx 0.23".to_string(),
-        RuntimeKind::Onnxruntime => format!("onnxruntime {}", library::open()?.version),
-    };
-    let label = if streams > 1 {
-        format!("{}×{streams}", kind.name())
-    } else {
-        kind.name().to_string()
-    };
-    Ok(Engine {
-        label,
-        version: Some(version),
-        kind: Some(kind),
-        backbone: Some(backbone),
-        streams,
-        threads,
-        setup: (load_s, compile_s, warmup_ms),
-        secs: Vec::new(),
-        wall_s: 0.0,
-        output: flatten(&first, b).1,
-    })
 }
 
 /// Runs `vgloc bench extract` and returns the report.
@@ -373,55 +295,8 @@ pub fn run(a: BenchExtractArgs) -> Result<ExtractReport> {
     Ok(report)
 }
 
-fn max_abs_diff(a: &[f32], b: &[f32]) -> f64 {
-    if a.len() != b.len() {
-        return f64::INFINITY;
-    }
-    a.iter()
-        .zip(b)
-        .fold(0f64, |m, (x, y)| m.max((x - y).abs() as f64))
-}
-
-/// Runs `f` on `streams` threads at once until `min_time` seconds have passed (each at
-/// least once); the seconds of every run.
-fn time_streams(
-    min_time: f64,
-    streams: usize,
-    f: impl Fn() -> Result<()> + Sync,
-) -> Result<Vec<f64>> {
-    if streams <= 1 {
-        return time_runs(min_time, f);
-    }
-    std::thread::scope(|s| {
-        let handles: Vec<_> = (0..streams)
-            .map(|_| s.spawn(|| time_runs(min_time, &f)))
-            .collect();
-        let mut all = Vec::new();
-        for h in handles {
-            all.extend(
-                h.join()
-                    .map_err(|_| anyhow::anyhow!("a timing thread panicked"))??,
-            );
-        }
-        Ok(all)
-    })
-}
-
-/// Runs `f` until `min_time` seconds have passed (at least once); seconds of each run.
-fn time_runs(min_time: f64, f: impl Fn() -> Result<()>) -> Result<Vec<f64>> {
-    let (start, mut secs) = (Instant::now(), Vec::new());
-    loop {
-        let t = Instant::now();
-        f()?;
-        secs.push(t.elapsed().as_secs_f64());
-        if start.elapsed().as_secs_f64() >= min_time {
-            return Ok(secs);
-        }
-    }
-}
-
 /// The batch's outputs as one tensor: its shape and row-major values.
-fn flatten(outs: &[BackboneOutput], batch: usize) -> (Vec<usize>, Vec<f32>) {
+pub(super) fn flatten(outs: &[BackboneOutput], batch: usize) -> (Vec<usize>, Vec<f32>) {
     let mut shape = vec![batch];
     let mut data = Vec::new();
     for o in outs {
