@@ -565,6 +565,186 @@ paths:
           $ref: "#/components/responses/Internal"
         "503":
           $ref: "#/components/responses/NotReady"
+  /:
+    get:
+      operationId: page
+      summary: The web page
+      description: |
+        One HTML page, embedded in the binary with its scripts, styles and the vendored
+        Leaflet map library (`/ui/{asset}`): nothing is fetched from the internet. Drop a
+        photo (a sequence database: frames) to localize it with `POST /localize` (or
+        `POST /localize-seq`); the page shows the candidates with their thumbnails
+        (`GET /v1/images/{id}`, when `[ui] serve_images` is on), the estimate, the
+        timings and a map of `GET /v1/positions`, in UTM metres or on `[ui] tile_url`
+        tiles. Served with a Content-Security-Policy that allows only this server (and the
+        tile origin).
+      responses:
+        "200":
+          description: The page.
+          content:
+            text/html:
+              schema:
+                type: string
+  /ui/{asset}:
+    get:
+      operationId: asset
+      summary: A file of the page
+      parameters:
+        - name: asset
+          in: path
+          required: true
+          schema:
+            type: string
+            enum: [app.js, geo.js, app.css, leaflet.js, leaflet.css, LICENSE-leaflet.txt]
+      responses:
+        "200":
+          description: The file (JavaScript, CSS, or Leaflet's BSD-2-Clause licence).
+          content:
+            text/javascript:
+              schema:
+                type: string
+            text/css:
+              schema:
+                type: string
+            text/plain:
+              schema:
+                type: string
+        "404":
+          description: "`not_found`: no such asset; the message lists them."
+          content:
+            application/json:
+              schema:
+                $ref: "#/components/schemas/Error"
+  /v1/ui:
+    get:
+      operationId: uiInfo
+      summary: What the page may show
+      description: The `[ui]` settings (no secret is among them) and the test methods.
+      responses:
+        "200":
+          description: The settings.
+          content:
+            application/json:
+              schema:
+                $ref: "#/components/schemas/UiInfo"
+  /v1/positions:
+    get:
+      operationId: positions
+      summary: Every database position, for the map
+      description: |
+        The UTM position of every database row (a sequence database: each sequence's
+        centre frame), in row order, live (rows added with `POST /v1/images` included).
+        At most 200000 positions: a larger database lists every `stride`-th row.
+      responses:
+        "200":
+          description: The positions.
+          content:
+            application/json:
+              schema:
+                $ref: "#/components/schemas/Positions"
+        "503":
+          $ref: "#/components/responses/NotReady"
+  /v1/images/{id}:
+    get:
+      operationId: databaseImage
+      summary: The image of a database row (or a thumbnail)
+      description: |
+        Off unless `[ui] serve_images = true` (`VGLOC_UI_SERVE_IMAGES=true`): 403
+        `images_disabled`. Answers the file the database recorded for row `id` (a sequence
+        database: the row's centre frame) as it is on disk, or with `max_side` a JPEG
+        thumbnail whose longer side is at most `max_side` pixels (never enlarged). A
+        relative recorded path is read from the server's working directory, else from the
+        database file's folder. Only rows of the loaded database are served: `id` must be
+        a row number in decimal digits, so `..`, absolute paths, signs and anything else
+        answer 404 `image_not_found`, as do rows out of range and rows whose file is
+        missing or not a JPEG, PNG or WebP image. Decoding for a thumbnail obeys
+        `limits.max_image_pixels` and takes an admission slot (429 when all are busy).
+      parameters:
+        - name: id
+          in: path
+          required: true
+          description: A database row, 0 to `database_images` − 1 (candidates' `id`).
+          schema:
+            type: string
+            pattern: "^[0-9]+$"
+        - name: max_side
+          in: query
+          required: false
+          description: Longest side of a thumbnail, 1 to 1024 (`max_thumbnail_side` of `/v1/ui`); otherwise 400 `invalid_parameter`.
+          schema:
+            type: integer
+            minimum: 1
+            maximum: 1024
+      responses:
+        "200":
+          description: The image (thumbnails are always JPEG).
+          headers:
+            Cache-Control:
+              description: "`private, max-age=300`."
+              schema:
+                type: string
+          content:
+            image/jpeg:
+              schema:
+                type: string
+                format: binary
+            image/png:
+              schema:
+                type: string
+                format: binary
+            image/webp:
+              schema:
+                type: string
+                format: binary
+        "400":
+          description: |
+            `invalid_parameter` (`max_side` out of range, given twice), `unknown_parameter`
+            (any other query parameter) or `bad_request` (a path that is not valid UTF-8).
+          content:
+            application/json:
+              schema:
+                $ref: "#/components/schemas/Error"
+        "403":
+          description: "`images_disabled`: `[ui] serve_images` is off (the default)."
+          content:
+            application/json:
+              schema:
+                $ref: "#/components/schemas/Error"
+        "404":
+          description: |
+            `image_not_found`: `id` is not a row of the loaded database, or the row's file
+            cannot be read or is not a JPEG, PNG or WebP image.
+          content:
+            application/json:
+              schema:
+                $ref: "#/components/schemas/Error"
+        "413":
+          description: "`image_too_large`: the row's image exceeds `limits.max_image_pixels` (thumbnails only)."
+          content:
+            application/json:
+              schema:
+                $ref: "#/components/schemas/Error"
+        "422":
+          description: "`corrupt_image`: the row's file cannot be decoded (thumbnails only)."
+          content:
+            application/json:
+              schema:
+                $ref: "#/components/schemas/Error"
+        "429":
+          description: "`overloaded`: every request slot is busy; retry later."
+          headers:
+            Retry-After:
+              description: Seconds to wait.
+              schema:
+                type: integer
+          content:
+            application/json:
+              schema:
+                $ref: "#/components/schemas/Error"
+        "500":
+          $ref: "#/components/responses/Internal"
+        "503":
+          $ref: "#/components/responses/NotReady"
 components:
   parameters:
     nprobe:
@@ -671,7 +851,9 @@ components:
                 - body_read_error
                 - corrupt_image
                 - empty_body
+                - image_not_found
                 - image_too_large
+                - images_disabled
                 - internal
                 - invalid_field
                 - invalid_parameter
@@ -699,6 +881,49 @@ components:
             message:
               type: string
               description: What went wrong and, where possible, how to fix it.
+    UiInfo:
+      type: object
+      additionalProperties: false
+      required: [serve_images, max_thumbnail_side, tile_url, tile_attribution, test_methods]
+      properties:
+        serve_images:
+          type: boolean
+          description: Whether `GET /v1/images/{id}` answers (`[ui] serve_images`).
+        max_thumbnail_side:
+          type: integer
+          description: Largest `max_side` of `GET /v1/images/{id}`.
+        tile_url:
+          type: [string, "null"]
+          description: Map tile URL template (`{z}`, `{x}`, `{y}`); null for UTM metres.
+        tile_attribution:
+          type: [string, "null"]
+        test_methods:
+          type: array
+          items:
+            type: string
+    Positions:
+      type: object
+      additionalProperties: false
+      required: [total, stride, utm_zone, east, north]
+      properties:
+        total:
+          type: integer
+          description: Rows in the database.
+        stride:
+          type: integer
+          description: Every `stride`-th row is listed (1 up to 200000 rows).
+        utm_zone:
+          type: [string, "null"]
+          description: The database's UTM zone such as `33T`; null when its names have none.
+        east:
+          type: array
+          items:
+            type: number
+          description: UTM eastings in metres, row `i × stride` at index `i`.
+        north:
+          type: array
+          items:
+            type: number
     Status:
       type: object
       additionalProperties: false

@@ -140,12 +140,14 @@ fn openapi_documents_every_route_and_only_those() {
         })
         .sum();
     assert_eq!(documented, vgloc::server::ROUTES.len());
-    // ROUTES is the router's list: each answers (neither 404 nor 405).
+    // ROUTES is the router's list: each answers (neither 404 nor 405), its path
+    // parameters filled with values that exist.
     let addr = main_server();
     for (method, path) in vgloc::server::ROUTES {
+        let url = path.replace("{asset}", "app.js").replace("{id}", "0");
         let r = match method {
-            "get" => get(addr, path),
-            _ => post(addr, path, Some("image/jpeg"), b""),
+            "get" => get(addr, &url),
+            _ => post(addr, &url, Some("image/jpeg"), b""),
         };
         assert!(
             ![404, 405].contains(&r.status),

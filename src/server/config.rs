@@ -27,6 +27,8 @@ pub struct ServerConfig {
     pub admin: Admin,
     /// Search knobs of approximate indexes: defaults and the most a request may ask for.
     pub search: Search,
+    /// The web page: map tiles and whether database images are served.
+    pub ui: super::ui::UiConfig,
 }
 
 /// `nprobe` (IVF, IMI) and `ef_search` (HNSW) of the served database; a request may set
@@ -169,6 +171,7 @@ impl Default for ServerConfig {
             logging: Logging::default(),
             admin: Admin::default(),
             search: Search::default(),
+            ui: Default::default(),
         }
     }
 }
@@ -264,6 +267,13 @@ impl ServerConfig {
         env_value(env, "VGLOC_EF_SEARCH", &mut q.ef_search)?;
         env_value(env, "VGLOC_MAX_NPROBE", &mut q.max_nprobe)?;
         env_value(env, "VGLOC_MAX_EF_SEARCH", &mut q.max_ef_search)?;
+        env_value(env, "VGLOC_UI_SERVE_IMAGES", &mut self.ui.serve_images)?;
+        if let Some(v) = env("VGLOC_UI_TILE_URL") {
+            self.ui.tile_url = Some(v).filter(|v| !v.is_empty());
+        }
+        if let Some(v) = env("VGLOC_UI_TILE_ATTRIBUTION") {
+            self.ui.tile_attribution = Some(v);
+        }
         if let Some(v) = env("VGLOC_LOG_FORMAT") {
             self.logging.format = match v.trim() {
                 "human" => LogFormat::Human,
@@ -369,6 +379,7 @@ impl ServerConfig {
                 l.default_k
             );
         }
+        self.ui.validate()?;
         let q = &self.search;
         for (key, v, max, max_key) in [
             ("nprobe", q.nprobe, q.max_nprobe, "max_nprobe"),

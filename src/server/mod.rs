@@ -11,6 +11,8 @@
 //! - [`params`]: query strings (`k`, `test_method`, `majority_weight`).
 //! - [`admin`]: `POST /v1/images` and `POST /v1/snapshot`, behind a bearer token;
 //!   [`upload`] reads their form, [`updates`] changes and saves the database.
+//! - [`ui`]: the web page (`GET /`), its map data and, behind `[ui] serve_images`, the
+//!   database images (`GET /v1/images/{id}`).
 //!
 //! The listener is bound before the model and database load, so `/healthz` answers at once
 //! and `/readyz` (and `/localize`) answer 503 until loading finishes.
@@ -25,6 +27,7 @@ pub mod params;
 pub mod seq;
 pub mod seq_route;
 pub mod service;
+pub mod ui;
 pub mod updates;
 pub mod upload;
 
@@ -137,7 +140,7 @@ impl AppState {
 }
 
 /// Every route of the service (documented in `openapi.yaml`).
-pub const ROUTES: [(&str, &str); 8] = [
+pub const ROUTES: [(&str, &str); 13] = [
     ("post", "/localize"),
     ("post", "/localize-seq"),
     ("get", "/healthz"),
@@ -146,6 +149,11 @@ pub const ROUTES: [(&str, &str); 8] = [
     ("get", "/v1/info"),
     ("post", "/v1/images"),
     ("post", "/v1/snapshot"),
+    ("get", "/"),
+    ("get", "/ui/{asset}"),
+    ("get", "/v1/ui"),
+    ("get", "/v1/positions"),
+    ("get", "/v1/images/{id}"),
 ];
 
 /// The router: routes, then the layers every route shares (metrics and JSON errors).
@@ -160,6 +168,11 @@ pub fn router(state: AppState) -> Router {
         .route("/v1/info", get(handlers::info))
         .route("/v1/images", post(admin::add_image))
         .route("/v1/snapshot", post(admin::snapshot))
+        .route("/", get(ui::index))
+        .route("/ui/{asset}", get(ui::asset))
+        .route("/v1/ui", get(ui::ui_info))
+        .route("/v1/positions", get(ui::positions))
+        .route("/v1/images/{id}", get(ui::images::image))
         .fallback(handlers::not_found)
         // Extractors such as Multipart apply this limit; `read_image` enforces the same one.
         .layer(DefaultBodyLimit::max(max_body))

@@ -42,7 +42,7 @@ fn knob(key: &str, value: &str, max: usize) -> Result<usize, ApiError> {
 }
 
 /// The `key=value` pairs of `query` (a key without `=` has an empty value).
-fn pairs(query: Option<&str>) -> impl Iterator<Item = (&str, &str)> {
+pub(super) fn pairs(query: Option<&str>) -> impl Iterator<Item = (&str, &str)> {
     query
         .unwrap_or("")
         .split('&')
@@ -51,11 +51,12 @@ fn pairs(query: Option<&str>) -> impl Iterator<Item = (&str, &str)> {
 }
 
 /// At most 40 characters of client text, for messages.
-fn shown(s: &str) -> String {
+pub(super) fn shown(s: &str) -> String {
     s.chars().take(40).collect()
 }
 
-fn unknown(key: &str, known: &str) -> ApiError {
+/// 400 `unknown_parameter` for `key`; `known` lists the route's parameters.
+pub(super) fn unknown(key: &str, known: &str) -> ApiError {
     ApiError::new(
         StatusCode::BAD_REQUEST,
         "unknown_parameter",
@@ -63,7 +64,8 @@ fn unknown(key: &str, known: &str) -> ApiError {
     )
 }
 
-fn once<T>(slot: &Option<T>, key: &str) -> Result<(), ApiError> {
+/// 400 when `key` was already given (`slot` is set).
+pub(super) fn once<T>(slot: &Option<T>, key: &str) -> Result<(), ApiError> {
     if slot.is_some() {
         return Err(ApiError::bad_param(format!(
             "{key} is given more than once"
