@@ -299,7 +299,7 @@ function select(rank, pan) {
   const li = document.querySelector(`.cand[data-rank="${rank}"]`);
   if (pan && li) li.scrollIntoView({ block: 'nearest' });
   const m = state.markers.get(rank);
-  if (pan && m) state.map.panTo(m.getLatLng());
+  if (pan && m && !state.map.getBounds().contains(m.getLatLng())) state.map.panTo(m.getLatLng());
 }
 
 // ------------------------------------------------------------------ the map
@@ -371,7 +371,7 @@ function drawAnswer(answer, truth) {
   for (const c of [...answer.candidates].reverse()) {
     if (c.frames && c.frames.length > 1) {
       L.polyline(c.frames.map((f) => P(f.utm_east, f.utm_north)), {
-        color: '#2563eb', weight: 2, opacity: 0.5, interactive: false,
+        color: '#2563eb', weight: 2, opacity: 0.5, interactive: false, className: 'seq-frames',
       }).addTo(layer);
     }
     const p = P(c.utm_east, c.utm_north);
@@ -393,9 +393,9 @@ function drawAnswer(answer, truth) {
       bounds.push(t);
       const err = Math.hypot(answer.estimate.utm_east - truth.east, answer.estimate.utm_north - truth.north);
       L.polyline([p, t], { color: '#16a34a', weight: 2, dashArray: '5 5' })
-        .bindTooltip(`error ${fmt(err)} m`, { permanent: true, direction: 'center' })
+        .bindTooltip(`error ${fmt(err)} m`, { permanent: true, direction: 'top', offset: [0, -12] })
         .addTo(layer);
-      L.marker(t, { icon: L.divIcon({ className: 'truth-icon', iconSize: [14, 14] }), title: 'true position' })
+      L.marker(t, { icon: L.divIcon({ className: 'truth-icon', html: '<span></span>', iconSize: [14, 14] }), title: 'true position' })
         .addTo(layer);
     }
   }

@@ -1,0 +1,68 @@
+#!/usr/bin/env bash
+# The web page in a real browser: Debian's chromium, driven by playwright-core
+# (tests/browser/page.mjs), against two real `vgloc serve` on 127.0.0.1 (a single-image
+# database with [ui] serve_images on, a cat sequence database with it off). Builds nothing:
+# it uses target/release/vgloc from `cargo test --release`. Writes docs/ui-single.png and
+# docs/ui-sequence.png (shown in the README).
+set -euo pipefail
+cd "$(dirname "$0")/../.."
+VGLOC=$PWD/target/release/vgloc
+[ -x "$VGLOC" ] || { echo "no $VGLOC: run cargo test --release (or cargo build --release) first"; exit 1; }
+
+need=()
+command -v chromium >/dev/null || need+=(chromium)
+command -v node >/dev/null || need+=(nodejs)
+command -v npm >/dev/null || need+=(npm)
+command -v curl >/dev/null || need+=(curl)
+if [ ${#need[@]} -gt 0 ]; then
+    sudo=""; [ "$(id -u)" = 0 ] || sudo=sudo
+    $sudo apt-get update -qq
+    DEBIAN_FRONTEND=noninteractive $sudo apt-get install -y -qq --no-install-recommends "${need[@]}" >/dev/null
+fi
+chromium --version 2>/dev/null
+(cd tests/browser && npm ci --no-audit --no-fund --loglevel=error)
+
+work=$(mktemp -d)
+pids=()
+cleanup() {
+    for p in "${pids[@]}"; do kill "$p" 2>/dev/null || true; done
+    for p in "${pids[@]}"; do wait "$p" 2>/dev/null || true; done
+    rm -rf "$work"
+}
+trap cleanup EXIT
+
+export VGLOC_LOG=warn
+"$VGLOC" synth --out "$work/city" --places 30 --size 192 256 --seed 7 >/dev/null
+"$VGLOC" models build tiny --out "$work/models" >/dev/null
+"$VGLOC" index --model "$work/models/tiny.onnx" --aggregator gem --resize 96 128 \
+    --database "$work/city" --out "$work/city.vgdb" >/dev/null
+"$VGLOC" index --model "$work/models/tiny.onnx" --aggregator gem --resize 96 128 \
+    --database "$work/city" --out "$work/city-cat.vgdb" \
+    --seq-len 3 --seq-order-field 7 --seq-max-gap 40 --seq-aggregator cat >/dev/null
+
+# Starts `vgloc serve` on a free port with the extra environment "$@"; sets $url.
+serve() {
+    local log
+    log=$(mktemp "$work/serve-XXXX.log")
+    env "$@" "$VGLOC" serve --bind 127.0.0.1:0 >"$log" 2>&1 &
+    pids+=($!)
+    for _ in $(seq 300); do
+        url=$(sed -n 's/^listening on //p' "$log")
+        [ -n "$url" ] && curl -sf "$url/readyz" >/dev/null && return 0
+        sleep 0.1
+    done
+    cat "$log"; return 1
+}
+
+queries=$work/city/images/test/queries
+query=$(ls "$queries" | head -n 1)
+mapfile -t frames < <(ls "$queries" | grep -E '@p000[123]q0@' | sort -t@ -k8)
+
+serve VGLOC_DB="$work/city.vgdb" VGLOC_UI_SERVE_IMAGES=true
+node tests/browser/page.mjs single "$url/" "$queries/$query" docs/ui-single.png
+serve VGLOC_DB="$work/city-cat.vgdb"
+node tests/browser/page.mjs sequence "$url/" "${frames[@]/#/$queries/}" docs/ui-sequence.png
+# Tiles: the browser answers http://127.0.0.1:9/tiles/... itself (nothing leaves the machine).
+serve VGLOC_DB="$work/city.vgdb" VGLOC_UI_TILE_URL='http://127.0.0.1:9/tiles/{z}/{x}/{y}.png' \
+    VGLOC_UI_TILE_ATTRIBUTION='test tiles'
+node tests/browser/page.mjs tiles "$url/" "$queries/$query" "$work/ui-tiles.png"
