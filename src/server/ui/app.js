@@ -13,6 +13,7 @@ const state = {
   map: null,
   toLatLng: null, // (east, north) -> L.LatLng
   maxFitZoom: 4, // closest zoom a fitBounds may choose
+  dots: null, // the database positions (PointsRenderer)
   answerLayer: null,
   markers: new Map(), // rank -> L.Marker
   selected: null,
@@ -325,23 +326,77 @@ function setUpMap(positions, ui) {
   }
   L.control.scale({ imperial: false }).addTo(map);
   state.map = map;
-  // Thousands of points: one canvas, no per-point DOM, no events.
-  const renderer = L.canvas({ padding: 0.3 });
-  const dbLayer = L.layerGroup();
-  const pts = [];
-  for (let i = 0; i < positions.east.length; i++) {
-    const p = state.toLatLng(positions.east[i], positions.north[i]);
-    pts.push(p);
-    L.circleMarker(p, {
-      renderer, radius: 2.5, stroke: false, fillColor: '#8a94a6', fillOpacity: 0.7, interactive: false,
-    }).addTo(dbLayer);
-  }
-  dbLayer.addTo(map);
-  document.body.dataset.dbPoints = String(pts.length);
+  const pts = positions.east.map((e, i) => state.toLatLng(e, positions.north[i]));
   if (pts.length > 0) map.fitBounds(L.latLngBounds(pts), { padding: [30, 30], maxZoom: state.maxFitZoom - 1 });
   else map.setView([0, 0], 0);
+  const dots = new PointsRenderer({ padding: 0.3 });
+  dots.setPoints(pts);
+  map.addLayer(dots); // after the view is set: a renderer needs one
+  state.dots = dots;
+  document.body.dataset.dbPoints = String(pts.length);
   state.answerLayer = L.layerGroup().addTo(map);
 }
+
+// The database positions, up to hundreds of thousands of dots, written straight into the
+// pixels of one canvas: vector arcs (or Leaflet's circle markers, an object each) take
+// seconds per zoom step at 200 000 points, because the browser rasterizes every arc. It
+// extends Leaflet 1.9.4's L.Canvas renderer, which moves, resizes and animates the canvas
+// and calls `_draw` after each move; that hook is private, which is safe only because
+// Leaflet is vendored and pinned. The canvas holds nothing else (putImageData replaces it).
+const PointsRenderer = L.Canvas.extend({
+  setPoints(latlngs) {
+    this._latlngs = latlngs;
+    this._projected = null;
+    if (this._map) this._redraw();
+  },
+
+  _draw() {
+    const map = this._map;
+    if (!map || !this._latlngs || this._latlngs.length === 0) return;
+    if (!this._projected || this._projectedFor !== map) {
+      // Pixels at zoom 0 once; every zoom is a scale of them (both CRSs are linear there).
+      this._projected = new Float64Array(2 * this._latlngs.length);
+      this._latlngs.forEach((ll, i) => {
+        const p = map.project(ll, 0);
+        this._projected[2 * i] = p.x;
+        this._projected[2 * i + 1] = p.y;
+      });
+      this._projectedFor = map;
+    }
+    const canvas = this._container;
+    const [w, h] = [canvas.width, canvas.height];
+    const b = this._bounds;
+    const m = w / Math.max(1, b.getSize().x); // device pixels per CSS pixel
+    const scale = map.getZoomScale(map.getZoom(), 0) * m;
+    const ox = (map.getPixelOrigin().x + b.min.x) * m;
+    const oy = (map.getPixelOrigin().y + b.min.y) * m;
+    const img = this._ctx.createImageData(w, h);
+    const px = new Uint32Array(img.data.buffer);
+    const colour = ((0xc0 << 24) | (0xa6 << 16) | (0x94 << 8) | 0x8a) >>> 0; // #8a94a6, RGBA little-endian
+    const r = Math.max(1, Math.round(2.5 * m));
+    const disc = [];
+    for (let dy = -r; dy <= r; dy++) {
+      for (let dx = -r; dx <= r; dx++) if (dx * dx + dy * dy <= r * r + r) disc.push(dy * w + dx, dx, dy);
+    }
+    const xy = this._projected;
+    for (let i = 0; i < xy.length; i += 2) {
+      const cx = Math.round(xy[i] * scale - ox);
+      const cy = Math.round(xy[i + 1] * scale - oy);
+      if (cx < -r || cy < -r || cx >= w + r || cy >= h + r) continue;
+      const at = cy * w + cx;
+      const inside = cx >= r && cy >= r && cx < w - r && cy < h - r;
+      for (let j = 0; j < disc.length; j += 3) {
+        if (inside) px[at + disc[j]] = colour;
+        else {
+          const x = cx + disc[j + 1];
+          const y = cy + disc[j + 2];
+          if (x >= 0 && y >= 0 && x < w && y < h) px[y * w + x] = colour;
+        }
+      }
+    }
+    this._ctx.putImageData(img, 0, 0);
+  },
+});
 
 // The cursor's UTM position, for the metric map.
 function addReadout(map, e0, n0) {
