@@ -109,10 +109,41 @@ try {
   check(bad.status >= 400 && shown === `${bad.status} ${bad.body.error.code}: ${bad.body.error.message}`,
     `the error reads as the API's: "${shown}"`);
 
-  // The real query.
+  // A knob out of range: the API's words again (the page does not second-guess it).
+  const tooMany = info.limits.max_k + 1;
+  await page.fill('#k', String(tooMany));
+  // (Refused before the body is read, so node asks without one: the server closes early.)
+  const badKReply = await fetch(`${origin}${seq ? '/localize-seq' : '/localize'}?k=${tooMany}`, { method: 'POST' });
+  const badK = { status: badKReply.status, body: await badKReply.json() };
+  expectHttpError = true;
+  await page.click('#go');
+  await page.waitForFunction((m) => document.querySelector('#error').textContent.includes(m), badK.body.error.message);
+  expectHttpError = false;
+  check(await page.textContent('#error') === `400 ${badK.body.error.code}: ${badK.body.error.message}`,
+    `k=${tooMany} shows the API's "${badK.body.error.message}"`);
+
+  // The real query: picked (single) or dropped onto the page (sequence).
   const k = 5;
   await page.fill('#k', String(k));
-  await page.setInputFiles('#files', files);
+  if (seq) {
+    const drop = await page.evaluateHandle((list) => {
+      const dt = new DataTransfer();
+      for (const [name, b64] of list) {
+        const bytes = Uint8Array.from(atob(b64), (c) => c.charCodeAt(0));
+        dt.items.add(new File([bytes], name, { type: 'image/jpeg' }));
+      }
+      return dt;
+    }, [...files].reverse().map((f) => [basename(f), readFileSync(f).toString('base64')]));
+    await page.dispatchEvent('#drop', 'drop', { dataTransfer: drop });
+    const order = await page.$$eval('#previews figcaption', (c) => c.map((x) => x.textContent));
+    check(order.every((t, i) => t === `${i + 1}. ${basename(files[i])}`), 'dropped frames are sent in file-name order');
+    await page.selectOption('#frame-order', 'given');
+    const given = await page.$$eval('#previews figcaption', (c) => c.map((x) => x.textContent));
+    check(given[0] === `1. ${basename(files[files.length - 1])}`, 'or in the order they were dropped');
+    await page.selectOption('#frame-order', 'name');
+  } else {
+    await page.setInputFiles('#files', files);
+  }
   check(await page.$$eval('#previews img', (i) => i.length) === files.length, `${files.length} query preview(s)`);
   const params = seq ? `k=${k}` : `k=${k}&test_method=hard_resize`;
   const want = await api(`${seq ? '/localize-seq' : '/localize'}?${params}`, files, seq ? 'frame' : 'image');
@@ -180,6 +211,7 @@ try {
   check(await page.getAttribute('.cand.selected', 'data-rank') === '2', 'map click selects rank 2 in the list');
   check(await page.textContent('.rank-icon.selected') === '2', 'map click selects rank 2 on the map');
   await page.click('.cand[data-rank="1"]');
+  await page.evaluate(() => document.querySelector('#query-panel').scrollTo(0, 0));
   await page.waitForTimeout(400); // let the pan settle before the picture
   await page.screenshot({ path: shot });
   console.log(`screenshot ${shot}`);

@@ -9,7 +9,8 @@ const RECALL_RADIUS_M = 25; // the thesis's "correct within 25 m"
 const state = {
   info: null, // GET /v1/info
   ui: null, // GET /v1/ui
-  files: [], // chosen File objects, in the order they are sent
+  picked: [], // File objects as picked or dropped
+  files: [], // the ones sent, in the order they are sent
   map: null,
   toLatLng: null, // (east, north) -> L.LatLng
   maxFitZoom: 4, // closest zoom a fitBounds may choose
@@ -97,27 +98,30 @@ function describeDatabase(info, positions) {
 
 function setUpForm(info, ui) {
   const seq = Boolean(info.sequence);
+  // No `max` on the inputs: a value out of range gets the API's own message.
   const k = $('#k');
-  k.max = info.limits.max_k;
-  k.value = Math.min(info.limits.default_k, info.limits.max_k);
+  k.value = info.limits.default_k;
+  k.title = `1 to ${info.limits.max_k} (limits.max_k)`;
   const methods = $('#test-method');
   for (const m of seq ? ['hard_resize'] : ui.test_methods) methods.append(el('option', '', m));
   methods.disabled = seq;
   const idx = info.index_type;
   if (/IVF|IMI/.test(idx)) {
     $('#nprobe-label').hidden = false;
-    Object.assign($('#nprobe'), { value: info.search.nprobe, max: info.search.max_nprobe });
+    Object.assign($('#nprobe'), { value: info.search.nprobe, title: `1 to ${info.search.max_nprobe}` });
   }
   if (/HNSW/.test(idx)) {
     $('#ef-label').hidden = false;
-    Object.assign($('#ef-search'), { value: info.search.ef_search, max: info.search.max_ef_search });
+    Object.assign($('#ef-search'), { value: info.search.ef_search, title: `1 to ${info.search.max_ef_search}` });
   }
   const input = $('#files');
   if (seq) {
     input.multiple = true;
     $('#drop-text').textContent = `Drop frames here (${info.sequence.query_frames}), or click to pick them`;
+    $('#order-label').hidden = false;
+    $('#frame-order').addEventListener('change', () => chooseFiles(state.picked));
     $('#route-note').textContent =
-      `Frames go to POST /localize-seq in file-name order (at most ${info.limits.max_seq_frames}).`;
+      `Frames go to POST /localize-seq in the order shown (at most ${info.limits.max_seq_frames}).`;
   } else {
     $('#route-note').textContent = 'The photo goes to POST /localize.';
   }
@@ -140,11 +144,12 @@ function setUpForm(info, ui) {
 }
 
 function chooseFiles(list) {
-  let files = Array.from(list || []);
+  state.picked = Array.from(list || []);
+  let files = [...state.picked];
   const seq = Boolean(state.info.sequence);
-  if (seq) {
+  if (seq && $('#frame-order').value === 'name') {
     files.sort((a, b) => a.name.localeCompare(b.name, undefined, { numeric: true }));
-  } else if (files.length > 1) {
+  } else if (!seq && files.length > 1) {
     files = files.slice(0, 1);
   }
   state.files = files;
@@ -261,6 +266,7 @@ function showTimings(t) {
 function candidateItem(c, truth) {
   const li = el('li', 'cand');
   li.dataset.rank = c.rank;
+  li.tabIndex = 0;
   li.append(el('span', 'rank', String(c.rank)));
   const path = c.path !== undefined ? c.path : c.centre_path;
   if (state.ui.serve_images) {
@@ -283,6 +289,12 @@ function candidateItem(c, truth) {
   }
   li.append(meta);
   li.addEventListener('click', () => select(c.rank, true));
+  li.addEventListener('keydown', (e) => {
+    if (e.key === 'Enter' || e.key === ' ') {
+      e.preventDefault();
+      select(c.rank, true);
+    }
+  });
   return li;
 }
 
