@@ -207,14 +207,29 @@ try {
   await page.click('.cand[data-rank="3"]');
   check(await page.getAttribute('.cand.selected', 'data-rank') === '3', 'list click selects rank 3 in the list');
   check(await page.textContent('.rank-icon.selected') === '3', 'list click selects rank 3 on the map');
-  await page.click('.rank-icon[data-rank="2"]', { force: true });
+  // Close candidates overlap at the answer's zoom (corridor rows are 10 m apart): zoom in on
+  // rank 2 as a person would, click it, and come back.
+  const view = await page.evaluate(() => {
+    const v = { center: state.map.getCenter(), zoom: state.map.getZoom() };
+    state.map.setView(state.markers.get(2).getLatLng(), state.maxFitZoom + 2, { animate: false });
+    return v;
+  });
+  await page.click('.rank-icon[data-rank="2"]');
   check(await page.getAttribute('.cand.selected', 'data-rank') === '2', 'map click selects rank 2 in the list');
   check(await page.textContent('.rank-icon.selected') === '2', 'map click selects rank 2 on the map');
+  await page.evaluate((v) => state.map.setView(v.center, v.zoom, { animate: false }), view);
   await page.click('.cand[data-rank="1"]');
   await page.evaluate(() => document.querySelector('#query-panel').scrollTo(0, 0));
   await page.waitForTimeout(400); // let the pan settle before the picture
   await page.screenshot({ path: shot });
   console.log(`screenshot ${shot}`);
+} catch (e) {
+  // What the page looked like when it went wrong, next to where the picture would go.
+  const failed = shot.replace(/\.png$/, '') + '-failed.png';
+  const pages = browser.contexts().flatMap((c) => c.pages());
+  if (pages.length > 0) await pages[0].screenshot({ path: failed }).catch(() => {});
+  console.error(`screenshot of the failure: ${failed}`);
+  throw e;
 } finally {
   await browser.close();
   rmSync(profile, { recursive: true, force: true });
