@@ -159,7 +159,7 @@ paths:
           description: |
             `payload_too_large`: the body is over `limits.max_body_bytes` (declared or
             counted while reading). `image_too_large`: the image header declares more than
-            `limits.max_image_pixels` pixels or a side over 16384 pixels or an aspect ratio over 16:1 (refused before
+            `limits.max_image_pixels` pixels or a side over 16384 pixels (refused before
             decoding).
           content:
             application/json:
@@ -285,7 +285,7 @@ paths:
           description: |
             `payload_too_large`: the whole form is over `limits.max_body_bytes`.
             `image_too_large`: a frame's header declares more than
-            `limits.max_image_pixels` pixels or a side over 16384 pixels or an aspect ratio over 16:1 (the message
+            `limits.max_image_pixels` pixels or a side over 16384 pixels (the message
             names the frame).
           content:
             application/json:
@@ -486,7 +486,7 @@ paths:
               schema:
                 $ref: "#/components/schemas/Error"
         "413":
-          description: "`payload_too_large` (the form) or `image_too_large` (the image's pixel count, a side over 16384 pixels, or an aspect ratio over 16:1)."
+          description: "`payload_too_large` (the form) or `image_too_large` (the image's pixel count, or a side over 16384 pixels)."
           content:
             application/json:
               schema:

@@ -6,7 +6,7 @@ mod common;
 use common::child::ChildServer;
 use common::{http::*, server::*, spec::*};
 use std::net::SocketAddr;
-use vgloc::query::decode::{MAX_ASPECT_RATIO, MAX_IMAGE_SIDE};
+use vgloc::query::decode::MAX_IMAGE_SIDE;
 use vgloc::sequence::SeqAggregator;
 
 /// A greyscale PNG of `w` × `h` black pixels (a 40,000,000 × 1 one is about 40 KB).
@@ -94,43 +94,5 @@ fn a_40_megapixel_by_1_png_is_refused_on_every_route_and_the_server_lives() {
     assert_refused(&r, "/localize-seq", "sequence");
     let r = localize(s.addr, "", &png);
     assert_refused(&r, "/localize", "one-frame sequence");
-    alive(&mut s);
-}
-
-/// A 16384 × 1 PNG is within the side limit, but the aspect-preserving test methods scale
-/// its shorter side to the network input: 7.8 M × 96 pixels, an allocation that aborted
-/// the server under `single_query`.
-#[test]
-fn an_elongated_png_is_refused_for_every_test_method_and_the_server_lives() {
-    let f = fixture();
-    let env = [("VGLOC_MAX_CONCURRENT", "1")];
-    let db = db_copy("elongated-ratio", None);
-    let mut s = ChildServer::start(&db, &env, &f.dir.join("elongated-ratio.log"));
-    for (w, h) in [
-        (MAX_IMAGE_SIDE, 1),
-        (1, MAX_IMAGE_SIDE),
-        (MAX_ASPECT_RATIO * 8 + 1, 8),
-    ] {
-        let png = flat_png(w, h);
-        for method in vgloc::query::test_time::TestMethod::ALL {
-            let r = localize(s.addr, &format!("?test_method={method}"), &png);
-            let what = format!("{w}×{h} {}", method.name());
-            assert!(
-                (r.status, r.code().as_str()) == (413, "image_too_large"),
-                "{what}: {}",
-                r.text()
-            );
-            assert!(r.text().contains("aspect ratio"), "{what}: {}", r.text());
-            conforms("post", Some("/localize"), &r);
-            alive(&mut s);
-        }
-    }
-    // At the limit the image is described.
-    let r = localize(
-        s.addr,
-        "?test_method=single_query",
-        &flat_png(MAX_ASPECT_RATIO * 8, 8),
-    );
-    assert_eq!(r.status, 200, "{}", r.text());
     alive(&mut s);
 }

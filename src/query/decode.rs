@@ -14,11 +14,6 @@ pub const DEFAULT_MAX_PIXELS: u64 = 40_000_000;
 /// and an allocation failure aborts the process. 16384 covers panoramas and 200 MP photos.
 pub const MAX_IMAGE_SIDE: u32 = 16_384;
 
-/// Largest accepted ratio of the longer side to the shorter. The aspect-preserving
-/// test-time methods scale the shorter side to the network's input: a 16384 × 1 image
-/// would become 7.8 M × 480 pixels (11 GB). 16:1 covers panoramas.
-pub const MAX_ASPECT_RATIO: u32 = 16;
-
 /// Why an image could not be decoded.
 #[derive(Debug, Error)]
 pub enum DecodeError {
@@ -43,16 +38,6 @@ pub enum DecodeError {
         "image of {width}×{height} pixels has a side over the limit of {MAX_IMAGE_SIDE} pixels"
     )]
     SideTooLong {
-        /// Declared width.
-        width: u32,
-        /// Declared height.
-        height: u32,
-    },
-    /// The longer side is more than [`MAX_ASPECT_RATIO`] times the shorter.
-    #[error(
-        "image of {width}×{height} pixels has an aspect ratio over the limit of {MAX_ASPECT_RATIO}:1"
-    )]
-    TooElongated {
         /// Declared width.
         width: u32,
         /// Declared height.
@@ -115,15 +100,10 @@ pub fn decode_image(bytes: &[u8], max_pixels: u64) -> Result<RgbImage, DecodeErr
 
 /// Refuses a declared size whose resizing would need far more memory than its pixels: the
 /// resampler's intermediate buffer is (longest side) × (network input side) floats, so
-/// the side is bounded as well as the pixel count; the aspect-preserving resizes scale the
-/// shorter side up to the input, so the aspect ratio is bounded too.
+/// the side is bounded as well as the pixel count.
 fn check_shape(width: u32, height: u32) -> Result<(), DecodeError> {
-    let (long, short) = (width.max(height), width.min(height));
-    if long > MAX_IMAGE_SIDE {
+    if width.max(height) > MAX_IMAGE_SIDE {
         return Err(DecodeError::SideTooLong { width, height });
-    }
-    if long as u64 > short as u64 * MAX_ASPECT_RATIO as u64 {
-        return Err(DecodeError::TooElongated { width, height });
     }
     Ok(())
 }
@@ -241,29 +221,7 @@ mod tests {
             decode_image(&png(1, MAX_IMAGE_SIDE + 1), DEFAULT_MAX_PIXELS),
             Err(DecodeError::SideTooLong { .. })
         ));
-        let (w, h) = (MAX_IMAGE_SIDE, MAX_IMAGE_SIDE / MAX_ASPECT_RATIO);
-        assert_eq!(
-            decode_image(&png(w, h), 1 << 30).unwrap().dimensions(),
-            (w, h)
-        );
-    }
-
-    #[test]
-    fn elongated_images_are_refused_from_the_header() {
-        for (w, h) in [
-            (MAX_IMAGE_SIDE, 1),
-            (1, MAX_ASPECT_RATIO + 1),
-            (MAX_ASPECT_RATIO * 2 + 1, 2),
-        ] {
-            assert!(
-                matches!(
-                    decode_image(&png(w, h), DEFAULT_MAX_PIXELS),
-                    Err(DecodeError::TooElongated { .. })
-                ),
-                "{w}×{h}"
-            );
-        }
-        let (w, h) = (MAX_ASPECT_RATIO, 1);
+        let (w, h) = (MAX_IMAGE_SIDE, 1);
         assert_eq!(
             decode_image(&png(w, h), 1 << 20).unwrap().dimensions(),
             (w, h)

@@ -142,9 +142,7 @@ impl From<DecodeError> for ApiError {
                 StatusCode::UNSUPPORTED_MEDIA_TYPE,
                 "unsupported_image_format",
             ),
-            DecodeError::TooLarge { .. }
-            | DecodeError::SideTooLong { .. }
-            | DecodeError::TooElongated { .. } => {
+            DecodeError::TooLarge { .. } | DecodeError::SideTooLong { .. } => {
                 (StatusCode::PAYLOAD_TOO_LARGE, "image_too_large")
             }
             DecodeError::Corrupt(_) => (StatusCode::UNPROCESSABLE_ENTITY, "corrupt_image"),
