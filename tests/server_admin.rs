@@ -140,6 +140,18 @@ fn bad_uploads_are_refused_and_change_nothing() {
                 Part::Text("utm_east", "5"),
                 Part::Text("utm_north", "5"),
                 Part::Text("utm_zone", &z),
+                Part::Text("name", "."),
+                Part::File("image", "a.jpg", &jpeg),
+            ],
+            400,
+            "invalid_field",
+            "only dots",
+        ),
+        (
+            vec![
+                Part::Text("utm_east", "5"),
+                Part::Text("utm_north", "5"),
+                Part::Text("utm_zone", &z),
                 Part::Text("name", "a\u{1}b.jpg"),
                 Part::File("image", "a.jpg", &jpeg),
             ],

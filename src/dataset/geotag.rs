@@ -14,6 +14,14 @@ pub struct UtmZone {
     pub band: Option<char>,
 }
 
+impl UtmZone {
+    /// Whether the zone is north of the equator (bands N..X), `None` without a band.
+    /// Northings of the two hemispheres have different origins (10,000 km apart).
+    pub fn is_north(&self) -> Option<bool> {
+        self.band.map(|b| b.to_ascii_uppercase() >= 'N')
+    }
+}
+
 impl std::fmt::Display for UtmZone {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         match self.band {

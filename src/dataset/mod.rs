@@ -138,28 +138,50 @@ pub fn load_images(dir: &Path, role: Role, opts: &LoadOptions) -> Result<Vec<Ima
     Ok(records)
 }
 
-/// Refuses to compare images from different UTM zones (distances across zones are
-/// meaningless in metres), or a mix of zoned and zone-less names.
+/// Refuses to compare images from different UTM zones or hemispheres (distances across
+/// zones are meaningless in metres, northings of 33M and 33N have origins 10,000 km
+/// apart), or a mix of zoned and zone-less names. A zone without a band letter matches
+/// either hemisphere.
 pub fn check_same_zone<'a>(
     records: impl IntoIterator<Item = &'a ImageRecord>,
 ) -> Result<Option<UtmZone>> {
-    let mut first: Option<(&ImageRecord, Option<u8>)> = None;
+    let describe = |z: Option<UtmZone>| z.map_or("no zone".into(), |z| z.to_string());
+    let mut first: Option<&ImageRecord> = None;
+    // The first record with a band, for the hemisphere check.
+    let mut banded: Option<&ImageRecord> = None;
     for r in records {
-        let zone = r.tag.zone.map(|z| z.number);
-        match first {
-            None => first = Some((r, zone)),
-            Some((f, z)) if z != zone => bail!(
+        let zone = r.tag.zone;
+        let Some(f) = first else {
+            first = Some(r);
+            banded = zone.and_then(|z| z.band).map(|_| r);
+            continue;
+        };
+        let fz = f.tag.zone;
+        if fz.map(|z| z.number) != zone.map(|z| z.number) {
+            bail!(
                 "images are in different UTM zones ({} is in {}, {} is in {}): distances across zones \
                  are not metres; split the dataset by zone",
                 f.path.display(),
-                z.map_or("no zone".into(), |n| n.to_string()),
+                describe(fz),
                 r.path.display(),
-                zone.map_or("no zone".into(), |n| n.to_string()),
+                describe(zone),
+            );
+        }
+        let north = zone.and_then(|z| z.is_north());
+        match (banded, north) {
+            (None, Some(_)) => banded = Some(r),
+            (Some(b), Some(n)) if b.tag.zone.and_then(|z| z.is_north()) != Some(n) => bail!(
+                "images are in different UTM hemispheres ({} is in {}, {} is in {}): northings \
+                 of the two hemispheres are 10,000 km apart; split the dataset by hemisphere",
+                b.path.display(),
+                describe(b.tag.zone),
+                r.path.display(),
+                describe(zone),
             ),
             _ => {}
         }
     }
-    Ok(first.and_then(|(r, _)| r.tag.zone))
+    Ok(first.and_then(|r| r.tag.zone))
 }
 
 #[cfg(test)]
@@ -221,5 +243,15 @@ mod tests {
         );
         let c = [rec("@1@2@33@T@@@.jpg"), rec("@1@2@@@@@.jpg")];
         assert!(check_same_zone(&c).is_err());
+        // Same zone number, other hemisphere: 33M is south of the equator, 33N north.
+        let d = [
+            rec("@1@2@33@@@@.jpg"),
+            rec("@1@2@33@M@@@.jpg"),
+            rec("@1@2@33@N@@@.jpg"),
+        ];
+        let e = check_same_zone(&d).unwrap_err().to_string();
+        assert!(e.contains("hemispheres") && e.contains("33M"), "{e}");
+        let e = [rec("@1@2@33@M@@@.jpg"), rec("@1@2@33@C@@@.jpg")];
+        assert!(check_same_zone(&e).is_ok());
     }
 }

@@ -41,13 +41,11 @@ fn knob(key: &str, value: &str, max: usize) -> Result<usize, ApiError> {
         })
 }
 
-/// The `key=value` pairs of `query` (a key without `=` has an empty value).
-fn pairs(query: Option<&str>) -> impl Iterator<Item = (&str, &str)> {
-    query
-        .unwrap_or("")
-        .split('&')
-        .filter(|p| !p.is_empty())
-        .map(|p| p.split_once('=').unwrap_or((p, "")))
+/// The `key=value` pairs of `query`, percent- and `+`-decoded as any HTTP client encodes
+/// them (`k=%31` is `k=1`; a key without `=` has an empty value).
+fn pairs(query: Option<&str>) -> impl Iterator<Item = (String, String)> + '_ {
+    form_urlencoded::parse(query.unwrap_or("").as_bytes())
+        .map(|(k, v)| (k.into_owned(), v.into_owned()))
 }
 
 /// At most 40 characters of client text, for messages.
@@ -103,6 +101,7 @@ pub fn parse_localize(
     let (mut k, mut method, mut weight) = (None, None, None);
     let (mut nprobe, mut ef) = (None, None);
     for (key, value) in pairs(query) {
+        let (key, value) = (key.as_str(), value.as_str());
         match key {
             "k" => {
                 once(&k, key)?;
@@ -179,6 +178,17 @@ pub fn parse_localize(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn query_strings_are_percent_decoded() {
+        let (l, s) = (Limits::default(), Search::default());
+        let p = |q| parse_localize(Some(q), &l, &s, Route::Image);
+        assert_eq!(p("k=%31").unwrap().k, 1);
+        assert_eq!(p("%6B=2&test_method=five%5Fcrops").unwrap().k, 2);
+        let m = p("test_method=majority_voting&majority_weight=%2B0.5").unwrap();
+        assert_eq!(m.test.majority_weight, 0.5);
+        assert_eq!(p("k=1%").unwrap_err().code, "invalid_parameter");
+    }
 
     #[test]
     fn test_methods_are_parsed_like_the_cli() {

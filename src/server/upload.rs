@@ -93,6 +93,10 @@ pub fn check_name(name: &str) -> Result<(), ApiError> {
     if name.contains("..") {
         return Err(bad("contains \"..\""));
     }
+    // `.` would be recorded as the folder `uploaded/.` itself.
+    if name.trim().trim_matches('.').is_empty() {
+        return Err(bad("is only dots; give a file name"));
+    }
     if name.chars().any(char::is_control) {
         return Err(bad("contains a control character"));
     }
