@@ -11,6 +11,7 @@
 //! - [`npy`]: `.npy` reading and writing for export and benchmarks.
 
 pub mod ann;
+pub mod atomic;
 pub mod coarse;
 mod codec;
 pub mod exact;

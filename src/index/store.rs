@@ -14,6 +14,7 @@
 //! per-list vectors and atomics (HNSW), and a mapping would need a new dependency plus care
 //! about the file changing under a running server.
 
+use super::atomic::write_atomically;
 use super::codec::{header, read_index, write_index, In, IndexHeader, Out};
 use super::{Index, IndexOptions, Metric, Neighbor, SearchParams};
 use crate::dataset::{check_same_zone, ImageRecord};
@@ -21,7 +22,6 @@ use crate::query::PipelineConfig;
 use anyhow::{bail, ensure, Context, Result};
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
-use std::io::BufWriter;
 use std::path::Path;
 
 const MAGIC: &[u8; 8] = b"VGLOCDB\n";
@@ -177,35 +177,24 @@ impl Database {
         Ok(())
     }
 
-    /// Writes the file atomically (temporary file in the same folder, then rename).
+    /// Writes the file crash-safely ([`write_atomically`]: temporary file, fsync, rename,
+    /// fsync of the folder; the old file's permissions are kept).
     pub fn save(&self, path: &Path) -> Result<()> {
-        if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
-            std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
-        }
-        let tmp = path.with_extension(format!("tmp-{}", std::process::id()));
-        let write = || -> Result<()> {
+        write_atomically(path, |w| {
             let json = serde_json::to_vec(&HeaderOut {
                 meta: &self.meta,
                 index: header(&self.index),
             })?;
-            let mut o = Out::new(BufWriter::with_capacity(
-                1 << 20,
-                std::fs::File::create(&tmp)?,
-            ));
+            let mut o = Out::new(w);
             o.bytes(MAGIC)?;
             o.bytes(&FORMAT_VERSION.to_le_bytes())?;
             o.u64(json.len() as u64)?;
             o.bytes(&json)?;
             write_index(&self.index, &mut o)?;
-            let f = o.finish()?.into_inner().map_err(|e| e.into_error())?;
-            f.sync_all()?;
-            std::fs::rename(&tmp, path)?;
+            o.finish()?;
             Ok(())
-        };
-        write().map_err(|e| {
-            let _ = std::fs::remove_file(&tmp);
-            anyhow::anyhow!("writing database {}: {e}", path.display())
         })
+        .with_context(|| format!("writing database {}", path.display()))
     }
 
     /// Reads and verifies a database file.

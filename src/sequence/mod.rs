@@ -148,10 +148,12 @@ impl SeqDatabase {
     pub fn save(&self, path: &Path) -> Result<()> {
         self.db.save(path)?;
         let side = sidecar_path(path);
-        let tmp = side.with_extension(format!("tmp-{}", std::process::id()));
-        std::fs::write(&tmp, serde_json::to_vec(&self.seq)?)
-            .and_then(|_| std::fs::rename(&tmp, &side))
-            .with_context(|| format!("writing {}", side.display()))
+        crate::index::atomic::write_atomically(&side, |w| {
+            Ok(std::io::Write::write_all(
+                w,
+                &serde_json::to_vec(&self.seq)?,
+            )?)
+        })
     }
 
     /// Reads a database written by [`SeqDatabase::save`]; fails if it has no sidecar.
