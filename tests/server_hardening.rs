@@ -96,3 +96,27 @@ fn a_40_megapixel_by_1_png_is_refused_on_every_route_and_the_server_lives() {
     assert_refused(&r, "/localize", "one-frame sequence");
     alive(&mut s);
 }
+
+#[test]
+fn a_jpeg_whose_header_lies_about_its_size_gets_422_and_costs_no_memory() {
+    let f = fixture();
+    let mut lying = read(&f.queries[0]);
+    // The SOF0 frame header (FFC0, length, precision, height, width) now says 6000 × 6666.
+    let sof = lying.windows(2).position(|w| w == [0xFF, 0xC0]).unwrap();
+    lying[sof + 5..sof + 7].copy_from_slice(&6666u16.to_be_bytes());
+    lying[sof + 7..sof + 9].copy_from_slice(&6000u16.to_be_bytes());
+    let mut s = ChildServer::start(&f.db_path, &[], &f.dir.join("lying.log"));
+    let r = post(s.addr, "/localize", Some("image/jpeg"), &lying);
+    assert_eq!(
+        (r.status, r.code().as_str()),
+        (422, "corrupt_image"),
+        "{}",
+        r.text()
+    );
+    assert!(r.text().contains("lies"), "{}", r.text());
+    conforms("post", Some("/localize"), &r);
+    alive(&mut s);
+    let peak = s.peak_rss();
+    eprintln!("lying JPEG: server peak RSS {} MB", peak >> 20);
+    assert!(peak < 256 << 20, "peak RSS {} MB", peak >> 20);
+}

@@ -87,6 +87,9 @@ pub fn decode_image(bytes: &[u8], max_pixels: u64) -> Result<RgbImage, DecodeErr
             "the JPEG data ends before its end-of-image marker (truncated file or upload?)".into(),
         ));
     }
+    if format == image::ImageFormat::Jpeg {
+        check_jpeg_fills(bytes, width, height)?;
+    }
     let mut r = reader()?;
     let mut limits = Limits::default();
     // RGBA16 is the widest decode buffer: 8 bytes per pixel, plus codec working memory.
@@ -106,6 +109,48 @@ fn check_shape(width: u32, height: u32) -> Result<(), DecodeError> {
         return Err(DecodeError::SideTooLong { width, height });
     }
     Ok(())
+}
+
+/// Refuses a Huffman-coded JPEG whose data is too short for its declared size: every 8×8
+/// block of the full-resolution component costs at least one bit (a Huffman code is never
+/// shorter), so a 9.7 KB file cannot hold 6000 × 6666 pixels; the decoder would fill the
+/// missing blocks with grey and the client get candidates for a grey picture.
+/// Arithmetic-coded JPEGs (which can do better) are left to the decoder.
+fn check_jpeg_fills(b: &[u8], width: u32, height: u32) -> Result<(), DecodeError> {
+    if !jpeg_is_huffman(b) {
+        return Ok(());
+    }
+    let blocks = (width as u64).div_ceil(8) * (height as u64).div_ceil(8);
+    let needed = blocks.div_ceil(8);
+    if (b.len() as u64) < needed {
+        return Err(DecodeError::Corrupt(format!(
+            "the JPEG declares {width}×{height} pixels but its {} bytes cannot hold them \
+             (at least {needed} bytes needed): the header lies about the size",
+            b.len()
+        )));
+    }
+    Ok(())
+}
+
+/// True when the first frame header of `b` is a Huffman one (SOF0..SOF3, SOF5..SOF7).
+fn jpeg_is_huffman(b: &[u8]) -> bool {
+    let mut i = 2;
+    while let (Some(&0xFF), Some(&m)) = (b.get(i), b.get(i + 1)) {
+        if matches!(m, 0xC0..=0xC3 | 0xC5..=0xC7) {
+            return true;
+        }
+        if matches!(m, 0xC9..=0xCB | 0xCD..=0xCF) || m == 0xDA {
+            return false;
+        }
+        let Some(len) = b
+            .get(i + 2..i + 4)
+            .map(|l| u16::from_be_bytes([l[0], l[1]]))
+        else {
+            return false;
+        };
+        i += 2 + len as usize;
+    }
+    false
 }
 
 /// False for JPEG data that ends before its end-of-image marker. The JPEG decoder fills a
@@ -255,6 +300,31 @@ mod tests {
             .encode_image(&img)
             .unwrap();
         out
+    }
+
+    #[test]
+    fn a_jpeg_whose_header_lies_about_its_size_is_refused() {
+        let mut lying = jpeg(64, 48);
+        assert!(jpeg_is_huffman(&lying));
+        // Patch the SOF0 frame header (FFC0, length, precision, height, width).
+        let sof = lying.windows(2).position(|w| w == [0xFF, 0xC0]).unwrap();
+        lying[sof + 5..sof + 7].copy_from_slice(&6666u16.to_be_bytes());
+        lying[sof + 7..sof + 9].copy_from_slice(&6000u16.to_be_bytes());
+        match decode_image(&lying, DEFAULT_MAX_PIXELS) {
+            Err(DecodeError::Corrupt(m)) => assert!(m.contains("lies"), "{m}"),
+            other => panic!("unexpected {other:?}"),
+        }
+        // A real image of few bytes per block (flat grey, 2048 × 2048) still decodes.
+        let grey = image::RgbImage::from_pixel(2048, 2048, image::Rgb([128, 128, 128]));
+        let mut flat = Vec::new();
+        image::codecs::jpeg::JpegEncoder::new_with_quality(&mut flat, 50)
+            .encode_image(&grey)
+            .unwrap();
+        assert!(
+            decode_image(&flat, DEFAULT_MAX_PIXELS).is_ok(),
+            "{} bytes",
+            flat.len()
+        );
     }
 
     #[test]
