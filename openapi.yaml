@@ -580,6 +580,7 @@ components:
       schema:
         type: integer
         minimum: 1
+        maximum: 4096
         default: 16
     ef_search:
       name: ef_search
@@ -592,6 +593,7 @@ components:
       schema:
         type: integer
         minimum: 1
+        maximum: 4096
         default: 64
   securitySchemes:
     bearerAuth:
