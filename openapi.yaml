@@ -760,6 +760,7 @@ components:
       schema:
         type: integer
         minimum: 1
+        maximum: 4096
         default: 16
     ef_search:
       name: ef_search
@@ -772,6 +773,7 @@ components:
       schema:
         type: integer
         minimum: 1
+        maximum: 4096
         default: 64
   securitySchemes:
     bearerAuth:

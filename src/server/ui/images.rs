@@ -51,6 +51,7 @@ fn row_of(id: &str, rows: usize) -> Result<usize, ApiError> {
 fn max_side(query: Option<&str>) -> Result<Option<u32>, ApiError> {
     let mut side = None;
     for (key, value) in pairs(query) {
+        let (key, value) = (key.as_str(), value.as_str());
         if key != "max_side" {
             return Err(unknown(key, "the only parameter is max_side"));
         }
