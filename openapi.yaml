@@ -595,7 +595,7 @@ paths:
           required: true
           schema:
             type: string
-            enum: [app.js, geo.js, app.css, leaflet.js, leaflet.css, LICENSE-leaflet.txt]
+            enum: [app.js, map.js, geo.js, app.css, leaflet.js, leaflet.css, LICENSE-leaflet.txt]
       responses:
         "200":
           description: The file (JavaScript, CSS, or Leaflet's BSD-2-Clause licence).

@@ -47,6 +47,9 @@ fn the_page_and_its_assets_are_embedded() {
     for attr in ["src=\"", "href=\""] {
         for piece in html.split(attr).skip(1) {
             let url = piece.split('"').next().unwrap();
+            if url.starts_with("data:") {
+                continue; // inline (the empty favicon)
+            }
             assert!(url.starts_with('/'), "the page loads {url} from elsewhere");
             let a = get(addr, url);
             assert_eq!(a.status, 200, "{url}: {}", a.text());
@@ -55,7 +58,7 @@ fn the_page_and_its_assets_are_embedded() {
             loaded += 1;
         }
     }
-    assert!(loaded >= 6, "{loaded} assets");
+    assert!(loaded >= 7, "{loaded} assets");
     let lic = get(addr, "/ui/LICENSE-leaflet.txt");
     assert!(lic.text().contains("Volodymyr Agafonkin"));
     let missing = get(addr, "/ui/../Cargo.toml");

@@ -64,11 +64,16 @@ struct Asset {
 }
 
 /// The page's files, served under `/ui/NAME` (the page itself is `/`).
-const ASSETS: [Asset; 6] = [
+const ASSETS: [Asset; 7] = [
     Asset {
         name: "app.js",
         content_type: "text/javascript; charset=utf-8",
         body: include_str!("app.js"),
+    },
+    Asset {
+        name: "map.js",
+        content_type: "text/javascript; charset=utf-8",
+        body: include_str!("map.js"),
     },
     Asset {
         name: "geo.js",
@@ -258,6 +263,6 @@ mod tests {
                 );
             }
         }
-        assert!(ASSETS[5].body.contains("BSD 2-Clause"));
+        assert!(ASSETS[6].body.contains("BSD 2-Clause"));
     }
 }
