@@ -101,6 +101,8 @@ paths:
             default: 0.01
         - $ref: "#/components/parameters/nprobe"
         - $ref: "#/components/parameters/ef_search"
+        - $ref: "#/components/parameters/near"
+        - $ref: "#/components/parameters/radius_m"
       requestBody:
         required: true
         content:
@@ -240,6 +242,8 @@ paths:
             default: 10
         - $ref: "#/components/parameters/nprobe"
         - $ref: "#/components/parameters/ef_search"
+        - $ref: "#/components/parameters/near"
+        - $ref: "#/components/parameters/radius_m"
       requestBody:
         required: true
         content:
@@ -343,7 +347,9 @@ paths:
       summary: Readiness
       description: |
         200 once the model and database are loaded; 503 `not_ready` while they load and
-        once shutdown has begun (in-flight requests still finish).
+        once shutdown has begun (in-flight requests still finish); 503
+        `database_unavailable` while a Milvus database does not answer (200 again once it
+        does).
       responses:
         "200":
           description: Ready.
@@ -591,6 +597,29 @@ components:
         type: integer
         minimum: 1
         default: 64
+    near:
+      name: near
+      in: query
+      required: false
+      description: |
+        Geographic prior `LAT,LON` (WGS84 degrees; the comma may be sent as `%2C`), with
+        `radius_m`: only database images within `radius_m` metres of the point are ranked.
+        The point is placed in the database's UTM zone (400 `near_unplaceable` when its
+        geotags carry none). In RAM every image inside the circle is ranked by the score
+        the index stores for it (Flat: exactly the full ranking cut to the circle); in
+        Milvus the square around the circle is a scalar filter and the circle is cut from
+        it, with the search limit grown until `k` images inside are found.
+      schema:
+        type: string
+        example: "37.7749,-122.4194"
+    radius_m:
+      name: radius_m
+      in: query
+      required: false
+      description: Radius of the `near` prior in metres (> 0); only together with `near`.
+      schema:
+        type: number
+        exclusiveMinimum: 0
   securitySchemes:
     bearerAuth:
       type: http
@@ -634,7 +663,7 @@ components:
           schema:
             $ref: "#/components/schemas/Error"
     NotReady:
-      description: "`not_ready`: the model and database are loading, or the server is shutting down."
+      description: "`not_ready`: the model and database are loading, or the server is shutting down; `database_unavailable`: the Milvus database does not answer."
       headers:
         Retry-After:
           description: Seconds to wait before retrying.
@@ -670,7 +699,9 @@ components:
                 - bad_request
                 - body_read_error
                 - corrupt_image
+                - database_unavailable
                 - empty_body
+                - engine_database
                 - image_too_large
                 - internal
                 - invalid_field
@@ -678,6 +709,7 @@ components:
                 - method_not_allowed
                 - missing_frames
                 - missing_image
+                - near_unplaceable
                 - needs_sequence
                 - not_a_sequence_database
                 - not_found
@@ -882,6 +914,7 @@ components:
         - index_type
         - database_images
         - database_memory_bytes
+        - backend
         - limits
         - search
       properties:
@@ -914,7 +947,11 @@ components:
           type: integer
         database_memory_bytes:
           type: integer
-          description: Bytes of descriptors held in RAM.
+          description: Bytes of descriptors held in RAM (0 for a Milvus database).
+        backend:
+          type: string
+          enum: [ram, milvus]
+          description: "`ram`: a `.vgdb` file loaded into this process; `milvus`: a collection searched in Milvus."
         sequence:
           type: object
           additionalProperties: false

@@ -161,7 +161,8 @@ fn sharded_equals_unsharded_for_exact_and_inverted_lists() {
 }
 
 fn meta(n: usize, metric: Metric) -> DbMeta {
-    let pipeline = serde_json::from_value(serde_json::json!({
+    let pipeline = vgloc::index::PipelineBlob::from_json(
+        serde_json::json!({
         "model": {
             "path": "m.onnx",
             "sha256": "ab",
@@ -169,7 +170,9 @@ fn meta(n: usize, metric: Metric) -> DbMeta {
         },
         "aggregator": null,
         "pca": null
-    }))
+        })
+        .to_string(),
+    )
     .unwrap();
     DbMeta {
         vgloc_version: "test".into(),

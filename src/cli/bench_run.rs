@@ -270,7 +270,10 @@ impl Runner<'_> {
             key,
             dataset: b.dataset.to_string(),
             model: b.card.name.clone(),
-            model_sha256: db.meta.pipeline.model.sha256.clone(),
+            // The database was opened with its pipeline above, so it decodes.
+            model_sha256: crate::query::PipelineConfig::from_blob(&db.meta.pipeline)
+                .map(|p| p.model.sha256)
+                .unwrap_or_default(),
             input_size: mr.cost.input_size,
             aggregator: r.aggregator.clone(),
             pca_dim: b.pca,

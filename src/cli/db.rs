@@ -15,7 +15,7 @@ use std::time::Instant;
 /// `vgloc add` arguments.
 #[derive(Debug, Clone, Args)]
 pub struct AddArgs {
-    /// Database file to extend.
+    /// Database to extend: a file, or `milvus://HOST:PORT/COLLECTION` (written through).
     #[arg(long)]
     pub db: PathBuf,
     /// New images: a dataset root, a split folder or a bare folder of geotagged names.

@@ -2,7 +2,7 @@
 
 use super::index::DatasetArgs;
 use crate::dataset::{load_images, Role};
-use crate::eval::run::{evaluate_with_method, EvalOptions, Evaluation};
+use crate::eval::run::{evaluate_near, EvalOptions, Evaluation};
 use crate::eval::{parse_recall_list, write_predictions, DEFAULT_THRESHOLD_M};
 use crate::index::{Database, SearchParams};
 use crate::query::test_time::{TestMethod, TestTimeOptions, DEFAULT_MAJORITY_WEIGHT};
@@ -48,28 +48,74 @@ pub struct EvalArgs {
     /// Distance decrease per vote of majority_voting (DVGB's --majority_weight).
     #[arg(long, default_value_t = DEFAULT_MAJORITY_WEIGHT)]
     pub majority_weight: f32,
+    /// Geographic prior: rank only database images within this many metres of each
+    /// query's own geotag (as a GPS fix of that accuracy would).
+    #[arg(long, value_name = "METRES")]
+    pub near_radius: Option<f64>,
     #[command(flatten)]
     pub dataset: DatasetArgs,
     #[command(flatten)]
     pub seq: super::seq::SeqEvalArgs,
 }
 
-/// Runs `vgloc eval`, printing the table on stdout.
-pub fn run(a: EvalArgs) -> Result<Evaluation> {
+/// `vgloc eval --db milvus://...`: Recall@N through the collection (hard_resize queries;
+/// no predictions CSV), printed and optionally written as JSON.
+pub fn run_on_engine(a: EvalArgs) -> Result<()> {
+    let opts = options(&a)?;
+    if a.test_method != TestMethod::HardResize || a.predictions.is_some() {
+        bail!("with a Milvus database, vgloc eval takes --test-method hard_resize and no --predictions");
+    }
+    let store = crate::index::open_store(&a.db)?;
+    let queries = load_images(&a.queries, Role::Queries, &a.dataset.load())?;
+    let pipeline = Pipeline::open(store.facts().pipeline, a.model.as_deref())?;
+    let params = SearchParams {
+        nprobe: a.nprobe,
+        ef_search: a.ef_search,
+    };
+    let report = crate::eval::store::evaluate_store(
+        store.as_ref(),
+        &pipeline,
+        &queries,
+        &opts.recall_at,
+        opts.threshold_m,
+        &opts.extract,
+        &params,
+        a.near_radius,
+    )?;
+    out!("{}", report.table())?;
+    if let Some(path) = &a.json {
+        let text = serde_json::to_string_pretty(&report)?;
+        std::fs::write(path, text + "\n").with_context(|| format!("writing {}", path.display()))?;
+    }
+    Ok(())
+}
+
+/// The checked options of `a`.
+fn options(a: &EvalArgs) -> Result<EvalOptions> {
     if !(a.threshold.is_finite() && a.threshold > 0.0) {
         bail!(
             "--threshold must be a positive number of metres (got {})",
             a.threshold
         );
     }
+    if let Some(r) = a.near_radius {
+        if !(r.is_finite() && r > 0.0) {
+            bail!("--near-radius must be a positive number of metres (got {r})");
+        }
+    }
     if !(a.majority_weight.is_finite() && a.majority_weight >= 0.0) {
         bail!("--majority-weight must be ≥ 0 (got {})", a.majority_weight);
     }
-    let opts = EvalOptions {
+    Ok(EvalOptions {
         threshold_m: a.threshold,
         recall_at: parse_recall_list(&a.recall)?,
         extract: a.dataset.extract("queries"),
-    };
+    })
+}
+
+/// Runs `vgloc eval`, printing the table on stdout.
+pub fn run(a: EvalArgs) -> Result<Evaluation> {
+    let opts = options(&a)?;
     let db = Database::load(&a.db)?;
     let queries = load_images(&a.queries, Role::Queries, &a.dataset.load())?;
     let pipeline = Pipeline::open(db.meta.pipeline.clone(), a.model.as_deref())?;
@@ -81,7 +127,15 @@ pub fn run(a: EvalArgs) -> Result<Evaluation> {
         method: a.test_method,
         majority_weight: a.majority_weight,
     };
-    let ev = evaluate_with_method(&db, &pipeline, &queries, &opts, &params, &tt)?;
+    let ev = evaluate_near(
+        &db,
+        &pipeline,
+        &queries,
+        &opts,
+        &params,
+        &tt,
+        a.near_radius,
+    )?;
     out!("{}", ev.full().table())?;
     if let Some(path) = &a.json {
         let text = serde_json::to_string_pretty(&ev.full())?;

@@ -181,7 +181,8 @@ pub struct IndexArgs {
     /// Similarity: inner product (ip) or L2.
     #[arg(long, default_value = "ip", value_parser = ["ip", "l2"])]
     pub metric: String,
-    /// Output database file.
+    /// Output database: a file, or a Milvus collection `milvus://HOST:PORT/COLLECTION`
+    /// (rewritten when it exists).
     #[arg(long)]
     pub out: PathBuf,
     /// Index type, as a FAISS factory string: Flat, IVF{nlist},Flat, PQ{M}, IVF{nlist},PQ{M},
@@ -198,6 +199,10 @@ pub struct IndexArgs {
 /// Runs `vgloc index`.
 pub fn run(a: IndexArgs) -> Result<Database> {
     if a.seq.wanted()? {
+        anyhow::ensure!(
+            !crate::index::is_milvus(&a.out),
+            "a sequence database is a file: Milvus holds single-image databases only"
+        );
         return super::seq::run_index(a);
     }
     // Parsed before any image is described, so that a typo fails at once.
@@ -217,9 +222,13 @@ pub fn run(a: IndexArgs) -> Result<Database> {
     };
     let t = Instant::now();
     let db = build_database(&a.model, card, records, &opts)?.with_index(&index)?;
-    db.save(&a.out)
-        .with_context(|| format!("saving {}", a.out.display()))?;
-    super::seq::remove_stale_sidecar(&a.out);
+    if crate::index::is_milvus(&a.out) {
+        super::push::save_to_engine(&db, &a.out)?;
+    } else {
+        db.save(&a.out)
+            .with_context(|| format!("saving {}", a.out.display()))?;
+        super::seq::remove_stale_sidecar(&a.out);
+    }
     eprintln!(
         "indexed {} images (dim {}, index {}, {} shard(s), {:.2} MB) in {:.1} s → {}",
         db.len(),

@@ -26,6 +26,7 @@ mod db;
 mod demo;
 mod eval;
 mod index;
+mod push;
 pub mod models;
 mod seq;
 mod serve;
@@ -70,6 +71,8 @@ pub enum Command {
     Add(db::AddArgs),
     /// Export database (and query) descriptors as .npy plus a metadata CSV.
     Export(db::ExportArgs),
+    /// Copy a database file into a Milvus collection (milvus://HOST:PORT/COLLECTION).
+    Push(push::PushArgs),
     /// Benchmarks: `bench index` measures index types (optionally against FAISS).
     #[command(subcommand)]
     Bench(bench::BenchCommand),
@@ -103,11 +106,14 @@ pub fn main() -> Result<()> {
         Command::Synth(a) => synth::run(a),
         Command::Index(a) => index::run(a).map(|_| ()),
         Command::Eval(a) if seq::is_seq_eval(&a) => seq::run_eval(a),
+        Command::Eval(a) if crate::index::is_milvus(&a.db) => eval::run_on_engine(a),
         Command::Eval(a) => eval::run(a).map(|_| ()),
         Command::Demo(a) => demo::run(a),
         Command::Models(c) => models::run(c),
         Command::Serve(a) => serve::run(a),
+        Command::Add(a) if crate::index::is_milvus(&a.db) => push::run_add_remote(a),
         Command::Add(a) => db::run_add(a).map(|_| ()),
+        Command::Push(a) => push::run_push(a),
         Command::Export(a) => db::run_export(a),
         Command::Bench(c) => bench::run(c),
     }

@@ -197,6 +197,9 @@ pub fn run_index(a: IndexArgs) -> Result<Database> {
 
 /// `vgloc eval --mode ...`: sequence Recall@N, printed as a table.
 pub fn run_eval(a: EvalArgs) -> Result<()> {
+    if a.near_radius.is_some() {
+        bail!("--near-radius is not available for sequence evaluations (single images only)");
+    }
     if !(a.threshold.is_finite() && a.threshold > 0.0) {
         bail!(
             "--threshold must be a positive number of metres (got {})",

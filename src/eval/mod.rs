@@ -4,6 +4,7 @@
 pub mod cost;
 pub mod estimate;
 pub mod run;
+pub mod store;
 
 use crate::dataset::ImageRecord;
 use crate::index::Neighbor;
@@ -97,6 +98,9 @@ pub struct MethodReport {
     /// Distance decrease per vote (`majority_voting` only).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub majority_weight: Option<f32>,
+    /// Radius of the geographic prior around each query's geotag (`--near-radius`).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub near_radius_m: Option<f64>,
     /// Localisation error of the top-1 and weighted position estimates.
     pub localization: estimate::LocalizationReport,
     /// Model FLOPs, parameters and size, and the database memory estimate.

@@ -4,8 +4,8 @@ use super::cost::cost_report;
 use super::estimate::{estimate, Candidate, LocalizationReport, DEFAULT_ESTIMATE_K};
 use super::{recall_at, EvalReport, FullReport, MethodReport};
 use crate::dataset::{check_same_zone, positives_within, ImageRecord};
-use crate::index::{Database, Neighbor, SearchParams};
-use crate::query::describe::describe_and_search;
+use crate::index::{Database, GeoPrior, Neighbor, SearchParams};
+use crate::query::describe::describe_and_search_near;
 use crate::query::extract::ExtractOptions;
 use crate::query::test_time::{to_distance, TestMethod, TestTimeOptions};
 use crate::query::Pipeline;
@@ -82,10 +82,44 @@ pub fn evaluate_with_method(
     params: &SearchParams,
     tt: &TestTimeOptions,
 ) -> Result<Evaluation> {
+    evaluate_near(db, pipeline, queries, opts, params, tt, None)
+}
+
+/// As [`evaluate_with_method`], with a geographic prior of `near_radius_m` around each
+/// query's own geotag (a GPS fix of that accuracy): only database images within it are
+/// ranked (`vgloc eval --near-radius`).
+pub fn evaluate_near(
+    db: &Database,
+    pipeline: &Pipeline,
+    queries: &[ImageRecord],
+    opts: &EvalOptions,
+    params: &SearchParams,
+    tt: &TestTimeOptions,
+    near_radius_m: Option<f64>,
+) -> Result<Evaluation> {
     check_same_zone(db.meta.records.iter().chain(queries))?;
     let paths: Vec<PathBuf> = queries.iter().map(|r| r.path.clone()).collect();
     let k = opts.recall_at.iter().copied().max().unwrap_or(1);
-    let run = describe_and_search(db, pipeline, &paths, k, params, &opts.extract, tt)?;
+    let priors: Option<Vec<GeoPrior>> = near_radius_m.map(|radius_m| {
+        queries
+            .iter()
+            .map(|q| GeoPrior {
+                east: q.tag.east,
+                north: q.tag.north,
+                radius_m,
+            })
+            .collect()
+    });
+    let run = describe_and_search_near(
+        db,
+        pipeline,
+        &paths,
+        k,
+        params,
+        &opts.extract,
+        tt,
+        priors.as_deref(),
+    )?;
     let (results, extraction, matching) = (run.results, run.extraction, run.matching);
     let positives = positives_within(&db.meta.records, queries, opts.threshold_m);
     let preds: Vec<Vec<usize>> = results
@@ -109,16 +143,14 @@ pub fn evaluate_with_method(
         extraction_ms_per_image: extraction.as_secs_f64() * 1e3 / nq,
         matching_ms_per_query: matching.as_secs_f64() * 1e3 / nq,
         db_memory_bytes: db.memory_bytes(),
-        model: db.meta.pipeline.model.card.name.clone(),
-        aggregator: db
-            .meta
-            .pipeline
+        model: pipeline.config.model.card.name.clone(),
+        aggregator: pipeline
+            .config
             .aggregator
             .as_ref()
             .map_or("none (model descriptor)".into(), |a| a.name())
-            + &db
-                .meta
-                .pipeline
+            + &pipeline
+                .config
                 .pca
                 .as_ref()
                 .map_or(String::new(), |p| format!(" + pca({})", p.out_dim)),
@@ -126,6 +158,7 @@ pub fn evaluate_with_method(
     let method = MethodReport {
         test_method: tt.method.to_string(),
         majority_weight: (tt.method == TestMethod::MajorityVoting).then_some(tt.majority_weight),
+        near_radius_m,
         localization: localization(db, queries, &results, opts.threshold_m),
         cost: cost_report(
             pipeline.model_path(),

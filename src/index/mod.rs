@@ -8,13 +8,19 @@
 //! - [`exact`] k-NN on a faer matrix product, [`pq`] product quantization with asymmetric
 //!   distance tables, [`coarse`] IVF and inverted multi-index quantizers, [`hnsw`] the graph.
 //! - [`store`]: the persistent database file (pipeline, metadata, index structures).
+//! - [`backend`]: [`DescriptorStore`], the search interface of the in-RAM [`Database`]
+//!   (`in_ram.rs`, with the geographic prior) and of the Milvus backend (`milvus`).
 //! - [`npy`]: `.npy` reading and writing for export and benchmarks.
 
 pub mod ann;
+pub mod backend;
 pub mod coarse;
 mod codec;
 pub mod exact;
 pub mod hnsw;
+mod in_ram;
+#[cfg(feature = "milvus")]
+pub mod milvus;
 pub mod npy;
 pub mod pq;
 mod search;
@@ -26,7 +32,8 @@ pub(crate) mod topk;
 pub use ann::Index;
 pub use exact::{search, Neighbor};
 pub use spec::IndexSpec;
-pub use store::{Database, DbMeta};
+pub use backend::{is_milvus, open_store, push_to, DescriptorStore, GeoPrior, Hit, StoreFacts};
+pub use store::{Database, DbMeta, PipelineBlob};
 
 use serde::{Deserialize, Serialize};
 

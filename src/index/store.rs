@@ -17,7 +17,6 @@
 use super::codec::{header, read_index, write_index, In, IndexHeader, Out};
 use super::{Index, IndexOptions, Metric, Neighbor, SearchParams};
 use crate::dataset::{check_same_zone, ImageRecord};
-use crate::query::PipelineConfig;
 use anyhow::{bail, ensure, Context, Result};
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
@@ -30,13 +29,43 @@ pub const FORMAT_VERSION: u32 = 2;
 /// The older version this build still reads.
 const READS_V1: u32 = 1;
 
+/// The pipeline that made the descriptors, kept as the JSON the query layer wrote: this
+/// layer stores and compares it but never reads inside, so that the arrows point downward
+/// (`crate::query::PipelineConfig` decodes it).
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(transparent)]
+pub struct PipelineBlob(Box<serde_json::value::RawValue>);
+
+impl PipelineBlob {
+    /// Wraps a JSON text (refused when it is not JSON).
+    pub fn from_json(json: String) -> Result<Self> {
+        Ok(PipelineBlob(
+            serde_json::value::RawValue::from_string(json).context("pipeline JSON")?,
+        ))
+    }
+
+    /// The JSON text.
+    pub fn json(&self) -> &str {
+        self.0.get()
+    }
+
+    /// SHA-256 (hex) of the JSON text: equal pipelines written by the same code compare
+    /// equal, which is how an engine's collection is matched against a model.
+    pub fn sha256(&self) -> String {
+        Sha256::digest(self.json().as_bytes())
+            .iter()
+            .map(|b| format!("{b:02x}"))
+            .collect()
+    }
+}
+
 /// The metadata part of the JSON header.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct DbMeta {
     /// vgloc version that wrote the file.
     pub vgloc_version: String,
     /// How descriptors were made; queries must be described the same way.
-    pub pipeline: PipelineConfig,
+    pub pipeline: PipelineBlob,
     /// Similarity used for search.
     pub metric: Metric,
     /// Descriptor dimension.
@@ -274,34 +303,10 @@ impl Database {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::aggregate::Aggregator;
-    use crate::aggregate::L2Mode;
     use crate::dataset::GeoTag;
-    use crate::model::{ModelCard, OutputKind, Preprocess};
-    use crate::query::ModelRef;
 
     fn sample_db() -> Database {
-        let card = ModelCard {
-            name: "m".into(),
-            preprocess: Preprocess::default(),
-            output: OutputKind::FeatureMap,
-            channels: Some(2),
-            stride: None,
-            provenance: None,
-            weights_sha256: None,
-        };
-        let pipeline = PipelineConfig {
-            model: ModelRef {
-                path: "m.onnx".into(),
-                sha256: "ab".into(),
-                card,
-            },
-            aggregator: Some(Aggregator::Gem {
-                p: 3.0,
-                l2: L2Mode::BeforePool,
-            }),
-            pca: None,
-        };
+        let pipeline = PipelineBlob::from_json(r#"{"model":"opaque to the index"}"#.into()).unwrap();
         let records = ["@1@2@33@T@@@.jpg", "@3@4@33@T@@@.jpg", "@5@6@33@T@@@.jpg"]
             .iter()
             .map(|n| ImageRecord {

@@ -133,7 +133,7 @@ pub(crate) fn assemble(
 ) -> Result<Database> {
     let meta = DbMeta {
         vgloc_version: env!("CARGO_PKG_VERSION").to_string(),
-        pipeline,
+        pipeline: pipeline.to_blob()?,
         metric,
         dim,
         records,

@@ -3,7 +3,7 @@
 
 use super::crops;
 use super::test_time::{mean_descriptor, merge_results, TestMethod, TestTimeOptions};
-use crate::index::{Database, Neighbor, SearchParams};
+use crate::index::{Database, GeoPrior, Neighbor, SearchParams};
 use crate::query::extract::ExtractOptions;
 use crate::query::{open_image, Pipeline};
 use anyhow::Result;
@@ -219,6 +219,26 @@ pub fn describe_and_search(
     extract: &ExtractOptions,
     tt: &TestTimeOptions,
 ) -> Result<QueryRun> {
+    describe_and_search_near(db, pipeline, paths, k, params, extract, tt, None)
+}
+
+/// As [`describe_and_search`], each query ranked only among the database images inside
+/// its own geographic prior when `priors` (one per path) are given.
+#[allow(clippy::too_many_arguments)]
+pub fn describe_and_search_near(
+    db: &Database,
+    pipeline: &Pipeline,
+    paths: &[PathBuf],
+    k: usize,
+    params: &SearchParams,
+    extract: &ExtractOptions,
+    tt: &TestTimeOptions,
+    priors: Option<&[GeoPrior]>,
+) -> Result<QueryRun> {
+    anyhow::ensure!(
+        priors.is_none_or(|p| p.len() == paths.len()),
+        "one geographic prior per query is needed"
+    );
     // Plan compilation is set-up, not per-query extraction time.
     crate::query::extract::warm_up(pipeline.backbone().as_ref(), paths.len(), extract)?;
     let t0 = Instant::now();
@@ -253,7 +273,20 @@ pub fn describe_and_search(
     let t1 = Instant::now();
     let flat: Vec<f32> = per_query.iter().flatten().flatten().copied().collect();
     let depth = tt.method.search_depth(k);
-    let hits = db.search_with(&flat, depth, params)?;
+    let hits = match priors {
+        None => db.search_with(&flat, depth, params)?,
+        Some(priors) => {
+            // Each query's crops share its prior.
+            let mut hits = Vec::with_capacity(flat.len() / db.meta.dim.max(1));
+            let mut at = 0;
+            for (descs, prior) in per_query.iter().zip(priors) {
+                let n: usize = descs.iter().map(Vec::len).sum();
+                hits.extend(db.search_near(&flat[at..at + n], depth, prior)?);
+                at += n;
+            }
+            hits
+        }
+    };
     let metric = db.index().metric();
     let mut hits = hits.into_iter();
     let results = per_query

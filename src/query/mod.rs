@@ -12,6 +12,7 @@ pub mod test_time;
 pub use decode::{decode_image, open_image, DecodeError, DEFAULT_MAX_PIXELS};
 
 use crate::aggregate::{l2_normalize, pca::Pca, Aggregator};
+use crate::index::PipelineBlob;
 use crate::model::tract::TractBackbone;
 use crate::model::{Backbone, BackboneOutput, ModelCard};
 use anyhow::{bail, Context, Result};
@@ -43,6 +44,17 @@ pub struct PipelineConfig {
 }
 
 impl PipelineConfig {
+    /// The configuration as the opaque blob a database stores.
+    pub fn to_blob(&self) -> Result<PipelineBlob> {
+        PipelineBlob::from_json(serde_json::to_string(self)?)
+    }
+
+    /// The configuration a database stored.
+    pub fn from_blob(blob: &PipelineBlob) -> Result<Self> {
+        serde_json::from_str(blob.json())
+            .context("the database's pipeline is not one this build of vgloc reads")
+    }
+
     /// Descriptor dimension for backbone outputs of `channels` channels (or dimensions).
     pub fn dim(&self, channels: usize) -> usize {
         match (&self.pca, &self.aggregator) {
@@ -50,6 +62,24 @@ impl PipelineConfig {
             (None, Some(a)) => a.output_dim(channels),
             (None, None) => channels,
         }
+    }
+}
+
+/// What [`Pipeline::open`] takes: a configuration, or the blob a database stores.
+pub trait IntoPipelineConfig {
+    /// The decoded configuration.
+    fn into_pipeline_config(self) -> Result<PipelineConfig>;
+}
+
+impl IntoPipelineConfig for PipelineConfig {
+    fn into_pipeline_config(self) -> Result<PipelineConfig> {
+        Ok(self)
+    }
+}
+
+impl IntoPipelineConfig for PipelineBlob {
+    fn into_pipeline_config(self) -> Result<PipelineConfig> {
+        PipelineConfig::from_blob(&self)
     }
 }
 
@@ -82,7 +112,8 @@ impl Pipeline {
 
     /// Loads the model named in `config` (or `model_override`), refusing a file whose hash
     /// differs from the one the database was built with.
-    pub fn open(config: PipelineConfig, model_override: Option<&Path>) -> Result<Self> {
+    pub fn open(config: impl IntoPipelineConfig, model_override: Option<&Path>) -> Result<Self> {
+        let config = config.into_pipeline_config()?;
         let path = model_override.unwrap_or(&config.model.path).to_path_buf();
         if !path.exists() {
             bail!(

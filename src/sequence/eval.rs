@@ -392,10 +392,9 @@ pub fn evaluate_sequences(
         extraction_ms_per_query: extraction.as_secs_f64() * 1e3 / nq,
         matching_ms_per_query: matching.as_secs_f64() * 1e3 / nq,
         db_memory_bytes: db.memory_bytes(),
-        model: db.meta.pipeline.model.card.name.clone(),
-        aggregator: db
-            .meta
-            .pipeline
+        model: pipeline.config.model.card.name.clone(),
+        aggregator: pipeline
+            .config
             .aggregator
             .as_ref()
             .map_or("none (model descriptor)".into(), |a| a.name()),

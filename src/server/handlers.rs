@@ -189,6 +189,7 @@ pub async fn localize(State(st): State<AppState>, req: Request) -> Result<Respon
     let params = parse_localize(req.uri().query(), limits, &st.config.search, Route::Image)?;
     let (k, tt, search) = (params.k, params.test, params.search);
     svc.check_test_method(tt.method)?;
+    let prior = svc.prior(params.near.as_ref())?;
     let kind = body_kind(req.headers())?;
     super::limits::check_declared_length(req.headers(), limits.max_body_bytes)?;
     let admitted = st.backpressure.admit(&st.metrics)?;
@@ -199,7 +200,8 @@ pub async fn localize(State(st): State<AppState>, req: Request) -> Result<Respon
         let svc2 = svc.clone();
         st.run_blocking((admitted, slot), move || {
             let (d, times) = svc2.describe_with(&bytes, max_pixels, tt.method)?;
-            let (candidates, match_ms) = svc2.candidates_with(&d, k, &tt, &search)?;
+            let (candidates, match_ms) =
+                svc2.candidates_with(&d, k, &tt, &search, prior.as_ref())?;
             Ok((candidates, times, match_ms))
         })
         .await
@@ -237,9 +239,20 @@ pub async fn healthz() -> Json<impl Serialize> {
     Json(Status { status: "ok" })
 }
 
-/// `GET /readyz`: 200 once the model and database are loaded, 503 before and while draining.
+/// `GET /readyz`: 200 once the model and database are loaded, 503 before, while draining
+/// and while the database engine (Milvus) does not answer.
 pub async fn readyz(State(st): State<AppState>) -> Result<Json<impl Serialize>, ApiError> {
-    st.service()?;
+    let svc = st.service()?;
+    let ping = st.run_blocking((), move || {
+        svc.db().check_ready().map_err(|e| {
+            ApiError::new(
+                StatusCode::SERVICE_UNAVAILABLE,
+                "database_unavailable",
+                format!("{e:#}"),
+            )
+        })
+    });
+    ping.await?;
     Ok(Json(Status { status: "ready" }))
 }
 

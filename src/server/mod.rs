@@ -21,6 +21,7 @@ pub mod errors;
 pub mod handlers;
 pub mod limits;
 pub mod metrics;
+pub mod near;
 pub mod params;
 pub mod seq;
 pub mod seq_route;

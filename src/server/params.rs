@@ -3,6 +3,7 @@
 
 use super::config::{Limits, Search};
 use super::errors::ApiError;
+use super::near::{self, Near};
 use crate::index::SearchParams;
 use crate::query::test_time::{TestMethod, TestTimeOptions};
 use axum::http::StatusCode;
@@ -16,6 +17,8 @@ pub struct LocalizeParams {
     pub test: TestTimeOptions,
     /// `nprobe` and `ef_search` (the server's `[search]` defaults unless given).
     pub search: SearchParams,
+    /// The geographic prior `near=LAT,LON&radius_m=R`, when given.
+    pub near: Option<Near>,
 }
 
 /// Which route's parameters are parsed: `/localize-seq` takes no test method.
@@ -102,6 +105,7 @@ pub fn parse_localize(
 ) -> Result<LocalizeParams, ApiError> {
     let (mut k, mut method, mut weight) = (None, None, None);
     let (mut nprobe, mut ef) = (None, None);
+    let (mut point, mut radius) = (None, None);
     for (key, value) in pairs(query) {
         match key {
             "k" => {
@@ -115,6 +119,14 @@ pub fn parse_localize(
             "ef_search" => {
                 once(&ef, key)?;
                 ef = Some(knob(key, value, search.max_ef_search)?);
+            }
+            "near" => {
+                once(&point, key)?;
+                point = Some(near::parse_point(value)?);
+            }
+            "radius_m" => {
+                once(&radius, key)?;
+                radius = Some(near::parse_radius(value)?);
             }
             "test_method" if route == Route::Image => {
                 once(&method, key)?;
@@ -149,9 +161,10 @@ pub fn parse_localize(
                 key,
                 match route {
                     Route::Image => {
-                        "the parameters are k, nprobe, ef_search, test_method and majority_weight"
+                        "the parameters are k, nprobe, ef_search, near, radius_m, test_method and \
+                         majority_weight"
                     }
-                    Route::Sequence => "the parameters are k, nprobe and ef_search",
+                    Route::Sequence => "the parameters are k, nprobe, ef_search, near and radius_m",
                 },
             )),
         }
@@ -173,6 +186,7 @@ pub fn parse_localize(
             nprobe: nprobe.unwrap_or(search.nprobe),
             ef_search: ef.unwrap_or(search.ef_search),
         },
+        near: near::combine(point, radius)?,
     })
 }
 

@@ -3,7 +3,7 @@
 
 use super::errors::ApiError;
 use super::service::{ms, Service, StageTimes};
-use crate::index::SearchParams;
+use crate::index::{GeoPrior, SearchParams};
 use crate::query::decode_image;
 use crate::sequence::{describe_sequence, SeqAggregator, SeqMeta};
 use axum::http::StatusCode;
@@ -137,12 +137,17 @@ impl Service {
         descriptor: &[f32],
         k: usize,
         params: &SearchParams,
+        prior: Option<&GeoPrior>,
     ) -> Result<(Vec<SeqCandidate>, f64), ApiError> {
         let s = self.seq_meta()?;
         let t = Instant::now();
-        let db = self.db();
+        let guard = self.db();
+        // A sequence database is always a file loaded into RAM (Milvus holds single images).
+        let db = guard
+            .as_in_ram()
+            .ok_or_else(|| ApiError::internal("a sequence database must be in RAM"))?;
         let hits = db
-            .search_with(descriptor, k, params)
+            .search_maybe_near(descriptor, k, params, prior)
             .map_err(|e| ApiError::internal(format!("searching: {e:#}")))?;
         let out = hits
             .into_iter()

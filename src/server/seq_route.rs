@@ -91,7 +91,7 @@ pub async fn localize_seq(State(st): State<AppState>, req: Request) -> Result<Re
         &st.config.search,
         Route::Sequence,
     )?;
-    let (k, search) = (params.k, params.search);
+    let (k, search, near) = (params.k, params.search, params.near);
     svc.seq_meta()?;
     if body_kind(req.headers()).ok() != Some(BodyKind::Multipart) {
         let got: String = req
@@ -109,6 +109,7 @@ pub async fn localize_seq(State(st): State<AppState>, req: Request) -> Result<Re
         ));
     }
     super::limits::check_declared_length(req.headers(), limits.max_body_bytes)?;
+    let prior = svc.prior(near.as_ref())?;
     let admitted = st.backpressure.admit(&st.metrics)?;
     let work = async {
         let frames = read_frames(req, limits.max_body_bytes, limits.max_seq_frames).await?;
@@ -118,7 +119,7 @@ pub async fn localize_seq(State(st): State<AppState>, req: Request) -> Result<Re
         let svc2 = svc.clone();
         st.run_blocking((admitted, slot), move || {
             let (d, times) = svc2.describe_frames(&frames, max_pixels)?;
-            let (candidates, match_ms) = svc2.seq_candidates(&d, k, &search)?;
+            let (candidates, match_ms) = svc2.seq_candidates(&d, k, &search, prior.as_ref())?;
             Ok((candidates, times, match_ms))
         })
         .await

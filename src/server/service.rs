@@ -4,7 +4,8 @@
 
 use super::errors::ApiError;
 pub use super::seq::{SeqCandidate, SeqFrame, SeqInfo};
-use crate::index::{Database, Metric, Neighbor, SearchParams};
+use super::near::{place, Near};
+use crate::index::{open_store, DescriptorStore, GeoPrior, Hit, Metric, Neighbor, SearchParams};
 use crate::query::crops::shorter_side_size;
 use crate::query::describe::{PipelineCache, QueryDescriber};
 use crate::query::test_time::{merge_results, TestMethod, TestTimeOptions};
@@ -15,6 +16,7 @@ use anyhow::{ensure, Context, Result};
 use axum::http::StatusCode;
 use image::RgbImage;
 use serde::Serialize;
+use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 use std::sync::{Mutex, RwLock, RwLockReadGuard, RwLockWriteGuard};
 use std::time::Instant;
@@ -29,10 +31,11 @@ pub const MAX_RESIZED_FACTOR: usize = 16;
 
 /// The loaded model and database.
 pub struct Service {
-    /// Descriptors and image metadata: searches take the read lock, `POST /v1/images`
-    /// the write lock, `POST /v1/snapshot` the read lock while it writes the file.
-    pub db: RwLock<Database>,
-    /// The file the database was loaded from.
+    /// Descriptors and image metadata, in RAM or in an engine: searches take the read
+    /// lock, `POST /v1/images` the write lock, `POST /v1/snapshot` the read lock while it
+    /// writes the file.
+    pub db: RwLock<Box<dyn DescriptorStore>>,
+    /// The file the database was loaded from (or its `milvus://` URL).
     pub db_path: PathBuf,
     /// The pipeline the database was built with.
     pub pipeline: Pipeline,
@@ -76,6 +79,8 @@ pub struct Info {
     pub database_images: usize,
     /// Descriptor bytes held in RAM.
     pub database_memory_bytes: usize,
+    /// `ram` (a `.vgdb` file loaded into this process) or `milvus`.
+    pub backend: &'static str,
 }
 
 /// One ranked database image.
@@ -124,9 +129,13 @@ impl Service {
     /// a `DB.seq.json` sidecar) the warm-up is one sequence of F blank frames described as
     /// the database's sequences were (a `cat` descriptor has F times the per-image size).
     pub fn load(db_path: &Path, model: Option<&Path>) -> Result<Service> {
-        let db = Database::load(db_path)?;
-        let seq = load_sidecar(db_path, &db)?;
-        let pipeline = Pipeline::open(db.meta.pipeline.clone(), model)?;
+        let db = open_store(db_path)?;
+        let facts = db.facts();
+        let seq = match db.as_in_ram() {
+            Some(ram) => load_sidecar(db_path, ram)?,
+            None => None,
+        };
+        let pipeline = Pipeline::open(facts.pipeline.clone(), model)?;
         let p = pipeline.backbone().preprocess().clone();
         let blank = image::RgbImage::new(p.width as u32, p.height as u32);
         let d = match &seq {
@@ -141,10 +150,10 @@ impl Service {
             }
         };
         ensure!(
-            d.len() == db.meta.dim,
+            d.len() == facts.dim,
             "the model gives descriptors of dimension {} but the database holds dimension {}",
             d.len(),
-            db.meta.dim
+            facts.dim
         );
         let info = Info {
             version: env!("CARGO_PKG_VERSION").to_string(),
@@ -158,15 +167,20 @@ impl Service {
                 .as_ref()
                 .map_or_else(|| "none".to_string(), |a| a.name()),
             pca_dim: pipeline.config.pca.as_ref().map(|p| p.out_dim),
-            descriptor_dim: db.meta.dim,
-            metric: match db.meta.metric {
+            descriptor_dim: facts.dim,
+            metric: match facts.metric {
                 Metric::InnerProduct => "inner_product",
                 Metric::L2 => "l2",
             }
             .to_string(),
-            index_type: db.index_type(),
-            database_images: db.len(),
+            index_type: facts.index_type,
+            database_images: db.count()?,
             database_memory_bytes: db.memory_bytes(),
+            backend: if db.as_in_ram().is_some() {
+                "ram"
+            } else {
+                "milvus"
+            },
             sequence: seq.as_ref().map(|s| SeqInfo {
                 aggregator: s.aggregator.to_string(),
                 frames_per_sequence: s.window.len,
@@ -189,20 +203,21 @@ impl Service {
     }
 
     /// The database, for reading (a panic while it was held cannot leave it half-updated:
-    /// [`Database::add`] changes nothing when it fails).
-    pub fn db(&self) -> RwLockReadGuard<'_, Database> {
+    /// [`DescriptorStore::add`] changes nothing when it fails).
+    pub fn db(&self) -> RwLockReadGuard<'_, Box<dyn DescriptorStore>> {
         self.db.read().unwrap_or_else(|e| e.into_inner())
     }
 
-    pub(super) fn db_mut(&self) -> RwLockWriteGuard<'_, Database> {
+    pub(super) fn db_mut(&self) -> RwLockWriteGuard<'_, Box<dyn DescriptorStore>> {
         self.db.write().unwrap_or_else(|e| e.into_inner())
     }
 
-    /// [`Service::info`] with the current image count and memory.
+    /// [`Service::info`] with the current image count and memory (the count as loaded when
+    /// the engine does not answer).
     pub fn info_now(&self) -> Info {
         let db = self.db();
         Info {
-            database_images: db.len(),
+            database_images: db.count().unwrap_or(self.info.database_images),
             database_memory_bytes: db.memory_bytes(),
             ..self.info.clone()
         }
@@ -305,28 +320,37 @@ impl Service {
         Ok(())
     }
 
+    /// The prior of `near` in this database's plane (400 when it cannot be placed).
+    pub fn prior(&self, near: Option<&Near>) -> Result<Option<GeoPrior>, ApiError> {
+        near.map(|n| place(n, self.db().as_ref())).transpose()
+    }
+
     /// The `k` best database images for the descriptors of one query (one per crop), merged
     /// as `vgloc eval` merges them for `tt`'s method, with the time taken; `params` are the
-    /// knobs of approximate indexes.
+    /// knobs of approximate indexes, `prior` the geographic prior.
     pub fn candidates_with(
         &self,
         descriptors: &[Vec<f32>],
         k: usize,
         tt: &TestTimeOptions,
         params: &SearchParams,
+        prior: Option<&GeoPrior>,
     ) -> Result<(Vec<Candidate>, f64), ApiError> {
         let t = Instant::now();
         let db = self.db();
         let flat: Vec<f32> = descriptors.iter().flatten().copied().collect();
-        let lists = db
-            .search_with(&flat, tt.method.search_depth(k), params)
-            .map_err(|e| ApiError::internal(format!("searching: {e:#}")))?;
-        let merged: Vec<Neighbor> = merge_results(&lists, k, tt, db.index().metric());
+        let hits = db
+            .search(&flat, tt.method.search_depth(k), params, prior)
+            .map_err(search_error)?;
+        let metric = db.facts().metric;
+        drop(db);
+        let (lists, records) = by_id(hits);
+        let merged: Vec<Neighbor> = merge_results(&lists, k, tt, metric);
         let out = merged
             .into_iter()
             .enumerate()
             .filter_map(|(i, n)| {
-                let r = db.meta.records.get(n.index)?;
+                let r = records.get(&(n.index as u64))?;
                 Some(Candidate {
                     rank: i + 1,
                     id: n.index,
@@ -341,5 +365,38 @@ impl Service {
             })
             .collect();
         Ok((out, ms(t)))
+    }
+}
+
+/// Neighbour lists keyed by image id (what the crop merging works on) and the records
+/// behind them.
+fn by_id(hits: Vec<Vec<Hit>>) -> (Vec<Vec<Neighbor>>, HashMap<u64, crate::dataset::ImageRecord>) {
+    let mut records = HashMap::new();
+    let lists = hits
+        .into_iter()
+        .map(|l| {
+            l.into_iter()
+                .map(|h| {
+                    let n = Neighbor {
+                        index: h.id as usize,
+                        score: h.score,
+                    };
+                    records.insert(h.id, h.record);
+                    n
+                })
+                .collect()
+        })
+        .collect();
+    (lists, records)
+}
+
+/// A failed search: 503 `database_unavailable` when the engine does not answer (the
+/// replica stays up and `/readyz` says so), 500 otherwise.
+pub(super) fn search_error(e: anyhow::Error) -> ApiError {
+    let text = format!("{e:#}");
+    if crate::index::backend::is_unavailable(&e) {
+        ApiError::new(StatusCode::SERVICE_UNAVAILABLE, "database_unavailable", text)
+    } else {
+        ApiError::internal(format!("searching: {text}"))
     }
 }

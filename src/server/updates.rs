@@ -3,7 +3,7 @@
 
 use super::errors::ApiError;
 use super::service::Service;
-use crate::dataset::{check_same_zone, GeoTag, ImageRecord};
+use crate::dataset::{GeoTag, ImageRecord};
 use crate::query::decode_image;
 use axum::http::StatusCode;
 use serde::Serialize;
@@ -66,16 +66,16 @@ impl Service {
             .describe_image(&img)
             .map_err(|e| ApiError::internal(format!("describing the image: {e:#}")))?;
         let mut db = self.db_mut();
-        let id = db.len();
-        let name = name.unwrap_or_else(|| format!("{id}.{ext}"));
+        let row = db.count().map_err(super::service::search_error)?;
+        let name = name.unwrap_or_else(|| format!("{row}.{ext}"));
         let record = ImageRecord {
             path: PathBuf::from("uploaded").join(name),
             tag,
         };
-        check_same_zone(db.meta.records.iter().chain(std::iter::once(&record)))
+        db.check_zone(&record)
             .map_err(|e| ApiError::new(StatusCode::BAD_REQUEST, "zone_mismatch", e.to_string()))?;
         let added = Added {
-            id,
+            id: 0,
             path: record.path.display().to_string(),
             utm_east: record.tag.east,
             utm_north: record.tag.north,
@@ -83,10 +83,16 @@ impl Service {
             database_images: 0,
             database_memory_bytes: 0,
         };
-        db.add(vec![record], &d)
-            .map_err(|e| ApiError::internal(format!("adding to the database: {e:#}")))?;
+        let ids = db.add(vec![record], &d).map_err(|e| {
+            if crate::index::backend::is_unavailable(&e) {
+                super::service::search_error(e)
+            } else {
+                ApiError::internal(format!("adding to the database: {e:#}"))
+            }
+        })?;
         Ok(Added {
-            database_images: db.len(),
+            id: ids.first().copied().unwrap_or_default() as usize,
+            database_images: db.count().unwrap_or(row + 1),
             database_memory_bytes: db.memory_bytes(),
             ..added
         })
@@ -110,11 +116,19 @@ impl Service {
     pub fn snapshot(&self, path: &Path) -> Result<Snapshot, ApiError> {
         let _one = self.snapshot_lock.lock().unwrap_or_else(|e| e.into_inner());
         let t = Instant::now();
-        let db = self.db();
+        let guard = self.db();
+        let db = guard.as_in_ram().ok_or_else(|| {
+            ApiError::new(
+                StatusCode::CONFLICT,
+                "engine_database",
+                "the database lives in Milvus, which persists every insert: there is no file to \
+                 snapshot",
+            )
+        })?;
         db.save(path)
             .map_err(|e| ApiError::internal(format!("snapshot: {e:#}")))?;
         let images = db.len();
-        drop(db);
+        drop(guard);
         let bytes = std::fs::metadata(path)
             .map_err(|e| ApiError::internal(format!("snapshot {}: {e}", path.display())))?
             .len();
