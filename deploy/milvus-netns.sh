@@ -33,6 +33,7 @@ if [ -z "${MILVUS_DATA:-}" ]; then
     MILVUS_DATA=$(mktemp -d /tmp/vgloc-milvus-data.XXXXXX)
     own_data=1
 fi
+mkdir -p "$MILVUS_DATA"
 log="$MILVUS_DATA/launcher.log"
 "$venv/bin/milvus-server" --data "$MILVUS_DATA" \
     --extra-config common.gracefulStopTimeout=10 >"$log" 2>&1 &

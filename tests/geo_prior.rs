@@ -8,8 +8,7 @@
 
 use vgloc::dataset::{GeoTag, ImageRecord};
 use vgloc::index::{
-    Database, DbMeta, DescriptorStore, GeoPrior, IndexOptions, Metric, PipelineBlob,
-    SearchParams,
+    Database, DbMeta, DescriptorStore, GeoPrior, IndexOptions, Metric, PipelineBlob, SearchParams,
 };
 use vgloc::rng::Rng;
 
@@ -101,7 +100,10 @@ fn flat_prior_is_the_full_ranking_cut_to_the_circle() {
             .collect();
         assert_eq!(got, full, "prior {p:?}");
         // The unrestricted top-k leaves the circle: the prior changed the answer.
-        let plain: Vec<usize> = db.search(q, k).unwrap()[0].iter().map(|n| n.index).collect();
+        let plain: Vec<usize> = db.search(q, k).unwrap()[0]
+            .iter()
+            .map(|n| n.index)
+            .collect();
         assert!(plain.iter().any(|i| !circle.contains(i)), "prior {p:?}");
     }
 }
@@ -128,7 +130,12 @@ fn every_index_ranks_the_whole_circle_by_its_own_scores() {
             want.sort_by(|a, b| b.0.total_cmp(&a.0).then(a.1.cmp(&b.1)));
             for (n, w) in got.iter().zip(&want) {
                 assert!(circle.contains(&n.index), "{spec}: {} is outside", n.index);
-                assert!((n.score - w.0).abs() < 1e-4, "{spec}: score {} vs {}", n.score, w.0);
+                assert!(
+                    (n.score - w.0).abs() < 1e-4,
+                    "{spec}: score {} vs {}",
+                    n.score,
+                    w.0
+                );
             }
         }
     }
@@ -152,5 +159,8 @@ fn the_store_interface_applies_the_prior_and_an_empty_circle_gives_nothing() {
         radius_m: 10.0,
     };
     assert!(db.search_near(q, 5, &nowhere).unwrap()[0].is_empty());
-    assert!(db.search_near(&q[..3], 5, &p).is_err(), "a query of the wrong size");
+    assert!(
+        db.search_near(&q[..3], 5, &p).is_err(),
+        "a query of the wrong size"
+    );
 }

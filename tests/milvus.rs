@@ -113,9 +113,12 @@ fn flat_in_milvus_ranks_as_the_file_and_the_prior_holds() {
         }
     }
     // Recall@N through the collection equals the file's.
-    let queries =
-        vgloc::dataset::load_images(&f.dir.join("city"), vgloc::dataset::Role::Queries, &Default::default())
-            .unwrap();
+    let queries = vgloc::dataset::load_images(
+        &f.dir.join("city"),
+        vgloc::dataset::Role::Queries,
+        &Default::default(),
+    )
+    .unwrap();
     let opts = vgloc::eval::run::EvalOptions {
         threshold_m: 25.0,
         recall_at: vec![1, 5, 10],
@@ -166,7 +169,10 @@ fn hnsw_in_milvus_finds_nearly_the_exact_neighbours() {
         total += k;
     }
     let recall = found as f64 / total as f64;
-    assert!(recall >= 0.95, "HNSW16 recall of the exact top-{k}: {recall}");
+    assert!(
+        recall >= 0.95,
+        "HNSW16 recall of the exact top-{k}: {recall}"
+    );
 }
 
 #[test]
@@ -177,11 +183,14 @@ fn two_replicas_share_one_collection_and_see_each_others_adds() {
     let a = admin_server(&u);
     let b = admin_server(&u);
     let file = main_server();
-    // Fresh clients read with Bounded consistency: wait out Milvus's staleness bound.
+    // Fresh clients (no insert of their own) read what Milvus has applied so far.
     for r in [a, b] {
         let t = Instant::now();
         while images(r) != f.db.len() as u64 {
-            assert!(t.elapsed() < Duration::from_secs(30), "the push never became visible");
+            assert!(
+                t.elapsed() < Duration::from_secs(30),
+                "the push never became visible"
+            );
             std::thread::sleep(Duration::from_millis(200));
         }
     }
@@ -217,7 +226,10 @@ fn two_replicas_share_one_collection_and_see_each_others_adds() {
             eprintln!("replica B found the image after {:?}", t.elapsed());
             break;
         }
-        assert!(t.elapsed() < Duration::from_secs(30), "replica B never found it");
+        assert!(
+            t.elapsed() < Duration::from_secs(30),
+            "replica B never found it"
+        );
         std::thread::sleep(Duration::from_millis(250));
     }
     // Snapshots are for files.
@@ -285,10 +297,15 @@ fn bad_collections_fail_at_start_up_with_the_reason() {
     let e = push_to(&other, &u, None, false).err().unwrap().to_string();
     assert!(e.contains("--replace"), "{e}");
     // Specs without a Milvus index are refused before anything is written.
-    let e = push_to(&f.db, &url(&addr, "vgloc_t_pq"), Some("PQ8".parse().unwrap()), true)
-        .err()
-        .unwrap()
-        .to_string();
+    let e = push_to(
+        &f.db,
+        &url(&addr, "vgloc_t_pq"),
+        Some("PQ8".parse().unwrap()),
+        true,
+    )
+    .err()
+    .unwrap()
+    .to_string();
     assert!(e.contains("no Milvus counterpart"), "{e}");
     assert!(open_store(&url(&addr, "vgloc_t_pq")).is_err());
 }
@@ -376,7 +393,10 @@ fn readyz_is_503_while_milvus_is_away_and_200_when_it_is_back() {
     let body = read(&f.queries[0]);
     let t = Instant::now();
     while images(server) != f.db.len() as u64 {
-        assert!(t.elapsed() < Duration::from_secs(30), "the push never became visible");
+        assert!(
+            t.elapsed() < Duration::from_secs(30),
+            "the push never became visible"
+        );
         std::thread::sleep(Duration::from_millis(200));
     }
     let want = ids(&localize_ok(main_server(), "?k=5", "image/jpeg", &body));
@@ -387,7 +407,11 @@ fn readyz_is_503_while_milvus_is_away_and_200_when_it_is_back() {
     let r = post(server, "/localize?k=5", Some("image/jpeg"), &body);
     assert_eq!(r.status, 503, "{}", r.text());
     assert_eq!(r.code(), "database_unavailable");
-    assert_eq!(get(server, "/healthz").status, 200, "the process itself stays up");
+    assert_eq!(
+        get(server, "/healthz").status,
+        200,
+        "the process itself stays up"
+    );
     fwd.restore();
     readyz_becomes(server, 200);
     assert_eq!(ids(&localize_ok(server, "?k=5", "image/jpeg", &body)), want);

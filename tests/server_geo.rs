@@ -41,13 +41,12 @@ fn localize_near_ranks_only_the_images_inside_the_radius() {
     let mut cut = false;
     for (i, radius) in [(f.db.len() / 3, 30.0), (2 * f.db.len() / 3, 90.0)] {
         let ((lat, lon), prior) = around(i, radius);
-        let inside = f
-            .db
-            .meta
-            .records
-            .iter()
-            .filter(|r| prior.contains(&r.tag))
-            .count();
+        let inside =
+            f.db.meta
+                .records
+                .iter()
+                .filter(|r| prior.contains(&r.tag))
+                .count();
         assert!(inside > 0 && inside < f.db.len(), "{inside} images inside");
         for q in f.queries.iter().take(4) {
             let d = pipeline
@@ -58,14 +57,22 @@ fn localize_near_ranks_only_the_images_inside_the_radius() {
                 .map(|n| n.index as u64)
                 .collect();
             let query = format!("?k={k}&near={lat},{lon}&radius_m={radius}");
-            let r = post(addr, &format!("/localize{query}"), Some("image/jpeg"), &read(q));
+            let r = post(
+                addr,
+                &format!("/localize{query}"),
+                Some("image/jpeg"),
+                &read(q),
+            );
             assert_eq!(r.status, 200, "{}", r.text());
             conforms("post", Some("/localize"), &r);
             let v = r.json();
             assert_eq!(ids(&v), want);
             assert_eq!(want.len(), inside.min(k));
             for c in v["candidates"].as_array().unwrap() {
-                let (e, n) = (c["utm_east"].as_f64().unwrap(), c["utm_north"].as_f64().unwrap());
+                let (e, n) = (
+                    c["utm_east"].as_f64().unwrap(),
+                    c["utm_north"].as_f64().unwrap(),
+                );
                 let dist = (e - prior.east).hypot(n - prior.north);
                 assert!(dist <= radius, "candidate {c} is {dist} m away");
             }
@@ -88,7 +95,12 @@ fn bad_priors_are_refused_with_the_reason() {
         ("near=45.1,9.2&radius_m=0", "positive"),
         ("near=45.1,9.2&radius_m=5&near=1,2", "more than once"),
     ] {
-        let r = post(addr, &format!("/localize?{query}"), Some("image/jpeg"), &body);
+        let r = post(
+            addr,
+            &format!("/localize?{query}"),
+            Some("image/jpeg"),
+            &body,
+        );
         assert_eq!(r.status, 400, "{query}: {}", r.text());
         assert_eq!(r.code(), "invalid_parameter", "{query}");
         assert!(r.text().contains(words), "{query}: {}", r.text());
@@ -124,9 +136,15 @@ fn localize_seq_near_keeps_only_sequences_inside_the_radius() {
     assert!(!got.is_empty());
     assert!(got.iter().any(|c| c["id"] == far as u64));
     for c in got {
-        let (e, no) = (c["utm_east"].as_f64().unwrap(), c["utm_north"].as_f64().unwrap());
+        let (e, no) = (
+            c["utm_east"].as_f64().unwrap(),
+            c["utm_north"].as_f64().unwrap(),
+        );
         assert!((e - utm.easting).hypot(no - utm.northing) <= radius, "{c}");
     }
     let plain = post(addr, "/localize-seq?k=1", Some(&ct), &body).json();
-    assert_eq!(plain["candidates"][0]["id"], 0, "without the prior sequence 0 wins");
+    assert_eq!(
+        plain["candidates"][0]["id"], 0,
+        "without the prior sequence 0 wins"
+    );
 }

@@ -127,15 +127,7 @@ pub fn run(a: EvalArgs) -> Result<Evaluation> {
         method: a.test_method,
         majority_weight: a.majority_weight,
     };
-    let ev = evaluate_near(
-        &db,
-        &pipeline,
-        &queries,
-        &opts,
-        &params,
-        &tt,
-        a.near_radius,
-    )?;
+    let ev = evaluate_near(&db, &pipeline, &queries, &opts, &params, &tt, a.near_radius)?;
     out!("{}", ev.full().table())?;
     if let Some(path) = &a.json {
         let text = serde_json::to_string_pretty(&ev.full())?;

@@ -31,7 +31,11 @@ pub struct PushArgs {
 
 /// Runs `vgloc push`.
 pub fn run_push(a: PushArgs) -> Result<()> {
-    let spec = a.index.as_deref().map(str::parse::<IndexSpec>).transpose()?;
+    let spec = a
+        .index
+        .as_deref()
+        .map(str::parse::<IndexSpec>)
+        .transpose()?;
     let t = Instant::now();
     let db = Database::load(&a.db)?;
     let store = push_to(&db, &a.to, spec, a.replace)?;

@@ -29,8 +29,14 @@ pub fn evaluate_store(
     params: &SearchParams,
     near_radius_m: Option<f64>,
 ) -> Result<EvalReport> {
-    let all = store.all_records().context("reading the database records")?;
-    let position: HashMap<u64, usize> = all.iter().enumerate().map(|(i, (id, _))| (*id, i)).collect();
+    let all = store
+        .all_records()
+        .context("reading the database records")?;
+    let position: HashMap<u64, usize> = all
+        .iter()
+        .enumerate()
+        .map(|(i, (id, _))| (*id, i))
+        .collect();
     let records: Vec<ImageRecord> = all.into_iter().map(|(_, r)| r).collect();
     check_same_zone(records.iter().chain(queries))?;
     let k = recall.iter().copied().max().unwrap_or(1);
@@ -63,7 +69,12 @@ pub fn evaluate_store(
         for l in lists {
             predictions.push(
                 l.iter()
-                    .map(|h| position.get(&h.id).copied().context("a hit outside the records"))
+                    .map(|h| {
+                        position
+                            .get(&h.id)
+                            .copied()
+                            .context("a hit outside the records")
+                    })
                     .collect::<Result<_>>()?,
             );
         }

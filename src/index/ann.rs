@@ -334,7 +334,11 @@ impl Index {
     }
 
     /// `out_rows` vectors: global row `g` goes to output row `slot(g)`, when it has one.
-    fn reconstruct_where(&self, out_rows: usize, slot: impl Fn(usize) -> Option<usize>) -> Vec<f32> {
+    fn reconstruct_where(
+        &self,
+        out_rows: usize,
+        slot: impl Fn(usize) -> Option<usize>,
+    ) -> Vec<f32> {
         let (dim, s) = (self.dim, self.shards.len());
         let mut out = vec![0f32; out_rows * dim];
         let mut put = |si: usize, local: usize, v: &[f32]| {

@@ -28,7 +28,10 @@ pub fn is_unavailable(e: &anyhow::Error) -> bool {
 /// Opens the database at `location`: `milvus://HOST:PORT/COLLECTION` (an existing
 /// collection written by `vgloc push` or `vgloc index --out milvus://...`) or a `.vgdb` file.
 pub fn open_store(location: &Path) -> Result<Box<dyn DescriptorStore>> {
-    match location.to_str().and_then(|s| s.strip_prefix(MILVUS_SCHEME)) {
+    match location
+        .to_str()
+        .and_then(|s| s.strip_prefix(MILVUS_SCHEME))
+    {
         Some(rest) => open_milvus(rest),
         None => Ok(Box::new(super::Database::load(location)?)),
     }
@@ -59,7 +62,9 @@ fn push_milvus(
     replace: bool,
 ) -> Result<Box<dyn DescriptorStore>> {
     let url: super::milvus::MilvusUrl = url.parse()?;
-    Ok(Box::new(super::milvus::MilvusStore::push(db, &url, spec, replace)?))
+    Ok(Box::new(super::milvus::MilvusStore::push(
+        db, &url, spec, replace,
+    )?))
 }
 
 #[cfg(not(feature = "milvus"))]

@@ -20,10 +20,10 @@
 //! `HNSW{M}` → HNSW (M, efConstruction 40 as ours). `PQ{m}` (PQ without an inverted file)
 //! and `IMI2x{b},PQ{m}` have no Milvus counterpart and are refused.
 //!
-//! Consistency: searches use the collection's level, Bounded (Milvus's default), so an image
-//! added through one replica is found by the others once Milvus's staleness bound has passed
-//! (`common.gracefulTime`, 5 s by default); the replica that added it sees it at once (the
-//! SDK carries its session timestamp).
+//! Consistency: reads (search, count, query) use Session consistency: the replica that added
+//! an image finds it at once (the SDK carries its insert timestamp), the other replicas as
+//! soon as Milvus has applied the insert (no wait for a timestamp; well under a second on
+//! the Standalone of the tests, which print the delay they saw).
 
 mod engine;
 mod rows;

@@ -30,9 +30,9 @@ pub mod store;
 pub(crate) mod topk;
 
 pub use ann::Index;
+pub use backend::{is_milvus, open_store, push_to, DescriptorStore, GeoPrior, Hit, StoreFacts};
 pub use exact::{search, Neighbor};
 pub use spec::IndexSpec;
-pub use backend::{is_milvus, open_store, push_to, DescriptorStore, GeoPrior, Hit, StoreFacts};
 pub use store::{Database, DbMeta, PipelineBlob};
 
 use serde::{Deserialize, Serialize};

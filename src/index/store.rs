@@ -306,7 +306,8 @@ mod tests {
     use crate::dataset::GeoTag;
 
     fn sample_db() -> Database {
-        let pipeline = PipelineBlob::from_json(r#"{"model":"opaque to the index"}"#.into()).unwrap();
+        let pipeline =
+            PipelineBlob::from_json(r#"{"model":"opaque to the index"}"#.into()).unwrap();
         let records = ["@1@2@33@T@@@.jpg", "@3@4@33@T@@@.jpg", "@5@6@33@T@@@.jpg"]
             .iter()
             .map(|n| ImageRecord {

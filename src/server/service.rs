@@ -3,8 +3,8 @@
 //! handlers, never on the async runtime).
 
 use super::errors::ApiError;
-pub use super::seq::{SeqCandidate, SeqFrame, SeqInfo};
 use super::near::{place, Near};
+pub use super::seq::{SeqCandidate, SeqFrame, SeqInfo};
 use crate::index::{open_store, DescriptorStore, GeoPrior, Hit, Metric, Neighbor, SearchParams};
 use crate::query::crops::shorter_side_size;
 use crate::query::describe::{PipelineCache, QueryDescriber};
@@ -370,7 +370,12 @@ impl Service {
 
 /// Neighbour lists keyed by image id (what the crop merging works on) and the records
 /// behind them.
-fn by_id(hits: Vec<Vec<Hit>>) -> (Vec<Vec<Neighbor>>, HashMap<u64, crate::dataset::ImageRecord>) {
+fn by_id(
+    hits: Vec<Vec<Hit>>,
+) -> (
+    Vec<Vec<Neighbor>>,
+    HashMap<u64, crate::dataset::ImageRecord>,
+) {
     let mut records = HashMap::new();
     let lists = hits
         .into_iter()
@@ -395,7 +400,11 @@ fn by_id(hits: Vec<Vec<Hit>>) -> (Vec<Vec<Neighbor>>, HashMap<u64, crate::datase
 pub(super) fn search_error(e: anyhow::Error) -> ApiError {
     let text = format!("{e:#}");
     if crate::index::backend::is_unavailable(&e) {
-        ApiError::new(StatusCode::SERVICE_UNAVAILABLE, "database_unavailable", text)
+        ApiError::new(
+            StatusCode::SERVICE_UNAVAILABLE,
+            "database_unavailable",
+            text,
+        )
     } else {
         ApiError::internal(format!("searching: {text}"))
     }

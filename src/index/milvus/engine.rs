@@ -24,6 +24,10 @@ const RPC_TIMEOUT: Duration = Duration::from_secs(20);
 /// One SDK call, boxed so that it can run on the store's runtime.
 type Call<T, E> = std::pin::Pin<Box<dyn Future<Output = Result<T, E>> + Send>>;
 
+/// Reads see this client's own inserts at once (the SDK keeps their timestamp) and other
+/// clients' inserts as soon as Milvus has applied them.
+const READ_CONSISTENCY: i32 = milvus::proto::common::ConsistencyLevel::Session as i32;
+
 /// How long `/readyz` waits for Milvus.
 const READY_TIMEOUT: Duration = Duration::from_secs(3);
 
@@ -48,9 +52,15 @@ impl Drop for MilvusStore {
 /// An SDK error: [`EngineUnavailable`] for transport failures, a plain error otherwise.
 fn engine_error(url: &MilvusUrl, e: impl std::fmt::Debug + std::fmt::Display) -> anyhow::Error {
     let debug = format!("{e:?}");
-    let transport = ["Communication", "Grpc", "transport", "Unavailable", "DeadlineExceeded"]
-        .iter()
-        .any(|w| debug.contains(w));
+    let transport = [
+        "Communication",
+        "Grpc",
+        "transport",
+        "Unavailable",
+        "DeadlineExceeded",
+    ]
+    .iter()
+    .any(|w| debug.contains(w));
     if transport {
         anyhow::Error::new(EngineUnavailable {
             address: url.address.clone(),
@@ -79,13 +89,17 @@ fn run_on<T: Send + 'static>(
     rt.spawn(async move {
         let _ = tx.send(f.await);
     });
-    rx.recv().map_err(|_| anyhow!("the Milvus client task ended"))
+    rx.recv()
+        .map_err(|_| anyhow!("the Milvus client task ended"))
 }
 
 fn connect(rt: &tokio::runtime::Runtime, url: &MilvusUrl) -> Result<Client> {
     let endpoint = url.endpoint();
     let connected = run_on(rt, async move {
-        ClientBuilder::new(endpoint).timeout(RPC_TIMEOUT).build().await
+        ClientBuilder::new(endpoint)
+            .timeout(RPC_TIMEOUT)
+            .build()
+            .await
     })?;
     connected.map_err(|e| {
         anyhow::Error::new(EngineUnavailable {
@@ -227,7 +241,12 @@ impl MilvusStore {
     /// Creates the collections of `url` from `db` (every image with its row as id), indexed
     /// as `spec` (default: `db`'s own spec). An existing collection is refused unless
     /// `replace`, which drops it first.
-    pub fn push(db: &Database, url: &MilvusUrl, spec: Option<IndexSpec>, replace: bool) -> Result<Self> {
+    pub fn push(
+        db: &Database,
+        url: &MilvusUrl,
+        spec: Option<IndexSpec>,
+        replace: bool,
+    ) -> Result<Self> {
         let spec = match spec {
             Some(s) => s,
             None => db.index_type().parse()?,
@@ -258,11 +277,18 @@ impl MilvusStore {
         let (c, m) = (url.collection.clone(), url.meta_collection());
         let (c2, m2) = (c.clone(), m.clone());
         let found = store.run(move |cl| {
-            Box::pin(async move { Ok::<_, milvus::error::Error>((cl.has_collection(c2).await?, cl.has_collection(m2).await?)) })
+            Box::pin(async move {
+                Ok::<_, milvus::error::Error>((
+                    cl.has_collection(c2).await?,
+                    cl.has_collection(m2).await?,
+                ))
+            })
         })?;
         if found.0 || found.1 {
             if !replace {
-                bail!("{url}: the collection exists already; pass --replace to drop and rewrite it");
+                bail!(
+                    "{url}: the collection exists already; pass --replace to drop and rewrite it"
+                );
             }
             let (c3, m3) = (c.clone(), m.clone());
             store.run(move |cl| {
@@ -360,6 +386,7 @@ impl MilvusStore {
             .map(|q| Value::from(q.to_vec()))
             .collect();
         let mut opts = SearchOptions::new()
+            .consistency_level(READ_CONSISTENCY)
             .limit(limit)
             .output_fields(vec![RECORD.to_string()])
             .add_param("anns_field", VECTOR)
@@ -377,14 +404,13 @@ impl MilvusStore {
                 Ok::<_, milvus::error::Error>(
                     res.into_iter()
                         .map(|r| {
-                            let ids: Vec<i64> = r
-                                .id
-                                .iter()
-                                .map(|v| match v {
-                                    Value::Long(x) => *x,
-                                    _ => -1,
-                                })
-                                .collect();
+                            let ids: Vec<i64> =
+                                r.id.iter()
+                                    .map(|v| match v {
+                                        Value::Long(x) => *x,
+                                        _ => -1,
+                                    })
+                                    .collect();
                             (ids, r.score.clone(), r.field.clone())
                         })
                         .collect::<Vec<_>>(),
@@ -458,7 +484,10 @@ impl DescriptorStore for MilvusStore {
 
     fn count(&self) -> Result<usize> {
         let c = self.url.collection.clone();
-        Ok(self.run(move |cl| Box::pin(async move { cl.count(c).await }))? as usize)
+        let opts = QueryOptions::new().consistency_level(READ_CONSISTENCY);
+        let n =
+            self.run(move |cl| Box::pin(async move { cl.count_with_expr(c, "", &opts).await }))?;
+        Ok(n as usize)
     }
 
     fn memory_bytes(&self) -> usize {
@@ -481,7 +510,10 @@ impl DescriptorStore for MilvusStore {
             "query descriptors of {} values do not fit dimension {dim}",
             queries.len()
         );
-        ensure!(k <= MAX_TOPK, "k = {k} is over Milvus's limit of {MAX_TOPK}");
+        ensure!(
+            k <= MAX_TOPK,
+            "k = {k} is over Milvus's limit of {MAX_TOPK}"
+        );
         let Some(p) = prior else {
             return self.search_once(queries, k, params, None);
         };
@@ -491,7 +523,12 @@ impl DescriptorStore for MilvusStore {
             let exhausted = raw.iter().all(|l| l.len() < limit);
             let kept: Vec<Vec<Hit>> = raw
                 .into_iter()
-                .map(|l| l.into_iter().filter(|h| p.contains(&h.record.tag)).take(k).collect())
+                .map(|l| {
+                    l.into_iter()
+                        .filter(|h| p.contains(&h.record.tag))
+                        .take(k)
+                        .collect()
+                })
                 .collect();
             if exhausted || limit >= MAX_TOPK || kept.iter().all(|l| l.len() >= k) {
                 return Ok(kept);
@@ -531,7 +568,10 @@ impl DescriptorStore for MilvusStore {
     }
 
     fn check_zone(&self, record: &ImageRecord) -> Result<()> {
-        let (want, got) = (self.header.zone.map(|z| z.number), record.tag.zone.map(|z| z.number));
+        let (want, got) = (
+            self.header.zone.map(|z| z.number),
+            record.tag.zone.map(|z| z.number),
+        );
         ensure!(
             want == got,
             "images are in different UTM zones ({url} is in {}, {} is in {}): distances across \
@@ -556,6 +596,7 @@ impl DescriptorStore for MilvusStore {
             let cols = self.run(move |cl| {
                 Box::pin(async move {
                     let opts = QueryOptions::new()
+                        .consistency_level(READ_CONSISTENCY)
                         .output_fields(vec![ID.to_string(), RECORD.to_string()])
                         .limit(MAX_TOPK as i64);
                     cl.query(c, &expr, &opts).await
@@ -584,7 +625,9 @@ impl DescriptorStore for MilvusStore {
 
     fn check_ready(&self) -> Result<()> {
         let c = self.url.collection.clone();
-        self.run_for(READY_TIMEOUT, move |cl| Box::pin(async move { cl.count(c).await }))
-            .map(|_| ())
+        self.run_for(READY_TIMEOUT, move |cl| {
+            Box::pin(async move { cl.count(c).await })
+        })
+        .map(|_| ())
     }
 }

@@ -51,27 +51,51 @@ pub struct Header {
 
 /// The images collection.
 pub fn image_schema(name: &str, dim: usize) -> Result<CollectionSchema> {
-    Ok(CollectionSchemaBuilder::new(name, "vgloc descriptor database")
-        .add_field(FieldSchema::new_primary_int64(ID, "image id", false))
-        .add_field(FieldSchema::new_float_vector(VECTOR, "descriptor", dim as i64))
-        .add_field(FieldSchema::new_double("east", "UTM easting, m"))
-        .add_field(FieldSchema::new_double("north", "UTM northing, m"))
-        .add_field(FieldSchema::new_varchar("zone", "UTM zone", 8))
-        .add_field(FieldSchema::new_bool("has_lat_lon", "lat/lon known"))
-        .add_field(FieldSchema::new_double("lat", "latitude, degrees"))
-        .add_field(FieldSchema::new_double("lon", "longitude, degrees"))
-        .add_field(FieldSchema::new_varchar("path", "relative image path", MAX_TEXT))
-        .add_field(FieldSchema::new_varchar(RECORD, "vgloc ImageRecord JSON", MAX_TEXT))
-        .build()?)
+    Ok(
+        CollectionSchemaBuilder::new(name, "vgloc descriptor database")
+            .add_field(FieldSchema::new_primary_int64(ID, "image id", false))
+            .add_field(FieldSchema::new_float_vector(
+                VECTOR,
+                "descriptor",
+                dim as i64,
+            ))
+            .add_field(FieldSchema::new_double("east", "UTM easting, m"))
+            .add_field(FieldSchema::new_double("north", "UTM northing, m"))
+            .add_field(FieldSchema::new_varchar("zone", "UTM zone", 8))
+            .add_field(FieldSchema::new_bool("has_lat_lon", "lat/lon known"))
+            .add_field(FieldSchema::new_double("lat", "latitude, degrees"))
+            .add_field(FieldSchema::new_double("lon", "longitude, degrees"))
+            .add_field(FieldSchema::new_varchar(
+                "path",
+                "relative image path",
+                MAX_TEXT,
+            ))
+            .add_field(FieldSchema::new_varchar(
+                RECORD,
+                "vgloc ImageRecord JSON",
+                MAX_TEXT,
+            ))
+            .build()?,
+    )
 }
 
 /// The header / pipeline collection.
 pub fn meta_schema(name: &str) -> Result<CollectionSchema> {
-    Ok(CollectionSchemaBuilder::new(name, "vgloc database header and pipeline")
-        .add_field(FieldSchema::new_primary_int64(ID, "0: header, 1..: pipeline", false))
-        .add_field(FieldSchema::new_varchar(CHUNK, "JSON", 65_535))
-        .add_field(FieldSchema::new_float_vector(VECTOR, "placeholder", META_DIM))
-        .build()?)
+    Ok(
+        CollectionSchemaBuilder::new(name, "vgloc database header and pipeline")
+            .add_field(FieldSchema::new_primary_int64(
+                ID,
+                "0: header, 1..: pipeline",
+                false,
+            ))
+            .add_field(FieldSchema::new_varchar(CHUNK, "JSON", 65_535))
+            .add_field(FieldSchema::new_float_vector(
+                VECTOR,
+                "placeholder",
+                META_DIM,
+            ))
+            .build()?,
+    )
 }
 
 /// The columns of `records` (ids `ids`, descriptors `n × dim`) in `schema`'s order.
@@ -171,7 +195,9 @@ pub fn metric_type(m: Metric) -> MetricType {
 /// The Milvus index of `spec`, or why there is none.
 pub fn index_params(spec: IndexSpec, metric: Metric) -> Result<IndexParams> {
     let p = |kv: &[(&str, usize)]| -> HashMap<String, String> {
-        kv.iter().map(|(k, v)| (k.to_string(), v.to_string())).collect()
+        kv.iter()
+            .map(|(k, v)| (k.to_string(), v.to_string()))
+            .collect()
     };
     let (kind, params) = match spec {
         IndexSpec::Flat => (IndexType::Flat, p(&[])),
@@ -218,7 +244,10 @@ mod tests {
     #[test]
     fn specs_map_or_are_refused() {
         for s in ["Flat", "IVF64,Flat", "IVF64,PQ8", "HNSW16"] {
-            assert!(index_params(s.parse().unwrap(), Metric::InnerProduct).is_ok(), "{s}");
+            assert!(
+                index_params(s.parse().unwrap(), Metric::InnerProduct).is_ok(),
+                "{s}"
+            );
         }
         for s in ["PQ8", "IMI2x4,PQ8"] {
             let e = index_params(s.parse().unwrap(), Metric::L2).unwrap_err();
