@@ -6,15 +6,14 @@
 #
 # Builds (once, under $WORK) the $PLACES-place synthetic city at 96×128 and a GeM database of
 # the tiny model under $SPEC, pushes it into Milvus (import time), starts `vgloc serve` on the
-# file and two replicas on the collection, and drives each with examples/load.rs ($CLIENTS
-# concurrent clients × $REQUESTS requests), then both replicas at once.
+# file and two replicas on the collection, and sends each $REQUESTS sequential requests with
+# curl, then both replicas at once.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 : "${VGLOC_TEST_MILVUS:?run me under deploy/milvus-netns.sh}"
 work=${WORK:-runs/bench-milvus}
 places=${PLACES:-200}
 spec=${SPEC:-Flat}
-clients=${CLIENTS:-1 4}
 requests=${REQUESTS:-50}
 v=target/release/vgloc
 mkdir -p "$work"
@@ -43,14 +42,26 @@ file=$(serve file "$db")
 a=$(serve replica-a "$url")
 b=$(serve replica-b "$url")
 echo "spec $spec, $(curl -s "$file/v1/info" | sed 's/.*"database_images":\([0-9]*\).*/\1/') images, $(nproc) cores, load average: $(cut -d' ' -f1-3 /proc/loadavg)"
-load() { target/release/examples/load --url "$1" --images "$work/city/images/test/queries" --clients "$2" --requests "$requests"; }
-for c in $clients; do
-  echo "== in RAM ($db), $c clients × $requests requests"; load "$file" "$c"
-  echo "== Milvus ($url), $c clients × $requests requests"; load "$a" "$c"
-done
-c=${clients##* }
-echo "== two Milvus replicas at once, $c clients × $requests requests each"
-load "$a" "$c" > "$work/a.txt" & la=$!
-load "$b" "$c" > "$work/b.txt"
+# load URL: $REQUESTS sequential POST /localize (k=10) over the query images with curl;
+# prints QPS and client latency p50 / p99 in ms, and the server's mean match time.
+load() {
+  local imgs=("$work"/city/images/test/queries/*.jpg) t0 t1 out=$(mktemp)
+  t0=$(date +%s.%N)
+  for i in $(seq 0 $((requests - 1))); do
+    curl -s -o "$out.body" -w '%{time_total}\n' -H 'Content-Type: image/jpeg' \
+      --data-binary @"${imgs[$((i % ${#imgs[@]}))]}" "$1/localize?k=10" >>"$out"
+    sed -n 's/.*"match":\([0-9.]*\).*/\1/p' "$out.body" >>"$out.match"
+  done
+  t1=$(date +%s.%N)
+  sort -n "$out" | awk -v n="$requests" -v s="$(echo "$t1 - $t0" | bc)" \
+    '{a[NR]=$1*1000} END {printf "QPS %.1f  p50 %.1f ms  p99 %.1f ms", n/s, a[int(n*0.5+0.5)], a[int(n*0.99+0.5)]}'
+  awk '{m+=$1} END {printf "  server match %.2f ms\n", m/NR}' "$out.match"
+  rm -f "$out" "$out.body" "$out.match"
+}
+echo "== in RAM ($db), $requests requests"; load "$file"
+echo "== Milvus ($url), $requests requests"; load "$a"
+echo "== two Milvus replicas at once, $requests requests each"
+load "$a" > "$work/a.txt" & la=$!
+load "$b" > "$work/b.txt"
 wait $la
 echo "-- replica A"; cat "$work/a.txt"; echo "-- replica B"; cat "$work/b.txt"
