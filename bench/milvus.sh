@@ -27,20 +27,21 @@ url="milvus://$VGLOC_TEST_MILVUS/bench_${spec//,/_}"
 
 pids=()
 trap 'for p in "${pids[@]}"; do kill -TERM "$p" 2>/dev/null || true; wait "$p" 2>/dev/null || true; done' EXIT
-serve() { # serve NAME DB → prints the address
+# serve NAME DB: starts a server in this shell (so that the trap stops it) and sets $addr.
+serve() {
   "$v" serve --db "$2" --bind 127.0.0.1:0 >"$work/$1.out" 2>"$work/$1.log" &
   pids+=($!)
-  local addr=
+  addr=
   for _ in $(seq 600); do
     addr=$(sed -n 's#^listening on ##p' "$work/$1.out")
-    if [ -n "$addr" ] && curl -sf "$addr/readyz" >/dev/null; then echo "$addr"; return; fi
+    if [ -n "$addr" ] && curl -sf "$addr/readyz" >/dev/null; then return; fi
     sleep 0.1
   done
   echo "server $1 did not start; see $work/$1.log" >&2; exit 1
 }
-file=$(serve file "$db")
-a=$(serve replica-a "$url")
-b=$(serve replica-b "$url")
+serve file "$db"; file=$addr
+serve replica-a "$url"; a=$addr
+serve replica-b "$url"; b=$addr
 echo "spec $spec, $(curl -s "$file/v1/info" | sed 's/.*"database_images":\([0-9]*\).*/\1/') images, $(nproc) cores, load average: $(cut -d' ' -f1-3 /proc/loadavg)"
 # load URL: $REQUESTS sequential POST /localize (k=10) over the query images with curl;
 # prints QPS and client latency p50 / p99 in ms, and the server's mean match time.
