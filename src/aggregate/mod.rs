@@ -5,6 +5,7 @@
 //! post-processing ([`pca`]). Every aggregator's output is L2-normalised, since the
 //! index searches unit vectors.
 
+pub mod fc;
 pub mod kmeans;
 pub mod netvlad;
 pub mod pca;
@@ -19,11 +20,12 @@ use faer::{Accum, MatMut, MatRef};
 use serde::{Deserialize, Serialize};
 
 use crate::model::FeatureMap;
-pub use netvlad::{sample_local_features, NetVlad};
+pub use fc::Linear;
+pub use netvlad::{sample_local_features, NetVlad, DEFAULT_ASSIGNMENT_SCALE};
 pub use pca::Pca;
 
 /// Floor on a norm before dividing, as `torch.nn.functional.normalize` does.
-const NORM_EPS: f32 = 1e-12;
+pub const NORM_EPS: f32 = 1e-12;
 
 /// Divides `v` by its L2 norm in place; a zero vector stays zero.
 pub fn l2_normalize(v: &mut [f32]) {
@@ -125,12 +127,15 @@ named_enum! {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(tag = "kind", rename_all = "snake_case")]
 pub enum Aggregator {
-    /// Generalised mean pooling with exponent `p`.
+    /// Generalised mean pooling with exponent `p`, optionally followed by a trained FC layer.
     Gem {
-        /// The GeM exponent (3 in DVGB).
+        /// The GeM exponent (3 in DVGB; trainable).
         p: f32,
         /// Normalisation around the pooling.
         l2: L2Mode,
+        /// DVGB's `--fc_output_dim` layer (Linear + L2), when trained or imported with one.
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        fc: Option<Linear>,
     },
     /// Max pooling.
     Mac {
@@ -177,7 +182,12 @@ impl Aggregator {
     pub fn aggregate(&self, map: &FeatureMap) -> Result<Vec<f32>> {
         check_map(map)?;
         Ok(match self {
-            Aggregator::Gem { p, l2 } => pooling::gem(map, *p, *l2),
+            Aggregator::Gem { p, l2, fc } => {
+                if let Some(fc) = fc {
+                    fc.check(map.channels)?;
+                }
+                pooling::gem_traced(map, *p, *l2, fc.as_ref()).out
+            }
             Aggregator::Mac { l2 } => pooling::mac(map, *l2),
             Aggregator::Spoc { l2 } => pooling::spoc(map, *l2),
             Aggregator::Rmac { l2 } => pooling::rmac(map, *l2),
@@ -189,6 +199,7 @@ impl Aggregator {
     pub fn output_dim(&self, channels: usize) -> usize {
         match self {
             Aggregator::Netvlad(vlad) => vlad.clusters * vlad.channels,
+            Aggregator::Gem { fc: Some(fc), .. } => fc.out_dim,
             _ => channels,
         }
     }
@@ -196,7 +207,12 @@ impl Aggregator {
     /// A short description for logs and metrics, e.g. `gem(p=3,l2=before_pool)`.
     pub fn name(&self) -> String {
         match self {
-            Aggregator::Gem { p, l2 } => format!("gem(p={p},l2={l2})"),
+            Aggregator::Gem { p, l2, fc: None } => format!("gem(p={p},l2={l2})"),
+            Aggregator::Gem {
+                p,
+                l2,
+                fc: Some(fc),
+            } => format!("gem(p={p},l2={l2},fc={})", fc.out_dim),
             Aggregator::Mac { l2 } => format!("mac(l2={l2})"),
             Aggregator::Spoc { l2 } => format!("spoc(l2={l2})"),
             Aggregator::Rmac { l2 } => format!("rmac(l2={l2})"),
@@ -239,6 +255,13 @@ pub struct AggregatorSpec {
     pub sample_size: usize,
     /// Seed for sampling and k-means.
     pub seed: u64,
+    /// NetVLAD's initial assignment weights are `scale·α·ĉ` (DVGB: 1; vgloc before: 2).
+    #[serde(default = "default_assignment_scale")]
+    pub assignment_scale: f32,
+}
+
+fn default_assignment_scale() -> f32 {
+    DEFAULT_ASSIGNMENT_SCALE
 }
 
 impl Default for AggregatorSpec {
@@ -253,6 +276,7 @@ impl Default for AggregatorSpec {
             kmeans_iters: 100,
             sample_size: 50_000,
             seed: 0,
+            assignment_scale: DEFAULT_ASSIGNMENT_SCALE,
         }
     }
 }
@@ -274,7 +298,7 @@ impl AggregatorSpec {
                     p.is_finite() && p > 0.0,
                     "GeM p must be finite and > 0, got {p}"
                 );
-                Aggregator::Gem { p, l2 }
+                Aggregator::Gem { p, l2, fc: None }
             }
             AggregatorKind::Mac => Aggregator::Mac { l2 },
             AggregatorKind::Spoc => Aggregator::Spoc { l2 },
@@ -285,6 +309,7 @@ impl AggregatorSpec {
                 self.kmeans_iters,
                 self.sample_size,
                 self.seed,
+                self.assignment_scale,
             )?),
         })
     }

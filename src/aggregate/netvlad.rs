@@ -1,5 +1,8 @@
 //! NetVLAD, initialised as DVGB does with `vladv2=False`: k-means centroids of sampled,
-//! L2-normalised local features, and a softmax sharpness `alpha` from their spread.
+//! L2-normalised local features, a softmax sharpness `alpha` from their spread, and a 1×1
+//! soft-assignment conv (no bias) of weights `alpha·ĉ_k`. Training (`vgloc train`) moves the
+//! conv weights and the centroids independently; [`NetVlad::forward_traced`] is the one
+//! forward pass that indexing, queries and the trainer's backward pass all use.
 
 use anyhow::{ensure, Result};
 use faer::MatRef;
@@ -13,9 +16,12 @@ use crate::rng::Rng;
 /// Locations DVGB samples from each image for clustering.
 const LOCATIONS_PER_IMAGE: usize = 100;
 
-/// Factor on `alpha · x̂·ĉ_k` in the soft assignment. The specification we implement asks
-/// for 2α (as in the `vladv2` parameterisation, `2α·c`); DVGB's `vladv2=False` conv uses α.
-const ASSIGNMENT_SCALE: f32 = 2.0;
+/// Factor on `alpha·ĉ_k` in the initial assignment weights: DVGB's `vladv2=False` conv is
+/// `α·ĉ` (1). vgloc used 2α before training existed; `--netvlad-alpha-scale 2` keeps it.
+pub const DEFAULT_ASSIGNMENT_SCALE: f32 = 1.0;
+
+/// The factor of databases written before the assignment weights were stored: 2α·ĉ.
+const LEGACY_ASSIGNMENT_SCALE: f32 = 2.0;
 
 /// Divides `v` by `max(‖v‖, 1e-12)`, as `F.normalize` (used for local and VLAD rows).
 fn normalize_rows(data: &mut [f32], dim: usize) {
@@ -47,31 +53,93 @@ pub fn sample_local_features(maps: &[FeatureMap], total: usize, seed: u64) -> (V
     (out, channels)
 }
 
-/// A fitted NetVLAD layer.
+/// A fitted (and possibly trained) NetVLAD layer.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(from = "NetVladFields")]
 pub struct NetVlad {
     /// Number of clusters K.
     pub clusters: usize,
     /// Local feature dimension C.
     pub channels: usize,
-    /// K×C row-major k-means centroids (unnormalised): the residual anchors.
+    /// K×C row-major centroids (unnormalised): the residual anchors.
     pub centroids: Vec<f32>,
-    /// Softmax sharpness; assignment logits are `ASSIGNMENT_SCALE · alpha · x̂·ĉ_k`.
+    /// Softmax sharpness found at initialisation (informative once trained).
     pub alpha: f32,
+    /// K×C row-major soft-assignment weights: logits are `x̂·w_k` (DVGB's 1×1 conv).
+    pub assignment: Vec<f32>,
+}
+
+/// The stored form: databases written before `assignment` existed used `2α·ĉ`.
+#[derive(Deserialize)]
+struct NetVladFields {
+    clusters: usize,
+    channels: usize,
+    centroids: Vec<f32>,
+    alpha: f32,
+    #[serde(default)]
+    assignment: Option<Vec<f32>>,
+}
+
+impl From<NetVladFields> for NetVlad {
+    fn from(f: NetVladFields) -> Self {
+        let assignment = f.assignment.unwrap_or_else(|| {
+            scaled_unit_rows(&f.centroids, f.channels, LEGACY_ASSIGNMENT_SCALE * f.alpha)
+        });
+        NetVlad {
+            clusters: f.clusters,
+            channels: f.channels,
+            centroids: f.centroids,
+            alpha: f.alpha,
+            assignment,
+        }
+    }
+}
+
+/// `scale · ĉ_k` for each row of `centroids` (rows of a zero-channel matrix stay empty).
+fn scaled_unit_rows(centroids: &[f32], channels: usize, scale: f32) -> Vec<f32> {
+    let mut w = centroids.to_vec();
+    if channels > 0 {
+        normalize_rows(&mut w, channels);
+    }
+    w.iter_mut().for_each(|v| *v *= scale);
+    w
+}
+
+/// Everything the NetVLAD forward pass computed for one map, kept for the backward pass.
+#[derive(Debug, Clone)]
+pub struct VladTrace {
+    /// L×C L2-normalised locals x̂.
+    pub locals: Vec<f32>,
+    /// L×K soft assignment (softmax over clusters).
+    pub assign: Vec<f32>,
+    /// K×C intra-normalised residual sums U_k = V_k / n_k.
+    pub intra: Vec<f32>,
+    /// K norms n_k = max(‖V_k‖, 1e-12).
+    pub intra_norms: Vec<f32>,
+    /// max(‖U‖, 1e-12) of the flattened intra-normalised vector.
+    pub total_norm: f32,
+    /// The K·C descriptor U / ‖U‖.
+    pub out: Vec<f32>,
 }
 
 impl NetVlad {
     /// Fits on `sample` (n×`channels`, row-major; normalised here if it is not yet):
     /// k-means for the centroids, then `alpha = −ln(0.01) / mean(top1 − top2)` of the
-    /// normalised-centroid dot products. With one cluster the assignment is always 1 and
-    /// alpha is set to 1.
+    /// normalised-centroid dot products, and assignment weights `scale·alpha·ĉ_k`
+    /// ([`DEFAULT_ASSIGNMENT_SCALE`] is DVGB's). With one cluster the assignment is always
+    /// 1 and alpha is set to 1.
     pub fn fit(
         sample: &[f32],
         channels: usize,
         clusters: usize,
         iters: usize,
         seed: u64,
+        scale: f32,
     ) -> Result<NetVlad> {
+        ensure!(
+            scale.is_finite() && scale > 0.0,
+            "NetVLAD assignment scale must be finite and > 0, got {scale}"
+        );
         ensure!(channels > 0, "NetVLAD needs channels > 0");
         ensure!(clusters >= 1, "NetVLAD needs clusters >= 1, got {clusters}");
         ensure!(
@@ -115,11 +183,13 @@ impl NetVlad {
             );
             (-(0.01f64.ln()) / gap) as f32
         };
+        let assignment = scaled_unit_rows(&centroids, channels, scale * alpha);
         Ok(NetVlad {
             clusters,
             channels,
             centroids,
             alpha,
+            assignment,
         })
     }
 
@@ -132,6 +202,7 @@ impl NetVlad {
         iters: usize,
         sample_size: usize,
         seed: u64,
+        scale: f32,
     ) -> Result<NetVlad> {
         ensure!(clusters >= 1, "NetVLAD needs clusters >= 1, got {clusters}");
         ensure!(
@@ -148,12 +219,17 @@ impl NetVlad {
             );
         }
         let (sample, channels) = sample_local_features(maps, sample_size, seed);
-        NetVlad::fit(&sample, channels, clusters, iters, seed)
+        NetVlad::fit(&sample, channels, clusters, iters, seed, scale)
     }
 
     /// The L2-normalised K·C descriptor of `map`: soft-assigned residuals of its
     /// normalised locals to the centroids, intra-normalised per cluster, k-major.
     pub fn forward(&self, map: &FeatureMap) -> Result<Vec<f32>> {
+        Ok(self.forward_traced(map)?.out)
+    }
+
+    /// [`forward`](Self::forward) with its intermediate values (for training).
+    pub fn forward_traced(&self, map: &FeatureMap) -> Result<VladTrace> {
         let (k, c, l) = (self.clusters, self.channels, map.locations());
         ensure!(
             map.channels == c,
@@ -169,18 +245,20 @@ impl NetVlad {
             "NetVLAD has {} centroid values, expected {k}×{c}",
             self.centroids.len()
         );
+        ensure!(
+            self.assignment.len() == k * c,
+            "NetVLAD has {} assignment weights, expected {k}×{c}",
+            self.assignment.len()
+        );
         let mut x = map.locals_row_major();
         normalize_rows(&mut x, c);
-        let mut chat = self.centroids.clone();
-        normalize_rows(&mut chat, c);
         // L×K soft assignment, softmax over clusters (max subtracted for stability).
-        let mut a = matmul_abt(&x, l, c, &chat, k);
-        let scale = ASSIGNMENT_SCALE * self.alpha;
+        let mut a = matmul_abt(&x, l, c, &self.assignment, k);
         for row in a.chunks_exact_mut(k) {
             let top = row.iter().fold(f32::NEG_INFINITY, |m, &v| m.max(v));
             let mut sum = 0.0;
             for v in row.iter_mut() {
-                *v = (scale * (*v - top)).exp();
+                *v = (*v - top).exp();
                 sum += *v;
             }
             row.iter_mut().for_each(|v| *v /= sum);
@@ -194,6 +272,7 @@ impl NetVlad {
         for row in a.chunks_exact(k) {
             mass.iter_mut().zip(row).for_each(|(m, w)| *m += w);
         }
+        let mut intra_norms = Vec::with_capacity(k);
         for ((vk, ck), m) in v
             .chunks_exact_mut(c)
             .zip(self.centroids.chunks_exact(c))
@@ -202,9 +281,18 @@ impl NetVlad {
             vk.iter_mut().zip(ck).for_each(|(a, b)| *a -= m * b);
             let norm = vk.iter().map(|x| x * x).sum::<f32>().sqrt().max(NORM_EPS);
             vk.iter_mut().for_each(|x| *x /= norm);
+            intra_norms.push(norm);
         }
-        l2_normalize(&mut v);
-        Ok(v)
+        let total_norm = v.iter().map(|x| x * x).sum::<f32>().sqrt().max(NORM_EPS);
+        let out = v.iter().map(|x| x / total_norm).collect();
+        Ok(VladTrace {
+            locals: x,
+            assign: a,
+            intra: v,
+            intra_norms,
+            total_norm,
+            out,
+        })
     }
 }
 
@@ -226,12 +314,16 @@ mod tests {
             .chunks(c)
             .map(|r| r.iter().map(|&v| v as f64).collect())
             .collect();
-        let chat: Vec<Vec<f64>> = cent.iter().map(|r| unit(r)).collect();
+        let w: Vec<Vec<f64>> = vlad
+            .assignment
+            .chunks(c)
+            .map(|r| r.iter().map(|&v| v as f64).collect())
+            .collect();
         let mut out = vec![0.0; k * c];
         for loc in 0..map.locations() {
             let x = unit(&map.local(loc).iter().map(|&v| v as f64).collect::<Vec<_>>());
             let logits: Vec<f64> = (0..k)
-                .map(|j| 2.0 * vlad.alpha as f64 * (0..c).map(|i| x[i] * chat[j][i]).sum::<f64>())
+                .map(|j| (0..c).map(|i| x[i] * w[j][i]).sum::<f64>())
                 .collect();
             let z: f64 = logits.iter().map(|v| v.exp()).sum();
             for j in 0..k {
@@ -247,7 +339,7 @@ mod tests {
     fn fitted(c: usize, k: usize) -> (NetVlad, Vec<FeatureMap>) {
         let maps: Vec<_> = (0..6).map(|s| random_map(c, 5, 6, 40 + s)).collect();
         let (sample, ch) = sample_local_features(&maps, 1000, 3);
-        (NetVlad::fit(&sample, ch, k, 50, 5).unwrap(), maps)
+        (NetVlad::fit(&sample, ch, k, 50, 5, DEFAULT_ASSIGNMENT_SCALE).unwrap(), maps)
     }
 
     #[test]
@@ -275,6 +367,7 @@ mod tests {
             channels: 2,
             centroids: vec![0.6, 0.0],
             alpha: 1.0,
+            assignment: vec![1.0, 0.0],
         };
         assert_close(&one.forward(&map).unwrap(), &[0.0, 1.0], 1e-6);
         let two = NetVlad {
@@ -282,6 +375,7 @@ mod tests {
             channels: 2,
             centroids: vec![0.0, 1.0, -1.0, 0.0],
             alpha: 100.0,
+            assignment: vec![0.0, 100.0, -100.0, 0.0],
         };
         // Cluster 0 (ĉ=(0,1), dot 0.8) wins over cluster 1 (dot −0.6): V_0 = (0.6,−0.2)/√0.4.
         let s = 0.4f64.sqrt();
@@ -293,10 +387,31 @@ mod tests {
     }
 
     #[test]
+    fn assignment_is_scale_alpha_chat_and_old_json_reads_as_2_alpha() {
+        let maps: Vec<_> = (0..6).map(|s| random_map(8, 5, 6, 40 + s)).collect();
+        let (sample, c) = sample_local_features(&maps, 1000, 3);
+        let one = NetVlad::fit(&sample, c, 5, 50, 5, 1.0).unwrap();
+        let two = NetVlad::fit(&sample, c, 5, 50, 5, 2.0).unwrap();
+        assert_eq!((one.centroids.clone(), one.alpha), (two.centroids.clone(), two.alpha));
+        let chat = scaled_unit_rows(&one.centroids, c, 1.0);
+        for ((w1, w2), h) in one.assignment.iter().zip(&two.assignment).zip(&chat) {
+            assert!((w1 - one.alpha * h).abs() < 1e-4 && (w2 - 2.0 * one.alpha * h).abs() < 1e-4);
+        }
+        assert!(NetVlad::fit(&sample, c, 5, 50, 5, 0.0).is_err());
+        // A database written before the weights were stored keeps its 2α·ĉ assignment.
+        let old = serde_json::json!({"clusters": 5, "channels": c, "centroids": one.centroids, "alpha": one.alpha});
+        let read: NetVlad = serde_json::from_value(old).unwrap();
+        assert_eq!(read.assignment, scaled_unit_rows(&one.centroids, c, 2.0 * one.alpha));
+        let round: NetVlad = serde_json::from_str(&serde_json::to_string(&one).unwrap()).unwrap();
+        assert_eq!(round, one);
+        assert_ne!(one.forward(&maps[0]).unwrap(), two.forward(&maps[0]).unwrap());
+    }
+
+    #[test]
     fn alpha_matches_naive_formula() {
         let maps: Vec<_> = (0..6).map(|s| random_map(8, 5, 6, 40 + s)).collect();
         let (sample, c) = sample_local_features(&maps, 1000, 3);
-        let vlad = NetVlad::fit(&sample, c, 5, 50, 5).unwrap();
+        let vlad = NetVlad::fit(&sample, c, 5, 50, 5, DEFAULT_ASSIGNMENT_SCALE).unwrap();
         let chat: Vec<Vec<f64>> = vlad
             .centroids
             .chunks(c)
@@ -364,17 +479,26 @@ mod tests {
     #[test]
     fn errors_name_their_cause() {
         let e = |r: Result<NetVlad>| r.unwrap_err().to_string();
-        assert!(e(NetVlad::fit(&[1.0; 6], 3, 4, 10, 0)).contains("at least 4 sampled features"));
-        assert!(e(NetVlad::fit(&[1.0; 6], 0, 1, 10, 0)).contains("channels > 0"));
-        assert!(e(NetVlad::fit(&[1.0; 6], 3, 0, 10, 0)).contains("clusters >= 1"));
-        assert!(e(NetVlad::fit(&[1.0; 7], 3, 1, 10, 0)).contains("not a multiple of 3"));
-        assert!(e(NetVlad::fit(&[1.0; 12], 3, 2, 10, 0)).contains("cannot set alpha"));
+        assert!(e(NetVlad::fit(&[1.0; 6], 3, 4, 10, 0, 1.0)).contains("at least 4 sampled features"));
+        assert!(e(NetVlad::fit(&[1.0; 6], 0, 1, 10, 0, 1.0)).contains("channels > 0"));
+        assert!(e(NetVlad::fit(&[1.0; 6], 3, 0, 10, 0, 1.0)).contains("clusters >= 1"));
+        assert!(e(NetVlad::fit(&[1.0; 7], 3, 1, 10, 0, 1.0)).contains("not a multiple of 3"));
+        assert!(e(NetVlad::fit(&[1.0; 12], 3, 2, 10, 0, 1.0)).contains("cannot set alpha"));
         let (vlad, _) = fitted(8, 5);
         let r = vlad.forward(&random_map(4, 2, 2, 0));
         assert!(r
             .unwrap_err()
             .to_string()
             .contains("4 channels but NetVLAD was fitted on 8"));
+        let short = NetVlad {
+            assignment: vec![0.0; 3],
+            ..vlad.clone()
+        };
+        assert!(short
+            .forward(&random_map(8, 2, 2, 0))
+            .unwrap_err()
+            .to_string()
+            .contains("assignment weights"));
         let broken = NetVlad {
             centroids: vec![0.0; 3],
             ..vlad

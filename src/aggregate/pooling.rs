@@ -5,11 +5,12 @@
 
 use std::borrow::Cow;
 
+use super::fc::Linear;
 use super::{l2_normalize, L2Mode, NORM_EPS};
 use crate::model::FeatureMap;
 
 /// Clamp before the power in GeM, so that `x^p` is defined for non-positive `x`.
-const GEM_EPS: f32 = 1e-6;
+pub const GEM_EPS: f32 = 1e-6;
 /// Added to region norms in R-MAC (cirtorch's `eps`).
 const RMAC_EPS: f32 = 1e-6;
 /// R-MAC scales L.
@@ -46,11 +47,42 @@ fn finish(mut v: Vec<f32>) -> Vec<f32> {
 
 /// GeM: per channel `(mean over locations of max(x, 1e-6)^p)^(1/p)`.
 pub fn gem(map: &FeatureMap, p: f32, l2: L2Mode) -> Vec<f32> {
+    gem_traced(map, p, l2, None).out
+}
+
+/// Everything GeM (+FC) computed for one map, kept for the backward pass.
+#[derive(Debug, Clone)]
+pub struct GemTrace<'a> {
+    /// The pooled values, channel-major C×L (locals normalised for `before_pool`).
+    pub input: Cow<'a, [f32]>,
+    /// Per channel `mean(max(x, 1e-6)^p)`.
+    pub mean_pow: Vec<f64>,
+    /// Per channel GeM output `mean_pow^(1/p)`.
+    pub pooled: Vec<f32>,
+    /// The FC layer's input: `pooled`, L2-normalised for `after_pool` (FC only).
+    pub fc_in: Vec<f32>,
+    /// The vector normalised last: the FC output, or `pooled` without FC.
+    pub pre_norm: Vec<f32>,
+    /// `max(‖pre_norm‖, 1e-12)`.
+    pub norm: f32,
+    /// The descriptor `pre_norm / norm`.
+    pub out: Vec<f32>,
+}
+
+/// GeM, then with `fc` DVGB's `Linear` + L2 (`after_pool` normalises the pooled vector before
+/// the layer, as DVGB's `Sequential(GeM, L2Norm, Flatten, Linear, L2Norm)`). The one GeM
+/// forward pass that indexing, queries and training use. `fc` must fit the channels.
+pub fn gem_traced<'a>(
+    map: &'a FeatureMap,
+    p: f32,
+    l2: L2Mode,
+    fc: Option<&Linear>,
+) -> GemTrace<'a> {
     let x = pool_input(map, l2);
     let hw = map.locations();
     // powi is much cheaper than powf and the default p=3 is an integer.
     let int_p = (p.fract() == 0.0 && (1.0..=16.0).contains(&p)).then_some(p as i32);
-    let pooled = x
+    let mean_pow: Vec<f64> = x
         .chunks_exact(hw)
         .map(|plane| {
             let sum: f64 = plane
@@ -60,10 +92,37 @@ pub fn gem(map: &FeatureMap, p: f32, l2: L2Mode) -> Vec<f32> {
                     f64::from(int_p.map_or_else(|| v.powf(p), |i| v.powi(i)))
                 })
                 .sum();
-            ((sum / hw as f64) as f32).powf(1.0 / p)
+            sum / hw as f64
         })
         .collect();
-    finish(pooled)
+    let pooled: Vec<f32> = mean_pow.iter().map(|&m| (m as f32).powf(1.0 / p)).collect();
+    let (fc_in, pre_norm) = match fc {
+        Some(fc) => {
+            let mut q = pooled.clone();
+            if l2 == L2Mode::AfterPool {
+                l2_normalize(&mut q);
+            }
+            let h = fc.apply(&q);
+            (q, h)
+        }
+        None => (Vec::new(), pooled.clone()),
+    };
+    let norm = pre_norm
+        .iter()
+        .map(|v| v * v)
+        .sum::<f32>()
+        .sqrt()
+        .max(NORM_EPS);
+    let out = pre_norm.iter().map(|v| v / norm).collect();
+    GemTrace {
+        input: x,
+        mean_pow,
+        pooled,
+        fc_in,
+        pre_norm,
+        norm,
+        out,
+    }
 }
 
 /// MAC: per channel maximum over locations.

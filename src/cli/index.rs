@@ -114,6 +114,10 @@ pub struct AggregatorArgs {
     /// Seed of the NetVLAD sampling and k-means.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    /// NetVLAD's initial assignment weights are S·α·ĉ: 1 is the benchmark's (vladv2=False),
+    /// 2 the 2α·ĉ vgloc used before.
+    #[arg(long, value_name = "S", default_value_t = crate::aggregate::DEFAULT_ASSIGNMENT_SCALE)]
+    pub netvlad_alpha_scale: f32,
 }
 
 impl AggregatorArgs {
@@ -127,6 +131,7 @@ impl AggregatorArgs {
             kmeans_iters: self.kmeans_iters,
             sample_size: self.netvlad_sample,
             seed: self.seed,
+            assignment_scale: self.netvlad_alpha_scale,
         })
     }
 }

@@ -299,6 +299,7 @@ mod tests {
             aggregator: Some(Aggregator::Gem {
                 p: 3.0,
                 l2: L2Mode::BeforePool,
+                fc: None,
             }),
             pca: None,
         };

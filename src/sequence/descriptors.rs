@@ -307,7 +307,7 @@ mod tests {
 
     fn vlad() -> NetVlad {
         let maps: Vec<_> = (0..4).map(|s| map(s, (3, 4))).collect();
-        NetVlad::fit_maps(&maps, 4, 20, 1000, 1).unwrap()
+        NetVlad::fit_maps(&maps, 4, 20, 1000, 1, 1.0).unwrap()
     }
 
     #[test]

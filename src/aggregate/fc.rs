@@ -1,0 +1,98 @@
+//! The fully connected layer DVGB appends to GeM with `--fc_output_dim` (Linear, then L2).
+
+use anyhow::{ensure, Result};
+use serde::{Deserialize, Serialize};
+
+use crate::rng::Rng;
+
+/// `y = W·x + b`, with `W` stored row-major (`out_dim × in_dim`) as PyTorch's `nn.Linear`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Linear {
+    /// Input dimension (the pooled channels).
+    pub in_dim: usize,
+    /// Output dimension (the descriptor size).
+    pub out_dim: usize,
+    /// `out_dim × in_dim` weights, row-major.
+    pub weight: Vec<f32>,
+    /// `out_dim` biases.
+    pub bias: Vec<f32>,
+}
+
+impl Linear {
+    /// PyTorch's default initialisation: weights and biases uniform in ±1/√in_dim.
+    pub fn init(in_dim: usize, out_dim: usize, seed: u64) -> Result<Linear> {
+        ensure!(
+            in_dim > 0 && out_dim > 0,
+            "the FC layer needs in and out dimensions > 0, got {in_dim} → {out_dim}"
+        );
+        let bound = 1.0 / (in_dim as f32).sqrt();
+        let mut rng = Rng::new(seed);
+        let mut draw = |n: usize| -> Vec<f32> {
+            (0..n).map(|_| rng.range_f32(-bound, bound)).collect()
+        };
+        let weight = draw(in_dim * out_dim);
+        let bias = draw(out_dim);
+        Ok(Linear {
+            in_dim,
+            out_dim,
+            weight,
+            bias,
+        })
+    }
+
+    /// Checks that the weights have the stated shape and that the input fits.
+    pub fn check(&self, input: usize) -> Result<()> {
+        ensure!(
+            self.weight.len() == self.in_dim * self.out_dim && self.bias.len() == self.out_dim,
+            "FC layer has {} weights and {} biases, expected {}×{} and {}",
+            self.weight.len(),
+            self.bias.len(),
+            self.out_dim,
+            self.in_dim,
+            self.out_dim
+        );
+        ensure!(
+            input == self.in_dim,
+            "the FC layer takes {} inputs but the pooled feature map has {input} channels",
+            self.in_dim
+        );
+        Ok(())
+    }
+
+    /// `W·x + b` (x must have `in_dim` values; see [`check`](Self::check)).
+    pub fn apply(&self, x: &[f32]) -> Vec<f32> {
+        self.weight
+            .chunks_exact(self.in_dim)
+            .zip(&self.bias)
+            .map(|(row, b)| b + row.iter().zip(x).map(|(w, v)| w * v).sum::<f32>())
+            .collect()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn apply_hand_computed_and_shape_errors() {
+        let fc = Linear {
+            in_dim: 2,
+            out_dim: 2,
+            weight: vec![1.0, 2.0, -1.0, 0.5],
+            bias: vec![0.5, 0.0],
+        };
+        assert_eq!(fc.apply(&[1.0, 2.0]), vec![5.5, 0.0]);
+        assert!(fc.check(2).is_ok());
+        let e = fc.check(3).unwrap_err().to_string();
+        assert!(e.contains("takes 2 inputs") && e.contains("3 channels"), "{e}");
+        let bad = Linear {
+            bias: vec![],
+            ..fc
+        };
+        assert!(bad.check(2).unwrap_err().to_string().contains("biases"));
+        let init = Linear::init(16, 4, 1).unwrap();
+        assert!(init.weight.iter().all(|w| w.abs() <= 0.25) && init.bias.len() == 4);
+        assert_eq!(init, Linear::init(16, 4, 1).unwrap());
+        assert!(Linear::init(0, 4, 1).is_err());
+    }
+}
