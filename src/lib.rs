@@ -18,3 +18,4 @@ pub mod rng;
 pub mod sequence;
 pub mod server;
 pub mod synth;
+pub mod train;

@@ -37,7 +37,7 @@ pub fn l2_normalize(v: &mut [f32]) {
 }
 
 /// Row-major `lhs · rhs` through faer, on faer's global parallelism (rayon by default).
-pub(crate) fn matmul(lhs: MatRef<'_, f32>, rhs: MatRef<'_, f32>) -> Vec<f32> {
+pub fn matmul(lhs: MatRef<'_, f32>, rhs: MatRef<'_, f32>) -> Vec<f32> {
     let (m, n) = (lhs.nrows(), rhs.ncols());
     let mut out = vec![0.0f32; m * n];
     if m > 0 && n > 0 {
@@ -55,7 +55,7 @@ pub(crate) fn matmul(lhs: MatRef<'_, f32>, rhs: MatRef<'_, f32>) -> Vec<f32> {
 }
 
 /// Row-major `a · bᵀ` for row-major `a` (m×k) and `b` (n×k): all pairwise dot products.
-pub(crate) fn matmul_abt(a: &[f32], m: usize, k: usize, b: &[f32], n: usize) -> Vec<f32> {
+pub fn matmul_abt(a: &[f32], m: usize, k: usize, b: &[f32], n: usize) -> Vec<f32> {
     matmul(
         MatRef::from_row_major_slice(a, m, k),
         MatRef::from_row_major_slice(b, n, k).transpose(),
@@ -157,7 +157,7 @@ pub enum Aggregator {
 }
 
 /// Checks that a map has locations and channels and that its data has the stated size.
-pub(crate) fn check_map(map: &FeatureMap) -> Result<()> {
+pub fn check_map(map: &FeatureMap) -> Result<()> {
     ensure!(
         map.channels > 0 && map.locations() > 0,
         "feature map is empty ({}×{}×{}): nothing to aggregate",

@@ -8,7 +8,7 @@ use std::path::PathBuf;
 /// `vgloc synth` arguments.
 #[derive(Debug, Clone, Args)]
 pub struct SynthArgs {
-    /// Output dataset root (images/test/{database,queries} are created inside).
+    /// Output dataset root (images/SPLIT/{database,queries} are created inside).
     #[arg(long)]
     pub out: PathBuf,
     #[command(flatten)]
@@ -33,6 +33,9 @@ pub struct CityArgs {
     /// Extra database places that no query visits, as a fraction of --places.
     #[arg(long, default_value_t = SynthConfig::default().distractor_fraction)]
     pub distractors: f32,
+    /// Splits to write (each its own district with --places places): train, val, test.
+    #[arg(long, value_delimiter = ',', default_value = "test")]
+    pub splits: Vec<String>,
 }
 
 impl CityArgs {
@@ -42,6 +45,7 @@ impl CityArgs {
             seed: self.seed,
             places: self.places,
             distractor_fraction: self.distractors,
+            splits: self.splits.clone(),
             ..Default::default()
         };
         if let Some(s) = &self.size {

@@ -214,8 +214,9 @@ fn street_lengths(rng: &mut Rng, total: usize) -> Vec<usize> {
 }
 
 impl City {
-    /// Lays out `visited` query-visited places and `distractors` database-only places.
-    pub(crate) fn new(seed: u64, visited: usize, distractors: usize) -> City {
+    /// Lays out `visited` query-visited places and `distractors` database-only places, with
+    /// the street grid `north_offset` metres north of the city's origin.
+    pub(crate) fn new(seed: u64, visited: usize, distractors: usize, north_offset: f64) -> City {
         let mut rng = Rng::derive(seed, 1 << 40);
         let mut lengths: Vec<(usize, bool)> = street_lengths(&mut rng, visited)
             .into_iter()
@@ -237,7 +238,7 @@ impl City {
                 east = 0.0;
                 row += 1.0;
             }
-            origins[i] = (ORIGIN.0 + east, ORIGIN.1 + row * ROW_SPACING);
+            origins[i] = (ORIGIN.0 + east, ORIGIN.1 + north_offset + row * ROW_SPACING);
             east += len + STREET_GAP;
         }
         let mut streets = Vec::with_capacity(lengths.len());

@@ -1,5 +1,6 @@
 //! `vgloc synth`: a deterministic synthetic city, written as a geotagged street-view
-//! dataset (`images/test/database`, `images/test/queries`).
+//! dataset (`images/test/database`, `images/test/queries`, and with `splits` also
+//! `images/{train,val}/...`, districts of their own).
 //!
 //! The city is a set of straight streets lined with buildings, each with its own façade
 //! design (colour, window grid, shutters, shop signs, cornices), plus trees, lamps and
@@ -51,6 +52,33 @@ pub struct SynthConfig {
     pub queries_per_place: usize,
     /// JPEG quality of the written images, 1..=100.
     pub jpeg_quality: u8,
+    /// Splits written (`train`, `val`, `test`), each a district of its own, so that no
+    /// test place is seen in training. `test` is the city of `seed`, as before splits.
+    pub splits: Vec<String>,
+}
+
+/// The splits a dataset may have, in the order the districts lie north of the origin.
+pub const SPLITS: [&str; 3] = ["test", "train", "val"];
+
+/// How far north of each other the districts of the splits lie (far beyond any positive).
+const SPLIT_SPACING: f64 = 20_000.0;
+
+impl SynthConfig {
+    /// The configuration that renders `split` (its own seed and district; `test` is
+    /// `self`). The split must be one of [`SPLITS`].
+    fn for_split(&self, split: &str) -> (SynthConfig, f64) {
+        let index = SPLITS.iter().position(|s| *s == split).unwrap_or(0);
+        let seed = if index == 0 {
+            self.seed
+        } else {
+            Rng::derive(self.seed, (5 << 48) | index as u64).next_u64()
+        };
+        let cfg = SynthConfig {
+            seed,
+            ..self.clone()
+        };
+        (cfg, index as f64 * SPLIT_SPACING)
+    }
 }
 
 impl Default for SynthConfig {
@@ -63,6 +91,7 @@ impl Default for SynthConfig {
             distractor_fraction: 0.3,
             queries_per_place: 1,
             jpeg_quality: 90,
+            splits: vec!["test".into()],
         }
     }
 }
@@ -101,6 +130,14 @@ impl SynthConfig {
             (1..=100).contains(&j),
             "synth: jpeg_quality must be between 1 and 100 (got {j})"
         );
+        ensure!(!self.splits.is_empty(), "synth: splits must name at least one split");
+        for (i, s) in self.splits.iter().enumerate() {
+            ensure!(
+                SPLITS.contains(&s.as_str()),
+                "synth: unknown split '{s}': expected train, val or test"
+            );
+            ensure!(!self.splits[..i].contains(s), "synth: split '{s}' given twice");
+        }
         Ok(())
     }
 
@@ -247,7 +284,7 @@ pub fn try_render_place(
             cfg.queries_per_place
         );
     }
-    let city = City::new(cfg.seed, cfg.places, cfg.distractors());
+    let city = City::new(cfg.seed, cfg.places, cfg.distractors(), 0.0);
     Ok(shoot(cfg, &city, place, query_variant))
 }
 
@@ -288,23 +325,30 @@ fn images_in(dir: &Path) -> Result<Vec<PathBuf>> {
     Ok(out)
 }
 
-/// Writes the city under `out` (creating directories): `out/images/test/database`,
-/// `out/images/test/queries` and `out/synth.json` (the config, written last, so a city
-/// with a matching `synth.json` is complete). Refuses if the database or query folder
-/// already holds images, unless `overwrite`, which first deletes those images.
+/// Writes the city under `out` (creating directories): for each split S of `cfg.splits`,
+/// `out/images/S/database` and `out/images/S/queries`, then `out/synth.json` (the config,
+/// written last, so a city with a matching `synth.json` is complete). Refuses if a database
+/// or query folder already holds images, unless `overwrite`, which first deletes them.
 pub fn generate(cfg: &SynthConfig, out: &Path, overwrite: bool) -> Result<SynthSummary> {
     cfg.validate()?;
-    let test = out.join("images").join("test");
-    let (db_dir, q_dir) = (test.join("database"), test.join("queries"));
-    let old: Vec<PathBuf> = images_in(&db_dir)?
-        .into_iter()
-        .chain(images_in(&q_dir)?)
+    let dirs: Vec<(PathBuf, PathBuf)> = cfg
+        .splits
+        .iter()
+        .map(|s| {
+            let d = out.join("images").join(s);
+            (d.join("database"), d.join("queries"))
+        })
         .collect();
+    let mut old = Vec::new();
+    for (db, q) in &dirs {
+        old.extend(images_in(db)?);
+        old.extend(images_in(q)?);
+    }
     if !old.is_empty() {
         if !overwrite {
             bail!(
                 "synth: {} already contains {} images (pass overwrite to replace them)",
-                test.display(),
+                out.join("images").display(),
                 old.len()
             );
         }
@@ -316,10 +360,29 @@ pub fn generate(cfg: &SynthConfig, out: &Path, overwrite: bool) -> Result<SynthS
     if meta.exists() {
         std::fs::remove_file(&meta).with_context(|| format!("removing {}", meta.display()))?;
     }
-    for d in [&db_dir, &q_dir] {
+    let started = std::time::Instant::now();
+    let (mut database, mut queries) = (0, 0);
+    for (split, (db_dir, q_dir)) in cfg.splits.iter().zip(&dirs) {
+        let (split_cfg, north) = cfg.for_split(split);
+        database += write_split(&split_cfg, north, db_dir, q_dir)?;
+        queries += cfg.places * cfg.queries_per_place;
+    }
+    std::fs::write(&meta, serde_json::to_string_pretty(cfg)?)
+        .with_context(|| format!("writing {}", meta.display()))?;
+    tracing::info!(database, queries, secs = started.elapsed().as_secs_f32(), root = %out.display(), "synthetic city written");
+    Ok(SynthSummary {
+        database,
+        queries,
+        root: out.to_path_buf(),
+    })
+}
+
+/// Renders one split's city into `db_dir` and `q_dir`; returns its database size.
+fn write_split(cfg: &SynthConfig, north: f64, db_dir: &Path, q_dir: &Path) -> Result<usize> {
+    for d in [db_dir, q_dir] {
         std::fs::create_dir_all(d).with_context(|| format!("creating {}", d.display()))?;
     }
-    let city = City::new(cfg.seed, cfg.places, cfg.distractors());
+    let city = City::new(cfg.seed, cfg.places, cfg.distractors(), north);
     let mut jobs: Vec<(usize, Option<usize>)> = (0..city.places.len()).map(|p| (p, None)).collect();
     jobs.extend(
         (0..cfg.places).flat_map(|p| (0..cfg.queries_per_place).map(move |v| (p, Some(v)))),
@@ -328,11 +391,10 @@ pub fn generate(cfg: &SynthConfig, out: &Path, overwrite: bool) -> Result<SynthS
     if let Ok(style) = ProgressStyle::with_template("synth {bar:40} {pos}/{len} images ({eta})") {
         bar.set_style(style);
     }
-    let started = std::time::Instant::now();
     jobs.par_iter()
         .try_for_each(|&(place, variant)| -> Result<()> {
             let (img, pos) = shoot(cfg, &city, place, variant);
-            let dir = if variant.is_some() { &q_dir } else { &db_dir };
+            let dir = if variant.is_some() { q_dir } else { db_dir };
             let path = dir.join(file_name(&pos, &place_id(place, variant)));
             let mut bytes = Vec::new();
             image::codecs::jpeg::JpegEncoder::new_with_quality(&mut bytes, cfg.jpeg_quality)
@@ -343,13 +405,5 @@ pub fn generate(cfg: &SynthConfig, out: &Path, overwrite: bool) -> Result<SynthS
             Ok(())
         })?;
     bar.finish_and_clear();
-    std::fs::write(&meta, serde_json::to_string_pretty(cfg)?)
-        .with_context(|| format!("writing {}", meta.display()))?;
-    let queries = cfg.places * cfg.queries_per_place;
-    tracing::info!(database = city.places.len(), queries, secs = started.elapsed().as_secs_f32(), root = %out.display(), "synthetic city written");
-    Ok(SynthSummary {
-        database: city.places.len(),
-        queries,
-        root: out.to_path_buf(),
-    })
+    Ok(city.places.len())
 }

@@ -1,0 +1,258 @@
+//! `vgloc train`: an aggregation head (NetVLAD, GeM with a trainable p and an optional FC)
+//! trained with the triplet loss on a frozen backbone, as DVGB's `train.py` does.
+//!
+//! The backbone runs once per image ([`cache`]); training then only costs the head, on a CPU:
+//! [`mining`] picks triplets with descriptors under the current weights, [`loss`] and the
+//! hand-written backward passes of [`grad`] give the gradient, [`optim`] steps, [`run`] is
+//! the loop with validation and early stopping, [`file`] the head file `index --head` reads.
+
+pub mod cache;
+pub mod file;
+pub mod grad;
+pub mod loss;
+pub mod mining;
+pub mod optim;
+pub mod run;
+
+use anyhow::{bail, ensure, Context, Result};
+use std::io::Write as _;
+use std::path::{Path, PathBuf};
+
+use crate::aggregate::{Aggregator, AggregatorKind, AggregatorSpec, Linear, NetVlad};
+use crate::dataset::{load_images, LoadOptions, Role};
+use crate::model::ModelCard;
+use crate::query::load_backbone;
+use cache::MapCache;
+use file::{HeadFile, HEAD_FORMAT};
+use mining::MiningSet;
+use run::{LoopOptions, SplitMaps, TrainState};
+
+/// Local features sampled per image for the NetVLAD k-means initialisation (as DVGB).
+const FEATURES_PER_IMAGE: usize = 100;
+
+/// A training run.
+#[derive(Debug, Clone)]
+pub struct TrainJob {
+    /// ONNX backbone (frozen).
+    pub model: PathBuf,
+    /// Its preprocessing.
+    pub card: ModelCard,
+    /// Dataset root with `images/{train,val}/{database,queries}`.
+    pub dataset: PathBuf,
+    /// The head to start from (NetVLAD: k-means on training database maps; GeM).
+    pub head: AggregatorSpec,
+    /// GeM's FC output dimension.
+    pub fc_dim: Option<usize>,
+    /// Hard positives radius (10 m).
+    pub hard_dist: f64,
+    /// The loop.
+    pub opts: LoopOptions,
+    /// Feature-map cache budget in MB.
+    pub cache_mb: usize,
+    /// Output head file; the log and resume state go next to it.
+    pub out: PathBuf,
+    /// Continue from the resume state next to `out`.
+    pub resume: bool,
+    /// Skip files whose names are not geotags.
+    pub skip_bad_names: bool,
+}
+
+/// What a run produced.
+pub struct TrainOutcome {
+    /// The final state (best head, history).
+    pub state: TrainState,
+    /// Training queries dropped for having no hard positive.
+    pub dropped: usize,
+    /// Bytes of the feature-map cache.
+    pub cache_bytes: usize,
+}
+
+/// `HEAD.log.jsonl`: one JSON line per epoch.
+pub fn log_path(out: &Path) -> PathBuf {
+    sibling(out, "log.jsonl")
+}
+
+/// `HEAD.state.json`: what `--resume` continues from.
+pub fn state_path(out: &Path) -> PathBuf {
+    sibling(out, "state.json")
+}
+
+fn sibling(out: &Path, ext: &str) -> PathBuf {
+    let mut name = out.file_name().unwrap_or_default().to_os_string();
+    name.push(format!(".{ext}"));
+    out.with_file_name(name)
+}
+
+/// Reads a split's database and queries (both must exist in the standard layout).
+fn load_split(root: &Path, split: &str, skip_bad_names: bool) -> Result<(Vec<crate::dataset::ImageRecord>, Vec<crate::dataset::ImageRecord>)> {
+    let dir = root.join("images").join(split);
+    for role in ["database", "queries"] {
+        if !dir.join(role).is_dir() {
+            bail!(
+                "training needs train and val splits in the standard layout \
+                 (ROOT/images/{{train,val}}/{{database,queries}}); {} is missing \
+                 (`vgloc synth --splits train,val,test` writes them)",
+                dir.join(role).display()
+            );
+        }
+    }
+    let opts = LoadOptions {
+        split: split.into(),
+        skip_bad_names,
+    };
+    Ok((
+        load_images(root, Role::Database, &opts)?,
+        load_images(root, Role::Queries, &opts)?,
+    ))
+}
+
+/// The head training starts from: NetVLAD fitted on ~`sample_size` locals of the
+/// training database maps (100 from each sampled image), GeM with the spec's p (+FC).
+pub fn initial_head(spec: &AggregatorSpec, fc_dim: Option<usize>, database: &MapCache) -> Result<Aggregator> {
+    ensure!(!database.is_empty(), "no training database maps");
+    Ok(match spec.kind {
+        AggregatorKind::Netvlad => {
+            ensure!(fc_dim.is_none(), "--fc-dim is for GeM; NetVLAD's descriptor is K×C");
+            let images = spec.sample_size.div_ceil(FEATURES_PER_IMAGE).max(1);
+            let mut pick = crate::rng::Rng::new(spec.seed).sample_indices(database.len(), images);
+            pick.sort_unstable();
+            let maps: Vec<_> = pick.iter().map(|&i| database.get(i)).collect();
+            Aggregator::Netvlad(
+                NetVlad::fit_maps(
+                    &maps,
+                    spec.clusters,
+                    spec.kmeans_iters,
+                    spec.sample_size,
+                    spec.seed,
+                    spec.assignment_scale,
+                )
+                .context("fitting NetVLAD's initial clusters on the training database")?,
+            )
+        }
+        AggregatorKind::Gem => {
+            let fc = fc_dim
+                .map(|d| Linear::init(database.channels(), d, spec.seed))
+                .transpose()?;
+            let Aggregator::Gem { p, l2, .. } = spec.build(&[])? else {
+                unreachable!("a GeM spec builds GeM")
+            };
+            Aggregator::Gem { p, l2, fc }
+        }
+        other => bail!("--aggregator {other} has no parameters to train: use netvlad or gem"),
+    })
+}
+
+/// Runs a training job: caches, initial head (or the resume state), loop, head file.
+pub fn train(job: &TrainJob) -> Result<TrainOutcome> {
+    let (train_db, train_q) = load_split(&job.dataset, "train", job.skip_bad_names)?;
+    let (val_db, val_q) = load_split(&job.dataset, "val", job.skip_bad_names)?;
+    let soft = job.opts.val_positive_dist;
+    let set = MiningSet::new(&train_db, &train_q, job.hard_dist, soft)?;
+    tracing::info!(
+        kept = set.len(),
+        dropped = set.dropped,
+        "training queries with a hard positive within {} m ({} dropped without one)",
+        job.hard_dist,
+        set.dropped
+    );
+    let (backbone, sha) = load_backbone(&job.model, job.card.clone())?;
+    let mut budget = job.cache_mb.saturating_mul(1_000_000);
+    let mut cached = |paths: Vec<PathBuf>, label: &str| -> Result<MapCache> {
+        let label = if job.opts.progress { label } else { "" };
+        let c = cache::extract(backbone.as_ref(), &paths, label, budget)?;
+        budget = budget.saturating_sub(c.bytes());
+        Ok(c)
+    };
+    let paths = |r: &[crate::dataset::ImageRecord]| r.iter().map(|x| x.path.clone()).collect::<Vec<_>>();
+    let train = SplitMaps {
+        database: cached(paths(&train_db), "train db")?,
+        queries: cached(paths(&train_q), "train queries")?,
+        db_records: train_db,
+        q_records: train_q,
+    };
+    let val = SplitMaps {
+        database: cached(paths(&val_db), "val db")?,
+        queries: cached(paths(&val_q), "val queries")?,
+        db_records: val_db,
+        q_records: val_q,
+    };
+    let channels = train.database.channels();
+    for c in [&train.queries, &val.database, &val.queries] {
+        ensure!(
+            c.channels() == channels,
+            "feature maps disagree on channels between splits: {} vs {channels}",
+            c.channels()
+        );
+    }
+    let cache_bytes: usize = [&train.database, &train.queries, &val.database, &val.queries]
+        .iter()
+        .map(|c| c.bytes())
+        .sum();
+    tracing::info!(
+        "feature-map cache: {} maps, {:.1} MB as f16 (budget --cache-mb {})",
+        train.database.len() + train.queries.len() + val.database.len() + val.queries.len(),
+        cache_bytes as f64 / 1e6,
+        job.cache_mb
+    );
+    let state = if job.resume {
+        let path = state_path(&job.out);
+        let text = std::fs::read_to_string(&path)
+            .with_context(|| format!("--resume: reading {}", path.display()))?;
+        let (model_sha, state): (String, TrainState) = serde_json::from_str(&text)
+            .with_context(|| format!("--resume: {} is not a training state", path.display()))?;
+        ensure!(
+            model_sha == sha,
+            "--resume: {} was trained on another model (sha256 {model_sha})",
+            path.display()
+        );
+        state
+    } else {
+        let head = initial_head(&job.head, job.fc_dim, &train.database)?;
+        let _ = std::fs::remove_file(log_path(&job.out));
+        TrainState::new(head, set.len(), &val, &job.opts)?
+    };
+    tracing::info!(
+        head = %state.head.name(),
+        "initial validation R@1 {:.1}, R@5 {:.1}",
+        state.initial.0,
+        state.initial.1
+    );
+    let head_file = |agg: &Aggregator| HeadFile {
+        format: HEAD_FORMAT.into(),
+        aggregator: agg.clone(),
+        channels,
+        model_sha256: Some(sha.clone()),
+        source: format!("vgloc train on {}", job.dataset.display()),
+    };
+    let mut on_epoch = |s: &TrainState| -> Result<()> {
+        let line = s.history.last().expect("an epoch was logged");
+        tracing::info!(
+            "epoch {}: loss {:.4} over {} triplets, val R@1 {:.1} R@5 {:.1}{} ({:.1} s)",
+            line.epoch,
+            line.loss,
+            line.triplets,
+            line.val_r1,
+            line.val_r5,
+            if line.best { " (best)" } else { "" },
+            line.seconds
+        );
+        let mut log = std::fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(log_path(&job.out))
+            .with_context(|| format!("opening {}", log_path(&job.out).display()))?;
+        writeln!(log, "{}", serde_json::to_string(line)?)?;
+        head_file(&s.best_head).save(&job.out)?;
+        let tmp = state_path(&job.out).with_extension("tmp");
+        std::fs::write(&tmp, serde_json::to_vec(&(&sha, s))?)?;
+        std::fs::rename(&tmp, state_path(&job.out))?;
+        Ok(())
+    };
+    let state = run::train(&train, &set, &val, &job.opts, state, &mut on_epoch)?;
+    head_file(&state.best_head).save(&job.out)?;
+    Ok(TrainOutcome {
+        state,
+        dropped: set.dropped,
+        cache_bytes,
+    })
+}

@@ -1,0 +1,109 @@
+//! Optimisers as PyTorch defines them: Adam (β 0.9/0.999, ε 1e-8, no weight decay) and, as
+//! DVGB's `--optim sgd`, SGD with momentum 0.9 and weight decay 0.001.
+
+use serde::{Deserialize, Serialize};
+
+/// DVGB's SGD momentum.
+const SGD_MOMENTUM: f32 = 0.9;
+/// DVGB's SGD weight decay.
+const SGD_WEIGHT_DECAY: f32 = 0.001;
+const ADAM_BETAS: (f32, f32) = (0.9, 0.999);
+const ADAM_EPS: f32 = 1e-8;
+
+/// Which optimiser.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum OptimKind {
+    /// Adam.
+    Adam,
+    /// SGD with momentum.
+    Sgd,
+}
+
+/// An optimiser's state (kept in the resume file).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Optimizer {
+    /// Which update rule.
+    pub kind: OptimKind,
+    /// Learning rate.
+    pub lr: f32,
+    /// Steps taken.
+    pub steps: u64,
+    /// First moments (Adam) or momentum buffer (SGD).
+    pub m: Vec<f32>,
+    /// Second moments (Adam only).
+    pub v: Vec<f32>,
+}
+
+impl Optimizer {
+    /// A fresh optimiser for `n` parameters.
+    pub fn new(kind: OptimKind, lr: f32, n: usize) -> Self {
+        Optimizer {
+            kind,
+            lr,
+            steps: 0,
+            m: vec![0.0; n],
+            v: if kind == OptimKind::Adam {
+                vec![0.0; n]
+            } else {
+                Vec::new()
+            },
+        }
+    }
+
+    /// One update of `params` along `grad`.
+    pub fn step(&mut self, params: &mut [f32], grad: &[f32]) {
+        self.steps += 1;
+        match self.kind {
+            OptimKind::Adam => {
+                let (b1, b2) = ADAM_BETAS;
+                let t = self.steps as i32;
+                let (c1, c2) = (1.0 - b1.powi(t), 1.0 - b2.powi(t));
+                let step = self.lr / c1;
+                for i in 0..params.len() {
+                    let g = grad[i];
+                    self.m[i] = b1 * self.m[i] + (1.0 - b1) * g;
+                    self.v[i] = b2 * self.v[i] + (1.0 - b2) * g * g;
+                    let denom = (self.v[i] / c2).sqrt() + ADAM_EPS;
+                    params[i] -= step * self.m[i] / denom;
+                }
+            }
+            OptimKind::Sgd => {
+                for i in 0..params.len() {
+                    let g = grad[i] + SGD_WEIGHT_DECAY * params[i];
+                    // PyTorch: the first step's buffer is the gradient itself.
+                    self.m[i] = if self.steps == 1 {
+                        g
+                    } else {
+                        SGD_MOMENTUM * self.m[i] + g
+                    };
+                    params[i] -= self.lr * self.m[i];
+                }
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn adam_and_sgd_first_steps_by_hand() {
+        // Adam's first step moves each parameter by lr·sign(g) (bias-corrected m/√v = ±1).
+        let mut p = [1.0f32, -2.0];
+        let mut adam = Optimizer::new(OptimKind::Adam, 0.1, 2);
+        adam.step(&mut p, &[0.5, -3.0]);
+        assert!((p[0] - 0.9).abs() < 1e-6 && (p[1] + 1.9).abs() < 1e-6, "{p:?}");
+        // SGD: buffer g + wd·p, then momentum.
+        let mut q = [1.0f32];
+        let mut sgd = Optimizer::new(OptimKind::Sgd, 0.1, 1);
+        sgd.step(&mut q, &[1.0]);
+        assert!((q[0] - (1.0 - 0.1 * 1.001)).abs() < 1e-6);
+        let b = 1.001f32;
+        let before = q[0];
+        sgd.step(&mut q, &[1.0]);
+        let g = 1.0 + 0.001 * before;
+        assert!((q[0] - (before - 0.1 * (0.9 * b + g))).abs() < 1e-6);
+    }
+}

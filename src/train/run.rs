@@ -1,0 +1,330 @@
+//! The training loop of DVGB's `train.py` on cached feature maps: per epoch
+//! `queries_per_epoch / cache_refresh_rate` mining loops, batches of triplets, the triplet
+//! loss over the batch's (query, positive, negative) triplets divided by their number, an
+//! optimiser step; validation Recall@1/5 after each epoch, early stop on R@5.
+
+use anyhow::{ensure, Result};
+use indicatif::{ProgressBar, ProgressStyle};
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+use std::time::Instant;
+
+use super::cache::MapCache;
+use super::grad;
+use super::loss;
+use super::mining::{mine, Described, MiningOptions, MiningSet, Triplet};
+use super::optim::{OptimKind, Optimizer};
+use crate::aggregate::{matmul_abt, Aggregator};
+use crate::dataset::{positives_within, ImageRecord};
+use crate::rng::Rng;
+
+/// Loop settings (DVGB's names).
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct LoopOptions {
+    /// Mining.
+    pub mining: MiningOptions,
+    /// Triplets per optimiser step (4).
+    pub train_batch_size: usize,
+    /// Triplet margin (0.1).
+    pub margin: f32,
+    /// Optimiser (Adam).
+    pub optim: OptimKind,
+    /// Learning rate.
+    pub lr: f32,
+    /// Most epochs.
+    pub epochs_num: usize,
+    /// Epochs without a better validation R@5 before stopping (3).
+    pub patience: usize,
+    /// Queries per epoch (5000, a multiple of the cache refresh rate).
+    pub queries_per_epoch: usize,
+    /// Validation positives radius in metres (25).
+    pub val_positive_dist: f64,
+    /// Seed of every random choice.
+    pub seed: u64,
+    /// Show progress bars.
+    pub progress: bool,
+}
+
+/// A split's images and their cached maps.
+pub struct SplitMaps {
+    /// Database images.
+    pub db_records: Vec<ImageRecord>,
+    /// Database maps, one per record.
+    pub database: MapCache,
+    /// Query images.
+    pub q_records: Vec<ImageRecord>,
+    /// Query maps, one per record.
+    pub queries: MapCache,
+}
+
+/// One epoch's line of the log.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EpochLog {
+    /// 1-based epoch.
+    pub epoch: usize,
+    /// Mean loss per triplet over the epoch's steps.
+    pub loss: f64,
+    /// Triplets trained on (query, positive, negative).
+    pub triplets: usize,
+    /// Validation Recall@1 (%).
+    pub val_r1: f64,
+    /// Validation Recall@5 (%).
+    pub val_r5: f64,
+    /// Seconds the epoch took (mining, training, validation).
+    pub seconds: f64,
+    /// Whether this epoch's weights are the best so far.
+    pub best: bool,
+}
+
+/// Everything needed to continue a run (`--resume`).
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct TrainState {
+    /// Epochs done.
+    pub epochs_done: usize,
+    /// Current weights.
+    pub head: Aggregator,
+    /// Best weights so far (by validation R@5).
+    pub best_head: Aggregator,
+    /// Best validation R@5 (%), 0 before the first epoch as in DVGB.
+    pub best_r5: f64,
+    /// Epochs since the best.
+    pub not_improved: usize,
+    /// Optimiser moments.
+    pub optimizer: Optimizer,
+    /// Previous negatives per kept query (`full` mining).
+    pub neg_cache: Vec<Vec<usize>>,
+    /// Validation R@1, R@5 of the initial weights.
+    pub initial: (f64, f64),
+    /// Epoch lines so far.
+    pub history: Vec<EpochLog>,
+    /// Stopped early or ran all epochs.
+    pub finished: bool,
+}
+
+impl TrainState {
+    /// A fresh run from `head`, evaluated on `val` for the initial recalls.
+    pub fn new(head: Aggregator, queries: usize, val: &SplitMaps, opts: &LoopOptions) -> Result<Self> {
+        grad::check_trainable(&head)?;
+        let n = grad::params(&head).len();
+        let initial = recalls(&head, val, opts.val_positive_dist)?;
+        Ok(TrainState {
+            epochs_done: 0,
+            best_head: head.clone(),
+            head,
+            best_r5: 0.0,
+            not_improved: 0,
+            optimizer: Optimizer::new(opts.optim, opts.lr, n),
+            neg_cache: vec![Vec::new(); queries],
+            initial,
+            history: Vec::new(),
+            finished: false,
+        })
+    }
+}
+
+/// Unit descriptors of maps `ids` of `cache` under `head`, row after row.
+pub fn describe(head: &Aggregator, cache: &MapCache, ids: &[usize]) -> Result<Vec<f32>> {
+    let rows: Vec<Vec<f32>> = ids
+        .par_iter()
+        .map(|&i| head.aggregate(&cache.get(i)))
+        .collect::<Result<_>>()?;
+    Ok(rows.concat())
+}
+
+/// Recall@1 and @5 (%) of the split's queries against its database, positives within
+/// `dist` metres, exact L2 search on the unit descriptors.
+pub fn recalls(head: &Aggregator, split: &SplitMaps, dist: f64) -> Result<(f64, f64)> {
+    let (nd, nq) = (split.database.len(), split.queries.len());
+    let all = |n: usize| (0..n).collect::<Vec<_>>();
+    let db = describe(head, &split.database, &all(nd))?;
+    let q = describe(head, &split.queries, &all(nq))?;
+    let dim = db.len() / nd.max(1);
+    let sims = matmul_abt(&q, nq, dim, &db, nd);
+    let positives = positives_within(&split.db_records, &split.q_records, dist);
+    let (mut r1, mut r5) = (0usize, 0usize);
+    for (row, pos) in sims.chunks_exact(nd).zip(&positives) {
+        let mut order: Vec<usize> = (0..nd).collect();
+        order.sort_by(|&a, &b| row[b].total_cmp(&row[a]).then(a.cmp(&b)));
+        let hit = |k: usize| order[..k.min(nd)].iter().any(|i| pos.binary_search(i).is_ok());
+        r1 += usize::from(hit(1));
+        r5 += usize::from(hit(5));
+    }
+    let pct = |n: usize| 100.0 * n as f64 / nq.max(1) as f64;
+    Ok((pct(r1), pct(r5)))
+}
+
+/// Trains from `state` until `epochs_num` or early stop; `on_epoch` sees the state after
+/// each epoch (to write the log and the resume file).
+pub fn train(
+    train: &SplitMaps,
+    set: &MiningSet,
+    val: &SplitMaps,
+    opts: &LoopOptions,
+    mut state: TrainState,
+    on_epoch: &mut dyn FnMut(&TrainState) -> Result<()>,
+) -> Result<TrainState> {
+    let rate = opts.mining.cache_refresh_rate;
+    ensure!(opts.train_batch_size >= 1, "--train-batch-size must be at least 1");
+    ensure!(
+        rate >= 1 && opts.queries_per_epoch >= rate && opts.queries_per_epoch.is_multiple_of(rate),
+        "--queries-per-epoch ({}) must be a multiple of --cache-refresh-rate ({rate})",
+        opts.queries_per_epoch
+    );
+    ensure!(
+        opts.lr.is_finite() && opts.lr > 0.0,
+        "--lr must be finite and > 0, got {}",
+        opts.lr
+    );
+    ensure!(
+        state.neg_cache.len() == set.len(),
+        "the resume file has {} training queries, the dataset {}: not the same dataset",
+        state.neg_cache.len(),
+        set.len()
+    );
+    let loops = opts.queries_per_epoch / rate;
+    while state.epochs_done < opts.epochs_num && !state.finished {
+        let started = Instant::now();
+        let epoch = state.epochs_done + 1;
+        let mut rng = Rng::derive(opts.seed, epoch as u64);
+        let (mut loss_sum, mut steps, mut triplets) = (0.0f64, 0usize, 0usize);
+        for l in 0..loops {
+            let head = state.head.clone();
+            let mut described = |db: &[usize], q: &[usize]| -> Result<Described> {
+                let qids: Vec<usize> = q.iter().map(|&k| set.query_ids[k]).collect();
+                let database = describe(&head, &train.database, db)?;
+                let queries = describe(&head, &train.queries, &qids)?;
+                let dim = queries.len() / q.len().max(1);
+                Ok(Described {
+                    dim,
+                    database,
+                    queries,
+                })
+            };
+            let mined = mine(set, &opts.mining, &mut rng, &mut state.neg_cache, &mut described)?;
+            let batches: Vec<&[Triplet]> = mined.chunks_exact(opts.train_batch_size).collect();
+            let bar = progress(opts.progress, batches.len(), &format!("epoch {epoch} loop {}/{loops}", l + 1));
+            for batch in batches {
+                loss_sum += step(&mut state, train, set, batch, opts)?;
+                steps += 1;
+                triplets += batch.len() * opts.mining.negs_num_per_query;
+                bar.inc(1);
+            }
+            bar.finish_and_clear();
+        }
+        let (val_r1, val_r5) = recalls(&state.head, val, opts.val_positive_dist)?;
+        let best = val_r5 > state.best_r5;
+        if best {
+            state.best_r5 = val_r5;
+            state.best_head = state.head.clone();
+            state.not_improved = 0;
+        } else {
+            state.not_improved += 1;
+        }
+        state.epochs_done = epoch;
+        state.finished = state.not_improved >= opts.patience || epoch >= opts.epochs_num;
+        state.history.push(EpochLog {
+            epoch,
+            loss: loss_sum / steps.max(1) as f64,
+            triplets,
+            val_r1,
+            val_r5,
+            seconds: started.elapsed().as_secs_f64(),
+            best,
+        });
+        on_epoch(&state)?;
+    }
+    Ok(state)
+}
+
+fn progress(show: bool, len: usize, label: &str) -> ProgressBar {
+    if !show {
+        return ProgressBar::hidden();
+    }
+    let bar = ProgressBar::new(len as u64);
+    if let Ok(style) = ProgressStyle::with_template("{msg} [{bar:30}] {pos}/{len} steps eta {eta}") {
+        bar.set_style(style.progress_chars("=> "));
+    }
+    bar.set_message(label.to_string());
+    bar
+}
+
+/// An image of a batch: a kept query or a database image.
+#[derive(Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
+enum Item {
+    Query(usize),
+    Db(usize),
+}
+
+/// One optimiser step on `batch`; returns its loss (sum over triplets / their number).
+fn step(
+    state: &mut TrainState,
+    train: &SplitMaps,
+    set: &MiningSet,
+    batch: &[Triplet],
+    opts: &LoopOptions,
+) -> Result<f64> {
+    let mut items: Vec<Item> = batch
+        .iter()
+        .flat_map(|t| {
+            std::iter::once(Item::Query(t.query))
+                .chain(std::iter::once(Item::Db(t.positive)))
+                .chain(t.negatives.iter().map(|&n| Item::Db(n)))
+        })
+        .collect();
+    items.sort_unstable();
+    items.dedup();
+    let maps: Vec<_> = items
+        .par_iter()
+        .map(|it| match *it {
+            Item::Query(q) => train.queries.get(set.query_ids[q]),
+            Item::Db(d) => train.database.get(d),
+        })
+        .collect();
+    let head = &state.head;
+    let traces: Vec<grad::Trace> = maps
+        .par_iter()
+        .map(|m| grad::forward(head, m))
+        .collect::<Result<_>>()?;
+    let dim = traces[0].out().len();
+    let slot = |it: Item| items.binary_search(&it).expect("item of the batch");
+    let mut g = vec![vec![0.0f32; dim]; items.len()];
+    let count = batch.len() * opts.mining.negs_num_per_query;
+    let weight = 1.0 / count as f32;
+    let mut total = 0.0f64;
+    let (mut gq, mut gp, mut gn) = (vec![0.0; dim], vec![0.0; dim], vec![0.0; dim]);
+    for t in batch {
+        let (qs, ps) = (slot(Item::Query(t.query)), slot(Item::Db(t.positive)));
+        for &n in &t.negatives {
+            let ns = slot(Item::Db(n));
+            for v in [&mut gq, &mut gp, &mut gn] {
+                v.iter_mut().for_each(|x| *x = 0.0);
+            }
+            let (q, p, nd) = (traces[qs].out(), traces[ps].out(), traces[ns].out());
+            total += f64::from(loss::triplet(q, p, nd, opts.margin, weight, &mut gq, &mut gp, &mut gn));
+            for (s, gv) in [(qs, &gq), (ps, &gp), (ns, &gn)] {
+                g[s].iter_mut().zip(gv).for_each(|(a, b)| *a += b);
+            }
+        }
+    }
+    let n = grad::params(head).len();
+    let per_image: Vec<Vec<f32>> = traces
+        .par_iter()
+        .zip(&g)
+        .map(|(tr, gd)| {
+            let mut acc = vec![0.0f32; n];
+            if gd.iter().any(|&v| v != 0.0) {
+                grad::backward(head, tr, gd, &mut acc);
+            }
+            acc
+        })
+        .collect();
+    // Summed in item order, so that a seed gives the same weights whatever the threads.
+    let mut grad_sum = vec![0.0f32; n];
+    for acc in &per_image {
+        grad_sum.iter_mut().zip(acc).for_each(|(a, b)| *a += b);
+    }
+    let mut p = grad::params(head);
+    state.optimizer.step(&mut p, &grad_sum);
+    grad::set_params(&mut state.head, &p)?;
+    Ok(total / count as f64)
+}
