@@ -27,9 +27,8 @@ impl Linear {
         );
         let bound = 1.0 / (in_dim as f32).sqrt();
         let mut rng = Rng::new(seed);
-        let mut draw = |n: usize| -> Vec<f32> {
-            (0..n).map(|_| rng.range_f32(-bound, bound)).collect()
-        };
+        let mut draw =
+            |n: usize| -> Vec<f32> { (0..n).map(|_| rng.range_f32(-bound, bound)).collect() };
         let weight = draw(in_dim * out_dim);
         let bias = draw(out_dim);
         Ok(Linear {
@@ -84,11 +83,11 @@ mod tests {
         assert_eq!(fc.apply(&[1.0, 2.0]), vec![5.5, 0.0]);
         assert!(fc.check(2).is_ok());
         let e = fc.check(3).unwrap_err().to_string();
-        assert!(e.contains("takes 2 inputs") && e.contains("3 channels"), "{e}");
-        let bad = Linear {
-            bias: vec![],
-            ..fc
-        };
+        assert!(
+            e.contains("takes 2 inputs") && e.contains("3 channels"),
+            "{e}"
+        );
+        let bad = Linear { bias: vec![], ..fc };
         assert!(bad.check(2).unwrap_err().to_string().contains("biases"));
         let init = Linear::init(16, 4, 1).unwrap();
         assert!(init.weight.iter().all(|w| w.abs() <= 0.25) && init.bias.len() == 4);

@@ -258,6 +258,9 @@ pub struct AggregatorSpec {
     /// NetVLAD's initial assignment weights are `scale·α·ĉ` (DVGB: 1; vgloc before: 2).
     #[serde(default = "default_assignment_scale")]
     pub assignment_scale: f32,
+    /// A trained or imported head: [`build`](Self::build) returns it as it is.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub trained: Option<Aggregator>,
 }
 
 fn default_assignment_scale() -> f32 {
@@ -277,6 +280,7 @@ impl Default for AggregatorSpec {
             sample_size: 50_000,
             seed: 0,
             assignment_scale: DEFAULT_ASSIGNMENT_SCALE,
+            trained: None,
         }
     }
 }
@@ -284,12 +288,15 @@ impl Default for AggregatorSpec {
 impl AggregatorSpec {
     /// Whether [`build`](Self::build) needs training maps (NetVLAD).
     pub fn needs_training(&self) -> bool {
-        self.kind == AggregatorKind::Netvlad
+        self.trained.is_none() && self.kind == AggregatorKind::Netvlad
     }
 
     /// Builds the aggregator; `training_maps` are database feature maps (only read for
     /// NetVLAD, which must get at least one, all with the same channel count).
     pub fn build(&self, training_maps: &[FeatureMap]) -> Result<Aggregator> {
+        if let Some(head) = &self.trained {
+            return Ok(head.clone());
+        }
         let l2 = self.l2;
         Ok(match self.kind {
             AggregatorKind::Gem => {

@@ -339,7 +339,10 @@ mod tests {
     fn fitted(c: usize, k: usize) -> (NetVlad, Vec<FeatureMap>) {
         let maps: Vec<_> = (0..6).map(|s| random_map(c, 5, 6, 40 + s)).collect();
         let (sample, ch) = sample_local_features(&maps, 1000, 3);
-        (NetVlad::fit(&sample, ch, k, 50, 5, DEFAULT_ASSIGNMENT_SCALE).unwrap(), maps)
+        (
+            NetVlad::fit(&sample, ch, k, 50, 5, DEFAULT_ASSIGNMENT_SCALE).unwrap(),
+            maps,
+        )
     }
 
     #[test]
@@ -392,7 +395,10 @@ mod tests {
         let (sample, c) = sample_local_features(&maps, 1000, 3);
         let one = NetVlad::fit(&sample, c, 5, 50, 5, 1.0).unwrap();
         let two = NetVlad::fit(&sample, c, 5, 50, 5, 2.0).unwrap();
-        assert_eq!((one.centroids.clone(), one.alpha), (two.centroids.clone(), two.alpha));
+        assert_eq!(
+            (one.centroids.clone(), one.alpha),
+            (two.centroids.clone(), two.alpha)
+        );
         let chat = scaled_unit_rows(&one.centroids, c, 1.0);
         for ((w1, w2), h) in one.assignment.iter().zip(&two.assignment).zip(&chat) {
             assert!((w1 - one.alpha * h).abs() < 1e-4 && (w2 - 2.0 * one.alpha * h).abs() < 1e-4);
@@ -401,10 +407,16 @@ mod tests {
         // A database written before the weights were stored keeps its 2α·ĉ assignment.
         let old = serde_json::json!({"clusters": 5, "channels": c, "centroids": one.centroids, "alpha": one.alpha});
         let read: NetVlad = serde_json::from_value(old).unwrap();
-        assert_eq!(read.assignment, scaled_unit_rows(&one.centroids, c, 2.0 * one.alpha));
+        assert_eq!(
+            read.assignment,
+            scaled_unit_rows(&one.centroids, c, 2.0 * one.alpha)
+        );
         let round: NetVlad = serde_json::from_str(&serde_json::to_string(&one).unwrap()).unwrap();
         assert_eq!(round, one);
-        assert_ne!(one.forward(&maps[0]).unwrap(), two.forward(&maps[0]).unwrap());
+        assert_ne!(
+            one.forward(&maps[0]).unwrap(),
+            two.forward(&maps[0]).unwrap()
+        );
     }
 
     #[test]
@@ -479,7 +491,9 @@ mod tests {
     #[test]
     fn errors_name_their_cause() {
         let e = |r: Result<NetVlad>| r.unwrap_err().to_string();
-        assert!(e(NetVlad::fit(&[1.0; 6], 3, 4, 10, 0, 1.0)).contains("at least 4 sampled features"));
+        assert!(
+            e(NetVlad::fit(&[1.0; 6], 3, 4, 10, 0, 1.0)).contains("at least 4 sampled features")
+        );
         assert!(e(NetVlad::fit(&[1.0; 6], 0, 1, 10, 0, 1.0)).contains("channels > 0"));
         assert!(e(NetVlad::fit(&[1.0; 6], 3, 0, 10, 0, 1.0)).contains("clusters >= 1"));
         assert!(e(NetVlad::fit(&[1.0; 7], 3, 1, 10, 0, 1.0)).contains("not a multiple of 3"));

@@ -90,9 +90,10 @@ impl PreprocessArgs {
 /// Aggregation flags.
 #[derive(Debug, Clone, Args)]
 pub struct AggregatorArgs {
-    /// Aggregation of the feature map into a global descriptor.
+    /// Aggregation of the feature map into a global descriptor (required unless `index`
+    /// gets a trained --head).
     #[arg(long, value_parser = ["gem", "mac", "spoc", "rmac", "netvlad"])]
-    pub aggregator: String,
+    pub aggregator: Option<String>,
     /// NetVLAD clusters.
     #[arg(long, default_value_t = 64)]
     pub clusters: usize,
@@ -123,8 +124,12 @@ pub struct AggregatorArgs {
 impl AggregatorArgs {
     /// The aggregator specification these flags describe.
     pub fn spec(&self) -> Result<AggregatorSpec> {
+        let kind = self
+            .aggregator
+            .as_deref()
+            .context("--aggregator is required (gem, mac, spoc, rmac or netvlad)")?;
         Ok(AggregatorSpec {
-            kind: self.aggregator.parse::<AggregatorKind>()?,
+            kind: kind.parse::<AggregatorKind>()?,
             gem_p: self.gem_p,
             l2: self.l2.parse::<L2Mode>()?,
             clusters: self.clusters,
@@ -132,6 +137,7 @@ impl AggregatorArgs {
             sample_size: self.netvlad_sample,
             seed: self.seed,
             assignment_scale: self.netvlad_alpha_scale,
+            trained: None,
         })
     }
 }
@@ -178,6 +184,10 @@ pub struct IndexArgs {
     pub preprocess: PreprocessArgs,
     #[command(flatten)]
     pub aggregator: AggregatorArgs,
+    /// A trained head (`vgloc train --out HEAD`, or imported by `models build --weights`)
+    /// instead of --aggregator: the database describes images with it.
+    #[arg(long, value_name = "HEAD", conflicts_with = "aggregator")]
+    pub head: Option<PathBuf>,
     /// Database images: a dataset root, a split folder or a bare folder.
     #[arg(long)]
     pub database: PathBuf,
@@ -200,6 +210,39 @@ pub struct IndexArgs {
     pub seq: super::seq::SeqIndexArgs,
 }
 
+/// The aggregator of `index`: the flags', or a trained head checked against the model.
+pub fn aggregator_spec(
+    args: &AggregatorArgs,
+    head: Option<&Path>,
+    model: &Path,
+    card: &ModelCard,
+) -> Result<AggregatorSpec> {
+    let Some(path) = head else {
+        return args.spec();
+    };
+    let file = crate::train::file::HeadFile::load(path)?;
+    let sha = crate::model::zoo::sha256_file(model)?;
+    let channels = (card.output == OutputKind::FeatureMap)
+        .then_some(card.channels)
+        .flatten();
+    file.check_model(&sha, channels)
+        .with_context(|| format!("--head {}", path.display()))?;
+    anyhow::ensure!(
+        card.output == OutputKind::FeatureMap,
+        "--head needs a model that outputs feature maps"
+    );
+    let kind = match &file.aggregator {
+        crate::aggregate::Aggregator::Netvlad(_) => AggregatorKind::Netvlad,
+        _ => AggregatorKind::Gem,
+    };
+    Ok(AggregatorSpec {
+        kind,
+        seed: args.seed,
+        trained: Some(file.aggregator),
+        ..Default::default()
+    })
+}
+
 /// Runs `vgloc index`.
 pub fn run(a: IndexArgs) -> Result<Database> {
     if a.seq.wanted()? {
@@ -215,7 +258,7 @@ pub fn run(a: IndexArgs) -> Result<Database> {
     let card = a.preprocess.card_for(&a.model)?;
     let records = load_images(&a.database, Role::Database, &a.dataset.load())?;
     let opts = BuildOptions {
-        aggregator: a.aggregator.spec()?,
+        aggregator: aggregator_spec(&a.aggregator, a.head.as_deref(), &a.model, &card)?,
         pca_dim: a.aggregator.pca,
         metric: a.metric.parse::<Metric>()?,
         extract: a.dataset.extract(""),

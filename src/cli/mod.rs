@@ -30,6 +30,7 @@ pub mod models;
 mod seq;
 mod serve;
 mod synth;
+mod train;
 
 use anyhow::Result;
 use clap::{Parser, Subcommand};
@@ -57,6 +58,8 @@ pub enum Command {
     Synth(synth::SynthArgs),
     /// Describe database images with a model and write a descriptor database.
     Index(index::IndexArgs),
+    /// Train an aggregation head (NetVLAD, GeM(+FC)) with the triplet loss on a frozen backbone.
+    Train(train::TrainArgs),
     /// Measure Recall@N of a query folder against a database.
     Eval(eval::EvalArgs),
     /// Run the whole pipeline on the synthetic city and print the results.
@@ -102,6 +105,7 @@ pub fn main() -> Result<()> {
     match cli.command {
         Command::Synth(a) => synth::run(a),
         Command::Index(a) => index::run(a).map(|_| ()),
+        Command::Train(a) => train::run(a),
         Command::Eval(a) if seq::is_seq_eval(&a) => seq::run_eval(a),
         Command::Eval(a) => eval::run(a).map(|_| ()),
         Command::Demo(a) => demo::run(a),

@@ -71,6 +71,36 @@ fn size(resize: Option<Vec<usize>>) -> Result<Option<(usize, usize)>> {
     }
 }
 
+/// Writes `M.head.json` next to the built model `M.onnx` when the checkpoint `weights` holds
+/// DVGB aggregation parameters; returns its path.
+fn import_head(
+    weights: &std::path::Path,
+    model: &std::path::Path,
+) -> Result<Option<std::path::PathBuf>> {
+    use crate::train::file::{HeadFile, HEAD_FORMAT};
+    let sd = crate::model::pth::load_pth(weights)?;
+    let Some(aggregator) = crate::train::import::head_from_state_dict(&sd)? else {
+        return Ok(None);
+    };
+    let channels = match &aggregator {
+        crate::aggregate::Aggregator::Netvlad(v) => v.channels,
+        crate::aggregate::Aggregator::Gem { fc: Some(fc), .. } => fc.in_dim,
+        _ => crate::model::ModelCard::load_for(model)?
+            .and_then(|c| c.channels)
+            .unwrap_or(0),
+    };
+    let head = HeadFile {
+        format: HEAD_FORMAT.into(),
+        aggregator,
+        channels,
+        model_sha256: Some(zoo::sha256_file(model)?),
+        source: format!("PyTorch checkpoint {}", weights.display()),
+    };
+    let path = model.with_extension("head.json");
+    head.save(&path)?;
+    Ok(Some(path))
+}
+
 /// Runs a `models` subcommand.
 pub fn run(cmd: ModelsCommand) -> Result<()> {
     // writeln! rather than println!: a closed pipe (`| head`) is an error, not a panic.
@@ -85,7 +115,7 @@ pub fn run(cmd: ModelsCommand) -> Result<()> {
         } => {
             let arch: Arch = arch.parse()?;
             let opts = BuildOptions {
-                weights,
+                weights: weights.clone(),
                 size: size(resize)?,
                 seed,
             };
@@ -96,6 +126,15 @@ pub fn run(cmd: ModelsCommand) -> Result<()> {
                 path.display(),
                 path.with_extension("json").display()
             )?;
+            if let Some(w) = &weights {
+                if let Some(head) = import_head(w, &path)? {
+                    writeln!(
+                        stdout,
+                        "wrote the checkpoint's head {} (use index --head)",
+                        head.display()
+                    )?;
+                }
+            }
         }
         ModelsCommand::Import {
             model,

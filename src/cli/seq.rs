@@ -169,7 +169,12 @@ pub fn run_index(a: IndexArgs) -> Result<Database> {
     let frames = database_frames(&a.database, &a)?;
     let seqs = build_sequences(frames, &window)?;
     let opts = BuildOptions {
-        aggregator: a.aggregator.spec()?,
+        aggregator: super::index::aggregator_spec(
+            &a.aggregator,
+            a.head.as_deref(),
+            &a.model,
+            &card,
+        )?,
         pca_dim: a.aggregator.pca,
         metric: a.metric.parse::<Metric>()?,
         extract: a.dataset.extract(""),

@@ -130,13 +130,19 @@ impl SynthConfig {
             (1..=100).contains(&j),
             "synth: jpeg_quality must be between 1 and 100 (got {j})"
         );
-        ensure!(!self.splits.is_empty(), "synth: splits must name at least one split");
+        ensure!(
+            !self.splits.is_empty(),
+            "synth: splits must name at least one split"
+        );
         for (i, s) in self.splits.iter().enumerate() {
             ensure!(
                 SPLITS.contains(&s.as_str()),
                 "synth: unknown split '{s}': expected train, val or test"
             );
-            ensure!(!self.splits[..i].contains(s), "synth: split '{s}' given twice");
+            ensure!(
+                !self.splits[..i].contains(s),
+                "synth: split '{s}' given twice"
+            );
         }
         Ok(())
     }

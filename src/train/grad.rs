@@ -102,7 +102,10 @@ pub fn set_params(head: &mut Aggregator, values: &[f32]) -> Result<()> {
 /// Backward of `y = u / n` (n = max(‖u‖, ε) as computed forward): `(g − y (y·g)) / n`.
 fn l2_backward(y: &[f32], n: f32, g: &[f32]) -> Vec<f32> {
     let dot: f32 = y.iter().zip(g).map(|(a, b)| a * b).sum();
-    y.iter().zip(g).map(|(yi, gi)| (gi - yi * dot) / n).collect()
+    y.iter()
+        .zip(g)
+        .map(|(yi, gi)| (gi - yi * dot) / n)
+        .collect()
 }
 
 /// Adds to `grad` (laid out as [`params`]) the gradient of a loss whose gradient with
@@ -116,7 +119,9 @@ pub fn backward(head: &Aggregator, trace: &Trace, g_out: &[f32], grad: &mut [f32
                 Some(fc) => {
                     let (w, rest) = grad[1..].split_at_mut(fc.weight.len());
                     for ((row, go), gb) in w.chunks_exact_mut(fc.in_dim).zip(&g_pre).zip(rest) {
-                        row.iter_mut().zip(&t.fc_in).for_each(|(gw, q)| *gw += go * q);
+                        row.iter_mut()
+                            .zip(&t.fc_in)
+                            .for_each(|(gw, q)| *gw += go * q);
                         *gb += go;
                     }
                     let mut gq = vec![0.0f32; fc.in_dim];
@@ -217,7 +222,11 @@ mod tests {
     /// A scalar of the descriptor with a known gradient: `Σ_i r_i d_i`.
     fn loss(head: &Aggregator, map: &FeatureMap, r: &[f32]) -> f64 {
         let t = forward(head, map).unwrap();
-        t.out().iter().zip(r).map(|(a, b)| f64::from(*a) * f64::from(*b)).sum()
+        t.out()
+            .iter()
+            .zip(r)
+            .map(|(a, b)| f64::from(*a) * f64::from(*b))
+            .sum()
     }
 
     /// Central finite differences against the analytic gradient on every parameter.
@@ -265,11 +274,19 @@ mod tests {
     #[test]
     fn gem_and_gem_fc_gradients_match_finite_differences() {
         let map = FeatureMap {
-            data: random_map(5, 3, 3, 2).data.iter().map(|v| v.abs() + 0.05).collect(),
+            data: random_map(5, 3, 3, 2)
+                .data
+                .iter()
+                .map(|v| v.abs() + 0.05)
+                .collect(),
             ..random_map(5, 3, 3, 2)
         };
         for l2 in [L2Mode::BeforePool, L2Mode::AfterPool, L2Mode::None] {
-            let plain = Aggregator::Gem { p: 2.5, l2, fc: None };
+            let plain = Aggregator::Gem {
+                p: 2.5,
+                l2,
+                fc: None,
+            };
             check(&plain, &map, 1e-2, 2e-2);
             let fc = Aggregator::Gem {
                 p: 3.0,

@@ -6,11 +6,7 @@ const PAIRWISE_EPS: f32 = 1e-6;
 
 /// `x − y + ε` and its norm.
 fn diff(x: &[f32], y: &[f32]) -> (Vec<f32>, f32) {
-    let d: Vec<f32> = x
-        .iter()
-        .zip(y)
-        .map(|(a, b)| a - b + PAIRWISE_EPS)
-        .collect();
+    let d: Vec<f32> = x.iter().zip(y).map(|(a, b)| a - b + PAIRWISE_EPS).collect();
     let n = d.iter().map(|v| v * v).sum::<f32>().sqrt();
     (d, n)
 }
@@ -75,7 +71,11 @@ mod tests {
             qa[i] += h;
             qb[i] -= h;
             let fd = (f(qa, p, n) - f(qb, p, n)) / (2.0 * h as f64);
-            assert!((fd - g[0][i] as f64).abs() < 1e-2, "q[{i}]: {fd} vs {}", g[0][i]);
+            assert!(
+                (fd - g[0][i] as f64).abs() < 1e-2,
+                "q[{i}]: {fd} vs {}",
+                g[0][i]
+            );
             let (mut pa, mut pb) = (p, p);
             pa[i] += h;
             pb[i] -= h;

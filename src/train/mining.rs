@@ -125,7 +125,12 @@ fn l2sq(a: &[f32], b: &[f32]) -> f32 {
 }
 
 /// The `k` candidates nearest to `q` (L2; ties by index), nearest first.
-fn nearest<'a>(q: &[f32], candidates: &[usize], row: &dyn Fn(usize) -> &'a [f32], k: usize) -> Vec<usize> {
+fn nearest<'a>(
+    q: &[f32],
+    candidates: &[usize],
+    row: &dyn Fn(usize) -> &'a [f32],
+    k: usize,
+) -> Vec<usize> {
     let mut scored: Vec<(f32, usize)> = candidates.iter().map(|&i| (l2sq(q, row(i)), i)).collect();
     scored.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
     scored.into_iter().take(k).map(|(_, i)| i).collect()
@@ -133,7 +138,11 @@ fn nearest<'a>(q: &[f32], candidates: &[usize], row: &dyn Fn(usize) -> &'a [f32]
 
 /// `a \ b` as numpy's `setdiff1d` (sorted, unique); `b` sorted.
 fn setdiff(a: &[usize], b: &[usize]) -> Vec<usize> {
-    let mut out: Vec<usize> = a.iter().copied().filter(|i| b.binary_search(i).is_err()).collect();
+    let mut out: Vec<usize> = a
+        .iter()
+        .copied()
+        .filter(|i| b.binary_search(i).is_err())
+        .collect();
     out.sort_unstable();
     out.dedup();
     out

@@ -9,6 +9,7 @@
 pub mod cache;
 pub mod file;
 pub mod grad;
+pub mod import;
 pub mod loss;
 pub mod mining;
 pub mod optim;
@@ -55,6 +56,9 @@ pub struct TrainJob {
     pub resume: bool,
     /// Skip files whose names are not geotags.
     pub skip_bad_names: bool,
+    /// After training, score the initial and the best head on the test split (if present),
+    /// as DVGB's `train.py` ends.
+    pub test: bool,
 }
 
 /// What a run produced.
@@ -65,6 +69,19 @@ pub struct TrainOutcome {
     pub dropped: usize,
     /// Bytes of the feature-map cache.
     pub cache_bytes: usize,
+    /// Test split R@1/R@5 of the initial and the best head, when scored.
+    pub test: Option<TestScores>,
+}
+
+/// Test split recalls, written as the last line of the log.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct TestScores {
+    /// R@1, R@5 (%) of the head training started from.
+    pub initial: (f64, f64),
+    /// R@1, R@5 (%) of the best head.
+    pub best: (f64, f64),
+    /// Test queries.
+    pub queries: usize,
 }
 
 /// `HEAD.log.jsonl`: one JSON line per epoch.
@@ -84,7 +101,14 @@ fn sibling(out: &Path, ext: &str) -> PathBuf {
 }
 
 /// Reads a split's database and queries (both must exist in the standard layout).
-fn load_split(root: &Path, split: &str, skip_bad_names: bool) -> Result<(Vec<crate::dataset::ImageRecord>, Vec<crate::dataset::ImageRecord>)> {
+fn load_split(
+    root: &Path,
+    split: &str,
+    skip_bad_names: bool,
+) -> Result<(
+    Vec<crate::dataset::ImageRecord>,
+    Vec<crate::dataset::ImageRecord>,
+)> {
     let dir = root.join("images").join(split);
     for role in ["database", "queries"] {
         if !dir.join(role).is_dir() {
@@ -108,11 +132,18 @@ fn load_split(root: &Path, split: &str, skip_bad_names: bool) -> Result<(Vec<cra
 
 /// The head training starts from: NetVLAD fitted on ~`sample_size` locals of the
 /// training database maps (100 from each sampled image), GeM with the spec's p (+FC).
-pub fn initial_head(spec: &AggregatorSpec, fc_dim: Option<usize>, database: &MapCache) -> Result<Aggregator> {
+pub fn initial_head(
+    spec: &AggregatorSpec,
+    fc_dim: Option<usize>,
+    database: &MapCache,
+) -> Result<Aggregator> {
     ensure!(!database.is_empty(), "no training database maps");
     Ok(match spec.kind {
         AggregatorKind::Netvlad => {
-            ensure!(fc_dim.is_none(), "--fc-dim is for GeM; NetVLAD's descriptor is K×C");
+            ensure!(
+                fc_dim.is_none(),
+                "--fc-dim is for GeM; NetVLAD's descriptor is K×C"
+            );
             let images = spec.sample_size.div_ceil(FEATURES_PER_IMAGE).max(1);
             let mut pick = crate::rng::Rng::new(spec.seed).sample_indices(database.len(), images);
             pick.sort_unstable();
@@ -163,7 +194,8 @@ pub fn train(job: &TrainJob) -> Result<TrainOutcome> {
         budget = budget.saturating_sub(c.bytes());
         Ok(c)
     };
-    let paths = |r: &[crate::dataset::ImageRecord]| r.iter().map(|x| x.path.clone()).collect::<Vec<_>>();
+    let paths =
+        |r: &[crate::dataset::ImageRecord]| r.iter().map(|x| x.path.clone()).collect::<Vec<_>>();
     let train = SplitMaps {
         database: cached(paths(&train_db), "train db")?,
         queries: cached(paths(&train_q), "train queries")?,
@@ -248,11 +280,44 @@ pub fn train(job: &TrainJob) -> Result<TrainOutcome> {
         std::fs::rename(&tmp, state_path(&job.out))?;
         Ok(())
     };
+    let initial_head = match job.resume {
+        true => None,
+        false => Some(state.head.clone()),
+    };
     let state = run::train(&train, &set, &val, &job.opts, state, &mut on_epoch)?;
     head_file(&state.best_head).save(&job.out)?;
+    drop((train, val));
+    let test = match (
+        job.test && job.dataset.join("images/test").is_dir(),
+        initial_head,
+    ) {
+        (true, Some(initial)) => {
+            let (db, q) = load_split(&job.dataset, "test", job.skip_bad_names)?;
+            let split = SplitMaps {
+                database: cached(paths(&db), "test db")?,
+                queries: cached(paths(&q), "test queries")?,
+                db_records: db,
+                q_records: q,
+            };
+            let dist = job.opts.val_positive_dist;
+            let scores = TestScores {
+                initial: run::recalls(&initial, &split, dist)?,
+                best: run::recalls(&state.best_head, &split, dist)?,
+                queries: split.queries.len(),
+            };
+            let mut log = std::fs::OpenOptions::new()
+                .append(true)
+                .create(true)
+                .open(log_path(&job.out))?;
+            writeln!(log, "{}", serde_json::json!({ "test": &scores }))?;
+            Some(scores)
+        }
+        _ => None,
+    };
     Ok(TrainOutcome {
         state,
         dropped: set.dropped,
         cache_bytes,
+        test,
     })
 }

@@ -94,7 +94,10 @@ mod tests {
         let mut p = [1.0f32, -2.0];
         let mut adam = Optimizer::new(OptimKind::Adam, 0.1, 2);
         adam.step(&mut p, &[0.5, -3.0]);
-        assert!((p[0] - 0.9).abs() < 1e-6 && (p[1] + 1.9).abs() < 1e-6, "{p:?}");
+        assert!(
+            (p[0] - 0.9).abs() < 1e-6 && (p[1] + 1.9).abs() < 1e-6,
+            "{p:?}"
+        );
         // SGD: buffer g + wd·p, then momentum.
         let mut q = [1.0f32];
         let mut sgd = Optimizer::new(OptimKind::Sgd, 0.1, 1);

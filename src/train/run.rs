@@ -97,13 +97,18 @@ pub struct TrainState {
     pub initial: (f64, f64),
     /// Epoch lines so far.
     pub history: Vec<EpochLog>,
-    /// Stopped early or ran all epochs.
+    /// Stopped early (patience exhausted); a run that reached --epochs-num can resume with more.
     pub finished: bool,
 }
 
 impl TrainState {
     /// A fresh run from `head`, evaluated on `val` for the initial recalls.
-    pub fn new(head: Aggregator, queries: usize, val: &SplitMaps, opts: &LoopOptions) -> Result<Self> {
+    pub fn new(
+        head: Aggregator,
+        queries: usize,
+        val: &SplitMaps,
+        opts: &LoopOptions,
+    ) -> Result<Self> {
         grad::check_trainable(&head)?;
         let n = grad::params(&head).len();
         let initial = recalls(&head, val, opts.val_positive_dist)?;
@@ -145,7 +150,11 @@ pub fn recalls(head: &Aggregator, split: &SplitMaps, dist: f64) -> Result<(f64, 
     for (row, pos) in sims.chunks_exact(nd).zip(&positives) {
         let mut order: Vec<usize> = (0..nd).collect();
         order.sort_by(|&a, &b| row[b].total_cmp(&row[a]).then(a.cmp(&b)));
-        let hit = |k: usize| order[..k.min(nd)].iter().any(|i| pos.binary_search(i).is_ok());
+        let hit = |k: usize| {
+            order[..k.min(nd)]
+                .iter()
+                .any(|i| pos.binary_search(i).is_ok())
+        };
         r1 += usize::from(hit(1));
         r5 += usize::from(hit(5));
     }
@@ -164,7 +173,10 @@ pub fn train(
     on_epoch: &mut dyn FnMut(&TrainState) -> Result<()>,
 ) -> Result<TrainState> {
     let rate = opts.mining.cache_refresh_rate;
-    ensure!(opts.train_batch_size >= 1, "--train-batch-size must be at least 1");
+    ensure!(
+        opts.train_batch_size >= 1,
+        "--train-batch-size must be at least 1"
+    );
     ensure!(
         rate >= 1 && opts.queries_per_epoch >= rate && opts.queries_per_epoch.is_multiple_of(rate),
         "--queries-per-epoch ({}) must be a multiple of --cache-refresh-rate ({rate})",
@@ -200,9 +212,19 @@ pub fn train(
                     queries,
                 })
             };
-            let mined = mine(set, &opts.mining, &mut rng, &mut state.neg_cache, &mut described)?;
+            let mined = mine(
+                set,
+                &opts.mining,
+                &mut rng,
+                &mut state.neg_cache,
+                &mut described,
+            )?;
             let batches: Vec<&[Triplet]> = mined.chunks_exact(opts.train_batch_size).collect();
-            let bar = progress(opts.progress, batches.len(), &format!("epoch {epoch} loop {}/{loops}", l + 1));
+            let bar = progress(
+                opts.progress,
+                batches.len(),
+                &format!("epoch {epoch} loop {}/{loops}", l + 1),
+            );
             for batch in batches {
                 loss_sum += step(&mut state, train, set, batch, opts)?;
                 steps += 1;
@@ -221,7 +243,7 @@ pub fn train(
             state.not_improved += 1;
         }
         state.epochs_done = epoch;
-        state.finished = state.not_improved >= opts.patience || epoch >= opts.epochs_num;
+        state.finished = state.not_improved >= opts.patience;
         state.history.push(EpochLog {
             epoch,
             loss: loss_sum / steps.max(1) as f64,
@@ -241,7 +263,8 @@ fn progress(show: bool, len: usize, label: &str) -> ProgressBar {
         return ProgressBar::hidden();
     }
     let bar = ProgressBar::new(len as u64);
-    if let Ok(style) = ProgressStyle::with_template("{msg} [{bar:30}] {pos}/{len} steps eta {eta}") {
+    if let Ok(style) = ProgressStyle::with_template("{msg} [{bar:30}] {pos}/{len} steps eta {eta}")
+    {
         bar.set_style(style.progress_chars("=> "));
     }
     bar.set_message(label.to_string());
@@ -300,7 +323,16 @@ fn step(
                 v.iter_mut().for_each(|x| *x = 0.0);
             }
             let (q, p, nd) = (traces[qs].out(), traces[ps].out(), traces[ns].out());
-            total += f64::from(loss::triplet(q, p, nd, opts.margin, weight, &mut gq, &mut gp, &mut gn));
+            total += f64::from(loss::triplet(
+                q,
+                p,
+                nd,
+                opts.margin,
+                weight,
+                &mut gq,
+                &mut gp,
+                &mut gn,
+            ));
             for (s, gv) in [(qs, &gq), (ps, &gp), (ns, &gn)] {
                 g[s].iter_mut().zip(gv).for_each(|(a, b)| *a += b);
             }

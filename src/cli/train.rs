@@ -1,0 +1,153 @@
+//! `vgloc train`: train an aggregation head on a frozen backbone (see [`crate::train`]).
+
+use anyhow::{ensure, Result};
+use clap::Args;
+use std::path::PathBuf;
+
+use super::index::{AggregatorArgs, PreprocessArgs};
+use crate::train::mining::{Mining, MiningOptions};
+use crate::train::optim::OptimKind;
+use crate::train::run::LoopOptions;
+use crate::train::{log_path, state_path, train, TrainJob};
+
+/// `vgloc train` arguments (DVGB's flag names, with dashes).
+#[derive(Debug, Clone, Args)]
+pub struct TrainArgs {
+    /// ONNX backbone (frozen: its feature maps are computed once and cached).
+    #[arg(long)]
+    pub model: PathBuf,
+    #[command(flatten)]
+    pub preprocess: PreprocessArgs,
+    #[command(flatten)]
+    pub aggregator: AggregatorArgs,
+    /// GeM only: append a fully connected layer to D dimensions (+ L2), as --fc_output_dim.
+    #[arg(long, value_name = "D")]
+    pub fc_dim: Option<usize>,
+    /// Dataset root with images/{train,val}/{database,queries}.
+    #[arg(long)]
+    pub dataset: PathBuf,
+    /// Output head file (for `vgloc index --head`); HEAD.log.jsonl and HEAD.state.json go next to it.
+    #[arg(long, value_name = "HEAD")]
+    pub out: PathBuf,
+    /// Hard positives (best-positive candidates) within this many metres.
+    #[arg(long, default_value_t = 10.0)]
+    pub train_positives_dist: f64,
+    /// Soft positives (never negatives) and validation positives within this many metres.
+    #[arg(long, default_value_t = 25.0)]
+    pub val_positive_dist: f64,
+    /// Negative mining.
+    #[arg(long, value_enum, default_value_t = Mining::Partial)]
+    pub mining: Mining,
+    /// Random database images negatives are searched in.
+    #[arg(long, default_value_t = 1000)]
+    pub neg_samples_num: usize,
+    /// Negatives per query.
+    #[arg(long, default_value_t = 10)]
+    pub negs_num_per_query: usize,
+    /// Queries mined per loop (descriptors refreshed under the current weights).
+    #[arg(long, default_value_t = 1000)]
+    pub cache_refresh_rate: usize,
+    /// Queries per epoch (a multiple of --cache-refresh-rate).
+    #[arg(long, default_value_t = 5000)]
+    pub queries_per_epoch: usize,
+    /// Triplets (query, positive, negatives) per optimiser step.
+    #[arg(long, default_value_t = 4)]
+    pub train_batch_size: usize,
+    /// Triplet loss margin.
+    #[arg(long, default_value_t = 0.1)]
+    pub margin: f32,
+    /// Optimiser.
+    #[arg(long, value_enum, default_value_t = OptimKind::Adam)]
+    pub optim: OptimKind,
+    /// Learning rate of the head. DVGB's 1e-5 fine-tunes backbone and head together; a head
+    /// alone on a frozen backbone needs more (city val R@1 after 3 epochs: +2 at 1e-5, +5 at
+    /// 1e-4, +22 at 1e-3; BENCHMARKS.md).
+    #[arg(long, default_value_t = 1e-3)]
+    pub lr: f32,
+    /// Most epochs.
+    #[arg(long, default_value_t = 1000)]
+    pub epochs_num: usize,
+    /// Stop after this many epochs without a better validation Recall@5.
+    #[arg(long, default_value_t = 3)]
+    pub patience: usize,
+    /// Continue the run whose HEAD.state.json is next to --out.
+    #[arg(long)]
+    pub resume: bool,
+    /// Most memory the cached feature maps may use, in MB.
+    #[arg(long, default_value_t = 4096)]
+    pub cache_mb: usize,
+    /// Skip files whose names are not @east@north@... geotags (with a warning).
+    #[arg(long)]
+    pub skip_bad_names: bool,
+    /// Do not score the initial and best heads on the test split after training.
+    #[arg(long)]
+    pub no_test: bool,
+}
+
+/// Runs `vgloc train`.
+pub fn run(a: TrainArgs) -> Result<()> {
+    let head = a.aggregator.spec()?;
+    ensure!(
+        a.aggregator.pca.is_none(),
+        "--pca is a closed-form step after training: pass it to `vgloc index --head HEAD --pca D`"
+    );
+    ensure!(a.fc_dim != Some(0), "--fc-dim must be at least 1");
+    let card = a.preprocess.card_for(&a.model)?;
+    let job = TrainJob {
+        model: a.model.clone(),
+        card,
+        dataset: a.dataset.clone(),
+        head,
+        fc_dim: a.fc_dim,
+        hard_dist: a.train_positives_dist,
+        opts: LoopOptions {
+            mining: MiningOptions {
+                method: a.mining,
+                neg_samples_num: a.neg_samples_num,
+                negs_num_per_query: a.negs_num_per_query,
+                cache_refresh_rate: a.cache_refresh_rate,
+            },
+            train_batch_size: a.train_batch_size,
+            margin: a.margin,
+            optim: a.optim,
+            lr: a.lr,
+            epochs_num: a.epochs_num,
+            patience: a.patience,
+            queries_per_epoch: a.queries_per_epoch,
+            val_positive_dist: a.val_positive_dist,
+            seed: a.aggregator.seed,
+            progress: true,
+        },
+        cache_mb: a.cache_mb,
+        out: a.out.clone(),
+        resume: a.resume,
+        skip_bad_names: a.skip_bad_names,
+        test: !a.no_test,
+    };
+    let outcome = train(&job)?;
+    let s = &outcome.state;
+    let best = s.history.iter().filter(|l| l.best).last();
+    outln!(
+        "{}: {} epochs, validation R@1/R@5 {:.1}/{:.1} before, {} best (epoch {}) → {} (log {}, state {})",
+        s.best_head.name(),
+        s.epochs_done,
+        s.initial.0,
+        s.initial.1,
+        best.map_or("none".into(), |l| format!("{:.1}/{:.1}", l.val_r1, l.val_r5)),
+        best.map_or(0, |l| l.epoch),
+        a.out.display(),
+        log_path(&a.out).display(),
+        state_path(&a.out).display()
+    )?;
+    if let Some(t) = &outcome.test {
+        outln!(
+            "test split ({} queries): R@1/R@5 {:.1}/{:.1} initial, {:.1}/{:.1} trained",
+            t.queries,
+            t.initial.0,
+            t.initial.1,
+            t.best.0,
+            t.best.1
+        )?;
+    }
+    Ok(())
+}

@@ -1,0 +1,546 @@
+//! `vgloc train`: mining on a hand-made example, the loop on a small set of real feature-map
+//! shapes (loss decreases, a seed repeats), heads imported from DVGB checkpoints against the
+//! checkpoint's own formula, and the CLI end to end on a tiny synthetic city with the `tiny`
+//! ONNX backbone: train, resume, `index --head`, `eval`, and the errors.
+
+mod common;
+
+use common::{fails, ok, s, synth, tmp};
+use std::path::Path;
+use vgloc::aggregate::{Aggregator, AggregatorKind, AggregatorSpec, L2Mode};
+use vgloc::dataset::{GeoTag, ImageRecord};
+use vgloc::model::pth::load_pth;
+use vgloc::model::FeatureMap;
+use vgloc::rng::Rng;
+use vgloc::train::cache::MapCache;
+use vgloc::train::grad::params;
+use vgloc::train::import::head_from_state_dict;
+use vgloc::train::initial_head;
+use vgloc::train::mining::{mine, Described, Mining, MiningOptions, MiningSet};
+use vgloc::train::optim::OptimKind;
+use vgloc::train::run::{train, LoopOptions, SplitMaps, TrainState};
+
+fn rec(east: f64) -> ImageRecord {
+    let name = format!("@{east}@0@.jpg");
+    ImageRecord {
+        path: name.clone().into(),
+        tag: GeoTag::parse_file_name(&name).unwrap(),
+    }
+}
+
+// ---------------------------------------------------------------- mining
+
+/// Database along a line; the query at 0 m has hard positives db0 (0 m), db1 (5 m) and a
+/// soft positive db2 (20 m), which is its nearest descriptor and must never be a negative.
+fn hand_made() -> (MiningSet, Vec<f32>, Vec<f32>) {
+    let east = [0.0, 5.0, 20.0, 40.0, 60.0, 80.0, 100.0];
+    let db: Vec<_> = east.iter().map(|&e| rec(e)).collect();
+    let queries = [rec(0.0), rec(101.0)];
+    let set = MiningSet::new(&db, &queries, 10.0, 25.0).unwrap();
+    let angle = |t: f32| [t.cos(), t.sin()];
+    let db_desc: Vec<f32> = [0.5, 0.1, 0.05, 0.2, 0.3, 1.0, 2.0]
+        .iter()
+        .flat_map(|&t| angle(t))
+        .collect();
+    let q_desc: Vec<f32> = [0.0, 2.0].iter().flat_map(|&t| angle(t)).collect();
+    (set, db_desc, q_desc)
+}
+
+fn opts(method: Mining, neg_samples_num: usize) -> MiningOptions {
+    MiningOptions {
+        method,
+        neg_samples_num,
+        negs_num_per_query: 2,
+        cache_refresh_rate: 10,
+    }
+}
+
+fn mined(
+    set: &MiningSet,
+    o: &MiningOptions,
+    seed: u64,
+    cache: &mut [Vec<usize>],
+    db_desc: &[f32],
+    q_desc: &[f32],
+) -> anyhow::Result<Vec<vgloc::train::mining::Triplet>> {
+    let mut describe = |db: &[usize], q: &[usize]| -> anyhow::Result<Described> {
+        Ok(Described {
+            dim: 2,
+            database: db
+                .iter()
+                .flat_map(|&i| db_desc[2 * i..2 * i + 2].to_vec())
+                .collect(),
+            queries: q
+                .iter()
+                .flat_map(|&i| q_desc[2 * i..2 * i + 2].to_vec())
+                .collect(),
+        })
+    };
+    mine(set, o, &mut Rng::new(seed), cache, &mut describe)
+}
+
+#[test]
+fn mining_never_picks_a_soft_positive_and_finds_the_nearest_negatives() {
+    let (set, db, q) = hand_made();
+    assert_eq!((set.len(), set.dropped), (2, 0));
+    assert_eq!(set.hard[0], vec![0, 1]);
+    assert_eq!(set.soft[0], vec![0, 1, 2]);
+    let by_query = |t: Vec<vgloc::train::mining::Triplet>| {
+        let mut t = t;
+        t.sort_by_key(|x| x.query);
+        t
+    };
+    for method in [Mining::Partial, Mining::Full] {
+        let mut cache = vec![Vec::new(); 2];
+        let t = by_query(mined(&set, &opts(method, 1000), 1, &mut cache, &db, &q).unwrap());
+        // Best positive: db1 (0.1 rad) is nearer than db0 (0.5 rad); db2 (0.05) is soft.
+        assert_eq!(
+            (t[0].positive, &t[0].negatives),
+            (1, &vec![3, 4]),
+            "{method:?}"
+        );
+        // The far query (101 m, 2 rad): hard db6; soft db6 and db5 (21 m away); nearest db0, db4.
+        assert_eq!(
+            (t[1].positive, &t[1].negatives),
+            (6, &vec![0, 4]),
+            "{method:?}"
+        );
+        if method == Mining::Full {
+            assert_eq!(cache[0], vec![3, 4]);
+            // One fresh random image per query, plus last loop's negatives: still 3 and 4.
+            for seed in 0..10 {
+                let t = by_query(mined(&set, &opts(method, 1), seed, &mut cache, &db, &q).unwrap());
+                assert_eq!(t[0].negatives, vec![3, 4]);
+            }
+        }
+    }
+    // Partial with one sampled image: too few negatives is an error that says why.
+    let e = mined(
+        &set,
+        &opts(Mining::Partial, 1),
+        3,
+        &mut [vec![], vec![]],
+        &db,
+        &q,
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(e.contains("fewer than --negs-num-per-query 2"), "{e}");
+    for seed in 0..50 {
+        let t = by_query(
+            mined(
+                &set,
+                &opts(Mining::Random, 1000),
+                seed,
+                &mut [vec![], vec![]],
+                &db,
+                &q,
+            )
+            .unwrap(),
+        );
+        for (tr, soft) in t.iter().zip(&set.soft) {
+            assert_eq!(tr.negatives.len(), 2);
+            assert!(tr.negatives.iter().all(|n| !soft.contains(n)), "{tr:?}");
+            assert_ne!(tr.negatives[0], tr.negatives[1]);
+        }
+    }
+}
+
+#[test]
+fn queries_without_a_hard_positive_are_dropped_and_none_left_is_an_error() {
+    let db = [rec(0.0), rec(50.0)];
+    let set = MiningSet::new(&db, &[rec(1.0), rec(30.0)], 10.0, 25.0).unwrap();
+    assert_eq!(
+        (set.len(), set.dropped, set.query_ids.clone()),
+        (1, 1, vec![0])
+    );
+    let e = MiningSet::new(&db, &[rec(30.0)], 10.0, 25.0)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("no training query has a database image within 10 m"),
+        "{e}"
+    );
+}
+
+// ---------------------------------------------------------------- the loop
+
+fn random_map(c: usize, seed: u64, base: Option<&FeatureMap>, noise: f32) -> FeatureMap {
+    let mut rng = Rng::new(seed);
+    let n = c * 9;
+    let data = (0..n)
+        .map(|i| base.map_or(0.0, |b| b.data[i]) + noise * rng.range_f32(-1.0, 1.0))
+        .collect();
+    FeatureMap::new(c, 3, 3, data).unwrap()
+}
+
+/// Places 30 m apart; each query is its place's map plus strong noise.
+fn split(places: usize, seed: u64) -> SplitMaps {
+    let (mut database, mut queries) = (MapCache::default(), MapCache::default());
+    let (mut dbr, mut qr) = (Vec::new(), Vec::new());
+    for p in 0..places {
+        let m = random_map(8, seed * 1000 + p as u64, None, 1.0);
+        database.push(&m).unwrap();
+        queries
+            .push(&random_map(8, seed * 1000 + 500 + p as u64, Some(&m), 0.9))
+            .unwrap();
+        dbr.push(rec(30.0 * p as f64));
+        qr.push(rec(30.0 * p as f64 + 3.0));
+    }
+    SplitMaps {
+        db_records: dbr,
+        database,
+        q_records: qr,
+        queries,
+    }
+}
+
+fn loop_opts(seed: u64) -> LoopOptions {
+    LoopOptions {
+        mining: MiningOptions {
+            method: Mining::Partial,
+            neg_samples_num: 1000,
+            negs_num_per_query: 3,
+            cache_refresh_rate: 24,
+        },
+        train_batch_size: 4,
+        margin: 0.1,
+        optim: OptimKind::Adam,
+        lr: 1e-2,
+        epochs_num: 4,
+        patience: 10,
+        queries_per_epoch: 48,
+        val_positive_dist: 25.0,
+        seed,
+        progress: false,
+    }
+}
+
+fn run_loop(kind: AggregatorKind, fc: Option<usize>, seed: u64) -> TrainState {
+    let (tr, val) = (split(24, 1), split(12, 2));
+    let set = MiningSet::new(&tr.db_records, &tr.q_records, 10.0, 25.0).unwrap();
+    let spec = AggregatorSpec {
+        kind,
+        clusters: 4,
+        sample_size: 200,
+        ..Default::default()
+    };
+    let head = initial_head(&spec, fc, &tr.database).unwrap();
+    let o = loop_opts(seed);
+    let state = TrainState::new(head, set.len(), &val, &o).unwrap();
+    train(&tr, &set, &val, &o, state, &mut |_| Ok(())).unwrap()
+}
+
+#[test]
+fn loss_decreases_and_a_seed_gives_identical_weights() {
+    for (kind, fc) in [
+        (AggregatorKind::Netvlad, None),
+        (AggregatorKind::Gem, Some(6)),
+    ] {
+        let a = run_loop(kind, fc, 7);
+        let losses: Vec<f64> = a.history.iter().map(|l| l.loss).collect();
+        assert_eq!(losses.len(), 4);
+        assert!(losses[3] < 0.8 * losses[0], "{kind:?}: loss {losses:?}");
+        let b = run_loop(kind, fc, 7);
+        assert_eq!(
+            params(&a.head),
+            params(&b.head),
+            "{kind:?}: same seed, other weights"
+        );
+        assert_eq!(a.history.len(), b.history.len());
+        let c = run_loop(kind, fc, 8);
+        assert_ne!(
+            params(&a.head),
+            params(&c.head),
+            "{kind:?}: the seed changes nothing"
+        );
+    }
+}
+
+// ---------------------------------------------------------------- imported heads
+
+fn fixture(name: &str) -> std::path::PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("tests/fixtures/train")
+        .join(name)
+}
+
+fn unit(v: Vec<f64>) -> Vec<f64> {
+    let n = v.iter().map(|x| x * x).sum::<f64>().sqrt().max(1e-12);
+    v.into_iter().map(|x| x / n).collect()
+}
+
+#[test]
+fn imported_heads_give_the_checkpoint_formula() {
+    // NetVLAD: DVGB's forward written out (F.normalize, conv, softmax, residuals, intra, L2).
+    let sd = load_pth(&fixture("dvgb_netvlad.pth")).unwrap();
+    let head = head_from_state_dict(&sd).unwrap().expect("a head");
+    let cent = &sd["model_state_dict.module.aggregation.centroids"];
+    let conv = &sd["model_state_dict.module.aggregation.conv.weight"];
+    assert_eq!(conv.shape, vec![3, 4, 1, 1]);
+    let map = random_map(4, 3, None, 1.0);
+    let (k, c) = (3, 4);
+    let mut vlad = vec![0.0f64; k * c];
+    for l in 0..9 {
+        let x = unit((0..c).map(|ch| map.data[ch * 9 + l] as f64).collect());
+        let logits: Vec<f64> = (0..k)
+            .map(|j| (0..c).map(|i| conv.data[j * c + i] as f64 * x[i]).sum())
+            .collect();
+        let z: f64 = logits.iter().map(|v| v.exp()).sum();
+        for j in 0..k {
+            for i in 0..c {
+                vlad[j * c + i] += logits[j].exp() / z * (x[i] - cent.data[j * c + i] as f64);
+            }
+        }
+    }
+    let want = unit(vlad.chunks(c).flat_map(|r| unit(r.to_vec())).collect());
+    let got = head.aggregate(&map).unwrap();
+    for (g, w) in got.iter().zip(&want) {
+        assert!((*g as f64 - w).abs() < 1e-5, "{got:?} vs {want:?}");
+    }
+    // GeM + FC (before_pool): L2Norm, GeM p=2.5, Linear, L2Norm.
+    let sd = load_pth(&fixture("dvgb_gemfc.pth")).unwrap();
+    let head = head_from_state_dict(&sd).unwrap().expect("a head");
+    let Aggregator::Gem { p, l2, fc: Some(_) } = &head else {
+        panic!("{head:?}")
+    };
+    assert_eq!((*p, *l2), (2.5, L2Mode::BeforePool));
+    let w = &sd["model_state_dict.aggregation.1.weight"];
+    let b = &sd["model_state_dict.aggregation.1.bias"];
+    let locals: Vec<Vec<f64>> = (0..9)
+        .map(|l| unit((0..c).map(|ch| map.data[ch * 9 + l] as f64).collect()))
+        .collect();
+    let pooled: Vec<f64> = (0..c)
+        .map(|ch| {
+            (locals
+                .iter()
+                .map(|x| x[ch].max(1e-6).powf(2.5))
+                .sum::<f64>()
+                / 9.0)
+                .powf(1.0 / 2.5)
+        })
+        .collect();
+    let h: Vec<f64> = (0..3)
+        .map(|o| {
+            b.data[o] as f64
+                + (0..c)
+                    .map(|i| w.data[o * c + i] as f64 * pooled[i])
+                    .sum::<f64>()
+        })
+        .collect();
+    let want = unit(h);
+    let got = head.aggregate(&map).unwrap();
+    assert_eq!(got.len(), 3);
+    for (g, w) in got.iter().zip(&want) {
+        assert!((*g as f64 - w).abs() < 1e-5, "{got:?} vs {want:?}");
+    }
+    // A checkpoint without aggregation parameters has no head.
+    let zoo = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/zoo/legacy.pth");
+    assert!(head_from_state_dict(&load_pth(&zoo).unwrap())
+        .unwrap()
+        .is_none());
+}
+
+// ---------------------------------------------------------------- the CLI
+
+const TRAIN_SMALL: [&str; 14] = [
+    "--clusters",
+    "4",
+    "--netvlad-sample",
+    "400",
+    "--queries-per-epoch",
+    "12",
+    "--cache-refresh-rate",
+    "12",
+    "--negs-num-per-query",
+    "3",
+    "--epochs-num",
+    "2",
+    "--lr",
+    "1e-2",
+];
+
+#[test]
+fn train_resume_index_with_the_head_and_errors() {
+    let root = tmp("cli");
+    let city = root.join("city");
+    ok(&[
+        "synth",
+        "--out",
+        s(&city),
+        "--places",
+        "12",
+        "--size",
+        "64",
+        "96",
+        "--splits",
+        "train,val,test",
+    ]);
+    for split in ["train", "val", "test"] {
+        assert!(city.join("images").join(split).join("queries").is_dir());
+    }
+    let models = root.join("models");
+    ok(&["models", "build", "tiny", "--out", s(&models)]);
+    let model = models.join("tiny.onnx");
+    let head = root.join("nv.head.json");
+    let base = [
+        "train",
+        "--model",
+        s(&model),
+        "--dataset",
+        s(&city),
+        "--out",
+        s(&head),
+    ];
+    let out = ok(&[&base[..], &["--aggregator", "netvlad"], &TRAIN_SMALL[..]].concat());
+    assert!(
+        out.contains("netvlad(k=4): 2 epochs") && out.contains("test split (12 queries)"),
+        "{out}"
+    );
+    let log_path = root.join("nv.head.json.log.jsonl");
+    let lines = |p: &Path| {
+        std::fs::read_to_string(p)
+            .unwrap()
+            .lines()
+            .map(String::from)
+            .collect::<Vec<_>>()
+    };
+    let log = lines(&log_path);
+    assert_eq!(log.len(), 3, "{log:?}");
+    let first: serde_json::Value = serde_json::from_str(&log[0]).unwrap();
+    assert_eq!(first["epoch"], 1);
+    assert!(first["loss"].as_f64().unwrap().is_finite() && first["triplets"] == 3 * 12);
+    assert!(log[2].starts_with("{\"test\""), "{}", log[2]);
+    // --resume continues at epoch 3.
+    let more = [
+        &base[..],
+        &["--aggregator", "netvlad", "--resume"],
+        &TRAIN_SMALL[..11],
+        &["3", "--lr", "1e-2"],
+    ]
+    .concat();
+    ok(&more);
+    let log = lines(&log_path);
+    let third: serde_json::Value = serde_json::from_str(log.last().unwrap()).unwrap();
+    assert_eq!(third["epoch"], 3, "{log:?}");
+    // The head builds a database that eval and the sequence commands use as they are.
+    let db = root.join("nv.vgdb");
+    ok(&[
+        "index",
+        "--model",
+        s(&model),
+        "--head",
+        s(&head),
+        "--database",
+        s(&city),
+        "--out",
+        s(&db),
+    ]);
+    let eval = ok(&["eval", "--db", s(&db), "--queries", s(&city)]);
+    assert!(eval.contains("R@1"), "{eval}");
+    // GeM + FC.
+    let gem = root.join("gem.head.json");
+    let gem_args = [
+        "train",
+        "--model",
+        s(&model),
+        "--dataset",
+        s(&city),
+        "--out",
+        s(&gem),
+        "--aggregator",
+        "gem",
+        "--fc-dim",
+        "16",
+        "--no-test",
+    ];
+    let out = ok(&[&gem_args[..], &TRAIN_SMALL[4..]].concat());
+    assert!(out.contains("gem(p="), "{out}");
+    let gdb = root.join("gem.vgdb");
+    ok(&[
+        "index",
+        "--model",
+        s(&model),
+        "--head",
+        s(&gem),
+        "--database",
+        s(&city),
+        "--out",
+        s(&gdb),
+    ]);
+    assert!(ok(&["eval", "--db", s(&gdb), "--queries", s(&city)]).contains("R@1"));
+
+    // Errors. A dataset with only a test split:
+    let plain = root.join("plain");
+    synth(&plain, "4", ["64", "96"], "1");
+    let e = fails(&[
+        "train",
+        "--model",
+        s(&model),
+        "--dataset",
+        s(&plain),
+        "--out",
+        s(&root.join("x.json")),
+        "--aggregator",
+        "gem",
+    ]);
+    assert!(e.contains("needs train and val splits"), "{e}");
+    // No hard positive within 0.01 m:
+    let e = fails(
+        &[
+            &base[..],
+            &["--aggregator", "gem", "--train-positives-dist", "0.01"],
+        ]
+        .concat(),
+    );
+    assert!(
+        e.contains("no training query has a database image within 0.01 m"),
+        "{e}"
+    );
+    // A pooling without parameters:
+    let e = fails(&[&base[..], &["--aggregator", "mac"]].concat());
+    assert!(e.contains("no parameters to train"), "{e}");
+    // A head used with another backbone, or with other feature sizes:
+    let other = root.join("other");
+    ok(&["models", "build", "tiny", "--out", s(&other), "--seed", "9"]);
+    let e = fails(&[
+        "index",
+        "--model",
+        s(&other.join("tiny.onnx")),
+        "--head",
+        s(&head),
+        "--database",
+        s(&city),
+        "--out",
+        s(&root.join("y.vgdb")),
+    ]);
+    assert!(
+        e.contains("trained on the features of a model with sha256"),
+        "{e}"
+    );
+    let mut file: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&head).unwrap()).unwrap();
+    file["model_sha256"] = serde_json::Value::Null;
+    file["channels"] = 32.into();
+    let vlad = &mut file["aggregator"];
+    vlad["channels"] = 32.into();
+    let cut =
+        |v: &serde_json::Value| serde_json::Value::from(v.as_array().unwrap()[..4 * 32].to_vec());
+    vlad["centroids"] = cut(&vlad["centroids"]);
+    vlad["assignment"] = cut(&vlad["assignment"]);
+    let bad = root.join("bad.head.json");
+    std::fs::write(&bad, file.to_string()).unwrap();
+    let e = fails(&[
+        "index",
+        "--model",
+        s(&model),
+        "--head",
+        s(&bad),
+        "--database",
+        s(&city),
+        "--out",
+        s(&root.join("z.vgdb")),
+    ]);
+    assert!(e.contains("32") && e.contains("64 channels"), "{e}");
+    let _ = std::fs::remove_dir_all(&root);
+}
