@@ -73,8 +73,9 @@ fn efficientnet_lite0_reproduces_the_reference_recalls() {
     // SPoC without local L2: reference 61.3.
     let spoc = recall1(&root, &model, spec(AggregatorKind::Spoc, L2Mode::None, 0));
     assert!((spoc - 61.3).abs() <= 1.0, "SPoC R@1 {spoc}");
-    // NetVLAD-64: the reference spread over four k-means seeds is 88.3–91.0 (mean 89.4);
-    // one query is 0.9 points. Our seeds 0..4 give 90.1, 89.2, 88.3, 88.3 (mean 89.0).
+    // NetVLAD-64 with the benchmark's initial assignment α·ĉ: the reference spread over
+    // k-means seeds 0–3 is 84.7–89.2; one query is 0.9 points. Ours: 88.3, 88.3, 84.7, 87.4
+    // (mean 87.2).
     let nv: Vec<f64> = (0..4)
         .map(|s| {
             recall1(
@@ -85,10 +86,23 @@ fn efficientnet_lite0_reproduces_the_reference_recalls() {
         })
         .collect();
     let mean = nv.iter().sum::<f64>() / nv.len() as f64;
-    eprintln!("GeM {gem:.1}, SPoC(none) {spoc:.1}, NetVLAD seeds {nv:?} (mean {mean:.1})");
+    // The earlier 2α·ĉ (--netvlad-alpha-scale 2): reference 88.3–91.0; ours 90.1 at seed 0.
+    let two_alpha = recall1(
+        &root,
+        &model,
+        AggregatorSpec {
+            assignment_scale: 2.0,
+            ..spec(AggregatorKind::Netvlad, L2Mode::BeforePool, 0)
+        },
+    );
+    eprintln!("GeM {gem:.1}, SPoC(none) {spoc:.1}, NetVLAD seeds {nv:?} (mean {mean:.1}), 2α {two_alpha:.1}");
     assert!(
-        nv.iter().all(|r| (86.5..=92.0).contains(r)) && (88.0..=91.0).contains(&mean),
+        nv.iter().all(|r| (83.5..=90.5).contains(r)) && (85.5..=89.0).contains(&mean),
         "NetVLAD R@1 {nv:?}"
+    );
+    assert!(
+        (87.4..=91.9).contains(&two_alpha),
+        "2α NetVLAD R@1 {two_alpha}"
     );
     // Aggregation matters: NetVLAD clearly beats GeM here.
     assert!(mean > gem + 20.0);

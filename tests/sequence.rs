@@ -368,7 +368,8 @@ fn corridor_seqvlad_beats_single_image_netvlad() {
         r1.push(normal.report.recall_at["1"]);
     }
     eprintln!("corridor seq2seq seqvlad R@1 at F=1,3,5: {r1:?}");
-    // F = 1 is single-image NetVLAD-64 seed 0 (reference 88.3–91.0 over seeds; ours 90.1).
+    // F = 1 is single-image NetVLAD-64 seed 0 with α·ĉ (reference 84.7–89.2 over seeds;
+    // ours 88.3).
     assert!((86.5..=92.0).contains(&r1[0]), "F=1 R@1 {}", r1[0]);
     assert!(r1[1] > r1[0] && r1[2] > r1[0], "{r1:?}");
     // CAT at F = 3: reversing the query frames changes Recall@1.
