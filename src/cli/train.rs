@@ -126,7 +126,7 @@ pub fn run(a: TrainArgs) -> Result<()> {
     };
     let outcome = train(&job)?;
     let s = &outcome.state;
-    let best = s.history.iter().filter(|l| l.best).last();
+    let best = s.history.iter().rfind(|l| l.best);
     outln!(
         "{}: {} epochs, validation R@1/R@5 {:.1}/{:.1} before, {} best (epoch {}) → {} (log {}, state {})",
         s.best_head.name(),

@@ -120,6 +120,9 @@ pub struct Described {
     pub queries: Vec<f32>,
 }
 
+/// `describe(database ids, kept-query ids)`: their descriptors under the current weights.
+pub type Describe<'a> = dyn FnMut(&[usize], &[usize]) -> Result<Described> + 'a;
+
 fn l2sq(a: &[f32], b: &[f32]) -> f32 {
     a.iter().zip(b).map(|(x, y)| (x - y) * (x - y)).sum()
 }
@@ -156,7 +159,7 @@ pub fn mine(
     opts: &MiningOptions,
     rng: &mut Rng,
     neg_cache: &mut [Vec<usize>],
-    describe: &mut dyn FnMut(&[usize], &[usize]) -> Result<Described>,
+    describe: &mut Describe,
 ) -> Result<Vec<Triplet>> {
     let n_db = set.database_len;
     let negs = opts.negs_num_per_query;
