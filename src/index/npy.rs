@@ -136,46 +136,52 @@ fn read_bytes(path: &Path) -> Result<Vec<u8>> {
     std::fs::read(path).with_context(|| format!("reading {}", path.display()))
 }
 
-fn body<'a>(b: &'a [u8], off: usize, n: usize, width: usize, path: &Path) -> Result<&'a [u8]> {
-    let want = n.checked_mul(width).context("array too large")?;
+/// The data bytes after the header at `off`: exactly `rows × cols` values of `width` bytes.
+fn body(b: &[u8], off: usize, rows: usize, cols: usize, width: usize) -> Result<&[u8]> {
+    let want = rows
+        .checked_mul(cols)
+        .and_then(|n| n.checked_mul(width))
+        .with_context(|| format!("array of shape ({rows}, {cols}) is too large"))?;
+    let have = b.len() - off;
     ensure!(
-        b.len() - off == want,
-        "{}: {} data bytes for {n} values of {width} bytes",
-        path.display(),
-        b.len() - off
+        have == want,
+        "{have} data bytes for {rows}×{cols} values of {width} bytes"
     );
     Ok(&b[off..])
 }
 
 /// Reads a 2-D `float32` (or `float64`, narrowed) array.
 pub fn read_f32(path: &Path) -> Result<Array<f32>> {
-    let b = read_bytes(path)?;
-    let (descr, rows, cols, off) = parse_header(&b).with_context(|| path.display().to_string())?;
-    let n = rows * cols;
+    parse_f32(&read_bytes(path)?).with_context(|| path.display().to_string())
+}
+
+/// [`read_f32`] on the file's bytes: the `.npy` parser itself, without the file system.
+pub fn parse_f32(b: &[u8]) -> Result<Array<f32>> {
+    let (descr, rows, cols, off) = parse_header(b)?;
     let data = match descr.as_str() {
-        "<f4" => body(&b, off, n, 4, path)?
+        "<f4" => body(b, off, rows, cols, 4)?
             .chunks_exact(4)
             .map(|c| f32::from_le_bytes(c.try_into().expect("4")))
             .collect(),
-        "<f8" => body(&b, off, n, 8, path)?
+        "<f8" => body(b, off, rows, cols, 8)?
             .chunks_exact(8)
             .map(|c| f64::from_le_bytes(c.try_into().expect("8")) as f32)
             .collect(),
-        d => bail!("{}: dtype {d} is not float32 or float64", path.display()),
+        d => bail!("dtype {d} is not float32 or float64"),
     };
     Ok(Array { data, rows, cols })
 }
 
 /// Reads a 2-D `int64` array.
 pub fn read_i64(path: &Path) -> Result<Array<i64>> {
-    let b = read_bytes(path)?;
-    let (descr, rows, cols, off) = parse_header(&b).with_context(|| path.display().to_string())?;
-    ensure!(
-        descr == "<i8",
-        "{}: dtype {descr} is not int64",
-        path.display()
-    );
-    let data = body(&b, off, rows * cols, 8, path)?
+    parse_i64(&read_bytes(path)?).with_context(|| path.display().to_string())
+}
+
+/// [`read_i64`] on the file's bytes.
+pub fn parse_i64(b: &[u8]) -> Result<Array<i64>> {
+    let (descr, rows, cols, off) = parse_header(b)?;
+    ensure!(descr == "<i8", "dtype {descr} is not int64");
+    let data = body(b, off, rows, cols, 8)?
         .chunks_exact(8)
         .map(|c| i64::from_le_bytes(c.try_into().expect("8")))
         .collect();
@@ -214,5 +220,17 @@ mod tests {
         std::fs::write(&q, &raw[..raw.len() - 4]).unwrap();
         assert!(read_f32(&q).is_err());
         std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn a_shape_whose_size_overflows_is_refused() {
+        // rows × cols wrapped to 0 in release builds, so a header of (2^32, 2^32) with no data
+        // was read as an "array" of 2^64 values holding none.
+        let mut b = header("<f4", 1 << 32, 1 << 32);
+        assert!(parse_f32(&b).unwrap_err().to_string().contains("too large"));
+        b[..].copy_from_slice(&header("<i8", 1 << 32, 1 << 32));
+        assert!(parse_i64(&b).unwrap_err().to_string().contains("too large"));
+        let ok = [header("<f4", 1, 2), 1f32.to_le_bytes().repeat(2)].concat();
+        assert_eq!(parse_f32(&ok).unwrap().data, vec![1.0, 1.0]);
     }
 }

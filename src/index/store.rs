@@ -215,7 +215,9 @@ impl Database {
         Self::from_bytes(&bytes).with_context(|| format!("database {}", path.display()))
     }
 
-    fn from_bytes(bytes: &[u8]) -> Result<Self> {
+    /// [`Self::load`] on the file's bytes: checks magic, version and checksum, then parses
+    /// the header and the index, refusing (never panicking on) anything inconsistent.
+    pub fn from_bytes(bytes: &[u8]) -> Result<Self> {
         if bytes.len() < 8 || &bytes[..8] != MAGIC {
             bail!("not a vgloc database (bad magic)");
         }

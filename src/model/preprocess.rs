@@ -171,12 +171,16 @@ impl ModelCard {
         }
         let text = std::fs::read_to_string(&path)
             .with_context(|| format!("reading {}", path.display()))?;
-        let card: ModelCard = serde_json::from_str(&text)
-            .with_context(|| format!("parsing model sidecar {}", path.display()))?;
-        card.preprocess
-            .validate()
-            .with_context(|| format!("model sidecar {}", path.display()))?;
-        Ok(Some(card))
+        Self::parse(&text)
+            .map(Some)
+            .with_context(|| format!("model sidecar {}", path.display()))
+    }
+
+    /// Parses and validates a sidecar's JSON text (what [`Self::load_for`] reads).
+    pub fn parse(text: &str) -> Result<ModelCard> {
+        let card: ModelCard = serde_json::from_str(text).context("parsing the JSON")?;
+        card.preprocess.validate()?;
+        Ok(card)
     }
 
     /// Writes this card as the sidecar of `onnx_path`.
