@@ -110,11 +110,12 @@ fn main() -> Result<()> {
             let t = std::time::Instant::now();
             let s = mutate::drive(target, &corpus, runs, seconds, seed);
             println!(
-                "{target}: {} corpus inputs and {} mutations (seed {seed}) in {:.1} s, slowest \
-                 {:.1} ms: no crash, hang or out-of-memory",
+                "{target}: {} corpus inputs and {} mutations (seed {seed}) in {:.1} s ({:.1} s \
+                 CPU), slowest {:.1} ms: no crash, hang or out-of-memory",
                 s.replayed,
                 s.mutated,
                 t.elapsed().as_secs_f64(),
+                mutate::cpu_seconds().unwrap_or(f64::NAN),
                 s.slowest.as_secs_f64() * 1e3
             );
         }

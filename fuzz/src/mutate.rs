@@ -139,14 +139,38 @@ pub fn drive(name: &str, corpus: &[Vec<u8>], runs: u64, seconds: f64, seed: u64)
     let started = Instant::now();
     let mut rng = Rng::new(seed);
     let empty = Vec::new();
+    let mut last_report = Instant::now();
     while stats.mutated < runs && started.elapsed().as_secs_f64() < seconds {
         let base = corpus.get(rng.below(corpus.len().max(1))).unwrap_or(&empty);
         let other = corpus.get(rng.below(corpus.len().max(1))).unwrap_or(&empty);
         let input = mutate(base, other, &mut rng);
         stats.slowest = stats.slowest.max(run_one(name, &input, &dog));
         stats.mutated += 1;
+        if last_report.elapsed() >= REPORT_EVERY {
+            last_report = Instant::now();
+            eprintln!(
+                "{name}: {} mutations, {:.0} s wall, {:.1} s CPU, no finding so far",
+                stats.mutated,
+                started.elapsed().as_secs_f64(),
+                cpu_seconds().unwrap_or(f64::NAN)
+            );
+        }
     }
     stats
+}
+
+/// How often a long run prints its counts (so that a stopped run still has them).
+const REPORT_EVERY: Duration = Duration::from_secs(60);
+
+/// CPU time (user + system) of this process so far, from `/proc/self/stat` (Linux).
+pub fn cpu_seconds() -> Option<f64> {
+    let stat = std::fs::read_to_string("/proc/self/stat").ok()?;
+    // Fields after the command name (which may hold spaces) end with ')'.
+    let rest = stat.rsplit_once(')')?.1;
+    let fields: Vec<&str> = rest.split_whitespace().collect();
+    // utime and stime are fields 14 and 15 of the line, 12 and 13 after the name.
+    let ticks: u64 = fields.get(11)?.parse::<u64>().ok()? + fields.get(12)?.parse::<u64>().ok()?;
+    Some(ticks as f64 / 100.0)
 }
 
 /// Aborts the process (saving the input) when one run takes longer than its timeout.
