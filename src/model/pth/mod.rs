@@ -91,7 +91,11 @@ pub fn parse_pth(bytes: &[u8]) -> Result<StateDict> {
     }
     match unpickle(&mut r).context("protocol-version pickle")? {
         Val::Int(1001) => {}
-        v => bail!("unsupported legacy protocol version {v:?} (expected 1001)"),
+        // `kind`, not `{v:?}`: a list that holds itself would format forever.
+        v => bail!(
+            "unsupported legacy protocol version {} (expected 1001)",
+            v.kind()
+        ),
     }
     if let Val::Dict(d) = unpickle(&mut r).context("sys-info pickle")? {
         if d.borrow()
@@ -131,12 +135,13 @@ pub fn parse_pth(bytes: &[u8]) -> Result<StateDict> {
             .with_context(|| format!("data of storage {key} ({n} elements)"))?;
         storages.insert(key, data);
     }
-    to_state_dict(&main, &|key| {
+    let storage = |key: &str| {
         storages
             .get(key)
             .copied()
             .ok_or_else(|| anyhow!("storage {key} has no data"))
-    })
+    };
+    to_state_dict(&main, &storage, bytes.len())
 }
 
 fn elem_size(dtype: &str) -> Result<usize> {
@@ -178,7 +183,16 @@ fn decoder(dtype: &str) -> fn(&[u8]) -> f32 {
     }
 }
 
-fn materialize(t: &TensorRef, storage: &[u8]) -> Result<Tensor> {
+/// Most values all the tensors of a checkpoint of `file_len` bytes may hold together: one per
+/// byte of the file (every dtype takes at least a byte per element), plus 16 M for views that
+/// repeat their storage (stride 0, one storage under many names). Without it, a 1 KB file
+/// of stride-0 tensors asked for 17 GB.
+fn element_budget(file_len: usize) -> usize {
+    file_len.saturating_add(1 << 24)
+}
+
+/// The tensor `t` over `storage`, taking its element count from `budget`.
+fn materialize(t: &TensorRef, storage: &[u8], budget: &mut usize) -> Result<Tensor> {
     let es = elem_size(&t.dtype)?;
     let avail = storage.len() / es;
     if t.shape.len() != t.stride.len() {
@@ -194,6 +208,15 @@ fn materialize(t: &TensorRef, storage: &[u8]) -> Result<Tensor> {
         .try_fold(1usize, |a, &d| a.checked_mul(d))
         .filter(|&n| n <= 1 << 32);
     let numel = numel.ok_or_else(|| anyhow!("tensor of shape {:?} is too large", t.shape))?;
+    if numel > *budget {
+        bail!(
+            "tensor of shape {:?} has {numel} elements, more than the checkpoint's data can \
+             hold ({} left): its strides repeat a small storage",
+            t.shape,
+            *budget
+        );
+    }
+    *budget -= numel;
     if numel > 0 {
         let last = t
             .shape
@@ -231,14 +254,18 @@ fn materialize(t: &TensorRef, storage: &[u8]) -> Result<Tensor> {
     })
 }
 
-fn to_state_dict<'a>(root: &Val, storage: &dyn Fn(&str) -> Result<&'a [u8]>) -> Result<StateDict> {
-    fn walk<'a>(
-        v: &Val,
-        prefix: &str,
-        out: &mut StateDict,
-        st: &dyn Fn(&str) -> Result<&'a [u8]>,
-        depth: usize,
-    ) -> Result<()> {
+/// The state dict of the main pickle `root`; `file_len` bounds the values it may hold.
+fn to_state_dict<'a>(
+    root: &Val,
+    storage: &dyn Fn(&str) -> Result<&'a [u8]>,
+    file_len: usize,
+) -> Result<StateDict> {
+    struct Walk<'s, 'a> {
+        out: StateDict,
+        st: &'s dyn Fn(&str) -> Result<&'a [u8]>,
+        budget: usize,
+    }
+    fn walk(v: &Val, prefix: &str, w: &mut Walk<'_, '_>, depth: usize) -> Result<()> {
         let Val::Dict(d) = v else { return Ok(()) };
         if depth > 8 {
             return Ok(());
@@ -251,30 +278,33 @@ fn to_state_dict<'a>(root: &Val, storage: &dyn Fn(&str) -> Result<&'a [u8]>) -> 
             };
             match v {
                 Val::Tensor(t) => {
-                    let bytes = st(&t.key)?;
-                    out.insert(
-                        name.clone(),
-                        materialize(t, bytes).with_context(|| format!("tensor {name}"))?,
-                    );
+                    let bytes = (w.st)(&t.key)?;
+                    let tensor = materialize(t, bytes, &mut w.budget)
+                        .with_context(|| format!("tensor {name}"))?;
+                    w.out.insert(name, tensor);
                 }
-                Val::Dict(_) => walk(v, &format!("{name}."), out, st, depth + 1)?,
+                Val::Dict(_) => walk(v, &format!("{name}."), w, depth + 1)?,
                 _ => {}
             }
         }
         Ok(())
     }
-    let mut out = StateDict::new();
+    let mut w = Walk {
+        out: StateDict::new(),
+        st: storage,
+        budget: element_budget(file_len),
+    };
     match root {
-        Val::Dict(_) => walk(root, "", &mut out, storage, 0)?,
+        Val::Dict(_) => walk(root, "", &mut w, 0)?,
         v => bail!(
             "the checkpoint holds a {}, not a state dict (save model.state_dict(), not the model)",
             v.kind()
         ),
     }
-    if out.is_empty() {
+    if w.out.is_empty() {
         bail!("the checkpoint's dict holds no tensors: not a state dict");
     }
-    Ok(out)
+    Ok(w.out)
 }
 #[cfg(test)]
 mod tests;

@@ -44,3 +44,40 @@ fn half_and_bfloat16_decode() {
     assert_eq!(decoder("BFloat16Storage")(&[0x80, 0x3f]), 1.0);
     assert!(elem_size("ComplexFloatStorage").is_err());
 }
+
+#[test]
+fn stride_zero_views_cannot_ask_for_more_than_the_file_holds() {
+    // The fixture's conv.weight, sizes (2, 3, 2, 2) and strides (1, 2, 12, 6), patched to
+    // sizes 255⁴ and strides 0: every element is storage element 0, so the bounds check
+    // passed and a 972-byte file asked for 17 GB (found by the `pth` fuzz target's
+    // memory guard; fuzz/regressions/pth/).
+    let path = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/fixtures/zoo/legacy.pth");
+    let mut b = std::fs::read(path).unwrap();
+    assert!(parse_pth(&b).is_ok());
+    let patch = |b: &mut Vec<u8>, from: &[u8], to: &[u8]| {
+        let at = b.windows(from.len()).position(|w| w == from).unwrap();
+        b[at..at + to.len()].copy_from_slice(to);
+    };
+    patch(&mut b, b"(K\x02K\x03K\x02K\x02t", b"(K\xffK\xffK\xffK\xfft");
+    patch(&mut b, b"(K\x01K\x02K\x0cK\x06t", b"(K\x00K\x00K\x00K\x00t");
+    let e = format!("{:#}", parse_pth(&b).unwrap_err());
+    assert!(
+        e.contains("more than the checkpoint's data can hold"),
+        "{e}"
+    );
+}
+
+#[test]
+fn a_list_that_holds_itself_is_an_error_not_a_stack_overflow() {
+    // The legacy layout's magic-number pickle, then a protocol pickle that appends a list
+    // to itself: formatting it for the error message recursed forever (found with the `pth`
+    // fuzz target; fuzz/regressions/pth/cyclic-list.pth).
+    let path = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/fixtures/zoo/legacy.pth");
+    let legacy = std::fs::read(path).unwrap();
+    let bytes = [&legacy[..15], b"\x80\x02]q\x00h\x00a."].concat();
+    let e = format!("{:#}", parse_pth(&bytes).unwrap_err());
+    assert!(
+        e.contains("unsupported legacy protocol version list"),
+        "{e}"
+    );
+}

@@ -41,7 +41,7 @@ pub(super) fn parse_zip_checkpoint(bytes: &[u8]) -> Result<StateDict> {
         let name = format!("{prefix}data/{key}");
         get(&name).ok_or_else(|| anyhow!("zip archive has no {name}"))?
     };
-    to_state_dict(&main, &lookup)
+    to_state_dict(&main, &lookup, bytes.len())
 }
 
 /// Reads a little-endian integer of `n` bytes at `at`; 8-byte values must lie within the file.

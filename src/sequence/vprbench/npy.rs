@@ -186,11 +186,63 @@ impl<'a> Reader<'a> {
     }
 }
 
+/// Deepest nesting accepted: a ground truth (an array of lists of ints) nests 6 deep. Deeper
+/// values would overflow the stack when dropped or formatted (a 400 KB pickle of nested
+/// empty lists did).
+const MAX_DEPTH: usize = 32;
+
+/// Nesting depth of `v`; recursion is bounded because no value on the stack or in the memo
+/// is deeper than [`MAX_DEPTH`].
+fn depth(v: &Val) -> usize {
+    1 + match v {
+        Val::List(xs) | Val::Tuple(xs) => xs.iter().map(depth).max().unwrap_or(0),
+        Val::Dict(kv) => kv
+            .iter()
+            .map(|(k, v)| depth(k).max(depth(v)))
+            .max()
+            .unwrap_or(0),
+        Val::Reduce(a, b) | Val::Build(a, b) => depth(a).max(depth(b)),
+        _ => 0,
+    }
+}
+
+/// Number of values in `v`: what a memo copy of it costs.
+fn nodes(v: &Val) -> usize {
+    1 + match v {
+        Val::List(xs) | Val::Tuple(xs) => xs.iter().map(nodes).sum(),
+        Val::Dict(kv) => kv.iter().map(|(k, v)| nodes(k) + nodes(v)).sum(),
+        Val::Reduce(a, b) | Val::Build(a, b) => nodes(a) + nodes(b),
+        _ => 0,
+    }
+}
+
+/// Refuses to put `items` inside a container if that would nest deeper than [`MAX_DEPTH`].
+fn check_nesting<'v>(items: impl IntoIterator<Item = &'v Val>) -> Result<()> {
+    let deepest = items.into_iter().map(depth).max().unwrap_or(0);
+    ensure!(
+        deepest < MAX_DEPTH,
+        "the pickle nests values deeper than {MAX_DEPTH} levels"
+    );
+    Ok(())
+}
+
 /// Runs the pickle in `b` and returns the value left by STOP.
 pub(super) fn unpickle(b: &[u8]) -> Result<Val> {
     let mut r = Reader { b, at: 0 };
     let mut stack: Vec<Val> = Vec::new();
     let mut memo: BTreeMap<u32, Val> = BTreeMap::new();
+    // The memo copies values (PUT and GET): doubling a list by GETs 30 times would take
+    // 2^30 values from 200 bytes, so copies are paid from a budget proportional to the input.
+    let mut copy_budget = b.len().saturating_mul(16).saturating_add(1 << 20);
+    let mut copy = |v: &Val| -> Result<Val> {
+        let n = nodes(v);
+        ensure!(
+            n <= copy_budget,
+            "the pickle's memo copies more values than its size allows"
+        );
+        copy_budget -= n;
+        Ok(v.clone())
+    };
     fn pop(stack: &mut Vec<Val>) -> Result<Val> {
         stack.pop().context("pickle stack underflow")
     }
@@ -204,6 +256,7 @@ pub(super) fn unpickle(b: &[u8]) -> Result<Val> {
         Ok(items)
     }
     fn extend(target: &mut Val, items: Vec<Val>) -> Result<()> {
+        check_nesting(&items)?;
         match target {
             Val::List(xs) => {
                 xs.extend(items);
@@ -281,48 +334,42 @@ pub(super) fn unpickle(b: &[u8]) -> Result<Val> {
             }
             b'q' => {
                 let i = r.u8()? as u32;
-                memo.insert(i, stack.last().context("memo of empty stack")?.clone());
+                memo.insert(i, copy(stack.last().context("memo of empty stack")?)?);
             }
             b'r' => {
                 let i = r.u32()?;
-                memo.insert(i, stack.last().context("memo of empty stack")?.clone());
+                memo.insert(i, copy(stack.last().context("memo of empty stack")?)?);
             }
             0x94 => {
                 let i = memo.len() as u32;
-                memo.insert(i, stack.last().context("memo of empty stack")?.clone());
+                memo.insert(i, copy(stack.last().context("memo of empty stack")?)?);
             }
             b'h' => {
                 let i = r.u8()? as u32;
-                stack.push(memo.get(&i).context("unknown memo key")?.clone());
+                stack.push(copy(memo.get(&i).context("unknown memo key")?)?);
             }
             b'j' => {
                 let i = r.u32()?;
-                stack.push(memo.get(&i).context("unknown memo key")?.clone());
+                stack.push(copy(memo.get(&i).context("unknown memo key")?)?);
             }
             b')' => stack.push(Val::Tuple(Vec::new())),
             b']' => stack.push(Val::List(Vec::new())),
             b'}' => stack.push(Val::Dict(Vec::new())),
-            0x85 => {
-                let a = pop(&mut stack)?;
-                stack.push(Val::Tuple(vec![a]));
-            }
-            0x86 => {
-                let b2 = pop(&mut stack)?;
-                let a = pop(&mut stack)?;
-                stack.push(Val::Tuple(vec![a, b2]));
-            }
-            0x87 => {
-                let c = pop(&mut stack)?;
-                let b2 = pop(&mut stack)?;
-                let a = pop(&mut stack)?;
-                stack.push(Val::Tuple(vec![a, b2, c]));
+            0x85..=0x87 => {
+                let n = (op - 0x84) as usize;
+                ensure!(stack.len() >= n, "pickle stack underflow");
+                let items = stack.split_off(stack.len() - n);
+                check_nesting(&items)?;
+                stack.push(Val::Tuple(items));
             }
             b't' => {
                 let items = pop_mark(&mut stack)?;
+                check_nesting(&items)?;
                 stack.push(Val::Tuple(items));
             }
             b'l' => {
                 let items = pop_mark(&mut stack)?;
+                check_nesting(&items)?;
                 stack.push(Val::List(items));
             }
             b'a' => {
@@ -341,6 +388,7 @@ pub(super) fn unpickle(b: &[u8]) -> Result<Val> {
                 } else {
                     pop_mark(&mut stack)?
                 };
+                check_nesting(&items)?;
                 match stack.last_mut() {
                     Some(Val::Dict(d)) => {
                         let mut it = items.into_iter();
@@ -354,11 +402,13 @@ pub(super) fn unpickle(b: &[u8]) -> Result<Val> {
             b'R' | 0x81 => {
                 let args = pop(&mut stack)?;
                 let f = pop(&mut stack)?;
+                check_nesting([&f, &args])?;
                 stack.push(Val::Reduce(Box::new(f), Box::new(args)));
             }
             b'b' => {
                 let state = pop(&mut stack)?;
                 let obj = pop(&mut stack)?;
+                check_nesting([&obj, &state])?;
                 stack.push(Val::Build(Box::new(obj), Box::new(state)));
             }
             b'0' => {

@@ -56,3 +56,40 @@ fn reads_the_corridor_ground_truth_when_present() {
         assert_eq!(pos, &want, "query {q}");
     }
 }
+
+/// `pickle` behind a valid header for a (1, 2) object array.
+fn object_npy(pickle: &[u8]) -> Vec<u8> {
+    let header = b"{'descr': '|O', 'fortran_order': False, 'shape': (1, 2), }\n";
+    let mut b = b"\x93NUMPY\x01\x00".to_vec();
+    b.extend((header.len() as u16).to_le_bytes());
+    b.extend_from_slice(header);
+    b.extend_from_slice(pickle);
+    b
+}
+
+#[test]
+fn deep_nesting_is_refused_not_a_stack_overflow() {
+    // 200,000 nested empty lists (400 KB): dropping or formatting them overflowed the stack
+    // (found with the `pickle` fuzz target; fuzz/regressions/pickle/).
+    let n = 200_000;
+    let pickle = [&b"\x80\x02"[..], &b"]".repeat(n), &b"a".repeat(n - 1), b"."].concat();
+    let e = parse_ground_truth(&object_npy(&pickle))
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("deeper than"), "{e}");
+}
+
+#[test]
+fn memo_copies_cannot_grow_exponentially() {
+    // A list, then 40 times "a list of two copies of the memo's list, put back in the
+    // memo": 2^40 values from 300 bytes.
+    let mut pickle = b"\x80\x02]q\x00".to_vec();
+    for _ in 0..40 {
+        pickle.extend_from_slice(b"(h\x00h\x00lq\x00");
+    }
+    pickle.push(b'.');
+    let e = parse_ground_truth(&object_npy(&pickle))
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("memo copies"), "{e}");
+}
