@@ -97,8 +97,9 @@ fn selftest(data: &[u8]) {
             let big = vec![1u8; guard::DEFAULT_MEMORY_LIMIT + 1];
             std::hint::black_box(big);
         }
+        // A parser stuck in a loop: it burns CPU time.
         b"hang" => loop {
-            std::thread::sleep(std::time::Duration::from_millis(10));
+            std::hint::spin_loop();
         },
         _ => {}
     }

@@ -5,7 +5,7 @@
 //! vgloc-fuzz seeds OUT_DIR [SHARED_CORRIDOR_DIR] [FIXTURES_DIR]
 //! vgloc-fuzz replay TARGET PATH...
 //! vgloc-fuzz mutate TARGET CORPUS_DIR [--runs N] [--seconds S] [--seed N]
-//!                   [--timeout-ms T] [--memory-mb M] [--findings DIR]
+//!                   [--timeout-ms CPU_MS] [--wall-timeout-ms MS] [--memory-mb M] [--findings DIR]
 //! vgloc-fuzz afl TARGET          (built with `cargo afl build --features afl`)
 //! ```
 
@@ -100,7 +100,8 @@ fn main() -> Result<()> {
             let runs = flag(&args, "--runs", u64::MAX)?;
             let seconds = flag(&args, "--seconds", f64::INFINITY)?;
             let seed = flag(&args, "--seed", 1u64)?;
-            mutate::set_timeout(flag(&args, "--timeout-ms", 5_000u64)?);
+            let cpu_ms = flag(&args, "--timeout-ms", 5_000u64)?;
+            mutate::set_timeout(cpu_ms, flag(&args, "--wall-timeout-ms", 60 * cpu_ms)?);
             let mb = flag(&args, "--memory-mb", guard::DEFAULT_MEMORY_LIMIT >> 20)?;
             guard::set_memory_limit(mb << 20);
             let findings: PathBuf = flag(&args, "--findings", PathBuf::from("fuzz/findings"))?;

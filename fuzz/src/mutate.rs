@@ -4,7 +4,7 @@
 //! coverage feedback: it is the short CI pass, AFL++ is the long search.
 
 use crate::guard;
-use std::sync::atomic::{AtomicU64, Ordering::SeqCst};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering::SeqCst};
 use std::time::{Duration, Instant};
 
 /// Largest mutated input, in bytes.
@@ -173,44 +173,54 @@ pub fn cpu_seconds() -> Option<f64> {
     Some(ticks as f64 / 100.0)
 }
 
-/// Aborts the process (saving the input) when one run takes longer than its timeout.
-pub struct Watchdog {
-    started_ms: &'static AtomicU64,
-}
+/// Aborts the process (saving the input) when one run takes longer than its timeout in CPU
+/// time, or than its (much longer) wall-time timeout (a run blocked on something). CPU time,
+/// because a long run at `nice -n 19` on a busy machine may wait seconds for a core.
+pub struct Watchdog;
 
-static STARTED_MS: AtomicU64 = AtomicU64::new(0);
+static RUN_ID: AtomicU64 = AtomicU64::new(0);
+static RUNNING: AtomicBool = AtomicBool::new(false);
 static TIMEOUT_MS: AtomicU64 = AtomicU64::new(5_000);
+static WALL_TIMEOUT_MS: AtomicU64 = AtomicU64::new(300_000);
 
-/// Sets the per-input timeout of every [`Watchdog`].
-pub fn set_timeout(ms: u64) {
-    TIMEOUT_MS.store(ms, SeqCst);
-}
-
-fn now_ms() -> u64 {
-    static EPOCH: std::sync::OnceLock<Instant> = std::sync::OnceLock::new();
-    EPOCH.get_or_init(Instant::now).elapsed().as_millis() as u64 + 1
+/// Sets the per-input timeouts of every [`Watchdog`]: CPU time, and wall time.
+pub fn set_timeout(cpu_ms: u64, wall_ms: u64) {
+    TIMEOUT_MS.store(cpu_ms, SeqCst);
+    WALL_TIMEOUT_MS.store(wall_ms, SeqCst);
 }
 
 impl Watchdog {
-    /// Starts the watching thread.
+    /// Starts the watching thread. It reads the process's CPU time every 50 ms (not per
+    /// input, which would slow the fast targets), so a hang is seen up to 50 ms late.
     pub fn spawn() -> Self {
-        now_ms();
-        std::thread::spawn(|| loop {
-            std::thread::sleep(Duration::from_millis(50));
-            let started = STARTED_MS.load(SeqCst);
-            let limit = TIMEOUT_MS.load(SeqCst);
-            if started != 0 && now_ms().saturating_sub(started) > limit {
-                guard::report(&format!("hang: one input ran for more than {limit} ms"));
+        std::thread::spawn(|| {
+            let (mut seen, mut cpu0, mut wall0) = (u64::MAX, 0.0, Instant::now());
+            loop {
+                std::thread::sleep(Duration::from_millis(50));
+                let id = RUN_ID.load(SeqCst);
+                let cpu = cpu_seconds().unwrap_or(0.0);
+                if !RUNNING.load(SeqCst) || id != seen {
+                    (seen, cpu0, wall0) = (id, cpu, Instant::now());
+                    continue;
+                }
+                let (limit, wall_limit) = (TIMEOUT_MS.load(SeqCst), WALL_TIMEOUT_MS.load(SeqCst));
+                let cpu_ms = ((cpu - cpu0) * 1e3) as u64;
+                let wall_ms = wall0.elapsed().as_millis() as u64;
+                if cpu_ms > limit || wall_ms > wall_limit {
+                    guard::report(&format!(
+                        "hang: one input ran for {cpu_ms} ms of CPU time, {wall_ms} ms of wall \
+                         time (limits {limit} and {wall_limit} ms)"
+                    ));
+                }
             }
         });
-        Watchdog {
-            started_ms: &STARTED_MS,
-        }
+        Watchdog
     }
     fn start(&self) {
-        self.started_ms.store(now_ms(), SeqCst);
+        RUN_ID.fetch_add(1, SeqCst);
+        RUNNING.store(true, SeqCst);
     }
     fn stop(&self) {
-        self.started_ms.store(0, SeqCst);
+        RUNNING.store(false, SeqCst);
     }
 }
