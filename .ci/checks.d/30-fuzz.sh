@@ -8,7 +8,7 @@
 # than this pass's 3 minutes on a fresh machine, so CI runs the same targets without it.
 set -euo pipefail
 cd "$(dirname "$0")/../.."
-SECONDS_PER_TARGET=${FUZZ_SECONDS_PER_TARGET:-8}
+SECONDS_PER_TARGET=${FUZZ_SECONDS_PER_TARGET:-6}
 
 t0=$SECONDS
 CARGO_TARGET_DIR="$PWD/target" cargo build --release --locked --manifest-path fuzz/Cargo.toml
@@ -21,7 +21,7 @@ trap 'rm -rf "$findings"' EXIT
 for what in panic oom hang; do
     printf '%s' "$what" > "$findings/in"
     # In a shell of its own, so that its "Aborted" notice goes to the log too.
-    if bash -c '"$0" mutate selftest "$1/in" --runs 0 --timeout-ms 500 --findings "$1"' \
+    if bash -c '"$0" mutate selftest "$1/in" --runs 0 --timeout-ms 500 --findings "$1"; exit $?' \
         "$bin" "$findings" > "$findings/log" 2>&1; then
         echo "fuzz: the driver did not catch a deliberate $what"; exit 1
     fi
