@@ -462,17 +462,17 @@ impl Hnsw {
     ) -> anyhow::Result<Self> {
         let n = levels.len();
         anyhow::ensure!(
-            m >= 2 && links0.len() == n * 2 * m,
+            m >= 2 && n.checked_mul(2 * m) == Some(links0.len()),
             "HNSW graph: level-0 links do not fit {n} nodes"
         );
         let mut upper_off = Vec::with_capacity(n);
         let mut total = 0usize;
         for &l in &levels {
             upper_off.push(if l == 0 { NONE } else { total as u32 });
-            total += l as usize * m;
+            total = total.saturating_add((l as usize).saturating_mul(m));
         }
         anyhow::ensure!(
-            upper.len() == total,
+            upper.len() == total && total < NONE as usize,
             "HNSW graph: upper links do not fit the levels"
         );
         let ok = |v: u32| v == NONE || (v as usize) < n;
@@ -480,6 +480,19 @@ impl Hnsw {
             links0.iter().chain(&upper).all(|&v| ok(v)),
             "HNSW graph: a link points past the last node"
         );
+        // A level-k link must lead to a node that has level k: a search follows it there
+        // (a loaded file that broke this made every search panic).
+        for (u, &l) in levels.iter().enumerate() {
+            for k in 1..=l as usize {
+                let off = upper_off[u] as usize + (k - 1) * m;
+                anyhow::ensure!(
+                    upper[off..off + m]
+                        .iter()
+                        .all(|&v| v == NONE || levels[v as usize] as usize >= k),
+                    "HNSW graph: node {u} has a level-{k} link to a node below level {k}"
+                );
+            }
+        }
         anyhow::ensure!(
             (entry == NONE) == (n == 0) && (entry == NONE || (entry as usize) < n),
             "HNSW graph: bad entry point"

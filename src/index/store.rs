@@ -362,4 +362,18 @@ mod tests {
         meta.dim = 4;
         assert!(Database::new(meta, vec![0.0; 6]).is_err());
     }
+
+    #[test]
+    fn an_hnsw_link_to_a_node_below_its_level_is_refused_at_load() {
+        // Node 0 (level 1) links on level 1 to node 1, which has level 0 only: the loader
+        // accepted it and every search panicked slicing the upper links (found by the
+        // `vgdb` fuzz target; fuzz/regressions/vgdb/).
+        use crate::index::hnsw::Hnsw;
+        let none = u32::MAX;
+        let l0 = vec![1, none, none, none, 0, none, none, none];
+        let bad = Hnsw::from_parts(2, 8, vec![1, 0], l0.clone(), vec![1, none], 0);
+        let e = bad.err().expect("refused").to_string();
+        assert!(e.contains("below level 1"), "{e}");
+        assert!(Hnsw::from_parts(2, 8, vec![1, 1], l0, vec![1, none, 0, none], 0).is_ok());
+    }
 }
