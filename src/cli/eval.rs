@@ -67,7 +67,11 @@ pub fn run_on_engine(a: EvalArgs) -> Result<()> {
     }
     let store = crate::index::open_store(&a.db)?;
     let queries = load_images(&a.queries, Role::Queries, &a.dataset.load())?;
-    let pipeline = Pipeline::open_with(store.facts().pipeline, a.model.as_deref(), &opts.extract.runtime)?;
+    let pipeline = Pipeline::open_with(
+        store.facts().pipeline,
+        a.model.as_deref(),
+        &opts.extract.runtime,
+    )?;
     let params = SearchParams {
         nprobe: a.nprobe,
         ef_search: a.ef_search,

@@ -12,8 +12,8 @@ pub mod test_time;
 pub use decode::{decode_image, open_image, DecodeError, DEFAULT_MAX_PIXELS};
 
 use crate::aggregate::{l2_normalize, pca::Pca, Aggregator};
-use crate::model::runtime::RuntimeOptions;
 use crate::index::PipelineBlob;
+use crate::model::runtime::RuntimeOptions;
 use crate::model::{Backbone, BackboneOutput, ModelCard};
 use anyhow::{bail, Context, Result};
 use image::RgbImage;

@@ -66,12 +66,29 @@ impl Val {
     }
     /// Nesting depth, capped (so that a cyclic or hostile pickle cannot exhaust the stack).
     pub(super) fn depth(&self, cap: usize) -> usize {
+        self.depth_memo(cap, &mut HashMap::new())
+    }
+
+    /// [`Val::depth`] remembering each shared container's answer by address: a pickle's memo
+    /// lets a value hold the same list twice at every level, which a plain walk revisits
+    /// 2^levels times.
+    fn depth_memo(&self, cap: usize, memo: &mut HashMap<(usize, usize), usize>) -> usize {
         if cap == 0 {
             return 0;
         }
-        let inner =
-            |it: &mut dyn Iterator<Item = &Val>| it.map(|v| v.depth(cap - 1)).max().unwrap_or(0);
-        1 + match self {
+        let key = match self {
+            Val::Tuple(t) => Rc::as_ptr(t) as *const u8 as usize,
+            Val::List(l) => Rc::as_ptr(l) as *const u8 as usize,
+            Val::Dict(d) => Rc::as_ptr(d) as *const u8 as usize,
+            _ => return 1,
+        };
+        if let Some(&d) = memo.get(&(key, cap)) {
+            return d;
+        }
+        let mut inner = |it: &mut dyn Iterator<Item = &Val>| {
+            it.map(|v| v.depth_memo(cap - 1, memo)).max().unwrap_or(0)
+        };
+        let d = 1 + match self {
             Val::Tuple(t) => inner(&mut t.iter()),
             Val::List(l) => l.try_borrow().map(|l| inner(&mut l.iter())).unwrap_or(cap),
             Val::Dict(d) => d
@@ -79,7 +96,9 @@ impl Val {
                 .map(|d| inner(&mut d.iter().flat_map(|(k, v)| [k, v])))
                 .unwrap_or(cap),
             _ => 0,
-        }
+        };
+        memo.insert((key, cap), d);
+        d
     }
 }
 

@@ -81,3 +81,27 @@ fn a_list_that_holds_itself_is_an_error_not_a_stack_overflow() {
         "{e}"
     );
 }
+
+#[test]
+fn nesting_depth_of_shared_values_is_not_exponential() {
+    // Each level holds the level below twice (a pickle's memo makes this cheap to write):
+    // a plain walk visits 2^70 lists; the check must answer from each list once (the
+    // `pth` fuzz target's hang, fuzz/regressions/pth/depth-hang.pth).
+    let mut v = Val::List(Rc::new(RefCell::new(Vec::new())));
+    for _ in 0..70 {
+        v = Val::List(Rc::new(RefCell::new(vec![v.clone(), v])));
+    }
+    assert_eq!(v.depth(MAX_DEPTH), MAX_DEPTH);
+    assert_eq!(v.depth(100), 71);
+}
+
+#[test]
+fn the_depth_hang_input_is_answered() {
+    let path = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/fuzz/regressions/pth/depth-hang.pth"
+    );
+    let bytes = std::fs::read(path).unwrap();
+    // An error or a dict: either way an answer, not minutes of CPU.
+    let _ = parse_pth(&bytes);
+}
