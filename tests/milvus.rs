@@ -261,7 +261,7 @@ fn other_database(dim: usize, pipeline: PipelineBlob) -> Database {
 }
 
 fn load_error(db: &Path) -> String {
-    match Service::load(db, None) {
+    match Service::load(db, None, &vgloc::model::runtime::RuntimeOptions::default()) {
         Ok(_) => panic!("{} loaded", db.display()),
         Err(e) => format!("{e:#}"),
     }

@@ -81,9 +81,11 @@ pub fn run_add_remote(a: AddArgs) -> Result<()> {
         );
     }
     if !records.is_empty() {
-        let pipeline = Pipeline::open(store.facts().pipeline, a.model.as_deref())?;
+        let opts = a.dataset.extract("new images")?;
+        let pipeline =
+            Pipeline::open_with(store.facts().pipeline, a.model.as_deref(), &opts.runtime)?;
         let paths: Vec<PathBuf> = records.iter().map(|r| r.path.clone()).collect();
-        let desc = pipeline.describe_paths(&paths, &a.dataset.extract("new images"))?;
+        let desc = pipeline.describe_paths(&paths, &opts)?;
         store.add(records.clone(), &desc)?;
     }
     eprintln!(

@@ -5,6 +5,7 @@ use clap::Args;
 use std::path::PathBuf;
 
 use super::index::{AggregatorArgs, PreprocessArgs};
+use crate::model::runtime::{RuntimeOptions, Threads};
 use crate::train::mining::{Mining, MiningOptions};
 use crate::train::optim::OptimKind;
 use crate::train::run::LoopOptions;
@@ -20,6 +21,8 @@ pub struct TrainArgs {
     pub preprocess: PreprocessArgs,
     #[command(flatten)]
     pub aggregator: AggregatorArgs,
+    #[command(flatten)]
+    pub runtime: super::runtime::RuntimeArgs,
     /// GeM only: append a fully connected layer to D dimensions (+ L2), as --fc_output_dim.
     #[arg(long, value_name = "D")]
     pub fc_dim: Option<usize>,
@@ -96,6 +99,11 @@ pub fn run(a: TrainArgs) -> Result<()> {
     let job = TrainJob {
         model: a.model.clone(),
         card,
+        // Feature maps are computed one image at a time: each run gets every core.
+        runtime: RuntimeOptions {
+            choice: a.runtime.given()?.unwrap_or_default(),
+            threads: Threads::fixed(0),
+        },
         dataset: a.dataset.clone(),
         head,
         fc_dim: a.fc_dim,

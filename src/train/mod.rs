@@ -15,6 +15,7 @@ pub mod mining;
 pub mod optim;
 pub mod run;
 
+use crate::model::runtime::RuntimeOptions;
 use anyhow::{bail, ensure, Context, Result};
 use std::io::Write as _;
 use std::path::{Path, PathBuf};
@@ -38,6 +39,8 @@ pub struct TrainJob {
     pub model: PathBuf,
     /// Its preprocessing.
     pub card: ModelCard,
+    /// The runtime that computes the feature maps.
+    pub runtime: RuntimeOptions,
     /// Dataset root with `images/{train,val}/{database,queries}`.
     pub dataset: PathBuf,
     /// The head to start from (NetVLAD: k-means on training database maps; GeM).
@@ -186,7 +189,7 @@ pub fn train(job: &TrainJob) -> Result<TrainOutcome> {
         job.hard_dist,
         set.dropped
     );
-    let (backbone, sha) = load_backbone(&job.model, job.card.clone())?;
+    let (backbone, sha) = load_backbone(&job.model, job.card.clone(), &job.runtime)?;
     let mut budget = job.cache_mb.saturating_mul(1_000_000);
     let mut cached = |paths: Vec<PathBuf>, label: &str| -> Result<MapCache> {
         let label = if job.opts.progress { label } else { "" };

@@ -7,7 +7,7 @@ use std::rc::Rc;
 
 use super::elem_size;
 
-const MAX_DEPTH: usize = 64;
+pub(super) const MAX_DEPTH: usize = 64;
 
 #[derive(Debug, Clone)]
 pub(super) enum Val {

@@ -87,6 +87,8 @@ fn nesting_depth_of_shared_values_is_not_exponential() {
     // Each level holds the level below twice (a pickle's memo makes this cheap to write):
     // a plain walk visits 2^70 lists; the check must answer from each list once (the
     // `pth` fuzz target's hang, fuzz/regressions/pth/depth-hang.pth).
+    use super::pickle::MAX_DEPTH;
+    use std::{cell::RefCell, rc::Rc};
     let mut v = Val::List(Rc::new(RefCell::new(Vec::new())));
     for _ in 0..70 {
         v = Val::List(Rc::new(RefCell::new(vec![v.clone(), v])));

@@ -7,6 +7,7 @@ use super::super::errors::ApiError;
 use super::super::params::{once, pairs, shown, unknown};
 use super::super::AppState;
 use crate::query::decode_image;
+use crate::server::service::search_error;
 use axum::extract::{Path, Request, State};
 use axum::http::{header, StatusCode};
 use axum::response::{IntoResponse, Response};
@@ -118,8 +119,10 @@ pub async fn image(
     let svc = st.service()?;
     let (row, recorded) = {
         let db = svc.db();
-        let row = row_of(&id, db.len())?;
-        (row, db.meta.records[row].path.clone())
+        // Rows of an in-RAM database, ids of an engine's collection: both come from the store.
+        let all = db.all_records().map_err(search_error)?;
+        let row = row_of(&id, all.len())?;
+        (row, all[row].1.path.clone())
     };
     // A relative recorded path is read from the working directory, else from the
     // database's folder (a database moved together with its images).

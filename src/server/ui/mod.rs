@@ -8,6 +8,7 @@ pub mod images;
 use super::errors::ApiError;
 use super::AppState;
 use crate::query::test_time::TestMethod;
+use crate::server::service::search_error;
 use anyhow::{bail, Result};
 use axum::extract::{Path, State};
 use axum::http::{header, HeaderValue, StatusCode};
@@ -210,8 +211,8 @@ pub struct Positions {
 /// sequence's centre frame), for the page's map.
 pub async fn positions(State(st): State<AppState>) -> Result<Json<Positions>, ApiError> {
     let svc = st.service()?;
-    let db = svc.db();
-    let records = &db.meta.records;
+    let all = svc.db().all_records().map_err(search_error)?;
+    let records: Vec<_> = all.into_iter().map(|(_, r)| r).collect();
     let stride = records.len().div_ceil(MAX_POSITIONS).max(1);
     let listed = || records.iter().step_by(stride);
     Ok(Json(Positions {
