@@ -205,9 +205,12 @@ fn meta(n: usize, dim: usize) -> DbMeta {
             aggregator: Some(Aggregator::Gem {
                 p: 3.0,
                 l2: L2Mode::BeforePool,
+                fc: None,
             }),
             pca: None,
-        },
+        }
+        .to_blob()
+        .expect("a seed pipeline serializes"),
         metric: Metric::InnerProduct,
         dim,
         records,

@@ -4,7 +4,7 @@
 use super::index::DatasetArgs;
 use crate::dataset::{load_images, ImageRecord, Role};
 use crate::index::{npy, Database};
-use crate::query::Pipeline;
+use crate::query::{IntoPipelineConfig, Pipeline};
 use anyhow::{Context, Result};
 use clap::Args;
 use std::collections::HashSet;
@@ -31,13 +31,9 @@ pub struct AddArgs {
     pub dataset: DatasetArgs,
 }
 
-/// Runs `vgloc add`: describes the new images with the database's own pipeline and adds
-/// them to its index without retraining. Images whose path is already in the database are
-/// skipped.
-pub fn run_add(a: AddArgs) -> Result<Database> {
-    let t = Instant::now();
-    let mut db = Database::load(&a.db)?;
-    let known: HashSet<&Path> = db.meta.records.iter().map(|r| r.path.as_path()).collect();
+/// The images of `a.images` whose path is not in `known` (the database's), saying how many
+/// were skipped.
+pub(super) fn new_images(a: &AddArgs, known: &HashSet<&Path>) -> Result<Vec<ImageRecord>> {
     let all = load_images(&a.images, Role::Database, &a.dataset.load())?;
     let total = all.len();
     let records: Vec<ImageRecord> = all
@@ -50,12 +46,32 @@ pub fn run_add(a: AddArgs) -> Result<Database> {
             total - records.len()
         );
     }
+    Ok(records)
+}
+
+/// Descriptors of `records` by the database's `pipeline` (with `a`'s model override and
+/// runtime).
+pub(super) fn describe_new(
+    a: &AddArgs,
+    pipeline: impl IntoPipelineConfig,
+    records: &[ImageRecord],
+) -> Result<Vec<f32>> {
+    let eo = a.dataset.extract("new images")?;
+    let pipeline = Pipeline::open_with(pipeline, a.model.as_deref(), &eo.runtime)?;
+    let paths: Vec<PathBuf> = records.iter().map(|r| r.path.clone()).collect();
+    pipeline.describe_paths(&paths, &eo)
+}
+
+/// Runs `vgloc add`: describes the new images with the database's own pipeline and adds
+/// them to its index without retraining. Images whose path is already in the database are
+/// skipped.
+pub fn run_add(a: AddArgs) -> Result<Database> {
+    let t = Instant::now();
+    let mut db = Database::load(&a.db)?;
+    let known: HashSet<&Path> = db.meta.records.iter().map(|r| r.path.as_path()).collect();
+    let records = new_images(&a, &known)?;
     if !records.is_empty() {
-        let eo = a.dataset.extract("new images")?;
-        let pipeline =
-            Pipeline::open_with(db.meta.pipeline.clone(), a.model.as_deref(), &eo.runtime)?;
-        let paths: Vec<PathBuf> = records.iter().map(|r| r.path.clone()).collect();
-        let desc = pipeline.describe_paths(&paths, &eo)?;
+        let desc = describe_new(&a, db.meta.pipeline.clone(), &records)?;
         db.add(records.clone(), &desc)?;
     }
     let out = a.out.as_ref().unwrap_or(&a.db);

@@ -1,10 +1,8 @@
 //! `vgloc push` (copy a database file into Milvus) and the Milvus side of `vgloc index
 //! --out milvus://...` and `vgloc add --db milvus://...`.
 
-use super::db::AddArgs;
-use crate::dataset::{load_images, ImageRecord, Role};
+use super::db::{describe_new, new_images, AddArgs};
 use crate::index::{open_store, push_to, Database, IndexSpec};
-use crate::query::Pipeline;
 use anyhow::Result;
 use clap::Args;
 use std::collections::HashSet;
@@ -68,24 +66,9 @@ pub fn run_add_remote(a: AddArgs) -> Result<()> {
     let mut store = open_store(&a.db)?;
     let existing = store.all_records()?;
     let known: HashSet<&Path> = existing.iter().map(|(_, r)| r.path.as_path()).collect();
-    let all = load_images(&a.images, Role::Database, &a.dataset.load())?;
-    let total = all.len();
-    let records: Vec<ImageRecord> = all
-        .into_iter()
-        .filter(|r| !known.contains(r.path.as_path()))
-        .collect();
-    if records.len() < total {
-        eprintln!(
-            "skipping {} images already in the database",
-            total - records.len()
-        );
-    }
+    let records = new_images(&a, &known)?;
     if !records.is_empty() {
-        let opts = a.dataset.extract("new images")?;
-        let pipeline =
-            Pipeline::open_with(store.facts().pipeline, a.model.as_deref(), &opts.runtime)?;
-        let paths: Vec<PathBuf> = records.iter().map(|r| r.path.clone()).collect();
-        let desc = pipeline.describe_paths(&paths, &opts)?;
+        let desc = describe_new(&a, store.facts().pipeline, &records)?;
         store.add(records.clone(), &desc)?;
     }
     eprintln!(

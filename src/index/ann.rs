@@ -317,7 +317,7 @@ impl Index {
 
     /// All vectors in id order: exact for Flat/IVF-Flat/HNSW, PQ reconstructions otherwise.
     pub fn reconstruct_all(&self) -> Vec<f32> {
-        self.reconstruct_where(self.ntotal, |g| Some(g))
+        self.reconstruct_where(self.ntotal, Some)
     }
 
     /// The vectors of `rows` (ids below `len()`, in that order), reconstructed as

@@ -367,7 +367,10 @@ mod tests {
         let none = u32::MAX;
         let l0 = vec![1, none, none, none, 0, none, none, none];
         let bad = Hnsw::from_parts(2, 8, vec![1, 0], l0.clone(), vec![1, none], 0);
-        let e = bad.err().expect("refused").to_string();
+        let Err(e) = bad else {
+            panic!("a link below its level was accepted")
+        };
+        let e = e.to_string();
         assert!(e.contains("below level 1"), "{e}");
         assert!(Hnsw::from_parts(2, 8, vec![1, 1], l0, vec![1, none, 0, none], 0).is_ok());
     }
