@@ -54,15 +54,6 @@ fn descriptor(q: &Path) -> Vec<f32> {
         .unwrap()
 }
 
-fn ids(v: &serde_json::Value) -> Vec<u64> {
-    v["candidates"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(|c| c["id"].as_u64().unwrap())
-        .collect()
-}
-
 /// Same ids in the same order, except where two scores tie within float rounding.
 fn same_ranking(got: &[(u64, f32)], want: &[(u64, f32)]) -> bool {
     got.len() == want.len()

@@ -9,15 +9,6 @@ use vgloc::index::GeoPrior;
 use vgloc::query::{open_image, Pipeline};
 use vgloc::synth::Utm;
 
-fn ids(v: &serde_json::Value) -> Vec<u64> {
-    v["candidates"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(|c| c["id"].as_u64().unwrap())
-        .collect()
-}
-
 /// The point (lat, lon) of database image `i` and the prior of `radius` around it, placed
 /// as the server places it.
 fn around(i: usize, radius_m: f64) -> ((f64, f64), GeoPrior) {

@@ -17,15 +17,6 @@ fn library_ids(db: &Database, q: &std::path::Path, k: usize, params: &SearchPara
         .collect()
 }
 
-fn ids(v: &serde_json::Value) -> Vec<u64> {
-    v["candidates"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(|c| c["id"].as_u64().unwrap())
-        .collect()
-}
-
 #[test]
 fn nprobe_comes_from_the_config_and_the_request() {
     let f = fixture();

@@ -303,3 +303,13 @@ pub fn random_bytes(n: usize) -> Vec<u8> {
         })
         .collect()
 }
+
+/// The candidate ids of a `/localize` answer, in rank order.
+pub fn ids(v: &Value) -> Vec<u64> {
+    v["candidates"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|c| c["id"].as_u64().unwrap())
+        .collect()
+}

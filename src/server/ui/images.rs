@@ -119,10 +119,19 @@ pub async fn image(
     let svc = st.service()?;
     let (row, recorded) = {
         let db = svc.db();
-        // Rows of an in-RAM database, ids of an engine's collection: both come from the store.
-        let all = db.all_records().map_err(search_error)?;
-        let row = row_of(&id, all.len())?;
-        (row, all[row].1.path.clone())
+        // An in-RAM database's rows directly (no copy of every record per thumbnail); an
+        // engine's collection through the store's record list.
+        match db.as_in_ram() {
+            Some(ram) => {
+                let row = row_of(&id, ram.meta.records.len())?;
+                (row, ram.meta.records[row].path.clone())
+            }
+            None => {
+                let all = db.all_records().map_err(search_error)?;
+                let row = row_of(&id, all.len())?;
+                (row, all[row].1.path.clone())
+            }
+        }
     };
     // A relative recorded path is read from the working directory, else from the
     // database's folder (a database moved together with its images).
