@@ -15,10 +15,10 @@ use vgloc::rng::Rng;
 use vgloc::train::cache::MapCache;
 use vgloc::train::grad::params;
 use vgloc::train::import::head_from_state_dict;
-use vgloc::train::initial_head;
 use vgloc::train::mining::{mine, Described, Mining, MiningOptions, MiningSet};
 use vgloc::train::optim::OptimKind;
 use vgloc::train::run::{train, LoopOptions, SplitMaps, TrainState};
+use vgloc::train::{initial_head, FcInit};
 
 fn rec(east: f64) -> ImageRecord {
     let name = format!("@{east}@0@.jpg");
@@ -217,6 +217,10 @@ fn loop_opts(seed: u64) -> LoopOptions {
 }
 
 fn run_loop(kind: AggregatorKind, fc: Option<usize>, seed: u64) -> TrainState {
+    run_loop_with(kind, fc, loop_opts(seed))
+}
+
+fn run_loop_with(kind: AggregatorKind, fc: Option<usize>, o: LoopOptions) -> TrainState {
     let (tr, val) = (split(24, 1), split(12, 2));
     let set = MiningSet::new(&tr.db_records, &tr.q_records, 10.0, 25.0).unwrap();
     let spec = AggregatorSpec {
@@ -225,8 +229,7 @@ fn run_loop(kind: AggregatorKind, fc: Option<usize>, seed: u64) -> TrainState {
         sample_size: 200,
         ..Default::default()
     };
-    let head = initial_head(&spec, fc, &tr.database).unwrap();
-    let o = loop_opts(seed);
+    let head = initial_head(&spec, fc, FcInit::Identity, &tr.database).unwrap();
     let state = TrainState::new(head, set.len(), &val, &o).unwrap();
     train(&tr, &set, &val, &o, state, &mut |_| Ok(())).unwrap()
 }
@@ -255,6 +258,29 @@ fn loss_decreases_and_a_seed_gives_identical_weights() {
             "{kind:?}: the seed changes nothing"
         );
     }
+}
+
+#[test]
+fn training_never_returns_a_head_that_validates_worse_than_its_start() {
+    // One epoch at a learning rate that makes this head validate worse than its k-means
+    // start (seed 3: R@1 drops, R@5 ties): the start must come back. DVGB starts its best
+    // R@5 at 0, so it would keep the worse epoch.
+    let opts = |epochs: usize| LoopOptions {
+        lr: 5.0,
+        epochs_num: epochs,
+        ..loop_opts(3)
+    };
+    let s = run_loop_with(AggregatorKind::Netvlad, None, opts(1));
+    let epoch = &s.history[0];
+    assert!(
+        (epoch.val_r5, epoch.val_r1) < (s.initial.1, s.initial.0),
+        "the epoch did not validate worse than the start: {epoch:?} vs {:?}",
+        s.initial
+    );
+    assert!(!epoch.best);
+    let start = run_loop_with(AggregatorKind::Netvlad, None, opts(0));
+    assert_eq!(params(&s.best_head), params(&start.head));
+    assert_ne!(params(&s.head), params(&start.head));
 }
 
 // ---------------------------------------------------------------- imported heads

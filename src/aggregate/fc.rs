@@ -39,6 +39,19 @@ impl Linear {
         })
     }
 
+    /// The identity on the first `min(in_dim, out_dim)` values, zero elsewhere: GeM + this FC
+    /// ranks exactly as GeM, so training a head on a frozen backbone starts from what GeM
+    /// already gives instead of from a random projection of it.
+    pub fn identity(in_dim: usize, out_dim: usize) -> Result<Linear> {
+        let mut fc = Linear::init(in_dim, out_dim, 0)?;
+        fc.weight.iter_mut().for_each(|w| *w = 0.0);
+        fc.bias.iter_mut().for_each(|b| *b = 0.0);
+        for i in 0..in_dim.min(out_dim) {
+            fc.weight[i * in_dim + i] = 1.0;
+        }
+        Ok(fc)
+    }
+
     /// Checks that the weights have the stated shape and that the input fits.
     pub fn check(&self, input: usize) -> Result<()> {
         ensure!(
@@ -93,5 +106,11 @@ mod tests {
         assert!(init.weight.iter().all(|w| w.abs() <= 0.25) && init.bias.len() == 4);
         assert_eq!(init, Linear::init(16, 4, 1).unwrap());
         assert!(Linear::init(0, 4, 1).is_err());
+        let id = Linear::identity(3, 4).unwrap();
+        assert_eq!(id.apply(&[1.0, -2.0, 3.0]), vec![1.0, -2.0, 3.0, 0.0]);
+        assert_eq!(
+            Linear::identity(3, 2).unwrap().apply(&[1.0, -2.0, 3.0]),
+            vec![1.0, -2.0]
+        );
     }
 }

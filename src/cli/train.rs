@@ -9,7 +9,7 @@ use crate::model::runtime::{RuntimeOptions, Threads};
 use crate::train::mining::{Mining, MiningOptions};
 use crate::train::optim::OptimKind;
 use crate::train::run::LoopOptions;
-use crate::train::{log_path, state_path, train, TrainJob};
+use crate::train::{log_path, state_path, train, FcInit, TrainJob};
 
 /// `vgloc train` arguments (DVGB's flag names, with dashes).
 #[derive(Debug, Clone, Args)]
@@ -26,6 +26,9 @@ pub struct TrainArgs {
     /// GeM only: append a fully connected layer to D dimensions (+ L2), as --fc_output_dim.
     #[arg(long, value_name = "D")]
     pub fc_dim: Option<usize>,
+    /// How the FC layer starts: the identity (the untrained head ranks as GeM) or random.
+    #[arg(long, value_enum, default_value_t = FcInit::Identity)]
+    pub fc_init: FcInit,
     /// Dataset root with images/{train,val}/{database,queries}.
     #[arg(long)]
     pub dataset: PathBuf,
@@ -107,6 +110,7 @@ pub fn run(a: TrainArgs) -> Result<()> {
         dataset: a.dataset.clone(),
         head,
         fc_dim: a.fc_dim,
+        fc_init: a.fc_init,
         hard_dist: a.train_positives_dist,
         opts: LoopOptions {
             mining: MiningOptions {

@@ -32,6 +32,18 @@ use run::{LoopOptions, SplitMaps, TrainState};
 /// Local features sampled per image for the NetVLAD k-means initialisation (as DVGB).
 const FEATURES_PER_IMAGE: usize = 100;
 
+/// How GeM's FC layer starts.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, clap::ValueEnum)]
+pub enum FcInit {
+    /// The identity (padded with zeros): the untrained head ranks as GeM does. On a frozen
+    /// backbone a random projection throws away what the features hold (city test R@1 11.5
+    /// from a random FC vs 13.5 for GeM; BENCHMARKS.md).
+    #[default]
+    Identity,
+    /// PyTorch's default `nn.Linear` initialisation, as DVGB (which also fine-tunes the backbone).
+    Random,
+}
+
 /// A training run.
 #[derive(Debug, Clone)]
 pub struct TrainJob {
@@ -47,6 +59,8 @@ pub struct TrainJob {
     pub head: AggregatorSpec,
     /// GeM's FC output dimension.
     pub fc_dim: Option<usize>,
+    /// GeM's FC initialisation.
+    pub fc_init: FcInit,
     /// Hard positives radius (10 m).
     pub hard_dist: f64,
     /// The loop.
@@ -138,6 +152,7 @@ fn load_split(
 pub fn initial_head(
     spec: &AggregatorSpec,
     fc_dim: Option<usize>,
+    fc_init: FcInit,
     database: &MapCache,
 ) -> Result<Aggregator> {
     ensure!(!database.is_empty(), "no training database maps");
@@ -165,7 +180,10 @@ pub fn initial_head(
         }
         AggregatorKind::Gem => {
             let fc = fc_dim
-                .map(|d| Linear::init(database.channels(), d, spec.seed))
+                .map(|d| match fc_init {
+                    FcInit::Identity => Linear::identity(database.channels(), d),
+                    FcInit::Random => Linear::init(database.channels(), d, spec.seed),
+                })
                 .transpose()?;
             let Aggregator::Gem { p, l2, .. } = spec.build(&[])? else {
                 unreachable!("a GeM spec builds GeM")
@@ -242,7 +260,7 @@ pub fn train(job: &TrainJob) -> Result<TrainOutcome> {
         );
         state
     } else {
-        let head = initial_head(&job.head, job.fc_dim, &train.database)?;
+        let head = initial_head(&job.head, job.fc_dim, job.fc_init, &train.database)?;
         let _ = std::fs::remove_file(log_path(&job.out));
         TrainState::new(head, set.len(), &val, &job.opts)?
     };

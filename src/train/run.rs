@@ -85,8 +85,13 @@ pub struct TrainState {
     pub head: Aggregator,
     /// Best weights so far (by validation R@5).
     pub best_head: Aggregator,
-    /// Best validation R@5 (%), 0 before the first epoch as in DVGB.
+    /// Best validation R@5 (%) so far; starts at the initial weights' (DVGB starts at 0, so
+    /// its first epoch is kept even when it made the head worse).
     pub best_r5: f64,
+    /// Validation R@1 (%) of the best weights: breaks R@5 ties (a small validation set
+    /// saturates R@5).
+    #[serde(default)]
+    pub best_r1: f64,
     /// Epochs since the best.
     pub not_improved: usize,
     /// Optimiser moments.
@@ -116,7 +121,8 @@ impl TrainState {
             epochs_done: 0,
             best_head: head.clone(),
             head,
-            best_r5: 0.0,
+            best_r5: initial.1,
+            best_r1: initial.0,
             not_improved: 0,
             optimizer: Optimizer::new(opts.optim, opts.lr, n),
             neg_cache: vec![Vec::new(); queries],
@@ -234,9 +240,10 @@ pub fn train(
             bar.finish_and_clear();
         }
         let (val_r1, val_r5) = recalls(&state.head, val, opts.val_positive_dist)?;
-        let best = val_r5 > state.best_r5;
+        let best = val_r5 > state.best_r5 || (val_r5 == state.best_r5 && val_r1 > state.best_r1);
         if best {
             state.best_r5 = val_r5;
+            state.best_r1 = val_r1;
             state.best_head = state.head.clone();
             state.not_improved = 0;
         } else {
