@@ -5,7 +5,7 @@
 
 mod common;
 
-use common::{fails, ok, s, synth, tmp};
+use common::{fails, ok, s, synth, tmp, vg};
 use std::path::Path;
 use vgloc::aggregate::{Aggregator, AggregatorKind, AggregatorSpec, L2Mode};
 use vgloc::dataset::{GeoTag, ImageRecord};
@@ -464,6 +464,40 @@ fn train_resume_index_with_the_head_and_errors() {
     ]);
     let eval = ok(&["eval", "--db", s(&db), "--queries", s(&city)]);
     assert!(eval.contains("R@1"), "{eval}");
+    // A head trained on single images is SeqVLAD's head for sequences (thesis §6.8).
+    let seq = root.join("nv-seq.vgdb");
+    let seq_args = [
+        "--seq-len",
+        "3",
+        "--seq-order-field",
+        "7",
+        "--seq-max-gap",
+        "40",
+    ];
+    let index_seq = [
+        &["index", "--model", s(&model), "--head", s(&head)][..],
+        &["--database", s(&city), "--out", s(&seq)],
+        &seq_args,
+    ]
+    .concat();
+    let (built, _, err) = vg(&index_seq);
+    assert!(built && err.contains("seqvlad sequences"), "{err}");
+    let seq_db = vgloc::sequence::SeqDatabase::load(&seq).unwrap();
+    let trained: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&head).unwrap()).unwrap();
+    let pipeline = serde_json::to_value(&seq_db.db.meta.pipeline).unwrap();
+    assert!(
+        pipeline
+            .to_string()
+            .contains(&trained["aggregator"]["centroids"].as_array().unwrap()[0].to_string()),
+        "the sequence database does not carry the trained centroids"
+    );
+    let eval = ok(&[
+        &["eval", "--db", s(&seq), "--queries", s(&city)][..],
+        &seq_args,
+    ]
+    .concat());
+    assert!(eval.contains("seq2seq") && eval.contains("R@1"), "{eval}");
     // GeM + FC.
     let gem = root.join("gem.head.json");
     let gem_args = [
@@ -568,5 +602,89 @@ fn train_resume_index_with_the_head_and_errors() {
         s(&root.join("z.vgdb")),
     ]);
     assert!(e.contains("32") && e.contains("64 channels"), "{e}");
+    let _ = std::fs::remove_dir_all(&root);
+}
+
+/// A benchmark checkpoint (ResNet-18 conv4 + NetVLAD, written without PyTorch by
+/// tests/fixtures/train/make_dvgb_resnet18.py) runs end to end: `models build --weights`
+/// writes the backbone and the head, `index --head` and `eval` use them as they are.
+#[test]
+fn a_benchmark_resnet18_netvlad_checkpoint_runs_end_to_end() {
+    let root = tmp("dvgb18");
+    let ckpt = root.join("dvgb.pth");
+    let script = fixture("make_dvgb_resnet18.py");
+    match std::process::Command::new("python3")
+        .arg(&script)
+        .arg(&ckpt)
+        .arg("8")
+        .status()
+    {
+        Ok(st) => assert!(st.success(), "{} failed", script.display()),
+        Err(e) => {
+            eprintln!("SKIPPED: python3 is needed to write the checkpoint ({e})");
+            return;
+        }
+    }
+    let models = root.join("models");
+    let out = ok(&[
+        "models",
+        "build",
+        "resnet18-conv4",
+        "--weights",
+        s(&ckpt),
+        "--out",
+        s(&models),
+        "--resize",
+        "64",
+        "96",
+    ]);
+    let (model, head) = (
+        models.join("resnet18-conv4.onnx"),
+        models.join("resnet18-conv4.head.json"),
+    );
+    assert!(out.contains("wrote the checkpoint's head"), "{out}");
+    // The head file holds the checkpoint's own tensors.
+    let sd = load_pth(&ckpt).unwrap();
+    let file: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&head).unwrap()).unwrap();
+    let floats = |v: &serde_json::Value| -> Vec<f32> {
+        v.as_array()
+            .unwrap()
+            .iter()
+            .map(|x| x.as_f64().unwrap() as f32)
+            .collect()
+    };
+    let agg = &file["aggregator"];
+    assert_eq!(
+        (agg["clusters"].as_u64(), agg["channels"].as_u64()),
+        (Some(8), Some(256))
+    );
+    assert_eq!(
+        floats(&agg["centroids"]),
+        sd["model_state_dict.module.aggregation.centroids"].data
+    );
+    assert_eq!(
+        floats(&agg["assignment"]),
+        sd["model_state_dict.module.aggregation.conv.weight"].data
+    );
+    let city = root.join("city");
+    synth(&city, "8", ["64", "96"], "3");
+    let db = root.join("r18-nv.vgdb");
+    let args = [
+        "index",
+        "--model",
+        s(&model),
+        "--head",
+        s(&head),
+        "--database",
+        s(&city),
+        "--out",
+        s(&db),
+    ];
+    ok(&args);
+    let meta = vgloc::index::Database::load(&db).unwrap().meta;
+    assert_eq!(meta.dim, 8 * 256);
+    let eval = ok(&["eval", "--db", s(&db), "--queries", s(&city)]);
+    assert!(eval.contains("R@1"), "{eval}");
     let _ = std::fs::remove_dir_all(&root);
 }

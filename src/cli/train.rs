@@ -9,7 +9,7 @@ use crate::model::runtime::{RuntimeOptions, Threads};
 use crate::train::mining::{Mining, MiningOptions};
 use crate::train::optim::OptimKind;
 use crate::train::run::LoopOptions;
-use crate::train::{log_path, state_path, train, FcInit, TrainJob};
+use crate::train::{default_lr, log_path, state_path, train, FcInit, TrainJob};
 
 /// `vgloc train` arguments (DVGB's flag names, with dashes).
 #[derive(Debug, Clone, Args)]
@@ -65,11 +65,12 @@ pub struct TrainArgs {
     /// Optimiser.
     #[arg(long, value_enum, default_value_t = OptimKind::Adam)]
     pub optim: OptimKind,
-    /// Learning rate of the head. DVGB's 1e-5 fine-tunes backbone and head together; a head
-    /// alone on a frozen backbone needs more (city val R@1 after 3 epochs: +2 at 1e-5, +5 at
-    /// 1e-4, +22 at 1e-3; BENCHMARKS.md).
-    #[arg(long, default_value_t = 1e-3)]
-    pub lr: f32,
+    /// Learning rate of the head [default: the head's, see `train::default_lr`: NetVLAD
+    /// 1e-3, GeM (+FC) 1e-4]. DVGB's 1e-5 fine-tunes backbone and head together; a head
+    /// alone on a frozen backbone needs more, and how much depends on the head (measured on
+    /// the city's val split; BENCHMARKS.md).
+    #[arg(long)]
+    pub lr: Option<f32>,
     /// Most epochs.
     #[arg(long, default_value_t = 1000)]
     pub epochs_num: usize,
@@ -93,6 +94,7 @@ pub struct TrainArgs {
 /// Runs `vgloc train`.
 pub fn run(a: TrainArgs) -> Result<()> {
     let head = a.aggregator.spec()?;
+    let lr = a.lr.unwrap_or_else(|| default_lr(head.kind));
     ensure!(
         a.aggregator.pca.is_none(),
         "--pca is a closed-form step after training: pass it to `vgloc index --head HEAD --pca D`"
@@ -122,7 +124,7 @@ pub fn run(a: TrainArgs) -> Result<()> {
             train_batch_size: a.train_batch_size,
             margin: a.margin,
             optim: a.optim,
-            lr: a.lr,
+            lr,
             epochs_num: a.epochs_num,
             patience: a.patience,
             queries_per_epoch: a.queries_per_epoch,
@@ -140,13 +142,15 @@ pub fn run(a: TrainArgs) -> Result<()> {
     let s = &outcome.state;
     let best = s.history.iter().rfind(|l| l.best);
     outln!(
-        "{}: {} epochs, validation R@1/R@5 {:.1}/{:.1} before, {} best (epoch {}) → {} (log {}, state {})",
+        "{}: {} epochs, validation R@1/R@5 {:.1}/{:.1} before, {} → {} (log {}, state {})",
         s.best_head.name(),
         s.epochs_done,
         s.initial.0,
         s.initial.1,
-        best.map_or("none".into(), |l| format!("{:.1}/{:.1}", l.val_r1, l.val_r5)),
-        best.map_or(0, |l| l.epoch),
+        best.map_or(
+            "no epoch validated better: the initial weights are kept".into(),
+            |l| format!("{:.1}/{:.1} best (epoch {})", l.val_r1, l.val_r5, l.epoch)
+        ),
         a.out.display(),
         log_path(&a.out).display(),
         state_path(&a.out).display()

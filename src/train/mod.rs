@@ -32,6 +32,17 @@ use run::{LoopOptions, SplitMaps, TrainState};
 /// Local features sampled per image for the NetVLAD k-means initialisation (as DVGB).
 const FEATURES_PER_IMAGE: usize = 100;
 
+/// The learning rate a head trains with unless `--lr` says otherwise. Chosen on the synthetic
+/// city's val split (BENCHMARKS.md, "Training"): NetVLAD's val R@1 after 150 Adam steps was
+/// 71.0 at 1e-3 vs 53.5 at 1e-4; GeM + FC's best val R@1/R@5 22.0/49.0 at 1e-4 vs 21.5/41.5 at
+/// 1e-3, where the larger rate overfits the FC layer to the training district.
+pub fn default_lr(kind: AggregatorKind) -> f32 {
+    match kind {
+        AggregatorKind::Netvlad => 1e-3,
+        _ => 1e-4,
+    }
+}
+
 /// How GeM's FC layer starts.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, clap::ValueEnum)]
 pub enum FcInit {
