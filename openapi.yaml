@@ -162,7 +162,7 @@ paths:
             `payload_too_large`: the body is over `limits.max_body_bytes` (declared or
             counted while reading). `image_too_large`: the image header declares more than
             `limits.max_image_pixels` pixels or a side over 16384 pixels (refused before
-            decoding).
+            decoding). `too_many_pixels`: over `limits.max_request_pixels`.
           content:
             application/json:
               schema:
@@ -290,7 +290,8 @@ paths:
             `payload_too_large`: the whole form is over `limits.max_body_bytes`.
             `image_too_large`: a frame's header declares more than
             `limits.max_image_pixels` pixels or a side over 16384 pixels (the message
-            names the frame).
+            names the frame). `too_many_pixels`: the frames' headers declare more than
+            `limits.max_request_pixels` pixels together (refused before any is decoded).
           content:
             application/json:
               schema:
@@ -492,7 +493,7 @@ paths:
               schema:
                 $ref: "#/components/schemas/Error"
         "413":
-          description: "`payload_too_large` (the form) or `image_too_large` (the image's pixel count, or a side over 16384 pixels)."
+          description: "`payload_too_large` (the form), `image_too_large` (the image's pixel count, or a side over 16384 pixels) or `too_many_pixels` (over `limits.max_request_pixels`)."
           content:
             application/json:
               schema:
@@ -727,7 +728,7 @@ paths:
               schema:
                 $ref: "#/components/schemas/Error"
         "413":
-          description: "`image_too_large`: the row's image exceeds `limits.max_image_pixels` (thumbnails only)."
+          description: "`image_too_large`: the row's image exceeds `limits.max_image_pixels`, or `too_many_pixels` (thumbnails only)."
           content:
             application/json:
               schema:
@@ -906,6 +907,7 @@ components:
                 - test_method_unsupported
                 - timeout
                 - too_many_frames
+                - too_many_pixels
                 - unauthorized
                 - unknown_parameter
                 - unsupported_image_format
@@ -1242,6 +1244,8 @@ components:
       required:
         - max_body_bytes
         - max_image_pixels
+        - max_request_pixels
+        - max_inflight_pixels
         - request_timeout_ms
         - max_concurrent
         - queue
@@ -1254,6 +1258,12 @@ components:
           type: integer
         max_image_pixels:
           type: integer
+        max_request_pixels:
+          type: integer
+          description: Most pixels the images of one request may decode to together.
+        max_inflight_pixels:
+          type: integer
+          description: Most decoded pixels held by all requests at once.
         request_timeout_ms:
           type: integer
         max_concurrent:

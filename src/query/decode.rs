@@ -1,7 +1,7 @@
 //! Image decoding with limits: the pixel count is checked from the header before any pixel
 //! is decoded, so a decompression bomb costs nothing.
 
-use image::{ImageReader, Limits, RgbImage};
+use image::{ImageFormat, ImageReader, Limits, RgbImage};
 use std::io::Cursor;
 use std::path::Path;
 use thiserror::Error;
@@ -48,21 +48,18 @@ pub enum DecodeError {
     Corrupt(String),
 }
 
-/// Decodes JPEG/PNG/WebP bytes to RGB, refusing images over `max_pixels` before decoding.
-pub fn decode_image(bytes: &[u8], max_pixels: u64) -> Result<RgbImage, DecodeError> {
+/// The format and size an image's header declares, checked as [`decode_image`] checks
+/// them (format, at most `max_pixels`, sides, a JPEG that is truncated or cannot fill its
+/// size) without decoding a pixel: what a pixel budget is charged before decoding.
+pub fn image_size(bytes: &[u8], max_pixels: u64) -> Result<(ImageFormat, u32, u32), DecodeError> {
     if bytes.is_empty() {
         return Err(DecodeError::Empty);
     }
-    let reader = || {
-        ImageReader::new(Cursor::new(bytes))
-            .with_guessed_format()
-            .map_err(|e| DecodeError::Corrupt(e.to_string()))
-    };
-    let probe = reader()?;
+    let probe = reader(bytes)?;
     let format = probe.format().ok_or(DecodeError::UnknownFormat)?;
     if !matches!(
         format,
-        image::ImageFormat::Jpeg | image::ImageFormat::Png | image::ImageFormat::WebP
+        ImageFormat::Jpeg | ImageFormat::Png | ImageFormat::WebP
     ) {
         return Err(DecodeError::UnknownFormat);
     }
@@ -82,18 +79,38 @@ pub fn decode_image(bytes: &[u8], max_pixels: u64) -> Result<RgbImage, DecodeErr
         });
     }
     check_shape(width, height)?;
-    if format == image::ImageFormat::Jpeg && !jpeg_is_complete(bytes) {
+    if format == ImageFormat::Jpeg && !jpeg_is_complete(bytes) {
         return Err(DecodeError::Corrupt(
             "the JPEG data ends before its end-of-image marker (truncated file or upload?)".into(),
         ));
     }
-    if format == image::ImageFormat::Jpeg {
+    if format == ImageFormat::Jpeg {
         check_jpeg_fills(bytes, width, height)?;
     }
-    let mut r = reader()?;
+    Ok((format, width, height))
+}
+
+fn reader(bytes: &[u8]) -> Result<ImageReader<Cursor<&[u8]>>, DecodeError> {
+    ImageReader::new(Cursor::new(bytes))
+        .with_guessed_format()
+        .map_err(|e| DecodeError::Corrupt(e.to_string()))
+}
+
+/// Codec working memory allowed on top of the decoded pixels.
+const CODEC_SLACK: u64 = 64 << 20;
+
+/// Decodes JPEG/PNG/WebP bytes to RGB, refusing images over `max_pixels` before decoding.
+/// PNG is decoded a row at a time straight to RGB ([`super::decode_png`]): 3 bytes per
+/// pixel whatever its depth; JPEG decodes to RGB directly; WebP may pass through RGBA.
+pub fn decode_image(bytes: &[u8], max_pixels: u64) -> Result<RgbImage, DecodeError> {
+    let (format, width, height) = image_size(bytes, max_pixels)?;
+    if format == ImageFormat::Png {
+        return super::decode_png::decode_png_rgb(bytes, width, height, CODEC_SLACK as usize);
+    }
+    let mut r = reader(bytes)?;
     let mut limits = Limits::default();
-    // RGBA16 is the widest decode buffer: 8 bytes per pixel, plus codec working memory.
-    limits.max_alloc = Some(max_pixels.saturating_mul(8).saturating_add(64 << 20));
+    // RGBA8 is the widest buffer JPEG and WebP decode to, plus codec working memory.
+    limits.max_alloc = Some(max_pixels.saturating_mul(4).saturating_add(CODEC_SLACK));
     r.limits(limits);
     let img = r
         .decode()

@@ -97,10 +97,12 @@ pub async fn add_image(State(st): State<AppState>, req: Request) -> Result<Respo
                 "the multipart form has no part named \"image\"",
             )
         })?;
+        let px = super::budget::charge(&[&image], limits)?;
         let slot = st.backpressure.extraction_slot(&st.metrics).await?;
+        let held = st.pixels.hold(px.largest, &st.metrics).await?;
         let max_pixels = limits.max_image_pixels;
         let svc2 = svc.clone();
-        st.run_blocking((admitted, slot), move || {
+        st.run_blocking((admitted, slot, held), move || {
             svc2.add_image(tag, name, &image, max_pixels)
         })
         .await

@@ -6,6 +6,7 @@ use serde::{Deserialize, Serialize};
 use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
 
+pub use super::limits_config::Limits;
 use crate::model::runtime::{RuntimeChoice, RuntimeOptions, Threads};
 
 /// The configuration file read when none is named and it exists.
@@ -122,29 +123,6 @@ impl Admin {
     }
 }
 
-/// Limits that keep one request, or many, from taking the service down.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(default, deny_unknown_fields)]
-pub struct Limits {
-    /// Largest request body (raw image or whole multipart form), in bytes.
-    pub max_body_bytes: usize,
-    /// Largest image, in pixels (width × height), checked from the header before decoding.
-    pub max_image_pixels: u64,
-    /// Wall-clock budget of one request, upload included, in milliseconds.
-    pub request_timeout_ms: u64,
-    /// Images decoded and described at the same time (0: one per CPU core).
-    pub max_concurrent: usize,
-    /// Requests admitted on top of `max_concurrent` that wait (or upload) for a slot;
-    /// past `max_concurrent + queue` a request gets 429 at once.
-    pub queue: usize,
-    /// Candidates returned when the request has no `k`.
-    pub default_k: usize,
-    /// Largest `k` a request may ask for (larger: 400).
-    pub max_k: usize,
-    /// Most `frame` parts one `POST /localize-seq` may send (more: 400).
-    pub max_seq_frames: usize,
-}
-
 /// Log format on stderr.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
 #[serde(rename_all = "lowercase")]
@@ -182,21 +160,6 @@ impl Default for ServerConfig {
     }
 }
 
-impl Default for Limits {
-    fn default() -> Self {
-        Limits {
-            max_body_bytes: 16 << 20,
-            max_image_pixels: crate::query::DEFAULT_MAX_PIXELS,
-            request_timeout_ms: 30_000,
-            max_concurrent: 0,
-            queue: 32,
-            default_k: 10,
-            max_k: 100,
-            max_seq_frames: 16,
-        }
-    }
-}
-
 impl Default for Logging {
     fn default() -> Self {
         Logging {
@@ -219,7 +182,8 @@ pub struct Overrides {
     pub runtime: Option<RuntimeChoice>,
 }
 
-fn env_value<T: std::str::FromStr>(
+/// Parses variable `name` (when `env` has it) into `slot`; the error names the variable.
+pub(super) fn env_value<T: std::str::FromStr>(
     env: &dyn Fn(&str) -> Option<String>,
     name: &str,
     slot: &mut T,
@@ -266,15 +230,7 @@ impl ServerConfig {
                 .parse()
                 .map_err(|e| anyhow::anyhow!("environment variable VGLOC_RUNTIME={v:?}: {e}"))?;
         }
-        let l = &mut self.limits;
-        env_value(env, "VGLOC_MAX_BODY_BYTES", &mut l.max_body_bytes)?;
-        env_value(env, "VGLOC_MAX_IMAGE_PIXELS", &mut l.max_image_pixels)?;
-        env_value(env, "VGLOC_REQUEST_TIMEOUT_MS", &mut l.request_timeout_ms)?;
-        env_value(env, "VGLOC_MAX_CONCURRENT", &mut l.max_concurrent)?;
-        env_value(env, "VGLOC_QUEUE", &mut l.queue)?;
-        env_value(env, "VGLOC_DEFAULT_K", &mut l.default_k)?;
-        env_value(env, "VGLOC_MAX_K", &mut l.max_k)?;
-        env_value(env, "VGLOC_MAX_SEQ_FRAMES", &mut l.max_seq_frames)?;
+        self.limits.apply_env(env)?;
         let q = &mut self.search;
         env_value(env, "VGLOC_NPROBE", &mut q.nprobe)?;
         env_value(env, "VGLOC_EF_SEARCH", &mut q.ef_search)?;
@@ -375,35 +331,7 @@ impl ServerConfig {
         if self.db.is_none() {
             bail!("no database: set db in the configuration, VGLOC_DB or --db");
         }
-        let l = &self.limits;
-        if l.max_body_bytes == 0 {
-            bail!("limits.max_body_bytes must be at least 1");
-        }
-        if l.max_image_pixels == 0 {
-            bail!("limits.max_image_pixels must be at least 1");
-        }
-        if l.request_timeout_ms == 0 {
-            bail!("limits.request_timeout_ms must be at least 1");
-        }
-        if l.max_k == 0 || l.max_k > 100_000 {
-            bail!(
-                "limits.max_k must be between 1 and 100000 (got {})",
-                l.max_k
-            );
-        }
-        if l.max_seq_frames == 0 || l.max_seq_frames > 1024 {
-            bail!(
-                "limits.max_seq_frames must be between 1 and 1024 (got {})",
-                l.max_seq_frames
-            );
-        }
-        if l.default_k == 0 || l.default_k > l.max_k {
-            bail!(
-                "limits.default_k must be between 1 and limits.max_k = {} (got {})",
-                l.max_k,
-                l.default_k
-            );
-        }
+        self.limits.validate()?;
         self.ui.validate()?;
         let q = &self.search;
         for (key, v, max, max_key) in [
@@ -418,22 +346,6 @@ impl ServerConfig {
             }
         }
         Ok(())
-    }
-}
-
-impl Limits {
-    /// `max_concurrent` with 0 resolved to the number of CPU cores.
-    pub fn concurrency(&self) -> usize {
-        if self.max_concurrent > 0 {
-            self.max_concurrent
-        } else {
-            std::thread::available_parallelism().map_or(1, |n| n.get())
-        }
-    }
-
-    /// The request budget.
-    pub fn timeout(&self) -> std::time::Duration {
-        std::time::Duration::from_millis(self.request_timeout_ms)
     }
 }
 

@@ -195,10 +195,12 @@ pub async fn localize(State(st): State<AppState>, req: Request) -> Result<Respon
     let admitted = st.backpressure.admit(&st.metrics)?;
     let work = async {
         let bytes = read_image(req, kind, limits.max_body_bytes).await?;
+        let px = super::budget::charge(&[&bytes], limits)?;
         let slot = st.backpressure.extraction_slot(&st.metrics).await?;
+        let held = st.pixels.hold(px.largest, &st.metrics).await?;
         let max_pixels = limits.max_image_pixels;
         let svc2 = svc.clone();
-        st.run_blocking((admitted, slot), move || {
+        st.run_blocking((admitted, slot, held), move || {
             let (d, times) = svc2.describe_with(&bytes, max_pixels, tt.method)?;
             let (candidates, match_ms) =
                 svc2.candidates_with(&d, k, &tt, &search, prior.as_ref())?;

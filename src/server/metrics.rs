@@ -47,6 +47,9 @@ pub struct Metrics {
     /// `vgloc_sized_pipeline_compilations`: such backbones compiled since start (grows only;
     /// steady when repeated requests hit the cache).
     pub sized_compiled: IntGauge,
+    /// `vgloc_decoded_pixels_in_flight`: pixels of the images being decoded or held decoded
+    /// now, charged against `limits.max_inflight_pixels`.
+    pub decoded_pixels: IntGauge,
     /// `vgloc_database_images_added`: images added through `POST /v1/images` since start.
     pub db_added: IntGauge,
     /// `vgloc_model_info{model,aggregator,index_type,version,runtime}`: always 1; the labels carry
@@ -110,6 +113,10 @@ impl Metrics {
                 "vgloc_sized_pipeline_compilations",
                 "Backbones compiled for other input sizes since start",
             ),
+            decoded_pixels: gauge(
+                "vgloc_decoded_pixels_in_flight",
+                "Decoded image pixels held by requests now (limits.max_inflight_pixels)",
+            ),
             db_added: gauge(
                 "vgloc_database_images_added",
                 "Images added through POST /v1/images since start",
@@ -136,6 +143,7 @@ impl Metrics {
             &m.sized_pipelines,
             &m.sized_compiled,
             &m.db_added,
+            &m.decoded_pixels,
         ] {
             r.register(Box::new(g.clone())).expect("unique");
         }

@@ -18,10 +18,12 @@
 //! and `/readyz` (and `/localize`) answer 503 until loading finishes.
 
 pub mod admin;
+pub mod budget;
 pub mod config;
 pub mod errors;
 pub mod handlers;
 pub mod limits;
+pub mod limits_config;
 pub mod metrics;
 pub mod near;
 pub mod params;
@@ -61,6 +63,8 @@ pub struct Shared {
     pub metrics: Metrics,
     /// Admission and extraction slots.
     pub backpressure: limits::Backpressure,
+    /// Decoded pixels held by all requests at once.
+    pub pixels: budget::PixelBudget,
     service: OnceLock<Arc<Service>>,
     draining: AtomicBool,
 }
@@ -77,7 +81,9 @@ impl AppState {
     pub fn new(config: ServerConfig) -> Self {
         let backpressure =
             limits::Backpressure::new(config.limits.concurrency(), config.limits.queue);
+        let pixels = budget::PixelBudget::new(config.limits.max_inflight_pixels);
         AppState(Arc::new(Shared {
+            pixels,
             config,
             metrics: Metrics::new(),
             backpressure,

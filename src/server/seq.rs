@@ -4,10 +4,10 @@
 use super::errors::ApiError;
 use super::service::{ms, Service, StageTimes};
 use crate::index::{GeoPrior, SearchParams};
+use crate::query::crops::resize_to;
 use crate::query::decode_image;
 use crate::sequence::{describe_sequence, SeqAggregator, SeqMeta};
 use axum::http::StatusCode;
-use image::RgbImage;
 use serde::Serialize;
 use std::time::Instant;
 
@@ -97,26 +97,28 @@ impl Service {
         Ok(())
     }
 
-    /// Decodes every frame (at most `max_pixels` each; an error names the 1-based frame)
-    /// and describes them as one sequence. CPU-heavy.
+    /// Decodes the frames one at a time (at most `max_pixels` each; an error names the
+    /// 1-based frame), reducing each to the model's input size before the next is decoded
+    /// (so a sequence never holds more than one full-size frame), and describes them as
+    /// one sequence. CPU-heavy.
     pub fn describe_frames(
         &self,
         frames: &[axum::body::Bytes],
         max_pixels: u64,
     ) -> Result<(Vec<f32>, StageTimes), ApiError> {
         let kind = self.seq_meta()?.aggregator;
+        let p = self.pipeline.backbone().preprocess();
         let t = Instant::now();
-        let images = frames
-            .iter()
-            .enumerate()
-            .map(|(i, b)| {
-                decode_image(b, max_pixels).map_err(|e| {
-                    let mut err = ApiError::from(e);
-                    err.message = format!("frame {} of {}: {}", i + 1, frames.len(), err.message);
-                    err
-                })
-            })
-            .collect::<Result<Vec<RgbImage>, ApiError>>()?;
+        let mut images = Vec::with_capacity(frames.len());
+        for (i, b) in frames.iter().enumerate() {
+            let full = decode_image(b, max_pixels).map_err(|e| {
+                let mut err = ApiError::from(e);
+                err.message = format!("frame {} of {}: {}", i + 1, frames.len(), err.message);
+                err
+            })?;
+            // The resize the backbone's preprocessing would do (same filter: same input).
+            images.push(resize_to(&full, p.height, p.width));
+        }
         let decode = ms(t);
         let t = Instant::now();
         let d = describe_sequence(&self.pipeline, kind, &images)

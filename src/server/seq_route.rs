@@ -114,10 +114,13 @@ pub async fn localize_seq(State(st): State<AppState>, req: Request) -> Result<Re
     let work = async {
         let frames = read_frames(req, limits.max_body_bytes, limits.max_seq_frames).await?;
         svc.check_frame_count(frames.len())?;
+        let px = super::budget::charge(&frames, limits)?;
         let slot = st.backpressure.extraction_slot(&st.metrics).await?;
+        // One full-size frame is decoded at a time: the largest one is what is held.
+        let held = st.pixels.hold(px.largest, &st.metrics).await?;
         let max_pixels = limits.max_image_pixels;
         let svc2 = svc.clone();
-        st.run_blocking((admitted, slot), move || {
+        st.run_blocking((admitted, slot, held), move || {
             let (d, times) = svc2.describe_frames(&frames, max_pixels)?;
             let (candidates, match_ms) = svc2.seq_candidates(&d, k, &search, prior.as_ref())?;
             Ok((candidates, times, match_ms))

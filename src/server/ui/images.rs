@@ -142,38 +142,50 @@ pub async fn image(
         }
     }
     let admitted = st.backpressure.admit(&st.metrics)?;
-    let max_pixels = st.config.limits.max_image_pixels;
-    st.run_blocking(admitted, move || {
-        let bytes = tries
-            .iter()
-            .find_map(|p| std::fs::read(p).ok())
-            .ok_or_else(|| {
-                not_found(format!(
-                    "the image file of row {row} ({}) cannot be read on the server",
+    let limits = &st.config.limits;
+    let max_pixels = limits.max_image_pixels;
+    let (media, bytes) = st
+        .run_blocking((), move || {
+            let bytes = tries
+                .iter()
+                .find_map(|p| std::fs::read(p).ok())
+                .ok_or_else(|| {
+                    not_found(format!(
+                        "the image file of row {row} ({}) cannot be read on the server",
+                        recorded.display()
+                    ))
+                })?;
+            let Some(media) = media_type(&bytes) else {
+                return Err(not_found(format!(
+                    "the file of row {row} ({}) is not a JPEG, PNG or WebP image",
                     recorded.display()
-                ))
-            })?;
-        let Some(media) = media_type(&bytes) else {
-            return Err(not_found(format!(
-                "the file of row {row} ({}) is not a JPEG, PNG or WebP image",
-                recorded.display()
-            )));
-        };
-        let (media, body) = match side {
-            None => (media, bytes),
-            Some(s) => ("image/jpeg", thumbnail(&bytes, s, max_pixels)?),
-        };
-        Ok((
-            [
-                (header::CONTENT_TYPE, media),
-                (header::CACHE_CONTROL, "private, max-age=300"),
-                (header::X_CONTENT_TYPE_OPTIONS, "nosniff"),
-            ],
-            body,
-        )
-            .into_response())
-    })
-    .await
+                )));
+            };
+            Ok((media, bytes))
+        })
+        .await?;
+    let (media, body) = match side {
+        None => (media, bytes),
+        Some(s) => {
+            // A thumbnail decodes the file: charged to the pixel budgets like a query.
+            let px = crate::server::budget::charge(&[&bytes], limits)?;
+            let held = st.pixels.hold(px.largest, &st.metrics).await?;
+            let jpeg = st
+                .run_blocking(held, move || thumbnail(&bytes, s, max_pixels))
+                .await?;
+            ("image/jpeg", jpeg)
+        }
+    };
+    drop(admitted);
+    Ok((
+        [
+            (header::CONTENT_TYPE, media),
+            (header::CACHE_CONTROL, "private, max-age=300"),
+            (header::X_CONTENT_TYPE_OPTIONS, "nosniff"),
+        ],
+        body,
+    )
+        .into_response())
 }
 
 #[cfg(test)]
