@@ -23,8 +23,8 @@ paths:
       summary: Localize one photo
       description: |
         The body is one image, either raw (`Content-Type: image/jpeg`, `image/png` or
-        `image/webp`) or as the field `image` of a `multipart/form-data` form (other fields
-        are ignored). The format is detected from the bytes; the declared image type is not
+        `image/webp`) or as the only part, `image`, of a `multipart/form-data` form (another
+        part is 400 `invalid_field`: parameters go in the query string). The format is detected from the bytes; the declared image type is not
         trusted. The image's pixel count is checked from its header before any pixel is
         decoded.
 
@@ -58,8 +58,8 @@ paths:
             `limits.default_k` (10). `k=0`, a non-integer or `k` above `limits.max_k`
             (100 by default) is refused with 400 `invalid_parameter`, whose message gives
             the maximum; `k` is not silently capped. Any query parameter other than `k`,
-            `test_method`, `majority_weight`, `nprobe` and `ef_search` is refused with 400
-            `unknown_parameter`.
+            `test_method`, `majority_weight`, `nprobe`, `ef_search`, `near` and `radius_m`
+            is refused with 400 `unknown_parameter`.
           schema:
             type: integer
             minimum: 1
@@ -93,40 +93,50 @@ paths:
           required: false
           description: |
             Distance decrease per vote of `majority_voting` (`vgloc eval
-            --majority-weight`), a finite number ≥ 0. Only with
-            `test_method=majority_voting` (400 `invalid_parameter` otherwise).
+            --majority-weight`), a number from 0 to 1000 (otherwise 400
+            `invalid_parameter`; past the distances of unit descriptors, every weight ranks
+            alike).
+            The other test methods check it and ignore it, as indexes without inverted
+            lists ignore `nprobe`.
           schema:
             type: number
             minimum: 0
+            maximum: 1000
             default: 0.01
         - $ref: "#/components/parameters/nprobe"
         - $ref: "#/components/parameters/ef_search"
-        - $ref: "#/components/parameters/near"
-        - $ref: "#/components/parameters/radius_m"
+        - $ref: "#/components/parameters/geo_prior"
       requestBody:
         required: true
         content:
           image/jpeg:
             schema:
               type: string
+              format: binary
               contentMediaType: image/jpeg
           image/png:
             schema:
               type: string
+              format: binary
               contentMediaType: image/png
           image/webp:
             schema:
               type: string
+              format: binary
               contentMediaType: image/webp
           multipart/form-data:
             schema:
               type: object
+              additionalProperties: false
               required: [image]
               properties:
                 image:
                   type: string
-                  contentMediaType: application/octet-stream
+                  format: binary
                   description: The photo (JPEG, PNG or WebP).
+            encoding:
+              image:
+                contentType: image/jpeg, image/png, image/webp
       responses:
         "200":
           description: Ranked candidates.
@@ -137,11 +147,12 @@ paths:
         "400":
           description: |
             `invalid_parameter` (k out of range or not an integer, k given twice, an
-            unknown `test_method`, `majority_weight` negative or without
-            `majority_voting`), `unknown_parameter`, `aspect_ratio_too_large` (a
+            unknown `test_method`, `majority_weight` negative or not a number, `near`
+            not `LAT,LON` or without `radius_m`), `unknown_parameter`, `aspect_ratio_too_large` (a
             `test_method` other than `hard_resize` would scale the image, shorter side to
             the database's, past 16 times the database's input pixels), `empty_body` (no image bytes), `bad_multipart` (not a valid
             form, or no boundary), `missing_image` (a form without an `image` field),
+            `invalid_field` (a form part other than `image`, or two `image` parts),
             `bad_request` (e.g. a Content-Length that is not a number), `body_read_error`
             (the upload broke off).
           content:
@@ -153,6 +164,7 @@ paths:
             `needs_sequence`: the loaded database is a `cat` sequence database of F > 1
             frames; send F frames to `POST /localize-seq`. `test_method_unsupported`: a
             `test_method` other than `hard_resize` on a sequence database.
+            `near_unplaceable`: a `near` prior on a database whose geotags carry no UTM zone.
           content:
             application/json:
               schema:
@@ -212,7 +224,7 @@ paths:
         `not_a_sequence_database`.
 
         The body is a `multipart/form-data` form with one part named `frame` per frame, in
-        frame order (other parts are ignored); 1 to `limits.max_seq_frames` (16 by
+        frame order, and no other part (400 `invalid_field`); 1 to `limits.max_seq_frames` (16 by
         default) frames. How many frames a query may have depends on the database's
         sequence aggregator (`GET /v1/info` → `sequence`): `seqvlad` and `mean` take any
         number (the descriptor has a fixed size), `cat` exactly the database's sequence
@@ -243,22 +255,27 @@ paths:
             default: 10
         - $ref: "#/components/parameters/nprobe"
         - $ref: "#/components/parameters/ef_search"
-        - $ref: "#/components/parameters/near"
-        - $ref: "#/components/parameters/radius_m"
+        - $ref: "#/components/parameters/geo_prior"
       requestBody:
         required: true
         content:
           multipart/form-data:
             schema:
               type: object
+              additionalProperties: false
               required: [frame]
               properties:
                 frame:
                   type: array
                   description: The frames (JPEG, PNG or WebP), one part each, in frame order.
+                  minItems: 1
+                  maxItems: 16
                   items:
                     type: string
-                    contentMediaType: application/octet-stream
+                    format: binary
+            encoding:
+              frame:
+                contentType: image/jpeg, image/png, image/webp
       responses:
         "200":
           description: Ranked database sequences.
@@ -272,7 +289,8 @@ paths:
             (not a valid form, or no boundary), `missing_frames` (no part named `frame`),
             `too_many_frames` (more than `limits.max_seq_frames`), `wrong_frame_count` (a
             `cat` database needs exactly F frames), `empty_body` (a frame part without
-            bytes; the message names the frame), `bad_request`, `body_read_error`.
+            bytes; the message names the frame), `invalid_field` (a part other than
+            `frame`), `bad_request`, `body_read_error`.
           content:
             application/json:
               schema:
@@ -281,6 +299,7 @@ paths:
           description: |
             `not_a_sequence_database`: the loaded database has no `.seq.json` sidecar; use
             `POST /localize`, or start the server on a sequence database.
+            `near_unplaceable`: a `near` prior on a database whose geotags carry no UTM zone.
           content:
             application/json:
               schema:
@@ -420,9 +439,13 @@ paths:
         text fields below. The position is `utm_east` and `utm_north` (both, finite); or,
         when neither is given, the `@utm_east@utm_north@zone@band@lat@lon@...` file-name
         convention of the datasets, read from `name` or else from the file name of the
-        `image` part. The image is recorded as `uploaded/NAME` (default `uploaded/ROW.EXT`).
-        Its UTM zone must be the database's (400 `zone_mismatch`); a database whose names
-        carry a zone needs `utm_zone`.
+        `image` part (the schema lists the fields, and so requires them: a request that
+        gives the position by name only is accepted but outside the schema, whose JSON
+        Schema cannot spell the convention's grammar). `utm_zone`, `lat` and `lon` need
+        `utm_east` and `utm_north`, and `lat` and `lon` come together. The image is
+        recorded as `uploaded/NAME` (default `uploaded/ROW.EXT`). Its UTM zone must be the
+        database's (409 `zone_mismatch`: a conflict with the database, which the request
+        alone cannot show); a database whose names carry a zone needs `utm_zone`.
 
         Order of checks: token (403/401), readiness (503), sequence database (409), query
         parameters (none allowed, 400), Content-Type (415), declared Content-Length (413),
@@ -437,11 +460,12 @@ paths:
           multipart/form-data:
             schema:
               type: object
-              required: [image]
+              additionalProperties: false
+              required: [image, utm_east, utm_north]
               properties:
                 image:
                   type: string
-                  contentMediaType: application/octet-stream
+                  format: binary
                   description: The photo (JPEG, PNG or WebP).
                 utm_east:
                   type: number
@@ -451,18 +475,30 @@ paths:
                   description: UTM northing in metres.
                 utm_zone:
                   type: string
-                  description: UTM zone such as `33T` or `33`.
+                  pattern: "^(0?[1-9]|[1-5][0-9]|60)[C-HJ-NP-Xc-hj-np-x]?$"
+                  description: UTM zone such as `33T` or `33` (number 1 to 60, optional latitude band C to X without I and O).
                 lat:
                   type: number
+                  minimum: -90
+                  maximum: 90
                   description: WGS84 latitude (with lon).
                 lon:
                   type: number
+                  minimum: -180
+                  maximum: 180
                   description: WGS84 longitude (with lat).
                 name:
                   type: string
+                  pattern: "^(?=[\\s\\S]*[^\\s.])(?![\\s\\S]*\\.\\.)[^/\\\\\\u0000-\\u001f\\u007f-\\u009f]{1,200}$"
                   description: |
-                    File name to record (under `uploaded/`): no path separator, no `..`, no
-                    control character, at most 200 bytes.
+                    File name to record (under `uploaded/`): 1 to 200 characters, not only
+                    spaces and dots, no path separator, no `..`, no control character.
+              dependentRequired:
+                lat: [lon]
+                lon: [lat]
+            encoding:
+              image:
+                contentType: image/jpeg, image/png, image/webp
       responses:
         "201":
           description: The image was added.
@@ -470,11 +506,19 @@ paths:
             application/json:
               schema:
                 $ref: "#/components/schemas/Added"
+          links:
+            FindTheAddedImage:
+              operationId: localize
+              description: |
+                The same image sent to `POST /localize` finds the added row: its `id` is a
+                candidate (with `hard_resize` and no prior, the top one, score 1 for inner
+                product, unless identical images tie).
+              requestBody: "$request.body#/image"
         "400":
           description: |
             `invalid_field` (no position, only one of utm_east/utm_north, a number that is
             not finite, a bad zone or lat/lon, a bad name, an unknown or repeated field),
-            `zone_mismatch` (the UTM zone differs from the database's), `missing_image`,
+            `missing_image`,
             `bad_multipart`, `empty_body` (an empty image part), `unknown_parameter`,
             `bad_request`, `body_read_error`. The database is unchanged.
           content:
@@ -486,7 +530,9 @@ paths:
         "403":
           $ref: "#/components/responses/AdminDisabled"
         "409":
-          description: "`sequence_database`: adding to a sequence database is not supported."
+          description: |
+            `sequence_database`: adding to a sequence database is not supported.
+            `zone_mismatch`: the UTM zone (or its absence) differs from the database's.
           content:
             application/json:
               schema:
@@ -721,7 +767,8 @@ paths:
         "404":
           description: |
             `image_not_found`: `id` is not a row of the loaded database, or the row's file
-            cannot be read or is not a JPEG, PNG or WebP image.
+            cannot be read or is not a JPEG, PNG or WebP image (so rows added with
+            `POST /v1/images`, whose bytes the server does not keep, answer 404).
           content:
             application/json:
               schema:
@@ -781,29 +828,40 @@ components:
         minimum: 1
         maximum: 4096
         default: 64
-    near:
-      name: near
+    geo_prior:
+      name: geo_prior
       in: query
       required: false
+      style: form
+      explode: true
       description: |
-        Geographic prior `LAT,LON` (WGS84 degrees; the comma may be sent as `%2C`), with
-        `radius_m`: only database images within `radius_m` metres of the point are ranked.
-        The point is placed in the database's UTM zone (400 `near_unplaceable` when its
-        geotags carry none). In RAM every image inside the circle is ranked by the score
-        the index stores for it (Flat: exactly the full ranking cut to the circle); in
-        Milvus the square around the circle is a scalar filter and the circle is cut from
-        it, with the search limit grown until `k` images inside are found.
+        The geographic prior, sent as two query parameters, `near=LAT,LON&radius_m=R` (an
+        object parameter in OpenAPI's exploded `form` style: its properties are the
+        parameters; there is no `geo_prior` key). Both or neither: one without the other is
+        400 `invalid_parameter`. Only database images within `radius_m` metres of the point
+        are ranked. The point is placed in the database's UTM zone (409
+        `near_unplaceable` when its geotags carry none). In RAM every image inside the
+        circle is ranked by the score the index stores for it (Flat: exactly the full
+        ranking cut to the circle); in Milvus the square around the circle is a scalar
+        filter and the circle is cut from it, with the search limit grown until `k` images
+        inside are found.
       schema:
-        type: string
-        example: "37.7749,-122.4194"
-    radius_m:
-      name: radius_m
-      in: query
-      required: false
-      description: Radius of the `near` prior in metres (> 0); only together with `near`.
-      schema:
-        type: number
-        exclusiveMinimum: 0
+        type: object
+        additionalProperties: false
+        required: [near, radius_m]
+        properties:
+          near:
+            type: string
+            description: |
+              `LAT,LON` in WGS84 degrees, decimal notation (latitude within ±90, longitude
+              within ±180; the comma may be sent as `%2C`); anything else is 400
+              `invalid_parameter`.
+            pattern: "^-?(90(\\.0+)?|[0-8]?[0-9](\\.[0-9]+)?),-?(180(\\.0+)?|(1[0-7][0-9]|[0-9]?[0-9])(\\.[0-9]+)?)$"
+            example: "41.8932,12.4764"
+          radius_m:
+            type: number
+            exclusiveMinimum: 0
+            description: Radius in metres (> 0).
   securitySchemes:
     bearerAuth:
       type: http

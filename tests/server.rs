@@ -30,7 +30,7 @@ fn a_database_image_comes_back_at_rank_1() {
         assert_eq!(top["utm_zone"], tag.zone.unwrap().to_string());
     }
     // The same through a multipart form.
-    let (ct, body) = multipart(&[("note", b"hello"), ("image", &read(&f.db_images[3]))]);
+    let (ct, body) = multipart(&[("image", &read(&f.db_images[3]))]);
     let v = localize_ok(addr, "?k=2", &ct, &body);
     assert_eq!(v["candidates"][0]["id"], 3);
     assert_eq!(v["candidates"].as_array().unwrap().len(), 2);

@@ -188,7 +188,7 @@ fn bad_uploads_are_refused_and_change_nothing() {
                 Part::Text("utm_zone", "1"),
                 Part::File("image", "a.jpg", &jpeg),
             ],
-            400,
+            409,
             "zone_mismatch",
             "zone",
         ),
@@ -296,4 +296,26 @@ fn a_sequence_database_refuses_adds_snapshots_and_crop_methods() {
     let v = localize_ok(addr, "?test_method=hard_resize&k=2", "image/jpeg", &jpeg);
     assert_eq!(v["test_method"], "hard_resize");
     assert_eq!(images(addr), n);
+}
+
+/// `name` is limited to 200 characters, as the schema's pattern counts them (it was 200
+/// bytes, so 150 two-byte letters were refused although the schema allowed them).
+#[test]
+fn names_are_limited_in_characters() {
+    let jpeg = read(&fixture().queries[0]);
+    let addr = admin_server(&db_copy("name-length", None));
+    let zone = zone();
+    for (letters, status) in [(150, 201), (200, 201), (201, 400)] {
+        let name = "é".repeat(letters);
+        let mut parts = position("1000", "2000", &zone);
+        parts.push(Part::Text("name", &name));
+        parts.push(Part::File("image", "q.jpg", &jpeg));
+        let r = add(addr, &parts);
+        assert_eq!(r.status, status, "{letters} letters: {}", r.text());
+        if status == 201 {
+            assert_eq!(r.json()["path"], format!("uploaded/{name}"));
+        } else {
+            assert!(r.text().contains("200 characters"), "{}", r.text());
+        }
+    }
 }

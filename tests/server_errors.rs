@@ -43,6 +43,9 @@ fn bad_input_gets_the_documented_error_and_the_server_keeps_answering() {
     let addr = main_server();
     let jpeg = read(&f.db_images[0]);
     let (mp_ct, mp_no_image) = multipart(&[("photo", &jpeg)]);
+    // A parameter sent as a form field is refused, not dropped (it was ignored before).
+    let (mp_k_ct, mp_k) = multipart(&[("k", b"3"), ("image", &jpeg)]);
+    let (mp_two_ct, mp_two) = multipart(&[("image", &jpeg), ("image", &jpeg)]);
     let cases: Vec<BadCase> = vec![
         (
             "empty body",
@@ -131,6 +134,22 @@ fn bad_input_gets_the_documented_error_and_the_server_keeps_answering() {
             mp_no_image,
             400,
             "missing_image",
+        ),
+        (
+            "multipart with another part",
+            "",
+            Some(&mp_k_ct),
+            mp_k,
+            400,
+            "invalid_field",
+        ),
+        (
+            "multipart with two images",
+            "",
+            Some(&mp_two_ct),
+            mp_two,
+            400,
+            "invalid_field",
         ),
         (
             "multipart without boundary",

@@ -85,6 +85,12 @@ fn bad_priors_are_refused_with_the_reason() {
         ("near=45.1&radius_m=20", "LAT,LON"),
         ("near=45.1,9.2&radius_m=0", "positive"),
         ("near=45.1,9.2&radius_m=5&near=1,2", "more than once"),
+        // Decimal degrees only, as the schema's pattern says (these were accepted before).
+        ("near=4.5e1,9.2&radius_m=20", "decimal"),
+        ("near=%2B45.1,9.2&radius_m=20", "decimal"),
+        ("near=inf,9.2&radius_m=20", "decimal"),
+        ("near=45.1,%209.2&radius_m=20", "decimal"),
+        ("near=45.1%252C9.2&radius_m=20", "decimal"),
     ] {
         let r = post(
             addr,
@@ -137,5 +143,39 @@ fn localize_seq_near_keeps_only_sequences_inside_the_radius() {
     assert_eq!(
         plain["candidates"][0]["id"], 0,
         "without the prior sequence 0 wins"
+    );
+}
+
+/// A prior on a database whose names carry no UTM zone cannot be placed: 409 (the request
+/// is valid; this database cannot take it), as the other "not on this database" answers.
+/// It was a 400, which schemathesis rightly counted as a valid request refused.
+#[test]
+fn a_prior_on_a_zone_less_database_is_a_conflict() {
+    let f = fixture();
+    let mut db = f.db.clone();
+    for r in &mut db.meta.records {
+        r.tag.zone = None;
+    }
+    let dir = f.dir.join("zone-less");
+    std::fs::create_dir_all(&dir).unwrap();
+    let path = dir.join("city.vgdb");
+    db.save(&path).unwrap();
+    let addr = start(test_config_for(&path));
+    let r = post(
+        addr,
+        "/localize?near=45.1,9.2&radius_m=50",
+        Some("image/jpeg"),
+        &read(&f.queries[0]),
+    );
+    assert_eq!(
+        (r.status, r.code().as_str()),
+        (409, "near_unplaceable"),
+        "{}",
+        r.text()
+    );
+    conforms("post", Some("/localize"), &r);
+    assert_eq!(
+        post(addr, "/localize", Some("image/jpeg"), &read(&f.queries[0])).status,
+        200
     );
 }

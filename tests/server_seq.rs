@@ -118,6 +118,8 @@ fn bad_sequences_get_the_documented_error_and_the_server_keeps_answering() {
     let mut garbage = good.clone();
     garbage[2] = random_bytes(500);
     let (ct_none, no_frames) = multipart(&[("image", &jpeg)]);
+    // Another part beside the frames is refused (it was ignored before).
+    let (ct_extra, extra) = multipart(&[("frame", &jpeg), ("k", b"3")]);
     let (ct_many, many) = frames_form(&vec![jpeg.clone(); SEQ_MAX_FRAMES + 2]);
     let (ct_two, two) = frames_form(&good[..2]);
     let (ct_bad, bad) = frames_form(&corrupt);
@@ -131,6 +133,15 @@ fn bad_sequences_get_the_documented_error_and_the_server_keeps_answering() {
             400,
             "missing_frames",
             vec!["\"frame\""],
+        ),
+        (
+            "a part other than frame",
+            "",
+            Some(&ct_extra),
+            extra,
+            400,
+            "invalid_field",
+            vec!["\"k\"", "query string"],
         ),
         (
             "too many frames",

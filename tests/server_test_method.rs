@@ -67,10 +67,12 @@ fn bad_test_method_parameters_are_400() {
             "invalid_parameter",
             TestMethod::ALL.map(TestMethod::name).to_vec(),
         ),
+        ("?majority_weight=abc", "invalid_parameter", vec!["≥ 0"]),
+        // The maximum openapi.yaml declares (accepted before, up to f32's range).
         (
-            "?majority_weight=0.2",
+            "?test_method=majority_voting&majority_weight=1000.5",
             "invalid_parameter",
-            vec!["majority_voting"],
+            vec!["≤ 1000"],
         ),
         (
             "?test_method=majority_voting&majority_weight=-1",
@@ -101,6 +103,33 @@ fn bad_test_method_parameters_are_400() {
             assert!(msg.contains(n), "{q}: {msg}");
         }
     }
+}
+
+/// Every parameter at its documented default is a valid request (schemathesis' first
+/// example): `majority_weight` beside another method is checked and has no effect, as
+/// `nprobe` has none on a Flat index. It was a 400 before.
+#[test]
+fn every_parameter_at_its_default_answers_as_no_parameter_does() {
+    let f = fixture();
+    let addr = main_server();
+    let body = read(&f.queries[0]);
+    let plain = localize_ok(addr, "", "image/jpeg", &body);
+    let defaults = localize_ok(
+        addr,
+        "?k=10&test_method=hard_resize&majority_weight=0.01&nprobe=16&ef_search=64",
+        "image/jpeg",
+        &body,
+    );
+    assert_eq!(ids(&defaults), ids(&plain));
+    assert_eq!(defaults["test_method"], "hard_resize");
+    let other = localize_ok(
+        addr,
+        "?test_method=five_crops&majority_weight=3",
+        "image/jpeg",
+        &body,
+    );
+    let five = localize_ok(addr, "?test_method=five_crops", "image/jpeg", &body);
+    assert_eq!(ids(&other), ids(&five));
 }
 
 /// The ranking and scores of the server equal those of `vgloc eval`'s library call

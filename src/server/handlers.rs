@@ -4,7 +4,7 @@
 
 use super::config::{Limits, Search};
 use super::errors::ApiError;
-use super::params::{parse_localize, Route};
+use super::params::{parse_localize, shown, Route};
 use super::service::{Candidate, Info, Service, StageTimes};
 use super::AppState;
 use axum::body::Bytes;
@@ -138,8 +138,10 @@ pub async fn multipart_of(
     })
 }
 
-/// The image bytes of a request whose body is `kind`: the body itself, or the first field
-/// named `image` of a multipart form. The body is read up to `max_body_bytes` (413 past it).
+/// The image bytes of a request whose body is `kind`: the body itself, or the part named
+/// `image` of a multipart form, its only part (another part is 400 `invalid_field`, so that
+/// a parameter sent as a form field, `-F k=3`, is not silently dropped). The body is read
+/// up to `max_body_bytes` (413 past it).
 pub async fn read_image(req: Request, kind: BodyKind, max_body: usize) -> Result<Bytes, ApiError> {
     let (parts, body) = req.into_parts();
     let bytes = super::limits::read_limited(body, max_body).await?;
@@ -148,22 +150,55 @@ pub async fn read_image(req: Request, kind: BodyKind, max_body: usize) -> Result
     }
     let bad = bad_multipart;
     let mut form = multipart_of(parts, bytes).await?;
+    let (mut image, mut other) = (None, None);
     while let Some(field) = form
         .next_field()
         .await
         .map_err(|e| bad(format!("malformed multipart body: {}", e.body_text())))?
     {
-        if field.name() == Some("image") {
-            return field
-                .bytes()
-                .await
-                .map_err(|e| bad(format!("reading field \"image\": {}", e.body_text())));
+        match field.name() {
+            Some("image") if image.is_some() => {
+                return Err(invalid_field(
+                    "the form has more than one part named \"image\"; send one image",
+                ))
+            }
+            Some("image") => {
+                let data = field
+                    .bytes()
+                    .await
+                    .map_err(|e| bad(format!("reading field \"image\": {}", e.body_text())))?;
+                image = Some(data);
+            }
+            name => other = other.or_else(|| Some(shown(name.unwrap_or("")))),
         }
     }
-    Err(ApiError::new(
-        StatusCode::BAD_REQUEST,
-        "missing_image",
-        "the multipart form has no field named \"image\"",
+    match (image, other) {
+        (None, other) => Err(ApiError::new(
+            StatusCode::BAD_REQUEST,
+            "missing_image",
+            match other {
+                Some(name) => {
+                    format!("the multipart form has no field named \"image\" (it has {name:?})")
+                }
+                None => "the multipart form has no field named \"image\"".to_string(),
+            },
+        )),
+        (Some(_), Some(name)) => Err(unknown_part(&name, "image")),
+        (Some(image), None) => Ok(image),
+    }
+}
+
+/// A 400 `invalid_field`.
+pub fn invalid_field(message: impl Into<String>) -> ApiError {
+    ApiError::new(StatusCode::BAD_REQUEST, "invalid_field", message)
+}
+
+/// 400 `invalid_field` for a form part other than `expected`; query parameters such as `k`
+/// belong in the query string.
+pub fn unknown_part(name: &str, expected: &str) -> ApiError {
+    invalid_field(format!(
+        "unknown form part {name:?}: the form takes only parts named \"{expected}\" \
+         (parameters such as k go in the query string)"
     ))
 }
 

@@ -21,6 +21,10 @@ pub struct LocalizeParams {
     pub near: Option<Near>,
 }
 
+/// Largest `majority_weight`: a vote then outweighs any distance of unit descriptors (at
+/// most 4), so larger weights rank alike; beyond f32's range they would be infinite.
+pub const MAX_MAJORITY_WEIGHT: f64 = 1000.0;
+
 /// Which route's parameters are parsed: `/localize-seq` takes no test method.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Route {
@@ -95,8 +99,8 @@ fn k_value(value: &str, limits: &Limits) -> Result<usize, ApiError> {
 
 /// `k`, `nprobe` and `ef_search` (defaults from `[search]`, at most its maxima) and, for
 /// [`Route::Image`], `test_method` (default `hard_resize`; the names of `vgloc eval
-/// --test-method`) and `majority_weight` (≥ 0, only with `majority_voting`; default that of
-/// `vgloc eval`).
+/// --test-method`) and `majority_weight` (≥ 0, used by `majority_voting` only; default that
+/// of `vgloc eval`).
 pub fn parse_localize(
     query: Option<&str>,
     limits: &Limits,
@@ -147,16 +151,16 @@ pub fn parse_localize(
             "majority_weight" if route == Route::Image => {
                 once(&weight, key)?;
                 let w = value
-                    .parse::<f32>()
+                    .parse::<f64>()
                     .ok()
-                    .filter(|w| w.is_finite() && *w >= 0.0)
+                    .filter(|w| (0.0..=MAX_MAJORITY_WEIGHT).contains(w))
                     .ok_or_else(|| {
                         ApiError::bad_param(format!(
-                            "majority_weight must be a finite number ≥ 0; got {:?}",
+                            "majority_weight must be a number ≥ 0 and ≤ {MAX_MAJORITY_WEIGHT}; got {:?}",
                             shown(value)
                         ))
                     })?;
-                weight = Some(w);
+                weight = Some(w as f32);
             }
             _ => return Err(unknown(
                 key,
@@ -170,13 +174,11 @@ pub fn parse_localize(
             )),
         }
     }
+    // A majority_weight beside another method is checked but has no effect, as nprobe has
+    // none on an index without inverted lists: every parameter at its documented default
+    // (majority_weight=0.01 with test_method=hard_resize) must be a valid request.
     let defaults = TestTimeOptions::default();
     let method = method.unwrap_or(defaults.method);
-    if weight.is_some() && method != TestMethod::MajorityVoting {
-        return Err(ApiError::bad_param(format!(
-            "majority_weight applies only to test_method=majority_voting (test_method is {method})"
-        )));
-    }
     Ok(LocalizeParams {
         k: k.unwrap_or(limits.default_k),
         test: TestTimeOptions {
@@ -203,6 +205,8 @@ mod tests {
         assert_eq!(p("%6B=2&test_method=five%5Fcrops").unwrap().k, 2);
         let m = p("test_method=majority_voting&majority_weight=%2B0.5").unwrap();
         assert_eq!(m.test.majority_weight, 0.5);
+        let near = p("near=45.5%2C9&radius_m=10").unwrap().near.unwrap();
+        assert_eq!((near.lat, near.lon, near.radius_m), (45.5, 9.0, 10.0));
         assert_eq!(p("k=1%").unwrap_err().code, "invalid_parameter");
     }
 
@@ -224,6 +228,9 @@ mod tests {
             Route::Image,
         );
         assert_eq!(p.unwrap().test.majority_weight, 0.5);
+        // Beside another method the weight is checked, and has no effect.
+        let p = parse_localize(Some("majority_weight=0.25"), &l, &q, Route::Image).unwrap();
+        assert_eq!(p.test.method, TestMethod::HardResize);
         for (q, code, needle) in [
             (
                 "test_method=ten_crops",
@@ -235,7 +242,7 @@ mod tests {
                 "invalid_parameter",
                 "more than once",
             ),
-            ("majority_weight=0.1", "invalid_parameter", "only to"),
+            ("majority_weight=-0.1", "invalid_parameter", "≥ 0"),
             (
                 "test_method=majority_voting&majority_weight=-1",
                 "invalid_parameter",

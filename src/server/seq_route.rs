@@ -3,7 +3,7 @@
 
 use super::errors::ApiError;
 use super::handlers::{bad_multipart, body_kind, multipart_of, BodyKind, Estimate, Timings};
-use super::params::{parse_localize, Route};
+use super::params::{parse_localize, shown, Route};
 use super::service::SeqCandidate;
 use super::AppState;
 use axum::body::Bytes;
@@ -25,8 +25,8 @@ pub struct LocalizeSeqResponse {
     pub timings_ms: Timings,
 }
 
-/// The `frame` parts of a `multipart/form-data` request, in order (other parts are
-/// ignored). The body is read up to `max_body` (413 past it); no frame is 400
+/// The `frame` parts of a `multipart/form-data` request, in order (another part is 400
+/// `invalid_field`, as for `POST /localize`). The body is read up to `max_body` (413 past it); no frame is 400
 /// `missing_frames`, more than `max_frames` 400 `too_many_frames` (giving the count).
 pub async fn read_frames(
     req: Request,
@@ -39,12 +39,14 @@ pub async fn read_frames(
     let mut form = multipart_of(parts, bytes).await?;
     let mut frames = Vec::new();
     let mut count = 0usize;
+    let mut other = None;
     while let Some(field) = form
         .next_field()
         .await
         .map_err(|e| bad(format!("malformed multipart body: {}", e.body_text())))?
     {
         if field.name() != Some("frame") {
+            other = other.or_else(|| Some(shown(field.name().unwrap_or(""))));
             continue;
         }
         count += 1;
@@ -60,13 +62,17 @@ pub async fn read_frames(
         }
     }
     if count == 0 {
+        let has = other.map_or(String::new(), |name| format!(" (it has {name:?})"));
         return Err(ApiError::new(
             StatusCode::BAD_REQUEST,
             "missing_frames",
             format!(
-                "the multipart form has no part named \"frame\"; send 1 to {max_frames} frames in order"
+                "the multipart form has no part named \"frame\"{has}; send 1 to {max_frames} frames in order"
             ),
         ));
+    }
+    if let Some(name) = other {
+        return Err(super::handlers::unknown_part(&name, "frame"));
     }
     if count > max_frames {
         return Err(ApiError::new(

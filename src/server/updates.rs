@@ -46,7 +46,7 @@ impl Service {
     /// Describes `bytes` (at most `max_pixels`, hard-resized as the database images were)
     /// and adds it to the database with geotag `tag`, recorded as `uploaded/NAME` (default
     /// name: `ROW.EXT`). CPU-heavy; the write lock is held only for the insertion. 409 on a
-    /// sequence database, 400 `zone_mismatch` when the UTM zone differs from the database's.
+    /// sequence database, 409 `zone_mismatch` when the UTM zone differs from the database's.
     pub fn add_image(
         &self,
         tag: GeoTag,
@@ -73,7 +73,9 @@ impl Service {
             tag,
         };
         db.check_zone(&record)
-            .map_err(|e| ApiError::new(StatusCode::BAD_REQUEST, "zone_mismatch", e.to_string()))?;
+            // 409: the request is well formed but conflicts with the database's state (its
+            // zone), which no schema of the request can know.
+            .map_err(|e| ApiError::new(StatusCode::CONFLICT, "zone_mismatch", e.to_string()))?;
         let added = Added {
             id: 0,
             path: record.path.display().to_string(),

@@ -12,7 +12,7 @@ use std::collections::BTreeMap;
 /// Text fields `POST /v1/images` reads (besides the `image` part).
 pub const ADD_FIELDS: [&str; 6] = ["utm_east", "utm_north", "utm_zone", "lat", "lon", "name"];
 
-/// Longest accepted `name`, in bytes.
+/// Longest accepted `name`, in characters (as JSON Schema's `maxLength` counts).
 const MAX_NAME: usize = 200;
 
 fn invalid(message: impl Into<String>) -> ApiError {
@@ -74,7 +74,7 @@ pub async fn read_add_form(req: Request, max_body: usize) -> Result<AddForm, Api
     Ok(form)
 }
 
-/// Checks a client-chosen file name: not empty, at most 200 bytes, no path separator, no
+/// Checks a client-chosen file name: not empty, at most 200 characters, no path separator, no
 /// `..`, no control character.
 pub fn check_name(name: &str) -> Result<(), ApiError> {
     let bad = |why: &str| {
@@ -84,8 +84,8 @@ pub fn check_name(name: &str) -> Result<(), ApiError> {
     if name.trim().is_empty() {
         return Err(bad("is empty"));
     }
-    if name.len() > MAX_NAME {
-        return Err(bad(&format!("is longer than {MAX_NAME} bytes")));
+    if name.chars().count() > MAX_NAME {
+        return Err(bad(&format!("is longer than {MAX_NAME} characters")));
     }
     if name.contains(['/', '\\']) {
         return Err(bad("contains a path separator; give a plain file name"));

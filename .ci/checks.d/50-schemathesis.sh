@@ -1,0 +1,136 @@
+#!/usr/bin/env bash
+# The HTTP contract checked by a client written by others: schemathesis (PyPI, pinned, in a
+# venv) runs every phase (examples, coverage, fuzzing, stateful) and every check of
+# openapi.yaml against real `vgloc serve` processes on 127.0.0.1, then promtool (from
+# Debian's `prometheus` package) lints what /metrics exposes after that traffic.
+#   run 1: a single-image database, a client without the admin token (admin routes: 401)
+#   run 2: the same city with zone-less names, the client with the token (adds and
+#          snapshots; the stateful phase sends each added image to /localize and checks
+#          that it finds its row)
+#   run 3: a sequence database (`mean`, 3 frames) with the token (/localize-seq answers)
+# Builds nothing: it uses target/release/vgloc from `cargo test --release`. The seed is
+# fixed (SCHEMATHESIS_SEED overrides it) so that a failure can be replayed; about 2 minutes.
+set -euo pipefail
+cd "$(dirname "$0")/../.."
+VGLOC=$PWD/target/release/vgloc
+[ -x "$VGLOC" ] || { echo "no $VGLOC: run cargo test --release (or cargo build --release) first"; exit 1; }
+SCHEMATHESIS_VERSION=4.32.5
+# Pillow encodes the generated photos (tests/contract/hooks.py): JPEG, PNG and WebP.
+PILLOW_VERSION=12.0.0
+seed=${SCHEMATHESIS_SEED:-20261215}
+examples=${SCHEMATHESIS_MAX_EXAMPLES:-100}
+
+venv=${SCHEMATHESIS_VENV:-${TMPDIR:-/tmp}/vgloc-ci-schemathesis-venv}
+if ! "$venv/bin/schemathesis" --version 2>/dev/null | grep -qF "$SCHEMATHESIS_VERSION" ||
+    ! "$venv/bin/python" -c "import PIL; assert PIL.__version__ == '$PILLOW_VERSION'" 2>/dev/null; then
+    python3 -m venv "$venv"
+    # Wheels only: nothing is compiled on the CI machine.
+    "$venv/bin/pip" install --quiet --disable-pip-version-check --only-binary :all: \
+        "schemathesis==$SCHEMATHESIS_VERSION" "pillow==$PILLOW_VERSION"
+fi
+"$venv/bin/schemathesis" --version
+
+# promtool: from the Debian package, unpacked (installing it would start a Prometheus).
+promtool=$(command -v promtool || true)
+if [ -z "$promtool" ]; then
+    dir=${TMPDIR:-/tmp}/vgloc-ci-promtool
+    if [ ! -x "$dir/usr/bin/promtool" ]; then
+        mkdir -p "$dir"
+        sudo=""; [ "$(id -u)" = 0 ] || sudo=sudo
+        (cd "$dir" && { apt-get download prometheus >/dev/null 2>&1 ||
+            { $sudo apt-get update -qq && apt-get download prometheus >/dev/null; }; } &&
+            dpkg-deb -x prometheus_*.deb . && rm -f prometheus_*.deb)
+    fi
+    promtool=$dir/usr/bin/promtool
+fi
+"$promtool" --version | head -n 1
+
+work=$(mktemp -d)
+pids=()
+cleanup() {
+    for p in "${pids[@]}"; do kill "$p" 2>/dev/null || true; done
+    for p in "${pids[@]}"; do wait "$p" 2>/dev/null || true; done
+    rm -rf "$work"
+}
+trap cleanup EXIT
+
+export VGLOC_LOG=warn
+"$VGLOC" synth --out "$work/city" --places 20 --size 96 128 --seed 7 >/dev/null
+"$VGLOC" models build tiny --out "$work/models" >/dev/null
+index() {
+    "$VGLOC" index --model "$work/models/tiny.onnx" --aggregator gem --resize 96 128 \
+        --database "$work/city" --out "$@" >/dev/null
+}
+index "$work/image.vgdb"
+# The same city under zone-less names (@east@north@@@@@..., pseudo-UTM metres, as datasets
+# without a zone have): an add needs no utm_zone there, so the stateful phase's random adds
+# succeed (201) and its links go on from them.
+for split in database queries; do
+    mkdir -p "$work/plain/images/test/$split"
+    for f in "$work/city/images/test/$split"/*.jpg; do
+        name=$(basename "$f" | awk -F@ 'BEGIN { OFS = "@" } { $4 = $5 = $6 = $7 = ""; print }')
+        cp "$f" "$work/plain/images/test/$split/$name"
+    done
+done
+"$VGLOC" index --model "$work/models/tiny.onnx" --aggregator gem --resize 96 128 \
+    --database "$work/plain" --out "$work/plain.vgdb" >/dev/null
+index "$work/seq.vgdb" --seq-len 3 --seq-order-field 7 --seq-max-gap 40 --seq-aggregator mean
+
+# Starts `vgloc serve` on a free port with the extra environment "$@"; sets $url.
+serve() {
+    local log
+    log=$(mktemp "$work/serve-XXXX.log")
+    (cd "$work" && exec env "$@" "$VGLOC" serve --bind 127.0.0.1:0) >"$log" 2>&1 &
+    pids+=($!)
+    for _ in $(seq 300); do
+        url=$(sed -n 's/^listening on //p' "$log")
+        [ -n "$url" ] && curl -sf "$url/readyz" >/dev/null && return 0
+        sleep 0.1
+    done
+    cat "$log"; return 1
+}
+
+# Every phase and every check (all are on by default; tests/contract/schemathesis.toml says
+# where one is off, and why), with tests/contract/hooks.py's image bodies and its check that
+# an added image is found. A failed run does not stop the others (each prints its failures
+# with a curl line to replay them).
+failed=()
+contract() { # name url [schemathesis options...]
+    local name=$1 url=$2; shift 2
+    local t0=$SECONDS
+    echo "::: schemathesis ($name): seed $seed, at most $examples examples per operation"
+    SCHEMATHESIS_HOOKS=tests/contract/hooks.py VGLOC_CONTRACT_PHOTOS="$work/city/images/test/queries" \
+        VGLOC_CONTRACT_REPORT="$work/hooks-report" \
+        "$venv/bin/schemathesis" --config-file tests/contract/schemathesis.toml \
+        run openapi.yaml --url "$url" --no-color --phases examples,coverage,fuzzing,stateful \
+        --max-examples "$examples" --seed "$seed" --generation-database none \
+        --request-timeout 30 "$@" || failed+=("schemathesis ($name)")
+    echo "::: schemathesis ($name) took $((SECONDS - t0)) s"
+    curl -sf "$url/metrics" > "$work/metrics"
+    if "$promtool" check metrics < "$work/metrics"; then
+        echo "promtool ($name): $(grep -c '^# TYPE' "$work/metrics") metric families, clean"
+    else
+        failed+=("promtool ($name)")
+    fi
+}
+
+# The admin token is configured on every server: "no token" is a client without it (401).
+# (A server with none answers 403 admin_disabled, which schemathesis' check of a missing
+# Authorization header does not allow; tests/server_admin.rs covers that answer.)
+token=$(head -c 24 /dev/urandom | base64 | tr -d '/+=')
+serve VGLOC_DB=image.vgdb VGLOC_UI_SERVE_IMAGES=true VGLOC_ADMIN_TOKEN="$token"
+contract "image database, no token" "$url"
+serve VGLOC_DB=plain.vgdb VGLOC_UI_SERVE_IMAGES=true VGLOC_ADMIN_TOKEN="$token" \
+    VGLOC_SNAPSHOT_PATH="$work/snapshot.vgdb"
+contract "zone-less image database, admin token" "$url" --header "Authorization: Bearer $token"
+# The stateful phase must have added images and found them, or this run proved nothing.
+read -r _ found < "$work/hooks-report"
+[ "$found" -gt 0 ] || failed+=("no added image was sent to /localize (FindTheAddedImage link)")
+serve VGLOC_DB=seq.vgdb VGLOC_UI_SERVE_IMAGES=true VGLOC_ADMIN_TOKEN="$token"
+contract "sequence database, admin token" "$url" --header "Authorization: Bearer $token"
+
+if [ ${#failed[@]} -gt 0 ]; then
+    printf 'failed: %s\n' "${failed[@]}"
+    exit 1
+fi
+echo "schemathesis $SCHEMATHESIS_VERSION: 0 failures in 3 runs; promtool clean"
