@@ -2,65 +2,30 @@
 //! and `deploy/milvus-netns.sh` start one in a private network namespace). Without it every
 //! test here prints why it skips and passes.
 //!
-//! The fixture's database (the synthetic city, tiny model, GeM) is pushed into collections
-//! and served by `vgloc serve` replicas on 127.0.0.1: FLAT gives the rankings of the file,
-//! HNSW nearly; the geographic prior holds; what one replica adds the other finds; bad
-//! collections fail at start-up with the reason.
+//! The fixture's database (the synthetic city, tiny model, GeM) and the corridor (real
+//! images in `../shared`) are pushed into collections: FLAT gives the rankings and the
+//! Recall@N of the file, HNSW a Recall@N within 1 point; the geographic prior holds; `vgloc
+//! serve` replicas on 127.0.0.1 see each other's adds; bad collections fail at start-up
+//! with the reason. `tests/milvus_recovery.rs` kills replicas and stops Milvus.
 
 mod common;
 
-use common::{http::*, server::*};
-use std::path::{Path, PathBuf};
+use common::{http::*, milvus::*, server::*};
+use std::path::Path;
 use std::time::{Duration, Instant};
-use vgloc::dataset::{GeoTag, ImageRecord};
+use vgloc::dataset::{load_images, GeoTag, ImageRecord, LoadOptions, Role};
 use vgloc::index::{
-    open_store, push_to, Database, DbMeta, DescriptorStore, GeoPrior, IndexOptions, IndexSpec,
-    PipelineBlob, SearchParams,
+    open_store, push_to, Database, DbMeta, GeoPrior, IndexOptions, PipelineBlob, SearchParams,
 };
+use vgloc::query::build::build_database;
 use vgloc::query::{open_image, Pipeline};
 use vgloc::server::service::Service;
-
-/// `HOST:PORT` of the test Milvus, or `None` (with the reason printed) to skip.
-fn milvus() -> Option<String> {
-    match std::env::var("VGLOC_TEST_MILVUS") {
-        Ok(a) if !a.is_empty() => Some(a),
-        _ => {
-            eprintln!(
-                "SKIP: VGLOC_TEST_MILVUS is not set, so no Milvus is reachable for the Milvus \
-                 backend tests (run them with deploy/milvus-netns.sh cargo test --release --test milvus)"
-            );
-            None
-        }
-    }
-}
-
-/// `milvus://ADDR/NAME` as a path (how `--db` takes it).
-fn url(addr: &str, name: &str) -> PathBuf {
-    PathBuf::from(format!("milvus://{addr}/{name}"))
-}
-
-/// The fixture's database pushed into collection `name` under `spec`.
-fn pushed(addr: &str, name: &str, spec: Option<&str>) -> (PathBuf, Box<dyn DescriptorStore>) {
-    let u = url(addr, name);
-    let spec = spec.map(|s| s.parse::<IndexSpec>().unwrap());
-    let store = push_to(&fixture().db, &u, spec, true).unwrap();
-    (u, store)
-}
 
 fn descriptor(q: &Path) -> Vec<f32> {
     let pipeline = Pipeline::open(fixture().db.meta.pipeline.clone(), None).unwrap();
     pipeline
         .describe_image(&open_image(q, u64::MAX).unwrap())
         .unwrap()
-}
-
-/// Same ids in the same order, except where two scores tie within float rounding.
-fn same_ranking(got: &[(u64, f32)], want: &[(u64, f32)]) -> bool {
-    got.len() == want.len()
-        && got
-            .iter()
-            .zip(want)
-            .all(|(g, w)| g.0 == w.0 || (g.1 - w.1).abs() < 1e-5)
 }
 
 #[test]
@@ -103,33 +68,6 @@ fn flat_in_milvus_ranks_as_the_file_and_the_prior_holds() {
             assert_eq!(h.record, f.db.meta.records[h.id as usize]);
         }
     }
-    // Recall@N through the collection equals the file's.
-    let queries = vgloc::dataset::load_images(
-        &f.dir.join("city"),
-        vgloc::dataset::Role::Queries,
-        &Default::default(),
-    )
-    .unwrap();
-    let opts = vgloc::eval::run::EvalOptions {
-        threshold_m: 25.0,
-        recall_at: vec![1, 5, 10],
-        extract: Default::default(),
-    };
-    let pipeline = Pipeline::open(f.db.meta.pipeline.clone(), None).unwrap();
-    let file = vgloc::eval::run::evaluate(&f.db, &pipeline, &queries, &opts).unwrap();
-    let engine = vgloc::eval::store::evaluate_store(
-        store.as_ref(),
-        &pipeline,
-        &queries,
-        &opts.recall_at,
-        opts.threshold_m,
-        &opts.extract,
-        &params,
-        None,
-    )
-    .unwrap();
-    assert_eq!(engine.recall_at, file.report.recall_at);
-    assert_eq!(engine.num_database, f.db.len());
     // Every record comes back, in id order.
     let all = store.all_records().unwrap();
     assert_eq!(all.len(), f.db.len());
@@ -137,6 +75,54 @@ fn flat_in_milvus_ranks_as_the_file_and_the_prior_holds() {
         .iter()
         .enumerate()
         .all(|(i, (id, r))| *id == i as u64 && *r == f.db.meta.records[i]));
+}
+
+/// Recall@1/5/10 in RAM and through Milvus: equal for FLAT, within 1 point for HNSW16.
+fn check_recalls(addr: &str, name: &str, db: &Database, queries: &[ImageRecord]) {
+    let (file, engine) =
+        recalls_in_ram_and_in_milvus(addr, &format!("{name}_flat"), db, queries, "Flat");
+    eprintln!("{name} Flat: R@1/5/10 in RAM {file:?}, through Milvus {engine:?}");
+    assert_eq!(
+        engine, file,
+        "FLAT Recall@1/5/10 through Milvus vs the file"
+    );
+    let (file, engine) =
+        recalls_in_ram_and_in_milvus(addr, &format!("{name}_hnsw"), db, queries, "HNSW16");
+    eprintln!("{name} HNSW16: R@1/5/10 in RAM {file:?}, through Milvus {engine:?}");
+    for (e, f) in engine.iter().zip(&file) {
+        assert!(
+            (e - f).abs() <= 1.0,
+            "HNSW16 Recall@1/5/10 through Milvus {engine:?} vs the file {file:?}"
+        );
+    }
+}
+
+#[test]
+fn the_synthetic_city_has_the_files_recall_through_milvus() {
+    let Some(addr) = milvus() else { return };
+    let f = fixture();
+    let queries = load_images(&f.dir.join("city"), Role::Queries, &LoadOptions::default()).unwrap();
+    check_recalls(&addr, "vgloc_t_city", &f.db, &queries);
+}
+
+#[test]
+fn the_corridor_has_the_files_recall_through_milvus() {
+    let Some(addr) = milvus() else { return };
+    let Some(root) = common::shared(
+        "data/corridor/derived_gmberton_pseudo_utm/images/test",
+        Path::is_dir,
+        "is absent (a fresh clone has no ../shared): the corridor's Recall@N through Milvus \
+         is not checked",
+    ) else {
+        return;
+    };
+    // The fixture's tiny model at 96×128 and GeM: what is compared is the backend, not the model.
+    let f = fixture();
+    let records = load_images(&root, Role::Database, &LoadOptions::default()).unwrap();
+    let queries = load_images(&root, Role::Queries, &LoadOptions::default()).unwrap();
+    assert_eq!((records.len(), queries.len()), (111, 111));
+    let db = build_database(&f.model, f.card.clone(), records, &gem_options()).unwrap();
+    check_recalls(&addr, "vgloc_t_corridor", &db, &queries);
 }
 
 #[test]
@@ -267,6 +253,16 @@ fn bad_collections_fail_at_start_up_with_the_reason() {
     assert!(e.contains("does not answer"), "{e}");
     let e = load_error(&url(&addr, "vgloc_t_missing"));
     assert!(e.contains("no collection"), "{e}");
+    // `vgloc serve` itself exits with the reason (no panic).
+    let missing = url(&addr, "vgloc_t_missing");
+    for (db, reason) in [
+        ("milvus://127.0.0.1:9/city", "does not answer"),
+        (missing.to_str().unwrap(), "no collection"),
+    ] {
+        let (ok, _, err) = common::vg(&["serve", "--bind", "127.0.0.1:0", "--db", db]);
+        assert!(!ok, "vgloc serve --db {db} started");
+        assert!(err.contains(reason) && !err.contains("panicked"), "{err}");
+    }
     // Another dimension, same pipeline: the model's descriptors do not fit.
     let wide = other_database(f.db.meta.dim + 8, f.db.meta.pipeline.clone());
     let u = url(&addr, "vgloc_t_wide");
@@ -299,111 +295,4 @@ fn bad_collections_fail_at_start_up_with_the_reason() {
     .to_string();
     assert!(e.contains("no Milvus counterpart"), "{e}");
     assert!(open_store(&url(&addr, "vgloc_t_pq")).is_err());
-}
-
-/// A TCP forwarder to Milvus that can be cut (open connections shut, new ones refused at
-/// once) and restored: Milvus "going away" without stopping it.
-struct Forwarder {
-    addr: std::net::SocketAddr,
-    up: std::sync::Arc<std::sync::atomic::AtomicBool>,
-    open: std::sync::Arc<std::sync::Mutex<Vec<std::net::TcpStream>>>,
-}
-
-impl Forwarder {
-    fn to(target: &str) -> Forwarder {
-        use std::sync::atomic::Ordering;
-        let listener = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
-        let addr = listener.local_addr().unwrap();
-        let f = Forwarder {
-            addr,
-            up: Default::default(),
-            open: Default::default(),
-        };
-        f.up.store(true, Ordering::SeqCst);
-        let (up, open, target) = (f.up.clone(), f.open.clone(), target.to_string());
-        std::thread::spawn(move || {
-            for client in listener.incoming().flatten() {
-                let server = match std::net::TcpStream::connect(&target) {
-                    Ok(s) if up.load(Ordering::SeqCst) => s,
-                    _ => continue, // dropped: the client sees the connection close
-                };
-                let mut list = open.lock().unwrap();
-                list.push(client.try_clone().unwrap());
-                list.push(server.try_clone().unwrap());
-                for (mut from, mut to) in [
-                    (client.try_clone().unwrap(), server.try_clone().unwrap()),
-                    (server, client),
-                ] {
-                    std::thread::spawn(move || {
-                        let _ = std::io::copy(&mut from, &mut to);
-                        let _ = to.shutdown(std::net::Shutdown::Both);
-                    });
-                }
-            }
-        });
-        f
-    }
-
-    fn cut(&self) {
-        self.up.store(false, std::sync::atomic::Ordering::SeqCst);
-        for s in self.open.lock().unwrap().drain(..) {
-            let _ = s.shutdown(std::net::Shutdown::Both);
-        }
-    }
-
-    fn restore(&self) {
-        self.up.store(true, std::sync::atomic::Ordering::SeqCst);
-    }
-}
-
-/// Polls `/readyz` until it answers `status` (bounded).
-fn readyz_becomes(addr: std::net::SocketAddr, status: u16) -> Reply {
-    let t = Instant::now();
-    loop {
-        let r = get(addr, "/readyz");
-        if r.status == status {
-            return r;
-        }
-        assert!(
-            t.elapsed() < Duration::from_secs(60),
-            "/readyz stayed {} ({})",
-            r.status,
-            r.text()
-        );
-        std::thread::sleep(Duration::from_millis(200));
-    }
-}
-
-#[test]
-fn readyz_is_503_while_milvus_is_away_and_200_when_it_is_back() {
-    let Some(addr) = milvus() else { return };
-    let f = fixture();
-    pushed(&addr, "vgloc_t_away", Some("Flat"));
-    let fwd = Forwarder::to(&addr);
-    let server = start(test_config_for(&url(&fwd.addr.to_string(), "vgloc_t_away")));
-    let body = read(&f.queries[0]);
-    let t = Instant::now();
-    while images(server) != f.db.len() as u64 {
-        assert!(
-            t.elapsed() < Duration::from_secs(30),
-            "the push never became visible"
-        );
-        std::thread::sleep(Duration::from_millis(200));
-    }
-    let want = ids(&localize_ok(main_server(), "?k=5", "image/jpeg", &body));
-    assert_eq!(ids(&localize_ok(server, "?k=5", "image/jpeg", &body)), want);
-    fwd.cut();
-    let r = readyz_becomes(server, 503);
-    assert_eq!(r.code(), "database_unavailable", "{}", r.text());
-    let r = post(server, "/localize?k=5", Some("image/jpeg"), &body);
-    assert_eq!(r.status, 503, "{}", r.text());
-    assert_eq!(r.code(), "database_unavailable");
-    assert_eq!(
-        get(server, "/healthz").status,
-        200,
-        "the process itself stays up"
-    );
-    fwd.restore();
-    readyz_becomes(server, 200);
-    assert_eq!(ids(&localize_ok(server, "?k=5", "image/jpeg", &body)), want);
 }

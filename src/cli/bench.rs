@@ -24,6 +24,8 @@ pub enum BenchCommand {
     Extract(super::bench_extract::BenchExtractArgs),
     /// A grid (TOML) of models × aggregators × PCA × test methods × datasets → JSON, CSV, Markdown.
     Run(super::bench_run::BenchRunArgs),
+    /// The same descriptors in RAM and in Milvus, same spec: import, recall, QPS, p50/p99.
+    Store(super::bench_store::BenchStoreArgs),
 }
 
 /// `vgloc bench index` arguments (worker threads: the global `--threads`).
@@ -89,6 +91,7 @@ pub fn run(c: BenchCommand) -> Result<()> {
         BenchCommand::Index(a) => run_index(a).map(|_| ()),
         BenchCommand::Run(a) => super::bench_run::run(a),
         BenchCommand::Extract(a) => super::bench_extract::run(a).map(|_| ()),
+        BenchCommand::Store(a) => super::bench_store::run(a),
     }
 }
 

@@ -22,6 +22,8 @@ mod bench;
 mod bench_extract;
 mod bench_report;
 mod bench_run;
+mod bench_store;
+mod bench_store_data;
 mod db;
 mod demo;
 mod eval;

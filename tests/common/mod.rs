@@ -8,6 +8,8 @@
 pub mod child;
 /// The service tests' HTTP client, forms, raw sockets and metrics (`tests/server*.rs`).
 pub mod http;
+/// The Milvus tests' helpers (`tests/milvus*.rs`).
+pub mod milvus;
 /// The service tests' fixture and servers.
 pub mod server;
 /// The service tests' check of answers against `openapi.yaml`.

@@ -20,6 +20,10 @@ const MAX_TOPK: usize = 16_384;
 const INSERT_BYTES: usize = 16 << 20;
 /// Time allowed for one call (a connection attempt included).
 const RPC_TIMEOUT: Duration = Duration::from_secs(20);
+/// Time allowed for building an index or loading a collection: the SDK polls Milvus with
+/// short requests (each under [`RPC_TIMEOUT`]) until it is done, which takes minutes for
+/// a large collection (an HNSW index over 200k vectors took longer than 20 s here).
+const BUILD_TIMEOUT: Duration = Duration::from_secs(6 * 3600);
 
 /// One SDK call, boxed so that it can run on the store's runtime.
 type Call<T, E> = std::pin::Pin<Box<dyn Future<Output = Result<T, E>> + Send>>;
@@ -186,7 +190,7 @@ impl MilvusStore {
     /// Loads both collections into the query nodes (needed before search or query).
     fn load_collections(&self) -> Result<()> {
         let (c, m) = (self.url.collection.clone(), self.url.meta_collection());
-        self.run(move |cl| {
+        self.run_for(BUILD_TIMEOUT, move |cl| {
             Box::pin(async move {
                 cl.load_collection(m, None).await?;
                 cl.load_collection(c, None).await
@@ -329,7 +333,7 @@ impl MilvusStore {
         let ids: Vec<i64> = (0..db.len() as i64).collect();
         store.insert(&image_schema, &ids, &db.meta.records, &vectors)?;
         let c5 = c.clone();
-        store.run(move |cl| {
+        store.run_for(BUILD_TIMEOUT, move |cl| {
             Box::pin(async move {
                 cl.flush(c5.clone()).await?;
                 cl.create_index(c5, VECTOR, params).await
