@@ -82,7 +82,7 @@ pub struct BenchStoreArgs {
 /// One backend under one spec with some clients.
 #[derive(Debug, Clone, Serialize)]
 pub struct StoreRow {
-    /// `in RAM` or the collection URL.
+    /// `in RAM` or `Milvus`.
     pub backend: String,
     /// Index spec.
     pub spec: String,
@@ -187,15 +187,17 @@ pub fn run(a: BenchStoreArgs) -> Result<()> {
             let t = Instant::now();
             drop(push_to(&db, &url, Some(spec), true)?);
             let import_s = t.elapsed().as_secs_f64();
-            eprintln!("Milvus {spec}: pushed in {import_s:.1} s");
-            let label = url.display().to_string();
+            eprintln!(
+                "Milvus {spec}: pushed into {} in {import_s:.1} s",
+                url.display()
+            );
             measure(
                 &a,
                 &data,
                 &truth,
                 &params,
                 &mut rows,
-                &label,
+                "Milvus",
                 spec,
                 import_s,
                 &|| open_store(&url).map(Arc::from),
