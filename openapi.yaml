@@ -12,6 +12,11 @@ info:
     `code` is stable and meant for programs, `message` for people. A path that is not
     listed here answers 404 (`components/responses/NotFound`); a listed path with another
     method answers 405 with an `Allow` header (`components/responses/MethodNotAllowed`).
+
+    Every answer of every route, errors included, has an `x-request-id` header
+    (`components/headers/RequestId`). Requests hyper cannot frame (a malformed request line
+    or header, a `Content-Length` that is not a number or is given twice) are answered
+    before any route runs with `400` and an empty body, then the connection is closed.
   license:
     name: MIT
 servers:
@@ -399,7 +404,7 @@ paths:
         `vgloc_sized_pipelines` (backbones compiled for other input sizes held by the
         test-time method cache), `vgloc_sized_pipeline_compilations` (such compilations
         since start; steady while requests hit the cache) and
-        `vgloc_model_info{model,aggregator,index_type,version}` (always 1).
+        `vgloc_model_info{model,aggregator,index_type,version,runtime}` (always 1).
       responses:
         "200":
           description: The metrics.
@@ -863,6 +868,16 @@ components:
             type: number
             exclusiveMinimum: 0
             description: Radius in metres (> 0).
+  headers:
+    RequestId:
+      description: >-
+        The request's id: the client's `x-request-id` when it is 1 to 64 printable ASCII
+        characters without spaces, else one made by the server. It is also in the
+        request's log lines.
+      schema:
+        type: string
+        minLength: 1
+        maxLength: 64
   securitySchemes:
     bearerAuth:
       type: http
@@ -1070,7 +1085,10 @@ components:
           description: Row of the image in the database (stable for one database file).
         path:
           type: string
-          description: Image path as recorded by `vgloc index`; its file name holds the geotag.
+          description: >-
+            Image path as recorded by `vgloc index`, made public: a relative path as recorded (less
+            anything up to its last `..`), an absolute one cut to its folder and file name; never
+            an absolute path of the server. Its file name holds the geotag.
         utm_east:
           type: number
           description: UTM easting in metres.
@@ -1140,7 +1158,7 @@ components:
           description: WGS84 longitude of the centre frame; only when its file name has one.
         centre_path:
           type: string
-          description: Path of the centre frame.
+          description: Path of the centre frame, made public as `Candidate.path`.
         frames:
           type: array
           description: Every frame of the sequence, in frame order.
@@ -1365,7 +1383,7 @@ components:
       properties:
         path:
           type: string
-          description: The file written.
+          description: The name of the file written (not its folder).
         images:
           type: integer
           description: Images in the file.

@@ -188,6 +188,19 @@ fn two_replicas_share_one_collection_and_see_each_others_adds() {
         Part::Text("name", "from-replica-a.jpg"),
         Part::File("image", "x.jpg", &jpeg),
     ]);
+    // The same zone number in the other hemisphere is another plane: refused, as in RAM.
+    let south = zone
+        .as_ref()
+        .map(|z| format!("{}M", z.trim_end_matches(char::is_alphabetic)));
+    let mut wrong = position("123456.5", "4567890.25", &south);
+    wrong.push(Part::File("image", "x.jpg", &jpeg));
+    let r = add(a, &wrong);
+    assert_eq!(
+        (r.status, r.code()),
+        (409, "zone_mismatch".into()),
+        "{}",
+        r.text()
+    );
     let r = add(a, &parts);
     assert_eq!(r.status, 201, "{}", r.text());
     let id = r.json()["id"].as_u64().unwrap();

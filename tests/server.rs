@@ -20,7 +20,7 @@ fn a_database_image_comes_back_at_rank_1() {
         let top = &v["candidates"][0];
         assert_eq!(top["rank"], 1);
         assert_eq!(top["id"], i);
-        assert_eq!(top["path"], path.display().to_string());
+        assert_eq!(top["path"], public(path));
         assert!(top["score"].as_f64().unwrap() > 0.999, "{top}");
         assert_eq!(v["estimate"]["utm_east"], top["utm_east"]);
         // The metadata comes from the file name: @east@north@zone@band@lat@lon@...

@@ -117,7 +117,7 @@ fn a_snapshot_atomically_replaces_the_database_file() {
     assert_eq!(r.status, 200, "{}", r.text());
     conforms("post", Some("/v1/snapshot"), &r);
     let v = r.json();
-    assert_eq!(v["path"], db_path.display().to_string());
+    assert_eq!(v["path"], "city.vgdb");
     assert_eq!(v["images"], n + 1);
     assert_eq!(v["bytes"], std::fs::metadata(&db_path).unwrap().len());
     let saved = Database::load(&db_path).unwrap();

@@ -64,7 +64,7 @@ fn a_database_sequence_comes_back_at_rank_1() {
         );
         assert!(top["score"].as_f64().unwrap() > 0.999, "{top}");
         let centre = &sdb.db.meta.records[i];
-        assert_eq!(top["centre_path"], centre.path.display().to_string());
+        assert_eq!(top["centre_path"], public(&centre.path));
         assert_eq!(top["utm_east"].as_f64().unwrap(), centre.tag.east);
         assert_eq!(top["lat"].as_f64(), centre.tag.lat);
         assert_eq!(v["estimate"]["utm_north"], top["utm_north"]);
@@ -74,10 +74,7 @@ fn a_database_sequence_comes_back_at_rank_1() {
             .iter()
             .map(|f| f["path"].as_str().unwrap())
             .collect();
-        let want: Vec<String> = frames
-            .iter()
-            .map(|r| r.path.display().to_string())
-            .collect();
+        let want: Vec<String> = frames.iter().map(|r| public(&r.path)).collect();
         assert_eq!(got, want);
         assert_eq!(top["frames"][1]["id"], sdb.seq.sequences[i][1]);
     }

@@ -171,6 +171,18 @@ pub trait DescriptorStore: Send + Sync {
     /// pipeline) and returns their ids; nothing changes when an error is returned.
     fn add(&mut self, records: Vec<ImageRecord>, descriptors: &[f32]) -> Result<Vec<u64>>;
 
+    /// Adds images through a shared reference, for a store whose data lives in an engine
+    /// (no copy of the store is made and searches go on meanwhile); `None` for a store
+    /// that changes only through [`DescriptorStore::add`] (in RAM: the server adds to a
+    /// copy and swaps it in).
+    fn add_shared(
+        &self,
+        _records: Vec<ImageRecord>,
+        _descriptors: &[f32],
+    ) -> Option<Result<Vec<u64>>> {
+        None
+    }
+
     /// The UTM zone of the database images (`None`: no zone recorded, or no image).
     fn zone(&self) -> Option<UtmZone>;
 

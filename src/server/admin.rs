@@ -22,7 +22,8 @@ fn same_token(a: &[u8], b: &[u8]) -> bool {
     for (x, y) in da.iter().zip(db.iter()) {
         diff |= x ^ y;
     }
-    diff == 0
+    // Keeps the optimizer from turning the fold into an early-exit comparison.
+    std::hint::black_box(diff) == 0
 }
 
 /// Checks the bearer token: 403 `admin_disabled` when no token is configured, 401

@@ -35,6 +35,8 @@ pub struct ServerConfig {
     pub search: Search,
     /// The web page: map tiles and whether database images are served.
     pub ui: super::ui::UiConfig,
+    /// Connection timeouts and bound.
+    pub connections: super::connections::Connections,
 }
 
 /// `nprobe` (IVF, IMI) and `ef_search` (HNSW) of the served database; a request may set
@@ -113,6 +115,7 @@ impl Admin {
                 if text.trim().is_empty() {
                     bail!("admin.token_file {} is empty", f.display());
                 }
+                check_private(f)?;
                 self.token = Some(Secret::new(text.trim()));
             }
         }
@@ -121,6 +124,24 @@ impl Admin {
         }
         Ok(())
     }
+}
+
+/// Refuses a token file that users other than its owner may read or change.
+fn check_private(f: &Path) -> Result<()> {
+    #[cfg(unix)]
+    {
+        use std::os::unix::fs::PermissionsExt;
+        let mode = std::fs::metadata(f)?.permissions().mode() & 0o777;
+        if mode & 0o077 != 0 {
+            bail!(
+                "admin.token_file {} is open to other users (mode {mode:03o}); make it private: \
+                 chmod 600 {}",
+                f.display(),
+                f.display()
+            );
+        }
+    }
+    Ok(())
 }
 
 /// Log format on stderr.
@@ -156,6 +177,7 @@ impl Default for ServerConfig {
             admin: Admin::default(),
             search: Search::default(),
             ui: Default::default(),
+            connections: Default::default(),
         }
     }
 }
@@ -243,6 +265,7 @@ impl ServerConfig {
         if let Some(v) = env("VGLOC_UI_TILE_ATTRIBUTION") {
             self.ui.tile_attribution = Some(v);
         }
+        self.connections.apply_env(env)?;
         if let Some(v) = env("VGLOC_LOG_FORMAT") {
             self.logging.format = match v.trim() {
                 "human" => LogFormat::Human,
@@ -333,6 +356,7 @@ impl ServerConfig {
         }
         self.limits.validate()?;
         self.ui.validate()?;
+        self.connections.validate()?;
         let q = &self.search;
         for (key, v, max, max_key) in [
             ("nprobe", q.nprobe, q.max_nprobe, "max_nprobe"),

@@ -58,6 +58,7 @@ fn the_admin_token_comes_from_the_environment_before_the_file() {
     std::fs::create_dir_all(&dir).unwrap();
     let file = dir.join("token");
     std::fs::write(&file, "from-file\n").unwrap();
+    private(&file);
     let toml = format!("db = \"a.vgdb\"\n[admin]\ntoken_file = {:?}\n", file);
     let mut cfg = ServerConfig::from_toml(&toml).unwrap();
     cfg.apply_env(&env_of(&[])).unwrap();
@@ -75,6 +76,43 @@ fn the_admin_token_comes_from_the_environment_before_the_file() {
     cfg.admin.token_file = Some(dir.join("missing"));
     let e = cfg.admin.resolve_token().unwrap_err();
     assert!(format!("{e:#}").contains("token_file"), "{e:#}");
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+fn private(f: &std::path::Path) {
+    use std::os::unix::fs::PermissionsExt;
+    std::fs::set_permissions(f, std::fs::Permissions::from_mode(0o600)).unwrap();
+}
+
+#[test]
+fn a_token_file_others_can_read_is_refused_with_the_fix() {
+    use std::os::unix::fs::PermissionsExt;
+    let dir = std::env::temp_dir().join(format!("vgloc-srvperm-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let file = dir.join("token");
+    std::fs::write(&file, "t0ken\n").unwrap();
+    for mode in [0o644, 0o640, 0o604, 0o620] {
+        std::fs::set_permissions(&file, std::fs::Permissions::from_mode(mode)).unwrap();
+        let mut a = super::Admin {
+            token_file: Some(file.clone()),
+            ..Default::default()
+        };
+        let e = format!("{:#}", a.resolve_token().unwrap_err());
+        assert!(
+            e.contains(&format!("chmod 600 {}", file.display())),
+            "{mode:o}: {e}"
+        );
+        assert!(a.token.is_none());
+    }
+    for mode in [0o600, 0o400] {
+        std::fs::set_permissions(&file, std::fs::Permissions::from_mode(mode)).unwrap();
+        let mut a = super::Admin {
+            token_file: Some(file.clone()),
+            ..Default::default()
+        };
+        a.resolve_token().unwrap();
+        assert_eq!(a.token, Some(Secret::new("t0ken")));
+    }
     std::fs::remove_dir_all(&dir).unwrap();
 }
 

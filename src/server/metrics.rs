@@ -55,6 +55,8 @@ pub struct Metrics {
     /// `vgloc_model_info{model,aggregator,index_type,version,runtime}`: always 1; the labels carry
     /// the information (the usual Prometheus "info" pattern).
     pub info: IntGaugeVec,
+    /// Client connections (`vgloc_connections_*`).
+    pub conns: super::connections::ConnMetrics,
 }
 
 impl Metrics {
@@ -126,6 +128,7 @@ impl Metrics {
                 &["model", "aggregator", "index_type", "version", "runtime"],
             )
             .expect("valid metric"),
+            conns: super::connections::ConnMetrics::register(&registry),
             registry,
         };
         let r = &m.registry;

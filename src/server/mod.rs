@@ -20,23 +20,28 @@
 pub mod admin;
 pub mod budget;
 pub mod config;
+pub mod connections;
 pub mod errors;
 pub mod handlers;
+pub mod lifecycle;
 pub mod limits;
 pub mod limits_config;
 pub mod metrics;
 pub mod near;
 pub mod params;
+pub mod public_path;
+pub mod request;
 pub mod seq;
 pub mod seq_route;
+pub mod serve;
 pub mod service;
 pub mod ui;
 pub mod updates;
 pub mod upload;
 
 pub use config::ServerConfig;
+pub use lifecycle::{run, shutdown_signal, Server};
 
-use anyhow::{Context, Result};
 use axum::extract::{DefaultBodyLimit, MatchedPath, Request, State};
 use axum::middleware::{self, Next};
 use axum::response::Response;
@@ -45,11 +50,9 @@ use axum::Router;
 use errors::ApiError;
 use metrics::{GaugeGuard, Metrics};
 use service::Service;
-use std::future::Future;
-use std::net::SocketAddr;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, OnceLock};
-use std::time::Duration;
+use tracing::Instrument;
 
 /// Shared by every handler (cheap to clone).
 #[derive(Clone)]
@@ -193,8 +196,9 @@ pub fn router(state: AppState) -> Router {
         .with_state(state)
 }
 
-/// Counts requests by route, method and status, tracks in-flight requests and turns any
-/// non-JSON error into the error envelope.
+/// Gives each request an id (its log span and `x-request-id` answer header), counts
+/// requests by route, method and status, tracks in-flight requests, turns any non-JSON
+/// error into the error envelope and drains what the handler left of the body.
 async fn observe(State(st): State<AppState>, req: Request, next: Next) -> Response {
     // The route template, not the raw path: unknown paths must not create new series.
     let route = req
@@ -211,191 +215,32 @@ async fn observe(State(st): State<AppState>, req: Request, next: Next) -> Respon
         "PATCH" => "PATCH",
         _ => "other",
     };
-    let _in_flight = GaugeGuard::new(&st.metrics.in_flight);
-    let resp = errors::ensure_json(next.run(req).await).await;
-    st.metrics.count(&route, method, resp.status().as_u16());
-    resp
-}
-
-/// A bound, not yet running server.
-pub struct Server {
-    listener: std::net::TcpListener,
-    state: AppState,
-}
-
-impl Server {
-    /// Validates `config`, reads the admin token file (if any) and binds its address
-    /// (port 0: any free port).
-    pub fn bind(config: ServerConfig) -> Result<Server> {
-        let mut config = config;
-        config.validate()?;
-        config.admin.resolve_token()?;
-        if config.admin.token.is_none() {
-            tracing::info!("no admin token: POST /v1/images and /v1/snapshot answer 403");
-        }
-        let addr = config.bind_addr()?;
-        let listener =
-            std::net::TcpListener::bind(addr).with_context(|| format!("binding {addr}"))?;
-        listener.set_nonblocking(true)?;
-        Ok(Server {
-            listener,
-            state: AppState::new(config),
-        })
+    let id = request::request_id(req.headers());
+    let span = tracing::info_span!(
+        "request",
+        id = id.to_str().unwrap_or_default(),
+        method,
+        route = %route
+    );
+    async move {
+        let started = tokio::time::Instant::now();
+        let _in_flight = GaugeGuard::new(&st.metrics.in_flight);
+        let (req, body) = request::tap(req);
+        let mut resp = errors::ensure_json(next.run(req).await).await;
+        let limits = &st.config.limits;
+        body.settle(&mut resp, limits.max_body_bytes, started + limits.timeout());
+        let status = resp.status().as_u16();
+        st.metrics.count(&route, method, status);
+        tracing::info!(
+            status,
+            ms = started.elapsed().as_millis() as u64,
+            "answered"
+        );
+        resp.headers_mut().insert(request::REQUEST_ID, id);
+        resp
     }
-
-    /// The address actually bound.
-    pub fn local_addr(&self) -> SocketAddr {
-        self.listener
-            .local_addr()
-            .expect("a bound socket has an address")
-    }
-
-    /// The shared state.
-    pub fn state(&self) -> &AppState {
-        &self.state
-    }
-
-    /// Loads the model and database in the background and serves until `shutdown`
-    /// completes, then stops accepting and lets in-flight requests finish (for at most the
-    /// request timeout plus 5 s). Fails if loading fails.
-    pub async fn run(self, shutdown: impl Future<Output = ()> + Send + 'static) -> Result<()> {
-        let state = self.state.clone();
-        let listener = tokio::net::TcpListener::from_std(self.listener)?;
-        let (fail_tx, fail_rx) = tokio::sync::oneshot::channel::<anyhow::Error>();
-        let loader = {
-            let state = state.clone();
-            let cfg = state.config.clone();
-            tokio::task::spawn_blocking(move || {
-                let db = cfg.db.clone().expect("validated: db is set");
-                let t = std::time::Instant::now();
-                let runtime = cfg.runtime_options(rayon::current_num_threads());
-                match Service::load(&db, cfg.model.as_deref(), &runtime) {
-                    Ok(svc) => {
-                        tracing::info!(
-                            images = svc.info.database_images,
-                            dim = svc.info.descriptor_dim,
-                            model = %svc.info.model,
-                            runtime = %svc.info.runtime,
-                            secs = t.elapsed().as_secs_f32(),
-                            "model and database loaded; ready"
-                        );
-                        if let Some(s) = &svc.seq {
-                            let max = cfg.limits.max_seq_frames;
-                            if s.aggregator == crate::sequence::SeqAggregator::Cat
-                                && s.window.len > max
-                            {
-                                tracing::warn!(
-                                    "cat sequences have {} frames but limits.max_seq_frames = {max}: \
-                                     POST /localize-seq cannot succeed; raise max_seq_frames",
-                                    s.window.len
-                                );
-                            }
-                        }
-                        state.set_service(svc);
-                    }
-                    Err(e) => {
-                        let _ = fail_tx.send(e);
-                    }
-                }
-            })
-        };
-        let failure = Arc::new(std::sync::Mutex::new(None::<anyhow::Error>));
-        let drained = Arc::new(tokio::sync::Notify::new());
-        let stop = {
-            let (state, failure, drained) = (state.clone(), failure.clone(), drained.clone());
-            async move {
-                tokio::select! {
-                    _ = shutdown => tracing::info!("shutdown signal: finishing in-flight requests"),
-                    Ok(e) = fail_rx => {
-                        tracing::error!("start-up failed: {e:#}");
-                        *failure.lock().expect("not poisoned") = Some(e);
-                    }
-                }
-                state.begin_drain();
-                drained.notify_one();
-            }
-        };
-        let grace = state.config.limits.timeout() + Duration::from_secs(5);
-        let app = router(state.clone());
-        let serve = axum::serve(listener, app).with_graceful_shutdown(stop);
-        let deadline = async move {
-            drained.notified().await;
-            tokio::time::sleep(grace).await;
-        };
-        tokio::select! {
-            r = serve => r.context("serving")?,
-            _ = deadline => tracing::warn!(
-                in_flight = state.metrics.in_flight.get(),
-                "requests still running {} s after shutdown began; exiting anyway",
-                grace.as_secs()
-            ),
-        }
-        loader.abort();
-        if let Some(e) = failure.lock().expect("not poisoned").take() {
-            return Err(e);
-        }
-        Ok(())
-    }
-}
-
-/// Completes on SIGINT (Ctrl-C) or SIGTERM.
-pub async fn shutdown_signal() {
-    let ctrl_c = async {
-        let _ = tokio::signal::ctrl_c().await;
-    };
-    #[cfg(unix)]
-    let term = async {
-        match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
-            Ok(mut s) => {
-                s.recv().await;
-            }
-            Err(_) => std::future::pending::<()>().await,
-        }
-    };
-    #[cfg(not(unix))]
-    let term = std::future::pending::<()>();
-    tokio::select! {
-        _ = ctrl_c => {},
-        _ = term => {},
-    }
-}
-
-thread_local! {
-    static LOG_GUARD: std::cell::RefCell<Option<tracing::dispatcher::DefaultGuard>> =
-        const { std::cell::RefCell::new(None) };
-}
-
-fn use_dispatch(d: &tracing::Dispatch) {
-    let guard = tracing::dispatcher::set_default(d);
-    LOG_GUARD.with(|g| *g.borrow_mut() = Some(guard));
-}
-
-/// Runs the service until SIGINT/SIGTERM. Prints `listening on http://ADDR` on stdout
-/// once bound. `log` (when given) becomes the log subscriber of the runtime's threads.
-pub fn run(config: ServerConfig, log: Option<tracing::Dispatch>) -> Result<()> {
-    if let Some(d) = &log {
-        use_dispatch(d);
-    }
-    let mut builder = tokio::runtime::Builder::new_multi_thread();
-    builder.enable_all().thread_name("vgloc-serve");
-    if let Some(d) = log {
-        builder.on_thread_start(move || use_dispatch(&d));
-    }
-    let rt = builder.build().context("starting the tokio runtime")?;
-    let server = Server::bind(config)?;
-    let addr = server.local_addr();
-    tracing::info!(%addr, "listening; loading the model and database");
-    {
-        use std::io::Write;
-        let mut out = std::io::stdout().lock();
-        writeln!(out, "listening on http://{addr}")?;
-        out.flush()?;
-    }
-    let result = rt.block_on(server.run(shutdown_signal()));
-    // Extractions of timed-out requests may still run; do not wait long for them.
-    rt.shutdown_timeout(Duration::from_secs(1));
-    tracing::info!("stopped");
-    result
+    .instrument(span)
+    .await
 }
 
 #[cfg(test)]

@@ -56,7 +56,8 @@ pub struct SeqCandidate {
 pub struct SeqFrame {
     /// Index of the frame among the database frames (`DB.seq.json`).
     pub id: usize,
-    /// Image path as recorded when the database was built.
+    /// Image path as recorded when the database was built, made public
+    /// ([`super::public_path::public_path`]: never an absolute server path).
     pub path: String,
     /// UTM easting in metres.
     pub utm_east: f64,
@@ -167,7 +168,7 @@ impl Service {
                         let fr = s.frames.get(f)?;
                         Some(SeqFrame {
                             id: f,
-                            path: fr.path.display().to_string(),
+                            path: super::public_path::public_path(&fr.path),
                             utm_east: fr.tag.east,
                             utm_north: fr.tag.north,
                         })
@@ -182,7 +183,7 @@ impl Service {
                     utm_zone: r.tag.zone.map(|z| z.to_string()),
                     lat: r.tag.lat,
                     lon: r.tag.lon,
-                    centre_path: r.path.display().to_string(),
+                    centre_path: super::public_path::public_path(&r.path),
                     frames,
                 })
             })

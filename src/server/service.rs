@@ -14,12 +14,13 @@ use crate::query::{decode_image, Pipeline};
 use crate::sequence::descriptors::check_pipeline;
 use crate::sequence::{describe_sequence, load_sidecar, SeqAggregator, SeqMeta};
 use anyhow::{ensure, Context, Result};
+use arc_swap::ArcSwap;
 use axum::http::StatusCode;
 use image::RgbImage;
 use serde::Serialize;
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
-use std::sync::{Mutex, RwLock, RwLockReadGuard, RwLockWriteGuard};
+use std::sync::{Arc, Mutex};
 use std::time::Instant;
 
 /// Input sizes other than the database's kept compiled at once (test-time methods; a
@@ -32,10 +33,13 @@ pub const MAX_RESIZED_FACTOR: usize = 16;
 
 /// The loaded model and database.
 pub struct Service {
-    /// Descriptors and image metadata, in RAM or in an engine: searches take the read
-    /// lock, `POST /v1/images` the write lock, `POST /v1/snapshot` the read lock while it
-    /// writes the file.
-    pub db: RwLock<Box<dyn DescriptorStore>>,
+    /// Descriptors and image metadata, in RAM or in an engine, copy-on-write: searches
+    /// and snapshots load the current version without any lock; `POST /v1/images` adds to
+    /// a copy of an in-RAM database and swaps it in (an engine adds in place), so a reader
+    /// never waits on a writer.
+    pub db: ArcSwap<Box<dyn DescriptorStore>>,
+    /// Taken by adds, one at a time (each builds on the version the previous one stored).
+    pub(super) add_lock: Mutex<()>,
     /// The file the database was loaded from (or its `milvus://` URL).
     pub db_path: PathBuf,
     /// The pipeline the database was built with.
@@ -95,7 +99,8 @@ pub struct Candidate {
     pub rank: usize,
     /// Row of the image in the database (stable for a given database file).
     pub id: usize,
-    /// Image path as recorded when the database was built.
+    /// Image path as recorded when the database was built, made public
+    /// ([`super::public_path::public_path`]: never an absolute server path).
     pub path: String,
     /// UTM easting in metres.
     pub utm_east: f64,
@@ -199,7 +204,8 @@ impl Service {
             }),
         };
         Ok(Service {
-            db: RwLock::new(db),
+            db: ArcSwap::from_pointee(db),
+            add_lock: Mutex::new(()),
             db_path: db_path.to_path_buf(),
             pipeline,
             sized: PipelineCache::new(SIZED_PIPELINES),
@@ -209,14 +215,10 @@ impl Service {
         })
     }
 
-    /// The database, for reading (a panic while it was held cannot leave it half-updated:
-    /// [`DescriptorStore::add`] changes nothing when it fails).
-    pub fn db(&self) -> RwLockReadGuard<'_, Box<dyn DescriptorStore>> {
-        self.db.read().unwrap_or_else(|e| e.into_inner())
-    }
-
-    pub(super) fn db_mut(&self) -> RwLockWriteGuard<'_, Box<dyn DescriptorStore>> {
-        self.db.write().unwrap_or_else(|e| e.into_inner())
+    /// The current version of the database (never waits: an add in progress works on
+    /// its own copy, and a version stays valid for as long as a reader holds it).
+    pub fn db(&self) -> Arc<Box<dyn DescriptorStore>> {
+        self.db.load_full()
     }
 
     /// [`Service::info`] with the current image count and memory (the count as loaded when
@@ -329,7 +331,7 @@ impl Service {
 
     /// The prior of `near` in this database's plane (400 when it cannot be placed).
     pub fn prior(&self, near: Option<&Near>) -> Result<Option<GeoPrior>, ApiError> {
-        near.map(|n| place(n, self.db().as_ref())).transpose()
+        near.map(|n| place(n, &**self.db())).transpose()
     }
 
     /// The `k` best database images for the descriptors of one query (one per crop), merged
@@ -361,7 +363,7 @@ impl Service {
                 Some(Candidate {
                     rank: i + 1,
                     id: n.index,
-                    path: r.path.display().to_string(),
+                    path: super::public_path::public_path(&r.path),
                     utm_east: r.tag.east,
                     utm_north: r.tag.north,
                     utm_zone: r.tag.zone.map(|z| z.to_string()),

@@ -1,13 +1,16 @@
-//! The online updates of the loaded database: adding one described image (under the
-//! write lock, no rebuild) and writing the database back to disk (under the read lock).
+//! The online updates of the loaded database: adding one described image (no rebuild; a
+//! new copy-on-write version of an in-RAM database) and writing the database back to disk
+//! (the version current when the snapshot starts). Neither holds up a search.
 
 use super::errors::ApiError;
 use super::service::Service;
 use crate::dataset::{GeoTag, ImageRecord};
+use crate::index::DescriptorStore;
 use crate::query::decode_image;
 use axum::http::StatusCode;
 use serde::Serialize;
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 use std::time::Instant;
 
 /// What `POST /v1/images` did.
@@ -32,7 +35,7 @@ pub struct Added {
 /// What `POST /v1/snapshot` wrote.
 #[derive(Debug, Clone, Serialize)]
 pub struct Snapshot {
-    /// The file written (replaced atomically).
+    /// The name of the file written (replaced atomically); not its folder.
     pub path: String,
     /// Images in the file.
     pub images: usize,
@@ -45,8 +48,9 @@ pub struct Snapshot {
 impl Service {
     /// Describes `bytes` (at most `max_pixels`, hard-resized as the database images were)
     /// and adds it to the database with geotag `tag`, recorded as `uploaded/NAME` (default
-    /// name: `ROW.EXT`). CPU-heavy; the write lock is held only for the insertion. 409 on a
-    /// sequence database, 409 `zone_mismatch` when the UTM zone differs from the database's.
+    /// name: `ROW.EXT`). CPU-heavy; adds run one at a time, searches never wait for them.
+    /// 409 on a sequence database, 409 `zone_mismatch` when the UTM zone differs from the
+    /// database's.
     pub fn add_image(
         &self,
         tag: GeoTag,
@@ -65,7 +69,10 @@ impl Service {
             .pipeline
             .describe_image(&img)
             .map_err(|e| ApiError::internal(format!("describing the image: {e:#}")))?;
-        let mut db = self.db_mut();
+        // Adds one at a time, each on the version the previous one stored; searches
+        // and snapshots meanwhile read the version they loaded.
+        let _one = self.add_lock.lock().unwrap_or_else(|e| e.into_inner());
+        let db = self.db();
         let row = db.count().map_err(super::service::search_error)?;
         let name = name.unwrap_or_else(|| format!("{row}.{ext}"));
         let record = ImageRecord {
@@ -75,7 +82,23 @@ impl Service {
         db.check_zone(&record)
             // 409: the request is well formed but conflicts with the database's state (its
             // zone), which no schema of the request can know.
-            .map_err(|e| ApiError::new(StatusCode::CONFLICT, "zone_mismatch", e.to_string()))?;
+            .map_err(|e| {
+                // The store's reason names a database image's path: log it, answer zones.
+                tracing::info!("add refused: {e:#}");
+                let zone = |z: Option<crate::dataset::UtmZone>| {
+                    z.map_or("no zone".to_string(), |z| z.to_string())
+                };
+                ApiError::new(
+                    StatusCode::CONFLICT,
+                    "zone_mismatch",
+                    format!(
+                        "the image is in {}, the database's images are in {}: distances across \
+                         UTM zones or hemispheres are not metres",
+                        zone(record.tag.zone),
+                        zone(db.zone())
+                    ),
+                )
+            })?;
         let added = Added {
             id: 0,
             path: record.path.display().to_string(),
@@ -85,17 +108,33 @@ impl Service {
             database_images: 0,
             database_memory_bytes: 0,
         };
-        let ids = db.add(vec![record], &d).map_err(|e| {
+        let failed = |e: anyhow::Error| {
             if crate::index::backend::is_unavailable(&e) {
                 super::service::search_error(e)
             } else {
                 ApiError::internal(format!("adding to the database: {e:#}"))
             }
-        })?;
+        };
+        let (ids, now) = match db.add_shared(vec![record.clone()], &d) {
+            // An engine holds the data: the store in use takes the insert.
+            Some(ids) => (ids.map_err(failed)?, db),
+            None => {
+                // In RAM: a copy takes the image and becomes the current version. The copy
+                // costs O(database) per add; searches never wait for it.
+                let ram = db
+                    .as_in_ram()
+                    .ok_or_else(|| ApiError::internal("a store without add_shared is in RAM"))?;
+                let mut next: Box<dyn DescriptorStore> = Box::new(ram.clone());
+                let ids = next.add(vec![record], &d).map_err(failed)?;
+                let next = Arc::new(next);
+                self.db.store(next.clone());
+                (ids, next)
+            }
+        };
         Ok(Added {
             id: ids.first().copied().unwrap_or_default() as usize,
-            database_images: db.count().unwrap_or(row + 1),
-            database_memory_bytes: db.memory_bytes(),
+            database_images: now.count().unwrap_or(row + 1),
+            database_memory_bytes: now.memory_bytes(),
             ..added
         })
     }
@@ -113,13 +152,15 @@ impl Service {
         Ok(())
     }
 
-    /// Writes the database atomically to `path` (temporary file, then rename), holding the
-    /// read lock meanwhile: adds wait, searches go on. Snapshots run one at a time.
+    /// Writes the version of the database current when it starts atomically to `path`
+    /// (temporary file, then rename), without any lock that searches or adds take: both go
+    /// on meanwhile (an add makes a new version; this one is written whole). Snapshots run
+    /// one at a time.
     pub fn snapshot(&self, path: &Path) -> Result<Snapshot, ApiError> {
         let _one = self.snapshot_lock.lock().unwrap_or_else(|e| e.into_inner());
         let t = Instant::now();
-        let guard = self.db();
-        let db = guard.as_in_ram().ok_or_else(|| {
+        let version = self.db();
+        let db = version.as_in_ram().ok_or_else(|| {
             ApiError::new(
                 StatusCode::CONFLICT,
                 "engine_database",
@@ -127,15 +168,17 @@ impl Service {
                  snapshot",
             )
         })?;
+        // 500s carry no detail (it goes to the log); the answer names the file alone.
         db.save(path)
             .map_err(|e| ApiError::internal(format!("snapshot: {e:#}")))?;
         let images = db.len();
-        drop(guard);
+        drop(version);
         let bytes = std::fs::metadata(path)
             .map_err(|e| ApiError::internal(format!("snapshot {}: {e}", path.display())))?
             .len();
+        let file = super::public_path::file_name(path);
         Ok(Snapshot {
-            path: path.display().to_string(),
+            path: file,
             images,
             bytes,
             ms: t.elapsed().as_secs_f64() * 1e3,

@@ -229,6 +229,11 @@ pub fn read_response(mut s: TcpStream) -> Reply {
             Err(e) => panic!("reading the response: {e}"),
         }
     }
+    parse_response(buf)
+}
+
+/// An answer from its raw bytes (head and whole body).
+pub fn parse_response(buf: Vec<u8>) -> Reply {
     let split = buf
         .windows(4)
         .position(|w| w == b"\r\n\r\n")
@@ -312,4 +317,16 @@ pub fn ids(v: &Value) -> Vec<u64> {
         .iter()
         .map(|c| c["id"].as_u64().unwrap())
         .collect()
+}
+
+/// What answers show of an absolute recorded image path: its folder and file name.
+pub fn public(p: &Path) -> String {
+    assert!(p.is_absolute(), "{} is not absolute", p.display());
+    let name = |q: Option<&Path>| {
+        q.and_then(|q| q.file_name())
+            .unwrap()
+            .to_string_lossy()
+            .into_owned()
+    };
+    format!("{}/{}", name(p.parent()), name(Some(p)))
 }

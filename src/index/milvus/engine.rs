@@ -476,6 +476,36 @@ fn box_filter(p: &GeoPrior) -> String {
     )
 }
 
+impl MilvusStore {
+    /// Inserts images under fresh ids (the engine holds them: `&self` is enough, and the
+    /// server's searches go on meanwhile).
+    fn insert_images(&self, records: Vec<ImageRecord>, descriptors: &[f32]) -> Result<Vec<u64>> {
+        let dim = self.header.dim;
+        ensure!(
+            descriptors.len() == records.len() * dim,
+            "{} descriptor values for {} images of dimension {dim}",
+            descriptors.len(),
+            records.len()
+        );
+        for r in &records {
+            self.check_zone(r)?;
+        }
+        // Ids other replicas cannot take: microseconds since 1970 times 1024 plus a
+        // random part (pushed images keep their rows, far below).
+        let now = std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .unwrap_or_default()
+            .as_micros() as i64;
+        let salt = (std::process::id() as i64 ^ now.rotate_left(17)) & 1023;
+        let ids: Vec<i64> = (0..records.len() as i64)
+            .map(|i| (now + i) * 1024 + salt)
+            .collect();
+        let schema = rows::image_schema(&self.url.collection, dim)?;
+        self.insert(&schema, &ids, &records, descriptors)?;
+        Ok(ids.into_iter().map(|i| i as u64).collect())
+    }
+}
+
 impl DescriptorStore for MilvusStore {
     fn facts(&self) -> StoreFacts {
         StoreFacts {
@@ -542,29 +572,15 @@ impl DescriptorStore for MilvusStore {
     }
 
     fn add(&mut self, records: Vec<ImageRecord>, descriptors: &[f32]) -> Result<Vec<u64>> {
-        let dim = self.header.dim;
-        ensure!(
-            descriptors.len() == records.len() * dim,
-            "{} descriptor values for {} images of dimension {dim}",
-            descriptors.len(),
-            records.len()
-        );
-        for r in &records {
-            self.check_zone(r)?;
-        }
-        // Ids other replicas cannot take: microseconds since 1970 times 1024 plus a
-        // random part (pushed images keep their rows, far below).
-        let now = std::time::SystemTime::now()
-            .duration_since(std::time::UNIX_EPOCH)
-            .unwrap_or_default()
-            .as_micros() as i64;
-        let salt = (std::process::id() as i64 ^ now.rotate_left(17)) & 1023;
-        let ids: Vec<i64> = (0..records.len() as i64)
-            .map(|i| (now + i) * 1024 + salt)
-            .collect();
-        let schema = rows::image_schema(&self.url.collection, dim)?;
-        self.insert(&schema, &ids, &records, descriptors)?;
-        Ok(ids.into_iter().map(|i| i as u64).collect())
+        self.insert_images(records, descriptors)
+    }
+
+    fn add_shared(
+        &self,
+        records: Vec<ImageRecord>,
+        descriptors: &[f32],
+    ) -> Option<Result<Vec<u64>>> {
+        Some(self.insert_images(records, descriptors))
     }
 
     fn zone(&self) -> Option<UtmZone> {
@@ -572,20 +588,12 @@ impl DescriptorStore for MilvusStore {
     }
 
     fn check_zone(&self, record: &ImageRecord) -> Result<()> {
-        let (want, got) = (
-            self.header.zone.map(|z| z.number),
-            record.tag.zone.map(|z| z.number),
-        );
-        ensure!(
-            want == got,
-            "images are in different UTM zones ({url} is in {}, {} is in {}): distances across \
-             zones are not metres",
-            want.map_or("no zone".into(), |n| n.to_string()),
-            record.path.display(),
-            got.map_or("no zone".into(), |n| n.to_string()),
-            url = self.url
-        );
-        Ok(())
+        // The collection's zone stands for its images: the same rule as in RAM (zone
+        // number and hemisphere).
+        let mut collection = record.clone();
+        collection.path = self.url.to_string().into();
+        collection.tag.zone = self.header.zone;
+        crate::dataset::check_same_zone([&collection, record]).map(|_| ())
     }
 
     /// Pages through the collection by id (Milvus returns query results in id order);
