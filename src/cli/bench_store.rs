@@ -245,6 +245,9 @@ impl Truth {
     }
 }
 
+/// One client's latencies (ms) and the ids it got per query.
+type ClientRun = (Vec<f64>, Vec<Vec<u64>>);
+
 /// Times `clients` threads, each with a store of its own from `open`, sending every query
 /// once, one at a time; the first client's answers give the recalls.
 #[allow(clippy::too_many_arguments)]
@@ -271,7 +274,7 @@ fn measure(
             }
         }
         let t = Instant::now();
-        let results: Vec<Result<(Vec<f64>, Vec<Vec<u64>>)>> = std::thread::scope(|scope| {
+        let results: Vec<Result<ClientRun>> = std::thread::scope(|scope| {
             let handles: Vec<_> = stores
                 .iter()
                 .enumerate()

@@ -49,7 +49,7 @@ pub fn open_file_limit() -> Option<u64> {
         // SAFETY: getrlimit only writes the struct it is given.
         let rc = unsafe { libc::getrlimit(libc::RLIMIT_NOFILE, &mut lim) };
         if rc == 0 && lim.rlim_cur != libc::RLIM_INFINITY {
-            return Some(lim.rlim_cur as u64);
+            return Some(lim.rlim_cur);
         }
         None
     }

@@ -44,7 +44,7 @@ fn degrees(text: &str, limit: u32) -> Option<f64> {
         None => (unsigned, None),
     };
     let digits = |t: &str| !t.is_empty() && t.bytes().all(|b| b.is_ascii_digit());
-    if !digits(whole) || !fraction.map_or(true, digits) {
+    if !digits(whole) || !fraction.is_none_or(digits) {
         return None;
     }
     let significant = whole.trim_start_matches('0');
@@ -56,7 +56,7 @@ fn degrees(text: &str, limit: u32) -> Option<f64> {
     } else {
         significant.parse().ok()?
     };
-    let zero_fraction = fraction.map_or(true, |f| f.bytes().all(|b| b == b'0'));
+    let zero_fraction = fraction.is_none_or(|f| f.bytes().all(|b| b == b'0'));
     if whole > limit || (whole == limit && !zero_fraction) {
         return None;
     }
