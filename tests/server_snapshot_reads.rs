@@ -151,3 +151,67 @@ fn searches_are_answered_while_a_snapshot_is_written_and_an_add_waits() {
     assert_eq!(images(addr), db.len() as u64 + 1);
     assert!(s.running());
 }
+
+/// Online adds cost their insertion, not a copy of the database: 300 adds (4 clients at
+/// once, searches beside them) to a 20,000-image database grow the server's memory by about
+/// one copy of it (the standby), not by one per add. A copy per add grew the soak test's
+/// server from 47 to 591 MiB.
+#[test]
+fn adds_to_a_large_database_do_not_grow_memory_per_add() {
+    let f = fixture();
+    let dir = f.dir.join("adds-memory");
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    let db_path = dir.join("big.vgdb");
+    let db = big_database(&db_path, 20_000);
+    let file = std::fs::metadata(&db_path).unwrap().len();
+    let env = [("VGLOC_ADMIN_TOKEN", TOKEN), ("VGLOC_MAX_CONCURRENT", "2")];
+    let mut s = ChildServer::start(&db_path, &env, &dir.join("server.log"));
+    let addr = s.addr;
+    let query = read(&f.queries[0]);
+    localize_ok(addr, "?k=3", "image/jpeg", &query);
+    let before = s.rss();
+    let adds: Vec<_> = (0..4)
+        .map(|c| {
+            let jpeg = read(&f.queries[c + 1]);
+            std::thread::spawn(move || {
+                let z = zone();
+                for i in 0..75 {
+                    let east = format!("{}.5", 1000 + c * 100 + i);
+                    let mut parts = position(&east, "200.5", &z);
+                    parts.push(Part::File("image", "q.jpg", &jpeg));
+                    assert_eq!(add(addr, &parts).status, 201);
+                }
+            })
+        })
+        .collect();
+    let searcher = std::thread::spawn(move || {
+        for _ in 0..100 {
+            assert_eq!(
+                post(addr, "/localize", Some("image/jpeg"), &query).status,
+                200
+            );
+        }
+    });
+    for t in adds {
+        t.join().unwrap();
+    }
+    searcher.join().unwrap();
+    assert_eq!(images(addr), db.len() as u64 + 300);
+    let grown = s.rss().saturating_sub(before);
+    let peak = s.peak_rss().saturating_sub(before);
+    eprintln!(
+        "database file {:.1} MiB; RSS grew {:.1} MiB (peak +{:.1} MiB) over 300 adds",
+        file as f64 / 1048576.0,
+        grown as f64 / 1048576.0,
+        peak as f64 / 1048576.0
+    );
+    // One standby copy and the vectors' doubling headroom, with room to spare; a copy per
+    // add is 300 times the file.
+    let bound = 3 * file + 32 * 1024 * 1024;
+    assert!(
+        grown < bound,
+        "RSS grew {grown} bytes over 300 adds to a {file}-byte database (bound {bound})"
+    );
+    assert!(s.running());
+}

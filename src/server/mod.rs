@@ -38,6 +38,7 @@ pub mod service;
 pub mod ui;
 pub mod updates;
 pub mod upload;
+pub mod versions;
 
 pub use config::ServerConfig;
 pub use lifecycle::{run, shutdown_signal, Server};

@@ -38,8 +38,8 @@ pub struct Service {
     /// a copy of an in-RAM database and swaps it in (an engine adds in place), so a reader
     /// never waits on a writer.
     pub db: ArcSwap<Box<dyn DescriptorStore>>,
-    /// Taken by adds, one at a time (each builds on the version the previous one stored).
-    pub(super) add_lock: Mutex<()>,
+    /// The copy adds write to, one at a time (in RAM; see `server/versions.rs`).
+    pub(super) standby: Mutex<super::versions::Standby>,
     /// The file the database was loaded from (or its `milvus://` URL).
     pub db_path: PathBuf,
     /// The pipeline the database was built with.
@@ -205,7 +205,7 @@ impl Service {
         };
         Ok(Service {
             db: ArcSwap::from_pointee(db),
-            add_lock: Mutex::new(()),
+            standby: Mutex::default(),
             db_path: db_path.to_path_buf(),
             pipeline,
             sized: PipelineCache::new(SIZED_PIPELINES),

@@ -5,12 +5,10 @@
 use super::errors::ApiError;
 use super::service::Service;
 use crate::dataset::{GeoTag, ImageRecord};
-use crate::index::DescriptorStore;
 use crate::query::decode_image;
 use axum::http::StatusCode;
 use serde::Serialize;
 use std::path::{Path, PathBuf};
-use std::sync::Arc;
 use std::time::Instant;
 
 /// What `POST /v1/images` did.
@@ -71,7 +69,7 @@ impl Service {
             .map_err(|e| ApiError::internal(format!("describing the image: {e:#}")))?;
         // Adds one at a time, each on the version the previous one stored; searches
         // and snapshots meanwhile read the version they loaded.
-        let _one = self.add_lock.lock().unwrap_or_else(|e| e.into_inner());
+        let mut standby = self.standby.lock().unwrap_or_else(|e| e.into_inner());
         let db = self.db();
         let row = db.count().map_err(super::service::search_error)?;
         let name = name.unwrap_or_else(|| format!("{row}.{ext}"));
@@ -118,18 +116,9 @@ impl Service {
         let (ids, now) = match db.add_shared(vec![record.clone()], &d) {
             // An engine holds the data: the store in use takes the insert.
             Some(ids) => (ids.map_err(failed)?, db),
-            None => {
-                // In RAM: a copy takes the image and becomes the current version. The copy
-                // costs O(database) per add; searches never wait for it.
-                let ram = db
-                    .as_in_ram()
-                    .ok_or_else(|| ApiError::internal("a store without add_shared is in RAM"))?;
-                let mut next: Box<dyn DescriptorStore> = Box::new(ram.clone());
-                let ids = next.add(vec![record], &d).map_err(failed)?;
-                let next = Arc::new(next);
-                self.db.store(next.clone());
-                (ids, next)
-            }
+            // In RAM: the standby copy takes the image and becomes the current version;
+            // searches never wait for it.
+            None => standby.add(&self.db, vec![record], &d).map_err(failed)?,
         };
         Ok(Added {
             id: ids.first().copied().unwrap_or_default() as usize,
