@@ -14,6 +14,10 @@ use milvus::value::{Value, ValueVec};
 use std::future::Future;
 use std::time::Duration;
 
+mod push;
+mod search;
+use search::{box_filter, long_column, string_column};
+
 /// Largest `limit` (and `limit + offset`) Milvus accepts.
 const MAX_TOPK: usize = 16_384;
 /// Bytes of vectors per insert request (Milvus's gRPC limit is 64 MB).
@@ -242,131 +246,6 @@ impl MilvusStore {
         Ok(())
     }
 
-    /// Creates the collections of `url` from `db` (every image with its row as id), indexed
-    /// as `spec` (default: `db`'s own spec). An existing collection is refused unless
-    /// `replace`, which drops it first.
-    pub fn push(
-        db: &Database,
-        url: &MilvusUrl,
-        spec: Option<IndexSpec>,
-        replace: bool,
-    ) -> Result<Self> {
-        let spec = match spec {
-            Some(s) => s,
-            None => db.index_type().parse()?,
-        };
-        let params = rows::index_params(spec, db.meta.metric)?;
-        let rt = runtime()?;
-        let client = connect(&rt, url)?;
-        let zone = check_same_zone(&db.meta.records)?;
-        let json = db.meta.pipeline.json().to_string();
-        let chunks = rows::chunks(&json);
-        let header = Header {
-            version: HEADER_VERSION,
-            vgloc_version: env!("CARGO_PKG_VERSION").to_string(),
-            dim: db.meta.dim,
-            metric: db.meta.metric,
-            index_spec: spec.to_string(),
-            zone,
-            pipeline_chunks: chunks.len(),
-            pipeline_sha256: db.meta.pipeline.sha256(),
-        };
-        let store = MilvusStore {
-            url: url.clone(),
-            client,
-            header: header.clone(),
-            pipeline: db.meta.pipeline.clone(),
-            rt: Some(rt),
-        };
-        let (c, m) = (url.collection.clone(), url.meta_collection());
-        let (c2, m2) = (c.clone(), m.clone());
-        let found = store.run(move |cl| {
-            Box::pin(async move {
-                Ok::<_, milvus::error::Error>((
-                    cl.has_collection(c2).await?,
-                    cl.has_collection(m2).await?,
-                ))
-            })
-        })?;
-        if found.0 || found.1 {
-            if !replace {
-                bail!(
-                    "{url}: the collection exists already; pass --replace to drop and rewrite it"
-                );
-            }
-            let (c3, m3) = (c.clone(), m.clone());
-            store.run(move |cl| {
-                Box::pin(async move {
-                    if found.0 {
-                        cl.drop_collection(c3).await?;
-                    }
-                    if found.1 {
-                        cl.drop_collection(m3).await?;
-                    }
-                    Ok::<_, milvus::error::Error>(())
-                })
-            })?;
-        }
-        let image_schema = rows::image_schema(&c, db.meta.dim)?;
-        let meta_schema = rows::meta_schema(&m)?;
-        let mut meta_rows = vec![serde_json::to_string(&header)?];
-        meta_rows.extend(chunks);
-        let meta_cols = rows::meta_columns(&meta_schema, meta_rows);
-        let (ms, m4) = (meta_schema.clone(), m.clone());
-        let ims = image_schema.clone();
-        store.run(move |cl| {
-            Box::pin(async move {
-                cl.create_collection(ims, None).await?;
-                cl.create_collection(ms, None).await?;
-                cl.insert(m4.clone(), meta_cols, None).await?;
-                cl.flush(m4.clone()).await?;
-                let flat = milvus::index::IndexParams::new(
-                    format!("{VECTOR}_index"),
-                    milvus::index::IndexType::Flat,
-                    milvus::index::MetricType::L2,
-                    Default::default(),
-                );
-                cl.create_index(m4, VECTOR, flat).await
-            })
-        })?;
-        let vectors = db.descriptors();
-        let ids: Vec<i64> = (0..db.len() as i64).collect();
-        store.insert(&image_schema, &ids, &db.meta.records, &vectors)?;
-        let c5 = c.clone();
-        store.run_for(BUILD_TIMEOUT, move |cl| {
-            Box::pin(async move {
-                cl.flush(c5.clone()).await?;
-                cl.create_index(c5, VECTOR, params).await
-            })
-        })?;
-        store.load_collections()?;
-        Ok(store)
-    }
-
-    /// Inserts rows in batches under the request size limit.
-    fn insert(
-        &self,
-        schema: &milvus::schema::CollectionSchema,
-        ids: &[i64],
-        records: &[ImageRecord],
-        vectors: &[f32],
-    ) -> Result<()> {
-        let dim = self.header.dim;
-        let per = (INSERT_BYTES / (dim * 4 + 512)).max(1);
-        for start in (0..ids.len()).step_by(per) {
-            let end = (start + per).min(ids.len());
-            let cols = rows::image_columns(
-                schema,
-                &ids[start..end],
-                &records[start..end],
-                &vectors[start * dim..end * dim],
-            )?;
-            let c = self.url.collection.clone();
-            self.run(move |cl| Box::pin(async move { cl.insert(c, cols, None).await }))?;
-        }
-        Ok(())
-    }
-
     /// The index spec the collection was built with.
     pub fn spec(&self) -> &str {
         &self.header.index_spec
@@ -376,104 +255,6 @@ impl MilvusStore {
     pub fn url(&self) -> &MilvusUrl {
         &self.url
     }
-
-    fn search_once(
-        &self,
-        queries: &[f32],
-        limit: usize,
-        params: &SearchParams,
-        filter: Option<String>,
-    ) -> Result<Vec<Vec<Hit>>> {
-        let dim = self.header.dim;
-        let data: Vec<Value<'static>> = queries
-            .chunks(dim)
-            .map(|q| Value::from(q.to_vec()))
-            .collect();
-        let mut opts = SearchOptions::new()
-            .consistency_level(READ_CONSISTENCY)
-            .limit(limit)
-            .output_fields(vec![RECORD.to_string()])
-            .add_param("anns_field", VECTOR)
-            .add_param("metric_type", rows::metric_name(self.header.metric))
-            .add_param("nprobe", params.nprobe.to_string())
-            .add_param("ef", params.ef_search.max(limit).to_string());
-        if let Some(f) = filter {
-            opts = opts.filter(f);
-        }
-        let c = self.url.collection.clone();
-        let results = self.run(move |cl| {
-            Box::pin(async move {
-                let res = cl.search(c, data, Some(opts)).await?;
-                // Owned copies: the results borrow the client.
-                Ok::<_, milvus::error::Error>(
-                    res.into_iter()
-                        .map(|r| {
-                            let ids: Vec<i64> =
-                                r.id.iter()
-                                    .map(|v| match v {
-                                        Value::Long(x) => *x,
-                                        _ => -1,
-                                    })
-                                    .collect();
-                            (ids, r.score.clone(), r.field.clone())
-                        })
-                        .collect::<Vec<_>>(),
-                )
-            })
-        })?;
-        results
-            .into_iter()
-            .map(|(ids, scores, fields)| {
-                let records = string_column(&fields, RECORD)?;
-                ensure!(
-                    records.len() == ids.len() && scores.len() == ids.len(),
-                    "Milvus returned {} ids, {} scores and {} records",
-                    ids.len(),
-                    scores.len(),
-                    records.len()
-                );
-                ids.into_iter()
-                    .zip(scores)
-                    .zip(records)
-                    .map(|((id, score), json)| {
-                        ensure!(id >= 0, "Milvus returned a non-integer or negative id");
-                        Ok(Hit {
-                            id: id as u64,
-                            score,
-                            record: serde_json::from_str(&json)
-                                .context("a record row is not vgloc's JSON")?,
-                        })
-                    })
-                    .collect()
-            })
-            .collect()
-    }
-}
-
-fn long_column(cols: &[FieldColumn], name: &str) -> Result<Vec<i64>> {
-    match cols.iter().find(|c| c.name == name).map(|c| &c.value) {
-        Some(ValueVec::Long(v)) => Ok(v.clone()),
-        _ => bail!("Milvus returned no integer column {name:?}"),
-    }
-}
-
-fn string_column(cols: &[FieldColumn], name: &str) -> Result<Vec<String>> {
-    match cols.iter().find(|c| c.name == name).map(|c| &c.value) {
-        Some(ValueVec::String(v)) => Ok(v.clone()),
-        _ => bail!("Milvus returned no text column {name:?}"),
-    }
-}
-
-/// A Milvus filter for the square around `prior` (Milvus 2.3 has no distance expression);
-/// the circle is cut from it on our side.
-fn box_filter(p: &GeoPrior) -> String {
-    format!(
-        "east >= {} && east <= {} && north >= {} && north <= {}",
-        p.east - p.radius_m,
-        p.east + p.radius_m,
-        p.north - p.radius_m,
-        p.north + p.radius_m
-    )
 }
 
 impl MilvusStore {
