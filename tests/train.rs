@@ -451,19 +451,7 @@ fn train_resume_index_with_the_head_and_errors() {
     assert_eq!(third["epoch"], 3, "{log:?}");
     // The head builds a database that eval and the sequence commands use as they are.
     let db = root.join("nv.vgdb");
-    ok(&[
-        "index",
-        "--model",
-        s(&model),
-        "--head",
-        s(&head),
-        "--database",
-        s(&city),
-        "--out",
-        s(&db),
-    ]);
-    let eval = ok(&["eval", "--db", s(&db), "--queries", s(&city)]);
-    assert!(eval.contains("R@1"), "{eval}");
+    index_and_eval_with_head(&model, &head, &city, &db);
     // A head trained on single images is SeqVLAD's head for sequences (thesis §6.8).
     let seq = root.join("nv-seq.vgdb");
     let seq_args = [
@@ -670,21 +658,26 @@ fn a_benchmark_resnet18_netvlad_checkpoint_runs_end_to_end() {
     let city = root.join("city");
     synth(&city, "8", ["64", "96"], "3");
     let db = root.join("r18-nv.vgdb");
-    let args = [
-        "index",
-        "--model",
-        s(&model),
-        "--head",
-        s(&head),
-        "--database",
-        s(&city),
-        "--out",
-        s(&db),
-    ];
-    ok(&args);
+    index_and_eval_with_head(&model, &head, &city, &db);
     let meta = vgloc::index::Database::load(&db).unwrap().meta;
     assert_eq!(meta.dim, 8 * 256);
-    let eval = ok(&["eval", "--db", s(&db), "--queries", s(&city)]);
-    assert!(eval.contains("R@1"), "{eval}");
     let _ = std::fs::remove_dir_all(&root);
+}
+
+/// `vgloc index --head HEAD` over `dataset` into `db`, then `vgloc eval` of it on the same
+/// dataset's queries (which must report Recall@N).
+fn index_and_eval_with_head(model: &Path, head: &Path, dataset: &Path, db: &Path) {
+    ok(&[
+        "index",
+        "--model",
+        s(model),
+        "--head",
+        s(head),
+        "--database",
+        s(dataset),
+        "--out",
+        s(db),
+    ]);
+    let eval = ok(&["eval", "--db", s(db), "--queries", s(dataset)]);
+    assert!(eval.contains("R@1"), "{eval}");
 }

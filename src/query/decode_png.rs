@@ -123,15 +123,19 @@ mod tests {
             let ours = decode_png_rgb(&bytes, 37, 23, 1 << 20).unwrap();
             let theirs = image::load_from_memory(&bytes).unwrap().into_rgb8();
             // 16-bit samples: the high byte here, rounding in the image crate (±1).
-            let worst = ours
-                .as_raw()
-                .iter()
-                .zip(theirs.as_raw())
-                .map(|(a, b)| a.abs_diff(*b))
-                .max()
-                .unwrap();
+            let worst = worst_difference(&ours, &theirs);
             assert!(worst <= 1, "{:?}: differs by {worst}", img.color());
         }
+    }
+
+    /// The largest difference of one sample between two images of one size.
+    fn worst_difference(a: &RgbImage, b: &RgbImage) -> u8 {
+        a.as_raw()
+            .iter()
+            .zip(b.as_raw())
+            .map(|(x, y)| x.abs_diff(*y))
+            .max()
+            .unwrap_or(0)
     }
 
     #[test]
@@ -159,13 +163,7 @@ mod tests {
         let theirs = image::load_from_memory(&bytes).unwrap().into_rgb8();
         let (w, h) = theirs.dimensions();
         let ours = decode_png_rgb(&bytes, w, h, 1 << 24).unwrap();
-        let worst = ours
-            .as_raw()
-            .iter()
-            .zip(theirs.as_raw())
-            .map(|(a, b)| a.abs_diff(*b))
-            .max()
-            .unwrap();
+        let worst = worst_difference(&ours, &theirs);
         assert!(worst <= 1, "differs by {worst}");
     }
 }
