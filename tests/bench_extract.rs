@@ -1,6 +1,7 @@
 //! `vgloc bench extract`: the JSON report of the tiny model is self-consistent, and bad
 //! input (model, size, Python) fails with a message that says what to do. No timing
-//! thresholds, and onnxruntime is not needed.
+//! thresholds; onnxruntime is not needed, except by the tests that skip (saying so) without
+//! its library or a Python that imports it.
 
 mod common;
 
@@ -151,5 +152,82 @@ fn auto_times_both_runtimes_when_the_library_is_there() {
     }
     assert_eq!(rows[2]["threads"], 1);
     assert_eq!(rows[2]["streams"], 2);
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// A Python with onnxruntime and numpy: `VGLOC_TEST_PYTHON`, `.venv-bench` (what
+/// `bench/backbones.sh` makes) or `python3`, the first that imports both.
+fn python_with_onnxruntime() -> Option<String> {
+    let candidates = [
+        std::env::var("VGLOC_TEST_PYTHON").ok(),
+        Some(format!(
+            "{}/.venv-bench/bin/python",
+            env!("CARGO_MANIFEST_DIR")
+        )),
+        Some("python3".to_string()),
+    ];
+    candidates.into_iter().flatten().find(|p| {
+        std::process::Command::new(p)
+            .args(["-c", "import onnxruntime, numpy"])
+            .output()
+            .is_ok_and(|o| o.status.success())
+    })
+}
+
+/// Compared with Python onnxruntime over several rounds, every single-stream vgloc row
+/// gets both ratios (over all runs, and the median of same-round ratios), Python's row its
+/// own timings, and Python's output agrees with tract's to float32 rounding.
+#[test]
+fn python_comparison_reports_both_ratios_per_row() {
+    let Some(py) = python_with_onnxruntime() else {
+        eprintln!("SKIP: no Python with onnxruntime and numpy (VGLOC_TEST_PYTHON, .venv-bench or python3)");
+        return;
+    };
+    let dir = tmp("python");
+    build_tiny(&dir);
+    let json = dir.join("r.json");
+    ok(&[
+        "--threads",
+        "1",
+        "bench",
+        "extract",
+        "--model",
+        s(&dir.join("tiny.onnx")),
+        "--min-time",
+        "0.05",
+        "--rounds",
+        "3",
+        "--runtime",
+        "tract",
+        "--compare-onnxruntime",
+        "--python",
+        &py,
+        "--json",
+        s(&json),
+    ]);
+    let r: Value = serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    let rows = r["rows"].as_array().unwrap();
+    let engines: Vec<&str> = rows.iter().map(|r| r["engine"].as_str().unwrap()).collect();
+    assert_eq!(engines, ["tract", "python-onnxruntime"]);
+    let (vgloc, python) = (&rows[0], &rows[1]);
+    for key in ["median_over_python", "round_ratio_over_python"] {
+        let v = vgloc[key]
+            .as_f64()
+            .unwrap_or_else(|| panic!("{key} in {vgloc}"));
+        assert!(v.is_finite() && v > 0.0, "{key} = {v}");
+        assert!(
+            python[key].is_null(),
+            "Python is not compared with itself: {python}"
+        );
+    }
+    assert!(
+        python["runs"].as_u64().unwrap() >= 3,
+        "three rounds: {python}"
+    );
+    let d = python["max_abs_diff"].as_f64().unwrap();
+    assert!(
+        d <= 1e-4 * r["max_abs_output"].as_f64().unwrap().max(1.0),
+        "{python}"
+    );
     let _ = std::fs::remove_dir_all(&dir);
 }

@@ -3,7 +3,8 @@
 //! onnxruntime when its library is found), optionally side by side with Python onnxruntime
 //! (a venv) on the same file, input tensor, batch, threads and timing loop, with the largest
 //! difference of each engine's output from tract's. `--rounds` interleaves the engines so
-//! that a busy machine slows them alike; `--parallel` adds each runtime's throughput layout
+//! that a busy machine slows them alike, and the ratio to Python is also taken within each
+//! round (its median over rounds is immune to drift between minutes); `--parallel` adds each runtime's throughput layout
 //! (`--threads` single-threaded runs at once).
 
 use crate::cli::index::PreprocessArgs;
@@ -96,6 +97,9 @@ pub struct EngineRow {
     /// This row's median ÷ Python onnxruntime's median (< 1: faster), when compared (single
     /// streams only: the same threads on the same input).
     pub median_over_python: Option<f64>,
+    /// The median over rounds of this row's round median ÷ Python's in the same round: what
+    /// a machine whose speed drifts between minutes cannot move (single streams only).
+    pub round_ratio_over_python: Option<f64>,
     /// Largest |this − tract| over all output values (`null` for single-stream tract, the
     /// reference, or when tract was not run).
     pub max_abs_diff: Option<f64>,
@@ -162,8 +166,20 @@ fn row(e: &Engine, batch: usize, gflops: Option<f64>) -> EngineRow {
         images_per_s,
         gflops_per_s: gflops.map(|g| g * images_per_s),
         median_over_python: None,
+        round_ratio_over_python: None,
         max_abs_diff: None,
     }
+}
+
+/// The median of `a[i] / b[i]` over the rounds both timed.
+fn round_ratio(a: &[f64], b: &[f64]) -> Option<f64> {
+    let mut r: Vec<f64> = a.iter().zip(b).map(|(x, y)| x / y).collect();
+    if r.is_empty() {
+        return None;
+    }
+    r.sort_by(f64::total_cmp);
+    let n = r.len();
+    Some((r[(n - 1) / 2] + r[n / 2]) / 2.0)
 }
 
 /// The deterministic input: standard-normal values, like normalised pixels.
@@ -241,12 +257,13 @@ pub fn run(a: BenchExtractArgs) -> Result<ExtractReport> {
                 backbone.run(&input, b).map(|_| ())
             })?;
             e.wall_s += t.elapsed().as_secs_f64();
+            e.round_medians.push(stats(&secs).1);
             e.secs.extend(secs);
             eprintln!(
                 "round {}: {} {:.2} ms/batch",
                 round + 1,
                 e.label,
-                stats(&e.secs).1
+                e.round_medians[round]
             );
         }
         if a.compare_onnxruntime {
@@ -260,18 +277,24 @@ pub fn run(a: BenchExtractArgs) -> Result<ExtractReport> {
                 threads,
                 setup: (run.load_s, 0.0, run.warmup_ms),
                 secs: Vec::new(),
+                round_medians: Vec::new(),
                 wall_s: 0.0,
                 output: run.output.clone(),
             });
             pe.wall_s += run.secs.iter().sum::<f64>();
+            pe.round_medians.push(stats(&run.secs).1);
+            eprintln!(
+                "round {}: python-onnxruntime {:.2} ms/batch",
+                round + 1,
+                pe.round_medians[round]
+            );
             pe.secs.extend(run.secs);
         }
     }
     engines.extend(python_engine);
-    let python_median = engines
-        .iter()
-        .find(|e| e.kind.is_none())
-        .map(|e| stats(&e.secs).1);
+    let python = engines.iter().find(|e| e.kind.is_none());
+    let python_median = python.map(|e| stats(&e.secs).1);
+    let python_rounds = python.map(|e| e.round_medians.clone());
     let is_reference = |e: &Engine| e.kind == Some(RuntimeKind::Tract) && e.streams == 1;
     let tract_output = engines
         .iter()
@@ -281,6 +304,9 @@ pub fn run(a: BenchExtractArgs) -> Result<ExtractReport> {
         let mut r = row(e, b, gflops);
         if e.kind.is_some() && e.streams == 1 {
             r.median_over_python = python_median.map(|m| r.ms_per_batch_median / m);
+            r.round_ratio_over_python = python_rounds
+                .as_ref()
+                .and_then(|p| round_ratio(&e.round_medians, p));
         }
         if !is_reference(e) {
             r.max_abs_diff = tract_output.as_ref().map(|t| max_abs_diff(t, &e.output));
@@ -330,15 +356,18 @@ fn print_table(r: &ExtractReport) -> std::io::Result<()> {
         r.threads,
         r.rounds
     )?;
-    outln!("engine               thr load s  runs  ms/batch    median       min  ms/image images/s  GFLOP/s  ÷python  max|Δ| vs tract")?;
+    outln!("engine               thr load s  runs  ms/batch    median       min  ms/image images/s  GFLOP/s  ÷python ÷py/round  max|Δ| vs tract")?;
     for e in &r.rows {
         let gfs = e.gflops_per_s.map_or("-".into(), |g| format!("{g:.1}"));
         let vs = e
             .median_over_python
             .map_or("-".into(), |v| format!("{v:.2}"));
+        let by_round = e
+            .round_ratio_over_python
+            .map_or("-".into(), |v| format!("{v:.2}"));
         let diff = e.max_abs_diff.map_or("-".into(), |d| format!("{d:.2e}"));
         outln!(
-            "{:<20} {:>3} {:>6.2} {:>5} {:>9.2} {:>9.2} {:>9.2} {:>9.2} {:>8.2} {:>8} {:>8} {:>8}",
+            "{:<20} {:>3} {:>6.2} {:>5} {:>9.2} {:>9.2} {:>9.2} {:>9.2} {:>8.2} {:>8} {:>8} {:>9} {:>8}",
             e.engine,
             e.threads,
             e.load_s,
@@ -350,11 +379,13 @@ fn print_table(r: &ExtractReport) -> std::io::Result<()> {
             e.images_per_s,
             gfs,
             vs,
+            by_round,
             diff
         )?;
     }
     outln!(
-        "max |output| {:.3}; ÷python: median ms over Python onnxruntime's (< 1: faster)",
+        "max |output| {:.3}; ÷python: median ms over Python onnxruntime's (< 1: faster); \
+         ÷py/round: the median over rounds of the same ratio within each round",
         r.max_abs_output
     )?;
     Ok(())
@@ -368,5 +399,16 @@ mod tests {
     fn stats_are_mean_median_min_in_ms() {
         assert_eq!(stats(&[0.003, 0.001, 0.002, 0.010]), (4.0, 2.5, 1.0));
         assert_eq!(stats(&[0.002, 0.001, 0.009]), (4.0, 2.0, 1.0));
+    }
+
+    #[test]
+    fn round_ratio_is_the_median_of_same_round_ratios() {
+        // A drift that slows both engines in round 2 cancels within the round.
+        assert_eq!(
+            round_ratio(&[10.0, 20.0, 11.0], &[10.0, 20.0, 10.0]),
+            Some(1.0)
+        );
+        assert_eq!(round_ratio(&[12.0, 9.0], &[10.0, 10.0]), Some(1.05));
+        assert_eq!(round_ratio(&[], &[]), None);
     }
 }

@@ -18,6 +18,8 @@ pub(super) struct Engine {
     pub threads: usize,
     pub setup: (f64, f64, f64),
     pub secs: Vec<f64>,
+    /// Median milliseconds of each round, in order.
+    pub round_medians: Vec<f64>,
     pub wall_s: f64,
     pub output: Vec<f32>,
 }
@@ -82,6 +84,7 @@ pub(super) fn load_engine(
         threads,
         setup: (load_s, compile_s, warmup_ms),
         secs: Vec::new(),
+        round_medians: Vec::new(),
         wall_s: 0.0,
         output: flatten(&first, b).1,
     })
