@@ -6,7 +6,8 @@
 # Builds (once, under $WORK) the 200-place synthetic city at 240×320 and a GeM database with
 # the chosen backbone, starts `vgloc serve` on a free loopback port with the default limits,
 # and drives it with examples/load.rs: for each N in $CLIENTS, N concurrent clients send
-# $REQUESTS requests each (query images of the city). $THREADS is passed to
+# $REQUESTS requests each (query images of the city; SIZE="480 640" with another $WORK
+# for the thesis's resolution). $THREADS is passed to
 # `vgloc --threads` (0: every core). RUNTIMES="tract onnxruntime" ROUNDS=3 serves with
 # each runtime in turn, three times. LIMIT=1 also measures, right before and after each
 # server, the limit cores ÷ per-image extraction time (`vgloc --threads 1 bench extract`,
@@ -24,7 +25,7 @@ threads=${THREADS:-0}
 runtimes=${RUNTIMES:-auto}
 rounds=${ROUNDS:-1}
 limit=${LIMIT:-0}
-size="240 320" # the city's images, the network input and the limit's input
+size=${SIZE:-240 320} # the city's images, the network input and the limit's input
 cores=$(nproc)
 
 cargo build --release --bin vgloc --example load
