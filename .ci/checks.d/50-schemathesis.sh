@@ -12,8 +12,8 @@
 # fixed (SCHEMATHESIS_SEED overrides it) so that a failure can be replayed; about 2 minutes.
 set -euo pipefail
 cd "$(dirname "$0")/../.."
-VGLOC=$PWD/target/release/vgloc
-[ -x "$VGLOC" ] || { echo "no $VGLOC: run cargo test --release (or cargo build --release) first"; exit 1; }
+. .ci/lib.sh
+need_vgloc
 SCHEMATHESIS_VERSION=4.32.5
 # Pillow encodes the generated photos (tests/contract/hooks.py): JPEG, PNG and WebP.
 PILLOW_VERSION=12.0.0
@@ -45,14 +45,7 @@ if [ -z "$promtool" ]; then
 fi
 "$promtool" --version | head -n 1
 
-work=$(mktemp -d)
-pids=()
-cleanup() {
-    for p in "${pids[@]}"; do kill "$p" 2>/dev/null || true; done
-    for p in "${pids[@]}"; do wait "$p" 2>/dev/null || true; done
-    rm -rf "$work"
-}
-trap cleanup EXIT
+make_work
 
 export VGLOC_LOG=warn
 "$VGLOC" synth --out "$work/city" --places 20 --size 96 128 --seed 7 >/dev/null
@@ -75,20 +68,6 @@ done
 "$VGLOC" index --model "$work/models/tiny.onnx" --aggregator gem --resize 96 128 \
     --database "$work/plain" --out "$work/plain.vgdb" >/dev/null
 index "$work/seq.vgdb" --seq-len 3 --seq-order-field 7 --seq-max-gap 40 --seq-aggregator mean
-
-# Starts `vgloc serve` on a free port with the extra environment "$@"; sets $url.
-serve() {
-    local log
-    log=$(mktemp "$work/serve-XXXX.log")
-    (cd "$work" && exec env "$@" "$VGLOC" serve --bind 127.0.0.1:0) >"$log" 2>&1 &
-    pids+=($!)
-    for _ in $(seq 300); do
-        url=$(sed -n 's/^listening on //p' "$log")
-        [ -n "$url" ] && curl -sf "$url/readyz" >/dev/null && return 0
-        sleep 0.1
-    done
-    cat "$log"; return 1
-}
 
 # Every phase and every check (all are on by default; tests/contract/schemathesis.toml says
 # where one is off, and why), with tests/contract/hooks.py's image bodies and its check that

@@ -6,30 +6,19 @@
 # docs/ui-sequence.png (shown in the README).
 set -euo pipefail
 cd "$(dirname "$0")/../.."
-VGLOC=$PWD/target/release/vgloc
-[ -x "$VGLOC" ] || { echo "no $VGLOC: run cargo test --release (or cargo build --release) first"; exit 1; }
+. .ci/lib.sh
+need_vgloc
 
 need=()
 command -v chromium >/dev/null || need+=(chromium)
 command -v node >/dev/null || need+=(nodejs)
 command -v npm >/dev/null || need+=(npm)
 command -v curl >/dev/null || need+=(curl)
-if [ ${#need[@]} -gt 0 ]; then
-    sudo=""; [ "$(id -u)" = 0 ] || sudo=sudo
-    $sudo apt-get update -qq
-    DEBIAN_FRONTEND=noninteractive $sudo apt-get install -y -qq --no-install-recommends "${need[@]}" >/dev/null
-fi
+[ ${#need[@]} -eq 0 ] || apt_install "${need[@]}"
 chromium --version 2>/dev/null
 (cd tests/browser && npm ci --no-audit --no-fund --loglevel=error)
 
-work=$(mktemp -d)
-pids=()
-cleanup() {
-    for p in "${pids[@]}"; do kill "$p" 2>/dev/null || true; done
-    for p in "${pids[@]}"; do wait "$p" 2>/dev/null || true; done
-    rm -rf "$work"
-}
-trap cleanup EXIT
+make_work
 
 export VGLOC_LOG=warn
 "$VGLOC" synth --out "$work/city" --places 30 --size 192 256 --seed 7 >/dev/null
@@ -39,20 +28,6 @@ export VGLOC_LOG=warn
 "$VGLOC" index --model "$work/models/tiny.onnx" --aggregator gem --resize 96 128 \
     --database "$work/city" --out "$work/city-cat.vgdb" \
     --seq-len 3 --seq-order-field 7 --seq-max-gap 40 --seq-aggregator cat >/dev/null
-
-# Starts `vgloc serve` on a free port with the extra environment "$@"; sets $url.
-serve() {
-    local log
-    log=$(mktemp "$work/serve-XXXX.log")
-    env "$@" "$VGLOC" serve --bind 127.0.0.1:0 >"$log" 2>&1 &
-    pids+=($!)
-    for _ in $(seq 300); do
-        url=$(sed -n 's/^listening on //p' "$log")
-        [ -n "$url" ] && curl -sf "$url/readyz" >/dev/null && return 0
-        sleep 0.1
-    done
-    cat "$log"; return 1
-}
 
 queries=$work/city/images/test/queries
 query=$(ls "$queries" | head -n 1)
