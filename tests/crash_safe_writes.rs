@@ -18,9 +18,7 @@ const KILLS: usize = 24;
 #[test]
 fn sigkill_during_a_write_leaves_the_old_or_the_new_database() {
     let f = fixture();
-    let dir = f.dir.join("crash");
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).unwrap();
+    let dir = common::fresh_dir(f.dir.join("crash"));
     // The base: the fixture's database and many more rows (copies of its geotags).
     let mut base = f.db.clone();
     let dim = base.meta.dim;

@@ -13,14 +13,24 @@ use std::time::{Duration, Instant};
 /// `GET path` on a fresh `Connection: close` socket (the tests' pooled client could hold
 /// a connection the server has timed out, or take one of the few slots).
 fn raw_get(addr: SocketAddr, path: &str) -> Reply {
-    let mut s = TcpStream::connect(addr).unwrap();
-    s.set_read_timeout(Some(Duration::from_secs(60))).unwrap();
-    write!(
-        s,
-        "GET {path} HTTP/1.1\r\nHost: {addr}\r\nConnection: close\r\n\r\n"
+    exchange(
+        addr,
+        &format!("GET {path} HTTP/1.1\r\nHost: {addr}\r\nConnection: close\r\n\r\n"),
     )
-    .unwrap();
-    read_response(s)
+}
+
+/// A socket to `addr` whose reads give up after a minute (a hung server fails the test).
+fn connect(addr: SocketAddr) -> TcpStream {
+    let c = TcpStream::connect(addr).unwrap();
+    c.set_read_timeout(Some(Duration::from_secs(60))).unwrap();
+    c
+}
+
+/// Sends `request` as it is on a fresh socket and reads the answer to the end.
+fn exchange(addr: SocketAddr, request: &str) -> Reply {
+    let mut c = connect(addr);
+    c.write_all(request.as_bytes()).unwrap();
+    read_response(c)
 }
 
 fn raw_metric(addr: SocketAddr, series: &str) -> f64 {
@@ -232,14 +242,12 @@ fn hypers_own_framing_errors_are_an_empty_400_and_a_closed_connection() {
         "Content-Length: abc\r\n",
         "Content-Length: 5\r\nContent-Length: 6\r\n",
     ] {
-        let mut c = TcpStream::connect(s.addr).unwrap();
-        c.set_read_timeout(Some(Duration::from_secs(60))).unwrap();
-        write!(
-            c,
-            "POST /localize HTTP/1.1\r\nHost: x\r\nContent-Type: image/jpeg\r\n{bad}\r\nhello"
-        )
-        .unwrap();
-        let r = read_response(c);
+        let r = exchange(
+            s.addr,
+            &format!(
+                "POST /localize HTTP/1.1\r\nHost: x\r\nContent-Type: image/jpeg\r\n{bad}\r\nhello"
+            ),
+        );
         assert_eq!(r.status, 400, "{bad:?}");
         assert!(r.body.is_empty(), "{bad:?}: {}", r.text());
     }
@@ -273,8 +281,7 @@ fn early_errors_to_large_uploads_are_read_by_the_client() {
     ];
     let s = ChildServer::start(&f.db_path, &env, &f.dir.join("early.log"));
     let four_mb = 4 << 20;
-    let mut c = TcpStream::connect(s.addr).unwrap();
-    c.set_read_timeout(Some(Duration::from_secs(60))).unwrap();
+    let mut c = connect(s.addr);
     send_large(&mut c, "/localize", "Content-Type: text/plain\r\n", four_mb);
     let r = read_one(&mut c);
     assert_eq!(
@@ -286,21 +293,16 @@ fn early_errors_to_large_uploads_are_read_by_the_client() {
     write!(c, "GET /healthz HTTP/1.1\r\nHost: x\r\n\r\n").unwrap();
     assert_eq!(read_one(&mut c).status, 200);
     // 401 before any byte of the form is read, with the client closing afterwards.
-    let mut c = TcpStream::connect(s.addr).unwrap();
-    c.set_read_timeout(Some(Duration::from_secs(60))).unwrap();
+    let mut c = connect(s.addr);
     let ct = "Content-Type: multipart/form-data; boundary=xyz\r\nConnection: close\r\n";
     send_large(&mut c, "/v1/images", ct, four_mb);
     let r = read_response(c);
     assert_eq!((r.status, r.code().as_str()), (401, "unauthorized"));
     // Over the body limit: refused from the declared length, and the answer says it closes.
-    let mut c = TcpStream::connect(s.addr).unwrap();
-    c.set_read_timeout(Some(Duration::from_secs(60))).unwrap();
-    write!(
-        c,
-        "POST /localize HTTP/1.1\r\nHost: x\r\nContent-Type: image/jpeg\r\nContent-Length: 9000000\r\n\r\n"
-    )
-    .unwrap();
-    let r = read_response(c);
+    let r = exchange(
+        s.addr,
+        "POST /localize HTTP/1.1\r\nHost: x\r\nContent-Type: image/jpeg\r\nContent-Length: 9000000\r\n\r\n",
+    );
     assert_eq!((r.status, r.code().as_str()), (413, "payload_too_large"));
     assert_eq!(r.header("connection"), Some("close"));
 }

@@ -4,24 +4,20 @@
 
 mod common;
 
-use common::child::ChildServer;
+use common::child::{serve_command, ChildServer};
 use common::{http::*, server::*};
 use std::path::Path;
-use std::process::{Command, Stdio};
+use std::process::Stdio;
 use std::time::{Duration, Instant};
 use vgloc::model::onnx_build::{Builder, Conv2d, ConvSpec, InputShape};
 
 /// Runs `vgloc serve` with `args` until it exits (at most 120 s); its status and log.
 fn serve_until_exit(args: &[&str], env: &[(&str, &str)], log: &Path) -> (bool, String) {
-    let mut cmd = Command::new(env!("CARGO_BIN_EXE_vgloc"));
-    cmd.args(["serve", "--bind", "127.0.0.1:0"])
+    let mut child = serve_command(env, log)
         .args(args)
         .stdout(Stdio::null())
-        .stderr(std::fs::File::create(log).unwrap());
-    for (k, v) in env {
-        cmd.env(k, v);
-    }
-    let mut child = cmd.spawn().unwrap();
+        .spawn()
+        .unwrap();
     let t0 = Instant::now();
     let status = loop {
         if let Some(s) = child.try_wait().unwrap() {

@@ -41,9 +41,7 @@ fn big_database(path: &std::path::Path, n: usize) -> Database {
 #[test]
 fn searches_are_answered_while_a_snapshot_is_written_and_an_add_waits() {
     let f = fixture();
-    let dir = f.dir.join("snapshot-reads");
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).unwrap();
+    let dir = common::fresh_dir(f.dir.join("snapshot-reads"));
     let db_path = dir.join("big.vgdb");
     let db = big_database(&db_path, 3000);
     let snap = dir.join("snap.vgdb");
@@ -159,9 +157,7 @@ fn searches_are_answered_while_a_snapshot_is_written_and_an_add_waits() {
 #[test]
 fn adds_to_a_large_database_do_not_grow_memory_per_add() {
     let f = fixture();
-    let dir = f.dir.join("adds-memory");
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).unwrap();
+    let dir = common::fresh_dir(f.dir.join("adds-memory"));
     let db_path = dir.join("big.vgdb");
     let db = big_database(&db_path, 20_000);
     let file = std::fs::metadata(&db_path).unwrap().len();

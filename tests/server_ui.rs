@@ -219,9 +219,7 @@ fn nothing_but_a_row_is_ever_served() {
 fn a_row_whose_file_is_gone_is_404_and_the_server_lives() {
     let f = fixture();
     // A database copy whose first image moved away: its row is still there, its file not.
-    let dir = f.dir.join("moved-images");
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).unwrap();
+    let dir = common::fresh_dir(f.dir.join("moved-images"));
     let mut db = f.db.clone();
     let gone = dir.join("gone.jpg");
     db.meta.records[0].path = gone.clone();

@@ -7,6 +7,16 @@ use std::net::SocketAddr;
 use std::path::Path;
 use std::process::{Child, Command, Stdio};
 
+/// `vgloc serve --bind 127.0.0.1:0` with `env`, its log (stderr) to `log`; the caller adds
+/// the rest of the arguments and stdout.
+pub fn serve_command(env: &[(&str, &str)], log: &Path) -> Command {
+    let mut cmd = Command::new(env!("CARGO_BIN_EXE_vgloc"));
+    cmd.args(["serve", "--bind", "127.0.0.1:0"])
+        .stderr(std::fs::File::create(log).unwrap())
+        .envs(env.iter().copied());
+    cmd
+}
+
 /// A running `vgloc serve`; killed when dropped.
 pub struct ChildServer {
     /// The server process.
@@ -19,14 +29,8 @@ impl ChildServer {
     /// Starts `vgloc serve --bind 127.0.0.1:0 --db DB` with `env`, logs to `log`; returns
     /// once `/readyz` answers 200.
     pub fn start(db: &Path, env: &[(&str, &str)], log: &Path) -> ChildServer {
-        let mut cmd = Command::new(env!("CARGO_BIN_EXE_vgloc"));
-        cmd.args(["serve", "--bind", "127.0.0.1:0", "--db"])
-            .arg(db)
-            .stdout(Stdio::piped())
-            .stderr(std::fs::File::create(log).unwrap());
-        for (k, v) in env {
-            cmd.env(k, v);
-        }
+        let mut cmd = serve_command(env, log);
+        cmd.arg("--db").arg(db).stdout(Stdio::piped());
         let mut child = cmd.spawn().unwrap();
         let mut line = String::new();
         std::io::BufReader::new(child.stdout.take().unwrap())

@@ -79,11 +79,15 @@ pub fn build_tiny(models: &Path) {
 
 /// A fresh, empty temporary folder for `name`, unique to this test target and process.
 pub fn tmp(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!(
+    fresh_dir(std::env::temp_dir().join(format!(
         "vgloc-{}-{name}-{}",
         env!("CARGO_CRATE_NAME"),
         std::process::id()
-    ));
+    )))
+}
+
+/// `d`, emptied of what an earlier run left (or made).
+pub fn fresh_dir(d: PathBuf) -> PathBuf {
     let _ = std::fs::remove_dir_all(&d);
     std::fs::create_dir_all(&d).unwrap();
     d
