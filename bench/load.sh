@@ -74,7 +74,7 @@ serve_and_load() {
     cpu1=$(awk '{print $14 + $15}' "/proc/$pid/stat")
     rps=$(awk '/^throughput/ {print $2}' "$work/load.out")
     echo "server CPU per request: $(awk -v a="$cpu0" -v b="$cpu1" -v n=$((c * requests)) -v hz="$(getconf CLK_TCK)" 'BEGIN {printf "%.2f", (b - a) * 1000 / hz / n}') ms"
-    [ "$limit" = 1 ] && last_rps[$c]=$rps
+    last_rps[$c]=$rps
   done
   kill -TERM $pid; wait $pid 2>/dev/null || true
 }
