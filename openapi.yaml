@@ -118,16 +118,19 @@ paths:
             schema:
               type: string
               format: binary
+              minLength: 1
               contentMediaType: image/jpeg
           image/png:
             schema:
               type: string
               format: binary
+              minLength: 1
               contentMediaType: image/png
           image/webp:
             schema:
               type: string
               format: binary
+              minLength: 1
               contentMediaType: image/webp
           multipart/form-data:
             schema:
@@ -138,6 +141,7 @@ paths:
                 image:
                   type: string
                   format: binary
+                  minLength: 1
                   description: The photo (JPEG, PNG or WebP).
             encoding:
               image:
@@ -278,6 +282,7 @@ paths:
                   items:
                     type: string
                     format: binary
+                    minLength: 1
             encoding:
               frame:
                 contentType: image/jpeg, image/png, image/webp
@@ -441,21 +446,30 @@ paths:
         by the next `POST /localize` and kept in RAM: `POST /v1/snapshot` writes it to
         disk. A sequence database answers 409 `sequence_database`.
 
-        The body is `multipart/form-data` with a part `image` (JPEG, PNG or WebP) and the
-        text fields below. The position is `utm_east` and `utm_north` (both, finite); or,
-        when neither is given, the `@utm_east@utm_north@zone@band@lat@lon@...` file-name
-        convention of the datasets, read from `name` or else from the file name of the
-        `image` part (the schema lists the fields, and so requires them: a request that
-        gives the position by name only is accepted but outside the schema, whose JSON
-        Schema cannot spell the convention's grammar). `utm_zone`, `lat` and `lon` need
-        `utm_east` and `utm_north`, and `lat` and `lon` come together. The image is
-        recorded as `uploaded/NAME` (default `uploaded/ROW.EXT`). Its UTM zone must be the
-        database's (409 `zone_mismatch`: a conflict with the database, which the request
-        alone cannot show); a database whose names carry a zone needs `utm_zone`.
+        The body is `multipart/form-data` with a part `image` (JPEG, PNG or WebP, at least
+        one byte) and the text fields below, in one of three forms (the `oneOf`):
+        - a UTM position with its zone: `utm_east` 100 000 to 900 000 m and `utm_north`
+          0 to 10 000 000 m (what a 6° zone holds, either hemisphere), `utm_zone`;
+        - a zone-less position (UTM without its zone, or a local metric frame such as
+          VPR-Bench's pseudo-UTM): `utm_east` and `utm_north` within ±10 000 000 m;
+        - `lat` (−80 to 84, where UTM applies) and `lon` alone: the server converts them
+          into the database's zone (409 `zone_mismatch` for a database without zones, or a
+          place its zone cannot hold).
+        Also accepted, outside the schema, whose JSON Schema cannot compare numbers or
+        spell the grammar: `lat` and `lon` beside a UTM position, when they name the same
+        place within 25 m (else 422 `invalid_geotag`); and the
+        `@utm_east@utm_north@zone@band@lat@lon@...` file-name convention of the datasets,
+        read from `name` or else from the file name of the `image` part when no position
+        field is given, under the same rules. The image is recorded as `uploaded/NAME`
+        (default `uploaded/ROW.EXT`). Its UTM zone must be the database's (409
+        `zone_mismatch`: a conflict with the database, which the request alone cannot
+        show): a database whose images carry a zone takes no image without one, and the
+        other way round. RELIABILITY.md lists every geotag rule.
 
         Order of checks: token (403/401), readiness (503), sequence database (409), query
         parameters (none allowed, 400), Content-Type (415), declared Content-Length (413),
-        admission (429), the upload (413 past `limits.max_body_bytes`), the fields (400),
+        admission (429), the upload (413 past `limits.max_body_bytes`), the fields (400 for
+        the form's shape, 422 `invalid_geotag` for a position no database may hold),
         decoding (400/413/415/422), description and insertion. The image takes an
         extraction slot like a `POST /localize`, within `limits.request_timeout_ms` (504).
       security:
@@ -467,41 +481,57 @@ paths:
             schema:
               type: object
               additionalProperties: false
-              required: [image, utm_east, utm_north]
+              required: [image]
               properties:
                 image:
                   type: string
                   format: binary
+                  minLength: 1
                   description: The photo (JPEG, PNG or WebP).
                 utm_east:
                   type: number
-                  description: UTM easting in metres (with utm_north, unless the name carries the position).
+                  minimum: -10000000
+                  maximum: 10000000
+                  description: UTM easting in metres (100 000 to 900 000 with a zone).
                 utm_north:
                   type: number
-                  description: UTM northing in metres.
+                  minimum: -10000000
+                  maximum: 10000000
+                  description: UTM northing in metres (0 to 10 000 000 with a zone).
                 utm_zone:
                   type: string
                   pattern: "^(0?[1-9]|[1-5][0-9]|60)[C-HJ-NP-Xc-hj-np-x]?$"
                   description: UTM zone such as `33T` or `33` (number 1 to 60, optional latitude band C to X without I and O).
                 lat:
                   type: number
-                  minimum: -90
-                  maximum: 90
-                  description: WGS84 latitude (with lon).
+                  minimum: -80
+                  maximum: 84
+                  description: WGS84 latitude (with lon, without a UTM position).
                 lon:
                   type: number
                   minimum: -180
                   maximum: 180
-                  description: WGS84 longitude (with lat).
+                  description: WGS84 longitude (with lat, without a UTM position).
                 name:
                   type: string
                   pattern: "^(?=[\\s\\S]*[^\\s.])(?![\\s\\S]*\\.\\.)[^/\\\\\\u0000-\\u001f\\u007f-\\u009f]{1,200}$"
                   description: |
                     File name to record (under `uploaded/`): 1 to 200 characters, not only
                     spaces and dots, no path separator, no `..`, no control character.
-              dependentRequired:
-                lat: [lon]
-                lon: [lat]
+              oneOf:
+                - title: UTM position with its zone
+                  required: [utm_east, utm_north, utm_zone]
+                  properties:
+                    utm_east: {minimum: 100000, maximum: 900000}
+                    utm_north: {minimum: 0, maximum: 10000000}
+                    lat: false
+                    lon: false
+                - title: Zone-less position (UTM without its zone, or a local frame)
+                  required: [utm_east, utm_north]
+                  properties: {utm_zone: false, lat: false, lon: false}
+                - title: Latitude and longitude, converted into the database's zone
+                  required: [lat, lon]
+                  properties: {utm_east: false, utm_north: false, utm_zone: false}
             encoding:
               image:
                 contentType: image/jpeg, image/png, image/webp
@@ -522,8 +552,8 @@ paths:
               requestBody: "$request.body#/image"
         "400":
           description: |
-            `invalid_field` (no position, only one of utm_east/utm_north, a number that is
-            not finite, a bad zone or lat/lon, a bad name, an unknown or repeated field),
+            `invalid_field` (no position, only one of utm_east/utm_north or of lat/lon,
+            utm_zone with lat/lon alone, a bad name, an unknown or repeated field),
             `missing_image`,
             `bad_multipart`, `empty_body` (an empty image part), `unknown_parameter`,
             `bad_request`, `body_read_error`. The database is unchanged.
@@ -558,7 +588,12 @@ paths:
               schema:
                 $ref: "#/components/schemas/Error"
         "422":
-          description: "`corrupt_image`: the image is truncated or corrupt (nothing is added)."
+          description: |
+            `invalid_geotag`: a position no database may hold, naming the field and the rule
+            (a number that is not finite, outside what a UTM zone holds, a zone or band that
+            does not exist, a latitude outside −80 to 84 or a longitude outside ±180, lat/lon
+            more than 25 m from the UTM position). `corrupt_image`: the image is truncated or
+            corrupt. Nothing is added.
           content:
             application/json:
               schema:
@@ -965,6 +1000,7 @@ components:
                 - images_disabled
                 - internal
                 - invalid_field
+                - invalid_geotag
                 - invalid_parameter
                 - method_not_allowed
                 - missing_frames

@@ -111,9 +111,13 @@ fn bad_input_gets_a_clear_error() {
     let e = fails(&[&base[..], &[s(&folder), "--skip-bad-names"]].concat());
     assert!(e.contains("no geotagged images"), "{e}");
     // A geotagged but corrupt image names the file.
-    std::fs::write(folder.join("@1@2@33@T@@@.jpg"), b"\xff\xd8\xff garbage").unwrap();
+    std::fs::write(
+        folder.join("@500001@4000002@33@T@@@.jpg"),
+        b"\xff\xd8\xff garbage",
+    )
+    .unwrap();
     let e = fails(&[&base[..], &[s(&folder), "--skip-bad-names"]].concat());
-    assert!(e.contains("@1@2@33@T@@@.jpg"), "{e}");
+    assert!(e.contains("@500001@4000002@33@T@@@.jpg"), "{e}");
     // A corrupt database file is refused.
     std::fs::write(&db, b"VGLOCDB\nrubbish").unwrap();
     let e = fails(&["eval", "--db", s(&db), "--queries", s(&folder)]);

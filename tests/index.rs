@@ -184,7 +184,7 @@ fn meta(n: usize, metric: Metric) -> DbMeta {
 }
 
 fn record(east: f64) -> ImageRecord {
-    let name = format!("@{east}@{}@33@T@@@.jpg", 5000.0 + east);
+    let name = format!("@{}@{}@33@T@@@.jpg", 500_000.0 + east, 5000.0 + east);
     ImageRecord {
         path: name.clone().into(),
         tag: GeoTag::parse_file_name(&name).unwrap(),

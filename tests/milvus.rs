@@ -309,3 +309,38 @@ fn bad_collections_fail_at_start_up_with_the_reason() {
     assert!(e.contains("no Milvus counterpart"), "{e}");
     assert!(open_store(&url(&addr, "vgloc_t_pq")).is_err());
 }
+
+/// Nothing impossible goes into a collection: an add through the store (whatever its caller
+/// checked) and a push of an old file with a bad row are refused with the rule, and the
+/// collection keeps what it had.
+#[test]
+fn impossible_geotags_never_enter_a_collection() {
+    let Some(addr) = milvus() else { return };
+    let f = fixture();
+    let (_, mut store) = pushed(&addr, "vgloc_t_rules", Some("Flat"));
+    let n = store.count().unwrap();
+    let d = descriptor(&f.queries[0]);
+    let mut bad = f.db.meta.records[0].clone();
+    bad.path = "uploaded/bad.jpg".into();
+    bad.tag.east = 50.0;
+    let e = format!("{:#}", store.add(vec![bad.clone()], &d).unwrap_err());
+    assert!(
+        e.contains("utm_east = 50: a UTM easting lies in 100000..=900000"),
+        "{e}"
+    );
+    assert_eq!(store.count().unwrap(), n);
+    let mut old = f.db.clone();
+    old.meta.records[2].tag = GeoTag {
+        lat: Some(0.0),
+        lon: Some(0.0),
+        ..old.meta.records[2].tag.clone()
+    };
+    let e = match push_to(&old, &url(&addr, "vgloc_t_rules_old"), None, true) {
+        Ok(_) => panic!("a database with an impossible row was pushed"),
+        Err(e) => format!("{e:#}"),
+    };
+    assert!(
+        e.contains("row 2: lat = 0") && e.contains("vgloc check"),
+        "{e}"
+    );
+}

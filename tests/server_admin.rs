@@ -14,7 +14,7 @@ fn admin_endpoints_need_the_right_token() {
     let f = fixture();
     let jpeg = read(&f.queries[0]);
     let zone = zone();
-    let mut parts = position("1000", "2000", &zone);
+    let mut parts = position("501000", "4002000", &zone);
     parts.push(Part::File("image", "q.jpg", &jpeg));
     let (ct, body) = form(&parts);
     // No token configured: 403 on both endpoints, whatever the header.
@@ -95,7 +95,7 @@ fn bad_uploads_are_refused_and_change_nothing() {
         ),
         (
             vec![
-                Part::Text("utm_east", "5"),
+                Part::Text("utm_east", "500005"),
                 Part::File("image", "a.jpg", &jpeg),
             ],
             400,
@@ -105,28 +105,28 @@ fn bad_uploads_are_refused_and_change_nothing() {
         (
             vec![
                 Part::Text("utm_east", "NaN"),
-                Part::Text("utm_north", "5"),
+                Part::Text("utm_north", "4000005"),
                 Part::Text("utm_zone", &z),
                 Part::File("image", "a.jpg", &jpeg),
             ],
-            400,
-            "invalid_field",
+            422,
+            "invalid_geotag",
             "finite",
         ),
         (
             vec![
-                Part::Text("utm_east", "5"),
+                Part::Text("utm_east", "500005"),
                 Part::Text("utm_north", "inf"),
                 Part::File("image", "a.jpg", &jpeg),
             ],
-            400,
-            "invalid_field",
+            422,
+            "invalid_geotag",
             "finite",
         ),
         (
             vec![
-                Part::Text("utm_east", "5"),
-                Part::Text("utm_north", "5"),
+                Part::Text("utm_east", "500005"),
+                Part::Text("utm_north", "4000005"),
                 Part::Text("utm_zone", &z),
                 Part::Text("name", "../../etc/passwd"),
                 Part::File("image", "a.jpg", &jpeg),
@@ -137,8 +137,8 @@ fn bad_uploads_are_refused_and_change_nothing() {
         ),
         (
             vec![
-                Part::Text("utm_east", "5"),
-                Part::Text("utm_north", "5"),
+                Part::Text("utm_east", "500005"),
+                Part::Text("utm_north", "4000005"),
                 Part::Text("utm_zone", &z),
                 Part::Text("name", "."),
                 Part::File("image", "a.jpg", &jpeg),
@@ -149,8 +149,8 @@ fn bad_uploads_are_refused_and_change_nothing() {
         ),
         (
             vec![
-                Part::Text("utm_east", "5"),
-                Part::Text("utm_north", "5"),
+                Part::Text("utm_east", "500005"),
+                Part::Text("utm_north", "4000005"),
                 Part::Text("utm_zone", &z),
                 Part::Text("name", "a\u{1}b.jpg"),
                 Part::File("image", "a.jpg", &jpeg),
@@ -161,8 +161,8 @@ fn bad_uploads_are_refused_and_change_nothing() {
         ),
         (
             vec![
-                Part::Text("utm_east", "5"),
-                Part::Text("utm_north", "5"),
+                Part::Text("utm_east", "500005"),
+                Part::Text("utm_north", "4000005"),
                 Part::Text("utm_zone", &z),
                 Part::Text("colour", "red"),
                 Part::File("image", "a.jpg", &jpeg),
@@ -173,8 +173,8 @@ fn bad_uploads_are_refused_and_change_nothing() {
         ),
         (
             vec![
-                Part::Text("utm_east", "5"),
-                Part::Text("utm_north", "5"),
+                Part::Text("utm_east", "500005"),
+                Part::Text("utm_north", "4000005"),
                 Part::Text("utm_zone", &z),
             ],
             400,
@@ -183,8 +183,8 @@ fn bad_uploads_are_refused_and_change_nothing() {
         ),
         (
             vec![
-                Part::Text("utm_east", "5"),
-                Part::Text("utm_north", "5"),
+                Part::Text("utm_east", "500005"),
+                Part::Text("utm_north", "4000005"),
                 Part::Text("utm_zone", "1"),
                 Part::File("image", "a.jpg", &jpeg),
             ],
@@ -194,8 +194,8 @@ fn bad_uploads_are_refused_and_change_nothing() {
         ),
         (
             vec![
-                Part::Text("utm_east", "5"),
-                Part::Text("utm_north", "5"),
+                Part::Text("utm_east", "500005"),
+                Part::Text("utm_north", "4000005"),
                 Part::Text("utm_zone", &z),
                 Part::File("image", "a.jpg", truncated),
             ],
@@ -205,8 +205,8 @@ fn bad_uploads_are_refused_and_change_nothing() {
         ),
         (
             vec![
-                Part::Text("utm_east", "5"),
-                Part::Text("utm_north", "5"),
+                Part::Text("utm_east", "500005"),
+                Part::Text("utm_north", "4000005"),
                 Part::Text("utm_zone", &z),
                 Part::File("image", "a.jpg", b"not an image at all"),
             ],
@@ -268,7 +268,7 @@ fn a_sequence_database_refuses_adds_snapshots_and_crop_methods() {
     let n = images(addr);
     let jpeg = read(&f.queries[0]);
     let zone = zone();
-    let mut parts = position("1", "2", &zone);
+    let mut parts = position("500001", "4000002", &zone);
     parts.push(Part::File("image", "a.jpg", &jpeg));
     let r = add(addr, &parts);
     assert_eq!(
@@ -307,7 +307,7 @@ fn names_are_limited_in_characters() {
     let zone = zone();
     for (letters, status) in [(150, 201), (200, 201), (201, 400)] {
         let name = "é".repeat(letters);
-        let mut parts = position("1000", "2000", &zone);
+        let mut parts = position("501000", "4002000", &zone);
         parts.push(Part::Text("name", &name));
         parts.push(Part::File("image", "q.jpg", &jpeg));
         let r = add(addr, &parts);
@@ -318,4 +318,135 @@ fn names_are_limited_in_characters() {
             assert!(r.text().contains("200 characters"), "{}", r.text());
         }
     }
+}
+
+/// Positions no database should hold are 422 `invalid_geotag` naming the field and the
+/// rule, whatever the way in (fields or the file-name convention); a zone-less image is a
+/// conflict with this zoned database; lat/lon alone land in the database's zone. Before the
+/// rules, the first three rows were stored (201).
+#[test]
+fn impossible_geotags_are_refused_on_the_form() {
+    let f = fixture();
+    let db = db_copy("geotag-rules", None);
+    let addr = admin_server(&db);
+    let n = images(addr);
+    let jpeg = read(&f.queries[3]);
+    let z = zone().expect("the fixture city has a zone");
+    let known = &f.db.meta.records[0].tag;
+    let (east, north) = (known.east.to_string(), known.north.to_string());
+    let (lat, lon) = (
+        known.lat.unwrap().to_string(),
+        known.lon.unwrap().to_string(),
+    );
+    let cases: Vec<(Vec<Part>, u16, &str, &str)> = vec![
+        (
+            vec![
+                Part::Text("utm_east", "-6.01e16"),
+                Part::Text("utm_north", "1.7976931348623157e308"),
+                Part::Text("lat", "1.4e-45"),
+                Part::Text("lon", "37.5"),
+            ],
+            422,
+            "invalid_geotag",
+            "utm_east = -60100000000000000: a zone-less easting",
+        ),
+        (
+            vec![
+                Part::Text("utm_east", &east),
+                Part::Text("utm_north", &north),
+                Part::Text("utm_zone", ""),
+            ],
+            422,
+            "invalid_geotag",
+            "utm_zone = \\\"\\\": must look like 33T",
+        ),
+        (
+            vec![
+                Part::Text("utm_east", &east),
+                Part::Text("utm_north", &north),
+                Part::Text("utm_zone", &z),
+                Part::Text("lat", "0"),
+                Part::Text("lon", "0"),
+            ],
+            422,
+            "invalid_geotag",
+            "must agree within 25 m",
+        ),
+        (
+            vec![
+                Part::Text("utm_east", "50000"),
+                Part::Text("utm_north", &north),
+                Part::Text("utm_zone", &z),
+            ],
+            422,
+            "invalid_geotag",
+            "utm_east = 50000: a UTM easting lies in 100000..=900000",
+        ),
+        (
+            vec![
+                Part::Text("utm_east", &east),
+                Part::Text("utm_north", "-5"),
+                Part::Text("utm_zone", &z),
+            ],
+            422,
+            "invalid_geotag",
+            "utm_north = -5",
+        ),
+        (
+            vec![Part::Text("lat", "84.5"), Part::Text("lon", "12")],
+            422,
+            "invalid_geotag",
+            "lat = 84.5: a latitude where UTM applies",
+        ),
+        (
+            vec![],
+            422,
+            "invalid_geotag",
+            "the name's geotag: utm_east = 1",
+        ),
+        (
+            vec![
+                Part::Text("utm_east", &east),
+                Part::Text("utm_north", &north),
+            ],
+            409,
+            "zone_mismatch",
+            "no zone",
+        ),
+    ];
+    for (mut parts, status, code, needle) in cases {
+        let file = if parts.is_empty() {
+            "@1@2@33@T@@@.jpg"
+        } else {
+            "a.jpg"
+        };
+        parts.push(Part::File("image", file, &jpeg));
+        let r = add(addr, &parts);
+        assert_eq!(
+            (r.status, r.code().as_str()),
+            (status, code),
+            "{}",
+            r.text()
+        );
+        assert!(r.text().contains(needle), "{needle:?} in {}", r.text());
+        assert_eq!(images(addr), n, "{code}: the database changed");
+    }
+    // lat/lon alone: converted into the database's zone, at the known image's position.
+    let r = add(
+        addr,
+        &[
+            Part::Text("lat", &lat),
+            Part::Text("lon", &lon),
+            Part::File("image", "a.jpg", &jpeg),
+        ],
+    );
+    assert_eq!(r.status, 201, "{}", r.text());
+    let v = r.json();
+    assert_eq!(v["utm_zone"], z.as_str());
+    let (e, nn) = (
+        v["utm_east"].as_f64().unwrap(),
+        v["utm_north"].as_f64().unwrap(),
+    );
+    assert!((e - known.east).hypot(nn - known.north) < 0.5, "{v}");
+    assert_eq!(images(addr), n + 1);
 }

@@ -22,8 +22,8 @@ fn an_added_image_is_found_at_rank_1_with_its_geotag() {
     let zone = zone();
     let mut parts = position("123456.5", "4567890.25", &zone);
     parts.extend([
-        Part::Text("lat", "41.25"),
-        Part::Text("lon", "12.5"),
+        Part::Text("lat", "41.174868"),
+        Part::Text("lon", "10.5114828"),
         Part::Text("name", "street-corner.jpg"),
         Part::File("image", "whatever.jpg", &jpeg),
     ]);
@@ -39,8 +39,8 @@ fn an_added_image_is_found_at_rank_1_with_its_geotag() {
     assert_eq!(top["path"], "uploaded/street-corner.jpg");
     assert_eq!(top["utm_east"], 123456.5);
     assert_eq!(top["utm_north"], 4567890.25);
-    assert_eq!(top["lat"], 41.25);
-    assert_eq!(top["lon"], 12.5);
+    assert_eq!(top["lat"], 41.174868);
+    assert_eq!(top["lon"], 10.5114828);
     assert_eq!(
         top["utm_zone"],
         zone.clone().map_or(Value::Null, Value::from)
@@ -66,14 +66,14 @@ fn an_added_image_is_found_at_rank_1_with_its_geotag() {
         ),
         None => "@".into(),
     };
-    let file = format!("@500.5@600.25@{zone_fields}@@@extra@.jpg");
+    let file = format!("@500500.5@600.25@{zone_fields}@@@extra@.jpg");
     let r = add(addr, &[Part::File("image", &file, &other)]);
     assert_eq!(r.status, 201, "{}", r.text());
     assert_eq!(r.json()["id"], n + 1);
     assert_eq!(r.json()["path"], format!("uploaded/{file}"));
     let hit = localize_ok(addr, "?k=1", "image/jpeg", &other);
     assert_eq!(hit["candidates"][0]["id"], n + 1);
-    assert_eq!(hit["candidates"][0]["utm_east"], 500.5);
+    assert_eq!(hit["candidates"][0]["utm_east"], 500500.5);
     assert_eq!(images(addr), n + 2);
 }
 
@@ -87,8 +87,8 @@ fn an_hnsw_database_takes_new_images_without_a_rebuild() {
     let n = f.db.len() as u64;
     for (i, q) in f.queries.iter().take(3).enumerate() {
         let jpeg = read(q);
-        let east = format!("{}", 100 + i);
-        let mut parts = position(&east, "5", &zone);
+        let east = format!("{}", 500_100 + i);
+        let mut parts = position(&east, "4000005", &zone);
         parts.push(Part::File("image", "x.jpg", &jpeg));
         let r = add(addr, &parts);
         assert_eq!(r.status, 201, "{}", r.text());
@@ -106,7 +106,7 @@ fn a_snapshot_atomically_replaces_the_database_file() {
     let n = f.db.len();
     let jpeg = read(&f.queries[5]);
     let zone = zone();
-    let mut parts = position("777", "888", &zone);
+    let mut parts = position("500777", "4000888", &zone);
     parts.extend([
         Part::Text("name", "snap.jpg"),
         Part::File("image", "a.jpg", &jpeg),
@@ -124,7 +124,7 @@ fn a_snapshot_atomically_replaces_the_database_file() {
     assert_eq!(saved.len(), n + 1);
     let rec = &saved.meta.records[n];
     assert_eq!(rec.path, Path::new("uploaded/snap.jpg"));
-    assert_eq!((rec.tag.east, rec.tag.north), (777.0, 888.0));
+    assert_eq!((rec.tag.east, rec.tag.north), (500777.0, 4000888.0));
     // The saved index holds the new vector, not only its record.
     let pipeline = vgloc::query::Pipeline::open(saved.meta.pipeline.clone(), None).unwrap();
     let img = vgloc::query::decode_image(&jpeg, u64::MAX).unwrap();
@@ -142,8 +142,8 @@ fn a_snapshot_atomically_replaces_the_database_file() {
             let jpeg = read(&f.queries[i]);
             let zone = zone.clone();
             std::thread::spawn(move || {
-                let east = format!("{}", 10 * i);
-                let mut parts = position(&east, "1", &zone);
+                let east = format!("{}", 500_000 + 10 * i);
+                let mut parts = position(&east, "4000001", &zone);
                 parts.push(Part::File("image", "c.jpg", &jpeg));
                 add(addr, &parts).status
             })

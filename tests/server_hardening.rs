@@ -70,7 +70,7 @@ fn a_40_megapixel_by_1_png_is_refused_on_every_route_and_the_server_lives() {
         assert_refused(&r, "/localize", &format!("{w}×{h}"));
     }
     let auth = bearer();
-    let (ct, body) = form(&[Part::File("image", "@0@0@33@T@.png", &png)]);
+    let (ct, body) = form(&[Part::File("image", "@500000@0@33@T@.png", &png)]);
     let r = post_with(
         s.addr,
         "/v1/images",

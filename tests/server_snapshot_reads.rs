@@ -85,7 +85,7 @@ fn searches_are_answered_while_a_snapshot_is_written_and_an_add_waits() {
     let jpeg = read(&f.queries[1]);
     std::thread::spawn(move || {
         let z = zone();
-        let mut parts = position("100.5", "200.5", &z);
+        let mut parts = position("500100.5", "4000200.5", &z);
         parts.push(Part::File("image", "q.jpg", &jpeg));
         let _ = add_tx.send(add(addr, &parts));
     });
@@ -173,8 +173,8 @@ fn adds_to_a_large_database_do_not_grow_memory_per_add() {
             std::thread::spawn(move || {
                 let z = zone();
                 for i in 0..75 {
-                    let east = format!("{}.5", 1000 + c * 100 + i);
-                    let mut parts = position(&east, "200.5", &z);
+                    let east = format!("{}.5", 501_000 + c * 100 + i);
+                    let mut parts = position(&east, "4000200.5", &z);
                     parts.push(Part::File("image", "q.jpg", &jpeg));
                     assert_eq!(add(addr, &parts).status, 201);
                 }

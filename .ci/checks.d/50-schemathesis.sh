@@ -8,6 +8,8 @@
 #          snapshots; the stateful phase sends each added image to /localize and checks
 #          that it finds its row)
 #   run 3: a sequence database (`mean`, 3 frames) with the token (/localize-seq answers)
+# Each server is checked twice: first as an outsider with openapi.yaml alone (no hooks:
+# binary fields are random bytes), then with tests/contract/hooks.py's real photos.
 # Builds nothing: it uses target/release/vgloc from `cargo test --release`. The seed is
 # fixed (SCHEMATHESIS_SEED overrides it) so that a failure can be replayed; about 2 minutes.
 set -euo pipefail
@@ -74,17 +76,24 @@ index "$work/seq.vgdb" --seq-len 3 --seq-order-field 7 --seq-max-gap 40 --seq-ag
 # an added image is found. A failed run does not stop the others (each prints its failures
 # with a curl line to replay them).
 failed=()
-contract() { # name url [schemathesis options...]
-    local name=$1 url=$2; shift 2
+run_schemathesis() { # name url config [schemathesis options...]
+    local name=$1 url=$2 config=$3; shift 3
     local t0=$SECONDS
     echo "::: schemathesis ($name): seed $seed, at most $examples examples per operation"
-    SCHEMATHESIS_HOOKS=tests/contract/hooks.py VGLOC_CONTRACT_PHOTOS="$work/city/images/test/queries" \
-        VGLOC_CONTRACT_REPORT="$work/hooks-report" \
-        "$venv/bin/schemathesis" --config-file tests/contract/schemathesis.toml \
+    "$venv/bin/schemathesis" --config-file "$config" \
         run openapi.yaml --url "$url" --no-color --phases examples,coverage,fuzzing,stateful \
         --max-examples "$examples" --seed "$seed" --generation-database none \
         --request-timeout 30 "$@" || failed+=("schemathesis ($name)")
     echo "::: schemathesis ($name) took $((SECONDS - t0)) s"
+}
+contract() { # name url [schemathesis options...]
+    local name=$1 url=$2; shift 2
+    # As an outsider would, with openapi.yaml alone: no hooks, so every binary field gets
+    # whatever the schema allows (random bytes: 415, the one status its configuration adds).
+    run_schemathesis "$name, without hooks" "$url" tests/contract/schemathesis-no-hooks.toml "$@"
+    SCHEMATHESIS_HOOKS=tests/contract/hooks.py VGLOC_CONTRACT_PHOTOS="$work/city/images/test/queries" \
+        VGLOC_CONTRACT_REPORT="$work/hooks-report" \
+        run_schemathesis "$name" "$url" tests/contract/schemathesis.toml "$@"
     curl -sf "$url/metrics" > "$work/metrics"
     if "$promtool" check metrics < "$work/metrics"; then
         echo "promtool ($name): $(grep -c '^# TYPE' "$work/metrics") metric families, clean"
@@ -112,4 +121,4 @@ if [ ${#failed[@]} -gt 0 ]; then
     printf 'failed: %s\n' "${failed[@]}"
     exit 1
 fi
-echo "schemathesis $SCHEMATHESIS_VERSION: 0 failures in 3 runs; promtool clean"
+echo "schemathesis $SCHEMATHESIS_VERSION: 0 failures in 6 runs (3 servers, with and without hooks); promtool clean"

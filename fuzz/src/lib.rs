@@ -124,6 +124,8 @@ fn geotag(data: &[u8]) {
             assert!((1..=60).contains(&z.number), "{tag:?}");
         }
         assert_eq!(tag.lat.is_some(), tag.lon.is_some(), "{tag:?}");
+        // Whatever parses obeys every geotag rule (nothing impossible gets in).
+        assert!(tag.check().is_ok(), "{tag:?}");
     }
 }
 

@@ -87,7 +87,7 @@ fn images(shared: &Path) -> Result<Vec<(String, Vec<u8>)>> {
 
 fn geotags() -> Vec<(String, Vec<u8>)> {
     [
-        "@500000.5@4649776@33@T@41.9@12.5@pano1@2019-05@.jpg",
+        "@500000.5@4649776@33@T@41.9999980@15.0000060@pano1@2019-05@.jpg",
         "@1@2@.png",
         "dir/sub/@0@0@@@@@x@y@z@.jpg",
         "@-1e3@7.25@33@@@@.jpg",
@@ -154,7 +154,7 @@ fn multiparts(jpeg: &[u8]) -> Vec<(String, Vec<u8>)> {
             "add-name".into(),
             [
                 &[2u8][..],
-                &part("image", Some("dir/@10@20@33@T@@@x.jpg"), tiny),
+                &part("image", Some("dir/@500010@4000020@33@T@@@x.jpg"), tiny),
                 &end,
             ]
             .concat(),

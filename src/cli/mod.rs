@@ -24,6 +24,7 @@ mod bench_report;
 mod bench_run;
 mod bench_store;
 mod bench_store_data;
+mod check;
 mod db;
 mod demo;
 mod eval;
@@ -78,6 +79,9 @@ pub enum Command {
     Add(db::AddArgs),
     /// Export database (and query) descriptors as .npy plus a metadata CSV.
     Export(db::ExportArgs),
+    /// List a database's rows whose geotags no database should hold; --out writes a copy
+    /// without them.
+    Check(check::CheckArgs),
     /// Copy a database file into a Milvus collection (milvus://HOST:PORT/COLLECTION).
     Push(push::PushArgs),
     /// Benchmarks: `bench index` measures index types (optionally against FAISS).
@@ -126,6 +130,7 @@ pub fn main() -> Result<()> {
         Command::Add(a) => db::run_add(a).map(|_| ()),
         Command::Push(a) => push::run_push(a),
         Command::Export(a) => db::run_export(a),
+        Command::Check(a) => check::run(a),
         Command::Bench(c) => bench::run(c),
         Command::Runtime(c) => runtime::run(c),
     }

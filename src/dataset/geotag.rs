@@ -2,6 +2,7 @@
 //! convention of the VG benchmarks: a position in UTM metres, optional zone, optional lat/lon
 //! and free fields after them (pano id, timestamp, heading...).
 
+use super::geotag_rules::GeoRuleError;
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
@@ -67,9 +68,10 @@ pub enum GeoTagError {
     /// A zone number outside 1..=60 or a bad band letter.
     #[error("invalid UTM zone {0:?}")]
     Zone(String),
-    /// A lat/lon out of range, or only one of the two.
-    #[error("invalid lat/lon: {0}")]
-    LatLon(String),
+    /// The fields parse but break a rule of [`GeoTag::check`] (a position no UTM zone
+    /// holds, lat/lon that contradict it...).
+    #[error("{0}")]
+    Rule(#[from] GeoRuleError),
 }
 
 fn number(fields: &[&str], i: usize, name: &'static str) -> Result<Option<f64>, GeoTagError> {
@@ -109,35 +111,24 @@ impl GeoTag {
         )?;
         let lat = number(&fields, 4, "latitude")?;
         let lon = number(&fields, 5, "longitude")?;
-        match (lat, lon) {
-            (Some(la), Some(lo))
-                if !(-90.0..=90.0).contains(&la) || !(-180.0..=180.0).contains(&lo) =>
-            {
-                return Err(GeoTagError::LatLon(format!("{la}, {lo}")))
-            }
-            (Some(_), None) | (None, Some(_)) => {
-                return Err(GeoTagError::LatLon(
-                    "only one of latitude and longitude is given".into(),
-                ))
-            }
-            _ => {}
-        }
         // The trailing '@' before the extension leaves one empty field: drop it.
         let mut extra: Vec<String> = fields.iter().skip(6).map(|s| s.to_string()).collect();
         if extra.last().is_some_and(|s| s.is_empty()) {
             extra.pop();
         }
-        Ok(GeoTag {
+        let tag = GeoTag {
             east,
             north,
             zone,
             lat,
             lon,
             extra,
-        })
+        };
+        tag.check()?;
+        Ok(tag)
     }
 
-    fn parse_zone(number: &str, band: &str) -> Result<Option<UtmZone>, GeoTagError> {
+    pub(crate) fn parse_zone(number: &str, band: &str) -> Result<Option<UtmZone>, GeoTagError> {
         let (number, band) = (number.trim(), band.trim());
         if number.is_empty() {
             if band.is_empty() {
@@ -186,10 +177,10 @@ mod tests {
     #[test]
     fn parses_full_and_minimal_names() {
         let t = GeoTag::parse_file_name(
-            "x/@500123.45@4649876.50@33@T@41.9012345@12.4987654@p0007@@.jpg",
+            "x/@292526.46@4641835.94@33@T@41.9012345@12.4987654@p0007@@.jpg",
         )
         .unwrap();
-        assert_eq!((t.east, t.north), (500123.45, 4649876.5));
+        assert_eq!((t.east, t.north), (292526.46, 4641835.94));
         assert_eq!(
             t.zone,
             Some(UtmZone {
@@ -218,8 +209,13 @@ mod tests {
             ("@1@2@61@T@@@.jpg", "zone"),
             ("@1@2@33@TT@@@.jpg", "zone"),
             ("@1@2@@T@@@.jpg", "band"),
-            ("@1@2@33@T@95@10@.jpg", "lat/lon"),
-            ("@1@2@33@T@45@@.jpg", "only one"),
+            (
+                "@1@2@33@T@@@.jpg",
+                "utm_east = 1: a UTM easting lies in 100000..=900000",
+            ),
+            ("@500000@2@33@T@95@10@.jpg", "lat = 95"),
+            ("@500000@2@33@T@45@@.jpg", "together"),
+            ("@500000@2@33@T@0@0@.jpg", "agree"),
         ];
         for (name, why) in bad {
             let e = GeoTag::parse_file_name(name).unwrap_err().to_string();

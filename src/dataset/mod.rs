@@ -2,9 +2,15 @@
 //! or a bare folder, file names parsed by [`geotag`], positives by distance in [`positives`].
 
 pub mod geotag;
+mod geotag_rules;
 pub mod positives;
+pub mod utm;
 
 pub use geotag::{GeoTag, GeoTagError, UtmZone};
+pub use geotag_rules::{
+    standard_zone, GeoField, GeoRuleError, AGREEMENT_M, PLAIN_LIMIT_M, UTM_LAT, ZONED_EAST,
+    ZONED_NORTH,
+};
 pub use positives::positives_within;
 
 use anyhow::{bail, Context, Result};
@@ -134,8 +140,51 @@ pub fn load_images(dir: &Path, role: Role, opts: &LoadOptions) -> Result<Vec<Ima
             }
         );
     }
+    if skipped > 0 {
+        tracing::warn!(
+            "skipped {skipped} files of {} whose names are no valid geotag (--skip-bad-names)",
+            folder.display()
+        );
+    }
     tracing::info!("{} images from {}", records.len(), folder.display());
     Ok(records)
+}
+
+/// The rows of `rows` (id, record) whose geotag breaks a rule of [`GeoTag::check`]: what a
+/// database written before the rules existed may hold.
+pub fn bad_rows<'a>(
+    rows: impl IntoIterator<Item = (u64, &'a ImageRecord)>,
+) -> Vec<(u64, GeoRuleError)> {
+    rows.into_iter()
+        .filter_map(|(id, r)| r.tag.check().err().map(|e| (id, e)))
+        .collect()
+}
+
+/// Logs a warning per bad row of `source` (the first 20, then their count), and returns how
+/// many there are. Such a database still loads and serves: people depend on it, and
+/// `vgloc check` lists its bad rows and writes a copy without them.
+pub fn warn_bad_rows<'a>(
+    source: &str,
+    rows: impl IntoIterator<Item = (u64, &'a ImageRecord)>,
+) -> usize {
+    const SHOWN: usize = 20;
+    let bad = bad_rows(rows);
+    for (id, e) in bad.iter().take(SHOWN) {
+        tracing::warn!(row = id, field = e.field.name(), value = %e.value, "{source}: row {id} holds an impossible geotag: {e}");
+    }
+    if !bad.is_empty() {
+        tracing::warn!(
+            "{source}: {} rows hold geotags no database should hold{}; `vgloc check` lists \
+             them and writes a copy without them (--out)",
+            bad.len(),
+            if bad.len() > SHOWN {
+                format!(" ({SHOWN} shown)")
+            } else {
+                String::new()
+            }
+        );
+    }
+    bad.len()
 }
 
 /// Refuses to compare images from different UTM zones or hemispheres (distances across
@@ -198,15 +247,21 @@ mod tests {
         let tmp = std::env::temp_dir().join(format!("vgloc-ds-{}", std::process::id()));
         let _ = std::fs::remove_dir_all(&tmp);
         let db = tmp.join("images/test/database/sub");
-        touch(&db, "@1@2@33@T@@@.jpg");
-        touch(&tmp.join("images/test/database"), "@3@4@33@T@@@.PNG");
+        touch(&db, "@500001@4000002@33@T@@@.jpg");
+        touch(
+            &tmp.join("images/test/database"),
+            "@500003@4000004@33@T@@@.PNG",
+        );
         touch(&tmp.join("images/test/database"), "notes.txt");
-        touch(&tmp.join("images/test/queries"), "@5@6@33@T@@@.jpg");
+        touch(
+            &tmp.join("images/test/queries"),
+            "@500005@4000006@33@T@@@.jpg",
+        );
         let opts = LoadOptions::default();
         let recs = load_images(&tmp, Role::Database, &opts).unwrap();
         assert_eq!(recs.len(), 2);
         let q = load_images(&tmp, Role::Queries, &opts).unwrap();
-        assert_eq!(q[0].tag.east, 5.0);
+        assert_eq!(q[0].tag.east, 500005.0);
         // A bare folder is read as is.
         let bare = load_images(&tmp.join("images/test/queries"), Role::Database, &opts).unwrap();
         assert_eq!(bare.len(), 1);
@@ -233,25 +288,34 @@ mod tests {
             path: name.into(),
             tag: GeoTag::parse_file_name(name).unwrap(),
         };
-        let a = [rec("@1@2@33@T@@@.jpg"), rec("@1@2@33@U@@@.jpg")];
+        let a = [
+            rec("@500001@4000002@33@T@@@.jpg"),
+            rec("@500001@4000002@33@U@@@.jpg"),
+        ];
         assert_eq!(check_same_zone(&a).unwrap().unwrap().number, 33);
-        let b = [rec("@1@2@33@T@@@.jpg"), rec("@1@2@32@T@@@.jpg")];
+        let b = [
+            rec("@500001@4000002@33@T@@@.jpg"),
+            rec("@500001@4000002@32@T@@@.jpg"),
+        ];
         let e = check_same_zone(&b).unwrap_err().to_string();
         assert!(
             e.contains("different UTM zones") && e.contains("@32@"),
             "{e}"
         );
-        let c = [rec("@1@2@33@T@@@.jpg"), rec("@1@2@@@@@.jpg")];
+        let c = [rec("@500001@4000002@33@T@@@.jpg"), rec("@1@2@@@@@.jpg")];
         assert!(check_same_zone(&c).is_err());
         // Same zone number, other hemisphere: 33M is south of the equator, 33N north.
         let d = [
-            rec("@1@2@33@@@@.jpg"),
-            rec("@1@2@33@M@@@.jpg"),
-            rec("@1@2@33@N@@@.jpg"),
+            rec("@500001@4000002@33@@@@.jpg"),
+            rec("@500001@4000002@33@M@@@.jpg"),
+            rec("@500001@4000002@33@N@@@.jpg"),
         ];
         let e = check_same_zone(&d).unwrap_err().to_string();
         assert!(e.contains("hemispheres") && e.contains("33M"), "{e}");
-        let e = [rec("@1@2@33@M@@@.jpg"), rec("@1@2@33@C@@@.jpg")];
+        let e = [
+            rec("@500001@4000002@33@M@@@.jpg"),
+            rec("@500001@4000002@33@C@@@.jpg"),
+        ];
         assert!(check_same_zone(&e).is_ok());
     }
 }

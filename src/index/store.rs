@@ -230,7 +230,14 @@ impl Database {
     pub fn load(path: &Path) -> Result<Self> {
         let bytes =
             std::fs::read(path).with_context(|| format!("reading database {}", path.display()))?;
-        Self::from_bytes(&bytes).with_context(|| format!("database {}", path.display()))
+        let db =
+            Self::from_bytes(&bytes).with_context(|| format!("database {}", path.display()))?;
+        let rows = db.meta.records.iter().enumerate();
+        crate::dataset::warn_bad_rows(
+            &path.display().to_string(),
+            rows.map(|(i, r)| (i as u64, r)),
+        );
+        Ok(db)
     }
 
     /// [`Self::load`] on the file's bytes: checks magic, version and checksum, then parses
@@ -299,13 +306,17 @@ mod tests {
     fn sample_db() -> Database {
         let pipeline =
             PipelineBlob::from_json(r#"{"model":"opaque to the index"}"#.into()).unwrap();
-        let records = ["@1@2@33@T@@@.jpg", "@3@4@33@T@@@.jpg", "@5@6@33@T@@@.jpg"]
-            .iter()
-            .map(|n| ImageRecord {
-                path: n.into(),
-                tag: GeoTag::parse_file_name(n).unwrap(),
-            })
-            .collect();
+        let records = [
+            "@500001@2@33@T@@@.jpg",
+            "@500003@4@33@T@@@.jpg",
+            "@500005@6@33@T@@@.jpg",
+        ]
+        .iter()
+        .map(|n| ImageRecord {
+            path: n.into(),
+            tag: GeoTag::parse_file_name(n).unwrap(),
+        })
+        .collect();
         let meta = DbMeta {
             vgloc_version: "t".into(),
             pipeline,

@@ -90,7 +90,7 @@ pub async fn add_image(State(st): State<AppState>, req: Request) -> Result<Respo
     let admitted = st.backpressure.admit(&st.metrics)?;
     let work = async {
         let form = read_add_form(req, limits.max_body_bytes).await?;
-        let (tag, name) = geotag_and_name(&form)?;
+        let (position, name) = geotag_and_name(&form)?;
         let image = form.image.ok_or_else(|| {
             ApiError::new(
                 StatusCode::BAD_REQUEST,
@@ -104,7 +104,7 @@ pub async fn add_image(State(st): State<AppState>, req: Request) -> Result<Respo
         let max_pixels = limits.max_image_pixels;
         let svc2 = svc.clone();
         st.run_blocking((admitted, slot, held), move || {
-            svc2.add_image(tag, name, &image, max_pixels)
+            svc2.add_image(position, name, &image, max_pixels)
         })
         .await
     };

@@ -4,7 +4,9 @@
 
 use super::errors::ApiError;
 use super::service::Service;
-use crate::dataset::{GeoTag, ImageRecord};
+use super::upload::Position;
+use crate::dataset::utm::Utm;
+use crate::dataset::{standard_zone, GeoTag, ImageRecord, UtmZone};
 use crate::query::decode_image;
 use axum::http::StatusCode;
 use serde::Serialize;
@@ -43,6 +45,50 @@ pub struct Snapshot {
     pub ms: f64,
 }
 
+fn zone_conflict(message: String) -> ApiError {
+    ApiError::new(StatusCode::CONFLICT, "zone_mismatch", message)
+}
+
+/// The UTM position of `lat`/`lon` in the database's zone (an empty database takes the zone
+/// of the longitude). 409 where the database has no zone, or the zone cannot hold the place:
+/// the request is well formed, the database decides.
+fn tag_of_lat_lon(
+    lat: f64,
+    lon: f64,
+    zone: Option<UtmZone>,
+    empty: bool,
+) -> Result<GeoTag, ApiError> {
+    let number =
+        match zone {
+            Some(z) => z.number,
+            None if empty => standard_zone(lon),
+            None => return Err(zone_conflict(
+                "the database's images carry no UTM zone (a local frame or zone-less UTM): give \
+                 the position as utm_east and utm_north, not lat and lon"
+                    .into(),
+            )),
+        };
+    let p = Utm::from_lat_lon(lat, lon, number);
+    let tag = GeoTag {
+        east: p.easting,
+        north: p.northing,
+        zone: Some(UtmZone {
+            number,
+            band: Some(p.letter),
+        }),
+        lat: Some(lat),
+        lon: Some(lon),
+        extra: Vec::new(),
+    };
+    tag.check().map_err(|e| {
+        zone_conflict(format!(
+            "lat {lat}, lon {lon} in the database's zone {number}: {e}; the place is outside \
+             what the zone holds"
+        ))
+    })?;
+    Ok(tag)
+}
+
 impl Service {
     /// Describes `bytes` (at most `max_pixels`, hard-resized as the database images were)
     /// and adds it to the database with geotag `tag`, recorded as `uploaded/NAME` (default
@@ -51,7 +97,7 @@ impl Service {
     /// database's.
     pub fn add_image(
         &self,
-        tag: GeoTag,
+        position: Position,
         name: Option<String>,
         bytes: &[u8],
         max_pixels: u64,
@@ -73,6 +119,10 @@ impl Service {
         let db = self.db();
         let row = db.count().map_err(super::service::search_error)?;
         let name = name.unwrap_or_else(|| format!("{row}.{ext}"));
+        let tag = match position {
+            Position::Tag(tag) => tag,
+            Position::LatLon { lat, lon } => tag_of_lat_lon(lat, lon, db.zone(), row == 0)?,
+        };
         let record = ImageRecord {
             path: PathBuf::from("uploaded").join(name),
             tag,

@@ -3,7 +3,7 @@
 //! parser), and the checks on a client-chosen name.
 
 use super::errors::ApiError;
-use crate::dataset::GeoTag;
+use crate::dataset::{GeoTag, GeoTagError, UTM_LAT};
 use axum::body::Bytes;
 use axum::extract::Request;
 use axum::http::StatusCode;
@@ -103,6 +103,11 @@ pub fn check_name(name: &str) -> Result<(), ApiError> {
     Ok(())
 }
 
+/// 422 `invalid_geotag`: the fields parse as a form but give no position a database may hold.
+fn invalid_geotag(message: impl Into<String>) -> ApiError {
+    ApiError::new(StatusCode::UNPROCESSABLE_ENTITY, "invalid_geotag", message)
+}
+
 /// A finite number from field `key`, `None` when absent.
 fn number(fields: &BTreeMap<String, String>, key: &str) -> Result<Option<f64>, ApiError> {
     let Some(text) = fields.get(key) else {
@@ -110,18 +115,33 @@ fn number(fields: &BTreeMap<String, String>, key: &str) -> Result<Option<f64>, A
     };
     match text.trim().parse::<f64>() {
         Ok(v) if v.is_finite() => Ok(Some(v)),
-        _ => Err(invalid(format!(
-            "{key} must be a finite number; got {:?}",
+        _ => Err(invalid_geotag(format!(
+            "{key} = {:?}: must be a finite number",
             text.chars().take(40).collect::<String>()
         ))),
     }
 }
 
-/// The geotag and recorded name of an upload: from the fields `utm_east`, `utm_north`
-/// (both required together), `utm_zone` (`33T` or `33`), `lat` and `lon`; or, when no
-/// `utm_*` field is given, from the `@east@north@zone@band@lat@lon@...` convention of
-/// `name` or of the image part's file name, read by the dataset parser.
-pub fn geotag_and_name(form: &AddForm) -> Result<(GeoTag, Option<String>), ApiError> {
+/// Where an upload was taken, as the form gives it.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Position {
+    /// A UTM position (from the fields or the file-name convention), checked.
+    Tag(GeoTag),
+    /// Only `lat` and `lon`: converted into the database's zone when it is added.
+    LatLon {
+        /// WGS84 latitude, within [`crate::dataset::UTM_LAT`].
+        lat: f64,
+        /// WGS84 longitude.
+        lon: f64,
+    },
+}
+
+/// The position and recorded name of an upload: from the fields `utm_east`, `utm_north`
+/// (both required together), `utm_zone` (`33T` or `33`), `lat` and `lon` (which must agree
+/// with the UTM position); or `lat` and `lon` alone; or, when no position field is given,
+/// from the `@east@north@zone@band@lat@lon@...` convention of `name` or of the image part's
+/// file name, read by the dataset parser. Every rule of [`GeoTag::check`] applies (422).
+pub fn geotag_and_name(form: &AddForm) -> Result<(Position, Option<String>), ApiError> {
     let f = &form.fields;
     let name = f.get("name").cloned();
     if let Some(n) = &name {
@@ -129,58 +149,94 @@ pub fn geotag_and_name(form: &AddForm) -> Result<(GeoTag, Option<String>), ApiEr
     }
     let (east, north) = (number(f, "utm_east")?, number(f, "utm_north")?);
     let (lat, lon) = (number(f, "lat")?, number(f, "lon")?);
-    let Some(zone) = f.get("utm_zone").map(|z| z.trim().to_string()) else {
-        if east.is_none() && north.is_none() {
-            return from_file_name(form, name, lat.is_some() || lon.is_some());
+    let zone = f.get("utm_zone").map(|z| z.trim().to_string());
+    let position = match (east, north, lat, lon) {
+        (None, None, None, None) if zone.is_none() => return from_file_name(form, name),
+        (None, None, Some(lat), Some(lon)) if zone.is_none() => {
+            // The range rules here; the position is made from lat/lon when it is added.
+            if !UTM_LAT.contains(&lat) {
+                return Err(invalid_geotag(format!(
+                    "lat = {lat}: a latitude where UTM applies lies in {}..={}",
+                    UTM_LAT.start(),
+                    UTM_LAT.end()
+                )));
+            }
+            if !(-180.0..=180.0).contains(&lon) {
+                return Err(invalid_geotag(format!(
+                    "lon = {lon}: a longitude lies in -180..=180"
+                )));
+            }
+            Position::LatLon { lat, lon }
         }
-        return with_fields(east, north, "", lat, lon).map(|t| (t, name));
+        (None, None, Some(_), Some(_)) => {
+            return Err(invalid(
+                "utm_zone goes with utm_east and utm_north; with lat and lon alone the \
+                 database's zone is used",
+            ))
+        }
+        (Some(east), Some(north), lat, lon) => {
+            Position::Tag(with_fields(east, north, zone.as_deref(), lat, lon)?)
+        }
+        (None, None, _, _) => return Err(invalid("lat and lon come together")),
+        _ => {
+            return Err(invalid(
+                "utm_east and utm_north are both required (UTM metres), or neither when lat \
+                 and lon are given alone or the name follows @utm_east@utm_north@zone@band@lat@lon@.jpg",
+            ))
+        }
     };
-    with_fields(east, north, &zone, lat, lon).map(|t| (t, name))
+    Ok((position, name))
 }
 
-/// The geotag of the fields, validated by [`GeoTag::parse_file_name`] (zone, band, lat/lon).
+/// The geotag of the fields, checked by [`GeoTag::check`]. A `utm_zone` that is given must
+/// be a zone (`""` is not "no zone").
 fn with_fields(
-    east: Option<f64>,
-    north: Option<f64>,
-    zone: &str,
+    east: f64,
+    north: f64,
+    zone: Option<&str>,
     lat: Option<f64>,
     lon: Option<f64>,
 ) -> Result<GeoTag, ApiError> {
-    let (Some(east), Some(north)) = (east, north) else {
-        return Err(invalid(
-            "utm_east and utm_north are both required (UTM metres), or neither when the name \
-             follows @utm_east@utm_north@zone@band@lat@lon@.jpg",
-        ));
+    let zone = match zone {
+        None => None,
+        Some(z) => {
+            let digits = z.find(|c: char| !c.is_ascii_digit()).unwrap_or(z.len());
+            let (number, band) = z.split_at(digits);
+            let shown: String = z.chars().take(20).collect();
+            let bad = || {
+                invalid_geotag(format!(
+                    "utm_zone = {shown:?}: must look like 33T or 33 (number 1 to 60, band C to X \
+                 without I and O)"
+                ))
+            };
+            if number.is_empty() || band.chars().count() > 1 {
+                return Err(bad());
+            }
+            GeoTag::parse_zone(number, band).map_err(|_| bad())?
+        }
     };
-    if zone.contains('@') || zone.chars().any(char::is_control) {
-        return Err(invalid("utm_zone must look like 33T or 33"));
-    }
-    let digits = zone
-        .find(|c: char| !c.is_ascii_digit())
-        .unwrap_or(zone.len());
-    let (number, band) = zone.split_at(digits);
-    let opt = |v: Option<f64>| v.map_or(String::new(), |v| v.to_string());
-    let name = format!(
-        "@{east}@{north}@{number}@{band}@{}@{}@.jpg",
-        opt(lat),
-        opt(lon)
-    );
-    GeoTag::parse_file_name(&name).map_err(|e| invalid(format!("bad geotag fields: {e}")))
+    let tag = GeoTag {
+        east,
+        north,
+        zone,
+        lat,
+        lon,
+        extra: Vec::new(),
+    };
+    tag.check().map_err(|e| invalid_geotag(e.to_string()))?;
+    Ok(tag)
 }
 
 /// The geotag in the `@...@` file name of `name`, else of the image part.
 fn from_file_name(
     form: &AddForm,
     name: Option<String>,
-    has_latlon: bool,
-) -> Result<(GeoTag, Option<String>), ApiError> {
-    if has_latlon {
-        return Err(invalid("lat and lon need utm_east and utm_north"));
-    }
+) -> Result<(Position, Option<String>), ApiError> {
     let missing = || {
         invalid(
             "no position: give utm_east and utm_north (UTM metres; optional utm_zone, lat, lon), \
-             or a name (or image file name) following @utm_east@utm_north@zone@band@lat@lon@.jpg",
+             lat and lon alone, or a name (or image file name) following \
+             @utm_east@utm_north@zone@band@lat@lon@.jpg",
         )
     };
     let (source, name) = match name {
@@ -193,12 +249,15 @@ fn from_file_name(
             (base.clone(), Some(base))
         }
     };
-    let tag = GeoTag::parse_file_name(&source).map_err(|e| {
-        let mut err = missing();
-        err.message = format!("{} (the name does not parse: {e})", err.message);
-        err
+    let tag = GeoTag::parse_file_name(&source).map_err(|e| match e {
+        GeoTagError::Rule(rule) => invalid_geotag(format!("the name's geotag: {rule}")),
+        e => {
+            let mut err = missing();
+            err.message = format!("{} (the name does not parse: {e})", err.message);
+            err
+        }
     })?;
-    Ok((tag, name))
+    Ok((Position::Tag(tag), name))
 }
 
 #[cfg(test)]
@@ -216,54 +275,56 @@ mod tests {
         }
     }
 
+    fn tag_of(pairs: &[(&str, &str)], filename: Option<&str>) -> (GeoTag, Option<String>) {
+        match geotag_and_name(&form(pairs, filename)).unwrap() {
+            (Position::Tag(t), n) => (t, n),
+            other => panic!("{other:?}"),
+        }
+    }
+
     #[test]
     fn geotags_from_fields_or_from_the_name() {
-        let (t, n) = geotag_and_name(&form(
+        let (t, n) = tag_of(
             &[
-                ("utm_east", "500000.5"),
-                ("utm_north", "4649776"),
+                ("utm_east", "292526.46"),
+                ("utm_north", "4641835.94"),
                 ("utm_zone", "33T"),
-                ("lat", "41.9"),
-                ("lon", "12.5"),
+                ("lat", "41.9012345"),
+                ("lon", "12.4987654"),
                 ("name", "a.jpg"),
             ],
             None,
-        ))
-        .unwrap();
-        assert_eq!((t.east, t.north, t.lat), (500000.5, 4649776.0, Some(41.9)));
+        );
+        assert_eq!(
+            (t.east, t.north, t.lat),
+            (292526.46, 4641835.94, Some(41.9012345))
+        );
         assert_eq!(t.zone.unwrap().to_string(), "33T");
         assert_eq!(n.as_deref(), Some("a.jpg"));
-        let (t, n) = geotag_and_name(&form(&[], Some("dir/@10@20@33@T@@@x.jpg"))).unwrap();
-        assert_eq!((t.east, t.north), (10.0, 20.0));
-        assert_eq!(n.as_deref(), Some("@10@20@33@T@@@x.jpg"));
-        let (t, _) = geotag_and_name(&form(&[("name", "@1@2@.png")], None)).unwrap();
+        let (t, n) = tag_of(&[], Some("dir/@500010@4000020@33@T@@@x.jpg"));
+        assert_eq!((t.east, t.north), (500010.0, 4000020.0));
+        assert_eq!(n.as_deref(), Some("@500010@4000020@33@T@@@x.jpg"));
+        let (t, _) = tag_of(&[("name", "@1@2@.png")], None);
         assert_eq!((t.east, t.north, t.zone), (1.0, 2.0, None));
+        let (p, _) = geotag_and_name(&form(&[("lat", "41.9"), ("lon", "12.5")], None)).unwrap();
+        assert_eq!(
+            p,
+            Position::LatLon {
+                lat: 41.9,
+                lon: 12.5
+            }
+        );
+    }
+
+    #[test]
+    fn structural_mistakes_are_400() {
         for (pairs, file, needle) in [
             (vec![("utm_east", "1")], None, "both required"),
+            (vec![("lat", "1")], None, "together"),
             (
-                vec![("utm_east", "NaN"), ("utm_north", "1")],
+                vec![("lat", "1"), ("lon", "2"), ("utm_zone", "33T")],
                 None,
-                "finite",
-            ),
-            (
-                vec![("utm_east", "1"), ("utm_north", "inf")],
-                None,
-                "finite",
-            ),
-            (
-                vec![("utm_east", "1"), ("utm_north", "2"), ("utm_zone", "99")],
-                None,
-                "zone",
-            ),
-            (
-                vec![
-                    ("utm_east", "1"),
-                    ("utm_north", "2"),
-                    ("lat", "91"),
-                    ("lon", "0"),
-                ],
-                None,
-                "lat",
+                "utm_zone goes with",
             ),
             (
                 vec![("utm_east", "1"), ("utm_north", "2"), ("name", "../x.jpg")],
@@ -290,7 +351,110 @@ mod tests {
             let e = geotag_and_name(&form(&pairs, file)).unwrap_err();
             assert_eq!(
                 (e.status, e.code),
-                (StatusCode::BAD_REQUEST, "invalid_field")
+                (StatusCode::BAD_REQUEST, "invalid_field"),
+                "{pairs:?}"
+            );
+            assert!(e.message.contains(needle), "{pairs:?}: {}", e.message);
+        }
+    }
+
+    /// The issue's rows, and each rule, refused with the field and the rule.
+    #[test]
+    fn impossible_geotags_are_422_naming_field_and_rule() {
+        for (pairs, file, needle) in [
+            (
+                vec![("utm_east", "NaN"), ("utm_north", "1")],
+                None,
+                "utm_east = \"NaN\": must be a finite",
+            ),
+            (
+                vec![("utm_east", "1"), ("utm_north", "inf")],
+                None,
+                "utm_north = \"inf\": must be a finite",
+            ),
+            (
+                vec![
+                    ("utm_east", "-6.01e16"),
+                    ("utm_north", "1.7976931348623157e308"),
+                    ("lat", "1.4e-45"),
+                    ("lon", "37.5"),
+                ],
+                None,
+                "utm_east = -60100000000000000: a zone-less easting",
+            ),
+            (
+                vec![("utm_east", "1"), ("utm_north", "2"), ("utm_zone", "")],
+                None,
+                "utm_zone = \"\": must look like 33T",
+            ),
+            (
+                vec![("utm_east", "1"), ("utm_north", "2"), ("utm_zone", "99")],
+                None,
+                "utm_zone = \"99\"",
+            ),
+            (
+                vec![("utm_east", "1"), ("utm_north", "2"), ("utm_zone", "33TT")],
+                None,
+                "utm_zone",
+            ),
+            (
+                vec![("utm_east", "1"), ("utm_north", "2"), ("utm_zone", "33T")],
+                None,
+                "utm_east = 1: a UTM easting lies in 100000..=900000",
+            ),
+            (
+                vec![
+                    ("utm_east", "500000"),
+                    ("utm_north", "-2"),
+                    ("utm_zone", "33T"),
+                ],
+                None,
+                "utm_north = -2",
+            ),
+            (
+                vec![
+                    ("utm_east", "1"),
+                    ("utm_north", "2"),
+                    ("lat", "91"),
+                    ("lon", "0"),
+                ],
+                None,
+                "lat = 91",
+            ),
+            (
+                vec![("lat", "85"), ("lon", "0")],
+                None,
+                "lat = 85: a latitude where UTM applies",
+            ),
+            (vec![("lat", "45"), ("lon", "-181")], None, "lon = -181"),
+            (
+                vec![
+                    ("utm_east", "292526.46"),
+                    ("utm_north", "4641835.94"),
+                    ("utm_zone", "33T"),
+                    ("lat", "0"),
+                    ("lon", "0"),
+                ],
+                None,
+                "must agree within 25 m",
+            ),
+            (
+                vec![],
+                Some("@1@2@33@T@@@x.jpg"),
+                "the name's geotag: utm_east = 1",
+            ),
+            (
+                vec![("name", "@500000@2@33@T@0@0@.jpg")],
+                None,
+                "the name's geotag: lat = 0",
+            ),
+        ] {
+            let e = geotag_and_name(&form(&pairs, file)).unwrap_err();
+            assert_eq!(
+                (e.status, e.code),
+                (StatusCode::UNPROCESSABLE_ENTITY, "invalid_geotag"),
+                "{pairs:?}: {}",
+                e.message
             );
             assert!(e.message.contains(needle), "{pairs:?}: {}", e.message);
         }

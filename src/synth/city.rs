@@ -3,7 +3,7 @@
 //! content does not depend on how many streets come before it.
 
 use super::building::{building, jitter, jpick, pick, Building, Rgb, Style, SIGNS};
-use super::utm::Utm;
+use crate::dataset::utm::Utm;
 use crate::rng::Rng;
 
 /// Distance between consecutive places along a street, in metres.

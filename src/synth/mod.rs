@@ -21,9 +21,8 @@ mod props;
 mod render;
 #[cfg(test)]
 mod tests;
-mod utm;
 
-pub use utm::{band_letter, Utm};
+pub use crate::dataset::utm::{band_letter, Utm};
 
 use crate::rng::Rng;
 use anyhow::{bail, ensure, Context, Result};

@@ -51,10 +51,12 @@ DROPPED = 0
 def filter_case(context, case) -> bool:
     """Drops the one kind of case schemathesis 4.32.5 mislabels as schema-valid.
 
-    Its coverage phase builds a multipart body whose parts use the media types above by
-    filling every other required property with "" whatever its type, and sends it as a
-    positive case: `utm_east: ""` is not a number, so the body is schema-invalid and the
-    server is right to refuse it. Exactly those cases (positive, a number property "") are
+    Its coverage phase builds a multipart body whose parts use the media types above from
+    the schema's top-level `required` alone, filling every other required property with ""
+    whatever its type, and sends it as a positive case: `utm_east: ""` is not a number, and
+    a `POST /v1/images` body with the image alone matches none of its `oneOf` forms, so the
+    body is schema-invalid and the server is right to refuse it. Exactly those cases
+    (positive, a number property "" or none of the `oneOf` forms' required fields) are
     dropped; every other case, negative ones with "" included, is sent.
     """
     global DROPPED
@@ -68,10 +70,14 @@ def filter_case(context, case) -> bool:
         for name, prop in schema.get("properties", {}).items()
         if prop.get("type") in ("number", "integer")
     ]
-    if any(case.body.get(name) == "" for name in numbers):
-        DROPPED += 1
-        return False
-    return True
+    blank_number = any(case.body.get(name) == "" for name in numbers)
+    # A body with none of the fields any `oneOf` form requires (e.g. the image alone).
+    forms = [f.get("required", []) for f in schema.get("oneOf", []) if isinstance(f, dict)]
+    no_form = bool(forms) and not any(all(k in case.body for k in req) for req in forms)
+    if not (blank_number or no_form):
+        return True
+    DROPPED += 1
+    return False
 
 
 def _ids_and_scores(response):

@@ -46,6 +46,8 @@ pub struct MilvusStore {
     header: Header,
     pipeline: PipelineBlob,
     rt: Option<tokio::runtime::Runtime>,
+    /// Whether a row with an impossible geotag was read back already (warned once).
+    warned_bad_row: std::sync::atomic::AtomicBool,
 }
 
 impl Drop for MilvusStore {
@@ -185,6 +187,7 @@ impl MilvusStore {
             },
             pipeline: PipelineBlob::from_json("null".into())?,
             rt: Some(rt),
+            warned_bad_row: Default::default(),
         };
         store.load_collections()?;
         store.read_meta()?;
@@ -269,6 +272,10 @@ impl MilvusStore {
             records.len()
         );
         for r in &records {
+            // Whatever the caller checked, nothing impossible goes into a collection.
+            r.tag
+                .check()
+                .with_context(|| format!("{}: refusing {}", self.url, r.path.display()))?;
             self.check_zone(r)?;
         }
         // Ids other replicas cannot take: microseconds since 1970 times 1024 plus a

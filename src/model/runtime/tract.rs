@@ -51,7 +51,15 @@ impl TractBackbone {
         card.preprocess.validate()?;
         let model = tract_onnx::onnx()
             .model_for_path(path)
-            .map_err(|e| anyhow::anyhow!("{e:?}"))
+            .map_err(|e| {
+                // Bytes that are no protobuf at all: say so as onnxruntime's path does.
+                let text = format!("{e:?}");
+                if text.contains("decode Protobuf") {
+                    anyhow::anyhow!("{} is not an ONNX model: {text}", path.display())
+                } else {
+                    anyhow::anyhow!("{text}")
+                }
+            })
             .with_context(|| format!("loading ONNX model {}", path.display()))?;
         let inputs = model.input_outlets()?.len();
         if inputs != 1 {

@@ -30,7 +30,7 @@ fn two_routes() -> Vec<ImageRecord> {
         for f in 0..n {
             v.push(rec(
                 "d",
-                &format!("@{}@0@33@T@@@{f:03}@{route}@.jpg", f * 10),
+                &format!("@{}@0@33@T@@@{f:03}@{route}@.jpg", 500_000 + f * 10),
             ));
         }
     }
@@ -50,7 +50,7 @@ fn centred_windows_with_stride_never_cross_routes() {
     let s = build_sequences(two_routes(), &opts).unwrap();
     // Route a: 5 frames → centres 1,2,3; route b: 4 frames → centres 1,2.
     assert_eq!((s.windows.len(), s.routes), (5, 2));
-    assert_eq!(paths(&s, 0)[0], "@0@0@33@T@@@000@a@.jpg");
+    assert_eq!(paths(&s, 0)[0], "@500000@0@33@T@@@000@a@.jpg");
     assert_eq!(s.centre(0).tag.field(7), Some("001"));
     for w in 0..s.windows.len() {
         let routes: Vec<_> = s.windows[w]
@@ -91,7 +91,7 @@ fn centred_windows_with_stride_never_cross_routes() {
     let jump: Vec<_> = [0, 10, 20, 100, 110, 120]
         .iter()
         .enumerate()
-        .map(|(i, e)| rec("d", &format!("@{e}@0@33@T@@@{i:03}@@.jpg")))
+        .map(|(i, e)| rec("d", &format!("@{}@0@33@T@@@{i:03}@@.jpg", 500_000 + e)))
         .collect();
     let by_id = WindowOptions {
         group_field: None,

@@ -22,6 +22,17 @@ impl MilvusStore {
         let rt = runtime()?;
         let client = connect(&rt, url)?;
         let zone = check_same_zone(&db.meta.records)?;
+        // Nothing impossible goes into a collection: an old file with bad rows is cleaned
+        // first, before any collection is made.
+        let rows = db.meta.records.iter().enumerate();
+        let bad = crate::dataset::bad_rows(rows.map(|(i, r)| (i as u64, r)));
+        if let Some((row, e)) = bad.first() {
+            bail!(
+                "{} rows hold geotags no database should hold (row {row}: {e}); `vgloc check \
+                 --db FILE --out CLEAN` writes a copy without them",
+                bad.len()
+            );
+        }
         let json = db.meta.pipeline.json().to_string();
         let chunks = rows::chunks(&json);
         let header = Header {
@@ -40,6 +51,7 @@ impl MilvusStore {
             header: header.clone(),
             pipeline: db.meta.pipeline.clone(),
             rt: Some(rt),
+            warned_bad_row: Default::default(),
         };
         let (c, m) = (url.collection.clone(), url.meta_collection());
         let (c2, m2) = (c.clone(), m.clone());

@@ -64,16 +64,39 @@ impl MilvusStore {
                     .zip(records)
                     .map(|((id, score), json)| {
                         ensure!(id >= 0, "Milvus returned a non-integer or negative id");
+                        let record: ImageRecord = serde_json::from_str(&json)
+                            .context("a record row is not vgloc's JSON")?;
+                        self.warn_if_bad(id as u64, &record);
                         Ok(Hit {
                             id: id as u64,
                             score,
-                            record: serde_json::from_str(&json)
-                                .context("a record row is not vgloc's JSON")?,
+                            record,
                         })
                     })
                     .collect()
             })
             .collect()
+    }
+}
+
+impl MilvusStore {
+    /// A row written before the geotag rules may break one: the first such row read back is
+    /// a warning (the answer still goes out), later ones are logged at debug level.
+    fn warn_if_bad(&self, id: u64, record: &ImageRecord) {
+        let Err(e) = record.tag.check() else { return };
+        if self
+            .warned_bad_row
+            .swap(true, std::sync::atomic::Ordering::Relaxed)
+        {
+            tracing::debug!("{}: row {id} holds an impossible geotag: {e}", self.url);
+        } else {
+            tracing::warn!(
+                "{}: row {id} holds an impossible geotag: {e} (further ones at debug level; \
+                 `vgloc check {}` lists them all)",
+                self.url,
+                self.url
+            );
+        }
     }
 }
 
