@@ -1,6 +1,8 @@
-//! `vgloc demo`: the whole pipeline on the embedded synthetic city — generate it (once),
-//! get the default pretrained backbone and a random-weights baseline, build NetVLAD and GeM
-//! databases, evaluate, print one table.
+//! `vgloc demo`: the whole pipeline on the embedded synthetic city — generate it (once, with
+//! train, val and test districts), get the default pretrained backbone and a random-weights
+//! baseline, build NetVLAD and GeM databases, train a NetVLAD head with `vgloc train`'s
+//! defaults (bounded to three short epochs), evaluate everything on the test district, print
+//! one table and the command that serves the best database with the page.
 
 use super::synth::CityArgs;
 use crate::aggregate::{AggregatorKind, AggregatorSpec};
@@ -33,6 +35,10 @@ pub struct DemoArgs {
     pub city: CityArgs,
     #[command(flatten)]
     pub runtime: super::runtime::RuntimeArgs,
+    /// Epochs of the trained NetVLAD head (each 1000 training queries; `vgloc train`'s
+    /// defaults otherwise); 0 leaves the trained row out.
+    #[arg(long, default_value_t = 3)]
+    pub train_epochs: usize,
 }
 
 /// One row of the demo's result table.
@@ -112,9 +118,62 @@ fn ensure_pretrained(models: &Path) -> Result<PathBuf> {
     zoo::import_efficientnet(zoo::LiteVariant::Lite0, &opts).context("importing the default model")
 }
 
+/// Trains a NetVLAD head on the city's train district with `vgloc train`'s defaults (the
+/// same argument parser, so the same values), `epochs` epochs of 1000 queries; returns it.
+fn train_netvlad(
+    a: &DemoArgs,
+    model: &Path,
+    city: &Path,
+    size: (u32, u32),
+) -> Result<AggregatorSpec> {
+    #[derive(clap::Parser)]
+    struct Line {
+        #[command(flatten)]
+        train: super::train::TrainArgs,
+    }
+    let text = |v: &dyn std::fmt::Display| v.to_string();
+    let head = a.out.join("netvlad.head.json");
+    let mut argv: Vec<String> = ["train", "--aggregator", "netvlad", "--no-test"]
+        .map(String::from)
+        .to_vec();
+    for (flag, value) in [
+        ("--model", text(&model.display())),
+        ("--dataset", text(&city.display())),
+        ("--out", text(&head.display())),
+        ("--epochs-num", text(&a.train_epochs)),
+        ("--queries-per-epoch", "1000".into()),
+    ] {
+        argv.extend([flag.to_string(), value]);
+    }
+    argv.extend(["--resize".into(), text(&size.0), text(&size.1)]);
+    if let Some(r) = &a.runtime.runtime {
+        argv.extend(["--runtime".into(), r.clone()]);
+    }
+    let line = <Line as clap::Parser>::try_parse_from(&argv).context("the demo's train flags")?;
+    let t = Instant::now();
+    let outcome = crate::train::train(&super::train::job(&line.train)?)?;
+    eprintln!(
+        "trained NetVLAD-64 in {:.0} s ({} epochs; head {})",
+        t.elapsed().as_secs_f64(),
+        outcome.state.epochs_done,
+        head.display()
+    );
+    Ok(AggregatorSpec {
+        kind: AggregatorKind::Netvlad,
+        trained: Some(outcome.state.best_head),
+        ..Default::default()
+    })
+}
+
 /// Runs `vgloc demo`.
 pub fn run(a: DemoArgs) -> Result<()> {
-    let cfg = a.city.config();
+    let mut cfg = a.city.config();
+    // Training needs the train and val districts; the table scores the test district.
+    for split in ["train", "val", "test"] {
+        if !cfg.splits.iter().any(|s| s == split) {
+            cfg.splits.push(split.into());
+        }
+    }
     let city = a.out.join("city");
     ensure_city(&cfg, &city)?;
     std::fs::create_dir_all(&a.models)?;
@@ -133,7 +192,21 @@ pub fn run(a: DemoArgs) -> Result<()> {
         extract: extract.clone(),
     };
     let mut rows = Vec::new();
-    for (label, model, spec) in runs(&pretrained, &random) {
+    let mut runs = runs(&pretrained, &random);
+    if a.train_epochs > 0 {
+        eprintln!("training a NetVLAD-64 head on the train district (vgloc train's defaults)");
+        let trained = train_netvlad(&a, &pretrained, &city, (cfg.height, cfg.width))?;
+        runs.insert(
+            1,
+            (
+                "effnet-lite0 + NetVLAD-64 trained",
+                pretrained.clone(),
+                trained,
+            ),
+        );
+    }
+    let mut files = Vec::new();
+    for (label, model, spec) in runs {
         eprintln!("{label}: indexing {} images", database.len());
         let mut card = ModelCard::load_for(&model)?
             .with_context(|| format!("{} has no sidecar", model.display()))?;
@@ -153,6 +226,7 @@ pub fn run(a: DemoArgs) -> Result<()> {
             label.replace([' ', '+'], "").to_lowercase()
         ));
         db.save(&file)?;
+        files.push(file);
         let pipeline = Pipeline::open_with(db.meta.pipeline.clone(), None, &extract.runtime)?;
         let ev = evaluate(&db, &pipeline, &queries, &eval_opts)?;
         rows.push(DemoRow {
@@ -165,18 +239,32 @@ pub fn run(a: DemoArgs) -> Result<()> {
     let results = a.out.join("results.json");
     std::fs::write(&results, serde_json::to_string_pretty(&rows)? + "\n")?;
     outln!("details: {}", results.display())?;
+    let r1 = |r: &DemoRow| r.report.recall_at.get("1").copied().unwrap_or(f64::NAN);
+    if let Some((best, file)) = rows
+        .iter()
+        .zip(&files)
+        .max_by(|x, y| r1(x.0).total_cmp(&r1(y.0)))
+    {
+        outln!(
+            "\nthe best database ({}, R@1 {:.1}) with the page, then open http://127.0.0.1:8080/ :\n  \
+             VGLOC_UI_SERVE_IMAGES=true vgloc serve --db {} --bind 127.0.0.1:8080",
+            best.run,
+            r1(best),
+            file.display()
+        )?;
+    }
     Ok(())
 }
 
 fn table(rows: &[DemoRow]) -> String {
     let mut s = format!(
-        "{:<28}{:>7}{:>7}{:>7}{:>7}{:>7}{:>12}{:>10}\n",
+        "{:<36}{:>7}{:>7}{:>7}{:>7}{:>7}{:>12}{:>10}\n",
         "run", "dim", "R@1", "R@5", "R@10", "R@20", "ms/image", "DB MB"
     );
     for r in rows {
         let at = |n: &str| r.report.recall_at.get(n).copied().unwrap_or(f64::NAN);
         s += &format!(
-            "{:<28}{:>7}{:>7.1}{:>7.1}{:>7.1}{:>7.1}{:>12.1}{:>10.2}\n",
+            "{:<36}{:>7}{:>7.1}{:>7.1}{:>7.1}{:>7.1}{:>12.1}{:>10.2}\n",
             r.run,
             r.report.descriptor_dim,
             at("1"),

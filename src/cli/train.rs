@@ -91,8 +91,8 @@ pub struct TrainArgs {
     pub no_test: bool,
 }
 
-/// Runs `vgloc train`.
-pub fn run(a: TrainArgs) -> Result<()> {
+/// The training job `a` describes (what `vgloc train` runs; the demo runs one too).
+pub fn job(a: &TrainArgs) -> Result<TrainJob> {
     let head = a.aggregator.spec()?;
     let lr = a.lr.unwrap_or_else(|| default_lr(head.kind));
     ensure!(
@@ -101,7 +101,7 @@ pub fn run(a: TrainArgs) -> Result<()> {
     );
     ensure!(a.fc_dim != Some(0), "--fc-dim must be at least 1");
     let card = a.preprocess.card_for(&a.model)?;
-    let job = TrainJob {
+    Ok(TrainJob {
         model: a.model.clone(),
         card,
         // Feature maps are computed one image at a time: each run gets every core.
@@ -137,8 +137,12 @@ pub fn run(a: TrainArgs) -> Result<()> {
         resume: a.resume,
         skip_bad_names: a.skip_bad_names,
         test: !a.no_test,
-    };
-    let outcome = train(&job)?;
+    })
+}
+
+/// Runs `vgloc train`.
+pub fn run(a: TrainArgs) -> Result<()> {
+    let outcome = train(&job(&a)?)?;
     let s = &outcome.state;
     let best = s.history.iter().rfind(|l| l.best);
     outln!(
