@@ -1,7 +1,7 @@
 //! `vgloc add` (online updates of a database file) and `vgloc export` (descriptors as
 //! `.npy` plus a metadata CSV, for the Python tools).
 
-use super::index::DatasetArgs;
+use super::args::DatasetArgs;
 use crate::dataset::{load_images, ImageRecord, Role};
 use crate::index::{npy, Database};
 use crate::query::{IntoPipelineConfig, Pipeline};

@@ -1,6 +1,6 @@
 //! `vgloc eval`: Recall@N of a query folder against a database.
 
-use super::index::DatasetArgs;
+use super::args::{DatasetArgs, SeqEvalArgs};
 use crate::dataset::{load_images, Role};
 use crate::eval::run::{evaluate_near, EvalOptions, Evaluation};
 use crate::eval::{parse_recall_list, write_predictions, DEFAULT_THRESHOLD_M};
@@ -55,7 +55,7 @@ pub struct EvalArgs {
     #[command(flatten)]
     pub dataset: DatasetArgs,
     #[command(flatten)]
-    pub seq: super::seq::SeqEvalArgs,
+    pub seq: SeqEvalArgs,
 }
 
 /// `vgloc eval --db milvus://...`: Recall@N through the collection (hard_resize queries;

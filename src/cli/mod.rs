@@ -18,6 +18,7 @@ macro_rules! outln {
     }};
 }
 
+mod args;
 mod bench;
 mod bench_extract;
 mod bench_report;

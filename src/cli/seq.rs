@@ -1,13 +1,14 @@
-//! Sequence flags of `vgloc index` (`--seq-len F [--seq-stride S] --seq-aggregator
-//! seqvlad|cat|mean`) and `vgloc eval` (`--mode seq2seq|im2seq|seq2im [--order
-//! normal|reverse|shuffle]`), and the runs they trigger ([`crate::sequence`]).
+//! The runs that the sequence flags of `vgloc index` (`--seq-len F [--seq-stride S]
+//! --seq-aggregator seqvlad|cat|mean`) and `vgloc eval` (`--mode seq2seq|im2seq|seq2im
+//! [--order normal|reverse|shuffle]`) trigger ([`crate::sequence`]); the flags themselves
+//! are in [`super::args`].
 //!
 //! A folder with the VPR-Bench layout (`ref/`, `query/`, `ground_truth_new.npy`) is read as
 //! such: `index --database ROOT` describes `ROOT/ref`, `eval --queries ROOT` reads
 //! `ROOT/query` and takes its positives from the ground truth instead of distances.
 
+use super::args::{aggregator_spec, IndexArgs};
 use super::eval::EvalArgs;
-use super::index::IndexArgs;
 use crate::dataset::{load_images, ImageRecord, Role};
 use crate::eval::parse_recall_list;
 use crate::index::{Database, IndexOptions, IndexSpec, Metric, SearchParams};
@@ -16,108 +17,11 @@ use crate::query::Pipeline;
 use crate::sequence::eval::{evaluate_sequences, EvalMode, Reorder, SeqEvalOptions, Truth};
 use crate::sequence::vprbench::{is_vprbench, VprBench};
 use crate::sequence::{
-    build_sequence_database, build_sequences, load_sidecar, sidecar_path, FrameOrder,
-    SeqAggregator, WindowOptions,
+    build_sequence_database, build_sequences, load_sidecar, sidecar_path, SeqAggregator,
 };
 use anyhow::{bail, ensure, Context, Result};
-use clap::Args;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::time::Instant;
-
-/// How frames are ordered and cut into sequences.
-#[derive(Debug, Clone, Args, Default)]
-pub struct SeqWindowArgs {
-    /// Sequences of F frames (odd): centred windows over the ordered frames of each route.
-    #[arg(long, value_name = "F")]
-    pub seq_len: Option<usize>,
-    /// Frames between the centres of consecutive windows [default: 1].
-    #[arg(long, value_name = "S")]
-    pub seq_stride: Option<usize>,
-    /// Order frames by this 1-based field of the @...@ name (7 = first after lat/lon)
-    /// instead of by file name.
-    #[arg(long, value_name = "N", conflicts_with = "seq_list")]
-    pub seq_order_field: Option<usize>,
-    /// Order frames by a CSV list, one `path[,route]` per line (unlisted frames are left out).
-    #[arg(long, value_name = "CSV")]
-    pub seq_list: Option<PathBuf>,
-    /// Routes (windows never cross one) by this 1-based name field [default: the folder,
-    /// or the list's second column].
-    #[arg(long, value_name = "N")]
-    pub seq_group_field: Option<usize>,
-    /// Also start a new route where consecutive frames are more than M metres apart.
-    #[arg(long, value_name = "M")]
-    pub seq_max_gap: Option<f64>,
-}
-
-impl SeqWindowArgs {
-    /// Window options with F = `len`.
-    pub fn window(&self, len: usize) -> WindowOptions {
-        WindowOptions {
-            len,
-            stride: self.seq_stride.unwrap_or(1),
-            order: match (&self.seq_list, self.seq_order_field) {
-                (Some(p), _) => FrameOrder::List(p.clone()),
-                (None, Some(f)) => FrameOrder::Field(f),
-                (None, None) => FrameOrder::Name,
-            },
-            group_field: self.seq_group_field,
-            max_gap_m: self.seq_max_gap,
-        }
-    }
-
-    fn any_set(&self) -> bool {
-        self.seq_len.is_some()
-            || self.seq_stride.is_some()
-            || self.seq_order_field.is_some()
-            || self.seq_list.is_some()
-            || self.seq_group_field.is_some()
-            || self.seq_max_gap.is_some()
-    }
-}
-
-/// Sequence flags of `vgloc index`.
-#[derive(Debug, Clone, Args, Default)]
-pub struct SeqIndexArgs {
-    #[command(flatten)]
-    pub window: SeqWindowArgs,
-    /// How a sequence's frames become one descriptor (with --seq-len) [default: seqvlad].
-    #[arg(long, value_parser = ["seqvlad", "cat", "mean"])]
-    pub seq_aggregator: Option<String>,
-}
-
-impl SeqIndexArgs {
-    /// Whether `vgloc index` should build a sequence database; refuses sequence flags
-    /// without `--seq-len`.
-    pub fn wanted(&self) -> Result<bool> {
-        if self.window.seq_len.is_none() && (self.window.any_set() || self.seq_aggregator.is_some())
-        {
-            bail!("sequence flags (--seq-stride, --seq-aggregator, ...) need --seq-len F");
-        }
-        Ok(self.window.seq_len.is_some())
-    }
-}
-
-/// Sequence flags of `vgloc eval`.
-#[derive(Debug, Clone, Args, Default)]
-pub struct SeqEvalArgs {
-    /// Sequence matching: query sequences vs database sequences, single query images vs
-    /// database sequences, or query sequences vs single database images [default: seq2seq
-    /// for a sequence database].
-    #[arg(long, value_parser = ["seq2seq", "im2seq", "seq2im"])]
-    pub mode: Option<String>,
-    /// Frame order of the query sequences (same database): tests order sensitivity.
-    #[arg(long, default_value = "normal", value_parser = ["normal", "reverse", "shuffle"])]
-    pub order: String,
-    /// Seed of --order shuffle.
-    #[arg(long, default_value_t = 0)]
-    pub order_seed: u64,
-    #[command(flatten)]
-    pub window: SeqWindowArgs,
-    /// Sequence aggregator of the queries (seq2im; a sequence database fixes its own)
-    /// [default: seqvlad].
-    #[arg(long, value_parser = ["seqvlad", "cat", "mean"])]
-    pub seq_aggregator: Option<String>,
-}
 
 /// Whether `vgloc eval` is a sequence evaluation: `--mode` given, or the database has a
 /// sequence sidecar.
@@ -169,12 +73,7 @@ pub fn run_index(a: IndexArgs) -> Result<Database> {
     let frames = database_frames(&a.database, &a)?;
     let seqs = build_sequences(frames, &window)?;
     let opts = BuildOptions {
-        aggregator: super::index::aggregator_spec(
-            &a.aggregator,
-            a.head.as_deref(),
-            &a.model,
-            &card,
-        )?,
+        aggregator: aggregator_spec(&a.aggregator, a.head.as_deref(), &a.model, &card)?,
         pca_dim: a.aggregator.pca,
         metric: a.metric.parse::<Metric>()?,
         extract: a.dataset.extract("")?,

@@ -4,7 +4,7 @@ use anyhow::{ensure, Result};
 use clap::Args;
 use std::path::PathBuf;
 
-use super::index::{AggregatorArgs, PreprocessArgs};
+use super::args::{AggregatorArgs, PreprocessArgs};
 use crate::model::runtime::{RuntimeOptions, Threads};
 use crate::train::mining::{Mining, MiningOptions};
 use crate::train::optim::OptimKind;

@@ -1,7 +1,7 @@
 //! The engines `vgloc bench extract` times: loading each vgloc runtime, and the timing
 //! loops (one stream, or several at once).
 
-use super::{flatten, BenchExtractArgs};
+use super::shared::{flatten, BenchExtractArgs};
 use crate::model::runtime::{library, RuntimeChoice, RuntimeKind, RuntimeOptions, Threads};
 use crate::model::{Backbone, ModelCard};
 use anyhow::Result;

@@ -2,7 +2,7 @@
 //! venv's Python runs `bench/ort_bench.py` on the same file (re-declared at the run's input size),
 //! input tensor, batch, threads and timing loop, and hands back its timings and output.
 
-use super::{shape_str, BenchExtractArgs, ExtractReport};
+use super::shared::{shape_str, BenchExtractArgs, ExtractReport};
 use crate::index::npy;
 use crate::model::runtime::onnxruntime::declare_input_shape;
 use anyhow::{bail, ensure, Context, Result};

@@ -2,8 +2,8 @@
 //! matching time with database memory as labels (the thesis's Fig. 4.2), and recall vs
 //! descriptor dimension (PCA).
 
+use super::log::Row;
 use super::svg::{figure, Chart, Point, Series};
-use super::Row;
 use anyhow::Result;
 use std::path::Path;
 

@@ -1,6 +1,6 @@
 //! The files of `vgloc bench run`: all rows as JSON, CSV and a Markdown table.
 
-use super::{Row, Skip};
+use super::log::{Row, Skip};
 use anyhow::Result;
 use std::path::Path;
 
