@@ -1,8 +1,12 @@
 //! Start-up and shutdown of `vgloc serve`: binding, the background load of the model and
 //! database (a load error or a panic ends the process with the reason), the accept loop of
-//! [`super::serve`], and draining on SIGINT / SIGTERM.
+//! [`super::http::serve`], and draining on SIGINT / SIGTERM.
 
-use super::{router, serve, AppState, ServerConfig};
+use super::config::ServerConfig;
+use super::http::serve;
+use super::routes::router;
+use super::state::service::Service;
+use super::state::AppState;
 use anyhow::{Context, Result};
 use std::future::Future;
 use std::net::SocketAddr;
@@ -113,7 +117,7 @@ fn load(state: &AppState) -> Result<()> {
     let db = cfg.db.clone().expect("validated: db is set");
     let t = std::time::Instant::now();
     let runtime = cfg.runtime_options(rayon::current_num_threads());
-    let svc = super::service::Service::load(&db, cfg.model.as_deref(), &runtime)?;
+    let svc = Service::load(&db, cfg.model.as_deref(), &runtime)?;
     tracing::info!(
         images = svc.info.database_images,
         dim = svc.info.descriptor_dim,

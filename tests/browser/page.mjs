@@ -15,7 +15,7 @@ import { tmpdir } from 'node:os';
 import { basename, join } from 'node:path';
 import { createRequire } from 'node:module';
 
-const geo = createRequire(import.meta.url)('../../src/server/ui/geo.js');
+const geo = createRequire(import.meta.url)('../../src/server/routes/ui/geo.js');
 const [mode, base, ...rest] = process.argv.slice(2);
 const shot = rest.pop();
 const files = rest;

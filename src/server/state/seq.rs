@@ -1,28 +1,15 @@
 //! The sequence side of the service: what `/v1/info` says about a sequence database and
 //! the synchronous steps of `POST /localize-seq` (checks, describing the frames, search).
 
-use super::errors::ApiError;
 use super::service::{ms, Service, StageTimes};
 use crate::index::{GeoPrior, SearchParams};
 use crate::query::crops::resize_to;
 use crate::query::decode_image;
 use crate::sequence::{describe_sequence, SeqAggregator, SeqMeta};
+use crate::server::http::errors::ApiError;
 use axum::http::StatusCode;
 use serde::Serialize;
 use std::time::Instant;
-
-/// What `GET /v1/info` reports about a sequence database.
-#[derive(Debug, Clone, Serialize)]
-pub struct SeqInfo {
-    /// `seqvlad`, `cat` or `mean`.
-    pub aggregator: String,
-    /// Frames per database sequence F.
-    pub frames_per_sequence: usize,
-    /// Frames a query sequence may have: exactly F for `cat`, otherwise 1 or more.
-    pub query_frames: String,
-    /// Database frames behind the sequences.
-    pub database_frames: usize,
-}
 
 /// One ranked database sequence.
 #[derive(Debug, Clone, Serialize)]

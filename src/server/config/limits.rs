@@ -1,8 +1,7 @@
 //! The `[limits]` section of the configuration: what one request, and all of them
-//! together, may cost (bytes, pixels, time, slots), its defaults, its `VGLOC_*` variables
-//! and its checks.
+//! together, may cost (bytes, pixels, time, slots), its defaults and its checks (its
+//! `VGLOC_*` variables are in [`super::env`]).
 
-use super::config::env_value;
 use anyhow::{bail, Result};
 use serde::{Deserialize, Serialize};
 
@@ -59,33 +58,6 @@ impl Default for Limits {
 const MAX_INFLIGHT: u64 = u32::MAX as u64;
 
 impl Limits {
-    /// Applies the `VGLOC_*` variables of this section looked up with `env`.
-    pub fn apply_env(&mut self, env: &dyn Fn(&str) -> Option<String>) -> Result<()> {
-        env_value(env, "VGLOC_MAX_BODY_BYTES", &mut self.max_body_bytes)?;
-        env_value(env, "VGLOC_MAX_IMAGE_PIXELS", &mut self.max_image_pixels)?;
-        env_value(
-            env,
-            "VGLOC_MAX_REQUEST_PIXELS",
-            &mut self.max_request_pixels,
-        )?;
-        env_value(
-            env,
-            "VGLOC_MAX_INFLIGHT_PIXELS",
-            &mut self.max_inflight_pixels,
-        )?;
-        env_value(
-            env,
-            "VGLOC_REQUEST_TIMEOUT_MS",
-            &mut self.request_timeout_ms,
-        )?;
-        env_value(env, "VGLOC_MAX_CONCURRENT", &mut self.max_concurrent)?;
-        env_value(env, "VGLOC_QUEUE", &mut self.queue)?;
-        env_value(env, "VGLOC_DEFAULT_K", &mut self.default_k)?;
-        env_value(env, "VGLOC_MAX_K", &mut self.max_k)?;
-        env_value(env, "VGLOC_MAX_SEQ_FRAMES", &mut self.max_seq_frames)?;
-        Ok(())
-    }
-
     /// Checks ranges; the error names the key.
     pub fn validate(&self) -> Result<()> {
         if self.max_body_bytes == 0 {

@@ -8,7 +8,8 @@
 //! idle connection start the head clock, the router taking the request stops it, and the
 //! response body being dropped (all of it written) makes the connection idle again.
 
-use super::connections::{CloseReason, ConnMetrics, Connections};
+use super::connections::{CloseReason, ConnMetrics};
+use crate::server::config::Connections;
 use axum::body::Body;
 use axum::extract::Request;
 use axum::Router;

@@ -9,11 +9,46 @@ use crate::dataset::ImageRecord;
 use crate::index::DescriptorStore;
 use anyhow::{Context, Result};
 use arc_swap::ArcSwap;
-use std::sync::Arc;
+use std::path::{Path, PathBuf};
+use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 /// One version of the database.
 pub type Version = Arc<Box<dyn DescriptorStore>>;
+
+/// The loaded database: its current version, read without any lock, and what its online
+/// updates share (the standby copy of adds, the snapshot lock).
+pub struct Database {
+    /// Descriptors and image metadata, in RAM or in an engine, copy-on-write: searches
+    /// and snapshots load the current version without any lock; `POST /v1/images` adds to
+    /// a copy of an in-RAM database and swaps it in (an engine adds in place), so a reader
+    /// never waits on a writer.
+    pub db: ArcSwap<Box<dyn DescriptorStore>>,
+    /// The copy adds write to, one at a time (in RAM; see [`Standby`]).
+    pub(super) standby: Mutex<Standby>,
+    /// The file the database was loaded from (or its `milvus://` URL).
+    pub db_path: PathBuf,
+    /// Taken by snapshots, one at a time (they share a temporary file name).
+    pub(super) snapshot_lock: Mutex<()>,
+}
+
+impl Database {
+    /// `db`, loaded from `path`, as the first version.
+    pub fn new(db: Box<dyn DescriptorStore>, path: &Path) -> Self {
+        Database {
+            db: ArcSwap::from_pointee(db),
+            standby: Mutex::default(),
+            db_path: path.to_path_buf(),
+            snapshot_lock: Mutex::new(()),
+        }
+    }
+
+    /// The current version of the database (never waits: an add in progress works on
+    /// its own copy, and a version stays valid for as long as a reader holds it).
+    pub fn db(&self) -> Arc<Box<dyn DescriptorStore>> {
+        self.db.load_full()
+    }
+}
 
 /// How long an add waits for the last readers of the other copy (searches hold it for
 /// milliseconds) before it makes a fresh copy instead (a snapshot may hold it for minutes).

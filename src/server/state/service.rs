@@ -1,26 +1,23 @@
-//! What the service holds once started: the database and the extraction pipeline, loaded
-//! once, and the synchronous steps of a localization (run on blocking threads by the
-//! handlers, never on the async runtime).
+//! What the service holds once started: the extraction pipeline and the database (its
+//! handle: [`Database`]), loaded once, and the synchronous steps of describing a query (run
+//! on blocking threads by the handlers, never on the async runtime). Searching is in
+//! [`super::search`], sequences in [`super::seq`], adds and snapshots in [`super::updates`].
 
-use super::errors::ApiError;
-use super::near::{place, Near};
-pub use super::seq::{SeqCandidate, SeqFrame, SeqInfo};
-use crate::index::{open_store, DescriptorStore, GeoPrior, Hit, Metric, Neighbor, SearchParams};
+use super::versions::Database;
+use crate::index::{open_store, Metric};
 use crate::model::runtime::{RuntimeOptions, Threads};
 use crate::query::crops::shorter_side_size;
 use crate::query::describe::{PipelineCache, QueryDescriber};
-use crate::query::test_time::{merge_results, TestMethod, TestTimeOptions};
+use crate::query::test_time::TestMethod;
 use crate::query::{decode_image, Pipeline};
 use crate::sequence::descriptors::check_pipeline;
 use crate::sequence::{describe_sequence, load_sidecar, SeqAggregator, SeqMeta};
+use crate::server::http::errors::ApiError;
 use anyhow::{ensure, Context, Result};
-use arc_swap::ArcSwap;
 use axum::http::StatusCode;
 use image::RgbImage;
 use serde::Serialize;
-use std::collections::HashMap;
-use std::path::{Path, PathBuf};
-use std::sync::{Arc, Mutex};
+use std::path::Path;
 use std::time::Instant;
 
 /// Input sizes other than the database's kept compiled at once (test-time methods; a
@@ -33,15 +30,8 @@ pub const MAX_RESIZED_FACTOR: usize = 16;
 
 /// The loaded model and database.
 pub struct Service {
-    /// Descriptors and image metadata, in RAM or in an engine, copy-on-write: searches
-    /// and snapshots load the current version without any lock; `POST /v1/images` adds to
-    /// a copy of an in-RAM database and swaps it in (an engine adds in place), so a reader
-    /// never waits on a writer.
-    pub db: ArcSwap<Box<dyn DescriptorStore>>,
-    /// The copy adds write to, one at a time (in RAM; see `server/versions.rs`).
-    pub(super) standby: Mutex<super::versions::Standby>,
-    /// The file the database was loaded from (or its `milvus://` URL).
-    pub db_path: PathBuf,
+    /// The database: its current version and what its updates share.
+    pub database: Database,
     /// The pipeline the database was built with.
     pub pipeline: Pipeline,
     /// The backbone compiled for the other input sizes the test-time methods need.
@@ -50,8 +40,15 @@ pub struct Service {
     pub seq: Option<SeqMeta>,
     /// What `GET /v1/info` reports, as loaded ([`Service::info_now`] has live counts).
     pub info: Info,
-    /// Taken by snapshots, one at a time (they share a temporary file name).
-    pub(super) snapshot_lock: Mutex<()>,
+}
+
+/// A service reads its database as its own: `svc.db()`, `svc.db_path` and the steps of
+/// [`super::updates`] reach the [`Database`] through it.
+impl std::ops::Deref for Service {
+    type Target = Database;
+    fn deref(&self) -> &Database {
+        &self.database
+    }
 }
 
 /// Static facts about the loaded model and database.
@@ -92,30 +89,17 @@ pub struct Info {
     pub backend: &'static str,
 }
 
-/// One ranked database image.
+/// What `GET /v1/info` reports about a sequence database.
 #[derive(Debug, Clone, Serialize)]
-pub struct Candidate {
-    /// 1 for the best match.
-    pub rank: usize,
-    /// Row of the image in the database (stable for a given database file).
-    pub id: usize,
-    /// Image path as recorded when the database was built, made public
-    /// ([`super::public_path::public_path`]: never an absolute server path).
-    pub path: String,
-    /// UTM easting in metres.
-    pub utm_east: f64,
-    /// UTM northing in metres.
-    pub utm_north: f64,
-    /// UTM zone such as `33T`, `null` when the file name had none.
-    pub utm_zone: Option<String>,
-    /// WGS84 latitude, when the file name has one.
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub lat: Option<f64>,
-    /// WGS84 longitude, when the file name has one.
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub lon: Option<f64>,
-    /// Similarity (inner product: higher is closer; l2: squared distance, lower is closer).
-    pub score: f32,
+pub struct SeqInfo {
+    /// `seqvlad`, `cat` or `mean`.
+    pub aggregator: String,
+    /// Frames per database sequence F.
+    pub frames_per_sequence: usize,
+    /// Frames a query sequence may have: exactly F for `cat`, otherwise 1 or more.
+    pub query_frames: String,
+    /// Database frames behind the sequences.
+    pub database_frames: usize,
 }
 
 /// Time of the synchronous stages of one image, in milliseconds.
@@ -204,21 +188,12 @@ impl Service {
             }),
         };
         Ok(Service {
-            db: ArcSwap::from_pointee(db),
-            standby: Mutex::default(),
-            db_path: db_path.to_path_buf(),
+            database: Database::new(db, db_path),
             pipeline,
             sized: PipelineCache::new(SIZED_PIPELINES),
             seq,
             info,
-            snapshot_lock: Mutex::new(()),
         })
-    }
-
-    /// The current version of the database (never waits: an add in progress works on
-    /// its own copy, and a version stays valid for as long as a reader holds it).
-    pub fn db(&self) -> Arc<Box<dyn DescriptorStore>> {
-        self.db.load_full()
     }
 
     /// [`Service::info`] with the current image count and memory (the count as loaded when
@@ -328,85 +303,11 @@ impl Service {
         }
         Ok(())
     }
-
-    /// The prior of `near` in this database's plane (400 when it cannot be placed).
-    pub fn prior(&self, near: Option<&Near>) -> Result<Option<GeoPrior>, ApiError> {
-        near.map(|n| place(n, &**self.db())).transpose()
-    }
-
-    /// The `k` best database images for the descriptors of one query (one per crop), merged
-    /// as `vgloc eval` merges them for `tt`'s method, with the time taken; `params` are the
-    /// knobs of approximate indexes, `prior` the geographic prior.
-    pub fn candidates_with(
-        &self,
-        descriptors: &[Vec<f32>],
-        k: usize,
-        tt: &TestTimeOptions,
-        params: &SearchParams,
-        prior: Option<&GeoPrior>,
-    ) -> Result<(Vec<Candidate>, f64), ApiError> {
-        let t = Instant::now();
-        let db = self.db();
-        let flat: Vec<f32> = descriptors.iter().flatten().copied().collect();
-        let hits = db
-            .search(&flat, tt.method.search_depth(k), params, prior)
-            .map_err(search_error)?;
-        let metric = db.facts().metric;
-        drop(db);
-        let (lists, records) = by_id(hits);
-        let merged: Vec<Neighbor> = merge_results(&lists, k, tt, metric);
-        let out = merged
-            .into_iter()
-            .enumerate()
-            .filter_map(|(i, n)| {
-                let r = records.get(&(n.index as u64))?;
-                Some(Candidate {
-                    rank: i + 1,
-                    id: n.index,
-                    path: super::public_path::public_path(&r.path),
-                    utm_east: r.tag.east,
-                    utm_north: r.tag.north,
-                    utm_zone: r.tag.zone.map(|z| z.to_string()),
-                    lat: r.tag.lat,
-                    lon: r.tag.lon,
-                    score: n.score,
-                })
-            })
-            .collect();
-        Ok((out, ms(t)))
-    }
-}
-
-/// Neighbour lists keyed by image id (what the crop merging works on) and the records
-/// behind them.
-fn by_id(
-    hits: Vec<Vec<Hit>>,
-) -> (
-    Vec<Vec<Neighbor>>,
-    HashMap<u64, crate::dataset::ImageRecord>,
-) {
-    let mut records = HashMap::new();
-    let lists = hits
-        .into_iter()
-        .map(|l| {
-            l.into_iter()
-                .map(|h| {
-                    let n = Neighbor {
-                        index: h.id as usize,
-                        score: h.score,
-                    };
-                    records.insert(h.id, h.record);
-                    n
-                })
-                .collect()
-        })
-        .collect();
-    (lists, records)
 }
 
 /// A failed search: 503 `database_unavailable` when the engine does not answer (the
 /// replica stays up and `/readyz` says so), 500 otherwise.
-pub(super) fn search_error(e: anyhow::Error) -> ApiError {
+pub(crate) fn search_error(e: anyhow::Error) -> ApiError {
     let text = format!("{e:#}");
     if crate::index::backend::is_unavailable(&e) {
         ApiError::new(

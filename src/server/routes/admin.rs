@@ -4,10 +4,10 @@
 //! disk. Both need `Authorization: Bearer TOKEN` ([`super::config::Admin`]); without a
 //! configured token they answer 403.
 
-use super::errors::ApiError;
 use super::handlers::{body_kind, BodyKind};
 use super::upload::{geotag_and_name, read_add_form};
-use super::AppState;
+use crate::server::http::errors::ApiError;
+use crate::server::state::AppState;
 use axum::extract::{Request, State};
 use axum::http::{header, HeaderMap, StatusCode};
 use axum::response::{IntoResponse, Response};

@@ -1,11 +1,12 @@
 //! `POST /localize-seq`: an ordered sequence of frames in, ranked database sequences out,
 //! built from the same steps as `POST /localize` (parameters, limits, backpressure).
 
-use super::errors::ApiError;
-use super::handlers::{bad_multipart, body_kind, multipart_of, BodyKind, Estimate, Timings};
+use super::handlers::{bad_multipart, body_kind, multipart_of, BodyKind};
+use super::localize::{Estimate, Timings};
 use super::params::{parse_localize, shown, Route};
-use super::service::SeqCandidate;
-use super::AppState;
+use crate::server::http::errors::ApiError;
+use crate::server::state::seq::SeqCandidate;
+use crate::server::state::AppState;
 use axum::body::Bytes;
 use axum::extract::{Request, State};
 use axum::http::{header, StatusCode};

@@ -2,8 +2,8 @@
 //! degrees, metres) ranks only the database images within R of that point. The point is
 //! placed in the database's UTM zone, the plane its geotags (and Recall@N) use.
 
-use super::errors::ApiError;
 use crate::index::{DescriptorStore, GeoPrior};
+use crate::server::http::errors::ApiError;
 use crate::synth::Utm;
 use axum::http::StatusCode;
 

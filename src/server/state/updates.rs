@@ -2,10 +2,10 @@
 //! new copy-on-write version of an in-RAM database) and writing the database back to disk
 //! (the version current when the snapshot starts). Neither holds up a search.
 
-use super::errors::ApiError;
 use super::service::Service;
 use crate::dataset::{GeoTag, ImageRecord};
 use crate::query::decode_image;
+use crate::server::http::errors::ApiError;
 use axum::http::StatusCode;
 use serde::Serialize;
 use std::path::{Path, PathBuf};

@@ -1,11 +1,11 @@
 //! Query-string parameters of the localization routes. Unknown parameters are refused, so
 //! that a typo (`K=5`, `test-metod=...`) does not go unnoticed.
 
-use super::config::{Limits, Search};
-use super::errors::ApiError;
-use super::near::{self, Near};
 use crate::index::SearchParams;
 use crate::query::test_time::{TestMethod, TestTimeOptions};
+use crate::server::config::{Limits, Search};
+use crate::server::http::errors::ApiError;
+use crate::server::state::near::{self, Near};
 use axum::http::StatusCode;
 
 /// What `POST /localize` takes in its query string.
@@ -196,6 +196,30 @@ pub fn parse_localize(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn k_is_defaulted_capped_and_checked() {
+        let l = Limits::default();
+        let parse_k = |q: Option<&str>, l: &Limits| {
+            parse_localize(q, l, &Search::default(), Route::Sequence).map(|p| p.k)
+        };
+        assert_eq!(parse_k(None, &l).unwrap(), l.default_k);
+        assert_eq!(parse_k(Some("k=3"), &l).unwrap(), 3);
+        assert_eq!(parse_k(Some("k=100"), &l).unwrap(), 100);
+        for (q, code, needle) in [
+            ("k=0", "invalid_parameter", "between 1 and 100"),
+            ("k=101", "invalid_parameter", "maximum k of 100"),
+            ("k=-1", "invalid_parameter", "between 1 and 100"),
+            ("k=99999999999999999999999", "invalid_parameter", "between"),
+            ("k=", "invalid_parameter", "between"),
+            ("k=2&k=3", "invalid_parameter", "more than once"),
+            ("K=3", "unknown_parameter", "\"K\""),
+        ] {
+            let e = parse_k(Some(q), &l).unwrap_err();
+            assert_eq!((e.status, e.code), (StatusCode::BAD_REQUEST, code), "{q}");
+            assert!(e.message.contains(needle), "{q}: {}", e.message);
+        }
+    }
 
     #[test]
     fn query_strings_are_percent_decoded() {

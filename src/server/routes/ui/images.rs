@@ -3,11 +3,11 @@
 //! database recorded for that row, never a path from the request: `id` must be a row
 //! number, so `..`, absolute paths and anything else that is not one get 404.
 
-use super::super::errors::ApiError;
 use super::super::params::{once, pairs, shown, unknown};
-use super::super::AppState;
 use crate::query::decode_image;
-use crate::server::service::search_error;
+use crate::server::http::errors::ApiError;
+use crate::server::state::service::search_error;
+use crate::server::state::AppState;
 use axum::extract::{Path, Request, State};
 use axum::http::{header, StatusCode};
 use axum::response::{IntoResponse, Response};
@@ -168,7 +168,7 @@ pub async fn image(
         None => (media, bytes),
         Some(s) => {
             // A thumbnail decodes the file: charged to the pixel budgets like a query.
-            let px = crate::server::budget::charge(&[&bytes], limits)?;
+            let px = super::super::budget::charge(&[&bytes], limits)?;
             let held = st.pixels.hold(px.largest, &st.metrics).await?;
             let jpeg = st
                 .run_blocking(held, move || thumbnail(&bytes, s, max_pixels))

@@ -1,9 +1,9 @@
 //! The `[connections]` section of the configuration: how long a connection may take to
-//! send a request head or stay idle, and how many may be open at once; and the Prometheus
-//! series of connections. The accept loop that applies them is [`super::serve`].
+//! send a request head or stay idle, and how many may be open at once (its `VGLOC_*`
+//! variables are in [`super::env`]). The accept loop that applies them is
+//! [`crate::server::http::serve`].
 
 use anyhow::{bail, Result};
-use prometheus::{IntCounterVec, IntGauge, Opts, Registry};
 use serde::{Deserialize, Serialize};
 use std::time::Duration;
 
@@ -64,31 +64,6 @@ fn fit(fd_limit: u64) -> usize {
 }
 
 impl Connections {
-    /// Reads `VGLOC_HEADER_READ_TIMEOUT_MS`, `VGLOC_IDLE_TIMEOUT_MS` and
-    /// `VGLOC_MAX_CONNECTIONS` through `env`.
-    pub fn apply_env(&mut self, env: &dyn Fn(&str) -> Option<String>) -> Result<()> {
-        for (name, slot) in [
-            (
-                "VGLOC_HEADER_READ_TIMEOUT_MS",
-                &mut self.header_read_timeout_ms,
-            ),
-            ("VGLOC_IDLE_TIMEOUT_MS", &mut self.idle_timeout_ms),
-        ] {
-            if let Some(v) = env(name) {
-                *slot = v
-                    .trim()
-                    .parse()
-                    .map_err(|e| anyhow::anyhow!("environment variable {name}={v:?}: {e}"))?;
-            }
-        }
-        if let Some(v) = env("VGLOC_MAX_CONNECTIONS") {
-            self.max_connections = v.trim().parse().map_err(|e| {
-                anyhow::anyhow!("environment variable VGLOC_MAX_CONNECTIONS={v:?}: {e}")
-            })?;
-        }
-        Ok(())
-    }
-
     /// Checks ranges; the error names the key.
     pub fn validate(&self) -> Result<()> {
         for (key, v) in [
@@ -134,64 +109,6 @@ impl Connections {
     /// The idle timeout.
     pub fn idle_timeout(&self) -> Duration {
         Duration::from_millis(self.idle_timeout_ms)
-    }
-}
-
-/// Why the server closed a connection itself.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum CloseReason {
-    /// The request head was not complete within `header_read_timeout_ms`.
-    HeaderTimeout,
-    /// No request came within `idle_timeout_ms`.
-    IdleTimeout,
-    /// Shutdown began while no request was running on it.
-    Shutdown,
-}
-
-impl CloseReason {
-    /// The `reason` label.
-    pub fn label(self) -> &'static str {
-        match self {
-            CloseReason::HeaderTimeout => "header_timeout",
-            CloseReason::IdleTimeout => "idle_timeout",
-            CloseReason::Shutdown => "shutdown",
-        }
-    }
-}
-
-/// Series of client connections.
-#[derive(Clone)]
-pub struct ConnMetrics {
-    /// `vgloc_connections_open`: client connections open now.
-    pub open: IntGauge,
-    /// `vgloc_connections_closed_total{reason}`: connections the server closed itself.
-    pub closed: IntCounterVec,
-}
-
-impl ConnMetrics {
-    /// Creates the series and registers them in `r`.
-    pub fn register(r: &Registry) -> Self {
-        let open = IntGauge::new("vgloc_connections_open", "Client connections open now")
-            .expect("valid metric");
-        let closed = IntCounterVec::new(
-            Opts::new(
-                "vgloc_connections_closed_total",
-                "Connections closed by the server: header_timeout, idle_timeout or shutdown",
-            ),
-            &["reason"],
-        )
-        .expect("valid metric");
-        for reason in ["header_timeout", "idle_timeout", "shutdown"] {
-            closed.with_label_values(&[reason]);
-        }
-        r.register(Box::new(open.clone())).expect("unique");
-        r.register(Box::new(closed.clone())).expect("unique");
-        ConnMetrics { open, closed }
-    }
-
-    /// Counts one connection closed for `reason`.
-    pub fn closed(&self, reason: CloseReason) {
-        self.closed.with_label_values(&[reason.label()]).inc();
     }
 }
 

@@ -1,6 +1,7 @@
 //! Tests of the configuration: file, environment and flags in order, and the checks.
 
 use super::*;
+use crate::model::runtime::RuntimeChoice;
 use std::collections::HashMap;
 
 fn env_of(pairs: &[(&str, &str)]) -> impl Fn(&str) -> Option<String> {
@@ -13,7 +14,7 @@ fn env_of(pairs: &[(&str, &str)]) -> impl Fn(&str) -> Option<String> {
 
 #[test]
 fn default_toml_parses_and_matches_the_built_in_defaults() {
-    let text = include_str!("../../config/default.toml");
+    let text = include_str!("../../../config/default.toml");
     let cfg = ServerConfig::from_toml(text).unwrap();
     let expected = ServerConfig {
         db: cfg.db.clone(),

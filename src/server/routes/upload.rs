@@ -2,8 +2,8 @@
 //! the `@east@north@...@` file name (read by [`GeoTag::parse_file_name`], the datasets'
 //! parser), and the checks on a client-chosen name.
 
-use super::errors::ApiError;
 use crate::dataset::GeoTag;
+use crate::server::http::errors::ApiError;
 use axum::body::Bytes;
 use axum::extract::Request;
 use axum::http::StatusCode;

@@ -1,0 +1,97 @@
+//! The decoded-pixel budget of one request (`limits.max_request_pixels`): the sum over its
+//! images, read from their headers before any is decoded. Across requests the pixels are
+//! held against [`crate::server::http::pixel_budget::PixelBudget`].
+
+use crate::query::image_size;
+use crate::server::config::Limits;
+use crate::server::http::errors::ApiError;
+use axum::http::StatusCode;
+
+/// The pixels one request's images declare.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct RequestPixels {
+    /// All images together (what `max_request_pixels` bounds).
+    pub total: u64,
+    /// The largest image (what the request holds decoded at once).
+    pub largest: u64,
+}
+
+/// Reads the size of every image from its header (each checked as decoding checks it,
+/// up to `limits.max_image_pixels`; an error names the 1-based image when there are
+/// several) and refuses a request over `limits.max_request_pixels` with 413
+/// `too_many_pixels`. Decodes nothing.
+pub fn charge<B: AsRef<[u8]>>(images: &[B], limits: &Limits) -> Result<RequestPixels, ApiError> {
+    let mut px = RequestPixels {
+        total: 0,
+        largest: 0,
+    };
+    for (i, b) in images.iter().enumerate() {
+        let (_, w, h) = image_size(b.as_ref(), limits.max_image_pixels).map_err(|e| {
+            let mut err = ApiError::from(e);
+            if images.len() > 1 {
+                err.message = format!("frame {} of {}: {}", i + 1, images.len(), err.message);
+            }
+            err
+        })?;
+        let n = w as u64 * h as u64;
+        px.total += n;
+        px.largest = px.largest.max(n);
+    }
+    if px.total > limits.max_request_pixels {
+        return Err(ApiError::new(
+            StatusCode::PAYLOAD_TOO_LARGE,
+            "too_many_pixels",
+            format!(
+                "the {} image(s) of this request decode to {} pixels together, over \
+                 limits.max_request_pixels = {}; send fewer or smaller images",
+                images.len(),
+                px.total,
+                limits.max_request_pixels
+            ),
+        ));
+    }
+    Ok(px)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn png(w: u32, h: u32) -> Vec<u8> {
+        let mut out = Vec::new();
+        image::RgbImage::new(w, h)
+            .write_to(&mut std::io::Cursor::new(&mut out), image::ImageFormat::Png)
+            .unwrap();
+        out
+    }
+
+    #[test]
+    fn a_request_is_charged_its_images_total_and_refused_past_the_limit() {
+        let limits = Limits {
+            max_image_pixels: 100,
+            max_request_pixels: 250,
+            ..Limits::default()
+        };
+        let px = charge(&[png(10, 10), png(5, 10)], &limits).unwrap();
+        assert_eq!(
+            px,
+            RequestPixels {
+                total: 150,
+                largest: 100
+            }
+        );
+        let e = charge(&[png(10, 10), png(10, 10), png(10, 6)], &limits).unwrap_err();
+        assert_eq!(
+            (e.status, e.code),
+            (StatusCode::PAYLOAD_TOO_LARGE, "too_many_pixels")
+        );
+        assert!(
+            e.message.contains("260 pixels") && e.message.contains("250"),
+            "{}",
+            e.message
+        );
+        let e = charge(&[png(10, 10), png(11, 10)], &limits).unwrap_err();
+        assert_eq!(e.code, "image_too_large");
+        assert!(e.message.starts_with("frame 2 of 2"), "{}", e.message);
+    }
+}
