@@ -3,13 +3,28 @@
 //! (the version current when the snapshot starts). Neither holds up a search.
 
 use super::service::Service;
-use crate::dataset::{GeoTag, ImageRecord};
+use crate::dataset::utm::Utm;
+use crate::dataset::{standard_zone, GeoTag, ImageRecord, UtmZone};
 use crate::query::decode_image;
 use crate::server::http::errors::ApiError;
 use axum::http::StatusCode;
 use serde::Serialize;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
+
+/// Where an upload was taken, as the form gives it.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Position {
+    /// A UTM position (from the fields or the file-name convention), checked.
+    Tag(GeoTag),
+    /// Only `lat` and `lon`: converted into the database's zone when it is added.
+    LatLon {
+        /// WGS84 latitude, within [`crate::dataset::UTM_LAT`].
+        lat: f64,
+        /// WGS84 longitude.
+        lon: f64,
+    },
+}
 
 /// What `POST /v1/images` did.
 #[derive(Debug, Clone, Serialize)]
@@ -43,6 +58,50 @@ pub struct Snapshot {
     pub ms: f64,
 }
 
+fn zone_conflict(message: String) -> ApiError {
+    ApiError::new(StatusCode::CONFLICT, "zone_mismatch", message)
+}
+
+/// The UTM position of `lat`/`lon` in the database's zone (an empty database takes the zone
+/// of the longitude). 409 where the database has no zone, or the zone cannot hold the place:
+/// the request is well formed, the database decides.
+fn tag_of_lat_lon(
+    lat: f64,
+    lon: f64,
+    zone: Option<UtmZone>,
+    empty: bool,
+) -> Result<GeoTag, ApiError> {
+    let number =
+        match zone {
+            Some(z) => z.number,
+            None if empty => standard_zone(lon),
+            None => return Err(zone_conflict(
+                "the database's images carry no UTM zone (a local frame or zone-less UTM): give \
+                 the position as utm_east and utm_north, not lat and lon"
+                    .into(),
+            )),
+        };
+    let p = Utm::from_lat_lon(lat, lon, number);
+    let tag = GeoTag {
+        east: p.easting,
+        north: p.northing,
+        zone: Some(UtmZone {
+            number,
+            band: Some(p.letter),
+        }),
+        lat: Some(lat),
+        lon: Some(lon),
+        extra: Vec::new(),
+    };
+    tag.check().map_err(|e| {
+        zone_conflict(format!(
+            "lat {lat}, lon {lon} in the database's zone {number}: {e}; the place is outside \
+             what the zone holds"
+        ))
+    })?;
+    Ok(tag)
+}
+
 impl Service {
     /// Describes `bytes` (at most `max_pixels`, hard-resized as the database images were)
     /// and adds it to the database with geotag `tag`, recorded as `uploaded/NAME` (default
@@ -51,7 +110,7 @@ impl Service {
     /// database's.
     pub fn add_image(
         &self,
-        tag: GeoTag,
+        position: Position,
         name: Option<String>,
         bytes: &[u8],
         max_pixels: u64,
@@ -73,6 +132,10 @@ impl Service {
         let db = self.db();
         let row = db.count().map_err(super::service::search_error)?;
         let name = name.unwrap_or_else(|| format!("{row}.{ext}"));
+        let tag = match position {
+            Position::Tag(tag) => tag,
+            Position::LatLon { lat, lon } => tag_of_lat_lon(lat, lon, db.zone(), row == 0)?,
+        };
         let record = ImageRecord {
             path: PathBuf::from("uploaded").join(name),
             tag,
