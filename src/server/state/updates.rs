@@ -2,16 +2,29 @@
 //! new copy-on-write version of an in-RAM database) and writing the database back to disk
 //! (the version current when the snapshot starts). Neither holds up a search.
 
-use super::errors::ApiError;
 use super::service::Service;
-use super::upload::Position;
 use crate::dataset::utm::Utm;
 use crate::dataset::{standard_zone, GeoTag, ImageRecord, UtmZone};
 use crate::query::decode_image;
+use crate::server::http::errors::ApiError;
 use axum::http::StatusCode;
 use serde::Serialize;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
+
+/// Where an upload was taken, as the form gives it.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Position {
+    /// A UTM position (from the fields or the file-name convention), checked.
+    Tag(GeoTag),
+    /// Only `lat` and `lon`: converted into the database's zone when it is added.
+    LatLon {
+        /// WGS84 latitude, within [`crate::dataset::UTM_LAT`].
+        lat: f64,
+        /// WGS84 longitude.
+        lon: f64,
+    },
+}
 
 /// What `POST /v1/images` did.
 #[derive(Debug, Clone, Serialize)]

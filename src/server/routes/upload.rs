@@ -2,8 +2,9 @@
 //! the `@east@north@...@` file name (read by [`GeoTag::parse_file_name`], the datasets'
 //! parser), and the checks on a client-chosen name.
 
-use super::errors::ApiError;
 use crate::dataset::{GeoTag, GeoTagError, UTM_LAT};
+use crate::server::http::errors::ApiError;
+pub use crate::server::state::updates::Position;
 use axum::body::Bytes;
 use axum::extract::Request;
 use axum::http::StatusCode;
@@ -120,20 +121,6 @@ fn number(fields: &BTreeMap<String, String>, key: &str) -> Result<Option<f64>, A
             text.chars().take(40).collect::<String>()
         ))),
     }
-}
-
-/// Where an upload was taken, as the form gives it.
-#[derive(Debug, Clone, PartialEq)]
-pub enum Position {
-    /// A UTM position (from the fields or the file-name convention), checked.
-    Tag(GeoTag),
-    /// Only `lat` and `lon`: converted into the database's zone when it is added.
-    LatLon {
-        /// WGS84 latitude, within [`crate::dataset::UTM_LAT`].
-        lat: f64,
-        /// WGS84 longitude.
-        lon: f64,
-    },
 }
 
 /// The position and recorded name of an upload: from the fields `utm_east`, `utm_north`
