@@ -16,7 +16,8 @@ use vgloc::server::config::{Limits, Search};
 use vgloc::server::handlers::{read_image, BodyKind};
 use vgloc::server::params::{parse_localize, Route};
 use vgloc::server::seq_route::read_frames;
-use vgloc::server::upload::{check_name, geotag_and_name, read_add_form};
+use vgloc::server::position::geotag_and_name;
+use vgloc::server::upload::{check_name, read_add_form};
 
 /// Pixel cap of the decode target. The decode logic is the same for any cap; a small one
 /// keeps each run fast (the server's 40 MP cap makes a valid tiny input cost a second).

@@ -23,6 +23,22 @@ impl UtmZone {
     }
 }
 
+impl std::str::FromStr for UtmZone {
+    type Err = GeoTagError;
+
+    /// `33T` or `33`: the number 1 to 60, then at most one band letter.
+    fn from_str(text: &str) -> Result<Self, GeoTagError> {
+        let digits = text
+            .find(|c: char| !c.is_ascii_digit())
+            .unwrap_or(text.len());
+        let (number, band) = text.split_at(digits);
+        if number.is_empty() || band.chars().count() > 1 {
+            return Err(GeoTagError::Zone(text.to_string()));
+        }
+        GeoTag::parse_zone(number, band)?.ok_or_else(|| GeoTagError::Zone(text.to_string()))
+    }
+}
+
 impl std::fmt::Display for UtmZone {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         match self.band {
@@ -128,7 +144,7 @@ impl GeoTag {
         Ok(tag)
     }
 
-    pub(crate) fn parse_zone(number: &str, band: &str) -> Result<Option<UtmZone>, GeoTagError> {
+    fn parse_zone(number: &str, band: &str) -> Result<Option<UtmZone>, GeoTagError> {
         let (number, band) = (number.trim(), band.trim());
         if number.is_empty() {
             if band.is_empty() {
@@ -220,6 +236,16 @@ mod tests {
         for (name, why) in bad {
             let e = GeoTag::parse_file_name(name).unwrap_err().to_string();
             assert!(e.contains(why), "{name}: {e}");
+        }
+    }
+
+    #[test]
+    fn zones_parse_from_their_text() {
+        let z: UtmZone = "33t".parse().unwrap();
+        assert_eq!((z.number, z.band), (33, Some('T')));
+        assert_eq!("7".parse::<UtmZone>().unwrap().band, None);
+        for bad in ["", "T", "33TT", "61", "0", "33I", "33@"] {
+            assert!(bad.parse::<UtmZone>().is_err(), "{bad:?}");
         }
     }
 

@@ -228,20 +228,24 @@ mod tests {
     use super::*;
 
     fn tag(east: f64, north: f64, zone: &str, lat: Option<f64>, lon: Option<f64>) -> GeoTag {
-        let digits = zone
-            .find(|c: char| !c.is_ascii_digit())
-            .unwrap_or(zone.len());
-        let zone = (!zone.is_empty()).then(|| UtmZone {
-            number: zone[..digits].parse().unwrap(),
-            band: zone[digits..].chars().next(),
-        });
         GeoTag {
             east,
             north,
-            zone,
+            zone: (!zone.is_empty()).then(|| unchecked_zone(zone)),
             lat,
             lon,
             extra: Vec::new(),
+        }
+    }
+
+    /// A zone as written, even one the rules refuse (61T, 33I), to test the rules.
+    fn unchecked_zone(text: &str) -> UtmZone {
+        let digits = text
+            .find(|c: char| !c.is_ascii_digit())
+            .unwrap_or(text.len());
+        UtmZone {
+            number: text[..digits].parse().unwrap(),
+            band: text[digits..].chars().next(),
         }
     }
 

@@ -1,11 +1,12 @@
 //! The authenticated endpoints that change the loaded database: `POST /v1/images` adds one
 //! geotagged image (no rebuild: the index's trained quantizers / graph take it as
 //! [`crate::index::Database::add`] does), `POST /v1/snapshot` writes the database back to
-//! disk. Both need `Authorization: Bearer TOKEN` ([`super::config::Admin`]); without a
+//! disk. Both need `Authorization: Bearer TOKEN` ([`crate::server::config::Admin`]); without a
 //! configured token they answer 403.
 
 use super::handlers::{body_kind, BodyKind};
-use super::upload::{geotag_and_name, read_add_form};
+use super::position::geotag_and_name;
+use super::upload::read_add_form;
 use crate::server::http::errors::ApiError;
 use crate::server::state::AppState;
 use axum::extract::{Request, State};

@@ -1,5 +1,5 @@
 //! The routes: one file per family — [`localize`], [`localize_seq`], [`admin`] (with the
-//! form of [`upload`]), [`ui`] (the page, its assets and the database images) and
+//! form of [`upload`] and its [`position`]), [`ui`] (the page, its assets and the database images) and
 //! [`status`] (health, readiness, info, metrics) — each handler taking the state it needs
 //! as an argument; what they share to read a request: [`params`] (query strings),
 //! [`handlers`] (body kinds, images, multipart forms), [`limits`] (the body limit) and
@@ -13,6 +13,7 @@ pub mod limits;
 pub mod localize;
 pub mod localize_seq;
 pub mod params;
+pub mod position;
 pub mod status;
 pub mod ui;
 pub mod upload;
