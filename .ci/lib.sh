@@ -28,12 +28,13 @@ _ci_cleanup() {
     rm -rf "$work"
 }
 
-# Starts `vgloc serve` on a free loopback port in $work with the extra environment "$@";
+# Starts `vgloc serve` on a free loopback port in $work (or $SERVE_DIR) with the extra
+# environment "$@";
 # sets $url once /readyz answers, prints the server's log and fails if it never does.
 serve() {
     local log
     log=$(mktemp "$work/serve-XXXX.log")
-    (cd "$work" && exec env "$@" "$VGLOC" serve --bind 127.0.0.1:0) >"$log" 2>&1 &
+    (cd "${SERVE_DIR:-$work}" && exec env "$@" "$VGLOC" serve --bind 127.0.0.1:0) >"$log" 2>&1 &
     pids+=($!)
     for _ in $(seq 300); do
         url=$(sed -n 's/^listening on //p' "$log")

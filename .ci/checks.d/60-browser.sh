@@ -2,8 +2,8 @@
 # The web page in a real browser: Debian's chromium, driven by playwright-core
 # (tests/browser/page.mjs), against two real `vgloc serve` on 127.0.0.1 (a single-image
 # database with [ui] serve_images on, a cat sequence database with it off). Builds nothing:
-# it uses target/release/vgloc from `cargo test --release`. Writes docs/ui-single.png and
-# docs/ui-sequence.png (shown in the README).
+# it uses target/release/vgloc from `cargo test --release`. Its screenshots stay in the
+# scratch folder: the README's pictures come from docs/make-pictures.sh (the demo's model).
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 . .ci/lib.sh
@@ -34,9 +34,9 @@ query=$(ls "$queries" | head -n 1)
 mapfile -t frames < <(ls "$queries" | grep -E '@p000[123]q0@' | sort -t@ -k8)
 
 serve VGLOC_DB="$work/city.vgdb" VGLOC_UI_SERVE_IMAGES=true
-node tests/browser/page.mjs single "$url/" "$queries/$query" docs/ui-single.png
+node tests/browser/page.mjs single "$url/" "$queries/$query" "$work/ui-single.png"
 serve VGLOC_DB="$work/city-cat.vgdb"
-node tests/browser/page.mjs sequence "$url/" "${frames[@]/#/$queries/}" docs/ui-sequence.png
+node tests/browser/page.mjs sequence "$url/" "${frames[@]/#/$queries/}" "$work/ui-sequence.png"
 # Tiles: the browser answers http://127.0.0.1:9/tiles/... itself (nothing leaves the machine).
 serve VGLOC_DB="$work/city.vgdb" VGLOC_UI_TILE_URL='http://127.0.0.1:9/tiles/{z}/{x}/{y}.png' \
     VGLOC_UI_TILE_ATTRIBUTION='test tiles'
