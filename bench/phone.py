@@ -4,8 +4,9 @@ against Pillow, the peer a Python service would use (BENCHMARKS.md, headline tab
     .venv-bench/bin/python bench/phone.py --url http://127.0.0.1:PORT --photo CITY_QUERY.jpg \
         --size 240 320 [--rounds 7]
 
-Makes a 4032x3024 baseline JPEG (quality 90) from PHOTO (upscaled, bicubic) and the same
-picture pre-sized to the network input; then, interleaved round by round: Pillow decode +
+Makes a 4032x3024 baseline JPEG (quality 90) from PHOTO (upscaled, bicubic, with sensor-like
+noise so that it compresses like a real phone photo, about 3 MB) and the same picture
+pre-sized to the network input; then, interleaved round by round: Pillow decode +
 convert + resize to the input (bilinear, as `hard_resize`), Pillow with `Image.draft`
 (libjpeg's DCT scaling) first, and `POST /localize` of each file to the running server,
 whose `timings_ms` split decode / extract. Prints medians over the rounds.
@@ -18,6 +19,7 @@ import statistics
 import time
 import urllib.request
 
+import numpy as np
 from PIL import Image
 
 
@@ -44,8 +46,12 @@ def main():
     ap.add_argument("--rounds", type=int, default=7)
     a = ap.parse_args()
     src = Image.open(a.photo).convert("RGB")
+    big = np.asarray(src.resize((4032, 3024), Image.BICUBIC), dtype=np.float32)
+    # Fine-grained noise (sigma 6 of 255, seeded): an upscaled frame alone is far smoother
+    # than a camera's, and a JPEG's decoding cost grows with what its blocks hold.
+    big += np.random.default_rng(0).normal(0.0, 6.0, big.shape).astype(np.float32)
     out = io.BytesIO()
-    src.resize((4032, 3024), Image.BICUBIC).save(out, "JPEG", quality=90)
+    Image.fromarray(np.clip(big, 0, 255).astype(np.uint8)).save(out, "JPEG", quality=90)
     phone = out.getvalue()
     out = io.BytesIO()
     src.resize((a.size[1], a.size[0]), Image.BICUBIC).save(out, "JPEG", quality=90)
