@@ -60,15 +60,15 @@ pub fn run(a: CheckArgs) -> Result<()> {
         !is_milvus(&a.db),
         "--out copies database files; for a Milvus collection, `vgloc push` a checked file"
     );
-    drop(store);
-    let db = Database::load(&a.db)?;
+    // The file is in RAM already: no second read.
+    let db = store.as_in_ram().context("a database file opens in RAM")?;
     let drop_rows: HashSet<usize> = bad.iter().map(|(id, _)| *id as usize).collect();
     ensure!(
         drop_rows.len() < db.len(),
         "every row of {} is bad: nothing would be left",
         a.db.display()
     );
-    let copy = without_rows(&db, &drop_rows)?;
+    let copy = without_rows(db, &drop_rows)?;
     copy.save(&out)?;
     eprintln!(
         "wrote {} ({} rows, {} left out)",

@@ -127,6 +127,13 @@ fn check_zone(zone: &UtmZone) -> Result<(), GeoRuleError> {
     Ok(())
 }
 
+/// The range rules of a latitude and longitude alone (the form's lat/lon-only position is
+/// checked with them before it is converted into a database's zone).
+pub fn check_lat_lon(lat: f64, lon: f64) -> Result<(), GeoRuleError> {
+    within(GeoField::Lat, lat, &UTM_LAT, "a latitude where UTM applies")?;
+    within(GeoField::Lon, lon, &(-180.0..=180.0), "a longitude")
+}
+
 impl GeoTag {
     /// Checks every rule of this module; the first one broken is the error.
     pub fn check(&self) -> Result<(), GeoRuleError> {
@@ -159,8 +166,7 @@ impl GeoTag {
                 return Err(broken(GeoField::Lon, lon, "lat and lon come together"))
             }
         };
-        within(GeoField::Lat, lat, &UTM_LAT, "a latitude where UTM applies")?;
-        within(GeoField::Lon, lon, &(-180.0..=180.0), "a longitude")?;
+        check_lat_lon(lat, lon)?;
         self.check_agreement(lat, lon)
     }
 

@@ -8,8 +8,8 @@ pub mod utm;
 
 pub use geotag::{GeoTag, GeoTagError, UtmZone};
 pub use geotag_rules::{
-    standard_zone, GeoField, GeoRuleError, AGREEMENT_M, PLAIN_LIMIT_M, UTM_LAT, ZONED_EAST,
-    ZONED_NORTH,
+    check_lat_lon, standard_zone, GeoField, GeoRuleError, AGREEMENT_M, PLAIN_LIMIT_M, UTM_LAT,
+    ZONED_EAST, ZONED_NORTH,
 };
 pub use positives::positives_within;
 

@@ -3,7 +3,7 @@
 //! datasets' parser), every one judged by [`GeoTag::check`].
 
 use super::upload::{check_name, invalid, AddForm};
-use crate::dataset::{GeoTag, GeoTagError, UTM_LAT};
+use crate::dataset::{check_lat_lon, GeoTag, GeoTagError};
 use crate::server::http::errors::ApiError;
 pub use crate::server::state::updates::Position;
 use axum::http::StatusCode;
@@ -46,18 +46,7 @@ pub fn geotag_and_name(form: &AddForm) -> Result<(Position, Option<String>), Api
         (None, None, None, None) if zone.is_none() => return from_file_name(form, name),
         (None, None, Some(lat), Some(lon)) if zone.is_none() => {
             // The range rules here; the position is made from lat/lon when it is added.
-            if !UTM_LAT.contains(&lat) {
-                return Err(invalid_geotag(format!(
-                    "lat = {lat}: a latitude where UTM applies lies in {}..={}",
-                    UTM_LAT.start(),
-                    UTM_LAT.end()
-                )));
-            }
-            if !(-180.0..=180.0).contains(&lon) {
-                return Err(invalid_geotag(format!(
-                    "lon = {lon}: a longitude lies in -180..=180"
-                )));
-            }
+            check_lat_lon(lat, lon).map_err(|e| invalid_geotag(e.to_string()))?;
             Position::LatLon { lat, lon }
         }
         (None, None, Some(_), Some(_)) => {
