@@ -1295,7 +1295,11 @@ components:
           type: integer
         aggregator:
           type: string
-          description: e.g. `gem(p=3,l2=before_pool)`, `netvlad(k=64)`, `none`.
+          description: e.g. `gem(p=3,l2=before_pool)`, `netvlad(k=64)`, `crn(k=64)`, `rrm`, `none`.
+        aggregator_params:
+          type: integer
+          minimum: 0
+          description: Parameters of the aggregation head (0 for MAC, SPoC, R-MAC and `none`).
         pca_dim:
           type: [integer, "null"]
         descriptor_dim:

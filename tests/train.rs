@@ -13,10 +13,10 @@ use vgloc::model::pth::load_pth;
 use vgloc::model::FeatureMap;
 use vgloc::rng::Rng;
 use vgloc::train::cache::MapCache;
-use vgloc::train::grad::params;
 use vgloc::train::import::head_from_state_dict;
 use vgloc::train::mining::{mine, Described, Mining, MiningOptions, MiningSet};
 use vgloc::train::optim::OptimKind;
+use vgloc::train::params::params;
 use vgloc::train::run::{train, LoopOptions, SplitMaps, TrainState};
 use vgloc::train::{initial_head, FcInit};
 
@@ -239,6 +239,8 @@ fn loss_decreases_and_a_seed_gives_identical_weights() {
     for (kind, fc) in [
         (AggregatorKind::Netvlad, None),
         (AggregatorKind::Gem, Some(6)),
+        (AggregatorKind::Crn, None),
+        (AggregatorKind::Rrm, None),
     ] {
         let a = run_loop(kind, fc, 7);
         let losses: Vec<f64> = a.history.iter().map(|l| l.loss).collect();

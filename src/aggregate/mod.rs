@@ -1,15 +1,18 @@
 //! Aggregation: a backbone feature map (C×H×W local features) → one global descriptor.
 //!
 //! The methods follow the deep visual geo-localization benchmark (DVGB): GeM, MAC, SPoC,
-//! R-MAC ([`pooling`]), NetVLAD ([`netvlad`], fitted with [`kmeans`]) and PCA
-//! post-processing ([`pca`]). Every aggregator's output is L2-normalised, since the
+//! R-MAC ([`pooling`]), NetVLAD ([`netvlad`], fitted with [`kmeans`]), CRN ([`crn`]), RRM
+//! ([`rrm`]) and PCA post-processing ([`pca`]). Every aggregator's output is L2-normalised, since the
 //! index searches unit vectors.
 
+pub mod cost;
+pub mod crn;
 pub mod fc;
 pub mod kmeans;
 pub mod netvlad;
 pub mod pca;
 pub mod pooling;
+pub mod rrm;
 
 use std::fmt;
 use std::str::FromStr;
@@ -20,9 +23,12 @@ use faer::{Accum, MatMut, MatRef};
 use serde::{Deserialize, Serialize};
 
 use crate::model::FeatureMap;
+pub use cost::HeadCost;
+pub use crn::Crn;
 pub use fc::Linear;
 pub use netvlad::{sample_local_features, NetVlad, DEFAULT_ASSIGNMENT_SCALE};
 pub use pca::Pca;
+pub use rrm::Rrm;
 
 /// Floor on a norm before dividing, as `torch.nn.functional.normalize` does.
 pub const NORM_EPS: f32 = 1e-12;
@@ -154,6 +160,10 @@ pub enum Aggregator {
     },
     /// NetVLAD with fitted clusters.
     Netvlad(NetVlad),
+    /// NetVLAD reweighted by a contextual mask (CRN).
+    Crn(Crn),
+    /// The residual retrieval module (RRM).
+    Rrm(Rrm),
 }
 
 /// Checks that a map has locations and channels and that its data has the stated size.
@@ -192,13 +202,41 @@ impl Aggregator {
             Aggregator::Spoc { l2 } => pooling::spoc(map, *l2),
             Aggregator::Rmac { l2 } => pooling::rmac(map, *l2),
             Aggregator::Netvlad(vlad) => vlad.forward(map)?,
+            Aggregator::Crn(crn) => crn.forward(map)?,
+            Aggregator::Rrm(rrm) => rrm.forward(map)?,
         })
+    }
+
+    /// Which method this is.
+    pub fn kind(&self) -> AggregatorKind {
+        match self {
+            Aggregator::Gem { .. } => AggregatorKind::Gem,
+            Aggregator::Mac { .. } => AggregatorKind::Mac,
+            Aggregator::Spoc { .. } => AggregatorKind::Spoc,
+            Aggregator::Rmac { .. } => AggregatorKind::Rmac,
+            Aggregator::Netvlad(_) => AggregatorKind::Netvlad,
+            Aggregator::Crn(_) => AggregatorKind::Crn,
+            Aggregator::Rrm(_) => AggregatorKind::Rrm,
+        }
+    }
+
+    /// The channel count its weights fix, if any (pooling without FC takes any).
+    pub fn channels(&self) -> Option<usize> {
+        match self {
+            Aggregator::Netvlad(vlad) => Some(vlad.channels),
+            Aggregator::Crn(crn) => Some(crn.vlad.channels),
+            Aggregator::Rrm(rrm) => Some(rrm.channels()),
+            Aggregator::Gem { fc: Some(fc), .. } => Some(fc.in_dim),
+            _ => None,
+        }
     }
 
     /// Descriptor length for maps with `channels` channels (NetVLAD: its own K·C).
     pub fn output_dim(&self, channels: usize) -> usize {
         match self {
             Aggregator::Netvlad(vlad) => vlad.clusters * vlad.channels,
+            Aggregator::Crn(crn) => crn.vlad.clusters * crn.vlad.channels,
+            Aggregator::Rrm(rrm) => rrm.channels(),
             Aggregator::Gem { fc: Some(fc), .. } => fc.out_dim,
             _ => channels,
         }
@@ -217,6 +255,8 @@ impl Aggregator {
             Aggregator::Spoc { l2 } => format!("spoc(l2={l2})"),
             Aggregator::Rmac { l2 } => format!("rmac(l2={l2})"),
             Aggregator::Netvlad(vlad) => format!("netvlad(k={})", vlad.clusters),
+            Aggregator::Crn(crn) => format!("crn(k={})", crn.vlad.clusters),
+            Aggregator::Rrm(_) => "rrm".into(),
         }
     }
 }
@@ -234,6 +274,10 @@ named_enum! {
         Rmac = "rmac",
         /// NetVLAD (needs training maps).
         Netvlad = "netvlad",
+        /// CRN: NetVLAD with a contextual reweighting mask (needs training maps).
+        Crn = "crn",
+        /// RRM: pooling, LayerNorm and a residual MLP (needs a map for its size).
+        Rrm = "rrm",
     }
 }
 
@@ -288,7 +332,11 @@ impl Default for AggregatorSpec {
 impl AggregatorSpec {
     /// Whether [`build`](Self::build) needs training maps (NetVLAD).
     pub fn needs_training(&self) -> bool {
-        self.trained.is_none() && self.kind == AggregatorKind::Netvlad
+        self.trained.is_none()
+            && matches!(
+                self.kind,
+                AggregatorKind::Netvlad | AggregatorKind::Crn | AggregatorKind::Rrm
+            )
     }
 
     /// Builds the aggregator; `training_maps` are database feature maps (only read for
@@ -310,15 +358,28 @@ impl AggregatorSpec {
             AggregatorKind::Mac => Aggregator::Mac { l2 },
             AggregatorKind::Spoc => Aggregator::Spoc { l2 },
             AggregatorKind::Rmac => Aggregator::Rmac { l2 },
-            AggregatorKind::Netvlad => Aggregator::Netvlad(NetVlad::fit_maps(
-                training_maps,
-                self.clusters,
-                self.kmeans_iters,
-                self.sample_size,
-                self.seed,
-                self.assignment_scale,
-            )?),
+            AggregatorKind::Netvlad => Aggregator::Netvlad(self.fit_netvlad(training_maps)?),
+            AggregatorKind::Crn => {
+                Aggregator::Crn(Crn::new(self.fit_netvlad(training_maps)?, self.seed))
+            }
+            AggregatorKind::Rrm => {
+                let Some(map) = training_maps.first() else {
+                    anyhow::bail!("RRM needs a feature map for its channel count")
+                };
+                Aggregator::Rrm(Rrm::new(map.channels, self.seed)?)
+            }
         })
+    }
+
+    fn fit_netvlad(&self, training_maps: &[FeatureMap]) -> Result<NetVlad> {
+        NetVlad::fit_maps(
+            training_maps,
+            self.clusters,
+            self.kmeans_iters,
+            self.sample_size,
+            self.seed,
+            self.assignment_scale,
+        )
     }
 }
 

@@ -1,15 +1,15 @@
 //! NetVLAD, initialised as DVGB does with `vladv2=False`: k-means centroids of sampled,
 //! L2-normalised local features, a softmax sharpness `alpha` from their spread, and a 1×1
 //! soft-assignment conv (no bias) of weights `alpha·ĉ_k`. Training (`vgloc train`) moves the
-//! conv weights and the centroids independently; [`NetVlad::forward_traced`] is the one
-//! forward pass that indexing, queries and the trainer's backward pass all use.
+//! conv weights and the centroids independently, through the training engine's copy of
+//! [`NetVlad::forward`] (tested equal to it).
 
 use anyhow::{ensure, Result};
 use faer::MatRef;
 use serde::{Deserialize, Serialize};
 
 use super::kmeans::kmeans;
-use super::{check_map, l2_normalize, matmul, matmul_abt, NORM_EPS};
+use super::{check_map, l2_normalize, matmul, matmul_abt};
 use crate::model::FeatureMap;
 use crate::rng::Rng;
 
@@ -103,23 +103,6 @@ fn scaled_unit_rows(centroids: &[f32], channels: usize, scale: f32) -> Vec<f32> 
     }
     w.iter_mut().for_each(|v| *v *= scale);
     w
-}
-
-/// Everything the NetVLAD forward pass computed for one map, kept for the backward pass.
-#[derive(Debug, Clone)]
-pub struct VladTrace {
-    /// L×C L2-normalised locals x̂.
-    pub locals: Vec<f32>,
-    /// L×K soft assignment (softmax over clusters).
-    pub assign: Vec<f32>,
-    /// K×C intra-normalised residual sums U_k = V_k / n_k.
-    pub intra: Vec<f32>,
-    /// K norms n_k = max(‖V_k‖, 1e-12).
-    pub intra_norms: Vec<f32>,
-    /// max(‖U‖, 1e-12) of the flattened intra-normalised vector.
-    pub total_norm: f32,
-    /// The K·C descriptor U / ‖U‖.
-    pub out: Vec<f32>,
 }
 
 impl NetVlad {
@@ -225,11 +208,12 @@ impl NetVlad {
     /// The L2-normalised K·C descriptor of `map`: soft-assigned residuals of its
     /// normalised locals to the centroids, intra-normalised per cluster, k-major.
     pub fn forward(&self, map: &FeatureMap) -> Result<Vec<f32>> {
-        Ok(self.forward_traced(map)?.out)
+        self.forward_weighted(map, None)
     }
 
-    /// [`forward`](Self::forward) with its intermediate values (for training).
-    pub fn forward_traced(&self, map: &FeatureMap) -> Result<VladTrace> {
+    /// [`forward`](Self::forward) with each location's soft assignment multiplied by
+    /// `mask[l]` (CRN's reweighting), when given.
+    pub fn forward_weighted(&self, map: &FeatureMap, mask: Option<&[f32]>) -> Result<Vec<f32>> {
         let (k, c, l) = (self.clusters, self.channels, map.locations());
         ensure!(
             map.channels == c,
@@ -250,6 +234,11 @@ impl NetVlad {
             "NetVLAD has {} assignment weights, expected {k}×{c}",
             self.assignment.len()
         );
+        ensure!(
+            mask.is_none_or(|m| m.len() == l),
+            "the reweighting mask has {} values for {l} locations",
+            mask.map_or(0, <[f32]>::len)
+        );
         let mut x = map.locals_row_major();
         normalize_rows(&mut x, c);
         // L×K soft assignment, softmax over clusters (max subtracted for stability).
@@ -263,6 +252,11 @@ impl NetVlad {
             }
             row.iter_mut().for_each(|v| *v /= sum);
         }
+        if let Some(mask) = mask {
+            for (row, m) in a.chunks_exact_mut(k).zip(mask) {
+                row.iter_mut().for_each(|v| *v *= m);
+            }
+        }
         // V_k = Σ_l a_lk x̂_l − (Σ_l a_lk) c_k, the first term as one K×C product.
         let mut v = matmul(
             MatRef::from_row_major_slice(&a, l, k).transpose(),
@@ -272,27 +266,16 @@ impl NetVlad {
         for row in a.chunks_exact(k) {
             mass.iter_mut().zip(row).for_each(|(m, w)| *m += w);
         }
-        let mut intra_norms = Vec::with_capacity(k);
         for ((vk, ck), m) in v
             .chunks_exact_mut(c)
             .zip(self.centroids.chunks_exact(c))
             .zip(&mass)
         {
             vk.iter_mut().zip(ck).for_each(|(a, b)| *a -= m * b);
-            let norm = vk.iter().map(|x| x * x).sum::<f32>().sqrt().max(NORM_EPS);
-            vk.iter_mut().for_each(|x| *x /= norm);
-            intra_norms.push(norm);
+            l2_normalize(vk);
         }
-        let total_norm = v.iter().map(|x| x * x).sum::<f32>().sqrt().max(NORM_EPS);
-        let out = v.iter().map(|x| x / total_norm).collect();
-        Ok(VladTrace {
-            locals: x,
-            assign: a,
-            intra: v,
-            intra_norms,
-            total_norm,
-            out,
-        })
+        l2_normalize(&mut v);
+        Ok(v)
     }
 }
 

@@ -94,9 +94,9 @@ impl PreprocessArgs {
 pub struct AggregatorArgs {
     /// Aggregation of the feature map into a global descriptor (required unless `index`
     /// gets a trained --head).
-    #[arg(long, value_parser = ["gem", "mac", "spoc", "rmac", "netvlad"])]
+    #[arg(long, value_parser = ["gem", "mac", "spoc", "rmac", "netvlad", "crn", "rrm"])]
     pub aggregator: Option<String>,
-    /// NetVLAD clusters.
+    /// NetVLAD (and CRN) clusters.
     #[arg(long, default_value_t = 64)]
     pub clusters: usize,
     /// GeM power.
@@ -129,7 +129,7 @@ impl AggregatorArgs {
         let kind = self
             .aggregator
             .as_deref()
-            .context("--aggregator is required (gem, mac, spoc, rmac or netvlad)")?;
+            .context("--aggregator is required (gem, mac, spoc, rmac, netvlad, crn or rrm)")?;
         Ok(AggregatorSpec {
             kind: kind.parse::<AggregatorKind>()?,
             gem_p: self.gem_p,
@@ -237,12 +237,8 @@ pub fn aggregator_spec(
         card.output == OutputKind::FeatureMap,
         "--head needs a model that outputs feature maps"
     );
-    let kind = match &file.aggregator {
-        crate::aggregate::Aggregator::Netvlad(_) => AggregatorKind::Netvlad,
-        _ => AggregatorKind::Gem,
-    };
     Ok(AggregatorSpec {
-        kind,
+        kind: file.aggregator.kind(),
         seed: args.seed,
         trained: Some(file.aggregator),
         ..Default::default()

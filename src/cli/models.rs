@@ -82,10 +82,9 @@ fn import_head(
     let Some(aggregator) = crate::train::import::head_from_state_dict(&sd)? else {
         return Ok(None);
     };
-    let channels = match &aggregator {
-        crate::aggregate::Aggregator::Netvlad(v) => v.channels,
-        crate::aggregate::Aggregator::Gem { fc: Some(fc), .. } => fc.in_dim,
-        _ => crate::model::ModelCard::load_for(model)?
+    let channels = match aggregator.channels() {
+        Some(c) => c,
+        None => crate::model::ModelCard::load_for(model)?
             .and_then(|c| c.channels)
             .unwrap_or(0),
     };

@@ -1,6 +1,7 @@
 //! The cost side of an evaluation (thesis §1.1, Table 4.4): backbone FLOPs at the sizes
 //! actually run, parameters, model size and the database memory, next to Recall@N.
 
+use crate::aggregate::HeadCost;
 use crate::index::Database;
 use crate::model::info::{model_info, ModelInfo};
 use serde::Serialize;
@@ -35,6 +36,10 @@ pub struct CostReport {
     pub db_memory_payload_bytes: usize,
     /// The rest of the measured memory: ids, norms, centroids, codebooks, graphs.
     pub db_memory_overhead_bytes: usize,
+    /// The aggregation head's parameters and FLOPs per image, on the map the backbone
+    /// gives at `input_size` (when its channels and stride are known).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub head: Option<HeadCost>,
     /// Why the model figures are missing, if they are.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub model_info_error: Option<String>,
@@ -87,6 +92,7 @@ pub fn cost_report(
         db_memory_estimate_bytes: num_database * dim * 4,
         db_memory_payload_bytes: payload,
         db_memory_overhead_bytes: db.memory_bytes().saturating_sub(payload),
+        head: None,
         model_info_error: base.err(),
     }
 }

@@ -198,6 +198,13 @@ impl MethodReport {
             c.query_flops_per_image.map_or("-".into(), gf),
             c.backbone_runs_per_query
         );
+        if let Some(h) = c.head {
+            s += &format!(
+                "head: {} params · {:.4} GFLOPs per image\n",
+                h.params,
+                h.flops as f64 / 1e9
+            );
+        }
         s += &format!(
             "database memory {:.3} MB = {:.3} MB vectors/codes + {:.3} MB index structures (N×d×4 estimate {:.3} MB)\n",
             base.db_memory_bytes as f64 / 1e6,

@@ -155,22 +155,31 @@ pub fn evaluate_near(
                 .as_ref()
                 .map_or(String::new(), |p| format!(" + pca({})", p.out_dim)),
     };
+    let mut cost = cost_report(
+        pipeline.model_path(),
+        {
+            let p = pipeline.backbone().preprocess();
+            (p.height, p.width)
+        },
+        &run.runs,
+        queries.len(),
+        db,
+    );
+    let card = &pipeline.config.model.card;
+    cost.head = match (&pipeline.config.aggregator, card.channels, card.stride) {
+        (Some(agg), Some(c), Some(stride)) if stride > 0 => {
+            let [h, w] = cost.input_size;
+            Some(agg.cost(c, h.div_ceil(stride), w.div_ceil(stride)))
+        }
+        _ => None,
+    };
     let method = MethodReport {
         runtime: pipeline.backbone().runtime().name().to_string(),
         test_method: tt.method.to_string(),
         majority_weight: (tt.method == TestMethod::MajorityVoting).then_some(tt.majority_weight),
         near_radius_m,
         localization: localization(db, queries, &results, opts.threshold_m),
-        cost: cost_report(
-            pipeline.model_path(),
-            {
-                let p = pipeline.backbone().preprocess();
-                (p.height, p.width)
-            },
-            &run.runs,
-            queries.len(),
-            db,
-        ),
+        cost,
     };
     Ok(Evaluation {
         report,

@@ -1,7 +1,9 @@
 //! Heads trained in PyTorch: the `aggregation.*` parameters of a deep-visual-geo-localization
 //! benchmark checkpoint (next to the backbone `models build --weights` reads) as a head file.
 //!
-//! DVGB's module layout gives the keys: NetVLAD is `aggregation.{centroids, conv.weight}`;
+//! DVGB's module layout gives the keys: NetVLAD is `aggregation.{centroids, conv.weight}`,
+//! CRN adds `aggregation.crn.{filter_3_3, filter_5_5, filter_7_7, acc_w}.{weight, bias}`,
+//! RRM is `aggregation.{ln1, fc1, fc2, ln2}.{weight, bias}`;
 //! GeM is `aggregation.N.p` inside `Sequential(L2Norm, GeM, Flatten)` (`before_pool`, N = 1)
 //! or `Sequential(GeM, L2Norm, Flatten)` (`after_pool`, N = 0); `--fc_output_dim` wraps that
 //! as `aggregation.0.N.p` with the layer at `aggregation.1.{weight, bias}`. A `module.`
@@ -9,7 +11,9 @@
 
 use anyhow::{bail, ensure, Result};
 
-use crate::aggregate::{Aggregator, L2Mode, Linear, NetVlad};
+use crate::aggregate::crn::Conv;
+use crate::aggregate::rrm::LayerNorm;
+use crate::aggregate::{Aggregator, Crn, L2Mode, Linear, NetVlad, Rrm};
 use crate::model::pth::{StateDict, Tensor};
 
 /// The head of a DVGB checkpoint, or `None` when it has no `aggregation.*` parameters.
@@ -22,7 +26,16 @@ pub fn head_from_state_dict(sd: &StateDict) -> Result<Option<Aggregator>> {
     };
     let get = |k: &str| sd.get(&format!("{prefix}{k}"));
     if let (Some(c), Some(w)) = (get("centroids"), get("conv.weight")) {
-        return netvlad(c, w).map(Some);
+        let Aggregator::Netvlad(vlad) = netvlad(c, w)? else {
+            unreachable!("netvlad() builds NetVLAD")
+        };
+        if get("crn.filter_3_3.weight").is_none() {
+            return Ok(Some(Aggregator::Netvlad(vlad)));
+        }
+        return crn(vlad, &get).map(Some);
+    }
+    if get("ln1.weight").is_some() {
+        return rrm(&get).map(Some);
     }
     for (key, l2, fc) in [
         ("1.p", L2Mode::BeforePool, false),
@@ -65,8 +78,80 @@ pub fn head_from_state_dict(sd: &StateDict) -> Result<Option<Aggregator>> {
     }
     let keys: Vec<&String> = sd.keys().filter(|k| k.starts_with(&prefix)).collect();
     bail!(
-        "the checkpoint's aggregation parameters {keys:?} are neither DVGB's NetVLAD nor GeM (+FC)"
+        "the checkpoint's aggregation parameters {keys:?} are none of DVGB's NetVLAD, CRN, RRM or GeM (+FC)"
     )
+}
+
+/// DVGB's `CRN`: NetVLAD's keys plus `crn.filter_{3_3,5_5,7_7}` and `crn.acc_w`.
+fn crn<'a>(vlad: NetVlad, get: &dyn Fn(&str) -> Option<&'a Tensor>) -> Result<Aggregator> {
+    let conv = |name: &str| -> Result<Conv> {
+        let (Some(w), Some(b)) = (get(&format!("{name}.weight")), get(&format!("{name}.bias")))
+        else {
+            bail!("the CRN checkpoint lacks aggregation.{name}.weight/bias")
+        };
+        ensure!(
+            w.shape.len() == 4 && w.shape[2] == w.shape[3] && b.shape == [w.shape[0]],
+            "aggregation.{name}.weight has shape {:?} and bias {:?}: not a square convolution",
+            w.shape,
+            b.shape
+        );
+        Ok(Conv {
+            in_channels: w.shape[1],
+            out_channels: w.shape[0],
+            kernel: w.shape[2],
+            weight: w.data.clone(),
+            bias: b.data.clone(),
+        })
+    };
+    let crn = Crn {
+        filters: ["crn.filter_3_3", "crn.filter_5_5", "crn.filter_7_7"]
+            .iter()
+            .map(|n| conv(n))
+            .collect::<Result<_>>()?,
+        fusion: conv("crn.acc_w")?,
+        vlad,
+    };
+    crn.check()?;
+    Ok(Aggregator::Crn(crn))
+}
+
+/// DVGB's `RRM`: `ln1`, `fc1`, `fc2`, `ln2`, each with weight and bias.
+fn rrm<'a>(get: &dyn Fn(&str) -> Option<&'a Tensor>) -> Result<Aggregator> {
+    let pair = |name: &str| -> Result<(&'a Tensor, &'a Tensor)> {
+        match (get(&format!("{name}.weight")), get(&format!("{name}.bias"))) {
+            (Some(w), Some(b)) => Ok((w, b)),
+            _ => bail!("the RRM checkpoint lacks aggregation.{name}.weight/bias"),
+        }
+    };
+    let norm = |name: &str| -> Result<LayerNorm> {
+        let (w, b) = pair(name)?;
+        Ok(LayerNorm {
+            weight: w.data.clone(),
+            bias: b.data.clone(),
+        })
+    };
+    let linear = |name: &str| -> Result<Linear> {
+        let (w, b) = pair(name)?;
+        ensure!(
+            w.shape.len() == 2,
+            "aggregation.{name}.weight has shape {:?}: not a Linear layer",
+            w.shape
+        );
+        Ok(Linear {
+            in_dim: w.shape[1],
+            out_dim: w.shape[0],
+            weight: w.data.clone(),
+            bias: b.data.clone(),
+        })
+    };
+    let rrm = Rrm {
+        ln1: norm("ln1")?,
+        fc1: linear("fc1")?,
+        fc2: linear("fc2")?,
+        ln2: norm("ln2")?,
+    };
+    rrm.check(rrm.channels())?;
+    Ok(Aggregator::Rrm(rrm))
 }
 
 fn netvlad(c: &Tensor, w: &Tensor) -> Result<Aggregator> {

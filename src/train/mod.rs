@@ -2,17 +2,22 @@
 //! trained with the triplet loss on a frozen backbone, as DVGB's `train.py` does.
 //!
 //! The backbone runs once per image ([`cache`]); training then only costs the head, on a CPU:
-//! [`mining`] picks triplets with descriptors under the current weights, [`loss`] and the
-//! hand-written backward passes of [`grad`] give the gradient, [`optim`] steps, [`run`] is
-//! the loop with validation and early stopping, [`file`] the head file `index --head` reads.
+//! [`mining`] picks triplets with descriptors under the current weights, the autodiff
+//! [`engine`] gives the triplet loss's gradient in [`params`]'s layout, [`optim`] steps,
+//! [`run`] is the loop with validation and early stopping, [`file`] the head file
+//! `index --head` reads.
 
 pub mod cache;
+#[cfg(not(feature = "train"))]
+#[path = "engine/absent.rs"]
+pub mod engine;
+#[cfg(feature = "train")]
+pub mod engine;
 pub mod file;
-pub mod grad;
 pub mod import;
-pub mod loss;
 pub mod mining;
 pub mod optim;
+pub mod params;
 pub mod run;
 
 use crate::model::runtime::RuntimeOptions;
@@ -20,7 +25,7 @@ use anyhow::{bail, ensure, Context, Result};
 use std::io::Write as _;
 use std::path::{Path, PathBuf};
 
-use crate::aggregate::{Aggregator, AggregatorKind, AggregatorSpec, Linear, NetVlad};
+use crate::aggregate::{Aggregator, AggregatorKind, AggregatorSpec, Linear};
 use crate::dataset::{load_images, LoadOptions, Role};
 use crate::model::ModelCard;
 use crate::query::load_backbone;
@@ -38,7 +43,7 @@ const FEATURES_PER_IMAGE: usize = 100;
 /// 1e-3, where the larger rate overfits the FC layer to the training district.
 pub fn default_lr(kind: AggregatorKind) -> f32 {
     match kind {
-        AggregatorKind::Netvlad => 1e-3,
+        AggregatorKind::Netvlad | AggregatorKind::Crn => 1e-3,
         _ => 1e-4,
     }
 }
@@ -158,8 +163,9 @@ fn load_split(
     ))
 }
 
-/// The head training starts from: NetVLAD fitted on ~`sample_size` locals of the
-/// training database maps (100 from each sampled image), GeM with the spec's p (+FC).
+/// The head training starts from: NetVLAD (and CRN's) fitted on ~`sample_size` locals of
+/// the training database maps (100 from each sampled image), RRM sized on them, GeM with the
+/// spec's p (+FC).
 pub fn initial_head(
     spec: &AggregatorSpec,
     fc_dim: Option<usize>,
@@ -168,26 +174,18 @@ pub fn initial_head(
 ) -> Result<Aggregator> {
     ensure!(!database.is_empty(), "no training database maps");
     Ok(match spec.kind {
-        AggregatorKind::Netvlad => {
+        AggregatorKind::Netvlad | AggregatorKind::Crn | AggregatorKind::Rrm => {
             ensure!(
                 fc_dim.is_none(),
-                "--fc-dim is for GeM; NetVLAD's descriptor is K×C"
+                "--fc-dim is for GeM; {}'s descriptor has its own size",
+                spec.kind
             );
             let images = spec.sample_size.div_ceil(FEATURES_PER_IMAGE).max(1);
             let mut pick = crate::rng::Rng::new(spec.seed).sample_indices(database.len(), images);
             pick.sort_unstable();
             let maps: Vec<_> = pick.iter().map(|&i| database.get(i)).collect();
-            Aggregator::Netvlad(
-                NetVlad::fit_maps(
-                    &maps,
-                    spec.clusters,
-                    spec.kmeans_iters,
-                    spec.sample_size,
-                    spec.seed,
-                    spec.assignment_scale,
-                )
-                .context("fitting NetVLAD's initial clusters on the training database")?,
-            )
+            spec.build(&maps)
+                .context("fitting the initial head on the training database")?
         }
         AggregatorKind::Gem => {
             let fc = fc_dim
@@ -201,12 +199,15 @@ pub fn initial_head(
             };
             Aggregator::Gem { p, l2, fc }
         }
-        other => bail!("--aggregator {other} has no parameters to train: use netvlad or gem"),
+        other => {
+            bail!("--aggregator {other} has no parameters to train: use netvlad, crn, rrm or gem")
+        }
     })
 }
 
 /// Runs a training job: caches, initial head (or the resume state), loop, head file.
 pub fn train(job: &TrainJob) -> Result<TrainOutcome> {
+    engine::available()?;
     let (train_db, train_q) = load_split(&job.dataset, "train", job.skip_bad_names)?;
     let (val_db, val_q) = load_split(&job.dataset, "val", job.skip_bad_names)?;
     let soft = job.opts.val_positive_dist;

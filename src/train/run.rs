@@ -10,10 +10,10 @@ use serde::{Deserialize, Serialize};
 use std::time::Instant;
 
 use super::cache::MapCache;
-use super::grad;
-use super::loss;
+use super::engine::{self, TripletSlots};
 use super::mining::{mine, Described, MiningOptions, MiningSet, Triplet};
 use super::optim::{OptimKind, Optimizer};
+use super::params::{check_trainable, params, set_params};
 use crate::aggregate::{matmul_abt, Aggregator};
 use crate::dataset::{positives_within, ImageRecord};
 use crate::rng::Rng;
@@ -114,8 +114,8 @@ impl TrainState {
         val: &SplitMaps,
         opts: &LoopOptions,
     ) -> Result<Self> {
-        grad::check_trainable(&head)?;
-        let n = grad::params(&head).len();
+        check_trainable(&head)?;
+        let n = params(&head).len();
         let initial = recalls(&head, val, opts.val_positive_dist)?;
         Ok(TrainState {
             epochs_done: 0,
@@ -310,60 +310,18 @@ fn step(
             Item::Db(d) => train.database.get(d),
         })
         .collect();
-    let head = &state.head;
-    let traces: Vec<grad::Trace> = maps
-        .par_iter()
-        .map(|m| grad::forward(head, m))
-        .collect::<Result<_>>()?;
-    let dim = traces[0].out().len();
     let slot = |it: Item| items.binary_search(&it).expect("item of the batch");
-    let mut g = vec![vec![0.0f32; dim]; items.len()];
-    let count = batch.len() * opts.mining.negs_num_per_query;
-    let weight = 1.0 / count as f32;
-    let mut total = 0.0f64;
-    let (mut gq, mut gp, mut gn) = (vec![0.0; dim], vec![0.0; dim], vec![0.0; dim]);
-    for t in batch {
-        let (qs, ps) = (slot(Item::Query(t.query)), slot(Item::Db(t.positive)));
-        for &n in &t.negatives {
-            let ns = slot(Item::Db(n));
-            for v in [&mut gq, &mut gp, &mut gn] {
-                v.iter_mut().for_each(|x| *x = 0.0);
-            }
-            let (q, p, nd) = (traces[qs].out(), traces[ps].out(), traces[ns].out());
-            total += f64::from(loss::triplet(
-                q,
-                p,
-                nd,
-                opts.margin,
-                weight,
-                &mut gq,
-                &mut gp,
-                &mut gn,
-            ));
-            for (s, gv) in [(qs, &gq), (ps, &gp), (ns, &gn)] {
-                g[s].iter_mut().zip(gv).for_each(|(a, b)| *a += b);
-            }
-        }
-    }
-    let n = grad::params(head).len();
-    let per_image: Vec<Vec<f32>> = traces
-        .par_iter()
-        .zip(&g)
-        .map(|(tr, gd)| {
-            let mut acc = vec![0.0f32; n];
-            if gd.iter().any(|&v| v != 0.0) {
-                grad::backward(head, tr, gd, &mut acc);
-            }
-            acc
+    let slots: Vec<TripletSlots> = batch
+        .iter()
+        .flat_map(|t| {
+            let (q, p) = (slot(Item::Query(t.query)), slot(Item::Db(t.positive)));
+            t.negatives.iter().map(move |&n| [q, p, slot(Item::Db(n))])
         })
         .collect();
-    // Summed in item order, so that a seed gives the same weights whatever the threads.
-    let mut grad_sum = vec![0.0f32; n];
-    for acc in &per_image {
-        grad_sum.iter_mut().zip(acc).for_each(|(a, b)| *a += b);
-    }
-    let mut p = grad::params(head);
-    state.optimizer.step(&mut p, &grad_sum);
-    grad::set_params(&mut state.head, &p)?;
-    Ok(total / count as f64)
+    let count = batch.len() * opts.mining.negs_num_per_query;
+    let (loss, grad) = engine::loss_and_grad(&state.head, &maps, &slots, opts.margin, count)?;
+    let mut p = params(&state.head);
+    state.optimizer.step(&mut p, &grad);
+    set_params(&mut state.head, &p)?;
+    Ok(loss)
 }

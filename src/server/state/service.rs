@@ -70,6 +70,8 @@ pub struct Info {
     pub input_width: usize,
     /// Aggregation of the feature map (`none` when the model outputs descriptors).
     pub aggregator: String,
+    /// Parameters of the aggregation head.
+    pub aggregator_params: usize,
     /// PCA output dimension, when the database uses PCA.
     pub pca_dim: Option<usize>,
     /// Descriptor dimension.
@@ -162,6 +164,11 @@ impl Service {
                 .aggregator
                 .as_ref()
                 .map_or_else(|| "none".to_string(), |a| a.name()),
+            aggregator_params: pipeline
+                .config
+                .aggregator
+                .as_ref()
+                .map_or(0, |a| a.cost(0, 0, 0).params),
             pca_dim: pipeline.config.pca.as_ref().map(|p| p.out_dim),
             descriptor_dim: facts.dim,
             metric: match facts.metric {

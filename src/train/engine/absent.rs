@@ -1,0 +1,29 @@
+//! Stands in for the training engine in a build without the `train` feature: training says
+//! so instead of running.
+
+use anyhow::{bail, Result};
+
+use crate::aggregate::Aggregator;
+use crate::model::FeatureMap;
+
+/// A (query, positive, negative) triplet as positions in a batch of maps.
+pub type TripletSlots = [usize; 3];
+
+/// Fails: this build has no engine.
+pub fn available() -> Result<()> {
+    bail!(
+        "this vgloc was built without the `train` feature (the autodiff engine): \
+         rebuild with default features to train"
+    )
+}
+
+/// Fails as [`available`] does.
+pub fn loss_and_grad(
+    _head: &Aggregator,
+    _maps: &[FeatureMap],
+    _triplets: &[TripletSlots],
+    _margin: f32,
+    _count: usize,
+) -> Result<(f64, Vec<f32>)> {
+    available().map(|()| (0.0, Vec::new()))
+}
