@@ -89,6 +89,7 @@ fn import_head(
             .unwrap_or(0),
     };
     let head = HeadFile {
+        backbone: None,
         format: HEAD_FORMAT.into(),
         aggregator,
         channels,

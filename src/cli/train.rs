@@ -6,6 +6,7 @@ use std::path::PathBuf;
 
 use super::args::{AggregatorArgs, PreprocessArgs};
 use crate::model::runtime::{RuntimeOptions, Threads};
+use crate::train::finetune::TrainBackbone;
 use crate::train::mining::{Mining, MiningOptions};
 use crate::train::optim::OptimKind;
 use crate::train::run::LoopOptions;
@@ -14,9 +15,18 @@ use crate::train::{default_lr, log_path, state_path, train, FcInit, TrainJob};
 /// `vgloc train` arguments (DVGB's flag names, with dashes).
 #[derive(Debug, Clone, Args)]
 pub struct TrainArgs {
-    /// ONNX backbone (frozen: its feature maps are computed once and cached).
+    /// ONNX backbone (its frozen part runs once per image and its feature maps are cached).
     #[arg(long)]
     pub model: PathBuf,
+    /// Fine-tune the backbone with the head: `last-stage` trains what the benchmark trains
+    /// (ResNet conv4_x on, VGG-16 conv5, EfficientNet-Lite's last kept stage) and writes
+    /// HEAD.backbone.onnx (+ its sidecar) beside the head.
+    #[arg(long, value_enum, default_value_t = TrainBackbone::None)]
+    pub train_backbone: TrainBackbone,
+    /// Fine-tune a model of your own from this ONNX node on (the first node to train; the
+    /// error lists the model's last Conv nodes).
+    #[arg(long, value_name = "NODE")]
+    pub train_from: Option<String>,
     #[command(flatten)]
     pub preprocess: PreprocessArgs,
     #[command(flatten)]
@@ -133,6 +143,8 @@ pub fn job(a: &TrainArgs) -> Result<TrainJob> {
             progress: true,
         },
         cache_mb: a.cache_mb,
+        train_backbone: a.train_backbone,
+        train_from: a.train_from.clone(),
         out: a.out.clone(),
         resume: a.resume,
         skip_bad_names: a.skip_bad_names,

@@ -24,6 +24,10 @@ pub struct HeadFile {
     pub model_sha256: Option<String>,
     /// Where it came from (`vgloc train ...`, a checkpoint path).
     pub source: String,
+    /// The fine-tuned backbone written beside it (a file name in the head's folder), when
+    /// training fine-tuned one: `index --model` takes that file with this head.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub backbone: Option<String>,
 }
 
 impl HeadFile {

@@ -14,11 +14,13 @@ pub mod engine;
 #[cfg(feature = "train")]
 pub mod engine;
 pub mod file;
+pub mod finetune;
 pub mod import;
 pub mod mining;
 pub mod optim;
 pub mod params;
 pub mod run;
+pub mod tail;
 
 use crate::model::runtime::RuntimeOptions;
 use anyhow::{bail, ensure, Context, Result};
@@ -83,6 +85,10 @@ pub struct TrainJob {
     pub opts: LoopOptions,
     /// Feature-map cache budget in MB.
     pub cache_mb: usize,
+    /// Which part of the backbone trains with the head.
+    pub train_backbone: finetune::TrainBackbone,
+    /// The node a user's model is cut at (the first to train); overrides `train_backbone`.
+    pub train_from: Option<String>,
     /// Output head file; the log and resume state go next to it.
     pub out: PathBuf,
     /// Continue from the resume state next to `out`.
@@ -219,7 +225,31 @@ pub fn train(job: &TrainJob) -> Result<TrainOutcome> {
         job.hard_dist,
         set.dropped
     );
-    let (backbone, sha) = load_backbone(&job.model, job.card.clone(), &job.runtime)?;
+    let node = match (job.train_backbone, &job.train_from) {
+        (finetune::TrainBackbone::None, None) => None,
+        (choice, from) => {
+            finetune::cut_node(&finetune::read_model(&job.model)?, choice, from.as_deref())?
+        }
+    };
+    let split = node
+        .map(|n| finetune::prepare(&job.model, &n))
+        .transpose()?;
+    let tail = split.as_ref().map(|s| &s.tail);
+    let (backbone, sha) = match &split {
+        Some(s) => {
+            // The runtime caches the prefix's output, the tail's input.
+            let prefix = finetune::write_prefix(s, &job.out)?;
+            let card = ModelCard {
+                channels: None,
+                stride: None,
+                ..job.card.clone()
+            };
+            let loaded = load_backbone(&prefix, card, &job.runtime);
+            let _ = std::fs::remove_file(&prefix);
+            (loaded?.0, crate::model::zoo::sha256_file(&job.model)?)
+        }
+        None => load_backbone(&job.model, job.card.clone(), &job.runtime)?,
+    };
     let mut budget = job.cache_mb.saturating_mul(1_000_000);
     let mut cached = |paths: Vec<PathBuf>, label: &str| -> Result<MapCache> {
         let label = if job.opts.progress { label } else { "" };
@@ -241,11 +271,11 @@ pub fn train(job: &TrainJob) -> Result<TrainOutcome> {
         db_records: val_db,
         q_records: val_q,
     };
-    let channels = train.database.channels();
+    let cut_channels = train.database.channels();
     for c in [&train.queries, &val.database, &val.queries] {
         ensure!(
-            c.channels() == channels,
-            "feature maps disagree on channels between splits: {} vs {channels}",
+            c.channels() == cut_channels,
+            "feature maps disagree on channels between splits: {} vs {cut_channels}",
             c.channels()
         );
     }
@@ -272,9 +302,26 @@ pub fn train(job: &TrainJob) -> Result<TrainOutcome> {
         );
         state
     } else {
-        let head = initial_head(&job.head, job.fc_dim, job.fc_init, &train.database)?;
+        let head = match tail {
+            // The head starts on what the tail gives at its initial values.
+            Some(t) => {
+                let maps: Vec<_> = (0..train.database.len())
+                    .map(|i| train.database.get(i))
+                    .collect();
+                let mut through = MapCache::default();
+                for m in engine::run_tail(t, &t.initial(), &maps)? {
+                    through.push(&m)?;
+                }
+                initial_head(&job.head, job.fc_dim, job.fc_init, &through)?
+            }
+            None => initial_head(&job.head, job.fc_dim, job.fc_init, &train.database)?,
+        };
         let _ = std::fs::remove_file(log_path(&job.out));
-        TrainState::new(head, set.len(), &val, &job.opts)?
+        TrainState::new(head, tail, set.len(), &val, &job.opts)?
+    };
+    let channels = match tail {
+        Some(t) => engine::run_tail(t, &t.initial(), &[train.database.get(0)])?[0].channels,
+        None => cut_channels,
     };
     tracing::info!(
         head = %state.head.name(),
@@ -282,12 +329,24 @@ pub fn train(job: &TrainJob) -> Result<TrainOutcome> {
         state.initial.0,
         state.initial.1
     );
-    let head_file = |agg: &Aggregator| HeadFile {
-        format: HEAD_FORMAT.into(),
-        aggregator: agg.clone(),
-        channels,
-        model_sha256: Some(sha.clone()),
-        source: format!("vgloc train on {}", job.dataset.display()),
+    // The head file names the backbone it describes: the fine-tuned one when there is one.
+    let save_head = |agg: &Aggregator, values: Option<&[f32]>| -> Result<()> {
+        let (model_sha256, backbone) = match (&split, values) {
+            (Some(s), Some(v)) => (
+                finetune::save(s, v, &job.card, &job.out)?,
+                Some(finetune::backbone_path(&job.out)),
+            ),
+            _ => (sha.clone(), None),
+        };
+        HeadFile {
+            format: HEAD_FORMAT.into(),
+            aggregator: agg.clone(),
+            channels,
+            model_sha256: Some(model_sha256),
+            source: format!("vgloc train on {}", job.dataset.display()),
+            backbone: backbone.and_then(|p| Some(p.file_name()?.to_string_lossy().to_string())),
+        }
+        .save(&job.out)
     };
     let mut on_epoch = |s: &TrainState| -> Result<()> {
         let line = s.history.last().expect("an epoch was logged");
@@ -307,7 +366,7 @@ pub fn train(job: &TrainJob) -> Result<TrainOutcome> {
             .open(log_path(&job.out))
             .with_context(|| format!("opening {}", log_path(&job.out).display()))?;
         writeln!(log, "{}", serde_json::to_string(line)?)?;
-        head_file(&s.best_head).save(&job.out)?;
+        save_head(&s.best_head, s.best_tail.as_deref())?;
         let tmp = state_path(&job.out).with_extension("tmp");
         std::fs::write(&tmp, serde_json::to_vec(&(&sha, s))?)?;
         std::fs::rename(&tmp, state_path(&job.out))?;
@@ -317,8 +376,8 @@ pub fn train(job: &TrainJob) -> Result<TrainOutcome> {
         true => None,
         false => Some(state.head.clone()),
     };
-    let state = run::train(&train, &set, &val, &job.opts, state, &mut on_epoch)?;
-    head_file(&state.best_head).save(&job.out)?;
+    let state = run::train(tail, &train, &set, &val, &job.opts, state, &mut on_epoch)?;
+    save_head(&state.best_head, state.best_tail.as_deref())?;
     drop((train, val));
     let test = match (
         job.test && job.dataset.join("images/test").is_dir(),
@@ -326,17 +385,22 @@ pub fn train(job: &TrainJob) -> Result<TrainOutcome> {
     ) {
         (true, Some(initial)) => {
             let (db, q) = load_split(&job.dataset, "test", job.skip_bad_names)?;
-            let split = SplitMaps {
+            let test = SplitMaps {
                 database: cached(paths(&db), "test db")?,
                 queries: cached(paths(&q), "test queries")?,
                 db_records: db,
                 q_records: q,
             };
             let dist = job.opts.val_positive_dist;
+            let start = tail.map(tail::Tail::initial);
+            let initial_net = run::Net {
+                head: &initial,
+                tail: tail.zip(start.as_deref()),
+            };
             let scores = TestScores {
-                initial: run::recalls(&initial, &split, dist)?,
-                best: run::recalls(&state.best_head, &split, dist)?,
-                queries: split.queries.len(),
+                initial: run::recalls(initial_net, &test, dist)?,
+                best: run::recalls(run::Net::of(&state, tail, true), &test, dist)?,
+                queries: test.queries.len(),
             };
             let mut log = std::fs::OpenOptions::new()
                 .append(true)

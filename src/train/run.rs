@@ -14,6 +14,7 @@ use super::engine::{self, TripletSlots};
 use super::mining::{mine, Described, MiningOptions, MiningSet, Triplet};
 use super::optim::{OptimKind, Optimizer};
 use super::params::{check_trainable, params, set_params};
+use super::tail::Tail;
 use crate::aggregate::{matmul_abt, Aggregator};
 use crate::dataset::{positives_within, ImageRecord};
 use crate::rng::Rng;
@@ -104,19 +105,61 @@ pub struct TrainState {
     pub history: Vec<EpochLog>,
     /// Stopped early (patience exhausted); a run that reached --epochs-num can resume with more.
     pub finished: bool,
+    /// The backbone tail's current values, when it is fine-tuned.
+    #[serde(default)]
+    pub tail: Option<Vec<f32>>,
+    /// The tail's values at the best epoch.
+    #[serde(default)]
+    pub best_tail: Option<Vec<f32>>,
+}
+
+/// What describes an image: the head, after a backbone tail at some values when the
+/// backbone is fine-tuned (then the cached maps are the tail's input).
+#[derive(Clone, Copy)]
+pub struct Net<'a> {
+    /// The head.
+    pub head: &'a Aggregator,
+    /// The tail and its values.
+    pub tail: Option<(&'a Tail, &'a [f32])>,
+}
+
+impl<'a> Net<'a> {
+    /// The head alone.
+    pub fn head(head: &'a Aggregator) -> Self {
+        Net { head, tail: None }
+    }
+
+    /// The current weights of `state` (`best`: the best ones) over `tail`.
+    pub fn of(state: &'a TrainState, tail: Option<&'a Tail>, best: bool) -> Self {
+        let (head, values) = match best {
+            true => (&state.best_head, state.best_tail.as_deref()),
+            false => (&state.head, state.tail.as_deref()),
+        };
+        Net {
+            head,
+            tail: tail.zip(values),
+        }
+    }
 }
 
 impl TrainState {
-    /// A fresh run from `head`, evaluated on `val` for the initial recalls.
+    /// A fresh run from `head` (after `tail` at its initial values, when fine-tuning),
+    /// evaluated on `val` for the initial recalls.
     pub fn new(
         head: Aggregator,
+        tail: Option<&Tail>,
         queries: usize,
         val: &SplitMaps,
         opts: &LoopOptions,
     ) -> Result<Self> {
         check_trainable(&head)?;
-        let n = params(&head).len();
-        let initial = recalls(&head, val, opts.val_positive_dist)?;
+        let values = tail.map(Tail::initial);
+        let n = params(&head).len() + values.as_ref().map_or(0, Vec::len);
+        let net = Net {
+            head: &head,
+            tail: tail.zip(values.as_deref()),
+        };
+        let initial = recalls(net, val, opts.val_positive_dist)?;
         Ok(TrainState {
             epochs_done: 0,
             best_head: head.clone(),
@@ -129,26 +172,32 @@ impl TrainState {
             initial,
             history: Vec::new(),
             finished: false,
+            best_tail: values.clone(),
+            tail: values,
         })
     }
 }
 
-/// Unit descriptors of maps `ids` of `cache` under `head`, row after row.
-pub fn describe(head: &Aggregator, cache: &MapCache, ids: &[usize]) -> Result<Vec<f32>> {
+/// Unit descriptors of maps `ids` of `cache` under `net`, row after row.
+pub fn describe(net: Net, cache: &MapCache, ids: &[usize]) -> Result<Vec<f32>> {
+    if let Some(tail) = net.tail {
+        let maps: Vec<_> = ids.iter().map(|&i| cache.get(i)).collect();
+        return engine::describe_through_tail(net.head, tail, &maps);
+    }
     let rows: Vec<Vec<f32>> = ids
         .par_iter()
-        .map(|&i| head.aggregate(&cache.get(i)))
+        .map(|&i| net.head.aggregate(&cache.get(i)))
         .collect::<Result<_>>()?;
     Ok(rows.concat())
 }
 
 /// Recall@1 and @5 (%) of the split's queries against its database, positives within
 /// `dist` metres, exact L2 search on the unit descriptors.
-pub fn recalls(head: &Aggregator, split: &SplitMaps, dist: f64) -> Result<(f64, f64)> {
+pub fn recalls(net: Net, split: &SplitMaps, dist: f64) -> Result<(f64, f64)> {
     let (nd, nq) = (split.database.len(), split.queries.len());
     let all = |n: usize| (0..n).collect::<Vec<_>>();
-    let db = describe(head, &split.database, &all(nd))?;
-    let q = describe(head, &split.queries, &all(nq))?;
+    let db = describe(net, &split.database, &all(nd))?;
+    let q = describe(net, &split.queries, &all(nq))?;
     let dim = db.len() / nd.max(1);
     let sims = matmul_abt(&q, nq, dim, &db, nd);
     let positives = positives_within(&split.db_records, &split.q_records, dist);
@@ -168,9 +217,11 @@ pub fn recalls(head: &Aggregator, split: &SplitMaps, dist: f64) -> Result<(f64, 
     Ok((pct(r1), pct(r5)))
 }
 
-/// Trains from `state` until `epochs_num` or early stop; `on_epoch` sees the state after
-/// each epoch (to write the log and the resume file).
+/// Trains from `state` (over `tail`, when fine-tuning) until `epochs_num` or early stop;
+/// `on_epoch` sees the state after each epoch (to write the log and the resume file).
+#[allow(clippy::too_many_arguments)]
 pub fn train(
+    tail: Option<&Tail>,
     train: &SplitMaps,
     set: &MiningSet,
     val: &SplitMaps,
@@ -199,6 +250,10 @@ pub fn train(
         state.neg_cache.len(),
         set.len()
     );
+    ensure!(
+        tail.map(Tail::len) == state.tail.as_ref().map(Vec::len),
+        "the resume file's backbone tail does not match --train-backbone / --train-from"
+    );
     let loops = opts.queries_per_epoch / rate;
     while state.epochs_done < opts.epochs_num && !state.finished {
         let started = Instant::now();
@@ -206,11 +261,15 @@ pub fn train(
         let mut rng = Rng::derive(opts.seed, epoch as u64);
         let (mut loss_sum, mut steps, mut triplets) = (0.0f64, 0usize, 0usize);
         for l in 0..loops {
-            let head = state.head.clone();
+            let (head, values) = (state.head.clone(), state.tail.clone());
+            let net = Net {
+                head: &head,
+                tail: tail.zip(values.as_deref()),
+            };
             let mut described = |db: &[usize], q: &[usize]| -> Result<Described> {
                 let qids: Vec<usize> = q.iter().map(|&k| set.query_ids[k]).collect();
-                let database = describe(&head, &train.database, db)?;
-                let queries = describe(&head, &train.queries, &qids)?;
+                let database = describe(net, &train.database, db)?;
+                let queries = describe(net, &train.queries, &qids)?;
                 let dim = queries.len() / q.len().max(1);
                 Ok(Described {
                     dim,
@@ -232,19 +291,20 @@ pub fn train(
                 &format!("epoch {epoch} loop {}/{loops}", l + 1),
             );
             for batch in batches {
-                loss_sum += step(&mut state, train, set, batch, opts)?;
+                loss_sum += step(&mut state, tail, train, set, batch, opts)?;
                 steps += 1;
                 triplets += batch.len() * opts.mining.negs_num_per_query;
                 bar.inc(1);
             }
             bar.finish_and_clear();
         }
-        let (val_r1, val_r5) = recalls(&state.head, val, opts.val_positive_dist)?;
+        let (val_r1, val_r5) = recalls(Net::of(&state, tail, false), val, opts.val_positive_dist)?;
         let best = val_r5 > state.best_r5 || (val_r5 == state.best_r5 && val_r1 > state.best_r1);
         if best {
             state.best_r5 = val_r5;
             state.best_r1 = val_r1;
             state.best_head = state.head.clone();
+            state.best_tail = state.tail.clone();
             state.not_improved = 0;
         } else {
             state.not_improved += 1;
@@ -288,6 +348,7 @@ enum Item {
 /// One optimiser step on `batch`; returns its loss (sum over triplets / their number).
 fn step(
     state: &mut TrainState,
+    tail: Option<&Tail>,
     train: &SplitMaps,
     set: &MiningSet,
     batch: &[Triplet],
@@ -319,9 +380,16 @@ fn step(
         })
         .collect();
     let count = batch.len() * opts.mining.negs_num_per_query;
-    let (loss, grad) = engine::loss_and_grad(&state.head, &maps, &slots, opts.margin, count)?;
+    let net = Net::of(state, tail, false);
+    let (loss, grad) =
+        engine::loss_and_grad(net.head, net.tail, &maps, &slots, opts.margin, count)?;
     let mut p = params(&state.head);
+    let n_head = p.len();
+    p.extend(state.tail.iter().flatten());
     state.optimizer.step(&mut p, &grad);
-    set_params(&mut state.head, &p)?;
+    set_params(&mut state.head, &p[..n_head])?;
+    if let Some(t) = state.tail.as_mut() {
+        t.copy_from_slice(&p[n_head..]);
+    }
     Ok(loss)
 }

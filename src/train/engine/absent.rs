@@ -5,6 +5,16 @@ use anyhow::{bail, Result};
 
 use crate::aggregate::Aggregator;
 use crate::model::FeatureMap;
+use crate::train::tail::Tail;
+
+/// Fails as [`available`] does.
+pub fn describe_through_tail(
+    _head: &Aggregator,
+    _tail: (&Tail, &[f32]),
+    _maps: &[FeatureMap],
+) -> Result<Vec<f32>> {
+    available().map(|()| Vec::new())
+}
 
 /// A (query, positive, negative) triplet as positions in a batch of maps.
 pub type TripletSlots = [usize; 3];
@@ -20,10 +30,16 @@ pub fn available() -> Result<()> {
 /// Fails as [`available`] does.
 pub fn loss_and_grad(
     _head: &Aggregator,
+    _tail: Option<(&Tail, &[f32])>,
     _maps: &[FeatureMap],
     _triplets: &[TripletSlots],
     _margin: f32,
     _count: usize,
 ) -> Result<(f64, Vec<f32>)> {
     available().map(|()| (0.0, Vec::new()))
+}
+
+/// Fails as [`available`] does.
+pub fn run_tail(_tail: &Tail, _values: &[f32], _maps: &[FeatureMap]) -> Result<Vec<FeatureMap>> {
+    available().map(|()| Vec::new())
 }

@@ -7,13 +7,114 @@
 pub mod heads;
 pub mod loss;
 pub mod ops;
+pub mod tail;
 
-use anyhow::{ensure, Result};
-use candle_core::{Device, Tensor};
+use anyhow::{ensure, Context, Result};
+use candle_core::{Device, Tensor, Var};
 
 use crate::aggregate::Aggregator;
 use crate::model::FeatureMap;
+use crate::train::tail::Tail;
 pub use heads::HeadNet;
+
+/// Maps described per engine batch outside training steps (mining, validation).
+const DESCRIBE_BATCH: usize = 32;
+
+/// What a step trains: the head, and a backbone tail with its current values when the
+/// backbone is fine-tuned.
+pub struct Trainee<'a> {
+    head: HeadNet,
+    tail: Option<(&'a Tail, Vec<Var>)>,
+}
+
+impl<'a> Trainee<'a> {
+    /// Variables for `head` and, when given, `tail` at `values`.
+    pub fn new(head: &Aggregator, tail: Option<(&'a Tail, &[f32])>) -> Result<Trainee<'a>> {
+        let tail = match tail {
+            Some((t, values)) => {
+                ensure!(
+                    values.len() == t.len(),
+                    "{} values for a tail of {}",
+                    values.len(),
+                    t.len()
+                );
+                let mut rest = values;
+                let mut vars = Vec::with_capacity(t.params.len());
+                for p in &t.params {
+                    let (now, later) = rest.split_at(p.init.len());
+                    rest = later;
+                    vars.push(
+                        Var::from_slice(now, p.shape.as_slice(), &Device::Cpu)
+                            .with_context(|| format!("the engine's copy of {}", p.name))?,
+                    );
+                }
+                Some((t, vars))
+            }
+            None => None,
+        };
+        Ok(Trainee {
+            head: HeadNet::new(head)?,
+            tail,
+        })
+    }
+
+    /// Descriptors (B×D) of the maps `x` (B×C×H×W; the cut tensor with a tail).
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        match &self.tail {
+            Some((t, vars)) => {
+                let params: Vec<Tensor> = vars.iter().map(|v| v.as_tensor().clone()).collect();
+                self.head.forward(&tail::forward(t, &params, x)?)
+            }
+            None => self.head.forward(x),
+        }
+    }
+
+    /// Every variable: the head's, then the tail's (the optimiser's layout).
+    pub fn vars(&self) -> Vec<&Var> {
+        let mut v: Vec<&Var> = self.head.vars().iter().collect();
+        if let Some((_, t)) = &self.tail {
+            v.extend(t.iter());
+        }
+        v
+    }
+}
+
+/// The feature maps `tail` (at `values`) makes of the cut maps `maps`.
+pub fn run_tail(tail: &Tail, values: &[f32], maps: &[FeatureMap]) -> Result<Vec<FeatureMap>> {
+    let mut rest = values;
+    let mut params = Vec::with_capacity(tail.params.len());
+    for p in &tail.params {
+        let (now, later) = rest.split_at(p.init.len());
+        rest = later;
+        params.push(Tensor::from_slice(now, p.shape.as_slice(), &Device::Cpu)?);
+    }
+    let mut out = Vec::with_capacity(maps.len());
+    for m in maps {
+        let y = tail::forward(tail, &params, &stack(&[m])?)?;
+        let (_, c, h, w) = y.dims4()?;
+        out.push(FeatureMap::new(
+            c,
+            h,
+            w,
+            y.flatten_all()?.to_vec1::<f32>()?,
+        )?);
+    }
+    Ok(out)
+}
+
+/// Descriptors, row after row, of `maps` through `tail` (at `values`) and `head`.
+pub fn describe_through_tail(
+    head: &Aggregator,
+    tail: (&Tail, &[f32]),
+    maps: &[FeatureMap],
+) -> Result<Vec<f32>> {
+    let net = Trainee::new(head, Some(tail))?;
+    let mut out = Vec::new();
+    for chunk in maps.chunks(DESCRIBE_BATCH) {
+        out.extend(describe(&net, chunk)?.flatten_all()?.to_vec1::<f32>()?);
+    }
+    Ok(out)
+}
 
 /// The engine is built in (see `absent.rs` for a build without the `train` feature).
 pub fn available() -> Result<()> {
@@ -40,7 +141,7 @@ pub fn stack(maps: &[&FeatureMap]) -> Result<Tensor> {
 
 /// Descriptors (N×D, in `maps` order) of `net` over maps that may differ in size: each shape
 /// runs as one batch.
-pub fn describe(net: &HeadNet, maps: &[FeatureMap]) -> Result<Tensor> {
+pub fn describe(net: &Trainee, maps: &[FeatureMap]) -> Result<Tensor> {
     let mut order: Vec<usize> = (0..maps.len()).collect();
     order.sort_by_key(|&i| (maps[i].channels, maps[i].height, maps[i].width));
     let mut outs = Vec::new();
@@ -64,16 +165,18 @@ pub fn describe(net: &HeadNet, maps: &[FeatureMap]) -> Result<Tensor> {
     Ok(sorted.index_select(&place, 0)?)
 }
 
-/// The triplet loss of `head` over `triplets` (slots into `maps`), summed and divided by
-/// `count`, and its gradient in [`crate::train::params`]'s layout.
+/// The triplet loss of `head` (after `tail` when given) over `triplets` (slots into
+/// `maps`), summed and divided by `count`, and its gradient: the head's in
+/// [`crate::train::params`]'s layout, then the tail's.
 pub fn loss_and_grad(
     head: &Aggregator,
+    tail: Option<(&Tail, &[f32])>,
     maps: &[FeatureMap],
     triplets: &[TripletSlots],
     margin: f32,
     count: usize,
 ) -> Result<(f64, Vec<f32>)> {
-    let net = HeadNet::new(head)?;
+    let net = Trainee::new(head, tail)?;
     let desc = describe(&net, maps)?;
     let total = loss::triplet(&desc, triplets, margin)?;
     let mean = total.affine(1.0 / count.max(1) as f64, 0.0)?;
@@ -88,5 +191,7 @@ pub fn loss_and_grad(
     Ok((f64::from(mean.to_scalar::<f32>()?), flat))
 }
 
+#[cfg(test)]
+mod tail_tests;
 #[cfg(test)]
 mod tests;

@@ -95,7 +95,7 @@ fn service_loss(head: &Aggregator, maps: &[FeatureMap], t: &[TripletSlots], marg
 fn forward_equals_the_service_forward() {
     let maps: Vec<_> = (0..3).map(|s| random_map(5, 3, 4, 10 + s, true)).collect();
     for head in all_heads(5) {
-        let net = HeadNet::new(&head).unwrap();
+        let net = Trainee::new(&head, None).unwrap();
         let got = describe(&net, &maps).unwrap().to_vec2::<f32>().unwrap();
         for (m, row) in maps.iter().zip(&got) {
             let want = head.aggregate(m).unwrap();
@@ -117,7 +117,7 @@ fn maps_of_several_sizes_keep_their_order() {
         random_map(5, 2, 2, 2, false),
         random_map(5, 3, 4, 3, false),
     ];
-    let got = describe(&HeadNet::new(&head).unwrap(), &maps)
+    let got = describe(&Trainee::new(&head, None).unwrap(), &maps)
         .unwrap()
         .to_vec2::<f32>()
         .unwrap();
@@ -135,7 +135,8 @@ fn every_gradient_matches_central_finite_differences() {
     // Margins large enough that every triplet is active.
     let triplets = [[0, 1, 2], [0, 1, 3], [4, 2, 1]];
     for head in all_heads(5) {
-        let (loss, grad) = loss_and_grad(&head, &maps, &triplets, 1.0, triplets.len()).unwrap();
+        let (loss, grad) =
+            loss_and_grad(&head, None, &maps, &triplets, 1.0, triplets.len()).unwrap();
         let want = service_loss(&head, &maps, &triplets, 1.0);
         assert!(
             (loss - want).abs() < 1e-4,

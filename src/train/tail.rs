@@ -1,0 +1,432 @@
+//! Backbone fine-tuning's cut: an ONNX model split at a node into the frozen prefix (run
+//! once per image by tract or onnxruntime, its outputs cached) and the trainable tail (run
+//! by the engine), and the fine-tuned model written back as the same graph with the tail's
+//! trained initializers.
+//!
+//! Batch norm: the zoo folds it into the convolutions when it builds a model, so a tail
+//! trains the folded weights and its statistics stay those of ImageNet (PyTorch's
+//! `model.eval()` statistics, not `model.train()`'s batch statistics: batches here are a few
+//! correlated triplets, and frozen statistics keep the exported graph identical). An
+//! explicit `BatchNormalization` node trains its scale and bias, its mean and variance fixed.
+
+use anyhow::{bail, ensure, Context, Result};
+use std::collections::HashMap;
+use tract_onnx::pb::{tensor_proto::DataType, ModelProto, NodeProto, TensorProto, ValueInfoProto};
+
+/// How a convolution or pool pads.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub enum Pads {
+    /// Top, left, bottom, right.
+    Explicit([usize; 4]),
+    /// `auto_pad` SAME_UPPER (extra padding at the end) or SAME_LOWER.
+    Same {
+        /// SAME_UPPER.
+        upper: bool,
+    },
+}
+
+use serde::{Deserialize, Serialize};
+
+/// An operator of a tail, with its parameters as indices into [`Tail::params`].
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub enum Op {
+    /// 2-D convolution (dilation 1).
+    Conv {
+        /// Weight parameter.
+        weight: usize,
+        /// Bias parameter.
+        bias: Option<usize>,
+        /// Kernel height and width.
+        kernel: [usize; 2],
+        /// Stride.
+        stride: usize,
+        /// Padding.
+        pads: Pads,
+        /// Groups.
+        group: usize,
+    },
+    /// `max(x, 0)`.
+    Relu,
+    /// `min(max(x, lo), hi)` (ReLU6 is 0..6).
+    Clip {
+        /// Lower bound.
+        lo: f32,
+        /// Upper bound.
+        hi: f32,
+    },
+    /// Element-wise sum of two values.
+    Add,
+    /// Inference-mode batch norm: `(x − mean) / sqrt(var + eps) · scale + bias`.
+    BatchNorm {
+        /// Scale parameter (trained).
+        scale: usize,
+        /// Bias parameter (trained).
+        bias: usize,
+        /// Running mean (fixed).
+        mean: Vec<f32>,
+        /// Running variance (fixed).
+        var: Vec<f32>,
+        /// ε.
+        eps: f32,
+    },
+    /// Max pooling (square kernel).
+    MaxPool {
+        /// Kernel side.
+        kernel: usize,
+        /// Stride.
+        stride: usize,
+        /// Padding.
+        pads: Pads,
+    },
+}
+
+/// A tail node: its operator and the value slots it reads (slot 0 is the cut tensor; node
+/// `i` writes slot `i + 1`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Node {
+    /// The ONNX node name.
+    pub name: String,
+    /// The operator.
+    pub op: Op,
+    /// Input slots.
+    pub inputs: Vec<usize>,
+}
+
+/// A trainable initializer of the tail.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Param {
+    /// Its initializer name in the ONNX graph.
+    pub name: String,
+    /// Its shape.
+    pub shape: Vec<usize>,
+    /// Its values in the model as loaded.
+    pub init: Vec<f32>,
+}
+
+/// The trainable tail of a backbone.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Tail {
+    /// The node the cut is at (the tail's first node).
+    pub from: String,
+    /// The cut tensor (the prefix's output, the tail's input).
+    pub input: String,
+    /// Nodes in execution order; the last one's output is the model's.
+    pub nodes: Vec<Node>,
+    /// Trainable parameters, in the layout of the optimiser's vector.
+    pub params: Vec<Param>,
+}
+
+impl Tail {
+    /// The parameters' initial values as one vector.
+    pub fn initial(&self) -> Vec<f32> {
+        self.params
+            .iter()
+            .flat_map(|p| p.init.iter().copied())
+            .collect()
+    }
+
+    /// The number of trainable values.
+    pub fn len(&self) -> usize {
+        self.params.iter().map(|p| p.init.len()).sum()
+    }
+
+    /// Whether it has no trainable values.
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+}
+
+/// An initializer's values as f32.
+pub fn floats(t: &TensorProto) -> Result<Vec<f32>> {
+    ensure!(
+        t.data_type == DataType::Float as i32,
+        "initializer {} is not float32 (data type {})",
+        t.name,
+        t.data_type
+    );
+    if !t.float_data.is_empty() {
+        return Ok(t.float_data.clone());
+    }
+    ensure!(
+        t.raw_data.len() % 4 == 0,
+        "initializer {} has {} raw bytes, not a whole number of floats",
+        t.name,
+        t.raw_data.len()
+    );
+    Ok(t.raw_data
+        .chunks_exact(4)
+        .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+        .collect())
+}
+
+fn ints(node: &NodeProto, name: &str) -> Option<Vec<i64>> {
+    node.attribute
+        .iter()
+        .find(|a| a.name == name)
+        .map(|a| a.ints.clone())
+}
+
+fn int(node: &NodeProto, name: &str) -> Option<i64> {
+    node.attribute.iter().find(|a| a.name == name).map(|a| a.i)
+}
+
+fn float(node: &NodeProto, name: &str) -> Option<f32> {
+    node.attribute.iter().find(|a| a.name == name).map(|a| a.f)
+}
+
+fn pads(node: &NodeProto) -> Result<Pads> {
+    let auto = node.attribute.iter().find(|a| a.name == "auto_pad");
+    match auto
+        .map(|a| String::from_utf8_lossy(&a.s).to_string())
+        .as_deref()
+    {
+        Some("SAME_UPPER") => Ok(Pads::Same { upper: true }),
+        Some("SAME_LOWER") => Ok(Pads::Same { upper: false }),
+        Some("VALID") => Ok(Pads::Explicit([0; 4])),
+        None | Some("NOTSET") | Some("") => {
+            let p = ints(node, "pads").unwrap_or_else(|| vec![0; 4]);
+            ensure!(
+                p.len() == 4 && p.iter().all(|&v| v >= 0),
+                "node {}: pads {p:?} are not 2-D",
+                node.name
+            );
+            Ok(Pads::Explicit([p[0], p[1], p[2], p[3]].map(|v| v as usize)))
+        }
+        Some(other) => bail!("node {}: auto_pad {other} is not supported", node.name),
+    }
+}
+
+/// Splits `model` at node `from`: the prefix (a model whose output is `from`'s data input)
+/// and the tail from `from` to the graph's output.
+pub fn split(model: &ModelProto, from: &str) -> Result<(ModelProto, Tail)> {
+    let graph = model
+        .graph
+        .as_ref()
+        .context("the ONNX model has no graph")?;
+    let at = graph.node.iter().position(|n| n.name == from).with_context(|| {
+        let convs: Vec<&str> = graph
+            .node
+            .iter()
+            .filter(|n| n.op_type == "Conv")
+            .map(|n| n.name.as_str())
+            .collect();
+        let tail: Vec<&str> = convs.iter().rev().take(6).rev().copied().collect();
+        format!("--train-from: the model has no node named {from:?} (its last Conv nodes: {tail:?})")
+    })?;
+    ensure!(
+        graph.output.len() == 1,
+        "the model has {} outputs; a trainable tail needs one",
+        graph.output.len()
+    );
+    let inits: HashMap<&str, &TensorProto> = graph
+        .initializer
+        .iter()
+        .map(|t| (t.name.as_str(), t))
+        .collect();
+    let cut = graph.node[at]
+        .input
+        .first()
+        .cloned()
+        .context("the cut node has no input")?;
+    let mut slots: HashMap<String, usize> = HashMap::from([(cut.clone(), 0)]);
+    let mut params: Vec<Param> = Vec::new();
+    let mut param_of: HashMap<String, usize> = HashMap::new();
+    let mut nodes = Vec::new();
+    for (i, n) in graph.node[at..].iter().enumerate() {
+        let data: Vec<&String> = n.input.iter().filter(|x| !x.is_empty()).collect();
+        let mut param = |name: &str| -> Result<usize> {
+            if let Some(&p) = param_of.get(name) {
+                return Ok(p);
+            }
+            let t = inits.get(name).with_context(|| {
+                format!(
+                    "tail node {}: its weight {name} is not an initializer",
+                    n.name
+                )
+            })?;
+            params.push(Param {
+                name: name.into(),
+                shape: t.dims.iter().map(|&d| d as usize).collect(),
+                init: floats(t)?,
+            });
+            param_of.insert(name.into(), params.len() - 1);
+            Ok(params.len() - 1)
+        };
+        let slot = |x: &str| -> Result<usize> {
+            slots.get(x).copied().with_context(|| {
+                format!(
+                    "tail node {} reads {x}, which the prefix computes: cut at a node that \
+                     starts a branch-free stretch (e.g. the first layer of a stage)",
+                    n.name
+                )
+            })
+        };
+        let constant = |k: usize, default: f32| -> Result<f32> {
+            match data.get(k) {
+                Some(name) => {
+                    let t = inits.get(name.as_str()).with_context(|| {
+                        format!("tail node {}: {name} is not a constant initializer", n.name)
+                    })?;
+                    floats(t)?.first().copied().context("an empty Clip bound")
+                }
+                None => Ok(default),
+            }
+        };
+        let (op, inputs) = match n.op_type.as_str() {
+            "Conv" => {
+                ensure!(
+                    ints(n, "dilations").is_none_or(|d| d.iter().all(|&v| v == 1)),
+                    "tail node {}: dilated convolutions cannot be trained",
+                    n.name
+                );
+                let strides = ints(n, "strides").unwrap_or_else(|| vec![1, 1]);
+                ensure!(
+                    strides.len() == 2 && strides[0] == strides[1],
+                    "tail node {}: strides {strides:?} are not square",
+                    n.name
+                );
+                let weight = param(data.get(1).context("Conv without weight")?)?;
+                let bias = data.get(2).map(|b| param(b)).transpose()?;
+                let shape = &params[weight].shape;
+                ensure!(shape.len() == 4, "tail node {}: weight is not 4-D", n.name);
+                let kernel = [shape[2], shape[3]];
+                let op = Op::Conv {
+                    weight,
+                    bias,
+                    kernel,
+                    stride: strides[0] as usize,
+                    pads: pads(n)?,
+                    group: int(n, "group").unwrap_or(1).max(1) as usize,
+                };
+                (op, vec![slot(data[0])?])
+            }
+            "Relu" => (Op::Relu, vec![slot(data[0])?]),
+            "Clip" => {
+                let (lo, hi) = match (float(n, "min"), float(n, "max")) {
+                    (Some(lo), Some(hi)) => (lo, hi),
+                    _ => (constant(1, f32::NEG_INFINITY)?, constant(2, f32::INFINITY)?),
+                };
+                (Op::Clip { lo, hi }, vec![slot(data[0])?])
+            }
+            "Add" => (Op::Add, vec![slot(data[0])?, slot(data[1])?]),
+            "BatchNormalization" => {
+                let fixed = |k: usize| -> Result<Vec<f32>> {
+                    let name = data
+                        .get(k)
+                        .context("BatchNormalization without statistics")?;
+                    floats(
+                        inits
+                            .get(name.as_str())
+                            .context("statistics not initializers")?,
+                    )
+                };
+                let op = Op::BatchNorm {
+                    scale: param(data.get(1).context("BatchNormalization without scale")?)?,
+                    bias: param(data.get(2).context("BatchNormalization without bias")?)?,
+                    mean: fixed(3)?,
+                    var: fixed(4)?,
+                    eps: float(n, "epsilon").unwrap_or(1e-5),
+                };
+                (op, vec![slot(data[0])?])
+            }
+            "MaxPool" => {
+                let k = ints(n, "kernel_shape").unwrap_or_default();
+                let s = ints(n, "strides").unwrap_or_else(|| k.clone());
+                ensure!(
+                    k.len() == 2 && k[0] == k[1] && s.len() == 2 && s[0] == s[1],
+                    "tail node {}: only square max pools can be trained",
+                    n.name
+                );
+                let op = Op::MaxPool {
+                    kernel: k[0] as usize,
+                    stride: s[0] as usize,
+                    pads: pads(n)?,
+                };
+                (op, vec![slot(data[0])?])
+            }
+            other => bail!(
+                "the tail from {from} holds node {} of type {other}, which the training \
+                 engine cannot train (it trains Conv, Relu, Clip, Add, BatchNormalization, \
+                 MaxPool): cut later",
+                n.name
+            ),
+        };
+        ensure!(
+            n.output.len() == 1,
+            "tail node {} has {} outputs",
+            n.name,
+            n.output.len()
+        );
+        slots.insert(n.output[0].clone(), i + 1);
+        nodes.push(Node {
+            name: n.name.clone(),
+            op,
+            inputs,
+        });
+    }
+    let out = &graph.output[0].name;
+    ensure!(
+        slots.get(out) == Some(&nodes.len()),
+        "the model's output {out} is not the tail's last node"
+    );
+    let mut prefix = model.clone();
+    let g = prefix.graph.as_mut().expect("a graph");
+    g.node.truncate(at);
+    g.output = vec![ValueInfoProto {
+        name: cut.clone(),
+        ..g.output[0].clone()
+    }];
+    if let Some(t) = g.output[0].r#type.as_mut() {
+        // The cut tensor's shape is not stated; the runtime infers it from the input.
+        if let Some(tract_onnx::pb::type_proto::Value::TensorType(tt)) = t.value.as_mut() {
+            tt.shape = None;
+        }
+    }
+    let used: std::collections::HashSet<&str> = g
+        .node
+        .iter()
+        .flat_map(|n| n.input.iter().map(String::as_str))
+        .collect();
+    let keep: Vec<TensorProto> = g
+        .initializer
+        .iter()
+        .filter(|t| used.contains(t.name.as_str()))
+        .cloned()
+        .collect();
+    g.initializer = keep;
+    Ok((
+        prefix,
+        Tail {
+            from: from.into(),
+            input: cut,
+            nodes,
+            params,
+        },
+    ))
+}
+
+/// `model` with the tail's initializers replaced by `values` (laid out as
+/// [`Tail::initial`]).
+pub fn export(model: &ModelProto, tail: &Tail, values: &[f32]) -> Result<ModelProto> {
+    ensure!(
+        values.len() == tail.len(),
+        "{} values for a tail of {}",
+        values.len(),
+        tail.len()
+    );
+    let mut out = model.clone();
+    let g = out.graph.as_mut().context("the ONNX model has no graph")?;
+    let mut rest = values;
+    for p in &tail.params {
+        let (now, later) = rest.split_at(p.init.len());
+        rest = later;
+        let t = g
+            .initializer
+            .iter_mut()
+            .find(|t| t.name == p.name)
+            .with_context(|| format!("the model has no initializer {}", p.name))?;
+        t.float_data.clear();
+        t.raw_data = now.iter().flat_map(|v| v.to_le_bytes()).collect();
+    }
+    Ok(out)
+}
