@@ -230,8 +230,8 @@ fn run_loop_with(kind: AggregatorKind, fc: Option<usize>, o: LoopOptions) -> Tra
         ..Default::default()
     };
     let head = initial_head(&spec, fc, FcInit::Identity, &tr.database).unwrap();
-    let state = TrainState::new(head, set.len(), &val, &o).unwrap();
-    train(&tr, &set, &val, &o, state, &mut |_| Ok(())).unwrap()
+    let state = TrainState::new(head, None, set.len(), &val, &o).unwrap();
+    train(None, &tr, &set, &val, &o, state, &mut |_| Ok(())).unwrap()
 }
 
 #[test]

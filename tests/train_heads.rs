@@ -60,7 +60,7 @@ fn conv(x: &[f64], c: usize, h: usize, w: usize, wt: &[f64], b: &[f64], k: usize
                         }
                     }
                 }
-                y[(o as usize * h + i as usize) * w + j as usize] = s;
+                y[(o * h + i as usize) * w + j as usize] = s;
             }
         }
     }

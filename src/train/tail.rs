@@ -148,7 +148,7 @@ pub fn floats(t: &TensorProto) -> Result<Vec<f32>> {
         return Ok(t.float_data.clone());
     }
     ensure!(
-        t.raw_data.len() % 4 == 0,
+        t.raw_data.len().is_multiple_of(4),
         "initializer {} has {} raw bytes, not a whole number of floats",
         t.name,
         t.raw_data.len()

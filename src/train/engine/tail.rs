@@ -38,8 +38,10 @@ fn pad(x: &Tensor, [t, l, b, r]: [usize; 4]) -> Result<Tensor> {
     Ok(y)
 }
 
-/// A depthwise, stride-1 convolution as a sum of shifted, per-channel scaled copies: much
-/// cheaper here than candle's grouped convolution, which runs one convolution per channel.
+/// A depthwise, stride-1 convolution as a sum of shifted, per-channel scaled copies. candle
+/// 0.11 has no depthwise kernel: its grouped convolution runs one convolution per channel
+/// (a forward + backward step of EfficientNet-Lite0's last stage on 12 maps: 12.9 s that way,
+/// 5.2 s this way, each shifted copy made contiguous before the product).
 fn depthwise(x: &Tensor, weight: &Tensor, kernel: [usize; 2]) -> Result<Tensor> {
     let (b, c, hp, wp) = x.dims4()?;
     let (h, w) = (hp + 1 - kernel[0], wp + 1 - kernel[1]);
@@ -50,7 +52,11 @@ fn depthwise(x: &Tensor, weight: &Tensor, kernel: [usize; 2]) -> Result<Tensor> 
                 .narrow(2, dy, 1)?
                 .narrow(3, dx, 1)?
                 .reshape((1, c, 1, 1))?;
-            let term = x.narrow(2, dy, h)?.narrow(3, dx, w)?.broadcast_mul(&tap)?;
+            let term = x
+                .narrow(2, dy, h)?
+                .narrow(3, dx, w)?
+                .contiguous()?
+                .broadcast_mul(&tap)?;
             sum = Some(match sum {
                 Some(s) => (s + term)?,
                 None => term,
@@ -83,6 +89,14 @@ pub fn forward(tail: &Tail, params: &[Tensor], x: &Tensor) -> Result<Tensor> {
             } => {
                 let (_, c, h, w) = a.dims4()?;
                 let padded = pad(a, padding(*pads, *kernel, *stride, h, w))?;
+                // Only the rows and columns a window reaches: candle's convolution backward
+                // sizes the input gradient's width from the height's remainder (0.11).
+                let (_, _, hp, wp) = padded.dims4()?;
+                let used = |n: usize, k: usize| (n - k) / stride * stride + k;
+                let padded =
+                    padded
+                        .narrow(2, 0, used(hp, kernel[0]))?
+                        .narrow(3, 0, used(wp, kernel[1]))?;
                 let wt = &params[*weight];
                 let y = if *group == c && *group > 1 && *stride == 1 && wt.dims4()?.0 == c {
                     depthwise(&padded, wt, *kernel)?

@@ -9,7 +9,7 @@ use crate::model::onnx_build::{BatchNorm, Builder, Conv2d, ConvSpec, InputShape}
 use crate::rng::Rng;
 use crate::train::tail::{export, split, Tail};
 
-const SHAPE: [usize; 4] = [2, 4, 6, 5];
+const SHAPE: [usize; 4] = [2, 4, 6, 7];
 
 fn conv(rng: &mut Rng, out: usize, inp: usize, k: usize, group: usize, bias: bool) -> Conv2d {
     let mut c = Conv2d::he(rng, out, inp, k, group);
@@ -20,10 +20,10 @@ fn conv(rng: &mut Rng, out: usize, inp: usize, k: usize, group: usize, bias: boo
 }
 
 /// stem (prefix) → cut → 1×1 + ReLU6 → depthwise 3×3 → BatchNorm → ReLU → 1×1 → + cut →
-/// 3×3 stride 2 SAME_UPPER (asymmetric padding).
+/// 3×3 stride 2 SAME_UPPER (asymmetric padding) → 3×3 stride 2 padding 1.
 fn model() -> tract_onnx::pb::ModelProto {
     let mut rng = Rng::new(11);
-    let mut b = Builder::new("t", InputShape::nchw(None, 4, Some(6), Some(5)));
+    let mut b = Builder::new("t", InputShape::nchw(None, 4, Some(6), Some(7)));
     let x = b.input_name();
     let stem = b.conv(
         "stem",
@@ -62,6 +62,14 @@ fn model() -> tract_onnx::pb::ModelProto {
         &y,
         &conv(&mut rng, 6, 8, 3, 1, true),
         &ConvSpec::same(3, 2),
+    );
+    // 3×4 padded to 5×6: the windows reach every row but not the last column (candle's
+    // convolution backward got the input gradient's width wrong there).
+    let y = b.conv(
+        "down2",
+        &y,
+        &conv(&mut rng, 6, 6, 3, 1, true),
+        &ConvSpec::new(3, 2, 1),
     );
     b.output(&y, Some(6));
     b.finish()
@@ -143,10 +151,10 @@ fn prefix_then_engine_tail_equals_the_whole_model_and_its_export() {
     let m = model();
     let x = input();
     let (prefix, tail) = split(&m, &cut_name(&m)).unwrap();
-    assert_eq!(tail.nodes.len(), 8);
+    assert_eq!(tail.nodes.len(), 9);
     let (cut_dims, cut) = tract_run(&prefix, &x);
     let (out_dims, want) = tract_run(&m, &x);
-    assert_eq!(out_dims, [2, 6, 3, 3]);
+    assert_eq!(out_dims, [2, 6, 2, 2]);
     let got = engine(&tail, &tail.initial(), &cut, &cut_dims);
     assert!(
         max_rel(&got, &want) < 1e-4,
@@ -178,7 +186,7 @@ fn a_bad_cut_says_what_is_wrong() {
     let m = model();
     let e = split(&m, "nope").unwrap_err().to_string();
     assert!(
-        e.contains("no node named \"nope\"") && e.contains("down"),
+        e.contains("no node named \"nope\"") && e.contains("down2"),
         "{e}"
     );
     // A cut inside the block: the residual reads the block's input from the prefix.
@@ -224,7 +232,7 @@ fn every_tail_gradient_matches_central_finite_differences() {
     let mut rng = Rng::new(2);
     let (_, probe) = tract_run(&m, &input());
     let r: Vec<f32> = probe.iter().map(|_| rng.range_f32(-1.0, 1.0)).collect();
-    let r32 = Tensor::from_slice(&r, (2, 6, 3, 3), &Device::Cpu).unwrap();
+    let r32 = Tensor::from_slice(&r, (2, 6, 2, 2), &Device::Cpu).unwrap();
     let vars: Vec<Var> = params(&tail, &base, DType::F32)
         .into_iter()
         .map(|t| Var::from_tensor(&t).unwrap())
@@ -270,13 +278,12 @@ fn every_tail_gradient_matches_central_finite_differences() {
             .unwrap()
     };
     let scale = grad.iter().fold(0.0f64, |m, g| m.max(f64::from(g.abs())));
-    for i in 0..base.len() {
+    for (i, g) in grad.iter().enumerate() {
         let fd = (f(&base, i, 1e-4) - f(&base, i, -1e-4)) / 2e-4;
-        let err = (fd - f64::from(grad[i])).abs();
+        let err = (fd - f64::from(*g)).abs();
         assert!(
             err <= 1e-2 * scale,
-            "tail value {i}: finite difference {fd} vs engine {}",
-            grad[i]
+            "tail value {i}: finite difference {fd} vs engine {g}"
         );
     }
 }

@@ -1,0 +1,102 @@
+//! Backbone fine-tuning end to end on a tiny synthetic city with the `tiny` ONNX backbone:
+//! `vgloc train --train-from NODE` writes the fine-tuned model and its sidecar beside the
+//! head, the head names it, `index` and `eval` take the pair, and `vgloc serve` answers
+//! `/localize` with it. The engine's tail against tract: src/train/engine/tail_tests.rs.
+
+mod common;
+
+use common::child::ChildServer;
+use common::http::localize_ok;
+use common::{fails, fresh_dir, ok, s, tmp};
+use vgloc::train::finetune::read_model;
+
+#[test]
+fn a_fine_tuned_backbone_trains_indexes_evaluates_and_serves() {
+    let root = fresh_dir(tmp("train-finetune"));
+    let city = root.join("city");
+    ok(&[
+        "synth",
+        "--out",
+        s(&city),
+        "--places",
+        "12",
+        "--size",
+        "64",
+        "96",
+        "--splits",
+        "train,val,test",
+    ]);
+    let models = root.join("models");
+    ok(&["models", "build", "tiny", "--out", s(&models)]);
+    let model = models.join("tiny.onnx");
+    let graph = read_model(&model).unwrap().graph.unwrap();
+    let conv4 = graph
+        .node
+        .iter()
+        .find(|n| n.name.starts_with("conv4"))
+        .unwrap()
+        .name
+        .clone();
+    let head = root.join("ft.head.json");
+    let train = [
+        "train",
+        "--model",
+        s(&model),
+        "--dataset",
+        s(&city),
+        "--out",
+        s(&head),
+        "--aggregator",
+        "netvlad",
+        "--clusters",
+        "4",
+        "--netvlad-sample",
+        "400",
+        "--queries-per-epoch",
+        "12",
+        "--cache-refresh-rate",
+        "12",
+        "--negs-num-per-query",
+        "3",
+        "--epochs-num",
+        "2",
+        "--lr",
+        "1e-2",
+    ];
+    let out = ok(&[&train[..], &["--train-from", &conv4]].concat());
+    assert!(out.contains("netvlad(k=4): 2 epochs"), "{out}");
+    let backbone = root.join("ft.head.backbone.onnx");
+    assert!(backbone.is_file() && root.join("ft.head.backbone.json").is_file());
+    let file: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&head).unwrap()).unwrap();
+    assert_eq!(file["backbone"], "ft.head.backbone.onnx");
+    let sha = vgloc::model::zoo::sha256_file(&backbone).unwrap();
+    assert_eq!(file["model_sha256"], sha.as_str());
+    // The fine-tuned weights differ from the original ones; the graph is the same.
+    let tuned = read_model(&backbone).unwrap().graph.unwrap();
+    assert_eq!(tuned.node, graph.node);
+    assert_ne!(tuned.initializer, graph.initializer);
+    // The head goes with the fine-tuned model, not with the original.
+    let db = root.join("ft.vgdb");
+    let rest = ["--head", s(&head), "--database", s(&city), "--out", s(&db)];
+    let e = fails(&[&["index", "--model", s(&model)][..], &rest].concat());
+    assert!(e.contains("trained on the features of a model"), "{e}");
+    ok(&[&["index", "--model", s(&backbone)][..], &rest].concat());
+    assert!(ok(&["eval", "--db", s(&db), "--queries", s(&city)]).contains("R@1"));
+    let server = ChildServer::start(&db, &[], &root.join("serve.log"));
+    let query = std::fs::read_dir(city.join("images/test/queries"))
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .find(|p| p.extension().is_some_and(|x| x == "jpg"))
+        .unwrap();
+    let v = localize_ok(
+        server.addr,
+        "?k=3",
+        "image/jpeg",
+        &std::fs::read(query).unwrap(),
+    );
+    assert_eq!(v["candidates"].as_array().unwrap().len(), 3);
+    // A node the engine cannot train from is refused with its name.
+    let e = fails(&[&train[..], &["--train-from", "nope"]].concat());
+    assert!(e.contains("no node named \"nope\""), "{e}");
+}
