@@ -8,6 +8,7 @@ pub mod info;
 pub mod onnx_build;
 pub mod preprocess;
 pub mod pth;
+pub mod resize;
 pub mod runtime;
 pub mod zoo;
 

@@ -2,7 +2,6 @@
 //! `model.onnx`) that records it together with what the network outputs.
 
 use anyhow::{bail, Context, Result};
-use image::imageops::FilterType;
 use image::RgbImage;
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
@@ -93,19 +92,14 @@ impl Preprocess {
         3 * self.height * self.width
     }
 
-    /// Resizes (bilinear with antialiasing, like PIL) unless already at size, and writes
+    /// Resizes ([`super::resize::resize_rgb`]: bilinear with antialiasing, like PIL) unless already at size, and writes
     /// the normalised planar CHW tensor into `out` (length [`Self::input_len`]).
     pub fn write_tensor(&self, img: &RgbImage, out: &mut [f32]) {
         let resized;
         let img = if img.width() as usize == self.width && img.height() as usize == self.height {
             img
         } else {
-            resized = image::imageops::resize(
-                img,
-                self.width as u32,
-                self.height as u32,
-                FilterType::Triangle,
-            );
+            resized = super::resize::resize_rgb(img, self.width as u32, self.height as u32);
             &resized
         };
         let hw = self.height * self.width;

@@ -2,7 +2,10 @@
 //! decoded query before preprocessing: aspect-preserving resize, central crop, five crops.
 //! Sizes follow torchvision's conventions so that results compare with the Python anchors.
 
-use image::imageops::{self, FilterType};
+use super::decode_jpeg::DecodeTarget;
+use super::test_time::TestMethod;
+use crate::model::resize::resize_rgb;
+use image::imageops;
 use image::RgbImage;
 
 /// Size `(height, width)` of an `h × w` image resized so that its shorter side is `side`,
@@ -16,13 +19,35 @@ pub fn shorter_side_size(h: usize, w: usize, side: usize) -> (usize, usize) {
     }
 }
 
-/// Resizes `img` (bilinear with antialiasing, as preprocessing does) to `height × width`,
-/// returning a copy when it is already at that size.
-pub fn resize_to(img: &RgbImage, height: usize, width: usize) -> RgbImage {
-    if img.height() as usize == height && img.width() as usize == width {
-        return img.clone();
+/// The smallest decoded size that `method`'s resize to a `height × width` network input
+/// needs: the input itself for `hard_resize` and `central_crop` (both scale each side to
+/// at least the input's), the input's shorter side on both sides for the methods that
+/// resize the shorter side to it. A JPEG larger than this by 2, 4 or 8 is decoded at that
+/// reduced scale ([`super::decode_jpeg`]).
+pub fn decode_target(method: TestMethod, height: usize, width: usize) -> DecodeTarget {
+    let side = |n: usize| n.min(u32::MAX as usize) as u32;
+    match method {
+        TestMethod::HardResize | TestMethod::CentralCrop => DecodeTarget {
+            width: side(width),
+            height: side(height),
+        },
+        TestMethod::SingleQuery
+        | TestMethod::FiveCrops
+        | TestMethod::NearestCrop
+        | TestMethod::MajorityVoting => {
+            let s = side(height.min(width));
+            DecodeTarget {
+                width: s,
+                height: s,
+            }
+        }
     }
-    imageops::resize(img, width as u32, height as u32, FilterType::Triangle)
+}
+
+/// Resizes `img` (bilinear with antialiasing, the SIMD resizer preprocessing uses) to
+/// `height × width`, returning a copy when it is already at that size.
+pub fn resize_to(img: &RgbImage, height: usize, width: usize) -> RgbImage {
+    resize_rgb(img, width as u32, height as u32)
 }
 
 /// Resizes `img` so that its shorter side is `side`, keeping the aspect ratio.
@@ -108,6 +133,29 @@ mod tests {
         let crops = five_crops(&coords(5, 3), 3);
         let first_row: Vec<u8> = crops.iter().map(|c| c.get_pixel(0, 0).0[1]).collect();
         assert_eq!(first_row, vec![0, 0, 2, 2, 1]);
+    }
+
+    #[test]
+    fn decode_targets_keep_every_resize_a_downscale() {
+        let t = |m| {
+            let d = decode_target(m, 240, 320);
+            (d.width, d.height)
+        };
+        assert_eq!(t(TestMethod::HardResize), (320, 240));
+        assert_eq!(t(TestMethod::CentralCrop), (320, 240));
+        for m in [
+            TestMethod::SingleQuery,
+            TestMethod::FiveCrops,
+            TestMethod::NearestCrop,
+            TestMethod::MajorityVoting,
+        ] {
+            assert_eq!(t(m), (240, 240), "{m}");
+        }
+        // What those methods then resize a 1/8-scale 12 MP photo (504 × 378) to stays
+        // under its size: the shorter side to 240, the central crop's cover of 240 × 320.
+        assert!(shorter_side_size(378, 504, 240).0 <= 378);
+        let img = RgbImage::new(504, 378);
+        assert_eq!(central_crop(&img, 240, 320).dimensions(), (320, 240));
     }
 
     #[test]

@@ -1,6 +1,7 @@
 //! Image decoding with limits: the pixel count is checked from the header before any pixel
 //! is decoded, so a decompression bomb costs nothing.
 
+use super::decode_jpeg::{self, DecodeTarget};
 use image::{ImageFormat, ImageReader, Limits, RgbImage};
 use std::io::Cursor;
 use std::path::Path;
@@ -99,13 +100,48 @@ fn reader(bytes: &[u8]) -> Result<ImageReader<Cursor<&[u8]>>, DecodeError> {
 /// Codec working memory allowed on top of the decoded pixels.
 const CODEC_SLACK: u64 = 64 << 20;
 
+/// The size [`decode_image_for`] decodes `bytes` to for `target`: the declared size, or a
+/// JPEG's reduced one. Checked and read from the header as [`image_size`] does: what the
+/// pixel budgets are charged.
+pub fn decoded_size(
+    bytes: &[u8],
+    max_pixels: u64,
+    target: Option<DecodeTarget>,
+) -> Result<(u32, u32), DecodeError> {
+    let (format, width, height) = image_size(bytes, max_pixels)?;
+    Ok(match format {
+        ImageFormat::Jpeg => {
+            let d = decode_jpeg::plan(bytes, width, height, target);
+            decode_jpeg::scaled_size(width, height, d)
+        }
+        _ => (width, height),
+    })
+}
+
 /// Decodes JPEG/PNG/WebP bytes to RGB, refusing images over `max_pixels` before decoding.
 /// PNG is decoded a row at a time straight to RGB ([`super::decode_png`]): 3 bytes per
 /// pixel whatever its depth; JPEG decodes to RGB directly; WebP may pass through RGBA.
 pub fn decode_image(bytes: &[u8], max_pixels: u64) -> Result<RgbImage, DecodeError> {
+    decode_image_for(bytes, max_pixels, None)
+}
+
+/// As [`decode_image`], but a JPEG at least twice `target` on both sides is decoded at
+/// reduced scale ([`super::decode_jpeg`]): to the smallest of 1/8, 1/4, 1/2 of its size
+/// that keeps both sides at or above `target`, which is what the resize after it needs.
+pub fn decode_image_for(
+    bytes: &[u8],
+    max_pixels: u64,
+    target: Option<DecodeTarget>,
+) -> Result<RgbImage, DecodeError> {
     let (format, width, height) = image_size(bytes, max_pixels)?;
     if format == ImageFormat::Png {
         return super::decode_png::decode_png_rgb(bytes, width, height, CODEC_SLACK as usize);
+    }
+    if format == ImageFormat::Jpeg {
+        let d = decode_jpeg::plan(bytes, width, height, target);
+        if d > 1 {
+            return decode_jpeg::decode_scaled(bytes, width, height, d);
+        }
     }
     let mut r = reader(bytes)?;
     let mut limits = Limits::default();
@@ -134,7 +170,7 @@ fn check_shape(width: u32, height: u32) -> Result<(), DecodeError> {
 /// missing blocks with grey and the client get candidates for a grey picture.
 /// Arithmetic-coded JPEGs (which can do better) are left to the decoder.
 fn check_jpeg_fills(b: &[u8], width: u32, height: u32) -> Result<(), DecodeError> {
-    if !jpeg_is_huffman(b) {
+    if !decode_jpeg::jpeg_frame(b).is_some_and(|f| f.huffman) {
         return Ok(());
     }
     let blocks = (width as u64).div_ceil(8) * (height as u64).div_ceil(8);
@@ -147,27 +183,6 @@ fn check_jpeg_fills(b: &[u8], width: u32, height: u32) -> Result<(), DecodeError
         )));
     }
     Ok(())
-}
-
-/// True when the first frame header of `b` is a Huffman one (SOF0..SOF3, SOF5..SOF7).
-fn jpeg_is_huffman(b: &[u8]) -> bool {
-    let mut i = 2;
-    while let (Some(&0xFF), Some(&m)) = (b.get(i), b.get(i + 1)) {
-        if matches!(m, 0xC0..=0xC3 | 0xC5..=0xC7) {
-            return true;
-        }
-        if matches!(m, 0xC9..=0xCB | 0xCD..=0xCF) || m == 0xDA {
-            return false;
-        }
-        let Some(len) = b
-            .get(i + 2..i + 4)
-            .map(|l| u16::from_be_bytes([l[0], l[1]]))
-        else {
-            return false;
-        };
-        i += 2 + len as usize;
-    }
-    false
 }
 
 /// False for JPEG data that ends before its end-of-image marker. The JPEG decoder fills a
@@ -221,9 +236,19 @@ fn jpeg_is_complete(b: &[u8]) -> bool {
 
 /// Reads and decodes an image file; errors name the file.
 pub fn open_image(path: &Path, max_pixels: u64) -> anyhow::Result<RgbImage> {
+    open_image_for(path, max_pixels, None)
+}
+
+/// Reads and decodes an image file as [`decode_image_for`] does; errors name the file.
+pub fn open_image_for(
+    path: &Path,
+    max_pixels: u64,
+    target: Option<DecodeTarget>,
+) -> anyhow::Result<RgbImage> {
     let bytes =
         std::fs::read(path).map_err(|e| anyhow::anyhow!("reading {}: {e}", path.display()))?;
-    decode_image(&bytes, max_pixels).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))
+    decode_image_for(&bytes, max_pixels, target)
+        .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))
 }
 
 #[cfg(test)]
@@ -322,7 +347,7 @@ mod tests {
     #[test]
     fn a_jpeg_whose_header_lies_about_its_size_is_refused() {
         let mut lying = jpeg(64, 48);
-        assert!(jpeg_is_huffman(&lying));
+        assert!(decode_jpeg::jpeg_frame(&lying).unwrap().huffman);
         // Patch the SOF0 frame header (FFC0, length, precision, height, width).
         let sof = lying.windows(2).position(|w| w == [0xFF, 0xC0]).unwrap();
         lying[sof + 5..sof + 7].copy_from_slice(&6666u16.to_be_bytes());

@@ -5,7 +5,7 @@ use super::crops;
 use super::test_time::{mean_descriptor, merge_results, TestMethod, TestTimeOptions};
 use crate::index::{Database, GeoPrior, Neighbor, SearchParams};
 use crate::query::extract::ExtractOptions;
-use crate::query::{open_image, Pipeline};
+use crate::query::{open_image_for, Pipeline};
 use anyhow::Result;
 use image::RgbImage;
 use rayon::prelude::*;
@@ -255,11 +255,15 @@ pub fn describe_and_search_near(
             indicatif::ProgressBar::new(paths.len() as u64)
         };
         let mut all = Vec::with_capacity(paths.len());
+        let (h, w) = describer.base_size();
+        let target = extract
+            .reduced_jpeg
+            .then(|| crops::decode_target(tt.method, h, w));
         // Decoding in parallel, the backbone (itself multithreaded) one query at a time.
         for chunk in paths.chunks(crate::query::extract::DECODE_GROUP) {
             let imgs: Vec<RgbImage> = chunk
                 .par_iter()
-                .map(|p| open_image(p, extract.max_pixels))
+                .map(|p| open_image_for(p, extract.max_pixels, target))
                 .collect::<Result<_>>()?;
             for img in &imgs {
                 all.push(describer.describe(img)?);

@@ -4,7 +4,9 @@
 //! per second as parallel single-threaded runs than as one multi-threaded run), a progress
 //! bar on stderr.
 
-use super::decode::{open_image, DEFAULT_MAX_PIXELS};
+use super::crops::decode_target;
+use super::decode::{open_image_for, DEFAULT_MAX_PIXELS};
+use super::test_time::TestMethod;
 use crate::model::runtime::RuntimeOptions;
 use crate::model::{Backbone, BackboneOutput};
 use anyhow::Result;
@@ -31,6 +33,9 @@ pub struct ExtractOptions {
     pub max_pixels: u64,
     /// The backbone's runtime and threads.
     pub runtime: RuntimeOptions,
+    /// Decode a JPEG at least twice the network input at 1/2, 1/4 or 1/8 scale
+    /// ([`super::decode_jpeg`]; the default). `false`: every pixel, then the resize.
+    pub reduced_jpeg: bool,
 }
 
 impl Default for ExtractOptions {
@@ -40,6 +45,7 @@ impl Default for ExtractOptions {
             progress: String::new(),
             max_pixels: DEFAULT_MAX_PIXELS,
             runtime: RuntimeOptions::default(),
+            reduced_jpeg: true,
         }
     }
 }
@@ -77,6 +83,9 @@ pub fn for_each_output(
     mut f: impl FnMut(usize, BackboneOutput) -> Result<()>,
 ) -> Result<()> {
     let p = backbone.preprocess().clone();
+    let target = opts
+        .reduced_jpeg
+        .then(|| decode_target(TestMethod::HardResize, p.height, p.width));
     let bar = progress_bar(paths.len(), &opts.progress);
     let batch = opts.batch_size.max(1);
     // Batches run at once: the cores divided by the threads of one run.
@@ -90,7 +99,7 @@ pub fn for_each_output(
             .par_chunks_mut(p.input_len())
             .zip(chunk.par_iter())
             .try_for_each(|(slot, path)| -> Result<()> {
-                let img = open_image(path, opts.max_pixels)?;
+                let img = open_image_for(path, opts.max_pixels, target)?;
                 p.write_tensor(&img, slot);
                 Ok(())
             })?;

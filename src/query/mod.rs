@@ -5,12 +5,17 @@
 pub mod build;
 pub mod crops;
 pub mod decode;
+pub mod decode_jpeg;
 pub mod decode_png;
 pub mod describe;
 pub mod extract;
 pub mod test_time;
 
-pub use decode::{decode_image, image_size, open_image, DecodeError, DEFAULT_MAX_PIXELS};
+pub use decode::{
+    decode_image, decode_image_for, decoded_size, image_size, open_image, open_image_for,
+    DecodeError, DEFAULT_MAX_PIXELS,
+};
+pub use decode_jpeg::DecodeTarget;
 
 use crate::aggregate::{l2_normalize, pca::Pca, Aggregator};
 use crate::index::PipelineBlob;

@@ -7,6 +7,7 @@
 use super::handlers::{body_kind, BodyKind};
 use super::position::geotag_and_name;
 use super::upload::read_add_form;
+use crate::query::test_time::TestMethod;
 use crate::server::http::errors::ApiError;
 use crate::server::state::AppState;
 use axum::extract::{Request, State};
@@ -99,7 +100,8 @@ pub async fn add_image(State(st): State<AppState>, req: Request) -> Result<Respo
                 "the multipart form has no part named \"image\"",
             )
         })?;
-        let px = super::budget::charge(&[&image], limits)?;
+        let target = Some(svc.decode_target(TestMethod::HardResize));
+        let px = super::budget::charge(&[&image], limits, target)?;
         let slot = st.backpressure.extraction_slot(&st.metrics).await?;
         let held = st.pixels.hold(px.largest, &st.metrics).await?;
         let max_pixels = limits.max_image_pixels;

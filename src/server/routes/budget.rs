@@ -1,8 +1,9 @@
 //! The decoded-pixel budget of one request (`limits.max_request_pixels`): the sum over its
-//! images, read from their headers before any is decoded. Across requests the pixels are
+//! images at the size they will be decoded to (a large JPEG at reduced scale), read from
+//! their headers before any is decoded. Across requests the pixels are
 //! held against [`crate::server::http::pixel_budget::PixelBudget`].
 
-use crate::query::image_size;
+use crate::query::{decoded_size, DecodeTarget};
 use crate::server::config::Limits;
 use crate::server::http::errors::ApiError;
 use axum::http::StatusCode;
@@ -17,16 +18,22 @@ pub struct RequestPixels {
 }
 
 /// Reads the size of every image from its header (each checked as decoding checks it,
-/// up to `limits.max_image_pixels`; an error names the 1-based image when there are
-/// several) and refuses a request over `limits.max_request_pixels` with 413
-/// `too_many_pixels`. Decodes nothing.
-pub fn charge<B: AsRef<[u8]>>(images: &[B], limits: &Limits) -> Result<RequestPixels, ApiError> {
+/// up to `limits.max_image_pixels` declared; an error names the 1-based image when there
+/// are several), counts the pixels each decodes to for `target`
+/// ([`crate::query::decoded_size`]: a JPEG at least twice `target` at 1/2, 1/4 or 1/8),
+/// and refuses a request over `limits.max_request_pixels` with 413 `too_many_pixels`.
+/// Decodes nothing.
+pub fn charge<B: AsRef<[u8]>>(
+    images: &[B],
+    limits: &Limits,
+    target: Option<DecodeTarget>,
+) -> Result<RequestPixels, ApiError> {
     let mut px = RequestPixels {
         total: 0,
         largest: 0,
     };
     for (i, b) in images.iter().enumerate() {
-        let (_, w, h) = image_size(b.as_ref(), limits.max_image_pixels).map_err(|e| {
+        let (w, h) = decoded_size(b.as_ref(), limits.max_image_pixels, target).map_err(|e| {
             let mut err = ApiError::from(e);
             if images.len() > 1 {
                 err.message = format!("frame {} of {}: {}", i + 1, images.len(), err.message);
@@ -72,7 +79,7 @@ mod tests {
             max_request_pixels: 250,
             ..Limits::default()
         };
-        let px = charge(&[png(10, 10), png(5, 10)], &limits).unwrap();
+        let px = charge(&[png(10, 10), png(5, 10)], &limits, None).unwrap();
         assert_eq!(
             px,
             RequestPixels {
@@ -80,7 +87,7 @@ mod tests {
                 largest: 100
             }
         );
-        let e = charge(&[png(10, 10), png(10, 10), png(10, 6)], &limits).unwrap_err();
+        let e = charge(&[png(10, 10), png(10, 10), png(10, 6)], &limits, None).unwrap_err();
         assert_eq!(
             (e.status, e.code),
             (StatusCode::PAYLOAD_TOO_LARGE, "too_many_pixels")
@@ -90,7 +97,7 @@ mod tests {
             "{}",
             e.message
         );
-        let e = charge(&[png(10, 10), png(11, 10)], &limits).unwrap_err();
+        let e = charge(&[png(10, 10), png(11, 10)], &limits, None).unwrap_err();
         assert_eq!(e.code, "image_too_large");
         assert!(e.message.starts_with("frame 2 of 2"), "{}", e.message);
     }

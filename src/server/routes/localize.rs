@@ -100,7 +100,8 @@ pub async fn localize(State(st): State<AppState>, req: Request) -> Result<Respon
     let admitted = st.backpressure.admit(&st.metrics)?;
     let work = async {
         let bytes = read_image(req, kind, limits.max_body_bytes).await?;
-        let px = super::budget::charge(&[&bytes], limits)?;
+        let target = Some(svc.decode_target(tt.method));
+        let px = super::budget::charge(&[&bytes], limits, target)?;
         let slot = st.backpressure.extraction_slot(&st.metrics).await?;
         let held = st.pixels.hold(px.largest, &st.metrics).await?;
         let max_pixels = limits.max_image_pixels;

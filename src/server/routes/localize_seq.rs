@@ -4,6 +4,7 @@
 use super::handlers::{bad_multipart, body_kind, multipart_of, BodyKind};
 use super::localize::{Estimate, Timings};
 use super::params::{parse_localize, shown, Route};
+use crate::query::test_time::TestMethod;
 use crate::server::http::errors::ApiError;
 use crate::server::state::seq::SeqCandidate;
 use crate::server::state::AppState;
@@ -121,9 +122,10 @@ pub async fn localize_seq(State(st): State<AppState>, req: Request) -> Result<Re
     let work = async {
         let frames = read_frames(req, limits.max_body_bytes, limits.max_seq_frames).await?;
         svc.check_frame_count(frames.len())?;
-        let px = super::budget::charge(&frames, limits)?;
+        let target = Some(svc.decode_target(TestMethod::HardResize));
+        let px = super::budget::charge(&frames, limits, target)?;
         let slot = st.backpressure.extraction_slot(&st.metrics).await?;
-        // One full-size frame is decoded at a time: the largest one is what is held.
+        // One frame is decoded at a time: the largest one is what is held.
         let held = st.pixels.hold(px.largest, &st.metrics).await?;
         let max_pixels = limits.max_image_pixels;
         let svc2 = svc.clone();

@@ -4,7 +4,8 @@
 use super::service::{ms, Service, StageTimes};
 use crate::index::{GeoPrior, SearchParams};
 use crate::query::crops::resize_to;
-use crate::query::decode_image;
+use crate::query::decode_image_for;
+use crate::query::test_time::TestMethod;
 use crate::sequence::{describe_sequence, SeqAggregator, SeqMeta};
 use crate::server::http::errors::ApiError;
 use axum::http::StatusCode;
@@ -99,7 +100,8 @@ impl Service {
         let t = Instant::now();
         let mut images = Vec::with_capacity(frames.len());
         for (i, b) in frames.iter().enumerate() {
-            let full = decode_image(b, max_pixels).map_err(|e| {
+            let target = Some(self.decode_target(TestMethod::HardResize));
+            let full = decode_image_for(b, max_pixels, target).map_err(|e| {
                 let mut err = ApiError::from(e);
                 err.message = format!("frame {} of {}: {}", i + 1, frames.len(), err.message);
                 err

@@ -6,10 +6,10 @@
 use super::versions::Database;
 use crate::index::{open_store, Metric};
 use crate::model::runtime::{RuntimeOptions, Threads};
-use crate::query::crops::shorter_side_size;
+use crate::query::crops::{decode_target, shorter_side_size};
 use crate::query::describe::{PipelineCache, QueryDescriber};
 use crate::query::test_time::TestMethod;
-use crate::query::{decode_image, Pipeline};
+use crate::query::{decode_image_for, DecodeTarget, Pipeline};
 use crate::sequence::descriptors::check_pipeline;
 use crate::sequence::{describe_sequence, load_sidecar, SeqAggregator, SeqMeta};
 use crate::server::http::errors::ApiError;
@@ -224,14 +224,23 @@ impl Service {
         Ok(())
     }
 
-    /// Decodes `bytes` (at most `max_pixels`) and describes the image. CPU-heavy.
+    /// The smallest decoded size `method` needs on this database's input: a larger JPEG
+    /// is decoded at reduced scale, and the pixel budgets are charged that size.
+    pub fn decode_target(&self, method: TestMethod) -> DecodeTarget {
+        let p = self.pipeline.backbone().preprocess();
+        decode_target(method, p.height, p.width)
+    }
+
+    /// Decodes `bytes` (at most `max_pixels`; a large JPEG at reduced scale) and describes
+    /// the image. CPU-heavy.
     pub fn describe(
         &self,
         bytes: &[u8],
         max_pixels: u64,
     ) -> Result<(Vec<f32>, StageTimes), ApiError> {
         let t = Instant::now();
-        let img = decode_image(bytes, max_pixels)?;
+        let target = self.decode_target(TestMethod::HardResize);
+        let img = decode_image_for(bytes, max_pixels, Some(target))?;
         let decode = ms(t);
         let t = Instant::now();
         let d = match &self.seq {
@@ -265,7 +274,7 @@ impl Service {
         }
         self.check_test_method(method)?;
         let t = Instant::now();
-        let img = decode_image(bytes, max_pixels)?;
+        let img = decode_image_for(bytes, max_pixels, Some(self.decode_target(method)))?;
         let decode = ms(t);
         self.check_resized_size(&img, method)?;
         let t = Instant::now();

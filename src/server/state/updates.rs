@@ -5,7 +5,8 @@
 use super::service::Service;
 use crate::dataset::utm::Utm;
 use crate::dataset::{standard_zone, GeoTag, ImageRecord, UtmZone};
-use crate::query::decode_image;
+use crate::query::decode_image_for;
+use crate::query::test_time::TestMethod;
 use crate::server::http::errors::ApiError;
 use axum::http::StatusCode;
 use serde::Serialize;
@@ -116,7 +117,8 @@ impl Service {
         max_pixels: u64,
     ) -> Result<Added, ApiError> {
         self.check_addable()?;
-        let img = decode_image(bytes, max_pixels)?;
+        let target = Some(self.decode_target(TestMethod::HardResize));
+        let img = decode_image_for(bytes, max_pixels, target)?;
         let ext = match image::guess_format(bytes) {
             Ok(image::ImageFormat::Png) => "png",
             Ok(image::ImageFormat::WebP) => "webp",

@@ -168,7 +168,7 @@ pub async fn image(
         None => (media, bytes),
         Some(s) => {
             // A thumbnail decodes the file: charged to the pixel budgets like a query.
-            let px = super::super::budget::charge(&[&bytes], limits)?;
+            let px = super::super::budget::charge(&[&bytes], limits, None)?;
             let held = st.pixels.hold(px.largest, &st.metrics).await?;
             let jpeg = st
                 .run_blocking(held, move || thumbnail(&bytes, s, max_pixels))
