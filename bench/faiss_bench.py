@@ -38,19 +38,24 @@ def set_knobs(index, spec, knob):
         index.hnsw.efSearch = knob["ef_search"]
 
 
-def time_search(index, xq, k, batch, min_time):
-    """One batch of warm-up, then whole passes until min_time; ids of the first pass."""
+def time_search(index, xq, k, batch, min_time, best_of=1):
+    """One batch of warm-up, then `best_of` timings, each of whole passes until min_time;
+    the ids of the first pass and the best timing's seconds per pass."""
     index.search(xq[:batch], k)
-    ids, passes, t0 = [], 0, time.perf_counter()
-    while True:
-        for i in range(0, len(xq), batch):
-            _, I = index.search(xq[i : i + batch], k)
-            if passes == 0:
-                ids.append(I)
-        passes += 1
-        el = time.perf_counter() - t0
-        if el >= min_time or passes >= 50:
-            return np.vstack(ids).astype(np.int64), el / passes
+    ids, best = [], float("inf")
+    for r in range(best_of):
+        passes, t0 = 0, time.perf_counter()
+        while True:
+            for i in range(0, len(xq), batch):
+                _, I = index.search(xq[i : i + batch], k)
+                if r == 0 and passes == 0:
+                    ids.append(I)
+            passes += 1
+            el = time.perf_counter() - t0
+            if el >= min_time or passes >= 50:
+                break
+        best = min(best, el / passes)
+    return np.vstack(ids).astype(np.int64), best
 
 
 def main():
@@ -61,6 +66,7 @@ def main():
     ap.add_argument("--k", type=int, default=10)
     ap.add_argument("--batch", type=int, default=100)
     ap.add_argument("--min-time", type=float, default=1.0)
+    ap.add_argument("--best-of", type=int, default=1)
     ap.add_argument("--max-queries", type=int, default=None)
     args = ap.parse_args()
     faiss.omp_set_num_threads(args.threads)
@@ -87,7 +93,7 @@ def main():
                "metric": "l2" if m == faiss.METRIC_L2 else "ip"}
         for r, knob in enumerate(job["knobs"]):
             set_knobs(index, spec, knob)
-            ids, secs = time_search(index, xq, args.k, args.batch, args.min_time)
+            ids, secs = time_search(index, xq, args.k, args.batch, args.min_time, args.best_of)
             name = f"ids_{j}_{r}.npy"
             np.save(os.path.join(args.out, name), ids)
             res["runs"].append({"nprobe": knob["nprobe"], "ef_search": knob["ef_search"], "seconds": secs, "ids": name})

@@ -62,6 +62,10 @@ pub struct BenchIndexArgs {
     /// Repeat the query set until at least this many seconds were timed.
     #[arg(long, default_value_t = 1.0)]
     pub min_time: f64,
+    /// Time each engine this many times (each at least `--min-time`) after its warm-up
+    /// batch and keep the best, for vgloc and FAISS alike (issue 23's protocol: 3).
+    #[arg(long, default_value_t = 3)]
+    pub best_of: usize,
     /// Use only the first N queries.
     #[arg(long)]
     pub max_queries: Option<usize>,
@@ -230,7 +234,8 @@ pub fn run_index(a: BenchIndexArgs) -> Result<Report> {
         let index = Index::build(dim, metric, db.data.clone(), &opts)?;
         let build_s = t.elapsed().as_secs_f64();
         for p in &job.knobs {
-            let (ids, secs) = time_search(&q.data, dim, a.batch, a.min_time, |b| {
+            let timing = (a.min_time, a.best_of);
+            let (ids, secs) = time_search(&q.data, dim, a.batch, timing, |b| {
                 Ok(index
                     .search(b, a.k, p)?
                     .into_iter()
@@ -267,29 +272,35 @@ pub fn run_index(a: BenchIndexArgs) -> Result<Report> {
     Ok(report)
 }
 
-/// Runs `search` over the queries in batches: one batch of warm-up, then whole passes until
-/// `min_time` is reached. Returns the first pass's ids and seconds per pass.
+/// Runs `search` over the queries in batches: one batch of warm-up, then `best_of`
+/// timings (`timing = (min_time, best_of)`), each of whole passes until `min_time` is
+/// reached. Returns the first pass's ids and the best timing's seconds per pass.
 pub fn time_search(
     q: &[f32],
     dim: usize,
     batch: usize,
-    min_time: f64,
+    (min_time, best_of): (f64, usize),
     mut search: impl FnMut(&[f32]) -> Result<Vec<Vec<i64>>>,
 ) -> Result<(Vec<Vec<i64>>, f64)> {
     search(&q[..q.len().min(batch * dim)])?;
-    let (mut ids, mut passes, t) = (Vec::new(), 0u32, Instant::now());
-    loop {
-        for b in q.chunks(batch * dim) {
-            let r = search(b)?;
-            if passes == 0 {
-                ids.extend(r);
+    let (mut ids, mut best) = (Vec::new(), f64::INFINITY);
+    for round in 0..best_of.max(1) {
+        let (mut passes, t) = (0u32, Instant::now());
+        loop {
+            for b in q.chunks(batch * dim) {
+                let r = search(b)?;
+                if round == 0 && passes == 0 {
+                    ids.extend(r);
+                }
+            }
+            passes += 1;
+            if t.elapsed().as_secs_f64() >= min_time || passes >= 50 {
+                break;
             }
         }
-        passes += 1;
-        if t.elapsed().as_secs_f64() >= min_time || passes >= 50 {
-            return Ok((ids, t.elapsed().as_secs_f64() / passes as f64));
-        }
+        best = best.min(t.elapsed().as_secs_f64() / passes as f64);
     }
+    Ok((ids, best))
 }
 
 /// Geographic positives of each query, when `X.csv` files sit next to both `.npy` files.
@@ -353,6 +364,7 @@ fn faiss(
         ("--k", a.k.to_string()),
         ("--batch", a.batch.to_string()),
         ("--min-time", a.min_time.to_string()),
+        ("--best-of", a.best_of.to_string()),
         ("--metric", a.metric.clone()),
         (
             "--max-queries",

@@ -100,22 +100,30 @@ fn reader(bytes: &[u8]) -> Result<ImageReader<Cursor<&[u8]>>, DecodeError> {
 /// Codec working memory allowed on top of the decoded pixels.
 const CODEC_SLACK: u64 = 64 << 20;
 
-/// The size [`decode_image_for`] decodes `bytes` to for `target`: the declared size, or a
-/// JPEG's reduced one. Checked and read from the header as [`image_size`] does: what the
-/// pixel budgets are charged.
+/// The size [`decode_image_for`] decodes `bytes` to for `target`, and the pixels that
+/// decoding holds at once (what the pixel budgets charge): the declared size, or a JPEG's
+/// reduced one. A progressive JPEG holds its full-size coefficients until the last scan,
+/// so it is charged its declared size whatever the scale. Checked and read from the
+/// header as [`image_size`] does.
 pub fn decoded_size(
     bytes: &[u8],
     max_pixels: u64,
     target: Option<DecodeTarget>,
-) -> Result<(u32, u32), DecodeError> {
+) -> Result<((u32, u32), u64), DecodeError> {
     let (format, width, height) = image_size(bytes, max_pixels)?;
-    Ok(match format {
-        ImageFormat::Jpeg => {
-            let d = decode_jpeg::plan(bytes, width, height, target);
-            decode_jpeg::scaled_size(width, height, d)
-        }
-        _ => (width, height),
-    })
+    let declared = width as u64 * height as u64;
+    if format != ImageFormat::Jpeg {
+        return Ok(((width, height), declared));
+    }
+    let d = decode_jpeg::plan(bytes, width, height, target);
+    let (w, h) = decode_jpeg::scaled_size(width, height, d);
+    let progressive = decode_jpeg::jpeg_frame(bytes).is_some_and(|f| f.progressive);
+    let held = if progressive {
+        declared
+    } else {
+        w as u64 * h as u64
+    };
+    Ok(((w, h), held))
 }
 
 /// Decodes JPEG/PNG/WebP bytes to RGB, refusing images over `max_pixels` before decoding.

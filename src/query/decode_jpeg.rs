@@ -36,12 +36,18 @@ pub fn scaled_size(width: u32, height: u32, d: u32) -> (u32, u32) {
     (width.div_ceil(d), height.div_ceil(d))
 }
 
-/// What the first frame header of a JPEG says: Huffman coding, 8-bit samples, and its
-/// number of components. `None` for anything else (arithmetic coding, no frame header).
+/// What the first frame header of a JPEG says: its coding process, bits per sample and
+/// number of components.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub(crate) struct Frame {
     /// Huffman-coded (SOF0..SOF3, SOF5..SOF7) rather than arithmetic-coded.
     pub huffman: bool,
+    /// Baseline, extended or progressive Huffman (SOF0, SOF1, SOF2): what libjpeg scales;
+    /// not lossless, hierarchical nor arithmetic-coded.
+    pub scalable: bool,
+    /// Progressive (SOF2, SOF6, SOF10, SOF14): decoders keep every coefficient of the full
+    /// image until the last scan, whatever the output scale.
+    pub progressive: bool,
     /// Bits per sample (8 for nearly every JPEG; 12 exists).
     pub precision: u8,
     /// 1 (grey), 3 (YCbCr or RGB) or 4 (CMYK, YCCK).
@@ -57,6 +63,8 @@ pub(crate) fn jpeg_frame(b: &[u8]) -> Option<Frame> {
             let (&precision, &components) = (b.get(i + 4)?, b.get(i + 9)?);
             return Some(Frame {
                 huffman,
+                scalable: matches!(m, 0xC0..=0xC2),
+                progressive: matches!(m, 0xC2 | 0xC6 | 0xCA | 0xCE),
                 precision,
                 components,
             });
@@ -74,11 +82,12 @@ pub(crate) fn jpeg_frame(b: &[u8]) -> Option<Frame> {
 
 /// The denominator to decode `bytes` (a JPEG of `width × height`, already checked by
 /// `image_size`) at for `target`: 1 (a full decode by the `image` crate) unless the file
-/// is an 8-bit Huffman-coded grey or colour JPEG that is at least twice the target.
+/// is an 8-bit baseline, extended or progressive grey or colour JPEG at least twice the
+/// target (CMYK, 12-bit, lossless and arithmetic-coded files take the full decoder).
 pub(crate) fn plan(bytes: &[u8], width: u32, height: u32, target: Option<DecodeTarget>) -> u32 {
     let Some(target) = target else { return 1 };
     match jpeg_frame(bytes) {
-        Some(f) if f.huffman && f.precision == 8 && matches!(f.components, 1 | 3) => {
+        Some(f) if f.scalable && f.precision == 8 && matches!(f.components, 1 | 3) => {
             jpeg_scale(width, height, target)
         }
         _ => 1,
@@ -153,12 +162,13 @@ mod tests {
         assert_eq!(jpeg_scale(3024, 4032, t(1600, 480)), 1);
         // Exactly twice the target: 1/2 gives the target itself.
         assert_eq!(jpeg_scale(640, 480, t(320, 240)), 2);
-        // libjpeg rounds up: 2561 / 8 → 321 ≥ 320, while 2553 / 8 → 320 still fits and
-        // 2552 / 8 = 319 does not.
-        assert_eq!(jpeg_scale(2561, 2000, t(320, 240)), 8);
+        // libjpeg rounds up: 2553 / 8 → ⌈319.1⌉ = 320 fits at 1/8, 2552 / 8 = 319 does not;
+        // likewise 639 / 2 → 320 fits at 1/2, 638 / 2 = 319 does not.
+        assert_eq!(jpeg_scale(2553, 2000, t(320, 240)), 8);
         assert_eq!(jpeg_scale(2552, 2000, t(320, 240)), 4);
+        assert_eq!(jpeg_scale(639, 480, t(320, 240)), 2);
         // Under twice the target, or smaller than it: no reduction.
-        assert_eq!(jpeg_scale(639, 480, t(320, 240)), 1);
+        assert_eq!(jpeg_scale(638, 480, t(320, 240)), 1);
         assert_eq!(jpeg_scale(100, 80, t(320, 240)), 1);
     }
 
@@ -175,7 +185,8 @@ mod tests {
     fn frames_are_read_and_only_plain_jpegs_are_scaled() {
         let b = jpeg(64, 48);
         let f = jpeg_frame(&b).unwrap();
-        assert_eq!((f.huffman, f.precision, f.components), (true, 8, 3));
+        assert_eq!((f.huffman, f.scalable, f.progressive), (true, true, false));
+        assert_eq!((f.precision, f.components), (8, 3));
         assert_eq!(plan(&b, 64, 48, Some(t(8, 6))), 8);
         assert_eq!(plan(&b, 64, 48, None), 1);
         // An arithmetic-coded frame (SOF9) goes to the full decoder.
@@ -184,6 +195,13 @@ mod tests {
         arith[sof + 1] = 0xC9;
         assert!(!jpeg_frame(&arith).unwrap().huffman);
         assert_eq!(plan(&arith, 64, 48, Some(t(8, 6))), 1);
+        // Progressive is scaled (and flagged); lossless (SOF3) is not.
+        let mut prog = b.clone();
+        prog[sof + 1] = 0xC2;
+        let f = jpeg_frame(&prog).unwrap();
+        assert!(f.scalable && f.progressive);
+        prog[sof + 1] = 0xC3;
+        assert_eq!(plan(&prog, 64, 48, Some(t(8, 6))), 1);
         assert_eq!(jpeg_frame(b"\xFF\xD8\xFF"), None);
     }
 

@@ -19,8 +19,9 @@ pub struct RequestPixels {
 
 /// Reads the size of every image from its header (each checked as decoding checks it,
 /// up to `limits.max_image_pixels` declared; an error names the 1-based image when there
-/// are several), counts the pixels each decodes to for `target`
-/// ([`crate::query::decoded_size`]: a JPEG at least twice `target` at 1/2, 1/4 or 1/8),
+/// are several), counts the pixels each holds decoded for `target`
+/// ([`crate::query::decoded_size`]: a baseline JPEG at least twice `target` at 1/2, 1/4
+/// or 1/8),
 /// and refuses a request over `limits.max_request_pixels` with 413 `too_many_pixels`.
 /// Decodes nothing.
 pub fn charge<B: AsRef<[u8]>>(
@@ -33,14 +34,13 @@ pub fn charge<B: AsRef<[u8]>>(
         largest: 0,
     };
     for (i, b) in images.iter().enumerate() {
-        let (w, h) = decoded_size(b.as_ref(), limits.max_image_pixels, target).map_err(|e| {
+        let (_, n) = decoded_size(b.as_ref(), limits.max_image_pixels, target).map_err(|e| {
             let mut err = ApiError::from(e);
             if images.len() > 1 {
                 err.message = format!("frame {} of {}: {}", i + 1, images.len(), err.message);
             }
             err
         })?;
-        let n = w as u64 * h as u64;
         px.total += n;
         px.largest = px.largest.max(n);
     }
@@ -100,5 +100,41 @@ mod tests {
         let e = charge(&[png(10, 10), png(11, 10)], &limits, None).unwrap_err();
         assert_eq!(e.code, "image_too_large");
         assert!(e.message.starts_with("frame 2 of 2"), "{}", e.message);
+    }
+
+    fn jpeg(w: u32, h: u32, progressive: bool) -> Vec<u8> {
+        let img = image::RgbImage::from_fn(w, h, |x, y| image::Rgb([x as u8, y as u8, 7]));
+        let mut out = Vec::new();
+        image::codecs::jpeg::JpegEncoder::new_with_quality(&mut out, 80)
+            .encode_image(&img)
+            .unwrap();
+        if progressive {
+            // The frame header's marker is all that tells the budget (SOF0 → SOF2).
+            let sof = out.windows(2).position(|w| w == [0xFF, 0xC0]).unwrap();
+            out[sof + 1] = 0xC2;
+        }
+        out
+    }
+
+    #[test]
+    fn a_large_jpeg_is_charged_the_reduced_size_it_decodes_to() {
+        // Issue 23: a 2000 × 1600 JPEG for a 240 × 320 input decodes at 1/4 (500 × 400);
+        // it was charged its 3.2 MP and refused by a 1 MP request budget.
+        let limits = Limits {
+            max_request_pixels: 1_000_000,
+            ..Limits::default()
+        };
+        let target = Some(DecodeTarget {
+            width: 320,
+            height: 240,
+        });
+        let px = charge(&[jpeg(2000, 1600, false)], &limits, target).unwrap();
+        assert_eq!(px.total, 500 * 400);
+        // Without a target (thumbnails) it decodes in full: charged in full.
+        let e = charge(&[jpeg(2000, 1600, false)], &limits, None).unwrap_err();
+        assert_eq!(e.code, "too_many_pixels");
+        // A progressive one holds its full-size coefficients: charged in full.
+        let e = charge(&[jpeg(2000, 1600, true)], &limits, target).unwrap_err();
+        assert_eq!(e.code, "too_many_pixels");
     }
 }
