@@ -235,7 +235,12 @@ fn jpeg_is_complete(b: &[u8]) -> bool {
                     None => return false,
                     Some([0xFF, n]) if *n == 0x00 || (0xD0..=0xD7).contains(n) => i += 2,
                     Some([0xFF, _]) => break,
-                    Some(_) => i += 1,
+                    // Straight to the next 0xFF: this loop walks the whole scan (2.7 MB
+                    // for a phone photo), twice per request (budget, then decode).
+                    Some(_) => match memchr::memchr(0xFF, &b[i + 1..]) {
+                        Some(p) => i += 1 + p,
+                        None => return false,
+                    },
                 }
             }
         }
