@@ -343,7 +343,7 @@ mod tests {
             }
         }
         // The fixed-M scan and the generic one agree.
-        for mm in [4, 8] {
+        for mm in [4, 8, 16] {
             let pq = ProductQuantizer::train(&data, dim, mm, 2).unwrap();
             let codes = pq.encode(&data);
             let mut tab = vec![0f32; mm * KSUB];
