@@ -16,6 +16,7 @@ pub mod engine;
 pub mod file;
 pub mod finetune;
 pub mod import;
+mod initial;
 pub mod mining;
 pub mod optim;
 pub mod params;
@@ -27,17 +28,15 @@ use anyhow::{bail, ensure, Context, Result};
 use std::io::Write as _;
 use std::path::{Path, PathBuf};
 
-use crate::aggregate::{Aggregator, AggregatorKind, AggregatorSpec, Linear};
+use crate::aggregate::{Aggregator, AggregatorKind, AggregatorSpec};
 use crate::dataset::{load_images, LoadOptions, Role};
 use crate::model::ModelCard;
 use crate::query::load_backbone;
 use cache::MapCache;
 use file::{HeadFile, HEAD_FORMAT};
+pub use initial::initial_head;
 use mining::MiningSet;
 use run::{LoopOptions, SplitMaps, TrainState};
-
-/// Local features sampled per image for the NetVLAD k-means initialisation (as DVGB).
-const FEATURES_PER_IMAGE: usize = 100;
 
 /// The learning rate a head trains with unless `--lr` says otherwise. Chosen on the synthetic
 /// city's val split (BENCHMARKS.md, "Training"): NetVLAD's val R@1 after 150 Adam steps was
@@ -167,48 +166,6 @@ fn load_split(
         load_images(root, Role::Database, &opts)?,
         load_images(root, Role::Queries, &opts)?,
     ))
-}
-
-/// The head training starts from: NetVLAD (and CRN's) fitted on ~`sample_size` locals of
-/// the training database maps (100 from each sampled image), RRM sized on them, GeM with the
-/// spec's p (+FC).
-pub fn initial_head(
-    spec: &AggregatorSpec,
-    fc_dim: Option<usize>,
-    fc_init: FcInit,
-    database: &MapCache,
-) -> Result<Aggregator> {
-    ensure!(!database.is_empty(), "no training database maps");
-    Ok(match spec.kind {
-        AggregatorKind::Netvlad | AggregatorKind::Crn | AggregatorKind::Rrm => {
-            ensure!(
-                fc_dim.is_none(),
-                "--fc-dim is for GeM; {}'s descriptor has its own size",
-                spec.kind
-            );
-            let images = spec.sample_size.div_ceil(FEATURES_PER_IMAGE).max(1);
-            let mut pick = crate::rng::Rng::new(spec.seed).sample_indices(database.len(), images);
-            pick.sort_unstable();
-            let maps: Vec<_> = pick.iter().map(|&i| database.get(i)).collect();
-            spec.build(&maps)
-                .context("fitting the initial head on the training database")?
-        }
-        AggregatorKind::Gem => {
-            let fc = fc_dim
-                .map(|d| match fc_init {
-                    FcInit::Identity => Linear::identity(database.channels(), d),
-                    FcInit::Random => Linear::init(database.channels(), d, spec.seed),
-                })
-                .transpose()?;
-            let Aggregator::Gem { p, l2, .. } = spec.build(&[])? else {
-                unreachable!("a GeM spec builds GeM")
-            };
-            Aggregator::Gem { p, l2, fc }
-        }
-        other => {
-            bail!("--aggregator {other} has no parameters to train: use netvlad, crn, rrm or gem")
-        }
-    })
 }
 
 /// Runs a training job: caches, initial head (or the resume state), loop, head file.
