@@ -5,7 +5,7 @@
 
 mod common;
 
-use common::{fails, ok, s, synth, tmp, vg};
+use common::{fails, ok, s, synth, tmp, vg, TRAIN_SMALL};
 use std::path::Path;
 use vgloc::aggregate::{Aggregator, AggregatorKind, AggregatorSpec, L2Mode};
 use vgloc::dataset::{GeoTag, ImageRecord};
@@ -370,23 +370,6 @@ fn imported_heads_give_the_checkpoint_formula() {
 }
 
 // ---------------------------------------------------------------- the CLI
-
-const TRAIN_SMALL: [&str; 14] = [
-    "--clusters",
-    "4",
-    "--netvlad-sample",
-    "400",
-    "--queries-per-epoch",
-    "12",
-    "--cache-refresh-rate",
-    "12",
-    "--negs-num-per-query",
-    "3",
-    "--epochs-num",
-    "2",
-    "--lr",
-    "1e-2",
-];
 
 #[test]
 fn train_resume_index_with_the_head_and_errors() {

@@ -7,7 +7,7 @@ mod common;
 
 use common::child::ChildServer;
 use common::http::localize_ok;
-use common::{fails, fresh_dir, ok, s, tmp};
+use common::{fails, fresh_dir, ok, s, tmp, TRAIN_SMALL};
 use vgloc::train::finetune::read_model;
 
 #[test]
@@ -48,21 +48,8 @@ fn a_fine_tuned_backbone_trains_indexes_evaluates_and_serves() {
         s(&head),
         "--aggregator",
         "netvlad",
-        "--clusters",
-        "4",
-        "--netvlad-sample",
-        "400",
-        "--queries-per-epoch",
-        "12",
-        "--cache-refresh-rate",
-        "12",
-        "--negs-num-per-query",
-        "3",
-        "--epochs-num",
-        "2",
-        "--lr",
-        "1e-2",
     ];
+    let train = [&train[..], &TRAIN_SMALL[..]].concat();
     let out = ok(&[&train[..], &["--train-from", &conv4]].concat());
     assert!(out.contains("netvlad(k=4): 2 epochs"), "{out}");
     let backbone = root.join("ft.head.backbone.onnx");

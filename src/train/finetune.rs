@@ -101,9 +101,8 @@ pub fn cut_node(
     )
 }
 
-/// Splits the model at `path` at `node`.
-pub fn prepare(path: &Path, node: &str) -> Result<Split> {
-    let model = read_model(path)?;
+/// Splits `model` at `node`.
+pub fn prepare(model: ModelProto, node: &str) -> Result<Split> {
     let (prefix, tail) = split(&model, node)?;
     tracing::info!(
         "fine-tuning the backbone from node {node}: {} tail nodes, {} trainable values",

@@ -55,18 +55,7 @@ pub fn head_from_state_dict(sd: &StateDict) -> Result<Option<Aggregator>> {
                     "{prefix}{key} is GeM inside an FC head, but {prefix}1.weight/bias are missing"
                 )
             };
-            ensure!(
-                w.shape.len() == 2 && b.shape == [w.shape[0]],
-                "{prefix}1.weight has shape {:?} and bias {:?}: not a Linear layer",
-                w.shape,
-                b.shape
-            );
-            Some(Linear {
-                in_dim: w.shape[1],
-                out_dim: w.shape[0],
-                weight: w.data.clone(),
-                bias: b.data.clone(),
-            })
+            Some(linear(&format!("{prefix}1"), w, b)?)
         } else {
             None
         };
@@ -130,28 +119,34 @@ fn rrm<'a>(get: &dyn Fn(&str) -> Option<&'a Tensor>) -> Result<Aggregator> {
             bias: b.data.clone(),
         })
     };
-    let linear = |name: &str| -> Result<Linear> {
+    let fc = |name: &str| -> Result<Linear> {
         let (w, b) = pair(name)?;
-        ensure!(
-            w.shape.len() == 2,
-            "aggregation.{name}.weight has shape {:?}: not a Linear layer",
-            w.shape
-        );
-        Ok(Linear {
-            in_dim: w.shape[1],
-            out_dim: w.shape[0],
-            weight: w.data.clone(),
-            bias: b.data.clone(),
-        })
+        linear(&format!("aggregation.{name}"), w, b)
     };
     let rrm = Rrm {
         ln1: norm("ln1")?,
-        fc1: linear("fc1")?,
-        fc2: linear("fc2")?,
+        fc1: fc("fc1")?,
+        fc2: fc("fc2")?,
         ln2: norm("ln2")?,
     };
     rrm.check(rrm.channels())?;
     Ok(Aggregator::Rrm(rrm))
+}
+
+/// An `nn.Linear` from its `name.weight` (out×in) and `name.bias` (out).
+fn linear(name: &str, w: &Tensor, b: &Tensor) -> Result<Linear> {
+    ensure!(
+        w.shape.len() == 2 && b.shape == [w.shape[0]],
+        "{name}.weight has shape {:?} and bias {:?}: not a Linear layer",
+        w.shape,
+        b.shape
+    );
+    Ok(Linear {
+        in_dim: w.shape[1],
+        out_dim: w.shape[0],
+        weight: w.data.clone(),
+        bias: b.data.clone(),
+    })
 }
 
 fn netvlad(c: &Tensor, w: &Tensor) -> Result<Aggregator> {

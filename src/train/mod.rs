@@ -182,15 +182,16 @@ pub fn train(job: &TrainJob) -> Result<TrainOutcome> {
         job.hard_dist,
         set.dropped
     );
-    let node = match (job.train_backbone, &job.train_from) {
+    let split = match (job.train_backbone, &job.train_from) {
         (finetune::TrainBackbone::None, None) => None,
         (choice, from) => {
-            finetune::cut_node(&finetune::read_model(&job.model)?, choice, from.as_deref())?
+            let model = finetune::read_model(&job.model)?;
+            match finetune::cut_node(&model, choice, from.as_deref())? {
+                Some(node) => Some(finetune::prepare(model, &node)?),
+                None => None,
+            }
         }
     };
-    let split = node
-        .map(|n| finetune::prepare(&job.model, &n))
-        .transpose()?;
     let tail = split.as_ref().map(|s| &s.tail);
     let (backbone, sha) = match &split {
         Some(s) => {

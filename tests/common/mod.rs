@@ -129,3 +129,21 @@ pub fn lite0(out_dir: PathBuf) -> Option<PathBuf> {
         }
     }
 }
+
+/// `vgloc train` flags for a run of a few seconds on a tiny city (NetVLAD-4, 2 epochs).
+pub const TRAIN_SMALL: [&str; 14] = [
+    "--clusters",
+    "4",
+    "--netvlad-sample",
+    "400",
+    "--queries-per-epoch",
+    "12",
+    "--cache-refresh-rate",
+    "12",
+    "--negs-num-per-query",
+    "3",
+    "--epochs-num",
+    "2",
+    "--lr",
+    "1e-2",
+];

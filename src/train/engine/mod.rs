@@ -32,22 +32,14 @@ impl<'a> Trainee<'a> {
     pub fn new(head: &Aggregator, tail: Option<(&'a Tail, &[f32])>) -> Result<Trainee<'a>> {
         let tail = match tail {
             Some((t, values)) => {
-                ensure!(
-                    values.len() == t.len(),
-                    "{} values for a tail of {}",
-                    values.len(),
-                    t.len()
-                );
-                let mut rest = values;
-                let mut vars = Vec::with_capacity(t.params.len());
-                for p in &t.params {
-                    let (now, later) = rest.split_at(p.init.len());
-                    rest = later;
-                    vars.push(
+                let vars = t
+                    .split_values(values)?
+                    .into_iter()
+                    .map(|(p, now)| {
                         Var::from_slice(now, p.shape.as_slice(), &Device::Cpu)
-                            .with_context(|| format!("the engine's copy of {}", p.name))?,
-                    );
-                }
+                            .with_context(|| format!("the engine's copy of {}", p.name))
+                    })
+                    .collect::<Result<Vec<_>>>()?;
                 Some((t, vars))
             }
             None => None,
@@ -81,13 +73,11 @@ impl<'a> Trainee<'a> {
 
 /// The feature maps `tail` (at `values`) makes of the cut maps `maps`.
 pub fn run_tail(tail: &Tail, values: &[f32], maps: &[FeatureMap]) -> Result<Vec<FeatureMap>> {
-    let mut rest = values;
-    let mut params = Vec::with_capacity(tail.params.len());
-    for p in &tail.params {
-        let (now, later) = rest.split_at(p.init.len());
-        rest = later;
-        params.push(Tensor::from_slice(now, p.shape.as_slice(), &Device::Cpu)?);
-    }
+    let params = tail
+        .split_values(values)?
+        .into_iter()
+        .map(|(p, now)| Tensor::from_slice(now, p.shape.as_slice(), &Device::Cpu))
+        .collect::<candle_core::Result<Vec<_>>>()?;
     let mut out = Vec::with_capacity(maps.len());
     for m in maps {
         let y = tail::forward(tail, &params, &stack(&[m])?)?;

@@ -122,12 +122,10 @@ fn engine(tail: &Tail, values: &[f32], cut: &[f32], dims: &[usize]) -> Vec<f32> 
 }
 
 fn params(tail: &Tail, values: &[f32], dtype: DType) -> Vec<Tensor> {
-    let mut rest = values;
-    tail.params
-        .iter()
-        .map(|p| {
-            let (now, later) = rest.split_at(p.init.len());
-            rest = later;
+    tail.split_values(values)
+        .unwrap()
+        .into_iter()
+        .map(|(p, now)| {
             Tensor::from_slice(now, p.shape.as_slice(), &Device::Cpu)
                 .unwrap()
                 .to_dtype(dtype)

@@ -134,6 +134,26 @@ impl Tail {
         self.params.iter().map(|p| p.init.len()).sum()
     }
 
+    /// `values` (laid out as [`initial`](Self::initial)) cut into each parameter's slice.
+    pub fn split_values<'v>(&self, values: &'v [f32]) -> Result<Vec<(&Param, &'v [f32])>> {
+        ensure!(
+            values.len() == self.len(),
+            "{} values for a tail of {}",
+            values.len(),
+            self.len()
+        );
+        let mut rest = values;
+        Ok(self
+            .params
+            .iter()
+            .map(|p| {
+                let (now, later) = rest.split_at(p.init.len());
+                rest = later;
+                (p, now)
+            })
+            .collect())
+    }
+
     /// Whether it has no trainable values.
     pub fn is_empty(&self) -> bool {
         self.len() == 0
@@ -352,18 +372,10 @@ pub fn split(model: &ModelProto, from: &str) -> Result<(ModelProto, Tail)> {
 /// `model` with the tail's initializers replaced by `values` (laid out as
 /// [`Tail::initial`]).
 pub fn export(model: &ModelProto, tail: &Tail, values: &[f32]) -> Result<ModelProto> {
-    ensure!(
-        values.len() == tail.len(),
-        "{} values for a tail of {}",
-        values.len(),
-        tail.len()
-    );
+    let parts = tail.split_values(values)?;
     let mut out = model.clone();
     let g = out.graph.as_mut().context("the ONNX model has no graph")?;
-    let mut rest = values;
-    for p in &tail.params {
-        let (now, later) = rest.split_at(p.init.len());
-        rest = later;
+    for (p, now) in parts {
         let t = g
             .initializer
             .iter_mut()
