@@ -207,6 +207,7 @@ fn loop_opts(seed: u64) -> LoopOptions {
         margin: 0.1,
         optim: OptimKind::Adam,
         lr: 1e-2,
+        backbone_lr: 1e-5,
         epochs_num: 4,
         patience: 10,
         queries_per_epoch: 48,

@@ -65,7 +65,8 @@ pub enum Command {
     Synth(synth::SynthArgs),
     /// Describe database images with a model and write a descriptor database.
     Index(index::IndexArgs),
-    /// Train an aggregation head (NetVLAD, GeM(+FC)) with the triplet loss on a frozen backbone.
+    /// Train an aggregation head (NetVLAD, GeM(+FC), CRN, RRM) with the triplet loss, on a frozen
+    /// backbone or fine-tuning its last stage.
     Train(train::TrainArgs),
     /// Measure Recall@N of a query folder against a database.
     Eval(eval::EvalArgs),

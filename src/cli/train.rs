@@ -1,4 +1,5 @@
-//! `vgloc train`: train an aggregation head on a frozen backbone (see [`crate::train`]).
+//! `vgloc train`: train an aggregation head, and optionally the backbone's last layers (see
+//! [`crate::train`]).
 
 use anyhow::{ensure, Result};
 use clap::Args;
@@ -81,6 +82,10 @@ pub struct TrainArgs {
     /// the city's val split; BENCHMARKS.md).
     #[arg(long)]
     pub lr: Option<f32>,
+    /// Learning rate of the fine-tuned backbone layers (--train-backbone, --train-from): DVGB's
+    /// 1e-5, at which it fine-tunes backbone and head; the head keeps --lr.
+    #[arg(long, default_value_t = crate::train::run::default_backbone_lr())]
+    pub backbone_lr: f32,
     /// Most epochs.
     #[arg(long, default_value_t = 1000)]
     pub epochs_num: usize,
@@ -135,6 +140,7 @@ pub fn job(a: &TrainArgs) -> Result<TrainJob> {
             margin: a.margin,
             optim: a.optim,
             lr,
+            backbone_lr: a.backbone_lr,
             epochs_num: a.epochs_num,
             patience: a.patience,
             queries_per_epoch: a.queries_per_epoch,

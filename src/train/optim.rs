@@ -27,6 +27,10 @@ pub struct Optimizer {
     pub kind: OptimKind,
     /// Learning rate.
     pub lr: f32,
+    /// Parameters from this index on (a fine-tuned backbone's, after the head's) and their
+    /// learning rate.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub lr_from: Option<(usize, f32)>,
     /// Steps taken.
     pub steps: u64,
     /// First moments (Adam) or momentum buffer (SGD).
@@ -41,6 +45,7 @@ impl Optimizer {
         Optimizer {
             kind,
             lr,
+            lr_from: None,
             steps: 0,
             m: vec![0.0; n],
             v: if kind == OptimKind::Adam {
@@ -48,6 +53,19 @@ impl Optimizer {
             } else {
                 Vec::new()
             },
+        }
+    }
+
+    /// The same, with parameters `from..` at learning rate `lr`.
+    pub fn with_lr_from(mut self, from: usize, lr: f32) -> Self {
+        self.lr_from = Some((from, lr));
+        self
+    }
+
+    fn lr_of(&self, i: usize) -> f32 {
+        match self.lr_from {
+            Some((from, lr)) if i >= from => lr,
+            _ => self.lr,
         }
     }
 
@@ -59,8 +77,8 @@ impl Optimizer {
                 let (b1, b2) = ADAM_BETAS;
                 let t = self.steps as i32;
                 let (c1, c2) = (1.0 - b1.powi(t), 1.0 - b2.powi(t));
-                let step = self.lr / c1;
                 for i in 0..params.len() {
+                    let step = self.lr_of(i) / c1;
                     let g = grad[i];
                     self.m[i] = b1 * self.m[i] + (1.0 - b1) * g;
                     self.v[i] = b2 * self.v[i] + (1.0 - b2) * g * g;
@@ -77,7 +95,7 @@ impl Optimizer {
                     } else {
                         SGD_MOMENTUM * self.m[i] + g
                     };
-                    params[i] -= self.lr * self.m[i];
+                    params[i] -= self.lr_of(i) * self.m[i];
                 }
             }
         }
@@ -108,5 +126,14 @@ mod tests {
         sgd.step(&mut q, &[1.0]);
         let g = 1.0 + 0.001 * before;
         assert!((q[0] - (before - 0.1 * (0.9 * b + g))).abs() < 1e-6);
+        // A backbone's parameters after the head's move at their own rate.
+        let mut r = [1.0f32, 1.0, 1.0];
+        let mut two = Optimizer::new(OptimKind::Adam, 0.1, 3).with_lr_from(1, 0.01);
+        two.step(&mut r, &[1.0, 1.0, -1.0]);
+        let want = [0.9, 0.99, 1.01];
+        assert!(
+            r.iter().zip(want).all(|(a, b)| (a - b).abs() < 1e-6),
+            "{r:?}"
+        );
     }
 }

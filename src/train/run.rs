@@ -30,8 +30,11 @@ pub struct LoopOptions {
     pub margin: f32,
     /// Optimiser (Adam).
     pub optim: OptimKind,
-    /// Learning rate.
+    /// Learning rate (of the head).
     pub lr: f32,
+    /// Learning rate of a fine-tuned backbone tail (DVGB's 1e-5).
+    #[serde(default = "default_backbone_lr")]
+    pub backbone_lr: f32,
     /// Most epochs.
     pub epochs_num: usize,
     /// Epochs without a better validation R@5 before stopping (3).
@@ -44,6 +47,11 @@ pub struct LoopOptions {
     pub seed: u64,
     /// Show progress bars.
     pub progress: bool,
+}
+
+/// DVGB's learning rate, which it fine-tunes the backbone (and head) with.
+pub fn default_backbone_lr() -> f32 {
+    1e-5
 }
 
 /// A split's images and their cached maps.
@@ -154,7 +162,8 @@ impl TrainState {
     ) -> Result<Self> {
         check_trainable(&head)?;
         let values = tail.map(Tail::initial);
-        let n = params(&head).len() + values.as_ref().map_or(0, Vec::len);
+        let n_head = params(&head).len();
+        let n = n_head + values.as_ref().map_or(0, Vec::len);
         let net = Net {
             head: &head,
             tail: tail.zip(values.as_deref()),
@@ -167,7 +176,8 @@ impl TrainState {
             best_r5: initial.1,
             best_r1: initial.0,
             not_improved: 0,
-            optimizer: Optimizer::new(opts.optim, opts.lr, n),
+            optimizer: Optimizer::new(opts.optim, opts.lr, n)
+                .with_lr_from(n_head, opts.backbone_lr),
             neg_cache: vec![Vec::new(); queries],
             initial,
             history: Vec::new(),
@@ -239,11 +249,12 @@ pub fn train(
         "--queries-per-epoch ({}) must be a multiple of --cache-refresh-rate ({rate})",
         opts.queries_per_epoch
     );
-    ensure!(
-        opts.lr.is_finite() && opts.lr > 0.0,
-        "--lr must be finite and > 0, got {}",
-        opts.lr
-    );
+    for (flag, lr) in [("--lr", opts.lr), ("--backbone-lr", opts.backbone_lr)] {
+        ensure!(
+            lr.is_finite() && lr > 0.0,
+            "{flag} must be finite and > 0, got {lr}"
+        );
+    }
     ensure!(
         state.neg_cache.len() == set.len(),
         "the resume file has {} training queries, the dataset {}: not the same dataset",

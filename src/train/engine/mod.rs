@@ -4,6 +4,9 @@
 //! [`ops`] holds the small differentiable operations, [`heads`] the trainable heads built
 //! from them, [`loss`] the triplet loss; [`loss_and_grad`] is one optimiser step's work.
 
+mod bias;
+mod clip;
+mod depthwise;
 pub mod heads;
 pub mod loss;
 pub mod ops;
@@ -106,9 +109,26 @@ pub fn describe_through_tail(
     Ok(out)
 }
 
-/// The engine is built in (see `absent.rs` for a build without the `train` feature).
+/// The engine is built in (see `absent.rs` for a build without the `train` feature); the
+/// process's allocator is readied for it.
 pub fn available() -> Result<()> {
+    keep_freed_memory();
     Ok(())
+}
+
+/// Keeps the engine's freed tensors in the process's heap. A step allocates and frees
+/// tensors of tens of MB per operation; glibc's defaults give each back to the system and
+/// fault it in again, which was 40 % of a fine-tuning step (Lite0's last stage, 48 maps:
+/// 2.4 s → 1.5 s with this). The heap then holds the step's peak, which it needs anyway.
+fn keep_freed_memory() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    // SAFETY: mallopt is thread-safe and only sets allocator parameters; a value glibc
+    // refuses leaves its default in place.
+    unsafe {
+        libc::mallopt(libc::M_MMAP_THRESHOLD, 1 << 30);
+        libc::mallopt(libc::M_TRIM_THRESHOLD, i32::MAX);
+        libc::mallopt(libc::M_TOP_PAD, 64 << 20);
+    }
 }
 
 /// A (query, positive, negative) triplet as positions in a batch of maps.
@@ -181,6 +201,8 @@ pub fn loss_and_grad(
     Ok((f64::from(mean.to_scalar::<f32>()?), flat))
 }
 
+#[cfg(test)]
+mod kernel_tests;
 #[cfg(test)]
 mod tail_tests;
 #[cfg(test)]

@@ -3,6 +3,9 @@
 use anyhow::{ensure, Result};
 use candle_core::Tensor;
 
+use super::bias::bias_add;
+use super::clip::clip;
+use super::depthwise::depthwise_conv;
 use crate::train::tail::{Op, Pads, Tail};
 
 /// `(top, left, bottom, right)` padding of a `kernel` window at `stride` over `h`×`w`.
@@ -27,89 +30,85 @@ fn padding(pads: Pads, kernel: [usize; 2], stride: usize, h: usize, w: usize) ->
     }
 }
 
+/// Zero padding of a channels-last `x` (B×H×W×C).
 fn pad(x: &Tensor, [t, l, b, r]: [usize; 4]) -> Result<Tensor> {
     let mut y = x.clone();
     if t + b > 0 {
-        y = y.pad_with_zeros(2, t, b)?;
+        y = y.pad_with_zeros(1, t, b)?;
     }
     if l + r > 0 {
-        y = y.pad_with_zeros(3, l, r)?;
+        y = y.pad_with_zeros(2, l, r)?;
     }
     Ok(y)
 }
 
-/// A depthwise, stride-1 convolution as a sum of shifted, per-channel scaled copies. candle
-/// 0.11 has no depthwise kernel: its grouped convolution runs one convolution per channel
-/// (a forward + backward step of EfficientNet-Lite0's last stage on 12 maps: 12.9 s that way,
-/// 5.2 s this way, each shifted copy made contiguous before the product).
-fn depthwise(x: &Tensor, weight: &Tensor, kernel: [usize; 2]) -> Result<Tensor> {
-    let (b, c, hp, wp) = x.dims4()?;
-    let (h, w) = (hp + 1 - kernel[0], wp + 1 - kernel[1]);
-    let mut sum: Option<Tensor> = None;
-    for dy in 0..kernel[0] {
-        for dx in 0..kernel[1] {
-            let tap = weight
-                .narrow(2, dy, 1)?
-                .narrow(3, dx, 1)?
-                .reshape((1, c, 1, 1))?;
-            let term = x
-                .narrow(2, dy, h)?
-                .narrow(3, dx, w)?
-                .contiguous()?
-                .broadcast_mul(&tap)?;
-            sum = Some(match sum {
-                Some(s) => (s + term)?,
-                None => term,
-            });
-        }
-    }
-    let out = sum.expect("a kernel has taps");
-    debug_assert_eq!(out.dims4()?, (b, c, h, w));
-    Ok(out)
+/// `f` on the channels-first (B×C×H×W) view of a channels-last `x`, its result back in
+/// channels-last.
+fn channels_first(x: &Tensor, f: impl FnOnce(&Tensor) -> Result<Tensor>) -> Result<Tensor> {
+    Ok(f(&x.permute((0, 3, 1, 2))?.contiguous()?)?
+        .permute((0, 2, 3, 1))?
+        .contiguous()?)
 }
 
-/// The tail's output for the cut tensor `x` (B×C×H×W), its parameters `params` (variables
-/// to train, or constants), laid out as [`Tail::params`].
+/// A convolution of the channels-last `a` (see [`Op::Conv`]). Depthwise ones run on the
+/// engine's kernel and 1×1 ones as one matrix product (candle's convolution backward is far
+/// slower than both); the rest on candle's convolution.
+fn conv(a: &Tensor, params: &[Tensor], op: &Op) -> Result<Tensor> {
+    let Op::Conv {
+        weight,
+        bias,
+        kernel,
+        stride,
+        pads,
+        group,
+    } = op
+    else {
+        unreachable!("conv is called on Conv nodes")
+    };
+    let (_, h, w, c) = a.dims4()?;
+    let padded = pad(a, padding(*pads, *kernel, *stride, h, w))?;
+    // Only the rows and columns a window reaches: candle's convolution backward sizes the
+    // input gradient's width from the height's remainder (0.11).
+    let (_, hp, wp, _) = padded.dims4()?;
+    let used = |n: usize, k: usize| (n - k) / stride * stride + k;
+    let padded = padded
+        .narrow(1, 0, used(hp, kernel[0]))?
+        .narrow(2, 0, used(wp, kernel[1]))?;
+    let wt = &params[*weight];
+    let (out, ..) = wt.dims4()?;
+    let y = if *group == c && *group > 1 && out == c {
+        let taps = wt.reshape((c, kernel[0] * kernel[1]))?.t()?;
+        depthwise_conv(&padded, &taps, *kernel, *stride)?
+    } else if *kernel == [1, 1] && *stride == 1 && *group == 1 {
+        let (b, h, w, _) = padded.dims4()?;
+        padded
+            .reshape((b * h * w, c))?
+            .matmul(&wt.reshape((out, c))?.t()?)?
+            .reshape((b, h, w, out))?
+    } else {
+        channels_first(&padded, |x| Ok(x.conv2d(wt, 0, *stride, 1, *group)?))?
+    };
+    Ok(match bias {
+        Some(b) => bias_add(&y, &params[*b])?,
+        None => y,
+    })
+}
+
+/// The tail's output (B×C×H×W) for the cut tensor `x` (B×C×H×W), its parameters `params`
+/// (variables to train, or constants), laid out as [`Tail::params`]. It runs channels-last
+/// inside, where the depthwise and 1×1 convolutions are contiguous over channels.
 pub fn forward(tail: &Tail, params: &[Tensor], x: &Tensor) -> Result<Tensor> {
     ensure!(
         params.len() == tail.params.len(),
         "tail parameters do not match the tail"
     );
-    let mut values: Vec<Tensor> = vec![x.clone()];
+    let mut values: Vec<Tensor> = vec![x.permute((0, 2, 3, 1))?.contiguous()?];
     for n in &tail.nodes {
         let a = &values[n.inputs[0]];
         let y = match &n.op {
-            Op::Conv {
-                weight,
-                bias,
-                kernel,
-                stride,
-                pads,
-                group,
-            } => {
-                let (_, c, h, w) = a.dims4()?;
-                let padded = pad(a, padding(*pads, *kernel, *stride, h, w))?;
-                // Only the rows and columns a window reaches: candle's convolution backward
-                // sizes the input gradient's width from the height's remainder (0.11).
-                let (_, _, hp, wp) = padded.dims4()?;
-                let used = |n: usize, k: usize| (n - k) / stride * stride + k;
-                let padded =
-                    padded
-                        .narrow(2, 0, used(hp, kernel[0]))?
-                        .narrow(3, 0, used(wp, kernel[1]))?;
-                let wt = &params[*weight];
-                let y = if *group == c && *group > 1 && *stride == 1 && wt.dims4()?.0 == c {
-                    depthwise(&padded, wt, *kernel)?
-                } else {
-                    padded.conv2d(wt, 0, *stride, 1, *group)?
-                };
-                match bias {
-                    Some(b) => y.broadcast_add(&params[*b].reshape((1, (), 1, 1))?)?,
-                    None => y,
-                }
-            }
-            Op::Relu => a.relu()?,
-            Op::Clip { lo, hi } => a.clamp(*lo, *hi)?,
+            op @ Op::Conv { .. } => conv(a, params, op)?,
+            Op::Relu => clip(a, 0.0, f32::INFINITY)?,
+            Op::Clip { lo, hi } => clip(a, *lo, *hi)?,
             Op::Add => (a + &values[n.inputs[1]])?,
             Op::BatchNorm {
                 scale,
@@ -118,15 +117,15 @@ pub fn forward(tail: &Tail, params: &[Tensor], x: &Tensor) -> Result<Tensor> {
                 var,
                 eps,
             } => {
-                let c = mean.len();
                 let inv: Vec<f32> = var.iter().map(|v| 1.0 / (v + eps).sqrt()).collect();
-                let shape = (1, c, 1, 1);
-                let mean = Tensor::from_slice(mean, shape, a.device())?.to_dtype(a.dtype())?;
-                let inv = Tensor::from_slice(&inv, shape, a.device())?.to_dtype(a.dtype())?;
-                a.broadcast_sub(&mean)?
-                    .broadcast_mul(&inv)?
-                    .broadcast_mul(&params[*scale].reshape(shape)?)?
-                    .broadcast_add(&params[*bias].reshape(shape)?)?
+                let constant = |v: &[f32]| -> Result<Tensor> {
+                    Ok(Tensor::from_slice(v, v.len(), a.device())?.to_dtype(a.dtype())?)
+                };
+                let scaled = a
+                    .broadcast_sub(&constant(mean)?)?
+                    .broadcast_mul(&constant(&inv)?)?
+                    .broadcast_mul(&params[*scale])?;
+                bias_add(&scaled, &params[*bias])?
             }
             Op::MaxPool {
                 kernel,
@@ -138,10 +137,11 @@ pub fn forward(tail: &Tail, params: &[Tensor], x: &Tensor) -> Result<Tensor> {
                     "tail node {}: padded max pools cannot be trained",
                     n.name
                 );
-                a.max_pool2d_with_stride(*kernel, *stride)?
+                channels_first(a, |x| Ok(x.max_pool2d_with_stride(*kernel, *stride)?))?
             }
         };
         values.push(y);
     }
-    Ok(values.pop().expect("a tail has nodes"))
+    let last = values.pop().expect("a tail has nodes");
+    Ok(last.permute((0, 3, 1, 2))?.contiguous()?)
 }
