@@ -232,7 +232,7 @@ fn run_loop_with(kind: AggregatorKind, fc: Option<usize>, o: LoopOptions) -> Tra
     };
     let head = initial_head(&spec, fc, FcInit::Identity, &tr.database).unwrap();
     let state = TrainState::new(head, None, set.len(), &val, &o).unwrap();
-    train(None, &tr, &set, &val, &o, state, &mut |_| Ok(())).unwrap()
+    train(None, &tr, &set, &val, &o, state, None, &mut |_| Ok(())).unwrap()
 }
 
 #[test]

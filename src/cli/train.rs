@@ -28,6 +28,13 @@ pub struct TrainArgs {
     /// error lists the model's last Conv nodes).
     #[arg(long, value_name = "NODE")]
     pub train_from: Option<String>,
+    /// Augment the training steps as the benchmark does (thesis Figure 4.3), e.g.
+    /// `contrast=2,hflip=0.5`: brightness, contrast, saturation, hue (ColorJitter), perspective
+    /// (RandomPerspective's distortion, p 0.5), crop (RandomResizedCrop scale 1 − x … 1),
+    /// rotation (degrees) on each query each time it is drawn, through the backbone; hflip
+    /// flips a whole step (queries, positives, negatives) with that probability.
+    #[arg(long, value_name = "SPEC")]
+    pub augment: Option<crate::train::augment::Augment>,
     #[command(flatten)]
     pub preprocess: PreprocessArgs,
     #[command(flatten)]
@@ -150,6 +157,7 @@ pub fn job(a: &TrainArgs) -> Result<TrainJob> {
         },
         cache_mb: a.cache_mb,
         train_backbone: a.train_backbone,
+        augment: a.augment,
         train_from: a.train_from.clone(),
         out: a.out.clone(),
         resume: a.resume,

@@ -7,6 +7,8 @@
 //! [`run`] is the loop with validation and early stopping, [`file`] the head file
 //! `index --head` reads.
 
+pub mod augment;
+pub mod augmented;
 pub mod cache;
 #[cfg(not(feature = "train"))]
 #[path = "engine/absent.rs"]
@@ -86,6 +88,8 @@ pub struct TrainJob {
     pub cache_mb: usize,
     /// Which part of the backbone trains with the head.
     pub train_backbone: finetune::TrainBackbone,
+    /// Data augmentation of the training steps (`--augment`).
+    pub augment: Option<augment::Augment>,
     /// The node a user's model is cut at (the first to train); overrides `train_backbone`.
     pub train_from: Option<String>,
     /// Output head file; the log and resume state go next to it.
@@ -309,14 +313,21 @@ pub fn train(job: &TrainJob) -> Result<TrainOutcome> {
     let mut on_epoch = |s: &TrainState| -> Result<()> {
         let line = s.history.last().expect("an epoch was logged");
         tracing::info!(
-            "epoch {}: loss {:.4} over {} triplets, val R@1 {:.1} R@5 {:.1}{} ({:.1} s)",
+            "epoch {}: loss {:.4} over {} triplets, val R@1 {:.1} R@5 {:.1}{} ({:.1} s{})",
             line.epoch,
             line.loss,
             line.triplets,
             line.val_r1,
             line.val_r5,
             if line.best { " (best)" } else { "" },
-            line.seconds
+            line.seconds,
+            match job.augment {
+                Some(a) if a.changes_queries() => format!(
+                    ", of which {:.1} s augmenting queries through the backbone",
+                    line.augment_seconds
+                ),
+                _ => String::new(),
+            }
         );
         let mut log = std::fs::OpenOptions::new()
             .create(true)
@@ -334,7 +345,29 @@ pub fn train(job: &TrainJob) -> Result<TrainOutcome> {
         true => None,
         false => Some(state.head.clone()),
     };
-    let state = run::train(tail, &train, &set, &val, &job.opts, state, &mut on_epoch)?;
+    let augmented = match job.augment {
+        Some(a) => Some(augmented::Augmented::new(
+            a,
+            backbone.as_ref(),
+            &train.db_records,
+            &train.q_records,
+            job.cache_mb
+                .saturating_mul(1_000_000)
+                .saturating_sub(cache_bytes),
+        )?),
+        None => None,
+    };
+    let state = run::train(
+        tail,
+        &train,
+        &set,
+        &val,
+        &job.opts,
+        state,
+        augmented.as_ref(),
+        &mut on_epoch,
+    )?;
+    drop(augmented);
     save_head(&state.best_head, state.best_tail.as_deref())?;
     drop((train, val));
     let test = match (

@@ -9,6 +9,7 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use std::time::Instant;
 
+use super::augmented::{Augmented, Source};
 use super::cache::MapCache;
 use super::engine::{self, TripletSlots};
 use super::mining::{mine, Described, MiningOptions, MiningSet, Triplet};
@@ -49,6 +50,9 @@ pub struct LoopOptions {
     pub progress: bool,
 }
 
+/// Mixed into the seed for the augmentation's random stream.
+const AUGMENT_STREAM: u64 = 0xA06_3E17;
+
 /// DVGB's learning rate, which it fine-tunes the backbone (and head) with.
 pub fn default_backbone_lr() -> f32 {
     1e-5
@@ -81,6 +85,9 @@ pub struct EpochLog {
     pub val_r5: f64,
     /// Seconds the epoch took (mining, training, validation).
     pub seconds: f64,
+    /// Of which augmenting queries took (decode, transform, backbone; `--augment`).
+    #[serde(default)]
+    pub augment_seconds: f64,
     /// Whether this epoch's weights are the best so far.
     pub best: bool,
 }
@@ -237,6 +244,7 @@ pub fn train(
     val: &SplitMaps,
     opts: &LoopOptions,
     mut state: TrainState,
+    augmented: Option<&Augmented>,
     on_epoch: &mut dyn FnMut(&TrainState) -> Result<()>,
 ) -> Result<TrainState> {
     let rate = opts.mining.cache_refresh_rate;
@@ -271,6 +279,14 @@ pub fn train(
         let epoch = state.epochs_done + 1;
         let mut rng = Rng::derive(opts.seed, epoch as u64);
         let (mut loss_sum, mut steps, mut triplets) = (0.0f64, 0usize, 0usize);
+        // Its own stream: a run without --augment draws exactly what it drew before.
+        let mut aug = augmented.map(|a| {
+            (
+                a,
+                Rng::derive(opts.seed ^ AUGMENT_STREAM, epoch as u64),
+                0.0,
+            )
+        });
         for l in 0..loops {
             let (head, values) = (state.head.clone(), state.tail.clone());
             let net = Net {
@@ -302,7 +318,7 @@ pub fn train(
                 &format!("epoch {epoch} loop {}/{loops}", l + 1),
             );
             for batch in batches {
-                loss_sum += step(&mut state, tail, train, set, batch, opts)?;
+                loss_sum += step(&mut state, tail, train, set, batch, opts, aug.as_mut())?;
                 steps += 1;
                 triplets += batch.len() * opts.mining.negs_num_per_query;
                 bar.inc(1);
@@ -329,6 +345,7 @@ pub fn train(
             val_r1,
             val_r5,
             seconds: started.elapsed().as_secs_f64(),
+            augment_seconds: aug.map_or(0.0, |(_, _, s)| s),
             best,
         });
         on_epoch(&state)?;
@@ -364,6 +381,7 @@ fn step(
     set: &MiningSet,
     batch: &[Triplet],
     opts: &LoopOptions,
+    augmented: Option<&mut (&Augmented, Rng, f64)>,
 ) -> Result<f64> {
     let mut items: Vec<Item> = batch
         .iter()
@@ -375,13 +393,26 @@ fn step(
         .collect();
     items.sort_unstable();
     items.dedup();
-    let maps: Vec<_> = items
-        .par_iter()
-        .map(|it| match *it {
-            Item::Query(q) => train.queries.get(set.query_ids[q]),
-            Item::Db(d) => train.database.get(d),
-        })
-        .collect();
+    let source = |it: &Item| match *it {
+        Item::Query(q) => Source::Query(set.query_ids[q]),
+        Item::Db(d) => Source::Database(d),
+    };
+    let maps: Vec<_> = match augmented {
+        Some((a, rng, seconds)) => {
+            let sources: Vec<Source> = items.iter().map(source).collect();
+            let caches = (&train.database, &train.queries);
+            let (maps, took) = a.step_maps(&sources, caches, rng)?;
+            *seconds += took;
+            maps
+        }
+        None => items
+            .par_iter()
+            .map(|it| match source(it) {
+                Source::Query(r) => train.queries.get(r),
+                Source::Database(d) => train.database.get(d),
+            })
+            .collect(),
+    };
     let slot = |it: Item| items.binary_search(&it).expect("item of the batch");
     let slots: Vec<TripletSlots> = batch
         .iter()
