@@ -87,3 +87,44 @@ fn a_fine_tuned_backbone_trains_indexes_evaluates_and_serves() {
     let e = fails(&[&train[..], &["--train-from", "nope"]].concat());
     assert!(e.contains("no node named \"nope\""), "{e}");
 }
+
+#[test]
+fn bench_train_times_steps_and_forward_passes_on_the_cut() {
+    let root = fresh_dir(tmp("bench-train"));
+    let models = root.join("models");
+    ok(&["models", "build", "tiny", "--out", s(&models)]);
+    let model = models.join("tiny.onnx");
+    let graph = read_model(&model).unwrap().graph.unwrap();
+    let conv4 = &graph
+        .node
+        .iter()
+        .find(|n| n.name.starts_with("conv4"))
+        .unwrap()
+        .name;
+    let args = [
+        "bench",
+        "train",
+        "--model",
+        s(&model),
+        "--aggregator",
+        "netvlad",
+        "--clusters",
+        "4",
+        "--steps",
+        "2",
+        "--describe",
+        "8",
+    ];
+    let out = ok(&[&args[..], &["--train-from", conv4]].concat());
+    let v: serde_json::Value = serde_json::from_str(out.trim()).unwrap();
+    assert_eq!(v["from"], conv4.as_str());
+    assert_eq!(v["maps_per_step"], 48);
+    let params = v["params"].as_array().unwrap();
+    assert!(
+        params[0].as_u64().unwrap() > 0 && params[1].as_u64().unwrap() > 0,
+        "{v}"
+    );
+    assert!(v["step_s"].as_f64().unwrap() > 0.0 && v["describe_s_per_map"].as_f64().unwrap() > 0.0);
+    let e = fails(&[&args[..], &["--train-backbone", "none"]].concat());
+    assert!(e.contains("no tail to time"), "{e}");
+}

@@ -26,6 +26,8 @@ pub enum BenchCommand {
     Run(super::bench_run::BenchRunArgs),
     /// The same descriptors in RAM and in Milvus, same spec: import, recall, QPS, p50/p99.
     Store(super::bench_store::BenchStoreArgs),
+    /// The training engine: seconds per optimiser step and per described map on a model's cut.
+    Train(super::bench_train::BenchTrainArgs),
 }
 
 /// `vgloc bench index` arguments (worker threads: the global `--threads`).
@@ -96,6 +98,7 @@ pub fn run(c: BenchCommand) -> Result<()> {
         BenchCommand::Run(a) => super::bench_run::run(a),
         BenchCommand::Extract(a) => super::bench_extract::run(a).map(|_| ()),
         BenchCommand::Store(a) => super::bench_store::run(a),
+        BenchCommand::Train(a) => super::bench_train::run(a),
     }
 }
 

@@ -25,6 +25,7 @@ mod bench_report;
 mod bench_run;
 mod bench_store;
 mod bench_store_data;
+mod bench_train;
 mod check;
 mod db;
 mod demo;

@@ -6,7 +6,7 @@
 use anyhow::{bail, ensure, Result};
 use image::RgbImage;
 use rayon::prelude::*;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use super::augment::Augment;
@@ -65,7 +65,7 @@ fn through_backbone(backbone: &dyn Backbone, images: &[RgbImage]) -> Result<Vec<
     Ok(out)
 }
 
-fn open(path: &PathBuf) -> Result<RgbImage> {
+fn open(path: &Path) -> Result<RgbImage> {
     open_image_for(path, DEFAULT_MAX_PIXELS, None)
 }
 

@@ -107,11 +107,12 @@ pub fn perspective_coeffs(start: [[f64; 2]; 4], end: [[f64; 2]; 4]) -> [f64; 8] 
         if d.abs() < 1e-12 {
             continue;
         }
-        for row in 0..8 {
-            if row != col {
-                let f = a[row][col] / d;
-                for k in col..9 {
-                    a[row][k] -= f * a[col][k];
+        let pivot_row = a[col];
+        for (r, row) in a.iter_mut().enumerate() {
+            if r != col {
+                let f = row[col] / d;
+                for (v, p) in row[col..].iter_mut().zip(&pivot_row[col..]) {
+                    *v -= f * p;
                 }
             }
         }

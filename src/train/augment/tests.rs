@@ -57,7 +57,8 @@ fn max_diff(a: &Picture, name: &str) -> f32 {
 
 #[test]
 fn colour_operations_match_torchvision_within_a_255th() {
-    let cases: [(&str, fn(&mut Picture, f32), f32); 8] = [
+    type Op = fn(&mut Picture, f32);
+    let cases: [(&str, Op, f32); 8] = [
         ("brightness_1.3", color::brightness, 1.3),
         ("brightness_0.4", color::brightness, 0.4),
         ("contrast_0.6", color::contrast, 0.6),
