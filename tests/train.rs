@@ -5,7 +5,7 @@
 
 mod common;
 
-use common::{fails, ok, s, synth, tmp, vg, TRAIN_SMALL};
+use common::{fails, ok, s, synth, tiny_training_setup, tmp, vg, TRAIN_SMALL};
 use std::path::Path;
 use vgloc::aggregate::{Aggregator, AggregatorKind, AggregatorSpec, L2Mode};
 use vgloc::dataset::{GeoTag, ImageRecord};
@@ -375,25 +375,10 @@ fn imported_heads_give_the_checkpoint_formula() {
 #[test]
 fn train_resume_index_with_the_head_and_errors() {
     let root = tmp("cli");
-    let city = root.join("city");
-    ok(&[
-        "synth",
-        "--out",
-        s(&city),
-        "--places",
-        "12",
-        "--size",
-        "64",
-        "96",
-        "--splits",
-        "train,val,test",
-    ]);
+    let (city, model) = tiny_training_setup(&root, "train,val,test");
     for split in ["train", "val", "test"] {
         assert!(city.join("images").join(split).join("queries").is_dir());
     }
-    let models = root.join("models");
-    ok(&["models", "build", "tiny", "--out", s(&models)]);
-    let model = models.join("tiny.onnx");
     let head = root.join("nv.head.json");
     let base = [
         "train",

@@ -6,7 +6,7 @@
 
 mod common;
 
-use common::{fails, fresh_dir, ok, s, tmp, TRAIN_SMALL};
+use common::{fails, fresh_dir, ok, s, tiny_training_setup, tmp, TRAIN_SMALL};
 use std::path::{Path, PathBuf};
 
 fn log_lines(head: &Path) -> Vec<serde_json::Value> {
@@ -30,22 +30,7 @@ fn losses(head: &Path) -> Vec<f64> {
 #[test]
 fn augmented_training_runs_reproducibly_and_bad_specs_are_refused() {
     let root = fresh_dir(tmp("train-augment"));
-    let city = root.join("city");
-    ok(&[
-        "synth",
-        "--out",
-        s(&city),
-        "--places",
-        "12",
-        "--size",
-        "64",
-        "96",
-        "--splits",
-        "train,val",
-    ]);
-    let models = root.join("models");
-    ok(&["models", "build", "tiny", "--out", s(&models)]);
-    let model = models.join("tiny.onnx");
+    let (city, model) = tiny_training_setup(&root, "train,val");
     let run = |name: &str, extra: &[&str]| -> (PathBuf, String) {
         let head = root.join(format!("{name}.head.json"));
         let args = [

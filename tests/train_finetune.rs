@@ -7,28 +7,13 @@ mod common;
 
 use common::child::ChildServer;
 use common::http::localize_ok;
-use common::{fails, fresh_dir, ok, s, tmp, TRAIN_SMALL};
+use common::{fails, fresh_dir, ok, s, tiny_training_setup, tmp, TRAIN_SMALL};
 use vgloc::train::finetune::read_model;
 
 #[test]
 fn a_fine_tuned_backbone_trains_indexes_evaluates_and_serves() {
     let root = fresh_dir(tmp("train-finetune"));
-    let city = root.join("city");
-    ok(&[
-        "synth",
-        "--out",
-        s(&city),
-        "--places",
-        "12",
-        "--size",
-        "64",
-        "96",
-        "--splits",
-        "train,val,test",
-    ]);
-    let models = root.join("models");
-    ok(&["models", "build", "tiny", "--out", s(&models)]);
-    let model = models.join("tiny.onnx");
+    let (city, model) = tiny_training_setup(&root, "train,val,test");
     let graph = read_model(&model).unwrap().graph.unwrap();
     let conv4 = graph
         .node

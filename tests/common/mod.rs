@@ -77,6 +77,27 @@ pub fn build_tiny(models: &Path) {
     ok(&["models", "build", "tiny", "--out", s(models)]);
 }
 
+/// The tiny training setup: a 12-place city at 64×96 with `splits` (e.g. `train,val,test`)
+/// in `root/city` and the `tiny` ONNX backbone in `root/models`; returns both paths.
+pub fn tiny_training_setup(root: &Path, splits: &str) -> (PathBuf, PathBuf) {
+    let city = root.join("city");
+    ok(&[
+        "synth",
+        "--out",
+        s(&city),
+        "--places",
+        "12",
+        "--size",
+        "64",
+        "96",
+        "--splits",
+        splits,
+    ]);
+    let models = root.join("models");
+    build_tiny(&models);
+    (city, models.join("tiny.onnx"))
+}
+
 /// A fresh, empty temporary folder for `name`, unique to this test target and process.
 pub fn tmp(name: &str) -> PathBuf {
     fresh_dir(std::env::temp_dir().join(format!(

@@ -4,10 +4,8 @@
 //! [`ops`] holds the small differentiable operations, [`heads`] the trainable heads built
 //! from them, [`loss`] the triplet loss; [`loss_and_grad`] is one optimiser step's work.
 
-mod bias;
-mod clip;
-mod depthwise;
 pub mod heads;
+mod kernels;
 pub mod loss;
 pub mod ops;
 pub mod tail;
@@ -201,8 +199,6 @@ pub fn loss_and_grad(
     Ok((f64::from(mean.to_scalar::<f32>()?), flat))
 }
 
-#[cfg(test)]
-mod kernel_tests;
 #[cfg(test)]
 mod tail_tests;
 #[cfg(test)]

@@ -3,9 +3,9 @@
 use anyhow::{ensure, Result};
 use candle_core::Tensor;
 
-use super::bias::bias_add;
-use super::clip::clip;
-use super::depthwise::depthwise_conv;
+use super::kernels::bias::bias_add;
+use super::kernels::clip::clip;
+use super::kernels::depthwise::depthwise_conv;
 use crate::train::tail::{Op, Pads, Tail};
 
 /// `(top, left, bottom, right)` padding of a `kernel` window at `stride` over `h`×`w`.
@@ -66,27 +66,31 @@ fn conv(a: &Tensor, params: &[Tensor], op: &Op) -> Result<Tensor> {
         unreachable!("conv is called on Conv nodes")
     };
     let (_, h, w, c) = a.dims4()?;
-    let padded = pad(a, padding(*pads, *kernel, *stride, h, w))?;
-    // Only the rows and columns a window reaches: candle's convolution backward sizes the
-    // input gradient's width from the height's remainder (0.11).
-    let (_, hp, wp, _) = padded.dims4()?;
-    let used = |n: usize, k: usize| (n - k) / stride * stride + k;
-    let padded = padded
-        .narrow(1, 0, used(hp, kernel[0]))?
-        .narrow(2, 0, used(wp, kernel[1]))?;
+    let pads = padding(*pads, *kernel, *stride, h, w);
     let wt = &params[*weight];
     let (out, ..) = wt.dims4()?;
     let y = if *group == c && *group > 1 && out == c {
+        // The kernel reads the padding as zeros itself: no padded copy.
         let taps = wt.reshape((c, kernel[0] * kernel[1]))?.t()?;
-        depthwise_conv(&padded, &taps, *kernel, *stride)?
-    } else if *kernel == [1, 1] && *stride == 1 && *group == 1 {
-        let (b, h, w, _) = padded.dims4()?;
-        padded
-            .reshape((b * h * w, c))?
-            .matmul(&wt.reshape((out, c))?.t()?)?
-            .reshape((b, h, w, out))?
+        depthwise_conv(a, &taps, *kernel, *stride, pads)?
     } else {
-        channels_first(&padded, |x| Ok(x.conv2d(wt, 0, *stride, 1, *group)?))?
+        let padded = pad(a, pads)?;
+        // Only the rows and columns a window reaches: candle's convolution backward sizes
+        // the input gradient's width from the height's remainder (0.11).
+        let (_, hp, wp, _) = padded.dims4()?;
+        let used = |n: usize, k: usize| (n - k) / stride * stride + k;
+        let padded = padded
+            .narrow(1, 0, used(hp, kernel[0]))?
+            .narrow(2, 0, used(wp, kernel[1]))?;
+        if *kernel == [1, 1] && *stride == 1 && *group == 1 {
+            let (b, h, w, _) = padded.dims4()?;
+            padded
+                .reshape((b * h * w, c))?
+                .matmul(&wt.reshape((out, c))?.t()?)?
+                .reshape((b, h, w, out))?
+        } else {
+            channels_first(&padded, |x| Ok(x.conv2d(wt, 0, *stride, 1, *group)?))?
+        }
     };
     Ok(match bias {
         Some(b) => bias_add(&y, &params[*b])?,

@@ -8,39 +8,50 @@
 //! tails run in, so its inner loops run over contiguous channels.
 
 use candle_core::{
-    backend::BackendStorage, CpuStorage, CustomOp2, DType, Error, Layout, Result, Shape, Tensor,
-    WithDType,
+    backend::BackendStorage, CpuStorage, CustomOp2, DType, Layout, Result, Shape, Tensor, WithDType,
 };
 use rayon::prelude::*;
+
 use std::ops::{AddAssign, Mul};
 
-/// Kernel height and width, and stride.
+use super::contiguous;
+
+/// The operation's name in errors.
+const OP: &str = "depthwise convolution";
+
+/// Kernel height and width, stride, and zero padding (top, left, bottom, right).
 #[derive(Debug, Clone, Copy)]
 struct Window {
     kh: usize,
     kw: usize,
     stride: usize,
+    pads: [usize; 4],
 }
 
 impl Window {
-    /// Output rows or columns of an input side `n` (only the ones a window fits).
-    fn out(&self, n: usize, k: usize) -> usize {
-        (n - k) / self.stride + 1
+    /// Output rows and columns of an `h × w` input (only the windows that fit).
+    fn out(&self, h: usize, w: usize) -> (usize, usize) {
+        let [t, l, b, r] = self.pads;
+        (
+            (h + t + b - self.kh) / self.stride + 1,
+            (w + l + r - self.kw) / self.stride + 1,
+        )
     }
 
-    /// The input row (or column) an output's tap `d` reads.
-    fn at(&self, out: usize, d: usize) -> usize {
-        out * self.stride + d
+    /// The input row (or column) of `n` that output `out`'s tap `d` reads, padded by `lo`
+    /// before; `None` in the padding.
+    fn src(&self, out: usize, d: usize, lo: usize, n: usize) -> Option<usize> {
+        (out * self.stride + d).checked_sub(lo).filter(|&i| i < n)
     }
 }
 
 /// Which of the three loops.
 #[derive(Debug, Clone, Copy)]
 enum Pass {
-    /// `(x: B×Hp×Wp×C, taps: kh·kw×C) → y: B×H×W×C`.
+    /// `(x: B×Hi×Wi×C, taps: kh·kw×C) → y: B×H×W×C`.
     Forward,
-    /// `(dy: B×H×W×C, taps) → dx: B×Hp×Wp×C`.
-    InputGrad { hp: usize, wp: usize },
+    /// `(dy: B×H×W×C, taps) → dx: B×Hi×Wi×C`.
+    InputGrad { hi: usize, wi: usize },
     /// `(dy, x) → dtaps: kh·kw×C`.
     WeightGrad,
 }
@@ -50,27 +61,35 @@ struct Depthwise {
     pass: Pass,
 }
 
-/// The depthwise convolution of the padded, channels-last `x` (B×Hp×Wp×C) with `taps`
-/// (kh·kw × C: tap `dy·kw + dx` of every channel) at `stride`: B×H×W×C with
-/// H = (Hp − kh) / stride + 1 (likewise W), differentiable in both.
+/// The depthwise convolution of the channels-last `x` (B×Hi×Wi×C), zero-padded by `pads`
+/// (top, left, bottom, right: the kernel reads zeros there, no padded copy is made), with
+/// `taps` (kh·kw × C: tap `dy·kw + dx` of every channel) at `stride`: B×H×W×C with
+/// H = (Hi + top + bottom − kh) / stride + 1 (likewise W), differentiable in both.
 pub fn depthwise_conv(
     x: &Tensor,
     taps: &Tensor,
     kernel: [usize; 2],
     stride: usize,
+    pads: [usize; 4],
 ) -> Result<Tensor> {
-    let (_, hp, wp, c) = x.dims4()?;
+    let (_, h, w, c) = x.dims4()?;
     let [kh, kw] = kernel;
-    if taps.dims() != [kh * kw, c] || kh > hp || kw > wp || stride == 0 {
+    let [t, l, b, r] = pads;
+    if taps.dims() != [kh * kw, c] || kh > h + t + b || kw > w + l + r || stride == 0 {
         candle_core::bail!(
-            "depthwise convolution: taps {:?} for a {kh}×{kw} kernel do not fit input {:?} at \
-             stride {stride}",
+            "depthwise convolution: taps {:?} for a {kh}×{kw} kernel do not fit input {:?} \
+             padded by {pads:?} at stride {stride}",
             taps.dims(),
             x.dims()
         );
     }
     let op = Depthwise {
-        window: Window { kh, kw, stride },
+        window: Window {
+            kh,
+            kw,
+            stride,
+            pads,
+        },
         pass: Pass::Forward,
     };
     x.contiguous()?.apply_op2(&taps.contiguous()?, op)
@@ -106,24 +125,16 @@ impl CustomOp2 for Depthwise {
         _res: &Tensor,
         grad: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>)> {
-        let (_, hp, wp, _) = x.dims4()?;
+        let (_, hi, wi, _) = x.dims4()?;
         let grad = grad.contiguous()?;
         let op = |pass| Depthwise {
             window: self.window,
             pass,
         };
-        let dx = grad.apply_op2_no_bwd(taps, &op(Pass::InputGrad { hp, wp }))?;
+        let dx = grad.apply_op2_no_bwd(taps, &op(Pass::InputGrad { hi, wi }))?;
         let dtaps = grad.apply_op2_no_bwd(x, &op(Pass::WeightGrad))?;
         Ok((Some(dx), Some(dtaps)))
     }
-}
-
-/// A contiguous operand's values.
-fn values<'a, T: WithDType>(s: &'a CpuStorage, l: &Layout) -> Result<&'a [T]> {
-    let (start, end) = l
-        .contiguous_offsets()
-        .ok_or_else(|| Error::msg("depthwise convolution: operands must be contiguous"))?;
-    Ok(&s.as_slice::<T>()?[start..end])
 }
 
 fn dims4(l: &Layout) -> Result<[usize; 4]> {
@@ -151,23 +162,30 @@ impl Depthwise {
     where
         T: WithDType + Default + Mul<Output = T> + AddAssign,
     {
-        let (a, b) = (values::<T>(s1, l1)?, values::<T>(s2, l2)?);
+        let (a, b) = (contiguous::<T>(s1, l1, OP)?, contiguous::<T>(s2, l2, OP)?);
         let win = self.window;
         let [n, d1, d2, c] = dims4(l1)?;
         let taps = win.kh * win.kw;
+        let [top, left, ..] = win.pads;
         let (out, shape): (Vec<T>, Shape) = match self.pass {
             Pass::Forward => {
-                // a: x (n, hp, wp, c); b: taps.
-                let (hp, wp) = (d1, d2);
-                let (h, w) = (win.out(hp, win.kh), win.out(wp, win.kw));
+                // a: x (n, hi, wi, c); b: taps.
+                let (hi, wi) = (d1, d2);
+                let (h, w) = win.out(hi, wi);
                 let mut y = vec![T::default(); n * h * w * c];
                 // One output row (w × c) per task.
                 y.par_chunks_mut(w * c).enumerate().for_each(|(r, row)| {
                     let (i, oy) = (r / h, r % h);
-                    for (ox, out) in row.chunks_mut(c).enumerate() {
-                        for dy in 0..win.kh {
+                    for dy in 0..win.kh {
+                        let Some(iy) = win.src(oy, dy, top, hi) else {
+                            continue;
+                        };
+                        for (ox, out) in row.chunks_mut(c).enumerate() {
                             for dx in 0..win.kw {
-                                let at = ((i * hp + win.at(oy, dy)) * wp + win.at(ox, dx)) * c;
+                                let Some(ix) = win.src(ox, dx, left, wi) else {
+                                    continue;
+                                };
+                                let at = ((i * hi + iy) * wi + ix) * c;
                                 fma(out, &b[(dy * win.kw + dx) * c..][..c], &a[at..][..c]);
                             }
                         }
@@ -175,19 +193,25 @@ impl Depthwise {
                 });
                 (y, (n, h, w, c).into())
             }
-            Pass::InputGrad { hp, wp } => {
+            Pass::InputGrad { hi, wi } => {
                 // a: dy (n, h, w, c); b: taps. Each image's gradient is its own task.
                 let (h, w) = (d1, d2);
-                let mut dx = vec![T::default(); n * hp * wp * c];
-                dx.par_chunks_mut(hp * wp * c)
+                let mut dx = vec![T::default(); n * hi * wi * c];
+                dx.par_chunks_mut(hi * wi * c)
                     .enumerate()
                     .for_each(|(i, plane)| {
                         for oy in 0..h {
-                            for ox in 0..w {
-                                let g = &a[((i * h + oy) * w + ox) * c..][..c];
-                                for dy in 0..win.kh {
+                            for dy in 0..win.kh {
+                                let Some(iy) = win.src(oy, dy, top, hi) else {
+                                    continue;
+                                };
+                                for ox in 0..w {
+                                    let g = &a[((i * h + oy) * w + ox) * c..][..c];
                                     for dx in 0..win.kw {
-                                        let at = (win.at(oy, dy) * wp + win.at(ox, dx)) * c;
+                                        let Some(ix) = win.src(ox, dx, left, wi) else {
+                                            continue;
+                                        };
+                                        let at = (iy * wi + ix) * c;
                                         let tap = &b[(dy * win.kw + dx) * c..][..c];
                                         fma(&mut plane[at..at + c], tap, g);
                                     }
@@ -195,20 +219,26 @@ impl Depthwise {
                             }
                         }
                     });
-                (dx, (n, hp, wp, c).into())
+                (dx, (n, hi, wi, c).into())
             }
             Pass::WeightGrad => {
-                // a: dy (n, h, w, c); b: x (n, hp, wp, c). Per-image sums, then their total.
+                // a: dy (n, h, w, c); b: x (n, hi, wi, c). Per-image sums, then their total.
                 let (h, w) = (d1, d2);
-                let [_, hp, wp, _] = dims4(l2)?;
+                let [_, hi, wi, _] = dims4(l2)?;
                 let per_image = |i: usize| {
                     let mut acc = vec![T::default(); taps * c];
                     for oy in 0..h {
-                        for ox in 0..w {
-                            let g = &a[((i * h + oy) * w + ox) * c..][..c];
-                            for dy in 0..win.kh {
+                        for dy in 0..win.kh {
+                            let Some(iy) = win.src(oy, dy, top, hi) else {
+                                continue;
+                            };
+                            for ox in 0..w {
+                                let g = &a[((i * h + oy) * w + ox) * c..][..c];
                                 for dx in 0..win.kw {
-                                    let at = ((i * hp + win.at(oy, dy)) * wp + win.at(ox, dx)) * c;
+                                    let Some(ix) = win.src(ox, dx, left, wi) else {
+                                        continue;
+                                    };
+                                    let at = ((i * hi + iy) * wi + ix) * c;
                                     let t = dy * win.kw + dx;
                                     fma(&mut acc[t * c..][..c], g, &b[at..][..c]);
                                 }

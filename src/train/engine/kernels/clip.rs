@@ -5,10 +5,15 @@
 //! output's gradient where `lo < x < hi`, zero elsewhere.
 
 use candle_core::{
-    backend::BackendStorage, CpuStorage, CustomOp1, CustomOp2, DType, Error, Layout, Result, Shape,
+    backend::BackendStorage, CpuStorage, CustomOp1, CustomOp2, DType, Layout, Result, Shape,
     Tensor, WithDType,
 };
 use rayon::prelude::*;
+
+use super::contiguous;
+
+/// The operation's name in errors.
+const OP: &str = "clip";
 
 /// Elements per parallel chunk.
 const CHUNK: usize = 1 << 14;
@@ -26,13 +31,6 @@ struct Clip {
 
 /// The backward pass: `(grad, x) → grad · [lo < x < hi]`.
 struct ClipGrad(Clip);
-
-fn values<'a, T: WithDType>(s: &'a CpuStorage, l: &Layout) -> Result<&'a [T]> {
-    let (start, end) = l
-        .contiguous_offsets()
-        .ok_or_else(|| Error::msg("clip: operands must be contiguous"))?;
-    Ok(&s.as_slice::<T>()?[start..end])
-}
 
 impl Clip {
     fn forward<T: WithDType>(&self, x: &[T]) -> Vec<T> {
@@ -75,8 +73,8 @@ impl CustomOp1 for Clip {
 
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
         let out = match s.dtype() {
-            DType::F32 => CpuStorage::F32(self.forward(values::<f32>(s, l)?)),
-            DType::F64 => CpuStorage::F64(self.forward(values::<f64>(s, l)?)),
+            DType::F32 => CpuStorage::F32(self.forward(contiguous::<f32>(s, l, OP)?)),
+            DType::F64 => CpuStorage::F64(self.forward(contiguous::<f64>(s, l, OP)?)),
             d => candle_core::bail!("clip: unsupported dtype {d:?}"),
         };
         Ok((out, l.shape().clone()))
@@ -105,12 +103,14 @@ impl CustomOp2 for ClipGrad {
             candle_core::bail!("clip: gradient {:?} for input {:?}", l1.dims(), l2.dims());
         }
         let out = match (s1.dtype(), s2.dtype()) {
-            (DType::F32, DType::F32) => {
-                CpuStorage::F32(self.0.backward(values(s1, l1)?, values(s2, l2)?))
-            }
-            (DType::F64, DType::F64) => {
-                CpuStorage::F64(self.0.backward(values(s1, l1)?, values(s2, l2)?))
-            }
+            (DType::F32, DType::F32) => CpuStorage::F32(
+                self.0
+                    .backward(contiguous(s1, l1, OP)?, contiguous(s2, l2, OP)?),
+            ),
+            (DType::F64, DType::F64) => CpuStorage::F64(
+                self.0
+                    .backward(contiguous(s1, l1, OP)?, contiguous(s2, l2, OP)?),
+            ),
             (a, b) => candle_core::bail!("clip: unsupported dtypes {a:?}, {b:?}"),
         };
         Ok((out, l1.shape().clone()))

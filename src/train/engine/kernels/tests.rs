@@ -75,15 +75,28 @@ fn check_gradients(inputs: &[Tensor], f: impl Fn(&[Tensor]) -> Tensor) {
     }
 }
 
-/// candle's grouped convolution of channels-last `x` with `taps` (kh·kw×C).
-fn grouped_reference(x: &Tensor, taps: &Tensor, kernel: [usize; 2], stride: usize) -> Tensor {
+/// candle's grouped convolution of channels-last `x`, zero-padded by `pads` (top, left,
+/// bottom, right), with `taps` (kh·kw×C).
+fn grouped_reference(
+    x: &Tensor,
+    taps: &Tensor,
+    kernel: [usize; 2],
+    stride: usize,
+    [t, l, b, r]: [usize; 4],
+) -> Tensor {
     let c = x.dim(3).unwrap();
     let weight = taps
         .t()
         .unwrap()
         .reshape((c, 1, kernel[0], kernel[1]))
         .unwrap();
-    x.permute((0, 3, 1, 2))
+    let padded = x
+        .pad_with_zeros(1, t, b)
+        .unwrap()
+        .pad_with_zeros(2, l, r)
+        .unwrap();
+    padded
+        .permute((0, 3, 1, 2))
         .unwrap()
         .contiguous()
         .unwrap()
@@ -93,23 +106,34 @@ fn grouped_reference(x: &Tensor, taps: &Tensor, kernel: [usize; 2], stride: usiz
         .unwrap()
 }
 
-const DEPTHWISE_CASES: [([usize; 2], usize); 3] = [([5, 5], 1), ([3, 3], 2), ([3, 5], 1)];
+/// Kernel, stride, padding: symmetric, none, SAME_UPPER-like (after only), uneven.
+const DEPTHWISE_CASES: [([usize; 2], usize, [usize; 4]); 4] = [
+    ([5, 5], 1, [2, 2, 2, 2]),
+    ([3, 3], 2, [0, 0, 0, 0]),
+    ([3, 3], 2, [0, 0, 1, 1]),
+    ([3, 5], 1, [1, 2, 0, 1]),
+];
 
 #[test]
 fn depthwise_equals_candles_grouped_convolution() {
-    for (kernel, stride) in DEPTHWISE_CASES {
+    for (kernel, stride, pads) in DEPTHWISE_CASES {
         // Windows that reach the last row and column at every stride used here.
         let x = random(&[2, 9, 11, 3], 1);
         let taps = random(&[kernel[0] * kernel[1], 3], 2);
-        let ours = depthwise_conv(&x, &taps, kernel, stride).unwrap();
-        let theirs = grouped_reference(&x, &taps, kernel, stride);
-        assert_eq!(ours.dims(), theirs.dims(), "{kernel:?} stride {stride}");
+        let ours = depthwise_conv(&x, &taps, kernel, stride, pads).unwrap();
+        let theirs = grouped_reference(&x, &taps, kernel, stride, pads);
+        assert_eq!(
+            ours.dims(),
+            theirs.dims(),
+            "{kernel:?} stride {stride} pads {pads:?}"
+        );
         assert!(max_diff(&values(&ours), &values(&theirs)) < 1e-12);
         let ours32 = depthwise_conv(
             &x.to_dtype(DType::F32).unwrap(),
             &taps.to_dtype(DType::F32).unwrap(),
             kernel,
             stride,
+            pads,
         )
         .unwrap();
         assert!(max_diff(&values(&ours32), &values(&theirs)) < 1e-5);
@@ -118,11 +142,11 @@ fn depthwise_equals_candles_grouped_convolution() {
 
 #[test]
 fn depthwise_gradients_match_central_finite_differences() {
-    for (kernel, stride) in DEPTHWISE_CASES {
+    for (kernel, stride, pads) in DEPTHWISE_CASES {
         let x = random(&[2, 7, 8, 2], 3);
         let taps = random(&[kernel[0] * kernel[1], 2], 4);
         check_gradients(&[x, taps], |t| {
-            depthwise_conv(&t[0], &t[1], kernel, stride).unwrap()
+            depthwise_conv(&t[0], &t[1], kernel, stride, pads).unwrap()
         });
     }
 }
@@ -136,7 +160,7 @@ fn depthwise_refuses_taps_that_do_not_fit() {
         (random(&[25, 3], 6), [5, 5], 1),
         (random(&[9, 3], 6), [3, 3], 0),
     ] {
-        let err = depthwise_conv(&x, &taps, kernel, stride).unwrap_err();
+        let err = depthwise_conv(&x, &taps, kernel, stride, [0; 4]).unwrap_err();
         assert!(err.to_string().contains("depthwise convolution"), "{err}");
     }
 }

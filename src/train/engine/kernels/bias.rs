@@ -3,10 +3,14 @@
 //! dimension, on one thread (a fifth of a fine-tuning step); this sums rows in parallel.
 
 use candle_core::{
-    backend::BackendStorage, CpuStorage, CustomOp2, DType, Error, Layout, Result, Shape, Tensor,
-    WithDType,
+    backend::BackendStorage, CpuStorage, CustomOp2, DType, Layout, Result, Shape, Tensor, WithDType,
 };
 use rayon::prelude::*;
+
+use super::contiguous;
+
+/// The operation's name in errors.
+const OP: &str = "bias";
 
 /// Rows summed per parallel task.
 const ROWS: usize = 256;
@@ -28,13 +32,6 @@ struct BiasAdd;
 
 /// The bias's gradient: the column sums of a (…×C) gradient.
 struct ColumnSums;
-
-fn values<'a, T: WithDType>(s: &'a CpuStorage, l: &Layout) -> Result<&'a [T]> {
-    let (start, end) = l
-        .contiguous_offsets()
-        .ok_or_else(|| Error::msg("bias: operands must be contiguous"))?;
-    Ok(&s.as_slice::<T>()?[start..end])
-}
 
 fn add<T: WithDType>(x: &[T], b: &[T]) -> Vec<T> {
     let c = b.len();
@@ -82,8 +79,12 @@ impl CustomOp2 for BiasAdd {
         l2: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
         let out = match (s1.dtype(), s2.dtype()) {
-            (DType::F32, DType::F32) => CpuStorage::F32(add(values(s1, l1)?, values(s2, l2)?)),
-            (DType::F64, DType::F64) => CpuStorage::F64(add(values(s1, l1)?, values(s2, l2)?)),
+            (DType::F32, DType::F32) => {
+                CpuStorage::F32(add(contiguous(s1, l1, OP)?, contiguous(s2, l2, OP)?))
+            }
+            (DType::F64, DType::F64) => {
+                CpuStorage::F64(add(contiguous(s1, l1, OP)?, contiguous(s2, l2, OP)?))
+            }
             (a, b) => candle_core::bail!("bias: unsupported dtypes {a:?}, {b:?}"),
         };
         Ok((out, l1.shape().clone()))
@@ -116,8 +117,8 @@ impl CustomOp2 for ColumnSums {
     ) -> Result<(CpuStorage, Shape)> {
         let c = l2.shape().elem_count();
         let out = match s1.dtype() {
-            DType::F32 => CpuStorage::F32(column_sums(values(s1, l1)?, c)),
-            DType::F64 => CpuStorage::F64(column_sums(values(s1, l1)?, c)),
+            DType::F32 => CpuStorage::F32(column_sums(contiguous(s1, l1, OP)?, c)),
+            DType::F64 => CpuStorage::F64(column_sums(contiguous(s1, l1, OP)?, c)),
             d => candle_core::bail!("bias: unsupported dtype {d:?}"),
         };
         Ok((out, l2.shape().clone()))
