@@ -43,6 +43,30 @@ impl Window {
     fn src(&self, out: usize, d: usize, lo: usize, n: usize) -> Option<usize> {
         (out * self.stride + d).checked_sub(lo).filter(|&i| i < n)
     }
+
+    /// `f(ox, src, tap)` for each output `ox` of output row `oy` (`w` wide) and each tap
+    /// whose input pixel `src` (row-major in the `hi × wi` input) is inside the image.
+    fn row_taps(
+        &self,
+        oy: usize,
+        w: usize,
+        (hi, wi): (usize, usize),
+        mut f: impl FnMut(usize, usize, usize),
+    ) {
+        let [top, left, ..] = self.pads;
+        for dy in 0..self.kh {
+            let Some(iy) = self.src(oy, dy, top, hi) else {
+                continue;
+            };
+            for ox in 0..w {
+                for dx in 0..self.kw {
+                    if let Some(ix) = self.src(ox, dx, left, wi) {
+                        f(ox, iy * wi + ix, dy * self.kw + dx);
+                    }
+                }
+            }
+        }
+    }
 }
 
 /// Which of the three loops.
@@ -166,7 +190,6 @@ impl Depthwise {
         let win = self.window;
         let [n, d1, d2, c] = dims4(l1)?;
         let taps = win.kh * win.kw;
-        let [top, left, ..] = win.pads;
         let (out, shape): (Vec<T>, Shape) = match self.pass {
             Pass::Forward => {
                 // a: x (n, hi, wi, c); b: taps.
@@ -176,20 +199,10 @@ impl Depthwise {
                 // One output row (w × c) per task.
                 y.par_chunks_mut(w * c).enumerate().for_each(|(r, row)| {
                     let (i, oy) = (r / h, r % h);
-                    for dy in 0..win.kh {
-                        let Some(iy) = win.src(oy, dy, top, hi) else {
-                            continue;
-                        };
-                        for (ox, out) in row.chunks_mut(c).enumerate() {
-                            for dx in 0..win.kw {
-                                let Some(ix) = win.src(ox, dx, left, wi) else {
-                                    continue;
-                                };
-                                let at = ((i * hi + iy) * wi + ix) * c;
-                                fma(out, &b[(dy * win.kw + dx) * c..][..c], &a[at..][..c]);
-                            }
-                        }
-                    }
+                    win.row_taps(oy, w, (hi, wi), |ox, src, t| {
+                        let at = (i * hi * wi + src) * c;
+                        fma(&mut row[ox * c..][..c], &b[t * c..][..c], &a[at..][..c]);
+                    });
                 });
                 (y, (n, h, w, c).into())
             }
@@ -201,22 +214,10 @@ impl Depthwise {
                     .enumerate()
                     .for_each(|(i, plane)| {
                         for oy in 0..h {
-                            for dy in 0..win.kh {
-                                let Some(iy) = win.src(oy, dy, top, hi) else {
-                                    continue;
-                                };
-                                for ox in 0..w {
-                                    let g = &a[((i * h + oy) * w + ox) * c..][..c];
-                                    for dx in 0..win.kw {
-                                        let Some(ix) = win.src(ox, dx, left, wi) else {
-                                            continue;
-                                        };
-                                        let at = (iy * wi + ix) * c;
-                                        let tap = &b[(dy * win.kw + dx) * c..][..c];
-                                        fma(&mut plane[at..at + c], tap, g);
-                                    }
-                                }
-                            }
+                            win.row_taps(oy, w, (hi, wi), |ox, src, t| {
+                                let g = &a[((i * h + oy) * w + ox) * c..][..c];
+                                fma(&mut plane[src * c..][..c], &b[t * c..][..c], g);
+                            });
                         }
                     });
                 (dx, (n, hi, wi, c).into())
@@ -228,22 +229,11 @@ impl Depthwise {
                 let per_image = |i: usize| {
                     let mut acc = vec![T::default(); taps * c];
                     for oy in 0..h {
-                        for dy in 0..win.kh {
-                            let Some(iy) = win.src(oy, dy, top, hi) else {
-                                continue;
-                            };
-                            for ox in 0..w {
-                                let g = &a[((i * h + oy) * w + ox) * c..][..c];
-                                for dx in 0..win.kw {
-                                    let Some(ix) = win.src(ox, dx, left, wi) else {
-                                        continue;
-                                    };
-                                    let at = ((i * hi + iy) * wi + ix) * c;
-                                    let t = dy * win.kw + dx;
-                                    fma(&mut acc[t * c..][..c], g, &b[at..][..c]);
-                                }
-                            }
-                        }
+                        win.row_taps(oy, w, (hi, wi), |ox, src, t| {
+                            let g = &a[((i * h + oy) * w + ox) * c..][..c];
+                            let x = &b[(i * hi * wi + src) * c..][..c];
+                            fma(&mut acc[t * c..][..c], g, x);
+                        });
                     }
                     acc
                 };
