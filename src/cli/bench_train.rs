@@ -86,7 +86,10 @@ pub fn measure(a: &BenchTrainArgs) -> Result<TrainSpeed> {
         .context("--train-backbone none has no tail to time")?;
     let split = finetune::prepare(model, &node)?;
     // The cut's shape: the prefix on one blank image.
-    let prefix = finetune::write_prefix(&split, &std::env::temp_dir().join("vgloc-bench-train"))?;
+    let prefix = finetune::write_prefix(
+        &split,
+        &std::env::temp_dir().join(format!("vgloc-bench-train-{}", std::process::id())),
+    )?;
     let card = crate::model::ModelCard {
         channels: None,
         stride: None,
