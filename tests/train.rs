@@ -5,7 +5,7 @@
 
 mod common;
 
-use common::{fails, ok, s, synth, tiny_training_setup, tmp, vg, TRAIN_SMALL};
+use common::{fails, ok, s, synth, tiny_training_setup, tmp, train_args, vg, TRAIN_SMALL};
 use std::path::Path;
 use vgloc::aggregate::{Aggregator, AggregatorKind, AggregatorSpec, L2Mode};
 use vgloc::dataset::{GeoTag, ImageRecord};
@@ -380,15 +380,7 @@ fn train_resume_index_with_the_head_and_errors() {
         assert!(city.join("images").join(split).join("queries").is_dir());
     }
     let head = root.join("nv.head.json");
-    let base = [
-        "train",
-        "--model",
-        s(&model),
-        "--dataset",
-        s(&city),
-        "--out",
-        s(&head),
-    ];
+    let base = train_args(&model, &city, &head);
     let out = ok(&[&base[..], &["--aggregator", "netvlad"], &TRAIN_SMALL[..]].concat());
     assert!(
         out.contains("netvlad(k=4): 2 epochs") && out.contains("test split (12 queries)"),

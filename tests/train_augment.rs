@@ -6,7 +6,7 @@
 
 mod common;
 
-use common::{fails, fresh_dir, ok, s, tiny_training_setup, tmp, TRAIN_SMALL};
+use common::{fails, fresh_dir, ok, tiny_training_setup, tmp, train_args, TRAIN_SMALL};
 use std::path::{Path, PathBuf};
 
 fn log_lines(head: &Path) -> Vec<serde_json::Value> {
@@ -33,18 +33,14 @@ fn augmented_training_runs_reproducibly_and_bad_specs_are_refused() {
     let (city, model) = tiny_training_setup(&root, "train,val");
     let run = |name: &str, extra: &[&str]| -> (PathBuf, String) {
         let head = root.join(format!("{name}.head.json"));
-        let args = [
-            "train",
-            "--model",
-            s(&model),
-            "--dataset",
-            s(&city),
-            "--out",
-            s(&head),
-            "--aggregator",
-            "netvlad",
-        ];
-        let out = ok(&[&args[..], &TRAIN_SMALL[..], extra].concat());
+        let args = train_args(&model, &city, &head);
+        let out = ok(&[
+            &args[..],
+            &["--aggregator", "netvlad"],
+            &TRAIN_SMALL[..],
+            extra,
+        ]
+        .concat());
         (head, out)
     };
     let spec = "brightness=0.4,contrast=0.5,saturation=0.5,hue=0.1,perspective=0.4,crop=0.3,\
@@ -78,17 +74,7 @@ fn augmented_training_runs_reproducibly_and_bad_specs_are_refused() {
         ("crop", "not name=value"),
     ] {
         let head = root.join("bad.head.json");
-        let e = fails(&[
-            "train",
-            "--model",
-            s(&model),
-            "--dataset",
-            s(&city),
-            "--out",
-            s(&head),
-            "--augment",
-            bad,
-        ]);
+        let e = fails(&[&train_args(&model, &city, &head)[..], &["--augment", bad]].concat());
         assert!(e.contains(says), "{bad}: {e}");
         assert!(!head.exists());
     }

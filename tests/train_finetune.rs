@@ -7,7 +7,7 @@ mod common;
 
 use common::child::ChildServer;
 use common::http::localize_ok;
-use common::{fails, fresh_dir, ok, s, tiny_training_setup, tmp, TRAIN_SMALL};
+use common::{fails, fresh_dir, ok, s, tiny_training_setup, tmp, train_args, TRAIN_SMALL};
 use vgloc::train::finetune::read_model;
 
 #[test]
@@ -23,18 +23,8 @@ fn a_fine_tuned_backbone_trains_indexes_evaluates_and_serves() {
         .name
         .clone();
     let head = root.join("ft.head.json");
-    let train = [
-        "train",
-        "--model",
-        s(&model),
-        "--dataset",
-        s(&city),
-        "--out",
-        s(&head),
-        "--aggregator",
-        "netvlad",
-    ];
-    let train = [&train[..], &TRAIN_SMALL[..]].concat();
+    let args = train_args(&model, &city, &head);
+    let train = [&args[..], &["--aggregator", "netvlad"], &TRAIN_SMALL[..]].concat();
     let out = ok(&[&train[..], &["--train-from", &conv4]].concat());
     assert!(out.contains("netvlad(k=4): 2 epochs"), "{out}");
     let backbone = root.join("ft.head.backbone.onnx");

@@ -98,6 +98,19 @@ pub fn tiny_training_setup(root: &Path, splits: &str) -> (PathBuf, PathBuf) {
     (city, models.join("tiny.onnx"))
 }
 
+/// `vgloc train --model MODEL --dataset CITY --out HEAD`, for a test to extend.
+pub fn train_args<'a>(model: &'a Path, city: &'a Path, head: &'a Path) -> [&'a str; 7] {
+    [
+        "train",
+        "--model",
+        s(model),
+        "--dataset",
+        s(city),
+        "--out",
+        s(head),
+    ]
+}
+
 /// A fresh, empty temporary folder for `name`, unique to this test target and process.
 pub fn tmp(name: &str) -> PathBuf {
     fresh_dir(std::env::temp_dir().join(format!(
