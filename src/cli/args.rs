@@ -286,7 +286,8 @@ impl SeqWindowArgs {
         }
     }
 
-    fn any_set(&self) -> bool {
+    /// Whether a window flag other than --seq-len is given.
+    pub fn any_set(&self) -> bool {
         self.seq_len.is_some()
             || self.seq_stride.is_some()
             || self.seq_order_field.is_some()
@@ -301,16 +302,25 @@ impl SeqWindowArgs {
 pub struct SeqIndexArgs {
     #[command(flatten)]
     pub window: SeqWindowArgs,
-    /// How a sequence's frames become one descriptor (with --seq-len) [default: seqvlad].
-    #[arg(long, value_parser = ["seqvlad", "cat", "mean"])]
+    /// How a sequence's frames become one descriptor (with --seq-len) [default: the --head's
+    /// when it was trained on sequences, else seqvlad]. `fc` and `transformer` are trained
+    /// layers: they need a --head from `vgloc train --seq-len F --seq-aggregator ...`.
+    #[arg(long, value_parser = ["seqvlad", "cat", "mean", "fc", "transformer"])]
     pub seq_aggregator: Option<String>,
+    /// Describe each database sequence with its frames in this order instead of their own
+    /// (thesis Table 6.11: order-free aggregators give the same database).
+    #[arg(long, value_name = "ORDER", value_parser = ["normal", "reverse", "shuffle"])]
+    pub seq_db_order: Option<String>,
 }
 
 impl SeqIndexArgs {
     /// Whether `vgloc index` should build a sequence database; refuses sequence flags
     /// without `--seq-len`.
     pub fn wanted(&self) -> Result<bool> {
-        if self.window.seq_len.is_none() && (self.window.any_set() || self.seq_aggregator.is_some())
+        if self.window.seq_len.is_none()
+            && (self.window.any_set()
+                || self.seq_aggregator.is_some()
+                || self.seq_db_order.is_some())
         {
             bail!("sequence flags (--seq-stride, --seq-aggregator, ...) need --seq-len F");
         }
@@ -326,7 +336,8 @@ pub struct SeqEvalArgs {
     /// for a sequence database].
     #[arg(long, value_parser = ["seq2seq", "im2seq", "seq2im"])]
     pub mode: Option<String>,
-    /// Frame order of the query sequences (same database): tests order sensitivity.
+    /// Frame order of the query sequences (same database): tests order sensitivity (the
+    /// database's own: `index --seq-db-order`).
     #[arg(long, default_value = "normal", value_parser = ["normal", "reverse", "shuffle"])]
     pub order: String,
     /// Seed of --order shuffle.

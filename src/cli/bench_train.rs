@@ -14,6 +14,7 @@ use crate::model::runtime::{BackboneOutput, RuntimeOptions, Threads};
 use crate::model::FeatureMap;
 use crate::rng::Rng;
 use crate::train::engine::{self, TripletSlots};
+use crate::train::net::Net;
 use crate::train::finetune::{self, TrainBackbone};
 use crate::train::optim::{OptimKind, Optimizer};
 use crate::train::params::{params, set_params};
@@ -131,14 +132,11 @@ pub fn measure(a: &BenchTrainArgs) -> Result<TrainSpeed> {
     let mut times = Vec::new();
     for i in 0..a.steps + 2 {
         let started = Instant::now();
-        let (_, grad) = engine::loss_and_grad(
-            &head,
-            Some((tail, &values)),
-            &maps,
-            &slots,
-            0.1,
-            slots.len(),
-        )?;
+        let net = Net {
+            tail: Some((tail, &values)),
+            ..Net::head(&head)
+        };
+        let (_, grad) = engine::loss_and_grad(net, &maps, &slots, 0.1, slots.len())?;
         let mut p = params(&head);
         p.extend_from_slice(&values);
         optimizer.step(&mut p, &grad);
@@ -152,9 +150,13 @@ pub fn measure(a: &BenchTrainArgs) -> Result<TrainSpeed> {
     let many: Vec<FeatureMap> = (0..a.describe)
         .map(|_| random_map(&mut rng))
         .collect::<Result<_>>()?;
-    engine::describe_through_tail(&head, (tail, &values), &many[..many.len().min(32)])?;
+    let net = Net {
+        tail: Some((tail, &values)),
+        ..Net::head(&head)
+    };
+    engine::describe_through_tail(net, &many[..many.len().min(32)])?;
     let started = Instant::now();
-    engine::describe_through_tail(&head, (tail, &values), &many)?;
+    engine::describe_through_tail(net, &many)?;
     let describe = started.elapsed().as_secs_f64() / many.len() as f64;
     Ok(TrainSpeed {
         from: node,

@@ -95,6 +95,7 @@ fn import_head(
         channels,
         model_sha256: Some(zoo::sha256_file(model)?),
         source: format!("PyTorch checkpoint {}", weights.display()),
+        sequence: None,
     };
     let path = model.with_extension("head.json");
     head.save(&path)?;

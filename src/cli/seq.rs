@@ -16,6 +16,7 @@ use crate::query::build::BuildOptions;
 use crate::query::Pipeline;
 use crate::sequence::eval::{evaluate_sequences, EvalMode, Reorder, SeqEvalOptions, Truth};
 use crate::sequence::vprbench::{is_vprbench, VprBench};
+use crate::sequence::descriptors::SeqHead;
 use crate::sequence::{
     build_sequence_database, build_sequences, load_sidecar, sidecar_path, SeqAggregator,
 };
@@ -57,12 +58,31 @@ pub fn run_index(a: IndexArgs) -> Result<Database> {
     let len = a.seq.window.seq_len.context("--seq-len is required")?;
     let window = a.seq.window.window(len);
     window.validate()?;
-    let kind: SeqAggregator = a
-        .seq
-        .seq_aggregator
-        .as_deref()
-        .unwrap_or("seqvlad")
-        .parse()?;
+    let trained = match &a.head {
+        Some(h) => crate::train::file::HeadFile::load(h)?.sequence,
+        None => None,
+    };
+    let kind: SeqAggregator = match (a.seq.seq_aggregator.as_deref(), &trained) {
+        (Some(k), _) => k.parse()?,
+        (None, Some(t)) => t.aggregator,
+        (None, None) => SeqAggregator::Seqvlad,
+    };
+    let layer = match trained {
+        Some(t) if kind.needs_layer() => {
+            ensure!(
+                t.aggregator == kind,
+                "--head was trained with --seq-aggregator {}, not {kind}",
+                t.aggregator
+            );
+            t.layer
+        }
+        _ => None,
+    };
+    let head = SeqHead {
+        aggregator: kind,
+        layer,
+        db_order: a.seq.seq_db_order.as_deref().map(str::parse).transpose()?,
+    };
     let index = IndexOptions {
         spec: a.index.parse::<IndexSpec>()?,
         shards: a.shards,
@@ -80,7 +100,7 @@ pub fn run_index(a: IndexArgs) -> Result<Database> {
     };
     let t = Instant::now();
     let (nframes, routes) = (seqs.frames.len(), seqs.routes);
-    let mut sdb = build_sequence_database(&a.model, card, seqs, kind, &window, &opts)?;
+    let mut sdb = build_sequence_database(&a.model, card, seqs, head, &window, &opts)?;
     sdb.db = sdb.db.with_index(&index)?;
     sdb.save(&a.out)
         .with_context(|| format!("saving {}", a.out.display()))?;

@@ -10,7 +10,9 @@ use crate::model::runtime::{RuntimeOptions, Threads};
 use crate::train::finetune::TrainBackbone;
 use crate::train::mining::{Mining, MiningOptions};
 use crate::train::optim::OptimKind;
+use crate::sequence::layers::SeqInit;
 use crate::train::run::LoopOptions;
+use crate::train::sequences::SeqTraining;
 use crate::train::{default_lr, log_path, state_path, train, FcInit, TrainJob};
 
 /// `vgloc train` arguments (DVGB's flag names, with dashes).
@@ -111,6 +113,64 @@ pub struct TrainArgs {
     /// Do not score the initial and best heads on the test split after training.
     #[arg(long)]
     pub no_test: bool,
+    #[command(flatten)]
+    pub seq: SeqTrainArgs,
+}
+
+/// Sequence training (thesis chapter 6): `--seq-len F` trains on query and database
+/// sequences cut as `vgloc index --seq-len F` cuts them.
+#[derive(Debug, Clone, Args, Default)]
+pub struct SeqTrainArgs {
+    #[command(flatten)]
+    pub window: super::args::SeqWindowArgs,
+    /// How a sequence's frames become one descriptor, trained with the head (with
+    /// --seq-len) [default: seqvlad]: seqvlad (NetVLAD over every frame's locations), cat,
+    /// mean, fc (CAT then a fully connected layer), transformer (an encoder over the frame
+    /// descriptors, CLS output).
+    #[arg(long, value_parser = ["seqvlad", "cat", "mean", "fc", "transformer"])]
+    pub seq_aggregator: Option<String>,
+    /// fc: output dimension [default: the frame descriptor's].
+    #[arg(long, value_name = "D")]
+    pub seq_fc_dim: Option<usize>,
+    /// transformer: attention heads (must divide the frame descriptor's dimension).
+    #[arg(long, default_value_t = 16)]
+    pub seq_heads: usize,
+    /// transformer: encoder blocks.
+    #[arg(long, default_value_t = 6)]
+    pub seq_blocks: usize,
+    /// transformer: hidden units of each block's MLP [default: 4 × the frame descriptor's
+    /// dimension].
+    #[arg(long, value_name = "N")]
+    pub seq_ff: Option<usize>,
+    /// How fc and transformer start: as the mean of the frames (see README) or at PyTorch's
+    /// random initialisation.
+    #[arg(long, value_enum, default_value_t = SeqInit::Mean)]
+    pub seq_init: SeqInit,
+}
+
+impl SeqTrainArgs {
+    /// The sequence training these flags ask for (none without --seq-len).
+    pub fn training(&self) -> Result<Option<SeqTraining>> {
+        let Some(len) = self.window.seq_len else {
+            ensure!(
+                !self.window.any_set()
+                    && self.seq_aggregator.is_none()
+                    && self.seq_fc_dim.is_none()
+                    && self.seq_ff.is_none(),
+                "sequence flags (--seq-aggregator, --seq-order-field, ...) need --seq-len F"
+            );
+            return Ok(None);
+        };
+        Ok(Some(SeqTraining {
+            window: self.window.window(len),
+            aggregator: self.seq_aggregator.as_deref().unwrap_or("seqvlad").parse()?,
+            fc_dim: self.seq_fc_dim,
+            heads: self.seq_heads,
+            blocks: self.seq_blocks,
+            ff: self.seq_ff,
+            init: self.seq_init,
+        }))
+    }
 }
 
 /// The training job `a` describes (what `vgloc train` runs; the demo runs one too).
@@ -158,6 +218,7 @@ pub fn job(a: &TrainArgs) -> Result<TrainJob> {
         cache_mb: a.cache_mb,
         train_backbone: a.train_backbone,
         augment: a.augment,
+        seq: a.seq.training()?,
         train_from: a.train_from.clone(),
         out: a.out.clone(),
         resume: a.resume,

@@ -11,6 +11,8 @@
 //! associative; SeqVLAD therefore concatenates the frames in a canonical order (by the bits
 //! of their feature maps), so that a reversed or shuffled sequence gives the very same bits.
 
+use super::eval::{reorder, Reorder};
+use super::layers::SeqLayer;
 use super::windows::Sequences;
 use super::{SeqAggregator, SeqDatabase, SeqMeta};
 use crate::aggregate::{l2_normalize, Aggregator, AggregatorKind};
@@ -19,7 +21,7 @@ use crate::model::{BackboneOutput, FeatureMap, ModelCard, OutputKind};
 use crate::query::build::{assemble, fitted_pipeline, BuildOptions};
 use crate::query::extract::{for_each_output, ExtractOptions};
 use crate::query::Pipeline;
-use anyhow::{bail, ensure, Result};
+use anyhow::{bail, ensure, Context, Result};
 use image::RgbImage;
 use std::cmp::Ordering;
 use std::path::{Path, PathBuf};
@@ -120,52 +122,69 @@ pub fn concat_maps(maps: &[&FeatureMap]) -> Result<FeatureMap> {
     })
 }
 
-/// The descriptor of one sequence from its frames' data, in the given frame order.
+/// The descriptor of one sequence from its frames' data, in the given frame order; `layer`
+/// is the trained layer of `fc` and `transformer`.
 pub fn sequence_descriptor(
     pipeline: &Pipeline,
     kind: SeqAggregator,
+    layer: Option<&SeqLayer>,
     frames: &[&FrameData],
 ) -> Result<Vec<f32>> {
     ensure!(!frames.is_empty(), "a sequence needs at least one frame");
-    match kind {
-        SeqAggregator::Seqvlad => {
-            let mut maps = frames
-                .iter()
-                .map(|f| match f {
-                    FrameData::Map(m) => Ok(m),
-                    FrameData::Descriptor(_) => bail!("seqvlad needs the frames' feature maps"),
-                })
-                .collect::<Result<Vec<_>>>()?;
-            maps.sort_by(|a, b| bit_order(a, b));
-            let all = concat_maps(&maps)?;
-            pipeline.finish(&BackboneOutput::FeatureMap(all))
-        }
-        SeqAggregator::Cat | SeqAggregator::Mean => {
-            let descs = frames
-                .iter()
-                .map(|f| match f {
-                    FrameData::Descriptor(d) => Ok(d.as_slice()),
-                    FrameData::Map(_) => bail!("{kind} needs the frames' descriptors"),
-                })
-                .collect::<Result<Vec<_>>>()?;
-            let d = descs[0].len();
-            ensure!(
-                descs.iter().all(|x| x.len() == d),
-                "frames disagree on descriptor size"
-            );
-            let mut v = if kind == SeqAggregator::Cat {
-                descs.concat()
-            } else {
-                let mut m = vec![0f32; d];
-                for x in &descs {
-                    m.iter_mut().zip(*x).for_each(|(a, b)| *a += b);
-                }
-                m
-            };
-            l2_normalize(&mut v);
-            Ok(v)
-        }
+    if kind == SeqAggregator::Seqvlad {
+        let mut maps = frames
+            .iter()
+            .map(|f| match f {
+                FrameData::Map(m) => Ok(m),
+                FrameData::Descriptor(_) => bail!("seqvlad needs the frames' feature maps"),
+            })
+            .collect::<Result<Vec<_>>>()?;
+        maps.sort_by(|a, b| bit_order(a, b));
+        let all = concat_maps(&maps)?;
+        return pipeline.finish(&BackboneOutput::FeatureMap(all));
     }
+    let descs = frames
+        .iter()
+        .map(|f| match f {
+            FrameData::Descriptor(d) => Ok(d.as_slice()),
+            FrameData::Map(_) => bail!("{kind} needs the frames' descriptors"),
+        })
+        .collect::<Result<Vec<_>>>()?;
+    combine_descriptors(kind, layer, &descs)
+}
+
+/// `cat`, `mean`, `fc` or `transformer` over the frames' single-image descriptors, in frame
+/// order (what training describes a sequence with, too).
+pub fn combine_descriptors(
+    kind: SeqAggregator,
+    layer: Option<&SeqLayer>,
+    descs: &[&[f32]],
+) -> Result<Vec<f32>> {
+    ensure!(!descs.is_empty(), "a sequence needs at least one frame");
+    let d = descs[0].len();
+    ensure!(
+        descs.iter().all(|x| x.len() == d),
+        "frames disagree on descriptor size"
+    );
+    let mut v = match kind {
+        SeqAggregator::Seqvlad => bail!("seqvlad aggregates feature maps, not descriptors"),
+        SeqAggregator::Cat => descs.concat(),
+        SeqAggregator::Mean => {
+            let mut m = vec![0f32; d];
+            for x in descs {
+                m.iter_mut().zip(*x).for_each(|(a, b)| *a += b);
+            }
+            m
+        }
+        SeqAggregator::Fc | SeqAggregator::Transformer => {
+            let layer = layer.with_context(|| {
+                format!("{kind} needs its trained layer (`vgloc train --seq-len F --seq-aggregator {kind}`)")
+            })?;
+            return layer.forward(descs);
+        }
+    };
+    l2_normalize(&mut v);
+    Ok(v)
 }
 
 /// Describes a sequence of decoded frames (in the given order) with `pipeline`: the entry
@@ -173,6 +192,7 @@ pub fn sequence_descriptor(
 pub fn describe_sequence(
     pipeline: &Pipeline,
     kind: SeqAggregator,
+    layer: Option<&SeqLayer>,
     frames: &[RgbImage],
 ) -> Result<Vec<f32>> {
     ensure!(!frames.is_empty(), "a sequence needs at least one frame");
@@ -188,7 +208,19 @@ pub fn describe_sequence(
         .into_iter()
         .map(|o| frame_data(pipeline, kind, o))
         .collect::<Result<Vec<_>>>()?;
-    sequence_descriptor(pipeline, kind, &data.iter().collect::<Vec<_>>())
+    sequence_descriptor(pipeline, kind, layer, &data.iter().collect::<Vec<_>>())
+}
+
+/// How a sequence database describes its rows.
+#[derive(Debug, Clone)]
+pub struct SeqHead {
+    /// The sequence aggregator.
+    pub aggregator: SeqAggregator,
+    /// Its trained layer (`fc`, `transformer`).
+    pub layer: Option<SeqLayer>,
+    /// Describe each database sequence's frames in this order instead of their own
+    /// (Table 6.11's experiment; shuffles are seeded by the aggregator's seed).
+    pub db_order: Option<Reorder>,
 }
 
 /// Builds a sequence database: fits the per-frame aggregator on the frames (NetVLAD for
@@ -198,10 +230,25 @@ pub fn build_sequence_database(
     model_path: &Path,
     card: ModelCard,
     seqs: Sequences,
-    kind: SeqAggregator,
+    head: SeqHead,
     window: &super::WindowOptions,
     opts: &BuildOptions,
 ) -> Result<SeqDatabase> {
+    let kind = head.aggregator;
+    match (&head.layer, kind.needs_layer()) {
+        (None, true) => bail!(
+            "--seq-aggregator {kind} is a trained layer: train it with `vgloc train --seq-len {} --seq-aggregator {kind}` and pass the head file with --head",
+            window.len
+        ),
+        (Some(l), true) => ensure!(
+            l.frames() == window.len,
+            "the head's {kind} layer was trained on {}-frame sequences, not --seq-len {}",
+            l.frames(),
+            window.len
+        ),
+        (Some(_), false) => bail!("the head's trained sequence layer needs --seq-aggregator fc or transformer, not {kind}"),
+        (None, false) => {}
+    }
     ensure!(
         opts.pca_dim.is_none(),
         "--pca is not supported with sequences yet"
@@ -226,10 +273,15 @@ pub fn build_sequence_database(
     let frames = extract_frames(&pipeline, kind, &paths, &eo)?;
     let mut descriptors = Vec::new();
     let mut dim = 0;
-    for w in &seqs.windows {
+    for (i, w) in seqs.windows.iter().enumerate() {
+        let w = match head.db_order {
+            Some(order) => reorder(w, order, opts.aggregator.seed, i),
+            None => w.clone(),
+        };
         let d = sequence_descriptor(
             &pipeline,
             kind,
+            head.layer.as_ref(),
             &w.iter().map(|&i| &frames[i]).collect::<Vec<_>>(),
         )?;
         dim = d.len();
@@ -244,6 +296,8 @@ pub fn build_sequence_database(
         window: window.clone(),
         frames: seqs.frames,
         sequences: seqs.windows,
+        layer: head.layer,
+        db_order: head.db_order.filter(|o| *o != Reorder::Normal),
     };
     Ok(SeqDatabase { db, seq })
 }
@@ -323,7 +377,7 @@ mod tests {
         let p = pipeline(Aggregator::Netvlad(v.clone()));
         let frames: Vec<FrameData> = (10..13).map(|s| FrameData::Map(map(s, (3, 4)))).collect();
         let refs: Vec<&FrameData> = frames.iter().collect();
-        let d = sequence_descriptor(&p, SeqAggregator::Seqvlad, &refs).unwrap();
+        let d = sequence_descriptor(&p, SeqAggregator::Seqvlad, None, &refs).unwrap();
         assert_eq!(d.len(), 4 * 6);
         // Same as NetVLAD's forward on the concatenated locations (up to float order).
         let FrameData::Map(m0) = &frames[0] else {
@@ -347,22 +401,22 @@ mod tests {
             .zip(&direct)
             .for_each(|(a, b)| assert!((a - b).abs() < 1e-5));
         // F = 1 is NetVLAD, bit for bit.
-        let one = sequence_descriptor(&p, SeqAggregator::Seqvlad, &refs[..1]).unwrap();
+        let one = sequence_descriptor(&p, SeqAggregator::Seqvlad, None, &refs[..1]).unwrap();
         assert_eq!(one, v.forward(m0).unwrap());
         // Reversed and shuffled: identical bits.
         let rev: Vec<&FrameData> = refs.iter().rev().copied().collect();
         let shuf = vec![refs[1], refs[2], refs[0]];
         assert_eq!(
-            sequence_descriptor(&p, SeqAggregator::Seqvlad, &rev).unwrap(),
+            sequence_descriptor(&p, SeqAggregator::Seqvlad, None, &rev).unwrap(),
             d
         );
         assert_eq!(
-            sequence_descriptor(&p, SeqAggregator::Seqvlad, &shuf).unwrap(),
+            sequence_descriptor(&p, SeqAggregator::Seqvlad, None, &shuf).unwrap(),
             d
         );
         // Frames of another size still work (fixed K·C output).
         let big = FrameData::Map(map(20, (5, 2)));
-        let mixed = sequence_descriptor(&p, SeqAggregator::Seqvlad, &[refs[0], &big]).unwrap();
+        let mixed = sequence_descriptor(&p, SeqAggregator::Seqvlad, None, &[refs[0], &big]).unwrap();
         assert_eq!(mixed.len(), 24);
     }
 
@@ -381,17 +435,17 @@ mod tests {
         }
         let refs: Vec<&FrameData> = frames.iter().collect();
         let rev: Vec<&FrameData> = refs.iter().rev().copied().collect();
-        let cat = sequence_descriptor(&p, SeqAggregator::Cat, &refs).unwrap();
+        let cat = sequence_descriptor(&p, SeqAggregator::Cat, None, &refs).unwrap();
         assert_eq!(cat.len(), 12);
         let n: f32 = cat.iter().map(|x| x * x).sum();
         assert!((n - 1.0).abs() < 1e-5);
         assert_ne!(
-            sequence_descriptor(&p, SeqAggregator::Cat, &rev).unwrap(),
+            sequence_descriptor(&p, SeqAggregator::Cat, None, &rev).unwrap(),
             cat
         );
-        let mean = sequence_descriptor(&p, SeqAggregator::Mean, &refs).unwrap();
+        let mean = sequence_descriptor(&p, SeqAggregator::Mean, None, &refs).unwrap();
         assert_eq!(mean.len(), 4);
-        let mr = sequence_descriptor(&p, SeqAggregator::Mean, &rev).unwrap();
+        let mr = sequence_descriptor(&p, SeqAggregator::Mean, None, &rev).unwrap();
         mean.iter()
             .zip(&mr)
             .for_each(|(a, b)| assert!((a - b).abs() < 1e-6));

@@ -29,7 +29,7 @@ use std::time::Instant;
 macro_rules! cli_enum {
     ($(#[$m:meta])* $name:ident { $($(#[$vm:meta])* $var:ident = $s:literal,)+ }) => {
         $(#[$m])*
-        #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+        #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, serde::Deserialize)]
         pub enum $name { $($(#[$vm])* #[serde(rename = $s)] $var,)+ }
         impl $name {
             /// The CLI name.
@@ -63,7 +63,8 @@ cli_enum! {
 }
 
 cli_enum! {
-    /// Frame order of the query sequences at evaluation.
+    /// Frame order of the query sequences at evaluation (of the database sequences at
+    /// `index --seq-db-order`).
     Reorder {
         /// As built.
         Normal = "normal",
@@ -330,13 +331,14 @@ pub fn evaluate_sequences(
         _ => build_sequences(query_frames, &opts.window)?,
     };
     let qf = queries.windows.first().map_or(1, Vec::len);
-    if kind == SeqAggregator::Cat {
+    if kind.fixed_frames() {
         let single_db = if seq.is_some() { db_f } else { 1 };
         ensure!(
             qf == single_db,
-            "cat descriptors of {qf} query frames cannot be compared with cat descriptors of {single_db} database frames (dimensions differ): use seqvlad or mean, or the same sequence length"
+            "{kind} descriptors of {qf} query frames cannot be compared with {kind} descriptors of {single_db} database frames (they are laid out per frame): use seqvlad or mean, or the same sequence length"
         );
     }
+    let layer = seq.and_then(|s| s.layer.as_ref());
     let paths: Vec<PathBuf> = queries.frames.iter().map(|r| r.path.clone()).collect();
     let t0 = Instant::now();
     let frames = extract_frames(pipeline, kind, &paths, &opts.extract)?;
@@ -346,6 +348,7 @@ pub fn evaluate_sequences(
         let d = sequence_descriptor(
             pipeline,
             kind,
+            layer,
             &order.iter().map(|&f| &frames[f]).collect::<Vec<_>>(),
         )?;
         ensure!(

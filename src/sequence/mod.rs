@@ -17,6 +17,7 @@
 
 pub mod descriptors;
 pub mod eval;
+pub mod layers;
 pub mod vprbench;
 pub mod windows;
 
@@ -42,18 +43,42 @@ pub enum SeqAggregator {
     Cat,
     /// Mean of the per-frame descriptors (order-free, D dims).
     Mean,
+    /// CAT followed by a trained fully connected layer ([`layers::SeqLayer::Fc`]).
+    Fc,
+    /// A trained Transformer encoder over the frame descriptors
+    /// ([`layers::SeqLayer::Transformer`]).
+    Transformer,
 }
 
 impl SeqAggregator {
     /// Every value.
-    pub const ALL: [SeqAggregator; 3] = [Self::Seqvlad, Self::Cat, Self::Mean];
+    pub const ALL: [SeqAggregator; 5] = [
+        Self::Seqvlad,
+        Self::Cat,
+        Self::Mean,
+        Self::Fc,
+        Self::Transformer,
+    ];
     /// The CLI name.
     pub fn as_str(self) -> &'static str {
         match self {
             Self::Seqvlad => "seqvlad",
             Self::Cat => "cat",
             Self::Mean => "mean",
+            Self::Fc => "fc",
+            Self::Transformer => "transformer",
         }
+    }
+
+    /// Whether its descriptors are laid out per frame position, so that a query sequence
+    /// must have exactly the database's F frames (`seqvlad` and `mean` take any number).
+    pub fn fixed_frames(self) -> bool {
+        matches!(self, Self::Cat | Self::Fc | Self::Transformer)
+    }
+
+    /// Whether it needs a trained [`layers::SeqLayer`] (from `vgloc train --seq-len F`).
+    pub fn needs_layer(self) -> bool {
+        matches!(self, Self::Fc | Self::Transformer)
     }
 }
 
@@ -70,7 +95,9 @@ impl FromStr for SeqAggregator {
             .into_iter()
             .find(|k| k.as_str() == s)
             .with_context(|| {
-                format!("unknown sequence aggregator {s:?}: expected seqvlad, cat or mean")
+                format!(
+                    "unknown sequence aggregator {s:?}: expected seqvlad, cat, mean, fc or transformer"
+                )
             })
     }
 }
@@ -86,6 +113,13 @@ pub struct SeqMeta {
     pub frames: Vec<ImageRecord>,
     /// For each database row, its frames (indices into `frames`, in frame order).
     pub sequences: Vec<Vec<usize>>,
+    /// The trained layer of `fc` and `transformer` (none for the others).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub layer: Option<layers::SeqLayer>,
+    /// The order the database frames were described in when not their own (`index
+    /// --seq-db-order`, Table 6.11's experiment).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub db_order: Option<eval::Reorder>,
 }
 
 /// A sequence database: the descriptor database and its [`SeqMeta`].
@@ -120,6 +154,21 @@ pub fn load_sidecar(db_path: &Path, db: &Database) -> Result<Option<SeqMeta>> {
 }
 
 fn check_meta(seq: &SeqMeta, db: &Database) -> Result<()> {
+    match (&seq.layer, seq.aggregator.needs_layer()) {
+        (Some(l), true) => {
+            l.check()?;
+            ensure!(
+                l.frames() == seq.window.len,
+                "its {} layer takes {} frames but the sequences have {}",
+                seq.aggregator,
+                l.frames(),
+                seq.window.len
+            );
+        }
+        (None, true) => bail!("{} sequences need their trained layer", seq.aggregator),
+        (Some(_), false) => bail!("{} sequences have no trained layer", seq.aggregator),
+        (None, false) => {}
+    }
     ensure!(
         seq.sequences.len() == db.len(),
         "{} sequences for {} database rows",

@@ -128,10 +128,11 @@ fn load(state: &AppState) -> Result<()> {
     );
     if let Some(s) = &svc.seq {
         let max = cfg.limits.max_seq_frames;
-        if s.aggregator == crate::sequence::SeqAggregator::Cat && s.window.len > max {
+        if s.aggregator.fixed_frames() && s.window.len > max {
             tracing::warn!(
-                "cat sequences have {} frames but limits.max_seq_frames = {max}: \
+                "{} sequences have {} frames but limits.max_seq_frames = {max}: \
                  POST /localize-seq cannot succeed; raise max_seq_frames",
+                s.aggregator,
                 s.window.len
             );
         }

@@ -7,6 +7,8 @@ use serde::{Deserialize, Serialize};
 use std::path::Path;
 
 use crate::aggregate::Aggregator;
+use crate::sequence::layers::SeqLayer;
+use crate::sequence::SeqAggregator;
 
 /// The value of [`HeadFile::format`].
 pub const HEAD_FORMAT: &str = "vgloc-head-1";
@@ -28,6 +30,21 @@ pub struct HeadFile {
     /// training fine-tuned one: `index --model` takes that file with this head.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub backbone: Option<String>,
+    /// When trained on sequences (`--seq-len F`): how the frames become one descriptor.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub sequence: Option<SeqHeadPart>,
+}
+
+/// The sequence part of a head trained with `vgloc train --seq-len F`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SeqHeadPart {
+    /// The sequence aggregator it was trained with.
+    pub aggregator: SeqAggregator,
+    /// Frames per training sequence F.
+    pub frames: usize,
+    /// Its trained layer (`fc`, `transformer`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub layer: Option<SeqLayer>,
 }
 
 impl HeadFile {

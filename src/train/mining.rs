@@ -4,7 +4,7 @@
 
 use std::collections::HashMap;
 
-use anyhow::{ensure, Result};
+use anyhow::{ensure, Context, Result};
 use serde::{Deserialize, Serialize};
 
 use crate::dataset::{positives_within, ImageRecord};
@@ -62,8 +62,20 @@ impl MiningSet {
     ) -> Result<MiningSet> {
         let hard_all = positives_within(database, queries, hard_dist);
         let soft_all = positives_within(database, queries, soft_dist.max(hard_dist));
+        Self::from_positives(database.len(), hard_all, soft_all)
+            .with_context(|| format!("no training query has a database image within {hard_dist} m (--train-positives-dist): nothing to train on ({} queries, {} database images)", queries.len(), database.len()))
+    }
+
+    /// The set from each query's hard and soft positives (sorted database indices; a
+    /// sequence's, for sequence training); queries without a hard positive are dropped,
+    /// and none left is an error.
+    pub fn from_positives(
+        database_len: usize,
+        hard_all: Vec<Vec<usize>>,
+        soft_all: Vec<Vec<usize>>,
+    ) -> Result<MiningSet> {
         let mut set = MiningSet {
-            database_len: database.len(),
+            database_len,
             query_ids: Vec::new(),
             hard: Vec::new(),
             soft: Vec::new(),
@@ -78,13 +90,7 @@ impl MiningSet {
                 set.soft.push(s);
             }
         }
-        ensure!(
-            !set.hard.is_empty(),
-            "no training query has a database image within {hard_dist} m (--train-positives-dist): \
-             nothing to train on ({} queries, {} database images)",
-            queries.len(),
-            database.len()
-        );
+        ensure!(!set.hard.is_empty(), "no training query has a hard positive");
         Ok(set)
     }
 

@@ -20,9 +20,11 @@ pub mod finetune;
 pub mod import;
 mod initial;
 pub mod mining;
+pub mod net;
 pub mod optim;
 pub mod params;
 pub mod run;
+pub mod sequences;
 pub mod tail;
 
 use crate::model::runtime::RuntimeOptions;
@@ -38,6 +40,7 @@ use cache::MapCache;
 use file::{HeadFile, HEAD_FORMAT};
 pub use initial::initial_head;
 use mining::MiningSet;
+use net::Net;
 use run::{LoopOptions, SplitMaps, TrainState};
 
 /// The learning rate a head trains with unless `--lr` says otherwise. Chosen on the synthetic
@@ -90,6 +93,8 @@ pub struct TrainJob {
     pub train_backbone: finetune::TrainBackbone,
     /// Data augmentation of the training steps (`--augment`).
     pub augment: Option<augment::Augment>,
+    /// Train on sequences of F frames (`--seq-len F`) instead of single images.
+    pub seq: Option<sequences::SeqTraining>,
     /// The node a user's model is cut at (the first to train); overrides `train_backbone`.
     pub train_from: Option<String>,
     /// Output head file; the log and resume state go next to it.
@@ -142,6 +147,14 @@ fn sibling(out: &Path, ext: &str) -> PathBuf {
     out.with_file_name(name)
 }
 
+/// `trained on single images` or `trained on F-frame AGG sequences`.
+fn seq_label(seq: Option<(crate::sequence::SeqAggregator, usize)>) -> String {
+    match seq {
+        None => "on single images".into(),
+        Some((k, f)) => format!("on {f}-frame {k} sequences"),
+    }
+}
+
 /// Reads a split's database and queries (both must exist in the standard layout).
 fn load_split(
     root: &Path,
@@ -172,20 +185,42 @@ fn load_split(
     ))
 }
 
+/// A split's maps and units: single images, or the sequences `job.seq` cuts.
+fn load_maps(
+    job: &TrainJob,
+    split: &str,
+    cached: &mut dyn FnMut(Vec<PathBuf>, &str) -> Result<MapCache>,
+) -> Result<SplitMaps> {
+    let (db, q) = load_split(&job.dataset, split, job.skip_bad_names)?;
+    let dist = job.opts.val_positive_dist;
+    let paths = |r: &[crate::dataset::ImageRecord]| r.iter().map(|x| x.path.clone()).collect();
+    match &job.seq {
+        None => {
+            let database = cached(paths(&db), &format!("{split} db"))?;
+            let queries = cached(paths(&q), &format!("{split} queries"))?;
+            Ok(SplitMaps::images(db, database, q, queries, dist))
+        }
+        Some(s) => {
+            let db = s.cut(db, &format!("{split} database"))?;
+            let q = s.cut(q, &format!("{split} query"))?;
+            let database = cached(paths(&db.frames), &format!("{split} db frames"))?;
+            let queries = cached(paths(&q.frames), &format!("{split} query frames"))?;
+            sequences::split_maps(db, database, q, queries, dist)
+        }
+    }
+}
+
 /// Runs a training job: caches, initial head (or the resume state), loop, head file.
 pub fn train(job: &TrainJob) -> Result<TrainOutcome> {
     engine::available()?;
-    let (train_db, train_q) = load_split(&job.dataset, "train", job.skip_bad_names)?;
-    let (val_db, val_q) = load_split(&job.dataset, "val", job.skip_bad_names)?;
+    if let Some(s) = &job.seq {
+        s.check(job.head.kind == AggregatorKind::Netvlad)?;
+        ensure!(
+            job.augment.is_none(),
+            "--augment is not available with --seq-len yet"
+        );
+    }
     let soft = job.opts.val_positive_dist;
-    let set = MiningSet::new(&train_db, &train_q, job.hard_dist, soft)?;
-    tracing::info!(
-        kept = set.len(),
-        dropped = set.dropped,
-        "training queries with a hard positive within {} m ({} dropped without one)",
-        job.hard_dist,
-        set.dropped
-    );
     let split = match (job.train_backbone, &job.train_from) {
         (finetune::TrainBackbone::None, None) => None,
         (choice, from) => {
@@ -219,20 +254,19 @@ pub fn train(job: &TrainJob) -> Result<TrainOutcome> {
         budget = budget.saturating_sub(c.bytes());
         Ok(c)
     };
-    let paths =
-        |r: &[crate::dataset::ImageRecord]| r.iter().map(|x| x.path.clone()).collect::<Vec<_>>();
-    let train = SplitMaps {
-        database: cached(paths(&train_db), "train db")?,
-        queries: cached(paths(&train_q), "train queries")?,
-        db_records: train_db,
-        q_records: train_q,
+    let train = load_maps(job, "train", &mut cached)?;
+    let val = load_maps(job, "val", &mut cached)?;
+    let set = match &job.seq {
+        None => MiningSet::new(&train.db_records, &train.q_records, job.hard_dist, soft)?,
+        Some(_) => sequences::mining_set(&train, job.hard_dist, soft)?,
     };
-    let val = SplitMaps {
-        database: cached(paths(&val_db), "val db")?,
-        queries: cached(paths(&val_q), "val queries")?,
-        db_records: val_db,
-        q_records: val_q,
-    };
+    tracing::info!(
+        kept = set.len(),
+        dropped = set.dropped,
+        "training queries with a hard positive within {} m ({} dropped without one)",
+        job.hard_dist,
+        set.dropped
+    );
     let cut_channels = train.database.channels();
     for c in [&train.queries, &val.database, &val.queries] {
         ensure!(
@@ -262,9 +296,17 @@ pub fn train(job: &TrainJob) -> Result<TrainOutcome> {
             "--resume: {} was trained on another model (sha256 {model_sha})",
             path.display()
         );
+        let want = job.seq.as_ref().map(|s| (s.aggregator, s.window.len));
+        ensure!(
+            state.seq == want,
+            "--resume: {} was trained {}, not {}",
+            path.display(),
+            seq_label(state.seq),
+            seq_label(want)
+        );
         state
     } else {
-        let head = match tail {
+        let (head, first) = match tail {
             // The head starts on what the tail gives at its initial values.
             Some(t) => {
                 let maps: Vec<_> = (0..train.database.len())
@@ -274,12 +316,24 @@ pub fn train(job: &TrainJob) -> Result<TrainOutcome> {
                 for m in engine::run_tail(t, &t.initial(), &maps)? {
                     through.push(&m)?;
                 }
-                initial_head(&job.head, job.fc_dim, job.fc_init, &through)?
+                let head = initial_head(&job.head, job.fc_dim, job.fc_init, &through)?;
+                (head, through.get(0))
             }
-            None => initial_head(&job.head, job.fc_dim, job.fc_init, &train.database)?,
+            None => (
+                initial_head(&job.head, job.fc_dim, job.fc_init, &train.database)?,
+                train.database.get(0),
+            ),
+        };
+        let seq = match &job.seq {
+            Some(s) => {
+                let dim = sequences::frame_dim(&head, &first)?;
+                let layer = s.initial_layer(dim, job.opts.seed)?;
+                Some((s.aggregator, s.window.len, layer))
+            }
+            None => None,
         };
         let _ = std::fs::remove_file(log_path(&job.out));
-        TrainState::new(head, tail, set.len(), &val, &job.opts)?
+        TrainState::new(head, tail, seq, set.len(), &val, &job.opts)?
     };
     let channels = match tail {
         Some(t) => engine::run_tail(t, &t.initial(), &[train.database.get(0)])?[0].channels,
@@ -291,8 +345,12 @@ pub fn train(job: &TrainJob) -> Result<TrainOutcome> {
         state.initial.0,
         state.initial.1
     );
+    let state_seq = state.seq;
     // The head file names the backbone it describes: the fine-tuned one when there is one.
-    let save_head = |agg: &Aggregator, values: Option<&[f32]>| -> Result<()> {
+    let save_head = |agg: &Aggregator,
+                     values: Option<&[f32]>,
+                     layer: Option<&crate::sequence::layers::SeqLayer>|
+     -> Result<()> {
         let (model_sha256, backbone) = match (&split, values) {
             (Some(s), Some(v)) => (
                 finetune::save(s, v, &job.card, &job.out)?,
@@ -307,6 +365,11 @@ pub fn train(job: &TrainJob) -> Result<TrainOutcome> {
             model_sha256: Some(model_sha256),
             source: format!("vgloc train on {}", job.dataset.display()),
             backbone: backbone.and_then(|p| Some(p.file_name()?.to_string_lossy().to_string())),
+            sequence: state_seq.map(|(aggregator, frames)| file::SeqHeadPart {
+                aggregator,
+                frames,
+                layer: layer.cloned(),
+            }),
         }
         .save(&job.out)
     };
@@ -335,7 +398,7 @@ pub fn train(job: &TrainJob) -> Result<TrainOutcome> {
             .open(log_path(&job.out))
             .with_context(|| format!("opening {}", log_path(&job.out).display()))?;
         writeln!(log, "{}", serde_json::to_string(line)?)?;
-        save_head(&s.best_head, s.best_tail.as_deref())?;
+        save_head(&s.best_head, s.best_tail.as_deref(), s.best_layer.as_ref())?;
         let tmp = state_path(&job.out).with_extension("tmp");
         std::fs::write(&tmp, serde_json::to_vec(&(&sha, s))?)?;
         std::fs::rename(&tmp, state_path(&job.out))?;
@@ -343,7 +406,7 @@ pub fn train(job: &TrainJob) -> Result<TrainOutcome> {
     };
     let initial_head = match job.resume {
         true => None,
-        false => Some(state.head.clone()),
+        false => Some((state.head.clone(), state.layer.clone())),
     };
     let augmented = match job.augment {
         Some(a) => Some(augmented::Augmented::new(
@@ -368,30 +431,32 @@ pub fn train(job: &TrainJob) -> Result<TrainOutcome> {
         &mut on_epoch,
     )?;
     drop(augmented);
-    save_head(&state.best_head, state.best_tail.as_deref())?;
+    save_head(
+        &state.best_head,
+        state.best_tail.as_deref(),
+        state.best_layer.as_ref(),
+    )?;
     drop((train, val));
     let test = match (
         job.test && job.dataset.join("images/test").is_dir(),
         initial_head,
     ) {
-        (true, Some(initial)) => {
-            let (db, q) = load_split(&job.dataset, "test", job.skip_bad_names)?;
-            let test = SplitMaps {
-                database: cached(paths(&db), "test db")?,
-                queries: cached(paths(&q), "test queries")?,
-                db_records: db,
-                q_records: q,
-            };
-            let dist = job.opts.val_positive_dist;
+        (true, Some((initial, initial_layer))) => {
+            let test = load_maps(job, "test", &mut cached)?;
             let start = tail.map(tail::Tail::initial);
-            let initial_net = run::Net {
+            let initial_net = Net {
                 head: &initial,
                 tail: tail.zip(start.as_deref()),
+                seq: state.seq.map(|(kind, frames)| net::SeqNet {
+                    kind,
+                    frames,
+                    layer: initial_layer.as_ref(),
+                }),
             };
             let scores = TestScores {
-                initial: run::recalls(initial_net, &test, dist)?,
-                best: run::recalls(run::Net::of(&state, tail, true), &test, dist)?,
-                queries: test.queries.len(),
+                initial: run::recalls(initial_net, &test)?,
+                best: run::recalls(Net::of(&state, tail, true), &test)?,
+                queries: test.q_units.len(),
             };
             let mut log = std::fs::OpenOptions::new()
                 .append(true)

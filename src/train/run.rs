@@ -3,7 +3,7 @@
 //! loss over the batch's (query, positive, negative) triplets divided by their number, an
 //! optimiser step; validation Recall@1/5 after each epoch, early stop on R@5.
 
-use anyhow::{ensure, Result};
+use anyhow::{bail, ensure, Result};
 use indicatif::{ProgressBar, ProgressStyle};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
@@ -14,10 +14,13 @@ use super::cache::MapCache;
 use super::engine::{self, TripletSlots};
 use super::mining::{mine, Described, MiningOptions, MiningSet, Triplet};
 use super::optim::{OptimKind, Optimizer};
+use super::net::{Net, SeqNet};
 use super::params::{check_trainable, params, set_params};
 use super::tail::Tail;
 use crate::aggregate::{matmul_abt, Aggregator};
 use crate::dataset::{positives_within, ImageRecord};
+use crate::sequence::layers::SeqLayer;
+use crate::sequence::SeqAggregator;
 use crate::rng::Rng;
 
 /// Loop settings (DVGB's names).
@@ -58,16 +61,45 @@ pub fn default_backbone_lr() -> f32 {
     1e-5
 }
 
-/// A split's images and their cached maps.
+/// A split's images, their cached maps, and its units: single images, or sequences of F
+/// frames.
 pub struct SplitMaps {
-    /// Database images.
+    /// Database images (frames).
     pub db_records: Vec<ImageRecord>,
     /// Database maps, one per record.
     pub database: MapCache,
-    /// Query images.
+    /// Query images (frames).
     pub q_records: Vec<ImageRecord>,
     /// Query maps, one per record.
     pub queries: MapCache,
+    /// Each database unit's frames (indices into `db_records`, frame order).
+    pub db_units: Vec<Vec<usize>>,
+    /// Each query unit's frames (indices into `q_records`).
+    pub q_units: Vec<Vec<usize>>,
+    /// Each query unit's positive database units for validation (sorted).
+    pub positives: Vec<Vec<usize>>,
+}
+
+impl SplitMaps {
+    /// Single images: one unit per record, positives within `dist` metres.
+    pub fn images(
+        db_records: Vec<ImageRecord>,
+        database: MapCache,
+        q_records: Vec<ImageRecord>,
+        queries: MapCache,
+        dist: f64,
+    ) -> SplitMaps {
+        let positives = positives_within(&db_records, &q_records, dist);
+        SplitMaps {
+            db_units: (0..db_records.len()).map(|i| vec![i]).collect(),
+            q_units: (0..q_records.len()).map(|i| vec![i]).collect(),
+            positives,
+            db_records,
+            database,
+            q_records,
+            queries,
+        }
+    }
 }
 
 /// One epoch's line of the log.
@@ -126,56 +158,70 @@ pub struct TrainState {
     /// The tail's values at the best epoch.
     #[serde(default)]
     pub best_tail: Option<Vec<f32>>,
-}
-
-/// What describes an image: the head, after a backbone tail at some values when the
-/// backbone is fine-tuned (then the cached maps are the tail's input).
-#[derive(Clone, Copy)]
-pub struct Net<'a> {
-    /// The head.
-    pub head: &'a Aggregator,
-    /// The tail and its values.
-    pub tail: Option<(&'a Tail, &'a [f32])>,
+    /// The sequence aggregator and F, when units are sequences.
+    #[serde(default)]
+    pub seq: Option<(SeqAggregator, usize)>,
+    /// The sequence layer's current weights (`fc`, `transformer`).
+    #[serde(default)]
+    pub layer: Option<SeqLayer>,
+    /// The sequence layer at the best epoch.
+    #[serde(default)]
+    pub best_layer: Option<SeqLayer>,
 }
 
 impl<'a> Net<'a> {
-    /// The head alone.
-    pub fn head(head: &'a Aggregator) -> Self {
-        Net { head, tail: None }
-    }
-
     /// The current weights of `state` (`best`: the best ones) over `tail`.
     pub fn of(state: &'a TrainState, tail: Option<&'a Tail>, best: bool) -> Self {
-        let (head, values) = match best {
-            true => (&state.best_head, state.best_tail.as_deref()),
-            false => (&state.head, state.tail.as_deref()),
+        let (head, values, layer) = match best {
+            true => (
+                &state.best_head,
+                state.best_tail.as_deref(),
+                state.best_layer.as_ref(),
+            ),
+            false => (&state.head, state.tail.as_deref(), state.layer.as_ref()),
         };
         Net {
             head,
             tail: tail.zip(values),
+            seq: state.seq.map(|(kind, frames)| SeqNet {
+                kind,
+                frames,
+                layer,
+            }),
         }
     }
 }
 
 impl TrainState {
-    /// A fresh run from `head` (after `tail` at its initial values, when fine-tuning),
-    /// evaluated on `val` for the initial recalls.
+    /// A fresh run from `head` (after `tail` at its initial values, when fine-tuning; over
+    /// `seq`'s aggregator, F and layer when units are sequences), evaluated on `val` for the
+    /// initial recalls.
     pub fn new(
         head: Aggregator,
         tail: Option<&Tail>,
+        seq: Option<(SeqAggregator, usize, Option<SeqLayer>)>,
         queries: usize,
         val: &SplitMaps,
         opts: &LoopOptions,
     ) -> Result<Self> {
         check_trainable(&head)?;
         let values = tail.map(Tail::initial);
-        let n_head = params(&head).len();
+        let (seq, layer) = match seq {
+            Some((kind, f, layer)) => (Some((kind, f)), layer),
+            None => (None, None),
+        };
+        let n_head = params(&head).len() + layer.as_ref().map_or(0, |l| l.params().len());
         let n = n_head + values.as_ref().map_or(0, Vec::len);
         let net = Net {
             head: &head,
             tail: tail.zip(values.as_deref()),
+            seq: seq.map(|(kind, frames)| SeqNet {
+                kind,
+                frames,
+                layer: layer.as_ref(),
+            }),
         };
-        let initial = recalls(net, val, opts.val_positive_dist)?;
+        let initial = recalls(net, val)?;
         Ok(TrainState {
             epochs_done: 0,
             best_head: head.clone(),
@@ -191,35 +237,49 @@ impl TrainState {
             finished: false,
             best_tail: values.clone(),
             tail: values,
+            seq,
+            best_layer: layer.clone(),
+            layer,
         })
     }
 }
 
-/// Unit descriptors of maps `ids` of `cache` under `net`, row after row.
-pub fn describe(net: Net, cache: &MapCache, ids: &[usize]) -> Result<Vec<f32>> {
-    if let Some(tail) = net.tail {
-        let maps: Vec<_> = ids.iter().map(|&i| cache.get(i)).collect();
-        return engine::describe_through_tail(net.head, tail, &maps);
+/// Unit descriptors of units `ids` (of `units`, frames of `cache`) under `net`, row after
+/// row.
+pub fn describe(
+    net: Net,
+    cache: &MapCache,
+    units: &[Vec<usize>],
+    ids: &[usize],
+) -> Result<Vec<f32>> {
+    if net.tail.is_some() {
+        let maps: Vec<_> = ids
+            .iter()
+            .flat_map(|&i| units[i].iter().map(|&f| cache.get(f)))
+            .collect();
+        return engine::describe_through_tail(net, &maps);
     }
     let rows: Vec<Vec<f32>> = ids
         .par_iter()
-        .map(|&i| net.head.aggregate(&cache.get(i)))
+        .map(|&i| {
+            let maps: Vec<_> = units[i].iter().map(|&f| cache.get(f)).collect();
+            net.describe_plain(&maps.iter().collect::<Vec<_>>())
+        })
         .collect::<Result<_>>()?;
     Ok(rows.concat())
 }
 
-/// Recall@1 and @5 (%) of the split's queries against its database, positives within
-/// `dist` metres, exact L2 search on the unit descriptors.
-pub fn recalls(net: Net, split: &SplitMaps, dist: f64) -> Result<(f64, f64)> {
-    let (nd, nq) = (split.database.len(), split.queries.len());
+/// Recall@1 and @5 (%) of the split's query units against its database units (the split's
+/// positives), exact L2 search on the unit descriptors.
+pub fn recalls(net: Net, split: &SplitMaps) -> Result<(f64, f64)> {
+    let (nd, nq) = (split.db_units.len(), split.q_units.len());
     let all = |n: usize| (0..n).collect::<Vec<_>>();
-    let db = describe(net, &split.database, &all(nd))?;
-    let q = describe(net, &split.queries, &all(nq))?;
+    let db = describe(net, &split.database, &split.db_units, &all(nd))?;
+    let q = describe(net, &split.queries, &split.q_units, &all(nq))?;
     let dim = db.len() / nd.max(1);
     let sims = matmul_abt(&q, nq, dim, &db, nd);
-    let positives = positives_within(&split.db_records, &split.q_records, dist);
     let (mut r1, mut r5) = (0usize, 0usize);
-    for (row, pos) in sims.chunks_exact(nd).zip(&positives) {
+    for (row, pos) in sims.chunks_exact(nd).zip(&split.positives) {
         let mut order: Vec<usize> = (0..nd).collect();
         order.sort_by(|&a, &b| row[b].total_cmp(&row[a]).then(a.cmp(&b)));
         let hit = |k: usize| {
@@ -289,14 +349,20 @@ pub fn train(
         });
         for l in 0..loops {
             let (head, values) = (state.head.clone(), state.tail.clone());
+            let layer = state.layer.clone();
             let net = Net {
                 head: &head,
                 tail: tail.zip(values.as_deref()),
+                seq: state.seq.map(|(kind, frames)| SeqNet {
+                    kind,
+                    frames,
+                    layer: layer.as_ref(),
+                }),
             };
             let mut described = |db: &[usize], q: &[usize]| -> Result<Described> {
                 let qids: Vec<usize> = q.iter().map(|&k| set.query_ids[k]).collect();
-                let database = describe(net, &train.database, db)?;
-                let queries = describe(net, &train.queries, &qids)?;
+                let database = describe(net, &train.database, &train.db_units, db)?;
+                let queries = describe(net, &train.queries, &train.q_units, &qids)?;
                 let dim = queries.len() / q.len().max(1);
                 Ok(Described {
                     dim,
@@ -325,13 +391,14 @@ pub fn train(
             }
             bar.finish_and_clear();
         }
-        let (val_r1, val_r5) = recalls(Net::of(&state, tail, false), val, opts.val_positive_dist)?;
+        let (val_r1, val_r5) = recalls(Net::of(&state, tail, false), val)?;
         let best = val_r5 > state.best_r5 || (val_r5 == state.best_r5 && val_r1 > state.best_r1);
         if best {
             state.best_r5 = val_r5;
             state.best_r1 = val_r1;
             state.best_head = state.head.clone();
             state.best_tail = state.tail.clone();
+            state.best_layer = state.layer.clone();
             state.not_improved = 0;
         } else {
             state.not_improved += 1;
@@ -398,6 +465,9 @@ fn step(
         Item::Db(d) => Source::Database(d),
     };
     let maps: Vec<_> = match augmented {
+        Some(_) if state.seq.is_some() => {
+            bail!("--augment is not available with --seq-len yet")
+        }
         Some((a, rng, seconds)) => {
             let sources: Vec<Source> = items.iter().map(source).collect();
             let caches = (&train.database, &train.queries);
@@ -407,9 +477,12 @@ fn step(
         }
         None => items
             .par_iter()
-            .map(|it| match source(it) {
-                Source::Query(r) => train.queries.get(r),
-                Source::Database(d) => train.database.get(d),
+            .flat_map_iter(|it| {
+                let (units, cache) = match source(it) {
+                    Source::Query(r) => (&train.q_units[r], &train.queries),
+                    Source::Database(d) => (&train.db_units[d], &train.database),
+                };
+                units.iter().map(|&f| cache.get(f))
             })
             .collect(),
     };
@@ -423,15 +496,19 @@ fn step(
         .collect();
     let count = batch.len() * opts.mining.negs_num_per_query;
     let net = Net::of(state, tail, false);
-    let (loss, grad) =
-        engine::loss_and_grad(net.head, net.tail, &maps, &slots, opts.margin, count)?;
+    let (loss, grad) = engine::loss_and_grad(net, &maps, &slots, opts.margin, count)?;
     let mut p = params(&state.head);
     let n_head = p.len();
+    p.extend(state.layer.iter().flat_map(SeqLayer::params));
+    let n_layer = p.len() - n_head;
     p.extend(state.tail.iter().flatten());
     state.optimizer.step(&mut p, &grad);
     set_params(&mut state.head, &p[..n_head])?;
+    if let Some(l) = state.layer.as_mut() {
+        l.set_params(&p[n_head..n_head + n_layer])?;
+    }
     if let Some(t) = state.tail.as_mut() {
-        t.copy_from_slice(&p[n_head..]);
+        t.copy_from_slice(&p[n_head + n_layer..]);
     }
     Ok(loss)
 }

@@ -74,18 +74,22 @@ impl Timings {
 
 /// `POST /localize`: one image in, ranked geotagged candidates out. On a sequence database
 /// the image is matched as a one-frame sequence (im2seq), which `seqvlad` and `mean`
-/// databases allow and a `cat` database of F > 1 frames refuses (409 `needs_sequence`).
+/// databases allow and a `cat`, `fc` or `transformer` database of F > 1 frames refuses
+/// (409 `needs_sequence`).
 pub async fn localize(State(st): State<AppState>, req: Request) -> Result<Response, ApiError> {
     let started = Instant::now();
     let svc = st.service()?;
     if svc.seq.is_some() && svc.check_frame_count(1).is_err() {
-        let f = svc.seq.as_ref().map_or(0, |s| s.window.len);
+        let (f, kind) = svc
+            .seq
+            .as_ref()
+            .map_or((0, String::new()), |s| (s.window.len, s.aggregator.to_string()));
         return Err(ApiError::new(
             StatusCode::CONFLICT,
             "needs_sequence",
             format!(
-                "the loaded database is a cat sequence database of {f}-frame sequences: a single \
-                 image cannot be matched against it; POST {f} frames to /localize-seq"
+                "the loaded database is a {kind} sequence database of {f}-frame sequences: a \
+                 single image cannot be matched against it; POST {f} frames to /localize-seq"
             ),
         ));
     }

@@ -68,17 +68,22 @@ impl Service {
     }
 
     /// Checks that `n` query frames can be matched against this sequence database:
-    /// `seqvlad` and `mean` take any number, `cat` exactly the database's F (400
-    /// `wrong_frame_count` otherwise).
+    /// `seqvlad` and `mean` take any number; `cat`, `fc` and `transformer` exactly the
+    /// database's F (400 `wrong_frame_count` otherwise).
     pub fn check_frame_count(&self, n: usize) -> Result<(), ApiError> {
         let s = self.seq_meta()?;
-        if s.aggregator == SeqAggregator::Cat && n != s.window.len {
+        if s.aggregator.fixed_frames() && n != s.window.len {
+            let why = match s.aggregator {
+                SeqAggregator::Cat => "its descriptors concatenate F frames",
+                _ => "its trained layer takes F frames, one weight set per frame position",
+            };
             return Err(ApiError::new(
                 StatusCode::BAD_REQUEST,
                 "wrong_frame_count",
                 format!(
-                    "expected exactly {f} frames (a cat sequence database of {f}-frame sequences: \
-                     its descriptors concatenate F frames), got {n}",
+                    "expected exactly {f} frames (a {} sequence database of {f}-frame sequences: \
+                     {why}), got {n}",
+                    s.aggregator,
                     f = s.window.len
                 ),
             ));
@@ -95,7 +100,8 @@ impl Service {
         frames: &[axum::body::Bytes],
         max_pixels: u64,
     ) -> Result<(Vec<f32>, StageTimes), ApiError> {
-        let kind = self.seq_meta()?.aggregator;
+        let meta = self.seq_meta()?;
+        let (kind, layer) = (meta.aggregator, meta.layer.as_ref());
         let p = self.pipeline.backbone().preprocess();
         let t = Instant::now();
         let mut images = Vec::with_capacity(frames.len());
@@ -111,7 +117,7 @@ impl Service {
         }
         let decode = ms(t);
         let t = Instant::now();
-        let d = describe_sequence(&self.pipeline, kind, &images)
+        let d = describe_sequence(&self.pipeline, kind, layer, &images)
             .map_err(|e| ApiError::internal(format!("describing the sequence: {e:#}")))?;
         Ok((
             d,

@@ -11,7 +11,7 @@ use crate::query::describe::{PipelineCache, QueryDescriber};
 use crate::query::test_time::TestMethod;
 use crate::query::{decode_image_for, DecodeTarget, Pipeline};
 use crate::sequence::descriptors::check_pipeline;
-use crate::sequence::{describe_sequence, load_sidecar, SeqAggregator, SeqMeta};
+use crate::sequence::{describe_sequence, load_sidecar, SeqMeta};
 use crate::server::http::errors::ApiError;
 use anyhow::{ensure, Context, Result};
 use axum::http::StatusCode;
@@ -94,11 +94,16 @@ pub struct Info {
 /// What `GET /v1/info` reports about a sequence database.
 #[derive(Debug, Clone, Serialize)]
 pub struct SeqInfo {
-    /// `seqvlad`, `cat` or `mean`.
+    /// `seqvlad`, `cat`, `mean`, `fc` or `transformer`.
     pub aggregator: String,
+    /// The trained layer of `fc` and `transformer` (`fc 336→112`, `transformer 6 blocks × 16
+    /// heads, d 112, ff 448`).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub layer: Option<String>,
     /// Frames per database sequence F.
     pub frames_per_sequence: usize,
-    /// Frames a query sequence may have: exactly F for `cat`, otherwise 1 or more.
+    /// Frames a query sequence may have: exactly F for `cat`, `fc` and `transformer`,
+    /// otherwise 1 or more.
     pub query_frames: String,
     /// Database frames behind the sequences.
     pub database_frames: usize,
@@ -141,7 +146,7 @@ impl Service {
             Some(s) => {
                 check_pipeline(&pipeline, s.aggregator)?;
                 let frames = vec![blank; s.window.len.max(1)];
-                describe_sequence(&pipeline, s.aggregator, &frames)
+                describe_sequence(&pipeline, s.aggregator, s.layer.as_ref(), &frames)
                     .context("describing a warm-up sequence")?
             }
         };
@@ -186,10 +191,11 @@ impl Service {
             },
             sequence: seq.as_ref().map(|s| SeqInfo {
                 aggregator: s.aggregator.to_string(),
+                layer: s.layer.as_ref().map(|l| l.describe()),
                 frames_per_sequence: s.window.len,
-                query_frames: match s.aggregator {
-                    SeqAggregator::Cat => format!("exactly {}", s.window.len),
-                    _ => "1 or more".into(),
+                query_frames: match s.aggregator.fixed_frames() {
+                    true => format!("exactly {}", s.window.len),
+                    false => "1 or more".into(),
                 },
                 database_frames: s.frames.len(),
             }),
@@ -253,7 +259,14 @@ impl Service {
         let d = match &self.seq {
             None => self.pipeline.describe_image(&img),
             // A sequence database: the image is a one-frame sequence (im2seq).
-            Some(s) => describe_sequence(&self.pipeline, s.aggregator, std::slice::from_ref(&img)),
+            Some(s) => {
+                describe_sequence(
+                    &self.pipeline,
+                    s.aggregator,
+                    s.layer.as_ref(),
+                    std::slice::from_ref(&img),
+                )
+            }
         }
         .map_err(|e| ApiError::internal(format!("describing the image: {e:#}")))?;
         Ok((

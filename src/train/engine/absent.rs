@@ -3,16 +3,12 @@
 
 use anyhow::{bail, Result};
 
-use crate::aggregate::Aggregator;
 use crate::model::FeatureMap;
+use crate::train::net::Net;
 use crate::train::tail::Tail;
 
 /// Fails as [`available`] does.
-pub fn describe_through_tail(
-    _head: &Aggregator,
-    _tail: (&Tail, &[f32]),
-    _maps: &[FeatureMap],
-) -> Result<Vec<f32>> {
+pub fn describe_through_tail(_net: Net, _maps: &[FeatureMap]) -> Result<Vec<f32>> {
     available().map(|()| Vec::new())
 }
 
@@ -29,8 +25,7 @@ pub fn available() -> Result<()> {
 
 /// Fails as [`available`] does.
 pub fn loss_and_grad(
-    _head: &Aggregator,
-    _tail: Option<(&Tail, &[f32])>,
+    _net: Net,
     _maps: &[FeatureMap],
     _triplets: &[TripletSlots],
     _margin: f32,

@@ -68,6 +68,28 @@ impl HeadNet {
         &self.vars
     }
 
+    /// SeqVLAD (thesis §5.3.7): NetVLAD over every location of each unit's F frames, for
+    /// `x` holding B units of F frames ((B·F)×C×H×W, unit-major); B×(K·C).
+    pub fn forward_seqvlad(&self, x: &Tensor, frames: usize) -> Result<Tensor> {
+        ensure!(
+            matches!(self.kind, Kind::Netvlad),
+            "seqvlad trains a NetVLAD head (--aggregator netvlad)"
+        );
+        let (bf, c, h, w) = x.dims4()?;
+        ensure!(
+            frames >= 1 && bf.is_multiple_of(frames),
+            "{bf} maps are not units of {frames} frames"
+        );
+        // (B, F, C, HW) → (B, C, F·HW): a unit's locations frame after frame, as the
+        // service's concatenated map lays them out.
+        let locals = x
+            .reshape((bf / frames, frames, c, h * w))?
+            .transpose(1, 2)?
+            .contiguous()?
+            .reshape((bf / frames, c, frames * h * w))?;
+        vlad(&locals, self.vars[0].as_tensor(), self.vars[1].as_tensor(), None)
+    }
+
     /// Unit descriptors (B×D) of the maps `x` (B×C×H×W).
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
         let (b, c, h, w) = x.dims4()?;

@@ -8,30 +8,34 @@ pub mod heads;
 mod kernels;
 pub mod loss;
 pub mod ops;
+pub mod seq;
 pub mod tail;
 
 use anyhow::{ensure, Context, Result};
 use candle_core::{Device, Tensor, Var};
 
-use crate::aggregate::Aggregator;
 use crate::model::FeatureMap;
+use crate::sequence::SeqAggregator;
+use crate::train::net::{Net, SeqNet};
 use crate::train::tail::Tail;
 pub use heads::HeadNet;
+use seq::SeqLayerNet;
 
 /// Maps described per engine batch outside training steps (mining, validation).
 const DESCRIBE_BATCH: usize = 32;
 
-/// What a step trains: the head, and a backbone tail with its current values when the
-/// backbone is fine-tuned.
+/// What a step trains: the head, the sequence layer when units are sequences, and a
+/// backbone tail with its current values when the backbone is fine-tuned.
 pub struct Trainee<'a> {
     head: HeadNet,
+    seq: Option<(SeqNet<'a>, Option<SeqLayerNet>)>,
     tail: Option<(&'a Tail, Vec<Var>)>,
 }
 
 impl<'a> Trainee<'a> {
-    /// Variables for `head` and, when given, `tail` at `values`.
-    pub fn new(head: &Aggregator, tail: Option<(&'a Tail, &[f32])>) -> Result<Trainee<'a>> {
-        let tail = match tail {
+    /// Variables for what `net` describes with, at its current values.
+    pub fn new(net: Net<'a>) -> Result<Trainee<'a>> {
+        let tail = match net.tail {
             Some((t, values)) => {
                 let vars = t
                     .split_values(values)?
@@ -45,26 +49,51 @@ impl<'a> Trainee<'a> {
             }
             None => None,
         };
+        let seq = match net.seq {
+            Some(s) if s.kind == SeqAggregator::Seqvlad => Some((s, None)),
+            Some(s) => Some((s, Some(SeqLayerNet::new(s.kind, s.layer)?))),
+            None => None,
+        };
         Ok(Trainee {
-            head: HeadNet::new(head)?,
+            head: HeadNet::new(net.head)?,
+            seq,
             tail,
         })
     }
 
-    /// Descriptors (B×D) of the maps `x` (B×C×H×W; the cut tensor with a tail).
+    /// Maps per unit.
+    pub fn frames(&self) -> usize {
+        self.seq.as_ref().map_or(1, |(s, _)| s.frames)
+    }
+
+    /// Unit descriptors (B×D) of the maps `x` (B units of F maps, unit-major:
+    /// (B·F)×C×H×W; the cut tensor with a tail).
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        match &self.tail {
+        let x = match &self.tail {
             Some((t, vars)) => {
                 let params: Vec<Tensor> = vars.iter().map(|v| v.as_tensor().clone()).collect();
-                self.head.forward(&tail::forward(t, &params, x)?)
+                tail::forward(t, &params, x)?
             }
-            None => self.head.forward(x),
+            None => x.clone(),
+        };
+        match &self.seq {
+            None => self.head.forward(&x),
+            Some((s, None)) => self.head.forward_seqvlad(&x, s.frames),
+            Some((s, Some(layer))) => {
+                let per_frame = self.head.forward(&x)?;
+                let (bf, d) = per_frame.dims2()?;
+                layer.forward(&per_frame.reshape((bf / s.frames, s.frames, d))?)
+            }
         }
     }
 
-    /// Every variable: the head's, then the tail's (the optimiser's layout).
+    /// Every variable: the head's, the sequence layer's, then the tail's (the optimiser's
+    /// layout).
     pub fn vars(&self) -> Vec<&Var> {
         let mut v: Vec<&Var> = self.head.vars().iter().collect();
+        if let Some((_, Some(l))) = &self.seq {
+            v.extend(l.vars());
+        }
         if let Some((_, t)) = &self.tail {
             v.extend(t.iter());
         }
@@ -93,15 +122,12 @@ pub fn run_tail(tail: &Tail, values: &[f32], maps: &[FeatureMap]) -> Result<Vec<
     Ok(out)
 }
 
-/// Descriptors, row after row, of `maps` through `tail` (at `values`) and `head`.
-pub fn describe_through_tail(
-    head: &Aggregator,
-    tail: (&Tail, &[f32]),
-    maps: &[FeatureMap],
-) -> Result<Vec<f32>> {
-    let net = Trainee::new(head, Some(tail))?;
+/// Unit descriptors, row after row, of `maps` (units of `net.frames()` maps, unit-major)
+/// under `net` (which has a tail: without one the service's forward code is used).
+pub fn describe_through_tail(net: Net, maps: &[FeatureMap]) -> Result<Vec<f32>> {
+    let net = Trainee::new(net)?;
     let mut out = Vec::new();
-    for chunk in maps.chunks(DESCRIBE_BATCH) {
+    for chunk in maps.chunks(DESCRIBE_BATCH * net.frames()) {
         out.extend(describe(&net, chunk)?.flatten_all()?.to_vec1::<f32>()?);
     }
     Ok(out)
@@ -147,44 +173,53 @@ pub fn stack(maps: &[&FeatureMap]) -> Result<Tensor> {
     Ok(Tensor::from_vec(data, (maps.len(), c, h, w), &Device::Cpu)?)
 }
 
-/// Descriptors (N×D, in `maps` order) of `net` over maps that may differ in size: each shape
-/// runs as one batch.
+/// Unit descriptors (N×D, in unit order) of `net` over `maps` (units of `net.frames()`
+/// maps, unit-major) whose sizes may differ between units: each shape runs as one batch.
 pub fn describe(net: &Trainee, maps: &[FeatureMap]) -> Result<Tensor> {
-    let mut order: Vec<usize> = (0..maps.len()).collect();
-    order.sort_by_key(|&i| (maps[i].channels, maps[i].height, maps[i].width));
+    let f = net.frames();
+    ensure!(
+        !maps.is_empty() && maps.len().is_multiple_of(f),
+        "{} maps are not units of {f} frames",
+        maps.len()
+    );
+    let shape = |u: usize| {
+        let m = &maps[u * f];
+        (m.channels, m.height, m.width)
+    };
+    let mut order: Vec<usize> = (0..maps.len() / f).collect();
+    order.sort_by_key(|&u| shape(u));
     let mut outs = Vec::new();
-    for group in order.chunk_by(|&a, &b| {
-        let (x, y) = (&maps[a], &maps[b]);
-        (x.channels, x.height, x.width) == (y.channels, y.height, y.width)
-    }) {
-        let group: Vec<&FeatureMap> = group.iter().map(|&i| &maps[i]).collect();
+    for group in order.chunk_by(|&a, &b| shape(a) == shape(b)) {
+        let group: Vec<&FeatureMap> = group
+            .iter()
+            .flat_map(|&u| &maps[u * f..(u + 1) * f])
+            .collect();
         outs.push(net.forward(&stack(&group)?)?);
     }
     let sorted = Tensor::cat(&outs, 0)?;
     if order.windows(2).all(|w| w[0] < w[1]) {
         return Ok(sorted);
     }
-    // Row r of `sorted` is map order[r]: put each map's row back at its own place.
-    let mut place = vec![0u32; maps.len()];
+    // Row r of `sorted` is unit order[r]: put each unit's row back at its own place.
+    let mut place = vec![0u32; order.len()];
     for (r, &i) in order.iter().enumerate() {
         place[i] = r as u32;
     }
-    let place = Tensor::from_vec(place, maps.len(), &Device::Cpu)?;
+    let place = Tensor::from_vec(place, order.len(), &Device::Cpu)?;
     Ok(sorted.index_select(&place, 0)?)
 }
 
-/// The triplet loss of `head` (after `tail` when given) over `triplets` (slots into
-/// `maps`), summed and divided by `count`, and its gradient: the head's in
-/// [`crate::train::params`]'s layout, then the tail's.
+/// The triplet loss of `net` over `triplets` (slots of units of `maps`: `net.frames()`
+/// maps each, unit-major), summed and divided by `count`, and its gradient: the head's in
+/// [`crate::train::params`]'s layout, the sequence layer's, then the tail's.
 pub fn loss_and_grad(
-    head: &Aggregator,
-    tail: Option<(&Tail, &[f32])>,
+    net: Net,
     maps: &[FeatureMap],
     triplets: &[TripletSlots],
     margin: f32,
     count: usize,
 ) -> Result<(f64, Vec<f32>)> {
-    let net = Trainee::new(head, tail)?;
+    let net = Trainee::new(net)?;
     let desc = describe(&net, maps)?;
     let total = loss::triplet(&desc, triplets, margin)?;
     let mean = total.affine(1.0 / count.max(1) as f64, 0.0)?;
@@ -199,6 +234,8 @@ pub fn loss_and_grad(
     Ok((f64::from(mean.to_scalar::<f32>()?), flat))
 }
 
+#[cfg(test)]
+mod seq_tests;
 #[cfg(test)]
 mod tail_tests;
 #[cfg(test)]

@@ -1,11 +1,11 @@
 //! The engine against the service's forward code and against central finite differences.
 
 use super::*;
-use crate::aggregate::{AggregatorKind, AggregatorSpec, L2Mode, Linear};
+use crate::aggregate::{Aggregator, AggregatorKind, AggregatorSpec, L2Mode, Linear};
 use crate::rng::Rng;
 use crate::train::params::{params, set_params};
 
-fn random_map(c: usize, h: usize, w: usize, seed: u64, positive: bool) -> FeatureMap {
+pub(super) fn random_map(c: usize, h: usize, w: usize, seed: u64, positive: bool) -> FeatureMap {
     let mut rng = Rng::new(seed);
     let data = (0..c * h * w)
         .map(|_| {
@@ -20,7 +20,7 @@ fn random_map(c: usize, h: usize, w: usize, seed: u64, positive: bool) -> Featur
     FeatureMap::new(c, h, w, data).unwrap()
 }
 
-fn netvlad(c: usize) -> Aggregator {
+pub(super) fn netvlad(c: usize) -> Aggregator {
     let maps: Vec<_> = (0..4).map(|s| random_map(c, 3, 4, s, false)).collect();
     AggregatorSpec {
         kind: AggregatorKind::Netvlad,
@@ -95,7 +95,7 @@ fn service_loss(head: &Aggregator, maps: &[FeatureMap], t: &[TripletSlots], marg
 fn forward_equals_the_service_forward() {
     let maps: Vec<_> = (0..3).map(|s| random_map(5, 3, 4, 10 + s, true)).collect();
     for head in all_heads(5) {
-        let net = Trainee::new(&head, None).unwrap();
+        let net = Trainee::new(Net::head(&head)).unwrap();
         let got = describe(&net, &maps).unwrap().to_vec2::<f32>().unwrap();
         for (m, row) in maps.iter().zip(&got) {
             let want = head.aggregate(m).unwrap();
@@ -117,7 +117,7 @@ fn maps_of_several_sizes_keep_their_order() {
         random_map(5, 2, 2, 2, false),
         random_map(5, 3, 4, 3, false),
     ];
-    let got = describe(&Trainee::new(&head, None).unwrap(), &maps)
+    let got = describe(&Trainee::new(Net::head(&head)).unwrap(), &maps)
         .unwrap()
         .to_vec2::<f32>()
         .unwrap();
@@ -136,7 +136,7 @@ fn every_gradient_matches_central_finite_differences() {
     let triplets = [[0, 1, 2], [0, 1, 3], [4, 2, 1]];
     for head in all_heads(5) {
         let (loss, grad) =
-            loss_and_grad(&head, None, &maps, &triplets, 1.0, triplets.len()).unwrap();
+            loss_and_grad(Net::head(&head), &maps, &triplets, 1.0, triplets.len()).unwrap();
         let want = service_loss(&head, &maps, &triplets, 1.0);
         assert!(
             (loss - want).abs() < 1e-4,

@@ -1,0 +1,201 @@
+//! The trainable sequence-level layers of thesis §5.3 over the frames' single-image
+//! descriptors, as the service runs them (plain Rust; `vgloc train --seq-len F` trains the
+//! same layers as candle graphs in `train::engine::seq`):
+//!
+//! - [`SeqLayer::Fc`]: the frames' descriptors concatenated in frame order (CAT), then one
+//!   fully connected layer to a fixed dimension, then L2 (Descriptor Fusion, Table 6.1);
+//! - [`SeqLayer::Transformer`]: a Transformer encoder over the frame descriptors as tokens,
+//!   with a learned CLS token and learned positional encodings; the CLS output, L2-normalised,
+//!   is the descriptor (Table 6.2).
+//!
+//! Both take exactly the F frames they were trained for: their weights are laid out per
+//! frame position.
+
+pub mod transformer;
+
+use anyhow::{ensure, Result};
+use serde::{Deserialize, Serialize};
+
+use crate::aggregate::{l2_normalize, Linear};
+pub use transformer::{Encoder, EncoderBlock, EncoderShape};
+
+/// How a trainable sequence layer starts.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum SeqInit {
+    /// As the `mean` aggregator: FC averages the frames' descriptors, the encoder's CLS starts
+    /// as (nearly) the mean of the normalised tokens. On a frozen backbone a random layer
+    /// throws away what the single-image descriptors already rank well.
+    #[default]
+    Mean,
+    /// PyTorch's default initialisations (`nn.Linear`, `nn.MultiheadAttention`'s Xavier).
+    Random,
+}
+
+/// A trained (or initialised) sequence layer with its weights.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case", tag = "layer")]
+pub enum SeqLayer {
+    /// CAT → FC → L2 over `frames` descriptors of `linear.in_dim / frames` dimensions.
+    Fc {
+        /// Frames per sequence.
+        frames: usize,
+        /// `F·D → out` weights.
+        linear: Linear,
+    },
+    /// Transformer encoder, CLS output.
+    Transformer(Encoder),
+}
+
+impl SeqLayer {
+    /// A CAT → FC layer for `frames` descriptors of `dim` values, to `out` dimensions.
+    pub fn fc(frames: usize, dim: usize, out: usize, init: SeqInit, seed: u64) -> Result<Self> {
+        ensure!(frames >= 1 && dim >= 1, "fc needs frames and a descriptor");
+        let mut linear = Linear::init(frames * dim, out, seed)?;
+        if init == SeqInit::Mean {
+            linear.weight.iter_mut().for_each(|w| *w = 0.0);
+            linear.bias.iter_mut().for_each(|b| *b = 0.0);
+            for f in 0..frames {
+                for i in 0..dim.min(out) {
+                    linear.weight[i * frames * dim + f * dim + i] = 1.0 / frames as f32;
+                }
+            }
+        }
+        Ok(SeqLayer::Fc { frames, linear })
+    }
+
+    /// The name in reports and `/v1/info` (`fc 336→112`, `transformer 6×16 heads`).
+    pub fn describe(&self) -> String {
+        match self {
+            SeqLayer::Fc { linear, .. } => format!("fc {}→{}", linear.in_dim, linear.out_dim),
+            SeqLayer::Transformer(e) => format!(
+                "transformer {} blocks × {} heads, d {}, ff {}",
+                e.shape.blocks, e.shape.heads, e.shape.dim, e.shape.ff
+            ),
+        }
+    }
+
+    /// Frames per sequence the layer takes.
+    pub fn frames(&self) -> usize {
+        match self {
+            SeqLayer::Fc { frames, .. } => *frames,
+            SeqLayer::Transformer(e) => e.shape.frames,
+        }
+    }
+
+    /// Dimensions of each frame descriptor the layer takes.
+    pub fn frame_dim(&self) -> usize {
+        match self {
+            SeqLayer::Fc { frames, linear } => linear.in_dim / frames.max(&1),
+            SeqLayer::Transformer(e) => e.shape.dim,
+        }
+    }
+
+    /// The sequence descriptor's dimensions.
+    pub fn out_dim(&self) -> usize {
+        match self {
+            SeqLayer::Fc { linear, .. } => linear.out_dim,
+            SeqLayer::Transformer(e) => e.shape.dim,
+        }
+    }
+
+    /// Checks the weights' shapes.
+    pub fn check(&self) -> Result<()> {
+        match self {
+            SeqLayer::Fc { frames, linear } => {
+                ensure!(
+                    *frames >= 1 && linear.in_dim.is_multiple_of(*frames),
+                    "fc layer of {} inputs for {frames} frames",
+                    linear.in_dim
+                );
+                linear.check(linear.in_dim)
+            }
+            SeqLayer::Transformer(e) => e.check(),
+        }
+    }
+
+    /// The unit descriptor of one sequence from its frames' descriptors, in frame order.
+    pub fn forward(&self, frames: &[&[f32]]) -> Result<Vec<f32>> {
+        self.check_input(frames.len(), frames.first().map_or(0, |f| f.len()))?;
+        ensure!(
+            frames.iter().all(|f| f.len() == self.frame_dim()),
+            "frames disagree on descriptor size"
+        );
+        let mut out = match self {
+            SeqLayer::Fc { linear, .. } => linear.apply(&frames.concat()),
+            SeqLayer::Transformer(e) => e.forward(frames),
+        };
+        l2_normalize(&mut out);
+        Ok(out)
+    }
+
+    /// Refuses `count` frames of `dim` values that the layer was not trained for.
+    pub fn check_input(&self, count: usize, dim: usize) -> Result<()> {
+        ensure!(
+            count == self.frames(),
+            "this {} layer takes sequences of exactly {} frames, got {count}",
+            self.describe(),
+            self.frames()
+        );
+        ensure!(
+            dim == self.frame_dim(),
+            "this {} layer takes frame descriptors of {} dimensions, got {dim}",
+            self.describe(),
+            self.frame_dim()
+        );
+        Ok(())
+    }
+
+    /// The weights as (name, shape, values), in one fixed order: the layout training's flat
+    /// parameter vector uses.
+    pub fn parts(&self) -> Vec<(String, Vec<usize>, &[f32])> {
+        match self {
+            SeqLayer::Fc { linear, .. } => vec![
+                (
+                    "fc.weight".into(),
+                    vec![linear.out_dim, linear.in_dim],
+                    &linear.weight,
+                ),
+                ("fc.bias".into(), vec![linear.out_dim], &linear.bias),
+            ],
+            SeqLayer::Transformer(e) => e.parts(),
+        }
+    }
+
+    /// The weights, mutably, in [`parts`](Self::parts)' order.
+    pub fn parts_mut(&mut self) -> Vec<&mut [f32]> {
+        match self {
+            SeqLayer::Fc { linear, .. } => vec![&mut linear.weight, &mut linear.bias],
+            SeqLayer::Transformer(e) => e.parts_mut(),
+        }
+    }
+
+    /// All weights in one vector.
+    pub fn params(&self) -> Vec<f32> {
+        self.parts()
+            .iter()
+            .flat_map(|(_, _, v)| v.iter())
+            .copied()
+            .collect()
+    }
+
+    /// Writes `values` (laid out as [`params`](Self::params)) back.
+    pub fn set_params(&mut self, values: &[f32]) -> Result<()> {
+        let n: usize = self.parts().iter().map(|p| p.2.len()).sum();
+        ensure!(
+            values.len() == n,
+            "{} values for a sequence layer of {n}",
+            values.len()
+        );
+        let mut rest = values;
+        for part in self.parts_mut() {
+            let (now, later) = rest.split_at(part.len());
+            part.copy_from_slice(now);
+            rest = later;
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests;
