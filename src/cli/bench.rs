@@ -4,15 +4,14 @@
 
 // Declared here so that registering the subcommand stays within this file.
 
+use super::bench_faiss::{faiss, geo_positives};
 use super::bench_report::{membw, print_table, Report, Row};
-use crate::index::{npy, Index, IndexOptions, IndexSpec, Metric, SearchParams};
-use anyhow::{bail, ensure, Context, Result};
+use super::bench_stream::{peak_rss_bytes, reset_peak_rss, Source};
+use crate::index::{npy, IndexOptions, IndexSpec, Metric, SearchParams};
+use anyhow::{ensure, Context, Result};
 use clap::{Args, Subcommand};
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::time::Instant;
-
-/// The FAISS side, run by `--compare-faiss`.
-const FAISS_SCRIPT: &str = include_str!("../../bench/faiss_bench.py");
 
 /// `vgloc bench` subcommands.
 #[derive(Debug, Subcommand)]
@@ -86,6 +85,10 @@ pub struct BenchIndexArgs {
     /// Size of the buffer of the memory-bandwidth probe, MiB (0: skip the probe).
     #[arg(long, default_value_t = 512)]
     pub membw_mib: usize,
+    /// Read the database this many rows at a time instead of loading it (both engines):
+    /// the index is then the only copy held, trained on the rows it would sample anyway.
+    #[arg(long, value_name = "ROWS")]
+    pub stream_rows: Option<usize>,
     /// Write all rows as JSON.
     #[arg(long, value_name = "OUT.json")]
     pub json: Option<PathBuf>,
@@ -180,19 +183,19 @@ pub fn sweep(n: usize, dim: usize) -> Vec<Job> {
 pub fn run_index(a: BenchIndexArgs) -> Result<Report> {
     ensure!(a.k > 0 && a.batch > 0, "--k and --batch must be positive");
     let metric: Metric = a.metric.parse()?;
-    let db = npy::read_f32(&a.database)?;
+    let db = Source::open(&a.database, a.stream_rows)?;
     let mut q = npy::read_f32(&a.queries)?;
+    let (n, dim) = db.shape();
     ensure!(
-        db.cols == q.cols,
-        "database dimension {} ≠ query dimension {}",
-        db.cols,
+        dim == q.cols,
+        "database dimension {dim} ≠ query dimension {}",
         q.cols
     );
     if let Some(m) = a.max_queries {
         q.rows = q.rows.min(m);
         q.data.truncate(q.rows * q.cols);
     }
-    let (n, nq, dim) = (db.rows, q.rows, db.cols);
+    let nq = q.rows;
     let threads = rayon::current_num_threads();
     let jobs: Vec<Job> = if a.spec.is_empty() {
         sweep(n, dim)
@@ -211,10 +214,7 @@ pub fn run_index(a: BenchIndexArgs) -> Result<Report> {
         "{n} database and {nq} query vectors of dimension {dim}, {threads} threads, batch {}",
         a.batch
     );
-    let gt: Vec<Vec<usize>> = crate::index::search(&db.data, dim, &q.data, a.k, metric)?
-        .into_iter()
-        .map(|l| l.into_iter().map(|h| h.index).collect())
-        .collect();
+    let gt = db.exact(&q.data, a.k, metric)?;
     let positives = geo_positives(&a.database, &a.queries, nq, a.threshold)?;
     let mut report = Report::new(
         n,
@@ -226,16 +226,16 @@ pub fn run_index(a: BenchIndexArgs) -> Result<Report> {
         threads,
         membw(a.membw_mib),
     );
+    // Spec by spec, vgloc then FAISS (one process after the other, never both holding
+    // an index), so that both see the same load on a shared machine.
     for job in &jobs {
-        let spec: IndexSpec = job.spec.parse()?;
-        let t = Instant::now();
         let opts = IndexOptions {
-            spec,
+            spec: job.spec.parse()?,
             shards: a.shards,
             seed: a.seed,
         };
-        let index = Index::build(dim, metric, db.data.clone(), &opts)?;
-        let build_s = t.elapsed().as_secs_f64();
+        reset_peak_rss();
+        let (index, build_s) = db.build(metric, &opts)?;
         for p in &job.knobs {
             let timing = (a.min_time, a.best_of);
             let (ids, secs) = time_search(&q.data, dim, a.batch, timing, |b| {
@@ -245,7 +245,7 @@ pub fn run_index(a: BenchIndexArgs) -> Result<Report> {
                     .map(|l| l.into_iter().map(|h| h.index as i64).collect())
                     .collect())
             })?;
-            let row = Row::new(
+            let mut row = Row::new(
                 "vgloc",
                 &job.spec,
                 a.shards,
@@ -259,12 +259,15 @@ pub fn run_index(a: BenchIndexArgs) -> Result<Report> {
                 positives.as_deref(),
                 a.k,
             );
+            row.peak_rss_bytes = peak_rss_bytes();
             eprintln!("{}", row.line());
             report.rows.push(row);
         }
-    }
-    if a.compare_faiss {
-        faiss(&a, &jobs, threads, &gt, positives.as_deref(), &mut report)?;
+        drop(index);
+        if a.compare_faiss {
+            let one = std::slice::from_ref(job);
+            faiss(&a, one, threads, &gt, positives.as_deref(), &mut report)?;
+        }
     }
     report.finish();
     print_table(&report)?;
@@ -306,136 +309,3 @@ pub fn time_search(
     Ok((ids, best))
 }
 
-/// Geographic positives of each query, when `X.csv` files sit next to both `.npy` files.
-fn geo_positives(
-    db: &Path,
-    q: &Path,
-    nq: usize,
-    threshold: f64,
-) -> Result<Option<Vec<Vec<usize>>>> {
-    let (dc, qc) = (db.with_extension("csv"), q.with_extension("csv"));
-    if !(dc.is_file() && qc.is_file()) {
-        return Ok(None);
-    }
-    let (dp, qp) = (
-        super::db::read_positions(&dc)?,
-        super::db::read_positions(&qc)?,
-    );
-    Ok(Some(
-        qp.iter()
-            .take(nq)
-            .map(|&(e, n)| {
-                (0..dp.len())
-                    .filter(|&i| (dp[i].0 - e).hypot(dp[i].1 - n) <= threshold)
-                    .collect()
-            })
-            .collect(),
-    ))
-}
-
-fn faiss(
-    a: &BenchIndexArgs,
-    jobs: &[Job],
-    threads: usize,
-    gt: &[Vec<usize>],
-    pos: Option<&[Vec<usize>]>,
-    report: &mut Report,
-) -> Result<()> {
-    let dir = std::env::temp_dir().join(format!("vgloc-bench-faiss-{}", std::process::id()));
-    std::fs::create_dir_all(&dir)?;
-    let script = dir.join("faiss_bench.py");
-    std::fs::write(&script, FAISS_SCRIPT)?;
-    std::fs::write(dir.join("jobs.json"), serde_json::to_string(jobs)?)?;
-    let python = a.python.clone().unwrap_or_else(|| {
-        let venv = PathBuf::from(".venv-bench/bin/python");
-        if venv.exists() {
-            venv
-        } else {
-            PathBuf::from("python3")
-        }
-    });
-    let mut cmd = std::process::Command::new(&python);
-    cmd.arg(&script)
-        .arg("--database")
-        .arg(&a.database)
-        .arg("--queries")
-        .arg(&a.queries)
-        .arg("--out")
-        .arg(&dir);
-    for (k, v) in [
-        ("--threads", threads.to_string()),
-        ("--k", a.k.to_string()),
-        ("--batch", a.batch.to_string()),
-        ("--min-time", a.min_time.to_string()),
-        ("--best-of", a.best_of.to_string()),
-        ("--metric", a.metric.clone()),
-        (
-            "--max-queries",
-            a.max_queries.unwrap_or(usize::MAX).to_string(),
-        ),
-    ] {
-        cmd.arg(k).arg(v);
-    }
-    eprintln!(
-        "running FAISS with {} ({threads} threads)",
-        python.display()
-    );
-    let status = cmd
-        .status()
-        .with_context(|| format!("running {}", python.display()))?;
-    if !status.success() {
-        bail!("the FAISS benchmark failed ({status}); is faiss-cpu installed for {}? (python -m venv .venv-bench && .venv-bench/bin/pip install faiss-cpu numpy)", python.display());
-    }
-    let out: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(dir.join("results.json"))?)?;
-    report.faiss_version = out["faiss_version"].as_str().map(String::from);
-    let nq = gt.len();
-    for job in out["jobs"]
-        .as_array()
-        .context("FAISS results have no jobs")?
-    {
-        let spec = job["spec"].as_str().unwrap_or_default();
-        if let Some(e) = job["error"].as_str() {
-            eprintln!("FAISS could not build {spec}: {e}");
-            continue;
-        }
-        if job["metric"].as_str().is_some_and(|m| m != a.metric) {
-            eprintln!(
-                "note: FAISS ran {spec} with metric {} (it has no {} version)",
-                job["metric"], a.metric
-            );
-        }
-        for run in job["runs"].as_array().context("FAISS job has no runs")? {
-            let ids = npy::read_i64(&dir.join(run["ids"].as_str().unwrap_or_default()))?;
-            let rows: Vec<Vec<i64>> = ids
-                .data
-                .chunks(ids.cols.max(1))
-                .map(|r| r.to_vec())
-                .collect();
-            let p = SearchParams {
-                nprobe: run["nprobe"].as_u64().unwrap_or(0) as usize,
-                ef_search: run["ef_search"].as_u64().unwrap_or(0) as usize,
-            };
-            let secs = run["seconds"].as_f64().unwrap_or(f64::NAN);
-            let mem = job["memory_bytes"].as_u64().unwrap_or(0) as usize;
-            let row = Row::new(
-                "faiss",
-                spec,
-                1,
-                &p,
-                job["build_s"].as_f64().unwrap_or(f64::NAN),
-                mem,
-                nq,
-                secs,
-                &rows,
-                gt,
-                pos,
-                a.k,
-            );
-            eprintln!("{}", row.line());
-            report.rows.push(row);
-        }
-    }
-    let _ = std::fs::remove_dir_all(&dir);
-    Ok(())
-}

@@ -85,6 +85,9 @@ pub struct Row {
     pub geo_recall_at_1: Option<f64>,
     /// Geographic Recall@5 (%), when positions are known.
     pub geo_recall_at_5: Option<f64>,
+    /// Peak resident set size of the engine's process from the start of this spec's build
+    /// to the end of this search (Linux only), bytes: the index plus whatever else it held.
+    pub peak_rss_bytes: Option<usize>,
     /// Flat only: database bytes streamed per second (database size × search calls / time), GB/s.
     pub scan_gbps: Option<f64>,
 }
@@ -154,6 +157,7 @@ impl Row {
             nn_recall_at_5: nn_at(5),
             geo_recall_at_1: geo(1),
             geo_recall_at_5: geo(5),
+            peak_rss_bytes: None,
             scan_gbps: None,
         }
     }
@@ -237,6 +241,8 @@ impl Report {
 
     /// Fills `scan_gbps` of the Flat rows: database bytes × search calls / time.
     pub fn finish(&mut self) {
+        // Measured spec by spec, both engines in turn; listed engine by engine.
+        self.rows.sort_by_key(|r| r.engine != "vgloc");
         let db_bytes = (self.n * self.dim * 4) as f64;
         let calls = self.nq.div_ceil(self.batch) as f64;
         for row in self.rows.iter_mut().filter(|r| r.spec == "Flat") {
@@ -252,12 +258,13 @@ pub fn print_table(r: &Report) -> std::io::Result<()> {
         r.n, r.dim, r.nq, r.k, r.batch, r.threads, r.membw.read_gbps, r.membw.copy_gbps
     )?;
     outln!(
-        "{:<6} {:<18} {:<12} {:>9} {:>10} {:>10} {:>9} {:>7} {:>7} {:>7} {:>7}",
+        "{:<6} {:<18} {:<12} {:>9} {:>10} {:>9} {:>10} {:>9} {:>7} {:>7} {:>7} {:>7}",
         "engine",
         "spec",
         "knob",
         "build s",
         "MB",
+        "peak MB",
         "QPS",
         "ms/query",
         "R@k",
@@ -268,12 +275,14 @@ pub fn print_table(r: &Report) -> std::io::Result<()> {
     for row in &r.rows {
         let geo = |v: Option<f64>| v.map_or("-".into(), |x| format!("{x:.1}"));
         outln!(
-            "{:<6} {:<18} {:<12} {:>9.2} {:>10.2} {:>10.0} {:>9.3} {:>7.3} {:>7.3} {:>7} {:>7}",
+            "{:<6} {:<18} {:<12} {:>9.2} {:>10.2} {:>9} {:>10.0} {:>9.3} {:>7.3} {:>7.3} {:>7} {:>7}",
             row.engine,
             row.spec,
             row.knob(),
             row.build_s,
             row.memory_bytes as f64 / 1e6,
+            row.peak_rss_bytes
+                .map_or("-".into(), |b| format!("{:.0}", b as f64 / 1e6)),
             row.qps,
             row.ms_per_query,
             row.recall_at_k,

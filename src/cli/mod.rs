@@ -21,10 +21,12 @@ macro_rules! outln {
 mod args;
 mod bench;
 mod bench_extract;
+mod bench_faiss;
 mod bench_report;
 mod bench_run;
 mod bench_store;
 mod bench_store_data;
+mod bench_stream;
 mod bench_train;
 mod check;
 mod db;

@@ -95,21 +95,39 @@ impl Index {
 
     /// An empty index whose quantizers are trained on `sample` (`n × dim`).
     pub fn train(dim: usize, metric: Metric, sample: &[f32], opts: &IndexOptions) -> Result<Self> {
-        ensure!(opts.shards >= 1, "--shards must be at least 1");
         let n = sample.len() / dim.max(1);
+        Self::train_picked(dim, metric, n, opts, &mut |k, seed| {
+            Ok(training_sample(sample, dim, k, seed))
+        })
+    }
+
+    /// [`Index::train`] on `n` rows that need not be in memory: `pick(k, seed)` returns the
+    /// rows `training_sample(data, dim, k, seed)` would take (rows
+    /// [`super::coarse::training_rows`] names), so that an index trained from a file is
+    /// the one trained from the whole array.
+    pub fn train_picked(
+        dim: usize,
+        metric: Metric,
+        n: usize,
+        opts: &IndexOptions,
+        pick: &mut dyn FnMut(usize, u64) -> Result<Vec<f32>>,
+    ) -> Result<Self> {
+        ensure!(opts.shards >= 1, "--shards must be at least 1");
         opts.spec.validate(dim, n)?;
         let seed = opts.seed;
         let coarse = match opts.spec {
-            IndexSpec::IvfFlat { nlist } | IndexSpec::IvfPq { nlist, .. } => {
-                Some(Coarse::train_ivf(sample, dim, nlist, metric, seed)?)
+            IndexSpec::IvfFlat { nlist } | IndexSpec::IvfPq { nlist, .. } => Some(
+                Coarse::train_ivf(&pick(nlist, seed)?, dim, nlist, metric, seed)?,
+            ),
+            IndexSpec::ImiPq { bits, .. } => {
+                Some(Coarse::train_imi(&pick(1 << bits, seed)?, dim, bits, seed)?)
             }
-            IndexSpec::ImiPq { bits, .. } => Some(Coarse::train_imi(sample, dim, bits, seed)?),
             _ => None,
         };
         let pq = match opts.spec.pq_m() {
             None => None,
             Some(m) => {
-                let mut s = training_sample(sample, dim, KSUB, seed ^ 0x5eed);
+                let mut s = pick(KSUB, seed ^ 0x5eed)?;
                 if let Some(c) = &coarse {
                     residuals_in_place(c, metric, &mut s, dim)?;
                 }

@@ -43,16 +43,24 @@ pub enum Coarse {
 /// Rows of `data` (`n × dim`) sampled for training a quantizer of `k` centroids, as FAISS
 /// does: at most `k × 256`, drawn without replacement.
 pub fn training_sample(data: &[f32], dim: usize, k: usize, seed: u64) -> Vec<f32> {
-    let n = data.len() / dim;
+    match training_rows(data.len() / dim, k, seed) {
+        None => data.to_vec(),
+        Some(pick) => pick
+            .iter()
+            .flat_map(|&i| data[i * dim..(i + 1) * dim].iter().copied())
+            .collect(),
+    }
+}
+
+/// The rows (ascending) [`training_sample`] takes out of `n`, or `None` when it takes all.
+pub fn training_rows(n: usize, k: usize, seed: u64) -> Option<Vec<usize>> {
     let max = k.saturating_mul(MAX_POINTS_PER_CENTROID);
     if n <= max {
-        return data.to_vec();
+        return None;
     }
     let mut pick = Rng::new(seed).sample_indices(n, max);
     pick.sort_unstable();
-    pick.iter()
-        .flat_map(|&i| data[i * dim..(i + 1) * dim].iter().copied())
-        .collect()
+    Some(pick)
 }
 
 impl Coarse {

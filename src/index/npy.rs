@@ -172,6 +172,66 @@ pub fn parse_f32(b: &[u8]) -> Result<Array<f32>> {
     Ok(Array { data, rows, cols })
 }
 
+/// A 2-D `float32` `.npy` file read a few rows at a time, never whole: what
+/// `bench index --stream-rows` builds a 10 M-row index from without a second copy.
+#[derive(Debug)]
+pub struct F32Rows {
+    file: std::fs::File,
+    offset: u64,
+    /// Rows.
+    pub rows: usize,
+    /// Columns.
+    pub cols: usize,
+}
+
+impl F32Rows {
+    /// Opens `path` and parses its header (`<f4` only: narrowing `<f8` needs the whole file).
+    pub fn open(path: &Path) -> Result<Self> {
+        use std::io::Read;
+        let ctx = || format!("reading {}", path.display());
+        let mut file = std::fs::File::open(path).with_context(ctx)?;
+        // Headers are padded to 64 bytes and rarely longer than a few hundred.
+        let mut head = Vec::new();
+        (&mut file).take(1 << 16).read_to_end(&mut head).with_context(ctx)?;
+        let (descr, rows, cols, off) = parse_header(&head).with_context(ctx)?;
+        ensure!(descr == "<f4", "{}: dtype {descr} is not float32", path.display());
+        let want = rows
+            .checked_mul(cols)
+            .and_then(|v| v.checked_mul(4)?.checked_add(off))
+            .with_context(|| format!("array of shape ({rows}, {cols}) is too large"))?
+            as u64;
+        let have = file.metadata().with_context(ctx)?.len();
+        ensure!(have == want, "{}: {have} bytes, expected {want}", path.display());
+        Ok(F32Rows {
+            file,
+            offset: off as u64,
+            rows,
+            cols,
+        })
+    }
+
+    /// Rows `start..start + count`, row-major.
+    pub fn read(&self, start: usize, count: usize) -> Result<Vec<f32>> {
+        use std::os::unix::fs::FileExt;
+        ensure!(start + count <= self.rows, "rows {start}+{count} past {}", self.rows);
+        let mut b = vec![0u8; count * self.cols * 4];
+        let at = self.offset + (start * self.cols * 4) as u64;
+        self.file.read_exact_at(&mut b, at)?;
+        Ok(b.chunks_exact(4)
+            .map(|c| f32::from_le_bytes(c.try_into().expect("4")))
+            .collect())
+    }
+
+    /// The given rows, in the given order.
+    pub fn pick(&self, rows: &[usize]) -> Result<Vec<f32>> {
+        let mut out = Vec::with_capacity(rows.len() * self.cols);
+        for &r in rows {
+            out.extend(self.read(r, 1)?);
+        }
+        Ok(out)
+    }
+}
+
 /// Reads a 2-D `int64` array.
 pub fn read_i64(path: &Path) -> Result<Array<i64>> {
     parse_i64(&read_bytes(path)?).with_context(|| path.display().to_string())
@@ -232,5 +292,26 @@ mod tests {
         assert!(parse_i64(&b).unwrap_err().to_string().contains("too large"));
         let ok = [header("<f4", 1, 2), 1f32.to_le_bytes().repeat(2)].concat();
         assert_eq!(parse_f32(&ok).unwrap().data, vec![1.0, 1.0]);
+    }
+
+    #[test]
+    fn rows_read_from_the_file_are_the_rows_of_the_whole_array() {
+        let dir = std::env::temp_dir().join(format!("vgloc-npy-rows-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let p = dir.join("a.npy");
+        let data: Vec<f32> = (0..40).map(|i| i as f32 - 7.25).collect();
+        write_f32(&p, &data, 10, 4).unwrap();
+        let f = F32Rows::open(&p).unwrap();
+        assert_eq!((f.rows, f.cols), (10, 4));
+        assert_eq!(f.read(0, 10).unwrap(), data);
+        assert_eq!(f.read(3, 2).unwrap(), data[12..20]);
+        let picked = [&data[36..40], &data[4..8]].concat();
+        assert_eq!(f.pick(&[9, 1]).unwrap(), picked);
+        assert!(f.read(9, 2).is_err());
+        // A truncated file is refused at open, not at the last read.
+        let raw = std::fs::read(&p).unwrap();
+        std::fs::write(&p, &raw[..raw.len() - 4]).unwrap();
+        assert!(F32Rows::open(&p).is_err());
+        std::fs::remove_dir_all(&dir).unwrap();
     }
 }

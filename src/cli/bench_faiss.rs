@@ -1,0 +1,150 @@
+//! The FAISS side of `vgloc bench index --compare-faiss` (`bench/faiss_bench.py` in a
+//! Python venv), and the geographic positives both engines are scored against.
+
+use super::bench::{BenchIndexArgs, Job};
+use super::bench_report::{Report, Row};
+use crate::index::{npy, SearchParams};
+use anyhow::{bail, Context, Result};
+use std::path::{Path, PathBuf};
+
+/// The FAISS side, run by `--compare-faiss`.
+const FAISS_SCRIPT: &str = include_str!("../../bench/faiss_bench.py");
+
+/// Geographic positives of each query, when `X.csv` files sit next to both `.npy` files.
+pub fn geo_positives(
+    db: &Path,
+    q: &Path,
+    nq: usize,
+    threshold: f64,
+) -> Result<Option<Vec<Vec<usize>>>> {
+    let (dc, qc) = (db.with_extension("csv"), q.with_extension("csv"));
+    if !(dc.is_file() && qc.is_file()) {
+        return Ok(None);
+    }
+    let (dp, qp) = (
+        super::db::read_positions(&dc)?,
+        super::db::read_positions(&qc)?,
+    );
+    Ok(Some(
+        qp.iter()
+            .take(nq)
+            .map(|&(e, n)| {
+                (0..dp.len())
+                    .filter(|&i| (dp[i].0 - e).hypot(dp[i].1 - n) <= threshold)
+                    .collect()
+            })
+            .collect(),
+    ))
+}
+
+/// Runs `jobs` through FAISS on the same files, threads, batches and timing, adding its rows.
+pub fn faiss(
+    a: &BenchIndexArgs,
+    jobs: &[Job],
+    threads: usize,
+    gt: &[Vec<usize>],
+    pos: Option<&[Vec<usize>]>,
+    report: &mut Report,
+) -> Result<()> {
+    let dir = std::env::temp_dir().join(format!("vgloc-bench-faiss-{}", std::process::id()));
+    std::fs::create_dir_all(&dir)?;
+    let script = dir.join("faiss_bench.py");
+    std::fs::write(&script, FAISS_SCRIPT)?;
+    std::fs::write(dir.join("jobs.json"), serde_json::to_string(jobs)?)?;
+    let python = a.python.clone().unwrap_or_else(|| {
+        let venv = PathBuf::from(".venv-bench/bin/python");
+        if venv.exists() {
+            venv
+        } else {
+            PathBuf::from("python3")
+        }
+    });
+    let mut cmd = std::process::Command::new(&python);
+    cmd.arg(&script)
+        .arg("--database")
+        .arg(&a.database)
+        .arg("--queries")
+        .arg(&a.queries)
+        .arg("--out")
+        .arg(&dir);
+    if let Some(r) = a.stream_rows {
+        cmd.arg("--stream-rows").arg(r.to_string());
+    }
+    for (k, v) in [
+        ("--threads", threads.to_string()),
+        ("--k", a.k.to_string()),
+        ("--batch", a.batch.to_string()),
+        ("--min-time", a.min_time.to_string()),
+        ("--best-of", a.best_of.to_string()),
+        ("--metric", a.metric.clone()),
+        (
+            "--max-queries",
+            a.max_queries.unwrap_or(usize::MAX).to_string(),
+        ),
+    ] {
+        cmd.arg(k).arg(v);
+    }
+    eprintln!(
+        "running FAISS with {} ({threads} threads)",
+        python.display()
+    );
+    let status = cmd
+        .status()
+        .with_context(|| format!("running {}", python.display()))?;
+    if !status.success() {
+        bail!("the FAISS benchmark failed ({status}); is faiss-cpu installed for {}? (python -m venv .venv-bench && .venv-bench/bin/pip install faiss-cpu numpy)", python.display());
+    }
+    let out: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("results.json"))?)?;
+    report.faiss_version = out["faiss_version"].as_str().map(String::from);
+    let nq = gt.len();
+    for job in out["jobs"]
+        .as_array()
+        .context("FAISS results have no jobs")?
+    {
+        let spec = job["spec"].as_str().unwrap_or_default();
+        if let Some(e) = job["error"].as_str() {
+            eprintln!("FAISS could not build {spec}: {e}");
+            continue;
+        }
+        if job["metric"].as_str().is_some_and(|m| m != a.metric) {
+            eprintln!(
+                "note: FAISS ran {spec} with metric {} (it has no {} version)",
+                job["metric"], a.metric
+            );
+        }
+        for run in job["runs"].as_array().context("FAISS job has no runs")? {
+            let ids = npy::read_i64(&dir.join(run["ids"].as_str().unwrap_or_default()))?;
+            let rows: Vec<Vec<i64>> = ids
+                .data
+                .chunks(ids.cols.max(1))
+                .map(|r| r.to_vec())
+                .collect();
+            let p = SearchParams {
+                nprobe: run["nprobe"].as_u64().unwrap_or(0) as usize,
+                ef_search: run["ef_search"].as_u64().unwrap_or(0) as usize,
+            };
+            let secs = run["seconds"].as_f64().unwrap_or(f64::NAN);
+            let mem = job["memory_bytes"].as_u64().unwrap_or(0) as usize;
+            let mut row = Row::new(
+                "faiss",
+                spec,
+                1,
+                &p,
+                job["build_s"].as_f64().unwrap_or(f64::NAN),
+                mem,
+                nq,
+                secs,
+                &rows,
+                gt,
+                pos,
+                a.k,
+            );
+            row.peak_rss_bytes = run["peak_rss_bytes"].as_u64().map(|b| b as usize);
+            eprintln!("{}", row.line());
+            report.rows.push(row);
+        }
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+    Ok(())
+}
