@@ -15,18 +15,20 @@ import numpy as np
 
 
 def draw(rng, centers, weights, n, noise, out=None, block=250_000):
-    """n descriptors; into `out` (an array or memmap of n rows) `block` rows at a time, so
+    """n descriptors, returned or written to the file `out` `block` rows at a time, so
     that 10 M × 256 needs ~1 GB beside the file. The same numbers as one draw of n rows:
     the generator fills the noise in row order either way."""
     c = rng.choice(len(centers), size=n, p=weights)
-    if out is None:
-        out = np.empty((n, centers.shape[1]), dtype=np.float32)
+    into = np.empty((n, centers.shape[1]), dtype=np.float32) if out is None else None
     for s in range(0, n, block):
         e = min(n, s + block)
         x = centers[c[s:e]] + noise * rng.standard_normal((e - s, centers.shape[1]), dtype=np.float32)
         x /= np.linalg.norm(x, axis=1, keepdims=True)
-        out[s:e] = x
-    return out
+        if into is None:
+            out.write(x.astype("<f4").tobytes())
+        else:
+            into[s:e] = x
+    return into
 
 
 def main():
@@ -44,12 +46,12 @@ def main():
     weights = 1.0 / np.arange(1, a.clusters + 1) ** 0.5
     weights /= weights.sum()
     os.makedirs(a.out, exist_ok=True)
-    db = np.lib.format.open_memmap(
-        os.path.join(a.out, "database.npy"), mode="w+", dtype=np.float32, shape=(a.n, a.dim)
-    )
-    draw(rng, centers, weights, a.n, a.noise, out=db)
-    db.flush()
-    del db
+    with open(os.path.join(a.out, "database.npy"), "wb") as f:
+        # Plain writes, block by block: a memory map's dirty pages would count as resident.
+        np.lib.format.write_array_header_1_0(
+            f, {"descr": "<f4", "fortran_order": False, "shape": (a.n, a.dim)}
+        )
+        draw(rng, centers, weights, a.n, a.noise, out=f)
     np.save(os.path.join(a.out, "queries.npy"), draw(rng, centers, weights, a.nq, a.noise))
 
 

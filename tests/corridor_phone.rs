@@ -2,7 +2,11 @@
 //! upscaled to 12 MP baseline JPEGs, as a phone would send them, then localized twice:
 //! decoded at reduced scale (1/8 here, libjpeg's scaled IDCT) and decoded in full, both
 //! resized by the same resizer. Recall@1 of NetVLAD-64 must agree within 0.5 (on 111
-//! queries: the same count; GeM, among near ties, within two queries), and the per-pixel
+//! queries: the same count). GeM's does not, and cannot be asked to: its best right and
+//! best wrong database images are within 1e-4 in cosine for a tenth of these queries, so
+//! the same full decode resized by another exact bilinear resizer (`image`'s Triangle,
+//! 0.05 of 255 away) moves it by as much. GeM is held to this: every query the two paths
+//! rank differently is such a near tie, and R@1 within two queries. The per-pixel
 //! difference of the network inputs is printed and bounded (BENCHMARKS.md).
 //! Skips with a message when ../shared or the weights package is absent.
 
@@ -14,7 +18,7 @@ use rayon::prelude::*;
 use std::path::{Path, PathBuf};
 use vgloc::aggregate::{AggregatorKind, AggregatorSpec, L2Mode};
 use vgloc::dataset::{load_images, ImageRecord, LoadOptions, Role};
-use vgloc::eval::run::{evaluate, EvalOptions};
+use vgloc::eval::run::{evaluate, EvalOptions, Evaluation};
 use vgloc::index::Metric;
 use vgloc::model::resize::resize_rgb;
 use vgloc::model::ModelCard;
@@ -60,6 +64,48 @@ fn phone_queries(queries: &[ImageRecord], dir: &Path) -> Vec<ImageRecord> {
         .collect()
 }
 
+/// A GeM decision this close (best positive score − best negative score, cosine) is a
+/// near tie: the pixel-level differences between two exact pipelines move scores by more.
+const NEAR_TIE: f32 = 1e-3;
+
+/// Per query: right at 1, and the margin of its decision (best positive − best negative
+/// score among the returned neighbours; ±∞ when all are one kind).
+fn decisions(e: &Evaluation) -> Vec<(bool, f32)> {
+    e.results
+        .iter()
+        .zip(&e.positives)
+        .map(|(r, p)| {
+            let best = |pos: bool| r.iter().find(|h| p.contains(&h.index) == pos);
+            let right = r.first().is_some_and(|h| p.contains(&h.index));
+            let margin = match (best(true), best(false)) {
+                (Some(a), Some(b)) => a.score - b.score,
+                (Some(_), None) => f32::INFINITY,
+                _ => f32::NEG_INFINITY,
+            };
+            (right, margin)
+        })
+        .collect()
+}
+
+/// The queries decoded in full and resized by `image`'s Triangle filter (the other exact
+/// bilinear resizer), saved losslessly at the network input size.
+fn triangle_inputs(phone: &[ImageRecord], dir: &Path, w: u32, h: u32) -> Vec<ImageRecord> {
+    std::fs::create_dir_all(dir).unwrap();
+    phone
+        .par_iter()
+        .map(|q| {
+            let full = decode_image(&std::fs::read(&q.path).unwrap(), DEFAULT_MAX_PIXELS);
+            let small = image::imageops::resize(&full.unwrap(), w, h, FilterType::Triangle);
+            let path = dir.join(q.path.file_name().unwrap()).with_extension("png");
+            small.save(&path).unwrap();
+            ImageRecord {
+                path,
+                tag: q.tag.clone(),
+            }
+        })
+        .collect()
+}
+
 #[test]
 fn phone_size_queries_rank_as_with_a_full_decode() {
     let Some(root) = corridor() else { return };
@@ -72,6 +118,7 @@ fn phone_size_queries_rank_as_with_a_full_decode() {
     let db_records = load_images(&root, Role::Database, &LoadOptions::default()).unwrap();
     let queries = load_images(&root, Role::Queries, &LoadOptions::default()).unwrap();
     let phone = phone_queries(&queries, &tmp.join("queries"));
+    let triangle = triangle_inputs(&phone, &tmp.join("triangle"), w as u32, h as u32);
     let mut rows = Vec::new();
     for kind in [AggregatorKind::Netvlad, AggregatorKind::Gem] {
         let opts = BuildOptions {
@@ -86,7 +133,7 @@ fn phone_size_queries_rank_as_with_a_full_decode() {
         };
         let db = build_database(&model, card.clone(), db_records.clone(), &opts).unwrap();
         let pipeline = Pipeline::open(db.meta.pipeline.clone(), None).unwrap();
-        let r1 = |qs: &[ImageRecord], reduced_jpeg: bool| {
+        let run = |qs: &[ImageRecord], reduced_jpeg: bool| {
             let eval = EvalOptions {
                 threshold_m: 25.0,
                 recall_at: vec![1, 5],
@@ -95,22 +142,29 @@ fn phone_size_queries_rank_as_with_a_full_decode() {
                     ..Default::default()
                 },
             };
-            evaluate(&db, &pipeline, qs, &eval)
-                .unwrap()
-                .report
-                .recall_at["1"]
+            let e = evaluate(&db, &pipeline, qs, &eval).unwrap();
+            (e.report.recall_at["1"], decisions(&e))
         };
-        let row = (
-            kind,
-            r1(&queries, true),
-            r1(&phone, true),
-            r1(&phone, false),
-        );
+        let (original, _) = run(&queries, true);
+        let (reduced, dr) = run(&phone, true);
+        let (full, df) = run(&phone, false);
+        let (tri, _) = run(&triangle, false);
+        let ties = df.iter().filter(|d| d.1.abs() < NEAR_TIE).count();
+        let flips: Vec<(f32, f32)> = dr
+            .iter()
+            .zip(&df)
+            .filter(|(a, b)| a.0 != b.0)
+            .map(|(a, b)| (a.1, b.1))
+            .collect();
         eprintln!(
-            "corridor {:?} R@1: original {:.1}, 12 MP reduced-scale {:.1}, 12 MP full decode {:.1}",
-            row.0, row.1, row.2, row.3
+            "corridor {kind:?} R@1: original {original:.1}, 12 MP reduced-scale {reduced:.1}, \
+             12 MP full decode {full:.1} (resized by image's Triangle: {tri:.1}); {} queries \
+             ranked differently, margins (reduced, full) {flips:?}; {ties} of {} queries are \
+             near ties (|margin| < {NEAR_TIE})",
+            flips.len(),
+            df.len()
         );
-        rows.push(row);
+        rows.push((kind, reduced, full, flips));
     }
 
     // The network inputs themselves: reduced-scale decode + resize against full decode +
@@ -141,19 +195,21 @@ fn phone_size_queries_rank_as_with_a_full_decode() {
         scaled.0, scaled.1
     );
     assert!(scaled.0 < 4032 / 4, "decoded at {scaled:?}: not reduced");
-    // NetVLAD-64 (R@1 88–89 here): the issue's bar, 0.5 R@1, i.e. the same queries found.
-    // GeM's R@1 on these queries sits among near ties (the upscale alone moved it from
-    // 57.7 to 46–48): measured 47.7 against 45.9, two queries of 111, which misses the
-    // bar; it is held to those two.
-    for (kind, _, reduced, full) in rows {
-        let bar = match kind {
-            AggregatorKind::Gem => 2.0 * 100.0 / 111.0 + 1e-9,
-            _ => 0.5,
-        };
-        assert!(
-            (reduced - full).abs() <= bar,
-            "{kind:?} R@1 {reduced} reduced vs {full} full"
-        );
+    for (kind, reduced, full, flips) in rows {
+        if kind == AggregatorKind::Gem {
+            // Measured: 47.7 against 45.9, two queries, both with margins under 1e-4.
+            assert!(
+                flips.iter().all(|m| m.1.abs() < NEAR_TIE),
+                "GeM ranks a query with a clear margin differently: {flips:?}"
+            );
+            assert!(flips.len() <= 2, "GeM: {} queries flipped", flips.len());
+        } else {
+            // NetVLAD-64 (R@1 88–89 here): the issue's bar, 0.5 R@1, the same queries found.
+            assert!(
+                (reduced - full).abs() <= 0.5,
+                "{kind:?} R@1 {reduced} reduced vs {full} full"
+            );
+        }
     }
     assert!(mean < 3.0, "mean per-sample difference {mean}");
     std::fs::remove_dir_all(&tmp).ok();

@@ -308,4 +308,3 @@ pub fn time_search(
     }
     Ok((ids, best))
 }
-

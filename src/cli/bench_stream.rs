@@ -122,5 +122,78 @@ pub fn reset_peak_rss() {
 pub fn peak_rss_bytes() -> Option<usize> {
     let s = std::fs::read_to_string("/proc/self/status").ok()?;
     let kb = s.lines().find_map(|l| l.strip_prefix("VmHWM:"))?;
-    Some(kb.trim().trim_end_matches("kB").trim().parse::<usize>().ok()? * 1024)
+    Some(
+        kb.trim()
+            .trim_end_matches("kB")
+            .trim()
+            .parse::<usize>()
+            .ok()?
+            * 1024,
+    )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::index::SearchParams;
+    use crate::rng::Rng;
+
+    #[test]
+    fn a_streamed_database_gives_the_exact_top_k_and_index_of_the_loaded_one() {
+        // 70 000 rows: more than PQ's 65 536-row training sample and IVF8's 2048, so both
+        // samples are picked rows of the file, not the whole of it.
+        let (n, dim, nq) = (70_000, 8, 50);
+        let mut rng = Rng::new(3);
+        let data: Vec<f32> = (0..n * dim).map(|_| rng.normal()).collect();
+        let q: Vec<f32> = (0..nq * dim).map(|_| rng.normal()).collect();
+        let dir = std::env::temp_dir().join(format!("vgloc-stream-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("db.npy");
+        npy::write_f32(&path, &data, n, dim).unwrap();
+        let ram = Source::open(&path, None).unwrap();
+        let file = Source::open(&path, Some(6_999)).unwrap();
+        assert_eq!(file.shape(), (n, dim));
+        for metric in [Metric::InnerProduct, Metric::L2] {
+            assert_eq!(
+                ram.exact(&q, 10, metric).unwrap(),
+                file.exact(&q, 10, metric).unwrap()
+            );
+        }
+        let p = SearchParams::default();
+        for spec in ["Flat", "IVF8,Flat", "IVF8,PQ4", "PQ4"] {
+            let opts = IndexOptions {
+                spec: spec.parse().unwrap(),
+                shards: 1,
+                seed: 5,
+            };
+            let (a, _) = ram.build(Metric::InnerProduct, &opts).unwrap();
+            let (b, _) = file.build(Metric::InnerProduct, &opts).unwrap();
+            assert_eq!(a.len(), b.len(), "{spec}");
+            assert_eq!(a.memory_bytes(), b.memory_bytes(), "{spec}");
+            assert_eq!(
+                a.search(&q, 10, &p).unwrap(),
+                b.search(&q, 10, &p).unwrap(),
+                "{spec}"
+            );
+        }
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[cfg(target_os = "linux")]
+    #[test]
+    fn the_peak_resident_set_restarts_at_a_reset() {
+        reset_peak_rss();
+        let before = peak_rss_bytes().unwrap();
+        let big = vec![1u8; 256 << 20];
+        std::hint::black_box(&big);
+        let with = peak_rss_bytes().unwrap();
+        assert!(with >= before + (200 << 20), "{before} → {with}");
+        drop(big);
+        reset_peak_rss();
+        let after = peak_rss_bytes().unwrap();
+        assert!(
+            after + (200 << 20) <= with,
+            "{with} → {after} after the reset"
+        );
+    }
 }

@@ -192,16 +192,27 @@ impl F32Rows {
         let mut file = std::fs::File::open(path).with_context(ctx)?;
         // Headers are padded to 64 bytes and rarely longer than a few hundred.
         let mut head = Vec::new();
-        (&mut file).take(1 << 16).read_to_end(&mut head).with_context(ctx)?;
+        (&mut file)
+            .take(1 << 16)
+            .read_to_end(&mut head)
+            .with_context(ctx)?;
         let (descr, rows, cols, off) = parse_header(&head).with_context(ctx)?;
-        ensure!(descr == "<f4", "{}: dtype {descr} is not float32", path.display());
+        ensure!(
+            descr == "<f4",
+            "{}: dtype {descr} is not float32",
+            path.display()
+        );
         let want = rows
             .checked_mul(cols)
             .and_then(|v| v.checked_mul(4)?.checked_add(off))
             .with_context(|| format!("array of shape ({rows}, {cols}) is too large"))?
             as u64;
         let have = file.metadata().with_context(ctx)?.len();
-        ensure!(have == want, "{}: {have} bytes, expected {want}", path.display());
+        ensure!(
+            have == want,
+            "{}: {have} bytes, expected {want}",
+            path.display()
+        );
         Ok(F32Rows {
             file,
             offset: off as u64,
@@ -213,7 +224,11 @@ impl F32Rows {
     /// Rows `start..start + count`, row-major.
     pub fn read(&self, start: usize, count: usize) -> Result<Vec<f32>> {
         use std::os::unix::fs::FileExt;
-        ensure!(start + count <= self.rows, "rows {start}+{count} past {}", self.rows);
+        ensure!(
+            start + count <= self.rows,
+            "rows {start}+{count} past {}",
+            self.rows
+        );
         let mut b = vec![0u8; count * self.cols * 4];
         let at = self.offset + (start * self.cols * 4) as u64;
         self.file.read_exact_at(&mut b, at)?;
