@@ -3,10 +3,10 @@
 //! decoded at reduced scale (1/8 here, libjpeg's scaled IDCT) and decoded in full, both
 //! resized by the same resizer. Recall@1 of NetVLAD-64 must agree within 0.5 (on 111
 //! queries: the same count). GeM's does not, and cannot be asked to: its best right and
-//! best wrong database images are within 1e-4 in cosine for a tenth of these queries, so
+//! best wrong database images are within 2.5e-4 in cosine for 16 of these queries, so
 //! the same full decode resized by another exact bilinear resizer (`image`'s Triangle,
 //! 0.05 of 255 away) moves it by as much. GeM is held to this: every query the two paths
-//! rank differently is such a near tie, and R@1 within two queries. The per-pixel
+//! rank differently is such a near tie (|margin| < 2.5e-4), and R@1 within two queries. The per-pixel
 //! difference of the network inputs is printed and bounded (BENCHMARKS.md).
 //! Skips with a message when ../shared or the weights package is absent.
 
@@ -64,9 +64,10 @@ fn phone_queries(queries: &[ImageRecord], dir: &Path) -> Vec<ImageRecord> {
         .collect()
 }
 
-/// A GeM decision this close (best positive score − best negative score, cosine) is a
-/// near tie: the pixel-level differences between two exact pipelines move scores by more.
-const NEAR_TIE: f32 = 1e-3;
+/// A decision this close (best positive score − best negative score, cosine) is a near
+/// tie: the pixel-level differences between two exact pipelines move scores by as much
+/// (the two GeM queries that flip had margins of 1.3e-5 to 1.2e-4).
+const NEAR_TIE: f32 = 2.5e-4;
 
 /// Per query: right at 1, and the margin of its decision (best positive − best negative
 /// score among the returned neighbours; ±∞ when all are one kind).
@@ -150,6 +151,8 @@ fn phone_size_queries_rank_as_with_a_full_decode() {
         let (full, df) = run(&phone, false);
         let (tri, _) = run(&triangle, false);
         let ties = df.iter().filter(|d| d.1.abs() < NEAR_TIE).count();
+        let mut abs: Vec<f32> = df.iter().map(|d| d.1.abs()).collect();
+        abs.sort_by(f32::total_cmp);
         let flips: Vec<(f32, f32)> = dr
             .iter()
             .zip(&df)
@@ -160,9 +163,11 @@ fn phone_size_queries_rank_as_with_a_full_decode() {
             "corridor {kind:?} R@1: original {original:.1}, 12 MP reduced-scale {reduced:.1}, \
              12 MP full decode {full:.1} (resized by image's Triangle: {tri:.1}); {} queries \
              ranked differently, margins (reduced, full) {flips:?}; {ties} of {} queries are \
-             near ties (|margin| < {NEAR_TIE})",
+             near ties (|margin| < {NEAR_TIE}); |margin| p10 {:.1e}, median {:.1e}",
             flips.len(),
-            df.len()
+            df.len(),
+            abs[abs.len() / 10],
+            abs[abs.len() / 2]
         );
         rows.push((kind, reduced, full, flips));
     }
@@ -197,7 +202,8 @@ fn phone_size_queries_rank_as_with_a_full_decode() {
     assert!(scaled.0 < 4032 / 4, "decoded at {scaled:?}: not reduced");
     for (kind, reduced, full, flips) in rows {
         if kind == AggregatorKind::Gem {
-            // Measured: 47.7 against 45.9, two queries, both with margins under 1e-4.
+            // Measured: 47.7 against 45.9, two queries, margins 1.3e-5 to 1.2e-4 (16 of
+            // 111 queries are near ties; NetVLAD: none, median |margin| 0.066 vs GeM's 7.6e-4).
             assert!(
                 flips.iter().all(|m| m.1.abs() < NEAR_TIE),
                 "GeM ranks a query with a clear margin differently: {flips:?}"
