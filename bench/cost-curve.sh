@@ -3,8 +3,8 @@
 # 256-d unit descriptors (bench/synthetic.py, seed 0), 1000 queries, k = 10, 2 threads, both
 # engines at their best of three, spec by spec (vgloc, then FAISS, never both at once), the
 # database read 250 000 rows at a time (--stream-rows) so that only the index is held.
-# Flat and HNSW32 stop at 1 M and IVF1024,Flat at 1 M (see BENCHMARKS.md for why); then
-# the log-log plot.  Usage: bench/cost-curve.sh [WORK_DIR] [SIZES...]   (sizes: 100k 1m 10m)
+# Flat, IVF1024,Flat and HNSW32 stop at 1 M (over 10 GB at 10 M: see BENCHMARKS.md); then
+# the log-log plot and the table.  Usage: bench/cost-curve.sh [WORK_DIR] [SIZES...]   (sizes: 100k 1m 10m)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 work=${1:-runs/cost-curve}
@@ -28,4 +28,7 @@ for s in $sizes; do
     --database "$data/database.npy" --queries "$data/queries.npy" --k 10 \
     $specs --nprobe 16 --ef-search 64 --json "$work/$s.json" 2>&1 | tee "$work/$s.log"
 done
-$py bench/cost_curve.py --out docs/cost-curve.svg "$work"/100k.json "$work"/1m.json "$work"/10m.json
+# The reports BENCHMARKS.md quotes are kept in docs/cost-curve/; the plot is drawn from them.
+mkdir -p docs/cost-curve
+for s in $sizes; do cp "$work/$s.json" docs/cost-curve/; done
+$py bench/cost_curve.py --out docs/cost-curve.svg docs/cost-curve/100k.json docs/cost-curve/1m.json docs/cost-curve/10m.json

@@ -4,7 +4,8 @@
 //!   `IMI2x8,PQ16`, `HNSW32`) parsed into an [`IndexSpec`].
 //! - [`ann`]: the [`Index`] those strings build — trained parts (coarse quantizer, PQ
 //!   codebooks) shared by `S` shards that are searched in parallel and merged (the search
-//!   itself is in `search.rs`; the file sections in `codec.rs`).
+//!   itself is in `search.rs`, getting vectors back out in `reconstruct.rs`; the file
+//!   sections in `codec.rs`).
 //! - [`exact`] k-NN on a faer matrix product, [`pq`] product quantization with asymmetric
 //!   distance tables, [`coarse`] IVF and inverted multi-index quantizers, [`hnsw`] the graph.
 //! - [`store`]: the persistent database file (pipeline, metadata, index structures).
@@ -24,6 +25,7 @@ mod in_ram;
 pub mod milvus;
 pub mod npy;
 pub mod pq;
+mod reconstruct;
 mod search;
 pub(crate) mod simd;
 pub mod spec;
