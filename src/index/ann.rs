@@ -95,21 +95,39 @@ impl Index {
 
     /// An empty index whose quantizers are trained on `sample` (`n × dim`).
     pub fn train(dim: usize, metric: Metric, sample: &[f32], opts: &IndexOptions) -> Result<Self> {
-        ensure!(opts.shards >= 1, "--shards must be at least 1");
         let n = sample.len() / dim.max(1);
+        Self::train_picked(dim, metric, n, opts, &mut |k, seed| {
+            Ok(training_sample(sample, dim, k, seed))
+        })
+    }
+
+    /// [`Index::train`] on `n` rows that need not be in memory: `pick(k, seed)` returns the
+    /// rows `training_sample(data, dim, k, seed)` would take (rows
+    /// [`super::coarse::training_rows`] names), so that an index trained from a file is
+    /// the one trained from the whole array.
+    pub fn train_picked(
+        dim: usize,
+        metric: Metric,
+        n: usize,
+        opts: &IndexOptions,
+        pick: &mut dyn FnMut(usize, u64) -> Result<Vec<f32>>,
+    ) -> Result<Self> {
+        ensure!(opts.shards >= 1, "--shards must be at least 1");
         opts.spec.validate(dim, n)?;
         let seed = opts.seed;
         let coarse = match opts.spec {
-            IndexSpec::IvfFlat { nlist } | IndexSpec::IvfPq { nlist, .. } => {
-                Some(Coarse::train_ivf(sample, dim, nlist, metric, seed)?)
+            IndexSpec::IvfFlat { nlist } | IndexSpec::IvfPq { nlist, .. } => Some(
+                Coarse::train_ivf(&pick(nlist, seed)?, dim, nlist, metric, seed)?,
+            ),
+            IndexSpec::ImiPq { bits, .. } => {
+                Some(Coarse::train_imi(&pick(1 << bits, seed)?, dim, bits, seed)?)
             }
-            IndexSpec::ImiPq { bits, .. } => Some(Coarse::train_imi(sample, dim, bits, seed)?),
             _ => None,
         };
         let pq = match opts.spec.pq_m() {
             None => None,
             Some(m) => {
-                let mut s = training_sample(sample, dim, KSUB, seed ^ 0x5eed);
+                let mut s = pick(KSUB, seed ^ 0x5eed)?;
                 if let Some(c) = &coarse {
                     residuals_in_place(c, metric, &mut s, dim)?;
                 }
@@ -305,92 +323,6 @@ impl Index {
             + term2
             + self.coarse.as_ref().map_or(0, Coarse::memory_bytes)
             + self.pq.as_ref().map_or(0, ProductQuantizer::memory_bytes)
-    }
-
-    /// The vectors in id order, moved out when the index is a single Flat shard.
-    pub fn into_vectors(mut self) -> Vec<f32> {
-        if let [Shard::Flat { data, .. }] = &mut self.shards[..] {
-            return std::mem::take(data);
-        }
-        self.reconstruct_all()
-    }
-
-    /// All vectors in id order: exact for Flat/IVF-Flat/HNSW, PQ reconstructions otherwise.
-    pub fn reconstruct_all(&self) -> Vec<f32> {
-        self.reconstruct_where(self.ntotal, Some)
-    }
-
-    /// The vectors of `rows` (ids below `len()`, in that order), reconstructed as
-    /// [`Index::reconstruct_all`] does; for a PQ code that is the vector whose inner product
-    /// (or L2 distance) with a query is the asymmetric distance the index ranks by.
-    pub fn reconstruct_rows(&self, rows: &[usize]) -> Vec<f32> {
-        let mut slot = vec![u32::MAX; self.ntotal];
-        for (j, &g) in rows.iter().enumerate() {
-            slot[g] = j as u32;
-        }
-        self.reconstruct_where(rows.len(), |g| {
-            Some(slot[g]).filter(|&j| j != u32::MAX).map(|j| j as usize)
-        })
-    }
-
-    /// `out_rows` vectors: global row `g` goes to output row `slot(g)`, when it has one.
-    fn reconstruct_where(
-        &self,
-        out_rows: usize,
-        slot: impl Fn(usize) -> Option<usize>,
-    ) -> Vec<f32> {
-        let (dim, s) = (self.dim, self.shards.len());
-        let mut out = vec![0f32; out_rows * dim];
-        let mut put = |si: usize, local: usize, v: &[f32]| {
-            if let Some(j) = slot(local * s + si) {
-                out[j * dim..(j + 1) * dim].copy_from_slice(v);
-            }
-        };
-        let mut cent = vec![0f32; dim];
-        for (si, shard) in self.shards.iter().enumerate() {
-            match shard {
-                Shard::Flat { data, .. } | Shard::Hnsw { data, .. } => data
-                    .chunks_exact(dim)
-                    .enumerate()
-                    .for_each(|(i, r)| put(si, i, r)),
-                Shard::Pq { codes } => {
-                    let pq = self.pq.as_ref().expect("PQ");
-                    for (i, c) in codes.chunks_exact(pq.m).enumerate() {
-                        if slot(i * s + si).is_some() {
-                            put(si, i, &pq.decode(c));
-                        }
-                    }
-                }
-                Shard::IvfFlat(ls) => ls.iter().for_each(|l| {
-                    l.data
-                        .chunks_exact(dim)
-                        .zip(&l.ids)
-                        .for_each(|(r, &i)| put(si, i as usize, r))
-                }),
-                Shard::IvfPq(ls) => {
-                    let (pq, c) = (
-                        self.pq.as_ref().expect("PQ"),
-                        self.coarse.as_ref().expect("coarse"),
-                    );
-                    for (li, l) in ls.iter().enumerate() {
-                        c.centroid(li, &mut cent);
-                        for (code, &i) in l.data.chunks_exact(pq.m).zip(&l.ids) {
-                            if slot(i as usize * s + si).is_none() {
-                                continue;
-                            }
-                            let v: Vec<f32> = pq
-                                .decode(code)
-                                .iter()
-                                .zip(&cent)
-                                .map(|(a, b)| a + b)
-                                .collect();
-                            put(si, i as usize, &v);
-                        }
-                    }
-                }
-            }
-        }
-        out
     }
 }
 
