@@ -37,7 +37,7 @@ fn build(
         metric: Metric::InnerProduct,
         extract: ExtractOptions::default(),
     };
-    build_sequence_database(model, card, seqs, kind, window, &opts).unwrap()
+    build_sequence_database(model, card, seqs, kind.into(), window, &opts).unwrap()
 }
 
 fn eval_opts(
@@ -182,7 +182,7 @@ fn synthetic_city_seqvlad_is_order_free_and_cat_is_not() {
         .iter()
         .map(|f| image::open(&f.path).unwrap().to_rgb8())
         .collect();
-    let d = describe_sequence(&p_of(&back), SeqAggregator::Seqvlad, &imgs).unwrap();
+    let d = describe_sequence(&p_of(&back), SeqAggregator::Seqvlad, None, &imgs).unwrap();
     let ranked = back.rank(&d, 3, &Default::default()).unwrap();
     assert_eq!(ranked[0].row, 2, "a database sequence finds itself");
     assert_eq!(ranked[0].frames.len(), 3);

@@ -223,6 +223,17 @@ pub struct SeqHead {
     pub db_order: Option<Reorder>,
 }
 
+impl From<SeqAggregator> for SeqHead {
+    /// An aggregator without a trained layer, the database's own frame order.
+    fn from(aggregator: SeqAggregator) -> Self {
+        SeqHead {
+            aggregator,
+            layer: None,
+            db_order: None,
+        }
+    }
+}
+
 /// Builds a sequence database: fits the per-frame aggregator on the frames (NetVLAD for
 /// `seqvlad`), describes every frame once, then every window; one database row per window,
 /// recorded by its centre frame, with the frames of each row in the [`SeqMeta`].
@@ -416,7 +427,8 @@ mod tests {
         );
         // Frames of another size still work (fixed K·C output).
         let big = FrameData::Map(map(20, (5, 2)));
-        let mixed = sequence_descriptor(&p, SeqAggregator::Seqvlad, None, &[refs[0], &big]).unwrap();
+        let mixed =
+            sequence_descriptor(&p, SeqAggregator::Seqvlad, None, &[refs[0], &big]).unwrap();
         assert_eq!(mixed.len(), 24);
     }
 

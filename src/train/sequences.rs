@@ -8,7 +8,7 @@
 //! the soft / validation distance of any query frame — thesis §5.1's rule, the one `eval
 //! --mode seq2seq` scores with.
 
-use anyhow::{ensure, Result};
+use anyhow::{ensure, Context, Result};
 
 use super::cache::MapCache;
 use super::mining::MiningSet;
@@ -82,15 +82,8 @@ impl SeqTraining {
 
     /// Cuts a split's frames into sequences; a split without any is an error naming it.
     pub fn cut(&self, records: Vec<ImageRecord>, what: &str) -> Result<Sequences> {
-        let seqs = build_sequences(records, &self.window)?;
-        ensure!(
-            !seqs.windows.is_empty(),
-            "the {what} frames give no sequence of {} frames ({} routes, {} shorter than F): check --seq-order-field / --seq-max-gap",
-            self.window.len,
-            seqs.routes,
-            seqs.short_routes
-        );
-        Ok(seqs)
+        build_sequences(records, &self.window)
+            .with_context(|| format!("cutting the {what} frames into sequences"))
     }
 }
 

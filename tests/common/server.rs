@@ -73,7 +73,7 @@ pub fn seq_database(kind: SeqAggregator, len: usize) -> (PathBuf, SeqDatabase) {
         &f.model,
         f.card.clone(),
         seqs,
-        kind,
+        kind.into(),
         &window,
         &gem_options(),
     )

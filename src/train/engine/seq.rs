@@ -59,7 +59,10 @@ impl SeqLayerNet {
             SeqAggregator::Cat => x.reshape((b, f * d))?,
             // The service sums too and normalises after: the same direction.
             SeqAggregator::Mean => x.sum(1)?,
-            SeqAggregator::Fc => x.reshape((b, f * d))?.matmul(&v(0).t()?)?.broadcast_add(v(1))?,
+            SeqAggregator::Fc => x
+                .reshape((b, f * d))?
+                .matmul(&v(0).t()?)?
+                .broadcast_add(v(1))?,
             SeqAggregator::Transformer => {
                 let shape = self.shape.context("transformer shape")?;
                 encoder(x, &self.vars, shape)?
@@ -81,7 +84,10 @@ fn encoder(x: &Tensor, vars: &[Var], shape: EncoderShape) -> Result<Tensor> {
     let (b, f, d) = x.dims3()?;
     let (heads, dh) = (shape.heads, d / shape.heads);
     let v = |i: usize| vars[i].as_tensor();
-    let cls = v(0).reshape((1, 1, d))?.broadcast_as((b, 1, d))?.contiguous()?;
+    let cls = v(0)
+        .reshape((1, 1, d))?
+        .broadcast_as((b, 1, d))?
+        .contiguous()?;
     let mut h = Tensor::cat(&[&cls, x], 1)?.broadcast_add(&v(1).reshape((1, f + 1, d))?)?;
     let t = f + 1;
     let eps = f64::from(LAYER_NORM_EPS);
@@ -98,7 +104,9 @@ fn encoder(x: &Tensor, vars: &[Var], shape: EncoderShape) -> Result<Tensor> {
                 .contiguous()
         };
         let (q, k, val) = (split(0)?, split(1)?, split(2)?);
-        let logits = q.matmul(&k.transpose(2, 3)?.contiguous()?)?.affine(scale, 0.0)?;
+        let logits = q
+            .matmul(&k.transpose(2, 3)?.contiguous()?)?
+            .affine(scale, 0.0)?;
         let ctx = softmax(&logits, 3)?
             .matmul(&val)?
             .transpose(1, 2)?
