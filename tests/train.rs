@@ -187,12 +187,7 @@ fn split(places: usize, seed: u64) -> SplitMaps {
         dbr.push(rec(30.0 * p as f64));
         qr.push(rec(30.0 * p as f64 + 3.0));
     }
-    SplitMaps {
-        db_records: dbr,
-        database,
-        q_records: qr,
-        queries,
-    }
+    SplitMaps::images(dbr, database, qr, queries, 25.0)
 }
 
 fn loop_opts(seed: u64) -> LoopOptions {
@@ -231,7 +226,7 @@ fn run_loop_with(kind: AggregatorKind, fc: Option<usize>, o: LoopOptions) -> Tra
         ..Default::default()
     };
     let head = initial_head(&spec, fc, FcInit::Identity, &tr.database).unwrap();
-    let state = TrainState::new(head, None, set.len(), &val, &o).unwrap();
+    let state = TrainState::new(head, None, None, set.len(), &val, &o).unwrap();
     train(None, &tr, &set, &val, &o, state, None, &mut |_| Ok(())).unwrap()
 }
 

@@ -335,7 +335,7 @@ pub fn evaluate_sequences(
         let single_db = if seq.is_some() { db_f } else { 1 };
         ensure!(
             qf == single_db,
-            "{kind} descriptors of {qf} query frames cannot be compared with {kind} descriptors of {single_db} database frames (they are laid out per frame): use seqvlad or mean, or the same sequence length"
+            "{kind} descriptors of {qf} query frames cannot be compared with {kind} descriptors of {single_db} database frames (dimensions differ: they are laid out per frame position): use seqvlad or mean, or the same sequence length"
         );
     }
     let layer = seq.and_then(|s| s.layer.as_ref());
