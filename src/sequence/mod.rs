@@ -15,9 +15,35 @@
 //! sequence `i`, recorded by its centre frame, plus a sidecar `DB.seq.json` ([`SeqMeta`])
 //! holding every frame and the frames of each row.
 
+/// A unit enum with CLI names: `as_str`, `Display`, `FromStr` (the error lists the names).
+macro_rules! cli_enum {
+    ($(#[$m:meta])* $name:ident { $($(#[$vm:meta])* $var:ident = $s:literal,)+ }) => {
+        $(#[$m])*
+        #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, serde::Deserialize)]
+        pub enum $name { $($(#[$vm])* #[serde(rename = $s)] $var,)+ }
+        impl $name {
+            /// The CLI name.
+            pub fn as_str(self) -> &'static str { match self { $($name::$var => $s,)+ } }
+        }
+        impl fmt::Display for $name {
+            fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result { f.write_str(self.as_str()) }
+        }
+        impl FromStr for $name {
+            type Err = anyhow::Error;
+            fn from_str(s: &str) -> Result<Self> {
+                match s {
+                    $($s => Ok($name::$var),)+
+                    _ => bail!("unknown {} {s:?}: expected {}", stringify!($name).to_lowercase(), [$($s),+].join(", ")),
+                }
+            }
+        }
+    };
+}
+
 pub mod descriptors;
 pub mod eval;
 pub mod layers;
+pub mod order;
 pub mod vprbench;
 pub mod windows;
 

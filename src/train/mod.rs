@@ -25,15 +25,16 @@ pub mod optim;
 pub mod params;
 pub mod run;
 pub mod sequences;
+mod splits;
 pub mod tail;
+pub mod units;
 
 use crate::model::runtime::RuntimeOptions;
-use anyhow::{bail, ensure, Context, Result};
+use anyhow::{ensure, Context, Result};
 use std::io::Write as _;
 use std::path::{Path, PathBuf};
 
 use crate::aggregate::{Aggregator, AggregatorKind, AggregatorSpec};
-use crate::dataset::{load_images, LoadOptions, Role};
 use crate::model::ModelCard;
 use crate::query::load_backbone;
 use cache::MapCache;
@@ -41,7 +42,8 @@ use file::{HeadFile, HEAD_FORMAT};
 pub use initial::initial_head;
 use mining::MiningSet;
 use net::Net;
-use run::{LoopOptions, SplitMaps, TrainState};
+use run::{LoopOptions, TrainState};
+use splits::load_maps;
 
 /// The learning rate a head trains with unless `--lr` says otherwise. Chosen on the synthetic
 /// city's val split (BENCHMARKS.md, "Training"): NetVLAD's val R@1 after 150 Adam steps was
@@ -152,61 +154,6 @@ fn seq_label(seq: Option<(crate::sequence::SeqAggregator, usize)>) -> String {
     match seq {
         None => "on single images".into(),
         Some((k, f)) => format!("on {f}-frame {k} sequences"),
-    }
-}
-
-/// Reads a split's database and queries (both must exist in the standard layout).
-fn load_split(
-    root: &Path,
-    split: &str,
-    skip_bad_names: bool,
-) -> Result<(
-    Vec<crate::dataset::ImageRecord>,
-    Vec<crate::dataset::ImageRecord>,
-)> {
-    let dir = root.join("images").join(split);
-    for role in ["database", "queries"] {
-        if !dir.join(role).is_dir() {
-            bail!(
-                "training needs train and val splits in the standard layout \
-                 (ROOT/images/{{train,val}}/{{database,queries}}); {} is missing \
-                 (`vgloc synth --splits train,val,test` writes them)",
-                dir.join(role).display()
-            );
-        }
-    }
-    let opts = LoadOptions {
-        split: split.into(),
-        skip_bad_names,
-    };
-    Ok((
-        load_images(root, Role::Database, &opts)?,
-        load_images(root, Role::Queries, &opts)?,
-    ))
-}
-
-/// A split's maps and units: single images, or the sequences `job.seq` cuts.
-fn load_maps(
-    job: &TrainJob,
-    split: &str,
-    cached: &mut dyn FnMut(Vec<PathBuf>, &str) -> Result<MapCache>,
-) -> Result<SplitMaps> {
-    let (db, q) = load_split(&job.dataset, split, job.skip_bad_names)?;
-    let dist = job.opts.val_positive_dist;
-    let paths = |r: &[crate::dataset::ImageRecord]| r.iter().map(|x| x.path.clone()).collect();
-    match &job.seq {
-        None => {
-            let database = cached(paths(&db), &format!("{split} db"))?;
-            let queries = cached(paths(&q), &format!("{split} queries"))?;
-            Ok(SplitMaps::images(db, database, q, queries, dist))
-        }
-        Some(s) => {
-            let db = s.cut(db, &format!("{split} database"))?;
-            let q = s.cut(q, &format!("{split} query"))?;
-            let database = cached(paths(&db.frames), &format!("{split} db frames"))?;
-            let queries = cached(paths(&q.frames), &format!("{split} query frames"))?;
-            sequences::split_maps(db, database, q, queries, dist)
-        }
     }
 }
 

@@ -10,6 +10,7 @@
 //! frames of each query sequence before describing it, on the same database.
 
 use super::descriptors::{extract_frames, sequence_descriptor};
+pub use super::order::{reorder, Reorder};
 use super::windows::{build_sequences, Sequences, WindowOptions};
 use super::{SeqAggregator, SeqMeta};
 use crate::dataset::{check_same_zone, positives_within, ImageRecord};
@@ -17,7 +18,6 @@ use crate::eval::recall_at;
 use crate::index::{Database, SearchParams};
 use crate::query::extract::ExtractOptions;
 use crate::query::Pipeline;
-use crate::rng::Rng;
 use anyhow::{bail, ensure, Context, Result};
 use serde::Serialize;
 use std::collections::{BTreeMap, HashMap};
@@ -25,30 +25,6 @@ use std::fmt;
 use std::path::PathBuf;
 use std::str::FromStr;
 use std::time::Instant;
-
-macro_rules! cli_enum {
-    ($(#[$m:meta])* $name:ident { $($(#[$vm:meta])* $var:ident = $s:literal,)+ }) => {
-        $(#[$m])*
-        #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, serde::Deserialize)]
-        pub enum $name { $($(#[$vm])* #[serde(rename = $s)] $var,)+ }
-        impl $name {
-            /// The CLI name.
-            pub fn as_str(self) -> &'static str { match self { $($name::$var => $s,)+ } }
-        }
-        impl fmt::Display for $name {
-            fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result { f.write_str(self.as_str()) }
-        }
-        impl FromStr for $name {
-            type Err = anyhow::Error;
-            fn from_str(s: &str) -> Result<Self> {
-                match s {
-                    $($s => Ok($name::$var),)+
-                    _ => bail!("unknown {} {s:?}: expected {}", stringify!($name).to_lowercase(), [$($s),+].join(", ")),
-                }
-            }
-        }
-    };
-}
 
 cli_enum! {
     /// What is matched against what.
@@ -59,19 +35,6 @@ cli_enum! {
         Im2Seq = "im2seq",
         /// Query sequences vs single database images.
         Seq2Im = "seq2im",
-    }
-}
-
-cli_enum! {
-    /// Frame order of the query sequences at evaluation (of the database sequences at
-    /// `index --seq-db-order`).
-    Reorder {
-        /// As built.
-        Normal = "normal",
-        /// Last frame first.
-        Reverse = "reverse",
-        /// A seeded random permutation per sequence.
-        Shuffle = "shuffle",
     }
 }
 
@@ -276,18 +239,6 @@ pub fn unit_positives(
         .collect()
 }
 
-/// The frames of `unit` in the order `order` asks for (`index`: the unit's number, which
-/// seeds its shuffle).
-pub fn reorder(unit: &[usize], order: Reorder, seed: u64, index: usize) -> Vec<usize> {
-    let mut v = unit.to_vec();
-    match order {
-        Reorder::Normal => {}
-        Reorder::Reverse => v.reverse(),
-        Reorder::Shuffle => Rng::derive(seed, index as u64).shuffle(&mut v),
-    }
-    v
-}
-
 /// Describes the query units, searches `db` and scores them. `seq` is the database's
 /// [`SeqMeta`] (`None` for a single-image database, seq2im only).
 pub fn evaluate_sequences(
@@ -411,49 +362,4 @@ pub fn evaluate_sequences(
 }
 
 #[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn a_sequence_is_positive_when_any_frame_pair_is() {
-        // Database frames 0..6 in rows of 3 (centres 1..4); query frame 0 sees db frame 5,
-        // query frame 1 sees nothing.
-        let rows: Vec<Vec<usize>> = (0..4).map(|c| vec![c, c + 1, c + 2]).collect();
-        let fpos = vec![vec![5], vec![]];
-        let pos = unit_positives(&fpos, &[vec![0, 1], vec![1]], &rows, 6);
-        assert_eq!(pos, vec![vec![3], vec![]]);
-        let pos = unit_positives(&[vec![2]], &[vec![0]], &rows, 6);
-        assert_eq!(pos, vec![vec![0, 1, 2]]);
-    }
-
-    #[test]
-    fn reorders_and_parses() {
-        assert_eq!(reorder(&[1, 2, 3], Reorder::Reverse, 0, 0), [3, 2, 1]);
-        let s = reorder(&[1, 2, 3, 4, 5, 6], Reorder::Shuffle, 7, 3);
-        assert_eq!(s, reorder(&[1, 2, 3, 4, 5, 6], Reorder::Shuffle, 7, 3));
-        let mut sorted = s.clone();
-        sorted.sort();
-        assert_eq!(sorted, [1, 2, 3, 4, 5, 6]);
-        assert_eq!("im2seq".parse::<EvalMode>().unwrap(), EvalMode::Im2Seq);
-        let e = "seq".parse::<EvalMode>().unwrap_err().to_string();
-        assert!(e.contains("seq2seq, im2seq, seq2im"), "{e}");
-        assert!("sideways".parse::<Reorder>().is_err());
-    }
-
-    #[test]
-    fn ground_truth_lists_map_by_file_name() {
-        let rec = |p: &str| ImageRecord {
-            path: p.into(),
-            tag: crate::dataset::GeoTag::parse_file_name("@0@0@.jpg").unwrap(),
-        };
-        let db = [rec("ref/0.jpg"), rec("ref/1.jpg"), rec("ref/2.jpg")];
-        let q = [rec("query/0.jpg")];
-        let lists = BTreeMap::from([("0.jpg".to_string(), vec!["2.jpg".into(), "9.jpg".into()])]);
-        let p = frame_positives(&db, &q, &Truth::Lists(lists)).unwrap();
-        assert_eq!(p, vec![vec![2]]);
-        let e = frame_positives(&db, &[rec("query/5.jpg")], &Truth::Lists(BTreeMap::new()))
-            .unwrap_err()
-            .to_string();
-        assert!(e.contains("5.jpg"), "{e}");
-    }
-}
+mod tests;
