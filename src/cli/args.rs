@@ -61,6 +61,7 @@ impl PreprocessArgs {
                     stride: None,
                     provenance: None,
                     weights_sha256: None,
+                    clip: None,
                 }
             }
         };

@@ -34,6 +34,7 @@ mod demo;
 mod eval;
 mod index;
 pub mod models;
+pub mod models_clip;
 mod push;
 mod runtime;
 mod seq;

@@ -5,7 +5,8 @@
 //! * `size_bytes`: their bytes; reported in MB as `size_bytes / 2^20` (MiB), which is what
 //!   the benchmark's tables use (ResNet-18 conv4: 10.6 MB);
 //! * `flops`: 2 × the multiply-adds of every convolution and matrix product (`Conv`,
-//!   `MatMul`, `Gemm`), for one image, with the shapes inferred by tract at that input size.
+//!   `MatMul`, `Gemm`), for one image (one clip `1×F×3×H×W` for a model with a rank-5
+//!   input), with the shapes inferred by tract at that input size.
 //!   Element-wise ops, pooling and normalisation are not counted.
 
 use crate::model::onnx_build::load_model;
@@ -51,20 +52,39 @@ fn elem_bytes(dt: i32) -> Option<u64> {
     }
 }
 
-/// The model's declared input height and width, when both are fixed numbers.
-pub fn declared_input_size(model: &ModelProto) -> Option<(usize, usize)> {
+/// The model's declared input dimensions (`None` where symbolic).
+fn declared_dims(model: &ModelProto) -> Option<Vec<Option<usize>>> {
     let input = model.graph.as_ref()?.input.first()?;
     let Some(type_proto::Value::TensorType(t)) = input.r#type.as_ref()?.value.as_ref() else {
         return None;
     };
     let dims = &t.shape.as_ref()?.dim;
-    let fixed = |i: usize| match dims.get(i)?.value.as_ref()? {
-        tract_onnx::pb::tensor_shape_proto::dimension::Value::DimValue(v) if *v > 0 => {
-            Some(*v as usize)
-        }
-        _ => None,
-    };
-    Some((fixed(2)?, fixed(3)?))
+    Some(
+        dims.iter()
+            .map(|d| match d.value.as_ref()? {
+                tract_onnx::pb::tensor_shape_proto::dimension::Value::DimValue(v) if *v > 0 => {
+                    Some(*v as usize)
+                }
+                _ => None,
+            })
+            .collect(),
+    )
+}
+
+/// The model's declared input height and width (its last two dimensions), when both are
+/// fixed numbers.
+pub fn declared_input_size(model: &ModelProto) -> Option<(usize, usize)> {
+    let dims = declared_dims(model)?;
+    let n = dims.len();
+    (n >= 4).then_some(())?;
+    Some((dims[n - 2]?, dims[n - 1]?))
+}
+
+/// Frames per clip of a model with a rank-5 `N×F×3×H×W` input.
+pub fn declared_frames(model: &ModelProto) -> Option<usize> {
+    let dims = declared_dims(model)?;
+    (dims.len() == 5).then_some(())?;
+    dims[1]
 }
 
 /// Info of the ONNX file at `path`; the input size is `size`, else the sidecar's, else the
@@ -99,12 +119,22 @@ pub fn proto_info(model: &ModelProto, size: Option<(usize, usize)>) -> Result<Mo
     for n in &graph.node {
         *nodes.entry(n.op_type.clone()).or_insert(0) += 1;
     }
+    let input_shape = match declared_frames(model) {
+        Some(f) => vec![1, f, 3, h, w],
+        None => vec![1, 3, h, w],
+    };
+    let shown: Vec<String> = input_shape.iter().map(|d| d.to_string()).collect();
     let bytes = model.encode_to_vec();
     let typed = tract_onnx::onnx()
         .model_for_read(&mut bytes.as_slice())
-        .and_then(|m| m.with_input_fact(0, f32::fact([1, 3, h, w]).into()))
+        .and_then(|m| m.with_input_fact(0, f32::fact(&input_shape).into()))
         .and_then(|m| m.into_typed())
-        .map_err(|e| anyhow!("tract cannot analyse the model at 1×3×{h}×{w}: {e:?}"))?;
+        .map_err(|e| {
+            anyhow!(
+                "tract cannot analyse the model at {}: {e:?}",
+                shown.join("×")
+            )
+        })?;
     let mut flops_by_op = BTreeMap::new();
     for node in typed.nodes() {
         let kind = if node.op_as::<Conv>().is_some() {
@@ -142,7 +172,7 @@ pub fn proto_info(model: &ModelProto, size: Option<(usize, usize)>) -> Result<Mo
         size_mb: size_bytes as f64 / (1u64 << 20) as f64,
         flops: flops_by_op.values().sum(),
         flops_by_op,
-        input_shape: vec![1, 3, h, w],
+        input_shape,
         output_shape,
         nodes,
     })

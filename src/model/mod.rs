@@ -4,6 +4,7 @@
 //! The engine sits behind the [`Backbone`] trait: [`runtime`] holds tract (built in) and
 //! onnxruntime (opened at run time), and picks one.
 
+pub mod clip;
 pub mod info;
 pub mod onnx_build;
 pub mod preprocess;
@@ -12,6 +13,7 @@ pub mod resize;
 pub mod runtime;
 pub mod zoo;
 
+pub use clip::{ClipOutput, ClipSpec};
 pub use preprocess::{ChannelOrder, ModelCard, OutputKind, Preprocess};
 pub use runtime::{Backbone, BackboneOutput};
 

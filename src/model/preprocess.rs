@@ -149,6 +149,10 @@ pub struct ModelCard {
     /// SHA-256 of the weights file the model was built from.
     #[serde(default)]
     pub weights_sha256: Option<String>,
+    /// A clip backbone (several frames per run, or per-frame tokens); `None` for an
+    /// image backbone (older sidecars have no such field).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub clip: Option<super::clip::ClipSpec>,
 }
 
 impl ModelCard {
@@ -174,6 +178,9 @@ impl ModelCard {
     pub fn parse(text: &str) -> Result<ModelCard> {
         let card: ModelCard = serde_json::from_str(text).context("parsing the JSON")?;
         card.preprocess.validate()?;
+        if let Some(c) = &card.clip {
+            c.validate()?;
+        }
         Ok(card)
     }
 

@@ -350,6 +350,7 @@ mod tests {
             stride: None,
             provenance: None,
             weights_sha256: None,
+            clip: None,
         };
         Pipeline::new(
             PipelineConfig {

@@ -3,7 +3,8 @@
 //! It emits exactly what the built-in backbones need: float initializers, `Conv` (explicit
 //! pads or `auto_pad`, strides, groups), batch norm folded into the convolution at build
 //! time (or kept as a `BatchNormalization` node), `Relu`, ReLU6 as an opset-13 `Clip` with
-//! `min`/`max` inputs, `Add`, `MaxPool`, `GlobalAveragePool`, `Flatten` and `Gemm`.
+//! `min`/`max` inputs, `Add`, `MaxPool`, `GlobalAveragePool`, `Flatten` and `Gemm`; and the
+//! transformer blocks of [`transformer`] (layer norm, GELU, attention, SeqPool, clip inputs).
 //!
 //! ```no_run
 //! use vgloc::model::onnx_build::{Builder, Conv2d, ConvSpec, InputShape};
@@ -18,9 +19,11 @@
 
 mod attrs;
 mod layers;
+mod transformer;
 
 pub use attrs::{attr_float, attr_int, attr_ints, attr_string};
 pub use layers::{BatchNorm, Conv2d, ConvSpec, InputShape, Padding};
+pub use transformer::{AttentionRef, LayerNormRef, LinearRef};
 
 use attrs::{dim, pad_attrs, value_info};
 

@@ -5,7 +5,7 @@
 //! sessions from a [`super::Stock`] keyed by batch and threads and give them back.
 
 use super::library::OrtLibrary;
-use super::{check_input, split_outputs, Backbone, BackboneOutput, InFlight, RuntimeKind};
+use super::{check_input, clip_io, Backbone, BackboneOutput, InFlight, RuntimeKind};
 use super::{Stock, Threads};
 use crate::model::{ModelCard, Preprocess};
 use anyhow::{bail, Context, Result};
@@ -67,7 +67,7 @@ impl OrtBackbone {
             sessions: Stock::new(),
         };
         backbone
-            .warm_up(1)
+            .warm_up(clip_io::min_batch(&backbone.card))
             .with_context(|| format!("model {} in onnxruntime", path.display()))?;
         Ok(backbone)
     }
@@ -79,8 +79,9 @@ impl OrtBackbone {
 
     fn session(&self, batch: usize, threads: usize) -> Result<Session> {
         let p = &self.card.preprocess;
+        let (shape, _) = clip_io::input_shape(&self.card, batch)?;
         let mut model = self.model.clone();
-        declare_input_shape(&mut model, &[batch, 3, p.height, p.width])?;
+        declare_input_shape(&mut model, &shape)?;
         Session::builder(&self.lib.env)
             .map_err(ort_err)?
             .with_optimization_level(GraphOptimizationLevel::All)
@@ -111,9 +112,8 @@ impl OrtBackbone {
         input: &[f32],
         batch: usize,
     ) -> Result<Vec<BackboneOutput>> {
-        let p = &self.card.preprocess;
-        let tensor =
-            TensorRef::from_array_view(([batch, 3, p.height, p.width], input)).map_err(ort_err)?;
+        let (in_shape, n_out) = clip_io::input_shape(&self.card, batch)?;
+        let tensor = TensorRef::from_array_view((in_shape, input)).map_err(ort_err)?;
         let outputs = session
             .run(ort::inputs![tensor])
             .map_err(ort_err)
@@ -123,7 +123,7 @@ impl OrtBackbone {
             .map_err(ort_err)
             .context("the model's first output is not a float32 tensor")?;
         let shape: Vec<usize> = shape.iter().map(|&d| d.max(0) as usize).collect();
-        split_outputs(&shape, data, batch, self.card.output)
+        clip_io::split(&self.card, &shape, data, n_out)
             .with_context(|| format!("model {}", self.path.display()))
     }
 }

@@ -4,12 +4,19 @@
 //! * [`resnet`], [`vgg`]: the torchvision architectures used by the deep visual
 //!   geo-localization benchmark (ResNet-18/50/101 cut after `layer3` = conv4 or `layer4` =
 //!   conv5, VGG-16 convolutional features), random He weights or a torchvision state dict;
-//! * [`efficientnet`]: EfficientNet-Lite0/1/2 with the pretrained weights published on PyPI.
+//! * [`efficientnet`]: EfficientNet-Lite0/1/2 with the pretrained weights published on PyPI;
+//! * clip backbones (transformers, [`tblocks`]): [`vit`] ViT-B/16 and [`cct`] CCT-14/7x2
+//!   (per-frame tokens), [`timesformer`] TimeSformer-B (one descriptor per clip), random
+//!   weights or a PyTorch checkpoint with the original repositories' names.
 
+pub mod cct;
 pub mod efficientnet;
 pub mod resnet;
+pub mod tblocks;
+pub mod timesformer;
 pub mod tiny;
 pub mod vgg;
+pub mod vit;
 
 pub use efficientnet::{import_efficientnet, ImportOptions, LiteVariant};
 
@@ -42,7 +49,7 @@ impl BuiltModel {
 }
 
 /// The architectures `vgloc models build` knows.
-pub const ARCHITECTURES: [&str; 8] = [
+pub const ARCHITECTURES: [&str; 11] = [
     "tiny",
     "vgg16",
     "resnet18-conv4",
@@ -51,6 +58,9 @@ pub const ARCHITECTURES: [&str; 8] = [
     "resnet50-conv5",
     "resnet101-conv4",
     "resnet101-conv5",
+    "vit-b16",
+    "timesformer-b16",
+    "cct-14-7x2",
 ];
 
 /// An architecture for `vgloc models build`.
@@ -67,6 +77,12 @@ pub enum Arch {
         /// Keep `layer4` (conv5_x).
         conv5: bool,
     },
+    /// [`vit`]: ViT-B/16, per-frame tokens.
+    Vit,
+    /// [`timesformer`]: TimeSformer-B, divided space-time attention, one descriptor per clip.
+    Timesformer,
+    /// [`cct`]: CCT-14/7x2, per-frame tokens (or SeqPool).
+    Cct,
 }
 
 impl std::str::FromStr for Arch {
@@ -76,6 +92,9 @@ impl std::str::FromStr for Arch {
         let arch = match lower.as_str() {
             "tiny" => Arch::Tiny,
             "vgg16" => Arch::Vgg16,
+            "vit-b16" => Arch::Vit,
+            "timesformer-b16" => Arch::Timesformer,
+            "cct-14-7x2" => Arch::Cct,
             other => match other
                 .strip_prefix("resnet")
                 .and_then(|r| r.split_once("-conv"))
@@ -103,7 +122,15 @@ impl Arch {
             Arch::ResNet { depth, conv5 } => {
                 format!("resnet{depth}-conv{}", if *conv5 { 5 } else { 4 })
             }
+            Arch::Vit => "vit-b16".into(),
+            Arch::Timesformer => "timesformer-b16".into(),
+            Arch::Cct => "cct-14-7x2".into(),
         }
+    }
+
+    /// Whether it is a transformer (clip) backbone, built by [`build`] at 224×224 by default.
+    pub fn is_transformer(&self) -> bool {
+        matches!(self, Arch::Vit | Arch::Timesformer | Arch::Cct)
     }
 }
 
@@ -113,17 +140,30 @@ pub struct BuildOptions {
     /// A torchvision state dict (`.pth`); random He weights when `None`.
     pub weights: Option<PathBuf>,
     /// Input size (height, width); `None`: the architecture's default (120×160 for `tiny`,
-    /// 480×640 — the benchmark's resolution — for ResNet and VGG).
+    /// 480×640 — the benchmark's resolution — for ResNet and VGG, 224×224 for the
+    /// transformers).
     pub size: Option<(usize, usize)>,
     /// Seed of the random weights.
     pub seed: u64,
+    /// Blocks, frames, width… of the transformer backbones.
+    pub transformer: tblocks::TransformerOptions,
 }
 
 /// Builds `arch` in memory.
 pub fn build(arch: Arch, opts: &BuildOptions) -> Result<BuiltModel> {
+    if !arch.is_transformer() && opts.transformer != tblocks::TransformerOptions::default() {
+        bail!(
+            "--blocks, --frames, --width, --heads and --seqpool apply to the transformer backbones (vit-b16, timesformer-b16, cct-14-7x2), not to {}",
+            arch.name()
+        );
+    }
     let loaded = match &opts.weights {
         Some(p) => {
-            let sd = dvgb_to_torchvision(crate::model::pth::load_pth(p)?, arch);
+            let sd = crate::model::pth::load_pth(p)?;
+            let sd = match arch.is_transformer() {
+                true => sd,
+                false => dvgb_to_torchvision(sd, arch),
+            };
             Some((sd, p.clone(), sha256_file(p)?))
         }
         None => None,
@@ -144,9 +184,22 @@ pub fn build(arch: Arch, opts: &BuildOptions) -> Result<BuiltModel> {
         Arch::ResNet { depth, conv5 } => {
             resnet::build_resnet(&mut params, depth, conv5, opts.size.unwrap_or((480, 640)))?
         }
+        Arch::Vit | Arch::Timesformer | Arch::Cct => {
+            let (size, t) = (opts.size.unwrap_or((224, 224)), &opts.transformer);
+            match arch {
+                Arch::Vit => vit::build_vit(&mut params, size, t)?,
+                Arch::Timesformer => timesformer::build_timesformer(&mut params, size, t)?,
+                _ => cct::build_cct(&mut params, size, t)?,
+            }
+        }
     };
     if let Some((_, path, sha)) = loaded {
-        built.card.provenance = Some(format!("torchvision state dict {}", path.display()));
+        let source = if arch.is_transformer() {
+            "PyTorch checkpoint"
+        } else {
+            "torchvision state dict"
+        };
+        built.card.provenance = Some(format!("{source} {}", path.display()));
         built.card.weights_sha256 = Some(sha);
     } else if arch != Arch::Tiny {
         built.card.provenance = Some(format!("random weights, seed {}", opts.seed));
@@ -219,10 +272,17 @@ pub enum Params<'a> {
 
 impl<'a> Params<'a> {
     /// Wraps a state dict; a common prefix of its keys (DataParallel's `module.`, a nested
-    /// `state_dict.` / `model_state_dict.`) is detected from where `conv1.weight`,
-    /// `features.0.weight` or `_conv_stem.weight` are found.
+    /// `state_dict.` / `model_state_dict.`, TimeSformer's `model.`) is detected from where
+    /// `conv1.weight`, `features.0.weight`, `_conv_stem.weight`, `patch_embed.proj.weight`
+    /// or `tokenizer.conv_layers.0.0.weight` are found.
     pub fn from_state_dict(sd: &'a StateDict) -> Self {
-        let anchors = ["conv1.weight", "features.0.weight", "_conv_stem.weight"];
+        let anchors = [
+            "conv1.weight",
+            "features.0.weight",
+            "_conv_stem.weight",
+            "patch_embed.proj.weight",
+            "tokenizer.conv_layers.0.0.weight",
+        ];
         let prefix = sd
             .keys()
             .filter_map(|k| anchors.iter().find_map(|a| k.strip_suffix(a)))

@@ -157,6 +157,7 @@ pub fn efficientnet_model(
         stride,
         provenance: Some(provenance),
         weights_sha256: Some(sha256),
+        clip: None,
     };
     card.preprocess.validate()?;
     Ok(BuiltModel { model, card })
