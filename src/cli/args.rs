@@ -304,9 +304,11 @@ pub struct SeqIndexArgs {
     #[command(flatten)]
     pub window: SeqWindowArgs,
     /// How a sequence's frames become one descriptor (with --seq-len) [default: the --head's
-    /// when it was trained on sequences, else seqvlad]. `fc` and `transformer` are trained
-    /// layers: they need a --head from `vgloc train --seq-len F --seq-aggregator ...`.
-    #[arg(long, value_parser = ["seqvlad", "cat", "mean", "fc", "transformer"])]
+    /// when it was trained on sequences, clip for a clip model that describes whole clips
+    /// (timesformer-b16), else seqvlad]. `fc` and `transformer` are trained layers: they
+    /// need a --head from `vgloc train --seq-len F --seq-aggregator ...`; `clip` is the
+    /// descriptor a clip model gives for the whole window.
+    #[arg(long, value_parser = ["seqvlad", "cat", "mean", "fc", "transformer", "clip"])]
     pub seq_aggregator: Option<String>,
     /// Describe each database sequence with its frames in this order instead of their own
     /// (thesis Table 6.11: order-free aggregators give the same database).
@@ -348,6 +350,6 @@ pub struct SeqEvalArgs {
     pub window: SeqWindowArgs,
     /// Sequence aggregator of the queries (seq2im; a sequence database fixes its own)
     /// [default: seqvlad].
-    #[arg(long, value_parser = ["seqvlad", "cat", "mean"])]
+    #[arg(long, value_parser = ["seqvlad", "cat", "mean", "clip"])]
     pub seq_aggregator: Option<String>,
 }

@@ -1,5 +1,5 @@
 //! The runs that the sequence flags of `vgloc index` (`--seq-len F [--seq-stride S]
-//! --seq-aggregator seqvlad|cat|mean`) and `vgloc eval` (`--mode seq2seq|im2seq|seq2im
+//! --seq-aggregator seqvlad|cat|mean|clip`) and `vgloc eval` (`--mode seq2seq|im2seq|seq2im
 //! [--order normal|reverse|shuffle]`) trigger ([`crate::sequence`]); the flags themselves
 //! are in [`super::args`].
 //!
@@ -14,9 +14,9 @@ use crate::eval::parse_recall_list;
 use crate::index::{Database, IndexOptions, IndexSpec, Metric, SearchParams};
 use crate::query::build::BuildOptions;
 use crate::query::Pipeline;
+use crate::sequence::descriptors::SeqHead;
 use crate::sequence::eval::{evaluate_sequences, EvalMode, Reorder, SeqEvalOptions, Truth};
 use crate::sequence::vprbench::{is_vprbench, VprBench};
-use crate::sequence::descriptors::SeqHead;
 use crate::sequence::{
     build_sequence_database, build_sequences, load_sidecar, sidecar_path, SeqAggregator,
 };
@@ -58,6 +58,7 @@ pub fn run_index(a: IndexArgs) -> Result<Database> {
     let len = a.seq.window.seq_len.context("--seq-len is required")?;
     let window = a.seq.window.window(len);
     window.validate()?;
+    let card = a.preprocess.card_for(&a.model)?;
     let trained = match &a.head {
         Some(h) => crate::train::file::HeadFile::load(h)?.sequence,
         None => None,
@@ -65,7 +66,7 @@ pub fn run_index(a: IndexArgs) -> Result<Database> {
     let kind: SeqAggregator = match (a.seq.seq_aggregator.as_deref(), &trained) {
         (Some(k), _) => k.parse()?,
         (None, Some(t)) => t.aggregator,
-        (None, None) => SeqAggregator::Seqvlad,
+        (None, None) => crate::sequence::clip::default_aggregator(&card),
     };
     let layer = match trained {
         Some(t) if kind.needs_layer() => {
@@ -89,11 +90,15 @@ pub fn run_index(a: IndexArgs) -> Result<Database> {
         seed: a.aggregator.seed,
     };
     ensure!(a.shards >= 1, "--shards must be at least 1");
-    let card = a.preprocess.card_for(&a.model)?;
     let frames = database_frames(&a.database, &a)?;
     let seqs = build_sequences(frames, &window)?;
     let opts = BuildOptions {
-        aggregator: aggregator_spec(&a.aggregator, a.head.as_deref(), &a.model, &card)?,
+        // A clip model's descriptor needs no aggregator: --aggregator may be left out.
+        aggregator: if kind == SeqAggregator::Clip && a.aggregator.aggregator.is_none() {
+            Default::default()
+        } else {
+            aggregator_spec(&a.aggregator, a.head.as_deref(), &a.model, &card)?
+        },
         pca_dim: a.aggregator.pca,
         metric: a.metric.parse::<Metric>()?,
         extract: a.dataset.extract("")?,

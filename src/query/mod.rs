@@ -244,6 +244,12 @@ impl Pipeline {
         paths: &[PathBuf],
         opts: &extract::ExtractOptions,
     ) -> Result<Vec<f32>> {
+        if let Some(f) = self.config.model.card.clip.and_then(|c| c.fixed_frames()) {
+            anyhow::bail!(
+                "model {} describes clips of {f} frames, not single images: build a sequence database with `vgloc index --seq-len {f}` (see --seq-aggregator clip)",
+                self.config.model.card.name
+            );
+        }
         let mut all = Vec::new();
         extract::for_each_output(self.backbone.as_ref(), paths, opts, |_, out| {
             all.extend(self.finish(&out)?);

@@ -37,6 +37,7 @@ pub enum FrameData {
 
 /// Checks that `pipeline` can make `kind` descriptors.
 pub fn check_pipeline(pipeline: &Pipeline, kind: SeqAggregator) -> Result<()> {
+    super::clip::check_pipeline(pipeline, kind)?;
     if kind == SeqAggregator::Seqvlad {
         ensure!(
             pipeline.config.model.card.output == OutputKind::FeatureMap,
@@ -182,6 +183,7 @@ pub fn combine_descriptors(
             })?;
             return layer.forward(descs);
         }
+        SeqAggregator::Clip => bail!("clip descriptors come from the model over the whole clip"),
     };
     l2_normalize(&mut v);
     Ok(v)
@@ -197,6 +199,9 @@ pub fn describe_sequence(
 ) -> Result<Vec<f32>> {
     ensure!(!frames.is_empty(), "a sequence needs at least one frame");
     check_pipeline(pipeline, kind)?;
+    if kind == SeqAggregator::Clip {
+        return super::clip::describe_clip(pipeline, frames);
+    }
     let p = pipeline.backbone().preprocess();
     let mut input = vec![0f32; p.input_len() * frames.len()];
     for (slot, img) in input.chunks_exact_mut(p.input_len()).zip(frames) {
@@ -235,6 +240,14 @@ pub fn build_sequence_database(
     opts: &BuildOptions,
 ) -> Result<SeqDatabase> {
     let kind = head.aggregator;
+    if kind == SeqAggregator::Clip {
+        ensure!(
+            head.db_order.is_none() && head.layer.is_none(),
+            "--seq-db-order and a trained sequence layer do not apply to --seq-aggregator clip"
+        );
+        return super::clip::build_clip_database(model_path, card, seqs, window, opts);
+    }
+    super::clip::check_aggregator(&card, kind)?;
     match (&head.layer, kind.needs_layer()) {
         (None, true) => bail!(
             "--seq-aggregator {kind} is a trained layer: train it with `vgloc train --seq-len {} --seq-aggregator {kind}` and pass the head file with --head",
@@ -417,7 +430,8 @@ mod tests {
         );
         // Frames of another size still work (fixed K·C output).
         let big = FrameData::Map(map(20, (5, 2)));
-        let mixed = sequence_descriptor(&p, SeqAggregator::Seqvlad, None, &[refs[0], &big]).unwrap();
+        let mixed =
+            sequence_descriptor(&p, SeqAggregator::Seqvlad, None, &[refs[0], &big]).unwrap();
         assert_eq!(mixed.len(), 24);
     }
 

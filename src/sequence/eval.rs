@@ -339,18 +339,28 @@ pub fn evaluate_sequences(
         );
     }
     let layer = seq.and_then(|s| s.layer.as_ref());
+    if kind == SeqAggregator::Clip {
+        super::clip::check_len(&pipeline.config.model.card, qf)?;
+    }
     let paths: Vec<PathBuf> = queries.frames.iter().map(|r| r.path.clone()).collect();
     let t0 = Instant::now();
-    let frames = extract_frames(pipeline, kind, &paths, &opts.extract)?;
+    let units: Vec<Vec<usize>> = (queries.windows.iter().enumerate())
+        .map(|(i, unit)| reorder(unit, opts.order, opts.seed, i))
+        .collect();
+    let descs = if kind == SeqAggregator::Clip {
+        super::clip::check_pipeline(pipeline, kind)?;
+        super::clip::describe_units(pipeline, &paths, &units, &opts.extract)?
+    } else {
+        let frames = extract_frames(pipeline, kind, &paths, &opts.extract)?;
+        (units.iter())
+            .map(|order| {
+                let unit: Vec<_> = order.iter().map(|&f| &frames[f]).collect();
+                sequence_descriptor(pipeline, kind, layer, &unit)
+            })
+            .collect::<Result<Vec<_>>>()?
+    };
     let mut qdesc = Vec::with_capacity(queries.windows.len() * db.meta.dim);
-    for (i, unit) in queries.windows.iter().enumerate() {
-        let order = reorder(unit, opts.order, opts.seed, i);
-        let d = sequence_descriptor(
-            pipeline,
-            kind,
-            layer,
-            &order.iter().map(|&f| &frames[f]).collect::<Vec<_>>(),
-        )?;
+    for d in descs {
         ensure!(
             d.len() == db.meta.dim,
             "query descriptors have {} dimensions, the database {}",

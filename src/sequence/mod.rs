@@ -15,6 +15,7 @@
 //! sequence `i`, recorded by its centre frame, plus a sidecar `DB.seq.json` ([`SeqMeta`])
 //! holding every frame and the frames of each row.
 
+pub mod clip;
 pub mod descriptors;
 pub mod eval;
 pub mod layers;
@@ -48,16 +49,20 @@ pub enum SeqAggregator {
     /// A trained Transformer encoder over the frame descriptors
     /// ([`layers::SeqLayer::Transformer`]).
     Transformer,
+    /// The descriptor a clip model gives for the whole clip of exactly its F frames
+    /// ([`clip`]).
+    Clip,
 }
 
 impl SeqAggregator {
     /// Every value.
-    pub const ALL: [SeqAggregator; 5] = [
+    pub const ALL: [SeqAggregator; 6] = [
         Self::Seqvlad,
         Self::Cat,
         Self::Mean,
         Self::Fc,
         Self::Transformer,
+        Self::Clip,
     ];
     /// The CLI name.
     pub fn as_str(self) -> &'static str {
@@ -67,13 +72,14 @@ impl SeqAggregator {
             Self::Mean => "mean",
             Self::Fc => "fc",
             Self::Transformer => "transformer",
+            Self::Clip => "clip",
         }
     }
 
     /// Whether its descriptors are laid out per frame position, so that a query sequence
     /// must have exactly the database's F frames (`seqvlad` and `mean` take any number).
     pub fn fixed_frames(self) -> bool {
-        matches!(self, Self::Cat | Self::Fc | Self::Transformer)
+        matches!(self, Self::Cat | Self::Fc | Self::Transformer | Self::Clip)
     }
 
     /// Whether it needs a trained [`layers::SeqLayer`] (from `vgloc train --seq-len F`).
@@ -96,7 +102,7 @@ impl FromStr for SeqAggregator {
             .find(|k| k.as_str() == s)
             .with_context(|| {
                 format!(
-                    "unknown sequence aggregator {s:?}: expected seqvlad, cat, mean, fc or transformer"
+                    "unknown sequence aggregator {s:?}: expected seqvlad, cat, mean, fc, transformer or clip"
                 )
             })
     }

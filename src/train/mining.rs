@@ -90,7 +90,10 @@ impl MiningSet {
                 set.soft.push(s);
             }
         }
-        ensure!(!set.hard.is_empty(), "no training query has a hard positive");
+        ensure!(
+            !set.hard.is_empty(),
+            "no training query has a hard positive"
+        );
         Ok(set)
     }
 

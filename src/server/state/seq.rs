@@ -69,12 +69,14 @@ impl Service {
 
     /// Checks that `n` query frames can be matched against this sequence database:
     /// `seqvlad` and `mean` take any number; `cat`, `fc` and `transformer` exactly the
-    /// database's F (400 `wrong_frame_count` otherwise).
+    /// database's F, `clip` exactly the F its clip model takes (400 `wrong_frame_count`
+    /// otherwise).
     pub fn check_frame_count(&self, n: usize) -> Result<(), ApiError> {
         let s = self.seq_meta()?;
         if s.aggregator.fixed_frames() && n != s.window.len {
             let why = match s.aggregator {
                 SeqAggregator::Cat => "its descriptors concatenate F frames",
+                SeqAggregator::Clip => "its clip model takes clips of exactly F frames",
                 _ => "its trained layer takes F frames, one weight set per frame position",
             };
             return Err(ApiError::new(
