@@ -11,7 +11,10 @@
 //! neighbour, as the original does. The Kinetics-400 head (768 → 400) is not in the graph.
 //!
 //! Internally the patch tokens are kept as `[B, P, F, D]` (the original's `b (h w t) m`
-//! order), the class token as `[B, 1, D]`.
+//! order), the class token as `[B, 1, D]`. The output being the class token, the last
+//! block's MLP over the patch tokens is dead code: tract and onnxruntime prune it (7.4 G
+//! multiply-adds of an 8-frame clip at 224 that PyTorch, and the published 0.59 TFLOPs, do
+//! run).
 
 use super::tblocks::{array, attention, layer_norm, linear, mlp, patch_embed, patches};
 use super::tblocks::{Encoder, TransformerOptions, INIT_STD};
@@ -161,13 +164,17 @@ fn divided_block(
     let hp = b.transpose(&hp, &[0, 2, 1, 3]); // [B, P, F, D]
     let cls = b.add(cls, &hc);
     let x = b.add(&xt, &hp);
-    // MLP over every token (the class token and the patches share the weights).
-    let mut mlp_res = |t: &str| {
+    // MLP over every token (the class token and the patches share the weights); the
+    // patches as `[B, P·F, D]`, a plain batched matrix product.
+    let mlp_res = |b: &mut Builder, t: &str| {
         let h = b.apply_layer_norm(t, &n2);
         let h = b.mlp(&h, &fc1, &fc2);
         b.add(t, &h)
     };
-    let (cls, x) = (mlp_res(&cls), mlp_res(&x));
+    let cls = mlp_res(b, &cls);
+    let x = b.reshape(&x, &[-1, n * f, d]);
+    let x = mlp_res(b, &x);
+    let x = b.reshape(&x, &[-1, n, f, d]);
     Ok((cls, x))
 }
 
