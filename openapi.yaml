@@ -45,7 +45,8 @@ paths:
         image is matched as a one-frame query sequence (im2seq): `seqvlad` and `mean`
         databases answer with candidates that are database sequences, each given by its
         centre frame (`id` is the sequence's row, `path` its centre frame); a `cat`
-        database of F > 1 frames cannot match one image and answers 409 `needs_sequence`.
+        database of F > 1 frames, or a `clip` database (a clip model that describes
+        exactly F frames at once), cannot match one image and answers 409 `needs_sequence`.
         Only `test_method=hard_resize` is available on a sequence database (409
         `test_method_unsupported` otherwise).
 
@@ -171,7 +172,7 @@ paths:
         "409":
           description: |
             `needs_sequence`: the loaded database is a `cat` sequence database of F > 1
-            frames; send F frames to `POST /localize-seq`. `test_method_unsupported`: a
+            frames or a `clip` one; send F frames to `POST /localize-seq`. `test_method_unsupported`: a
             `test_method` other than `hard_resize` on a sequence database.
             `near_unplaceable`: a `near` prior on a database whose geotags carry no UTM zone.
           content:
@@ -237,8 +238,10 @@ paths:
         default) frames. How many frames a query may have depends on the database's
         sequence aggregator (`GET /v1/info` → `sequence`): `seqvlad` and `mean` take any
         number (the descriptor has a fixed size), `cat` exactly the database's sequence
-        length F (its descriptor concatenates F frames); otherwise 400
-        `wrong_frame_count`, whose message gives the expected and the given count.
+        length F (its descriptor concatenates F frames), `clip` exactly the F frames its
+        clip model takes (a TimeSformer's input is N×F×3×H×W, F fixed when it was built);
+        otherwise 400 `wrong_frame_count`, whose message gives the expected and the given
+        count.
         Frames may differ in size: each is resized to the network input, as single
         images are. Each frame is checked like the image of `POST /localize` (format from
         the bytes, pixel count from the header before decoding); an error about one frame
@@ -298,7 +301,7 @@ paths:
             `invalid_parameter`, `unknown_parameter` (as for `/localize`), `bad_multipart`
             (not a valid form, or no boundary), `missing_frames` (no part named `frame`),
             `too_many_frames` (more than `limits.max_seq_frames`), `wrong_frame_count` (a
-            `cat` database needs exactly F frames), `empty_body` (a frame part without
+            `cat` or `clip` database needs exactly F frames), `empty_body` (a frame part without
             bytes; the message names the frame), `invalid_field` (a part other than
             `frame`), `bad_request`, `body_read_error`.
           content:
@@ -1329,13 +1332,13 @@ components:
           properties:
             aggregator:
               type: string
-              enum: [seqvlad, cat, mean]
+              enum: [seqvlad, cat, mean, clip]
             frames_per_sequence:
               type: integer
               description: Frames per database sequence F.
             query_frames:
               type: string
-              description: "What `POST /localize-seq` accepts: `exactly F` (cat) or `1 or more`."
+              description: "What `POST /localize-seq` accepts: `exactly F` (cat, clip) or `1 or more`."
             database_frames:
               type: integer
         limits:
