@@ -126,3 +126,90 @@ fn tract_and_onnxruntime_run_clips_and_tokens_alike() {
     }
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+/// The input of `tests/fixtures/clip/make_clip_fixtures.py`: `n` frames 3×32×32.
+fn fixture_frames(n: usize) -> Vec<f32> {
+    (0..n * 3 * 32 * 32)
+        .map(|i| ((i as u64 * 7919) % 1000) as f32 / 500.0 - 1.0)
+        .collect()
+}
+
+/// Every output as rows of D values: descriptors, or a map's tokens in order.
+fn rows(outs: &[BackboneOutput]) -> Vec<f32> {
+    outs.iter()
+        .flat_map(|o| match o {
+            BackboneOutput::Descriptor(d) => d.clone(),
+            BackboneOutput::FeatureMap(m) => (0..m.locations()).flat_map(|t| m.local(t)).collect(),
+        })
+        .collect()
+}
+
+#[test]
+fn pytorch_checkpoints_give_pytorchs_outputs() {
+    let fixtures = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/clip");
+    let expected: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(fixtures.join("expected.json")).unwrap())
+            .unwrap();
+    let dir = std::env::temp_dir().join(format!("vgloc-clip-pt-{}", std::process::id()));
+    let input = fixture_frames(6);
+    // (arch, key in expected.json, options): TimeSformer's 8-frame time embedding is
+    // resized to the model's 3 frames, as the original does.
+    let cases = [
+        ("vit-b16", "vit-b16", SMALL),
+        (
+            "timesformer-b16",
+            "timesformer-b16",
+            TransformerOptions {
+                frames: Some(3),
+                ..SMALL
+            },
+        ),
+        ("cct-14-7x2", "cct-14-7x2", SMALL),
+        (
+            "cct-14-7x2",
+            "cct-14-7x2-seqpool",
+            TransformerOptions {
+                seqpool: true,
+                ..SMALL
+            },
+        ),
+    ];
+    for (arch, key, t) in cases {
+        let weights = fixtures.join(format!("{arch}.pth"));
+        let opts = BuildOptions {
+            weights: Some(weights.clone()),
+            size: Some((32, 32)),
+            transformer: t,
+            ..Default::default()
+        };
+        let built = zoo::build(arch.parse::<Arch>().unwrap(), &opts).unwrap();
+        let provenance = built.card.provenance.clone().unwrap();
+        assert!(provenance.starts_with("PyTorch checkpoint"), "{provenance}");
+        let path = built.save(&dir.join(key)).unwrap();
+        let card = ModelCard::load_for(&path).unwrap().unwrap();
+        let o = RuntimeOptions {
+            choice: RuntimeChoice::Tract,
+            threads: Threads::fixed(1),
+        };
+        let b = runtime::load(&path, card, &o).unwrap();
+        let got = rows(&b.run(&input, 6).unwrap());
+        let want: Vec<f32> = expected[key]["data"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|v| v.as_f64().unwrap() as f32)
+            .collect();
+        assert_eq!(got.len(), want.len(), "{key}");
+        let worst = got
+            .iter()
+            .zip(&want)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0f32, f32::max);
+        let scale = want.iter().map(|v| v.abs()).fold(0f32, f32::max);
+        assert!(
+            worst <= 1e-4 * scale.max(1.0),
+            "{key}: off PyTorch by {worst} (values up to {scale})"
+        );
+    }
+    std::fs::remove_dir_all(&dir).unwrap();
+}
