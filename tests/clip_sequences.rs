@@ -217,6 +217,35 @@ fn clip_models_build_index_and_evaluate_from_the_cli() {
         s(&out),
     ]);
     assert!(e.contains("transformer backbones"), "{e}");
+    // A user's checkpoint (timm names; the fixture of tests/clip_runtime.rs) from the CLI.
+    let weights = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/clip/vit-b16.pth");
+    let loaded = f.dir.join("loaded");
+    let mut args = vec![
+        "models",
+        "build",
+        "vit-b16",
+        "--weights",
+        s(&weights),
+        "--out",
+        s(&loaded),
+    ];
+    args.extend(SMALL);
+    ok(&args);
+    let card = std::fs::read_to_string(loaded.join("vit-b16.json")).unwrap();
+    assert!(card.contains("PyTorch checkpoint"), "{card}");
+    let e = fails(&[
+        "models",
+        "build",
+        "vit-b16",
+        "--weights",
+        s(&weights),
+        "--out",
+        s(&loaded),
+    ]);
+    assert!(
+        e.contains("patch_embed.proj.weight") && e.contains("[768, 3, 16, 16]"),
+        "{e}"
+    );
 }
 
 fn server(arch: &str) -> SocketAddr {

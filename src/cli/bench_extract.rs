@@ -92,7 +92,10 @@ pub fn run(a: BenchExtractArgs) -> Result<ExtractReport> {
     let threads = rayon::current_num_threads();
     let input_shape = vec![b, 3, p.height, p.width];
     let gflops = match crate::model::info::model_info(&a.model, Some((p.height, p.width))) {
-        Ok(i) => Some(i.flops as f64 / 1e9),
+        // A clip model's count is per clip of F frames: per image, its share.
+        Ok(i) => Some(
+            i.flops as f64 / 1e9 / card.clip.and_then(|c| c.fixed_frames()).unwrap_or(1) as f64,
+        ),
         Err(e) => {
             eprintln!("note: no FLOP count for this model ({e:#}); GFLOP/s not shown");
             None
@@ -117,7 +120,7 @@ pub fn run(a: BenchExtractArgs) -> Result<ExtractReport> {
         }
     }
     let first = engines[0].backbone.as_ref().expect("loaded");
-    let (output_shape, _) = flatten(&first.run(&input, b)?, b);
+    let (output_shape, _) = flatten(&first.run(&input, b)?);
     let max_abs_output = engines[0]
         .output
         .iter()

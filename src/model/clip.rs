@@ -94,7 +94,7 @@ pub fn run_shape(
     match clip.and_then(ClipSpec::fixed_frames) {
         Some(f) => {
             ensure!(
-                batch > 0 && batch % f == 0,
+                batch > 0 && batch.is_multiple_of(f),
                 "this model takes clips of exactly {f} frames (N×{f}×3×H×W, its sidecar's clip.frames): \
                  got {batch} frame(s); use sequences of {f} frames (--seq-len {f} / {f} frames per request)"
             );

@@ -86,7 +86,7 @@ pub(super) fn load_engine(
         secs: Vec::new(),
         round_medians: Vec::new(),
         wall_s: 0.0,
-        output: flatten(&first, b).1,
+        output: flatten(&first).1,
     })
 }
 

@@ -59,7 +59,7 @@ impl Encoder {
             self.blocks
         );
         ensure!(
-            self.heads > 0 && self.dim > 0 && self.dim % self.heads == 0,
+            self.heads > 0 && self.dim > 0 && self.dim.is_multiple_of(self.heads),
             "the width {} must be a positive multiple of the {} heads",
             self.dim,
             self.heads
