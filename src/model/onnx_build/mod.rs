@@ -19,7 +19,7 @@
 
 mod attrs;
 mod layers;
-mod transformer;
+pub mod transformer;
 
 pub use attrs::{attr_float, attr_int, attr_ints, attr_string};
 pub use layers::{BatchNorm, Conv2d, ConvSpec, InputShape, Padding};
