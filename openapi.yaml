@@ -1332,7 +1332,7 @@ components:
           properties:
             aggregator:
               type: string
-              enum: [seqvlad, cat, mean, clip]
+              enum: [seqvlad, cat, mean, fc, transformer, clip]
             frames_per_sequence:
               type: integer
               description: Frames per database sequence F.
