@@ -73,7 +73,11 @@ pub fn seq_database(kind: SeqAggregator, len: usize) -> (PathBuf, SeqDatabase) {
         &f.model,
         f.card.clone(),
         seqs,
-        kind,
+        vgloc::sequence::descriptors::SeqHead {
+            aggregator: kind,
+            layer: None,
+            db_order: None,
+        },
         &window,
         &gem_options(),
     )
