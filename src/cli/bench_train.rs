@@ -14,8 +14,8 @@ use crate::model::runtime::{BackboneOutput, RuntimeOptions, Threads};
 use crate::model::FeatureMap;
 use crate::rng::Rng;
 use crate::train::engine::{self, TripletSlots};
-use crate::train::finetune::{self, TrainBackbone};
 use crate::train::net::Net;
+use crate::train::finetune::{self, TrainBackbone};
 use crate::train::optim::{OptimKind, Optimizer};
 use crate::train::params::{params, set_params};
 

@@ -14,9 +14,9 @@ use crate::eval::parse_recall_list;
 use crate::index::{Database, IndexOptions, IndexSpec, Metric, SearchParams};
 use crate::query::build::BuildOptions;
 use crate::query::Pipeline;
-use crate::sequence::descriptors::SeqHead;
 use crate::sequence::eval::{evaluate_sequences, EvalMode, Reorder, SeqEvalOptions, Truth};
 use crate::sequence::vprbench::{is_vprbench, VprBench};
+use crate::sequence::descriptors::SeqHead;
 use crate::sequence::{
     build_sequence_database, build_sequences, load_sidecar, sidecar_path, SeqAggregator,
 };

@@ -7,10 +7,10 @@ use std::path::PathBuf;
 
 use super::args::{AggregatorArgs, PreprocessArgs};
 use crate::model::runtime::{RuntimeOptions, Threads};
-use crate::sequence::layers::SeqInit;
 use crate::train::finetune::TrainBackbone;
 use crate::train::mining::{Mining, MiningOptions};
 use crate::train::optim::OptimKind;
+use crate::sequence::layers::SeqInit;
 use crate::train::run::LoopOptions;
 use crate::train::sequences::SeqTraining;
 use crate::train::{default_lr, log_path, state_path, train, FcInit, TrainJob};
@@ -163,11 +163,7 @@ impl SeqTrainArgs {
         };
         Ok(Some(SeqTraining {
             window: self.window.window(len),
-            aggregator: self
-                .seq_aggregator
-                .as_deref()
-                .unwrap_or("seqvlad")
-                .parse()?,
+            aggregator: self.seq_aggregator.as_deref().unwrap_or("seqvlad").parse()?,
             fc_dim: self.seq_fc_dim,
             heads: self.seq_heads,
             blocks: self.seq_blocks,

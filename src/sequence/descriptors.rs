@@ -430,8 +430,7 @@ mod tests {
         );
         // Frames of another size still work (fixed K·C output).
         let big = FrameData::Map(map(20, (5, 2)));
-        let mixed =
-            sequence_descriptor(&p, SeqAggregator::Seqvlad, None, &[refs[0], &big]).unwrap();
+        let mixed = sequence_descriptor(&p, SeqAggregator::Seqvlad, None, &[refs[0], &big]).unwrap();
         assert_eq!(mixed.len(), 24);
     }
 

@@ -90,10 +90,7 @@ impl MiningSet {
                 set.soft.push(s);
             }
         }
-        ensure!(
-            !set.hard.is_empty(),
-            "no training query has a hard positive"
-        );
+        ensure!(!set.hard.is_empty(), "no training query has a hard positive");
         Ok(set)
     }
 

@@ -66,7 +66,9 @@ impl<'a> Net<'a> {
         );
         match self.seq {
             None => self.head.aggregate(maps[0]),
-            Some(s) if s.kind == SeqAggregator::Seqvlad => self.head.aggregate(&concat_maps(maps)?),
+            Some(s) if s.kind == SeqAggregator::Seqvlad => {
+                self.head.aggregate(&concat_maps(maps)?)
+            }
             Some(s) => {
                 let descs = maps
                     .iter()

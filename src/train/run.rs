@@ -13,15 +13,15 @@ use super::augmented::{Augmented, Source};
 use super::cache::MapCache;
 use super::engine::{self, TripletSlots};
 use super::mining::{mine, Described, MiningOptions, MiningSet, Triplet};
-use super::net::{Net, SeqNet};
 use super::optim::{OptimKind, Optimizer};
+use super::net::{Net, SeqNet};
 use super::params::{check_trainable, params, set_params};
 use super::tail::Tail;
 use crate::aggregate::{matmul_abt, Aggregator};
 use crate::dataset::{positives_within, ImageRecord};
-use crate::rng::Rng;
 use crate::sequence::layers::SeqLayer;
 use crate::sequence::SeqAggregator;
+use crate::rng::Rng;
 
 /// Loop settings (DVGB's names).
 #[derive(Debug, Clone, Serialize, Deserialize)]

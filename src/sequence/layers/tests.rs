@@ -42,10 +42,7 @@ fn fc_mean_start_is_the_mean_aggregator_and_random_is_order_sensitive() {
     // The wrong count or size is refused with what the layer takes.
     let e = layer.forward(&refs(&f)[..2]).unwrap_err().to_string();
     assert!(e.contains("exactly 3 frames, got 2"), "{e}");
-    let e = layer
-        .forward(&refs(&frames(3, 4, 1)))
-        .unwrap_err()
-        .to_string();
+    let e = layer.forward(&refs(&frames(3, 4, 1))).unwrap_err().to_string();
     assert!(e.contains("8 dimensions, got 4"), "{e}");
 }
 
@@ -60,9 +57,7 @@ fn encoder_with_uniform_attention_is_the_mean_of_the_normalised_tokens() {
     };
     let mut e = Encoder::new(shape, SeqInit::Mean, 3).unwrap();
     // Zero queries and keys: exactly uniform attention over CLS and the three frames.
-    e.blocks[0].qkv.weight[..2 * 64]
-        .iter_mut()
-        .for_each(|w| *w = 0.0);
+    e.blocks[0].qkv.weight[..2 * 64].iter_mut().for_each(|w| *w = 0.0);
     let f = frames(3, 8, 4);
     let ln = LayerNorm::identity(8);
     let mut want = vec![0f32; 8];
@@ -81,7 +76,15 @@ fn encoder_with_uniform_attention_is_the_mean_of_the_normalised_tokens() {
         1e-6,
     );
     let random = SeqLayer::Transformer(
-        Encoder::new(EncoderShape { blocks: 2, ..shape }, SeqInit::Random, 5).unwrap(),
+        Encoder::new(
+            EncoderShape {
+                blocks: 2,
+                ..shape
+            },
+            SeqInit::Random,
+            5,
+        )
+        .unwrap(),
     );
     let a = random.forward(&refs(&f)).unwrap();
     let b = random.forward(&rev).unwrap();

@@ -84,8 +84,7 @@ impl Encoder {
             "{heads} attention heads do not divide the {dim}-dimensional frame descriptors (--seq-heads)"
         );
         let mut rng = Rng::new(seed);
-        let mut small =
-            |n: usize| -> Vec<f32> { (0..n).map(|_| SMALL_STD * rng.normal()).collect() };
+        let mut small = |n: usize| -> Vec<f32> { (0..n).map(|_| SMALL_STD * rng.normal()).collect() };
         let (cls, pos) = match init {
             SeqInit::Mean => (vec![0.0; dim], vec![0.0; (frames + 1) * dim]),
             SeqInit::Random => (small(dim), small((frames + 1) * dim)),

@@ -80,9 +80,10 @@ pub async fn localize(State(st): State<AppState>, req: Request) -> Result<Respon
     let started = Instant::now();
     let svc = st.service()?;
     if svc.seq.is_some() && svc.check_frame_count(1).is_err() {
-        let (f, kind) = svc.seq.as_ref().map_or((0, String::new()), |s| {
-            (s.window.len, s.aggregator.to_string())
-        });
+        let (f, kind) = svc
+            .seq
+            .as_ref()
+            .map_or((0, String::new()), |s| (s.window.len, s.aggregator.to_string()));
         return Err(ApiError::new(
             StatusCode::CONFLICT,
             "needs_sequence",

@@ -259,12 +259,14 @@ impl Service {
         let d = match &self.seq {
             None => self.pipeline.describe_image(&img),
             // A sequence database: the image is a one-frame sequence (im2seq).
-            Some(s) => describe_sequence(
-                &self.pipeline,
-                s.aggregator,
-                s.layer.as_ref(),
-                std::slice::from_ref(&img),
-            ),
+            Some(s) => {
+                describe_sequence(
+                    &self.pipeline,
+                    s.aggregator,
+                    s.layer.as_ref(),
+                    std::slice::from_ref(&img),
+                )
+            }
         }
         .map_err(|e| ApiError::internal(format!("describing the image: {e:#}")))?;
         Ok((

@@ -87,12 +87,7 @@ impl HeadNet {
             .transpose(1, 2)?
             .contiguous()?
             .reshape((bf / frames, c, frames * h * w))?;
-        vlad(
-            &locals,
-            self.vars[0].as_tensor(),
-            self.vars[1].as_tensor(),
-            None,
-        )
+        vlad(&locals, self.vars[0].as_tensor(), self.vars[1].as_tensor(), None)
     }
 
     /// Unit descriptors (B×D) of the maps `x` (B×C×H×W).

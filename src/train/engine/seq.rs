@@ -42,9 +42,7 @@ impl SeqLayerNet {
                 bail!("{kind} needs its layer")
             }
             (SeqAggregator::Seqvlad, _) => bail!("seqvlad runs on the maps, in the head"),
-            (SeqAggregator::Clip, _) => {
-                bail!("clip descriptors come from a clip model, not trained")
-            }
+            (SeqAggregator::Clip, _) => bail!("clip descriptors come from a clip model, not trained"),
         };
         Ok(SeqLayerNet { kind, shape, vars })
     }
@@ -62,10 +60,7 @@ impl SeqLayerNet {
             SeqAggregator::Cat => x.reshape((b, f * d))?,
             // The service sums too and normalises after: the same direction.
             SeqAggregator::Mean => x.sum(1)?,
-            SeqAggregator::Fc => x
-                .reshape((b, f * d))?
-                .matmul(&v(0).t()?)?
-                .broadcast_add(v(1))?,
+            SeqAggregator::Fc => x.reshape((b, f * d))?.matmul(&v(0).t()?)?.broadcast_add(v(1))?,
             SeqAggregator::Transformer => {
                 let shape = self.shape.context("transformer shape")?;
                 encoder(x, &self.vars, shape)?
@@ -88,10 +83,7 @@ fn encoder(x: &Tensor, vars: &[Var], shape: EncoderShape) -> Result<Tensor> {
     let (b, f, d) = x.dims3()?;
     let (heads, dh) = (shape.heads, d / shape.heads);
     let v = |i: usize| vars[i].as_tensor();
-    let cls = v(0)
-        .reshape((1, 1, d))?
-        .broadcast_as((b, 1, d))?
-        .contiguous()?;
+    let cls = v(0).reshape((1, 1, d))?.broadcast_as((b, 1, d))?.contiguous()?;
     let mut h = Tensor::cat(&[&cls, x], 1)?.broadcast_add(&v(1).reshape((1, f + 1, d))?)?;
     let t = f + 1;
     let eps = f64::from(LAYER_NORM_EPS);
@@ -108,9 +100,7 @@ fn encoder(x: &Tensor, vars: &[Var], shape: EncoderShape) -> Result<Tensor> {
                 .contiguous()
         };
         let (q, k, val) = (split(0)?, split(1)?, split(2)?);
-        let logits = q
-            .matmul(&k.transpose(2, 3)?.contiguous()?)?
-            .affine(scale, 0.0)?;
+        let logits = q.matmul(&k.transpose(2, 3)?.contiguous()?)?.affine(scale, 0.0)?;
         let ctx = softmax(&logits, 3)?
             .matmul(&val)?
             .transpose(1, 2)?

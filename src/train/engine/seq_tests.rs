@@ -106,11 +106,7 @@ fn sequence_graphs_equal_the_service_forward() {
                 .zip(row)
                 .map(|(a, b)| (a - b).abs())
                 .fold(0.0, f32::max);
-            assert!(
-                err < 1e-5,
-                "{kind} on {}: engine vs service {err}",
-                head.name()
-            );
+            assert!(err < 1e-5, "{kind} on {}: engine vs service {err}", head.name());
         }
     }
 }
