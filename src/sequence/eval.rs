@@ -331,6 +331,9 @@ pub fn evaluate_sequences(
         _ => build_sequences(query_frames, &opts.window)?,
     };
     let qf = queries.windows.first().map_or(1, Vec::len);
+    if kind == SeqAggregator::Clip {
+        super::clip::check_len(&pipeline.config.model.card, qf)?;
+    }
     if kind.fixed_frames() {
         let single_db = if seq.is_some() { db_f } else { 1 };
         ensure!(
@@ -339,9 +342,6 @@ pub fn evaluate_sequences(
         );
     }
     let layer = seq.and_then(|s| s.layer.as_ref());
-    if kind == SeqAggregator::Clip {
-        super::clip::check_len(&pipeline.config.model.card, qf)?;
-    }
     let paths: Vec<PathBuf> = queries.frames.iter().map(|r| r.path.clone()).collect();
     let t0 = Instant::now();
     let units: Vec<Vec<usize>> = (queries.windows.iter().enumerate())
