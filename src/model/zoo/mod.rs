@@ -4,17 +4,27 @@
 //! * [`resnet`], [`vgg`]: the torchvision architectures used by the deep visual
 //!   geo-localization benchmark (ResNet-18/50/101 cut after `layer3` = conv4 or `layer4` =
 //!   conv5, VGG-16 convolutional features), random He weights or a torchvision state dict;
-//! * [`efficientnet`]: EfficientNet-Lite0/1/2 with the pretrained weights published on PyPI.
+//! * [`efficientnet`]: EfficientNet-Lite0/1/2 with the pretrained weights published on PyPI;
+//! * clip backbones (transformers, [`tblocks`]): [`vit`] ViT-B/16 and [`cct`] CCT-14/7x2
+//!   (per-frame tokens), [`timesformer`] TimeSformer-B (one descriptor per clip), random
+//!   weights or a PyTorch checkpoint with the original repositories' names.
 
+pub mod cct;
 pub mod efficientnet;
+mod params;
 pub mod resnet;
+pub mod tblocks;
+pub mod timesformer;
 pub mod tiny;
 pub mod vgg;
+pub mod vit;
+
+pub use params::Params;
 
 pub use efficientnet::{import_efficientnet, ImportOptions, LiteVariant};
 
-use crate::model::onnx_build::{save_model, BatchNorm, Conv2d};
-use crate::model::pth::{StateDict, Tensor};
+use crate::model::onnx_build::save_model;
+use crate::model::pth::StateDict;
 use crate::model::ModelCard;
 use crate::rng::Rng;
 use anyhow::{bail, Context, Result};
@@ -42,7 +52,7 @@ impl BuiltModel {
 }
 
 /// The architectures `vgloc models build` knows.
-pub const ARCHITECTURES: [&str; 8] = [
+pub const ARCHITECTURES: [&str; 11] = [
     "tiny",
     "vgg16",
     "resnet18-conv4",
@@ -51,6 +61,9 @@ pub const ARCHITECTURES: [&str; 8] = [
     "resnet50-conv5",
     "resnet101-conv4",
     "resnet101-conv5",
+    "vit-b16",
+    "timesformer-b16",
+    "cct-14-7x2",
 ];
 
 /// An architecture for `vgloc models build`.
@@ -67,6 +80,12 @@ pub enum Arch {
         /// Keep `layer4` (conv5_x).
         conv5: bool,
     },
+    /// [`vit`]: ViT-B/16, per-frame tokens.
+    Vit,
+    /// [`timesformer`]: TimeSformer-B, divided space-time attention, one descriptor per clip.
+    Timesformer,
+    /// [`cct`]: CCT-14/7x2, per-frame tokens (or SeqPool).
+    Cct,
 }
 
 impl std::str::FromStr for Arch {
@@ -76,6 +95,9 @@ impl std::str::FromStr for Arch {
         let arch = match lower.as_str() {
             "tiny" => Arch::Tiny,
             "vgg16" => Arch::Vgg16,
+            "vit-b16" => Arch::Vit,
+            "timesformer-b16" => Arch::Timesformer,
+            "cct-14-7x2" => Arch::Cct,
             other => match other
                 .strip_prefix("resnet")
                 .and_then(|r| r.split_once("-conv"))
@@ -103,7 +125,15 @@ impl Arch {
             Arch::ResNet { depth, conv5 } => {
                 format!("resnet{depth}-conv{}", if *conv5 { 5 } else { 4 })
             }
+            Arch::Vit => "vit-b16".into(),
+            Arch::Timesformer => "timesformer-b16".into(),
+            Arch::Cct => "cct-14-7x2".into(),
         }
+    }
+
+    /// Whether it is a transformer (clip) backbone, built by [`build`] at 224×224 by default.
+    pub fn is_transformer(&self) -> bool {
+        matches!(self, Arch::Vit | Arch::Timesformer | Arch::Cct)
     }
 }
 
@@ -113,17 +143,30 @@ pub struct BuildOptions {
     /// A torchvision state dict (`.pth`); random He weights when `None`.
     pub weights: Option<PathBuf>,
     /// Input size (height, width); `None`: the architecture's default (120×160 for `tiny`,
-    /// 480×640 — the benchmark's resolution — for ResNet and VGG).
+    /// 480×640 — the benchmark's resolution — for ResNet and VGG, 224×224 for the
+    /// transformers).
     pub size: Option<(usize, usize)>,
     /// Seed of the random weights.
     pub seed: u64,
+    /// Blocks, frames, width… of the transformer backbones.
+    pub transformer: tblocks::TransformerOptions,
 }
 
 /// Builds `arch` in memory.
 pub fn build(arch: Arch, opts: &BuildOptions) -> Result<BuiltModel> {
+    if !arch.is_transformer() && opts.transformer != tblocks::TransformerOptions::default() {
+        bail!(
+            "--blocks, --frames, --width, --heads and --seqpool apply to the transformer backbones (vit-b16, timesformer-b16, cct-14-7x2), not to {}",
+            arch.name()
+        );
+    }
     let loaded = match &opts.weights {
         Some(p) => {
-            let sd = dvgb_to_torchvision(crate::model::pth::load_pth(p)?, arch);
+            let sd = crate::model::pth::load_pth(p)?;
+            let sd = match arch.is_transformer() {
+                true => sd,
+                false => dvgb_to_torchvision(sd, arch),
+            };
             Some((sd, p.clone(), sha256_file(p)?))
         }
         None => None,
@@ -144,9 +187,22 @@ pub fn build(arch: Arch, opts: &BuildOptions) -> Result<BuiltModel> {
         Arch::ResNet { depth, conv5 } => {
             resnet::build_resnet(&mut params, depth, conv5, opts.size.unwrap_or((480, 640)))?
         }
+        Arch::Vit | Arch::Timesformer | Arch::Cct => {
+            let (size, t) = (opts.size.unwrap_or((224, 224)), &opts.transformer);
+            match arch {
+                Arch::Vit => vit::build_vit(&mut params, size, t)?,
+                Arch::Timesformer => timesformer::build_timesformer(&mut params, size, t)?,
+                _ => cct::build_cct(&mut params, size, t)?,
+            }
+        }
     };
     if let Some((_, path, sha)) = loaded {
-        built.card.provenance = Some(format!("torchvision state dict {}", path.display()));
+        let source = if arch.is_transformer() {
+            "PyTorch checkpoint"
+        } else {
+            "torchvision state dict"
+        };
+        built.card.provenance = Some(format!("{source} {}", path.display()));
         built.card.weights_sha256 = Some(sha);
     } else if arch != Arch::Tiny {
         built.card.provenance = Some(format!("random weights, seed {}", opts.seed));
@@ -204,144 +260,10 @@ pub fn cache_dir() -> Result<PathBuf> {
     }
 }
 
-/// Where layer parameters come from: random He initialisation or a loaded state dict.
-pub enum Params<'a> {
-    /// He-normal convolutions, identity batch norms, zero biases.
-    Random(Rng),
-    /// A state dict, with the key prefix (`module.`, `backbone.`…) to strip.
-    Loaded {
-        /// The state dict.
-        sd: &'a StateDict,
-        /// Prefix prepended to every key looked up.
-        prefix: String,
-    },
-}
-
-impl<'a> Params<'a> {
-    /// Wraps a state dict; a common prefix of its keys (DataParallel's `module.`, a nested
-    /// `state_dict.` / `model_state_dict.`) is detected from where `conv1.weight`,
-    /// `features.0.weight` or `_conv_stem.weight` are found.
-    pub fn from_state_dict(sd: &'a StateDict) -> Self {
-        let anchors = ["conv1.weight", "features.0.weight", "_conv_stem.weight"];
-        let prefix = sd
-            .keys()
-            .filter_map(|k| anchors.iter().find_map(|a| k.strip_suffix(a)))
-            .min_by_key(|p| p.len())
-            .unwrap_or("")
-            .to_string();
-        Params::Loaded { sd, prefix }
-    }
-
-    /// The tensor `key` (after the prefix), checked to have `shape`.
-    pub fn tensor(&self, key: &str, shape: &[usize]) -> Result<Option<&'a Tensor>> {
-        let Params::Loaded { sd, prefix } = self else {
-            return Ok(None);
-        };
-        let full = format!("{prefix}{key}");
-        let Some(t) = sd.get(&full) else {
-            let some: Vec<&str> = sd.keys().take(3).map(String::as_str).collect();
-            bail!(
-                "state dict has no key {full:?} (expected shape {shape:?}); its {} keys: {}, …",
-                sd.len(),
-                some.join(", ")
-            )
-        };
-        if t.shape != shape {
-            bail!(
-                "state dict key {full:?} has shape {:?}, expected {shape:?}",
-                t.shape
-            );
-        }
-        if !t.is_float() {
-            bail!(
-                "state dict key {full:?} holds {} values, expected floating point",
-                t.dtype
-            );
-        }
-        Ok(Some(t))
-    }
-
-    /// Whether the state dict has `key` (always false for random weights).
-    pub fn has(&self, key: &str) -> bool {
-        matches!(self, Params::Loaded { sd, prefix } if sd.contains_key(&format!("{prefix}{key}")))
-    }
-
-    /// Convolution `key.weight` `[out, in/group, k, k]` (+ `key.bias` when `bias`).
-    pub fn conv(
-        &mut self,
-        key: &str,
-        out: usize,
-        inp: usize,
-        k: usize,
-        group: usize,
-        bias: bool,
-    ) -> Result<Conv2d> {
-        let shape = [out, inp / group.max(1), k, k];
-        if let Params::Random(rng) = self {
-            let mut c = Conv2d::he(rng, out, inp, k, group);
-            c.bias = bias.then(|| vec![0.0; out]);
-            return Ok(c);
-        }
-        let w = self
-            .tensor(&format!("{key}.weight"), &shape)?
-            .map(|t| t.data.clone())
-            .unwrap_or_default();
-        let b = if bias {
-            Some(
-                self.tensor(&format!("{key}.bias"), &[out])?
-                    .map(|t| t.data.clone())
-                    .unwrap_or_default(),
-            )
-        } else {
-            None
-        };
-        Conv2d::new(shape, w, b)
-    }
-
-    /// Batch norm `key.{weight,bias,running_mean,running_var}` over `c` channels.
-    pub fn bn(&mut self, key: &str, c: usize, eps: f32) -> Result<BatchNorm> {
-        if let Params::Random(_) = self {
-            return Ok(BatchNorm::identity(c, eps));
-        }
-        let get = |s: &str| -> Result<Vec<f32>> {
-            Ok(self
-                .tensor(&format!("{key}.{s}"), &[c])?
-                .map(|t| t.data.clone())
-                .unwrap_or_default())
-        };
-        Ok(BatchNorm {
-            gamma: get("weight")?,
-            beta: get("bias")?,
-            mean: get("running_mean")?,
-            var: get("running_var")?,
-            eps,
-        })
-    }
-
-    /// Linear layer `key.weight` `[out, inp]` + `key.bias` (random: He weights, zero bias).
-    pub fn linear(&mut self, key: &str, out: usize, inp: usize) -> Result<(Vec<f32>, Vec<f32>)> {
-        if let Params::Random(rng) = self {
-            let std = (2.0 / inp as f32).sqrt();
-            return Ok((
-                (0..out * inp).map(|_| rng.normal() * std).collect(),
-                vec![0.0; out],
-            ));
-        }
-        let w = self
-            .tensor(&format!("{key}.weight"), &[out, inp])?
-            .map(|t| t.data.clone())
-            .unwrap_or_default();
-        let b = self
-            .tensor(&format!("{key}.bias"), &[out])?
-            .map(|t| t.data.clone())
-            .unwrap_or_default();
-        Ok((w, b))
-    }
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::model::pth::Tensor;
 
     #[test]
     fn architecture_names_round_trip_and_unknown_ones_are_listed() {

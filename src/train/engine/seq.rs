@@ -42,6 +42,9 @@ impl SeqLayerNet {
                 bail!("{kind} needs its layer")
             }
             (SeqAggregator::Seqvlad, _) => bail!("seqvlad runs on the maps, in the head"),
+            (SeqAggregator::Clip, _) => {
+                bail!("clip descriptors come from a clip model, not trained")
+            }
         };
         Ok(SeqLayerNet { kind, shape, vars })
     }
@@ -68,6 +71,7 @@ impl SeqLayerNet {
                 encoder(x, &self.vars, shape)?
             }
             SeqAggregator::Seqvlad => bail!("seqvlad runs on the maps, in the head"),
+            SeqAggregator::Clip => bail!("clip descriptors come from a clip model, not trained"),
         };
         Ok(l2_normalize(&out, 1)?)
     }
