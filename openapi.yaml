@@ -1333,12 +1333,15 @@ components:
             aggregator:
               type: string
               enum: [seqvlad, cat, mean, fc, transformer, clip]
+            layer:
+              type: string
+              description: "The trained layer of `fc` and `transformer` (`fc 336→112`, `transformer 6 blocks × 16 heads, d 112, ff 448`); absent for the others."
             frames_per_sequence:
               type: integer
               description: Frames per database sequence F.
             query_frames:
               type: string
-              description: "What `POST /localize-seq` accepts: `exactly F` (cat, clip) or `1 or more`."
+              description: "What `POST /localize-seq` accepts: `exactly F` (cat, fc, transformer, clip) or `1 or more`."
             database_frames:
               type: integer
         limits:

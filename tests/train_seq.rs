@@ -108,8 +108,12 @@ fn each_sequence_aggregator_trains_indexes_evaluates_and_serves() {
 fn serve_checks(db: &Path, name: &str) {
     use common::http::*;
     use common::server::*;
+    use common::spec::conforms;
     let addr = start(test_config_for(db));
-    let info = get(addr, "/v1/info").json();
+    let reply = get(addr, "/v1/info");
+    // openapi.yaml's `sequence` object is closed: `layer` must be declared there.
+    conforms("get", Some("/v1/info"), &reply);
+    let info = reply.json();
     assert_eq!(info["sequence"]["aggregator"], name, "{info}");
     assert!(info["sequence"]["layer"]
         .as_str()
@@ -122,11 +126,13 @@ fn serve_checks(db: &Path, name: &str) {
     let (ct, body) = multipart(&parts);
     let r = post(addr, "/localize-seq", Some(&ct), &body);
     assert_eq!(r.status, 200, "{}", r.text());
+    conforms("post", Some("/localize-seq"), &r);
     assert!(!r.json()["candidates"].as_array().unwrap().is_empty());
     let (ct, body) = multipart(&parts[..2]);
     let r = post(addr, "/localize-seq", Some(&ct), &body);
     assert_eq!(r.status, 400, "{}", r.text());
     assert_eq!(r.code(), "wrong_frame_count");
+    conforms("post", Some("/localize-seq"), &r);
     assert!(
         r.text().contains("trained layer takes F frames"),
         "{}",
