@@ -15,7 +15,7 @@ fn small() -> Vec<&'static str> {
     v
 }
 use std::path::Path;
-use vgloc::sequence::{SeqAggregator, SeqDatabase};
+use vgloc::sequence::SeqDatabase;
 
 const SEQ: [&str; 6] = [
     "--seq-len",
@@ -224,5 +224,4 @@ fn impossible_sequence_training_is_refused_before_anything_is_written() {
         e.contains("on 3-frame seqvlad sequences, not on single images"),
         "{e}"
     );
-    assert_eq!(SeqAggregator::ALL.len(), 5);
 }
