@@ -1,7 +1,7 @@
 //! The sequence graphs (seqvlad, cat, mean, fc, transformer) against the service's forward
 //! code, and every parameter's gradient against central finite differences.
 
-use super::tests::{netvlad, random_map};
+use super::tests::{netvlad, random_map, triplet_loss_f64};
 use super::*;
 use crate::aggregate::{Aggregator, L2Mode};
 use crate::sequence::layers::{Encoder, EncoderShape, SeqInit, SeqLayer};
@@ -116,18 +116,7 @@ fn sequence_graphs_equal_the_service_forward() {
 }
 
 fn service_loss(n: Net, maps: &[FeatureMap], t: &[TripletSlots]) -> f64 {
-    let d = plain(n, maps);
-    let dist = |a: &[f32], b: &[f32]| {
-        a.iter()
-            .zip(b)
-            .map(|(x, y)| (f64::from(x - y) + 1e-6).powi(2))
-            .sum::<f64>()
-            .sqrt()
-    };
-    t.iter()
-        .map(|&[q, p, n]| (dist(&d[q], &d[p]) - dist(&d[q], &d[n]) + 1.0).max(0.0))
-        .sum::<f64>()
-        / t.len() as f64
+    triplet_loss_f64(&plain(n, maps), t, 1.0)
 }
 
 #[test]

@@ -78,6 +78,12 @@ fn all_heads(c: usize) -> Vec<Aggregator> {
 /// The service's forward pass of the loss [`loss_and_grad`] trains, in f64 on its output.
 fn service_loss(head: &Aggregator, maps: &[FeatureMap], t: &[TripletSlots], margin: f32) -> f64 {
     let d: Vec<Vec<f32>> = maps.iter().map(|m| head.aggregate(m).unwrap()).collect();
+    triplet_loss_f64(&d, t, margin)
+}
+
+/// The triplet loss [`loss::triplet`] computes, in f64 over descriptor rows `d`, divided by
+/// the number of triplets.
+pub(super) fn triplet_loss_f64(d: &[Vec<f32>], t: &[TripletSlots], margin: f32) -> f64 {
     let dist = |a: &[f32], b: &[f32]| {
         a.iter()
             .zip(b)
