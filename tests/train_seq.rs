@@ -39,8 +39,19 @@ fn head_json(head: &Path) -> serde_json::Value {
 fn each_sequence_aggregator_trains_indexes_evaluates_and_serves() {
     let root = tmp("seq");
     let (city, model) = tiny_training_setup(&root, "train,val,test");
-    let runs: [(&str, &[&str]); 3] = [
+    let runs: [(&str, &[&str]); 4] = [
         ("seqvlad", &["--aggregator", "netvlad"]),
+        (
+            "nonlocal",
+            &[
+                "--aggregator",
+                "netvlad",
+                "--seq-nonlocal",
+                "2d+t",
+                "--seq-nl-channels",
+                "8",
+            ],
+        ),
         ("fc", &["--aggregator", "gem", "--seq-aggregator", "fc"]),
         (
             "transformer",
@@ -59,11 +70,12 @@ fn each_sequence_aggregator_trains_indexes_evaluates_and_serves() {
         ),
     ];
     for (name, flags) in runs {
+        let kind = if name == "nonlocal" { "seqvlad" } else { name };
         let head = root.join(format!("{name}.head.json"));
         let out = train(&model, &city, &head, flags);
         assert!(out.contains("test split ("), "{name}: {out}");
         let h = head_json(&head);
-        assert_eq!(h["sequence"]["aggregator"], name, "{name}");
+        assert_eq!(h["sequence"]["aggregator"], kind, "{name}");
         assert_eq!(h["sequence"]["frames"], 3, "{name}");
         assert_eq!(h["sequence"]["layer"].is_object(), name != "seqvlad");
         let log =
@@ -80,11 +92,27 @@ fn each_sequence_aggregator_trains_indexes_evaluates_and_serves() {
         .concat());
         assert!(built.is_empty() || !built.contains("error"));
         let sdb = SeqDatabase::load(&db).unwrap();
-        assert_eq!(sdb.seq.aggregator.as_str(), name);
+        assert_eq!(sdb.seq.aggregator.as_str(), kind);
         assert_eq!(sdb.seq.layer.is_some(), name != "seqvlad");
         let eval = ok(&[&["eval", "--db", s(&db), "--queries", s(&city)][..], &SEQ].concat());
         assert!(eval.contains("seq2seq") && eval.contains("R@1"), "{eval}");
-        if name != "seqvlad" {
+        if name == "nonlocal" {
+            // Named with its parameters in the report; order-free and of any F, as SeqVLAD.
+            assert!(
+                eval.contains("seqvlad + non-local 2d+t (112→8 channels"),
+                "{eval}"
+            );
+            let rev = ok(&[
+                &["eval", "--db", s(&db), "--queries", s(&city)][..],
+                &SEQ,
+                &["--order", "reverse"],
+            ]
+            .concat());
+            let r1 = |t: &str| t.lines().find(|l| l.contains("R@1")).unwrap().to_string();
+            assert_eq!(r1(&eval), r1(&rev), "reversed queries rank differently");
+            nonlocal_serves(&db);
+        }
+        if name == "fc" || name == "transformer" {
             // Laid out per frame position: another F is refused, naming both.
             let e = fails(
                 &[
@@ -140,14 +168,78 @@ fn serve_checks(db: &Path, name: &str) {
     );
 }
 
+/// `/localize-seq` with non-local blocks: any frame count, the same candidates for the
+/// frames in either order, the blocks named in `/v1/info`.
+fn nonlocal_serves(db: &Path) {
+    use common::http::*;
+    use common::server::*;
+    use common::spec::conforms;
+    let addr = start(test_config_for(db));
+    let reply = get(addr, "/v1/info");
+    conforms("get", Some("/v1/info"), &reply);
+    let info = reply.json();
+    assert_eq!(info["sequence"]["aggregator"], "seqvlad", "{info}");
+    assert!(
+        (info["sequence"]["layer"].as_str().unwrap()).starts_with("non-local 2d+t"),
+        "{info}"
+    );
+    assert_eq!(info["sequence"]["query_frames"], "1 or more");
+    let sdb = SeqDatabase::load(db).unwrap();
+    let frames: Vec<Vec<u8>> = sdb.frames_of(1).iter().map(|f| read(&f.path)).collect();
+    let ask = |order: &[usize]| {
+        let parts: Vec<(&str, &[u8])> = (order.iter())
+            .map(|&i| ("frame", frames[i].as_slice()))
+            .collect();
+        let (ct, body) = multipart(&parts);
+        let r = post(addr, "/localize-seq", Some(&ct), &body);
+        assert_eq!(r.status, 200, "{}", r.text());
+        conforms("post", Some("/localize-seq"), &r);
+        let c = r.json()["candidates"].clone();
+        assert!(!c.as_array().unwrap().is_empty());
+        c.as_array()
+            .unwrap()
+            .iter()
+            .map(|x| (x["id"].clone(), x["score"].clone()))
+            .collect::<Vec<_>>()
+    };
+    assert_eq!(
+        ask(&[0, 1, 2]),
+        ask(&[2, 1, 0]),
+        "frame order changed the ranking"
+    );
+    ask(&[0, 1]);
+}
+
 #[test]
 fn impossible_sequence_training_is_refused_before_anything_is_written() {
     let root = tmp("seq-bad");
     let (city, model) = tiny_training_setup(&root, "train,val");
     let head = root.join("bad.head.json");
     let base = train_args(&model, &city, &head);
-    let cases: [(&[&str], &str); 3] = [
+    let cases: [(&[&str], &str); 5] = [
         (&["--aggregator", "gem"], "use --aggregator netvlad"),
+        (
+            &[
+                "--aggregator",
+                "gem",
+                "--seq-aggregator",
+                "fc",
+                "--seq-nonlocal",
+                "3d",
+            ],
+            "--seq-nonlocal runs before SeqVLAD",
+        ),
+        (
+            &[
+                "--aggregator",
+                "netvlad",
+                "--seq-nonlocal",
+                "2d",
+                "--seq-nl-channels",
+                "500",
+            ],
+            "bottleneck must have 1 to 112 channels",
+        ),
         (
             &["--aggregator", "netvlad", "--augment", "hflip=0.5"],
             "--augment is not available with --seq-len",

@@ -1,9 +1,11 @@
 //! `vgloc bench train`: the training engine's cost on a real model's cut — optimiser steps
-//! (forward, backward, Adam over the tail and the head) and forward-only descriptors (what
-//! mining and validation run) — on random maps of the cut's shape, for a side-by-side with
-//! PyTorch (`bench/train_speed.py`, `bench/train-speed.sh`).
+//! (forward, backward, Adam over the tail, the head and a sequence layer) and forward-only
+//! descriptors (what mining and validation run) — on random maps of the cut's shape, for a
+//! side-by-side with PyTorch (`bench/train_speed.py`, `bench/train-speed.sh`). With
+//! `--seq-len F` a unit is F maps (thesis Tables 6.7 / 6.8's training memory per triplet:
+//! the steps' peak resident memory above what the process held before them).
 
-use anyhow::{ensure, Context, Result};
+use anyhow::{ensure, Result};
 use clap::Args;
 use serde::Serialize;
 use std::path::PathBuf;
@@ -13,9 +15,10 @@ use super::args::{AggregatorArgs, PreprocessArgs};
 use crate::model::runtime::{BackboneOutput, RuntimeOptions, Threads};
 use crate::model::FeatureMap;
 use crate::rng::Rng;
+use crate::sequence::layers::SeqLayer;
 use crate::train::engine::{self, TripletSlots};
 use crate::train::finetune::{self, TrainBackbone};
-use crate::train::net::Net;
+use crate::train::net::{Net, SeqNet};
 use crate::train::optim::{OptimKind, Optimizer};
 use crate::train::params::{params, set_params};
 
@@ -47,6 +50,10 @@ pub struct BenchTrainArgs {
     /// Maps described forward-only (timed once, after one untimed batch).
     #[arg(long, default_value_t = 256)]
     pub describe: usize,
+    /// Sequence units (`--seq-len F`, the sequence aggregator and its layer), as `vgloc
+    /// train`.
+    #[command(flatten)]
+    pub seq: super::train::SeqTrainArgs,
 }
 
 /// What `vgloc bench train` measured.
@@ -60,8 +67,16 @@ pub struct TrainSpeed {
     pub params: [usize; 2],
     /// Maps per step.
     pub maps_per_step: usize,
+    /// Frames per unit (1: single images).
+    pub frames: usize,
+    /// The sequence aggregator and its layer, when units are sequences.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub sequence: Option<String>,
     /// Median seconds per step.
     pub step_s: f64,
+    /// Peak resident memory of the steps above what the process held before them, MB
+    /// (Linux; none elsewhere).
+    pub step_peak_mb: Option<f64>,
     /// Seconds per map described forward-only.
     pub describe_s_per_map: f64,
     /// Worker threads.
@@ -82,44 +97,34 @@ pub fn measure(a: &BenchTrainArgs) -> Result<TrainSpeed> {
         a.steps >= 1 && a.describe >= 1,
         "--steps and --describe must be ≥ 1"
     );
-    let model = finetune::read_model(&a.model)?;
-    let node = finetune::cut_node(&model, a.train_backbone, a.train_from.as_deref())?
-        .context("--train-backbone none has no tail to time")?;
-    let split = finetune::prepare(model, &node)?;
-    // The cut's shape: the prefix on one blank image.
-    let prefix = finetune::write_prefix(
-        &split,
-        &std::env::temp_dir().join(format!("vgloc-bench-train-{}", std::process::id())),
-    )?;
-    let card = crate::model::ModelCard {
-        channels: None,
-        stride: None,
-        ..a.preprocess.card_for(&a.model)?
-    };
-    let opts = RuntimeOptions {
-        choice: Default::default(),
-        threads: Threads::fixed(0),
-    };
-    let loaded = crate::query::load_backbone(&prefix, card, &opts);
-    let _ = std::fs::remove_file(&prefix);
-    let backbone = loaded?.0;
-    let blank = vec![0f32; backbone.preprocess().input_len()];
-    let Some(BackboneOutput::FeatureMap(m)) = backbone.run(&blank, 1)?.pop() else {
-        anyhow::bail!("the prefix does not output a feature map");
-    };
-    let (c, h, w) = (m.channels, m.height, m.width);
+    let seq = a.seq.training()?;
+    let frames = seq.as_ref().map_or(1, |s| s.window.len);
+    let cut = Cut::load(a)?;
+    let (c, h, w) = cut.shape;
     let per_query = 2 + a.negs_num_per_query;
-    let n = a.train_batch_size * per_query;
+    let units = a.train_batch_size * per_query;
+    let n = units * frames;
     let mut rng = Rng::new(a.aggregator.seed);
     let random_map =
         |rng: &mut Rng| FeatureMap::new(c, h, w, (0..c * h * w).map(|_| rng.normal()).collect());
     let maps: Vec<FeatureMap> = (0..n)
         .map(|_| random_map(&mut rng))
         .collect::<Result<_>>()?;
-    let tail = &split.tail;
-    let mut values = tail.initial();
-    let through = engine::run_tail(tail, &values, &maps)?;
+    let tail = cut.split.as_ref().map(|s| &s.tail);
+    let mut values = tail.map_or(Vec::new(), |t| t.initial());
+    let through = match tail {
+        Some(t) => engine::run_tail(t, &values, &maps)?,
+        None => maps.clone(),
+    };
     let mut head = a.aggregator.spec()?.build(&through)?;
+    let mut layer = match &seq {
+        Some(s) => {
+            s.check(matches!(head, crate::aggregate::Aggregator::Netvlad(_)))?;
+            let dim = crate::train::sequences::frame_dim(&head, &through[0])?;
+            s.initial_layer(dim, through[0].channels, a.aggregator.seed)?
+        }
+        None => None,
+    };
     let slots: Vec<TripletSlots> = (0..a.train_batch_size)
         .flat_map(|t| {
             (0..a.negs_num_per_query)
@@ -127,44 +132,146 @@ pub fn measure(a: &BenchTrainArgs) -> Result<TrainSpeed> {
         })
         .collect();
     let n_head = params(&head).len();
-    let mut optimizer =
-        Optimizer::new(OptimKind::Adam, 1e-3, n_head + values.len()).with_lr_from(n_head, 1e-5);
+    let n_layer = layer.as_ref().map_or(0, |l| l.params().len());
+    let mut optimizer = Optimizer::new(OptimKind::Adam, 1e-3, n_head + n_layer + values.len())
+        .with_lr_from(n_head + n_layer, 1e-5);
+    let before = memory::resident_mb();
+    memory::reset_peak();
     let mut times = Vec::new();
     for i in 0..a.steps + 2 {
         let started = Instant::now();
         let net = Net {
-            tail: Some((tail, &values)),
+            tail: tail.map(|t| (t, values.as_slice())),
+            seq: seq.as_ref().map(|s| SeqNet {
+                kind: s.aggregator,
+                frames,
+                layer: layer.as_ref(),
+            }),
             ..Net::head(&head)
         };
         let (_, grad) = engine::loss_and_grad(net, &maps, &slots, 0.1, slots.len())?;
         let mut p = params(&head);
+        p.extend(layer.iter().flat_map(SeqLayer::params));
         p.extend_from_slice(&values);
         optimizer.step(&mut p, &grad);
         set_params(&mut head, &p[..n_head])?;
-        values.copy_from_slice(&p[n_head..]);
+        if let Some(l) = layer.as_mut() {
+            l.set_params(&p[n_head..n_head + n_layer])?;
+        }
+        values.copy_from_slice(&p[n_head + n_layer..]);
         if i >= 2 {
             times.push(started.elapsed().as_secs_f64());
         }
     }
+    let step_peak_mb = memory::peak_mb().zip(before).map(|(p, b)| p - b);
     times.sort_by(f64::total_cmp);
-    let many: Vec<FeatureMap> = (0..a.describe)
+    let many: Vec<FeatureMap> = (0..a.describe * frames)
         .map(|_| random_map(&mut rng))
         .collect::<Result<_>>()?;
     let net = Net {
-        tail: Some((tail, &values)),
+        tail: tail.map(|t| (t, values.as_slice())),
+        seq: seq.as_ref().map(|s| SeqNet {
+            kind: s.aggregator,
+            frames,
+            layer: layer.as_ref(),
+        }),
         ..Net::head(&head)
     };
-    engine::describe_through_tail(net, &many[..many.len().min(32)])?;
+    let warm = (32 * frames).min(many.len());
+    let describe = |m: &[FeatureMap]| match tail {
+        Some(_) => engine::describe_through_tail(net, m).map(drop),
+        None => engine::describe(&engine::Trainee::new(net)?, m).map(drop),
+    };
+    describe(&many[..warm])?;
     let started = Instant::now();
-    engine::describe_through_tail(net, &many)?;
+    describe(&many)?;
     let describe = started.elapsed().as_secs_f64() / many.len() as f64;
     Ok(TrainSpeed {
-        from: node,
+        from: cut.node,
         cut: [c, h, w],
-        params: [values.len(), n_head],
+        params: [values.len(), n_head + n_layer],
         maps_per_step: n,
+        frames,
+        sequence: seq.as_ref().map(|s| match &layer {
+            Some(l) => format!("{} + {}", s.aggregator, l.describe()),
+            None => s.aggregator.to_string(),
+        }),
         step_s: times[times.len() / 2],
+        step_peak_mb,
         describe_s_per_map: describe,
         threads: rayon::current_num_threads(),
     })
+}
+
+/// Where the engine's input comes from: the cut of a fine-tuned backbone (its tail trains)
+/// or the frozen backbone's own output.
+struct Cut {
+    node: String,
+    split: Option<finetune::Split>,
+    shape: (usize, usize, usize),
+}
+
+impl Cut {
+    fn load(a: &BenchTrainArgs) -> Result<Cut> {
+        let model = finetune::read_model(&a.model)?;
+        let node = finetune::cut_node(&model, a.train_backbone, a.train_from.as_deref())?;
+        let card = a.preprocess.card_for(&a.model)?;
+        let opts = RuntimeOptions {
+            choice: Default::default(),
+            threads: Threads::fixed(0),
+        };
+        let (split, backbone) = match &node {
+            Some(node) => {
+                let split = finetune::prepare(model, node)?;
+                let prefix = finetune::write_prefix(
+                    &split,
+                    &std::env::temp_dir().join(format!("vgloc-bench-train-{}", std::process::id())),
+                )?;
+                let card = crate::model::ModelCard {
+                    channels: None,
+                    stride: None,
+                    ..card
+                };
+                let loaded = crate::query::load_backbone(&prefix, card, &opts);
+                let _ = std::fs::remove_file(&prefix);
+                (Some(split), loaded?.0)
+            }
+            None => (None, crate::query::load_backbone(&a.model, card, &opts)?.0),
+        };
+        // The cut's shape: the prefix (or the backbone) on one blank image.
+        let blank = vec![0f32; backbone.preprocess().input_len()];
+        let Some(BackboneOutput::FeatureMap(m)) = backbone.run(&blank, 1)?.pop() else {
+            anyhow::bail!("the model does not output a feature map");
+        };
+        Ok(Cut {
+            node: node.unwrap_or_else(|| "none (frozen backbone)".into()),
+            split,
+            shape: (m.channels, m.height, m.width),
+        })
+    }
+}
+
+/// The process's resident memory from `/proc/self` (Linux).
+mod memory {
+    fn status_mb(field: &str) -> Option<f64> {
+        let s = std::fs::read_to_string("/proc/self/status").ok()?;
+        let line = s.lines().find(|l| l.starts_with(field))?;
+        let kb: f64 = line.split_whitespace().nth(1)?.parse().ok()?;
+        Some(kb / 1024.0)
+    }
+
+    /// Resident memory now.
+    pub fn resident_mb() -> Option<f64> {
+        status_mb("VmRSS:")
+    }
+
+    /// Resident memory's peak since [`reset_peak`].
+    pub fn peak_mb() -> Option<f64> {
+        status_mb("VmHWM:")
+    }
+
+    /// Restarts the peak at the current resident memory (`clear_refs` 5).
+    pub fn reset_peak() {
+        let _ = std::fs::write("/proc/self/clear_refs", "5");
+    }
 }

@@ -69,7 +69,7 @@ pub fn run_index(a: IndexArgs) -> Result<Database> {
         (None, None) => crate::sequence::clip::default_aggregator(&card),
     };
     let layer = match trained {
-        Some(t) if kind.needs_layer() => {
+        Some(t) if kind.needs_layer() || t.layer.is_some() => {
             ensure!(
                 t.aggregator == kind,
                 "--head was trained with --seq-aggregator {}, not {kind}",

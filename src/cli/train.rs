@@ -146,6 +146,17 @@ pub struct SeqTrainArgs {
     /// random initialisation.
     #[arg(long, value_enum, default_value_t = SeqInit::Mean)]
     pub seq_init: SeqInit,
+    /// seqvlad: non-local blocks on the frames' maps before it (thesis Table 6.5): 2d
+    /// (within each frame), 2d+t (then across frames at each location) or 3d (over every
+    /// location of every frame). They start as the identity.
+    #[arg(long, value_name = "KIND", value_parser = ["2d", "2d+t", "3d"])]
+    pub seq_nonlocal: Option<String>,
+    /// Non-local bottleneck channels (the thesis's best: 32).
+    #[arg(long, value_name = "C", default_value_t = 32)]
+    pub seq_nl_channels: usize,
+    /// Non-local residual weight (Table 6.5: 1 or 2).
+    #[arg(long, value_name = "R", default_value_t = 1.0)]
+    pub seq_nl_weight: f32,
 }
 
 impl SeqTrainArgs {
@@ -156,7 +167,8 @@ impl SeqTrainArgs {
                 !self.window.any_set()
                     && self.seq_aggregator.is_none()
                     && self.seq_fc_dim.is_none()
-                    && self.seq_ff.is_none(),
+                    && self.seq_ff.is_none()
+                    && self.seq_nonlocal.is_none(),
                 "sequence flags (--seq-aggregator, --seq-order-field, ...) need --seq-len F"
             );
             return Ok(None);
@@ -173,6 +185,10 @@ impl SeqTrainArgs {
             blocks: self.seq_blocks,
             ff: self.seq_ff,
             init: self.seq_init,
+            nonlocal: match self.seq_nonlocal.as_deref() {
+                Some(k) => Some((k.parse()?, self.seq_nl_channels, self.seq_nl_weight)),
+                None => None,
+            },
         }))
     }
 }

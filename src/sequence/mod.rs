@@ -19,21 +19,21 @@
 macro_rules! cli_enum {
     ($(#[$m:meta])* $name:ident { $($(#[$vm:meta])* $var:ident = $s:literal,)+ }) => {
         $(#[$m])*
-        #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, serde::Deserialize)]
+        #[derive(Debug, Clone, Copy, PartialEq, Eq, ::serde::Serialize, ::serde::Deserialize)]
         pub enum $name { $($(#[$vm])* #[serde(rename = $s)] $var,)+ }
         impl $name {
             /// The CLI name.
             pub fn as_str(self) -> &'static str { match self { $($name::$var => $s,)+ } }
         }
-        impl fmt::Display for $name {
-            fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result { f.write_str(self.as_str()) }
+        impl ::std::fmt::Display for $name {
+            fn fmt(&self, f: &mut ::std::fmt::Formatter<'_>) -> ::std::fmt::Result { f.write_str(self.as_str()) }
         }
-        impl FromStr for $name {
-            type Err = anyhow::Error;
-            fn from_str(s: &str) -> Result<Self> {
+        impl ::std::str::FromStr for $name {
+            type Err = ::anyhow::Error;
+            fn from_str(s: &str) -> ::anyhow::Result<Self> {
                 match s {
                     $($s => Ok($name::$var),)+
-                    _ => bail!("unknown {} {s:?}: expected {}", stringify!($name).to_lowercase(), [$($s),+].join(", ")),
+                    _ => ::anyhow::bail!("unknown {} {s:?}: expected {}", stringify!($name).to_lowercase(), [$($s),+].join(", ")),
                 }
             }
         }
@@ -145,7 +145,7 @@ pub struct SeqMeta {
     pub frames: Vec<ImageRecord>,
     /// For each database row, its frames (indices into `frames`, in frame order).
     pub sequences: Vec<Vec<usize>>,
-    /// The trained layer of `fc` and `transformer` (none for the others).
+    /// The trained layer of `fc` and `transformer`, or `seqvlad`'s non-local blocks.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub layer: Option<layers::SeqLayer>,
     /// The order the database frames were described in when not their own (`index
@@ -187,18 +187,8 @@ pub fn load_sidecar(db_path: &Path, db: &Database) -> Result<Option<SeqMeta>> {
 
 fn check_meta(seq: &SeqMeta, db: &Database) -> Result<()> {
     match (&seq.layer, seq.aggregator.needs_layer()) {
-        (Some(l), true) => {
-            l.check()?;
-            ensure!(
-                l.frames() == seq.window.len,
-                "its {} layer takes {} frames but the sequences have {}",
-                seq.aggregator,
-                l.frames(),
-                seq.window.len
-            );
-        }
+        (Some(l), _) => l.fits(seq.aggregator, seq.window.len, "the sequences")?,
         (None, true) => bail!("{} sequences need their trained layer", seq.aggregator),
-        (Some(_), false) => bail!("{} sequences have no trained layer", seq.aggregator),
         (None, false) => {}
     }
     ensure!(

@@ -3,10 +3,6 @@
 //! --seq-db-order`).
 
 use crate::rng::Rng;
-use anyhow::{bail, Result};
-use serde::Serialize;
-use std::fmt;
-use std::str::FromStr;
 
 cli_enum! {
     /// Frame order of the query sequences at evaluation (of the database sequences at

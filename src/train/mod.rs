@@ -23,6 +23,7 @@ pub mod mining;
 pub mod net;
 pub mod optim;
 pub mod params;
+mod resume;
 pub mod run;
 pub mod sequences;
 mod splits;
@@ -37,6 +38,7 @@ use std::path::{Path, PathBuf};
 use crate::aggregate::{Aggregator, AggregatorKind, AggregatorSpec};
 use crate::model::ModelCard;
 use crate::query::load_backbone;
+use crate::sequence::layers::SeqLayer;
 use cache::MapCache;
 use file::{HeadFile, HEAD_FORMAT};
 pub use initial::initial_head;
@@ -149,14 +151,6 @@ fn sibling(out: &Path, ext: &str) -> PathBuf {
     out.with_file_name(name)
 }
 
-/// `trained on single images` or `trained on F-frame AGG sequences`.
-fn seq_label(seq: Option<(crate::sequence::SeqAggregator, usize)>) -> String {
-    match seq {
-        None => "on single images".into(),
-        Some((k, f)) => format!("on {f}-frame {k} sequences"),
-    }
-}
-
 /// Runs a training job: caches, initial head (or the resume state), loop, head file.
 pub fn train(job: &TrainJob) -> Result<TrainOutcome> {
     engine::available()?;
@@ -233,25 +227,7 @@ pub fn train(job: &TrainJob) -> Result<TrainOutcome> {
         job.cache_mb
     );
     let state = if job.resume {
-        let path = state_path(&job.out);
-        let text = std::fs::read_to_string(&path)
-            .with_context(|| format!("--resume: reading {}", path.display()))?;
-        let (model_sha, state): (String, TrainState) = serde_json::from_str(&text)
-            .with_context(|| format!("--resume: {} is not a training state", path.display()))?;
-        ensure!(
-            model_sha == sha,
-            "--resume: {} was trained on another model (sha256 {model_sha})",
-            path.display()
-        );
-        let want = job.seq.as_ref().map(|s| (s.aggregator, s.window.len));
-        ensure!(
-            state.seq == want,
-            "--resume: {} was trained {}, not {}",
-            path.display(),
-            seq_label(state.seq),
-            seq_label(want)
-        );
-        state
+        resume::load(job, &sha)?
     } else {
         let (head, first) = match tail {
             // The head starts on what the tail gives at its initial values.
@@ -274,7 +250,7 @@ pub fn train(job: &TrainJob) -> Result<TrainOutcome> {
         let seq = match &job.seq {
             Some(s) => {
                 let dim = sequences::frame_dim(&head, &first)?;
-                let layer = s.initial_layer(dim, job.opts.seed)?;
+                let layer = s.initial_layer(dim, first.channels, job.opts.seed)?;
                 Some((s.aggregator, s.window.len, layer))
             }
             None => None,
@@ -294,32 +270,30 @@ pub fn train(job: &TrainJob) -> Result<TrainOutcome> {
     );
     let state_seq = state.seq;
     // The head file names the backbone it describes: the fine-tuned one when there is one.
-    let save_head = |agg: &Aggregator,
-                     values: Option<&[f32]>,
-                     layer: Option<&crate::sequence::layers::SeqLayer>|
-     -> Result<()> {
-        let (model_sha256, backbone) = match (&split, values) {
-            (Some(s), Some(v)) => (
-                finetune::save(s, v, &job.card, &job.out)?,
-                Some(finetune::backbone_path(&job.out)),
-            ),
-            _ => (sha.clone(), None),
+    let save_head =
+        |agg: &Aggregator, values: Option<&[f32]>, layer: Option<&SeqLayer>| -> Result<()> {
+            let (model_sha256, backbone) = match (&split, values) {
+                (Some(s), Some(v)) => (
+                    finetune::save(s, v, &job.card, &job.out)?,
+                    Some(finetune::backbone_path(&job.out)),
+                ),
+                _ => (sha.clone(), None),
+            };
+            HeadFile {
+                format: HEAD_FORMAT.into(),
+                aggregator: agg.clone(),
+                channels,
+                model_sha256: Some(model_sha256),
+                source: format!("vgloc train on {}", job.dataset.display()),
+                backbone: backbone.and_then(|p| Some(p.file_name()?.to_string_lossy().to_string())),
+                sequence: state_seq.map(|(aggregator, frames)| file::SeqHeadPart {
+                    aggregator,
+                    frames,
+                    layer: layer.cloned(),
+                }),
+            }
+            .save(&job.out)
         };
-        HeadFile {
-            format: HEAD_FORMAT.into(),
-            aggregator: agg.clone(),
-            channels,
-            model_sha256: Some(model_sha256),
-            source: format!("vgloc train on {}", job.dataset.display()),
-            backbone: backbone.and_then(|p| Some(p.file_name()?.to_string_lossy().to_string())),
-            sequence: state_seq.map(|(aggregator, frames)| file::SeqHeadPart {
-                aggregator,
-                frames,
-                layer: layer.cloned(),
-            }),
-        }
-        .save(&job.out)
-    };
     let mut on_epoch = |s: &TrainState| -> Result<()> {
         let line = s.history.last().expect("an epoch was logged");
         tracing::info!(

@@ -8,7 +8,7 @@ use anyhow::{ensure, Result};
 
 use crate::aggregate::Aggregator;
 use crate::model::FeatureMap;
-use crate::sequence::descriptors::{combine_descriptors, concat_maps};
+use crate::sequence::descriptors::{combine_descriptors, seqvlad_map};
 use crate::sequence::layers::SeqLayer;
 use crate::sequence::SeqAggregator;
 use crate::train::tail::Tail;
@@ -20,7 +20,7 @@ pub struct SeqNet<'a> {
     pub kind: SeqAggregator,
     /// Frames per unit F.
     pub frames: usize,
-    /// The trained layer of `fc` and `transformer`.
+    /// The trained layer of `fc` and `transformer`, or `seqvlad`'s non-local blocks.
     pub layer: Option<&'a SeqLayer>,
 }
 
@@ -66,7 +66,9 @@ impl<'a> Net<'a> {
         );
         match self.seq {
             None => self.head.aggregate(maps[0]),
-            Some(s) if s.kind == SeqAggregator::Seqvlad => self.head.aggregate(&concat_maps(maps)?),
+            Some(s) if s.kind == SeqAggregator::Seqvlad => {
+                self.head.aggregate(&seqvlad_map(s.layer, maps)?)
+            }
             Some(s) => {
                 let descs = maps
                     .iter()

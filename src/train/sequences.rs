@@ -17,7 +17,7 @@ use crate::aggregate::Aggregator;
 use crate::dataset::{positives_within, ImageRecord};
 use crate::model::FeatureMap;
 use crate::sequence::eval::{frame_positives, unit_positives, Truth};
-use crate::sequence::layers::{Encoder, EncoderShape, SeqInit, SeqLayer};
+use crate::sequence::layers::{Encoder, EncoderShape, NonLocal, NonLocalMode, SeqInit, SeqLayer};
 use crate::sequence::{build_sequences, SeqAggregator, Sequences, WindowOptions};
 
 /// The sequence flags of a training run.
@@ -37,6 +37,9 @@ pub struct SeqTraining {
     pub ff: Option<usize>,
     /// How `fc` and `transformer` start.
     pub init: SeqInit,
+    /// `seqvlad`: non-local blocks before it, with their bottleneck channels and residual
+    /// weight.
+    pub nonlocal: Option<(NonLocalMode, usize, f32)>,
 }
 
 impl SeqTraining {
@@ -51,12 +54,22 @@ impl SeqTraining {
             self.fc_dim != Some(0) && self.ff != Some(0) && self.blocks >= 1,
             "--seq-fc-dim, --seq-ff and --seq-blocks must be at least 1"
         );
+        ensure!(
+            self.nonlocal.is_none() || self.aggregator == SeqAggregator::Seqvlad,
+            "--seq-nonlocal runs before SeqVLAD: use --seq-aggregator seqvlad (got {})",
+            self.aggregator
+        );
         Ok(())
     }
 
-    /// The layer `fc` and `transformer` start from, for frame descriptors of `dim` values
-    /// (none for the other aggregators).
-    pub fn initial_layer(&self, dim: usize, seed: u64) -> Result<Option<SeqLayer>> {
+    /// The layer `fc` and `transformer` start from, for frame descriptors of `dim` values,
+    /// or `seqvlad`'s non-local blocks for maps of `channels` (none for the others).
+    pub fn initial_layer(
+        &self,
+        dim: usize,
+        channels: usize,
+        seed: u64,
+    ) -> Result<Option<SeqLayer>> {
         let f = self.window.len;
         Ok(match self.aggregator {
             SeqAggregator::Fc => Some(SeqLayer::fc(
@@ -76,6 +89,12 @@ impl SeqTraining {
                 };
                 Some(SeqLayer::Transformer(Encoder::new(shape, self.init, seed)?))
             }
+            SeqAggregator::Seqvlad => match self.nonlocal {
+                Some((mode, inner, residual)) => Some(SeqLayer::NonLocal(NonLocal::new(
+                    mode, channels, inner, residual, seed,
+                )?)),
+                None => None,
+            },
             _ => None,
         })
     }

@@ -123,8 +123,21 @@ pub fn concat_maps(maps: &[&FeatureMap]) -> Result<FeatureMap> {
     })
 }
 
+/// The map SeqVLAD aggregates: the frames' maps after `layer`'s non-local blocks when it
+/// has them, all locations in one [`concat_maps`] map.
+pub fn seqvlad_map(layer: Option<&SeqLayer>, maps: &[&FeatureMap]) -> Result<FeatureMap> {
+    match layer {
+        None => concat_maps(maps),
+        Some(SeqLayer::NonLocal(nl)) => concat_maps(&nl.apply(maps)?.iter().collect::<Vec<_>>()),
+        Some(other) => bail!(
+            "seqvlad takes non-local blocks, not a {} layer",
+            other.describe()
+        ),
+    }
+}
+
 /// The descriptor of one sequence from its frames' data, in the given frame order; `layer`
-/// is the trained layer of `fc` and `transformer`.
+/// is the trained layer of `fc` and `transformer`, or `seqvlad`'s non-local blocks.
 pub fn sequence_descriptor(
     pipeline: &Pipeline,
     kind: SeqAggregator,
@@ -141,7 +154,7 @@ pub fn sequence_descriptor(
             })
             .collect::<Result<Vec<_>>>()?;
         maps.sort_by(|a, b| bit_order(a, b));
-        let all = concat_maps(&maps)?;
+        let all = seqvlad_map(layer, &maps)?;
         return pipeline.finish(&BackboneOutput::FeatureMap(all));
     }
     let descs = frames
@@ -221,7 +234,7 @@ pub fn describe_sequence(
 pub struct SeqHead {
     /// The sequence aggregator.
     pub aggregator: SeqAggregator,
-    /// Its trained layer (`fc`, `transformer`).
+    /// Its trained layer (`fc`, `transformer`, `seqvlad`'s non-local blocks).
     pub layer: Option<SeqLayer>,
     /// Describe each database sequence's frames in this order instead of their own
     /// (Table 6.11's experiment; shuffles are seeded by the aggregator's seed).
@@ -264,13 +277,7 @@ pub fn build_sequence_database(
             "--seq-aggregator {kind} is a trained layer: train it with `vgloc train --seq-len {} --seq-aggregator {kind}` and pass the head file with --head",
             window.len
         ),
-        (Some(l), true) => ensure!(
-            l.frames() == window.len,
-            "the head's {kind} layer was trained on {}-frame sequences, not --seq-len {}",
-            l.frames(),
-            window.len
-        ),
-        (Some(_), false) => bail!("the head's trained sequence layer needs --seq-aggregator fc or transformer, not {kind}"),
+        (Some(l), _) => l.fits(kind, window.len, "--seq-len sequences")?,
         (None, false) => {}
     }
     ensure!(

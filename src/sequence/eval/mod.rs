@@ -21,9 +21,7 @@ use crate::query::Pipeline;
 use anyhow::{bail, ensure, Context, Result};
 use serde::Serialize;
 use std::collections::{BTreeMap, HashMap};
-use std::fmt;
 use std::path::PathBuf;
-use std::str::FromStr;
 use std::time::Instant;
 
 cli_enum! {
@@ -107,6 +105,19 @@ pub struct SeqEvalReport {
     pub model: String,
     /// Per-frame aggregator of the pipeline.
     pub aggregator: String,
+    /// The trained sequence layer (`fc`, `transformer`, `seqvlad`'s non-local blocks) and
+    /// its parameters.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub seq_layer: Option<LayerCost>,
+}
+
+/// A trained sequence layer in a report.
+#[derive(Debug, Clone, Serialize)]
+pub struct LayerCost {
+    /// What it is (`SeqLayer::describe`).
+    pub name: String,
+    /// Its trained parameters.
+    pub params: usize,
 }
 
 impl SeqEvalReport {
@@ -362,6 +373,10 @@ pub fn evaluate_sequences(
             .aggregator
             .as_ref()
             .map_or("none (model descriptor)".into(), |a| a.name()),
+        seq_layer: layer.map(|l| LayerCost {
+            name: l.describe(),
+            params: l.params().len(),
+        }),
     };
     Ok(SeqEvaluation {
         report,

@@ -6,17 +6,22 @@
 //!   fully connected layer to a fixed dimension, then L2 (Descriptor Fusion, Table 6.1);
 //! - [`SeqLayer::Transformer`]: a Transformer encoder over the frame descriptors as tokens,
 //!   with a learned CLS token and learned positional encodings; the CLS output, L2-normalised,
-//!   is the descriptor (Table 6.2).
+//!   is the descriptor (Table 6.2);
+//! - [`SeqLayer::NonLocal`]: non-local blocks on the frames' feature maps before SeqVLAD
+//!   (Table 6.5).
 //!
-//! Both take exactly the F frames they were trained for: their weights are laid out per
-//! frame position.
+//! `fc` and `transformer` take exactly the F frames they were trained for: their weights
+//! are laid out per frame position. Non-local blocks take any F.
 
+pub mod nonlocal;
 pub mod transformer;
 
-use anyhow::{ensure, Result};
+use anyhow::{bail, ensure, Result};
 use serde::{Deserialize, Serialize};
 
+use super::SeqAggregator;
 use crate::aggregate::{l2_normalize, Linear};
+pub use nonlocal::{NonLocal, NonLocalMode};
 pub use transformer::{Encoder, EncoderBlock, EncoderShape};
 
 /// How a trainable sequence layer starts.
@@ -45,6 +50,8 @@ pub enum SeqLayer {
     },
     /// Transformer encoder, CLS output.
     Transformer(Encoder),
+    /// Non-local blocks on the maps, then SeqVLAD.
+    NonLocal(NonLocal),
 }
 
 impl SeqLayer {
@@ -72,30 +79,54 @@ impl SeqLayer {
                 "transformer {} blocks × {} heads, d {}, ff {}",
                 e.shape.blocks, e.shape.heads, e.shape.dim, e.shape.ff
             ),
+            SeqLayer::NonLocal(nl) => nl.describe(),
         }
     }
 
-    /// Frames per sequence the layer takes.
-    pub fn frames(&self) -> usize {
+    /// The sequence aggregator the layer belongs to.
+    pub fn aggregator(&self) -> SeqAggregator {
         match self {
-            SeqLayer::Fc { frames, .. } => *frames,
-            SeqLayer::Transformer(e) => e.shape.frames,
+            SeqLayer::Fc { .. } => SeqAggregator::Fc,
+            SeqLayer::Transformer(_) => SeqAggregator::Transformer,
+            SeqLayer::NonLocal(_) => SeqAggregator::Seqvlad,
         }
     }
 
-    /// Dimensions of each frame descriptor the layer takes.
+    /// Frames per sequence the layer takes, when it is laid out per frame (none: any).
+    pub fn frames(&self) -> Option<usize> {
+        match self {
+            SeqLayer::Fc { frames, .. } => Some(*frames),
+            SeqLayer::Transformer(e) => Some(e.shape.frames),
+            SeqLayer::NonLocal(_) => None,
+        }
+    }
+
+    /// Checks the weights and that the layer serves `kind` sequences of `frames` frames
+    /// (`what` names the sequences in the error).
+    pub fn fits(&self, kind: SeqAggregator, frames: usize, what: &str) -> Result<()> {
+        self.check()?;
+        ensure!(
+            self.aggregator() == kind,
+            "the trained {} layer belongs to --seq-aggregator {}, not {kind}",
+            self.describe(),
+            self.aggregator()
+        );
+        if let Some(f) = self.frames() {
+            ensure!(
+                f == frames,
+                "the {kind} layer was trained on {f}-frame sequences, but {what} have {frames}"
+            );
+        }
+        Ok(())
+    }
+
+    /// Dimensions of each frame descriptor the layer takes (channels of each frame's map
+    /// for non-local blocks).
     pub fn frame_dim(&self) -> usize {
         match self {
             SeqLayer::Fc { frames, linear } => linear.in_dim / frames.max(&1),
             SeqLayer::Transformer(e) => e.shape.dim,
-        }
-    }
-
-    /// The sequence descriptor's dimensions.
-    pub fn out_dim(&self) -> usize {
-        match self {
-            SeqLayer::Fc { linear, .. } => linear.out_dim,
-            SeqLayer::Transformer(e) => e.shape.dim,
+            SeqLayer::NonLocal(nl) => nl.channels(),
         }
     }
 
@@ -111,6 +142,7 @@ impl SeqLayer {
                 linear.check(linear.in_dim)
             }
             SeqLayer::Transformer(e) => e.check(),
+            SeqLayer::NonLocal(nl) => nl.check(),
         }
     }
 
@@ -124,6 +156,7 @@ impl SeqLayer {
         let mut out = match self {
             SeqLayer::Fc { linear, .. } => linear.apply(&frames.concat()),
             SeqLayer::Transformer(e) => e.forward(frames),
+            SeqLayer::NonLocal(_) => bail!("non-local blocks run on the frames' maps"),
         };
         l2_normalize(&mut out);
         Ok(out)
@@ -131,12 +164,13 @@ impl SeqLayer {
 
     /// Refuses `count` frames of `dim` values that the layer was not trained for.
     pub fn check_input(&self, count: usize, dim: usize) -> Result<()> {
-        ensure!(
-            count == self.frames(),
-            "this {} layer takes sequences of exactly {} frames, got {count}",
-            self.describe(),
-            self.frames()
-        );
+        if let Some(f) = self.frames() {
+            ensure!(
+                count == f,
+                "this {} layer takes sequences of exactly {f} frames, got {count}",
+                self.describe()
+            );
+        }
         ensure!(
             dim == self.frame_dim(),
             "this {} layer takes frame descriptors of {} dimensions, got {dim}",
@@ -159,6 +193,7 @@ impl SeqLayer {
                 ("fc.bias".into(), vec![linear.out_dim], &linear.bias),
             ],
             SeqLayer::Transformer(e) => e.parts(),
+            SeqLayer::NonLocal(nl) => nl.parts(),
         }
     }
 
@@ -167,6 +202,7 @@ impl SeqLayer {
         match self {
             SeqLayer::Fc { linear, .. } => vec![&mut linear.weight, &mut linear.bias],
             SeqLayer::Transformer(e) => e.parts_mut(),
+            SeqLayer::NonLocal(nl) => nl.parts_mut(),
         }
     }
 

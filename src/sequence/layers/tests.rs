@@ -148,3 +148,138 @@ fn params_round_trip_and_bad_shapes_are_refused() {
     let back: SeqLayer = serde_json::from_str(&json).unwrap();
     assert_eq!(back.describe(), "fc 6→2");
 }
+
+fn maps(n: usize, c: usize, h: usize, w: usize, seed: u64) -> Vec<crate::model::FeatureMap> {
+    let mut r = Rng::new(seed);
+    (0..n)
+        .map(|_| {
+            let data = (0..c * h * w).map(|_| r.range_f32(0.0, 1.0)).collect();
+            crate::model::FeatureMap::new(c, h, w, data).unwrap()
+        })
+        .collect()
+}
+
+/// Non-local blocks whose `W_z` is drawn too (the start's is zero: the identity).
+fn trained_nonlocal(mode: NonLocalMode, c: usize, seed: u64) -> NonLocal {
+    let mut nl = NonLocal::new(mode, c, 2, 1.5, seed).unwrap();
+    let mut r = Rng::new(seed + 1);
+    for b in &mut nl.blocks {
+        b.out
+            .weight
+            .iter_mut()
+            .for_each(|v| *v = r.range_f32(-1.0, 1.0));
+        b.out
+            .bias
+            .iter_mut()
+            .for_each(|v| *v = r.range_f32(-1.0, 1.0));
+    }
+    nl
+}
+
+const MODES: [NonLocalMode; 3] = [
+    NonLocalMode::Spatial,
+    NonLocalMode::SpatialTemporal,
+    NonLocalMode::SpatioTemporal,
+];
+
+#[test]
+fn nonlocal_starts_as_the_identity_and_computes_the_embedded_gaussian() {
+    let m = maps(3, 4, 2, 3, 1);
+    let mr: Vec<_> = m.iter().collect();
+    for mode in MODES {
+        let nl = NonLocal::new(mode, 4, 2, 1.0, 0).unwrap();
+        assert_eq!(nl.apply(&mr).unwrap(), m, "{mode}");
+    }
+    // One frame, two locations, C = C' = 1: z_i = x_i + r·(w_z·Σ_j s_ij g_j + b_z) with
+    // s_ij = softmax_j((a x_i + a0)(b x_j + b0)).
+    let x = [0.5f32, -1.0];
+    let one = crate::model::FeatureMap::new(1, 1, 2, x.to_vec()).unwrap();
+    let mut nl = NonLocal::new(NonLocalMode::Spatial, 1, 1, 2.0, 0).unwrap();
+    let lin = |w: f32, b: f32| Linear {
+        in_dim: 1,
+        out_dim: 1,
+        weight: vec![w],
+        bias: vec![b],
+    };
+    let b = &mut nl.blocks[0];
+    (b.theta, b.phi, b.g, b.out) = (
+        lin(0.7, 0.1),
+        lin(-0.4, 0.2),
+        lin(1.3, -0.5),
+        lin(0.9, 0.05),
+    );
+    let want: Vec<f32> = x
+        .iter()
+        .map(|&xi| {
+            let q = 0.7 * xi + 0.1;
+            let e: Vec<f32> = x.iter().map(|&xj| (q * (-0.4 * xj + 0.2)).exp()).collect();
+            let y: f32 = x
+                .iter()
+                .zip(&e)
+                .map(|(&xj, ej)| ej * (1.3 * xj - 0.5))
+                .sum::<f32>()
+                / e.iter().sum::<f32>();
+            xi + 2.0 * (0.9 * y + 0.05)
+        })
+        .collect();
+    close(&nl.apply(&[&one]).unwrap()[0].data, &want, 1e-6);
+}
+
+#[test]
+fn nonlocal_blocks_follow_the_frames_order_and_attend_where_their_kind_says() {
+    let m = maps(3, 4, 2, 3, 2);
+    for mode in MODES {
+        let nl = trained_nonlocal(mode, 4, 3);
+        let out = nl.apply(&m.iter().collect::<Vec<_>>()).unwrap();
+        let rev = nl.apply(&m.iter().rev().collect::<Vec<_>>()).unwrap();
+        for (a, b) in out.iter().zip(rev.iter().rev()) {
+            close(&a.data, &b.data, 1e-5);
+        }
+        // Changing frame 2 changes frame 0's output only when blocks attend across frames.
+        let mut other = m.clone();
+        other[2] = maps(1, 4, 2, 3, 9).remove(0);
+        let changed = nl.apply(&other.iter().collect::<Vec<_>>()).unwrap();
+        assert_eq!(
+            changed[0] == out[0],
+            mode == NonLocalMode::Spatial,
+            "{mode}: frame 0 after frame 2 changed"
+        );
+        assert_ne!(out[0], m[0], "{mode}: a trained block changes the map");
+    }
+}
+
+#[test]
+fn nonlocal_refuses_what_it_cannot_take() {
+    let e = NonLocal::new(NonLocalMode::Spatial, 4, 5, 1.0, 0).unwrap_err();
+    assert!(e.to_string().contains("1 to 4 channels"), "{e}");
+    let nl = NonLocal::new(NonLocalMode::SpatioTemporal, 4, 2, 1.0, 0).unwrap();
+    let (a, b) = (maps(1, 4, 2, 3, 1), maps(1, 4, 3, 2, 1));
+    let e = nl.apply(&[&a[0], &b[0]]).unwrap_err().to_string();
+    assert!(e.contains("one map shape"), "{e}");
+    let e = nl
+        .apply(&[&maps(1, 3, 2, 2, 1)[0]])
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("take 4-channel maps"), "{e}");
+    let layer = SeqLayer::NonLocal(nl.clone());
+    assert_eq!(layer.frames(), None);
+    layer.fits(SeqAggregator::Seqvlad, 7, "x").unwrap();
+    let e = layer
+        .fits(SeqAggregator::Fc, 3, "x")
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("belongs to --seq-aggregator seqvlad"), "{e}");
+    let e = layer.forward(&[&[0.0; 4]]).unwrap_err().to_string();
+    assert!(e.contains("run on the frames' maps"), "{e}");
+    let back: SeqLayer = serde_json::from_str(&serde_json::to_string(&layer).unwrap()).unwrap();
+    assert_eq!(back, layer);
+    assert_eq!(
+        back.describe(),
+        "non-local 3d (4→2 channels, residual weight 1)"
+    );
+    let mut bad = nl;
+    bad.blocks[0].attend = nonlocal::Attend::Spatial;
+    assert!(SeqLayer::NonLocal(bad).check().is_err());
+    let p = layer.params();
+    assert_eq!(p.len(), 3 * (4 * 2 + 2) + (2 * 4 + 4));
+}

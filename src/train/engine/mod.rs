@@ -50,7 +50,7 @@ impl<'a> Trainee<'a> {
             None => None,
         };
         let seq = match net.seq {
-            Some(s) if s.kind == SeqAggregator::Seqvlad => Some((s, None)),
+            Some(s) if s.kind == SeqAggregator::Seqvlad && s.layer.is_none() => Some((s, None)),
             Some(s) => Some((s, Some(SeqLayerNet::new(s.kind, s.layer)?))),
             None => None,
         };
@@ -79,6 +79,9 @@ impl<'a> Trainee<'a> {
         match &self.seq {
             None => self.head.forward(&x),
             Some((s, None)) => self.head.forward_seqvlad(&x, s.frames),
+            Some((s, Some(layer))) if s.kind == SeqAggregator::Seqvlad => self
+                .head
+                .forward_seqvlad(&layer.forward_maps(&x, s.frames)?, s.frames),
             Some((s, Some(layer))) => {
                 let per_frame = self.head.forward(&x)?;
                 let (bf, d) = per_frame.dims2()?;

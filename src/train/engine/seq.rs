@@ -1,12 +1,14 @@
 //! The sequence-level layers as candle graphs over a batch of frame descriptors (B×F×D →
 //! B×out, L2-normalised): `cat`, `mean`, and the trainable `fc` and `transformer` of
-//! [`crate::sequence::layers`], whose forward code they reproduce.
+//! [`crate::sequence::layers`], whose forward code they reproduce; and `seqvlad`'s
+//! non-local blocks over the frames' maps ((B·F)×C×H×W → the same).
 
-use anyhow::{bail, Context, Result};
+use anyhow::{bail, ensure, Context, Result};
 use candle_core::{Device, Tensor, Var};
 
 use super::ops::{l2_normalize, layer_norm, softmax};
 use crate::aggregate::rrm::LAYER_NORM_EPS;
+use crate::sequence::layers::nonlocal::Attend;
 use crate::sequence::layers::{EncoderShape, SeqLayer};
 use crate::sequence::SeqAggregator;
 
@@ -14,16 +16,25 @@ use crate::sequence::SeqAggregator;
 pub struct SeqLayerNet {
     kind: SeqAggregator,
     shape: Option<EncoderShape>,
+    /// The non-local blocks' kinds and residual weights.
+    nonlocal: Vec<(Attend, f64)>,
     vars: Vec<Var>,
 }
 
 impl SeqLayerNet {
-    /// The graph of `kind` (with its trained `layer` for `fc` and `transformer`).
+    /// The graph of `kind` (with its trained `layer` for `fc` and `transformer`, its
+    /// non-local blocks for `seqvlad`).
     pub fn new(kind: SeqAggregator, layer: Option<&SeqLayer>) -> Result<SeqLayerNet> {
+        let mut nonlocal = Vec::new();
         let (vars, shape) = match (kind, layer) {
             (SeqAggregator::Cat | SeqAggregator::Mean, _) => (Vec::new(), None),
-            (SeqAggregator::Fc | SeqAggregator::Transformer, Some(l)) => {
+            (SeqAggregator::Fc | SeqAggregator::Transformer | SeqAggregator::Seqvlad, Some(l)) => {
                 l.check()?;
+                ensure!(
+                    l.aggregator() == kind,
+                    "a {} layer does not serve {kind}",
+                    l.describe()
+                );
                 let vars = l
                     .parts()
                     .into_iter()
@@ -34,6 +45,12 @@ impl SeqLayerNet {
                     .collect::<Result<Vec<_>>>()?;
                 let shape = match l {
                     SeqLayer::Transformer(e) => Some(e.shape),
+                    SeqLayer::NonLocal(nl) => {
+                        nonlocal = (nl.blocks.iter())
+                            .map(|b| (b.attend, f64::from(b.residual)))
+                            .collect();
+                        None
+                    }
                     SeqLayer::Fc { .. } => None,
                 };
                 (vars, shape)
@@ -41,12 +58,67 @@ impl SeqLayerNet {
             (SeqAggregator::Fc | SeqAggregator::Transformer, None) => {
                 bail!("{kind} needs its layer")
             }
-            (SeqAggregator::Seqvlad, _) => bail!("seqvlad runs on the maps, in the head"),
+            (SeqAggregator::Seqvlad, None) => bail!("plain seqvlad runs on the maps, in the head"),
             (SeqAggregator::Clip, _) => {
                 bail!("clip descriptors come from a clip model, not trained")
             }
         };
-        Ok(SeqLayerNet { kind, shape, vars })
+        Ok(SeqLayerNet {
+            kind,
+            shape,
+            nonlocal,
+            vars,
+        })
+    }
+
+    /// The maps `x` ((B·F)×C×H×W, B units of F frames, unit-major) after the non-local
+    /// blocks.
+    pub fn forward_maps(&self, x: &Tensor, frames: usize) -> Result<Tensor> {
+        ensure!(
+            !self.nonlocal.is_empty(),
+            "{} has no non-local blocks",
+            self.kind
+        );
+        let (bf, c, h, w) = x.dims4()?;
+        let (b, l) = (bf / frames, h * w);
+        // Tokens (B, F, L, C), frame-major like the service's.
+        let mut t = x
+            .reshape((b, frames, c, l))?
+            .transpose(2, 3)?
+            .contiguous()?;
+        for (i, &(attend, residual)) in self.nonlocal.iter().enumerate() {
+            let v = |j: usize| self.vars[8 * i + j].as_tensor();
+            let k = v(0).dims2()?.0;
+            let project = |j: usize| linear3(&t, v(j), v(j + 1));
+            let (theta, phi, g) = (project(0)?, project(2)?, project(4)?);
+            // Each group of positions that attend to each other becomes one batch row.
+            let (groups, group, back): (usize, usize, bool) = match attend {
+                Attend::Spatial => (b * frames, l, false),
+                Attend::Temporal => (b * l, frames, true),
+                Attend::All => (b, frames * l, false),
+            };
+            let arrange = |m: Tensor| -> candle_core::Result<Tensor> {
+                let m = if back {
+                    m.transpose(1, 2)?.contiguous()?
+                } else {
+                    m
+                };
+                m.reshape((groups, group, k))
+            };
+            let (theta, phi, g) = (arrange(theta)?, arrange(phi)?, arrange(g)?);
+            let att = softmax(&theta.matmul(&phi.transpose(1, 2)?.contiguous()?)?, 2)?;
+            let mut y = att.matmul(&g)?;
+            y = match back {
+                true => y
+                    .reshape((b, l, frames, k))?
+                    .transpose(1, 2)?
+                    .contiguous()?,
+                false => y.reshape((b, frames, l, k))?,
+            };
+            let z = linear3(&y, v(6), v(7))?;
+            t = (t + z.affine(residual, 0.0)?)?;
+        }
+        Ok(t.transpose(2, 3)?.contiguous()?.reshape((bf, c, h, w))?)
     }
 
     /// The variables, in [`SeqLayer::parts`]' order.
@@ -77,7 +149,7 @@ impl SeqLayerNet {
     }
 }
 
-/// `x · wᵀ + b` over the last dimension of a B×T×in tensor.
+/// `x · wᵀ + b` over the last dimension of a (…)×T×in tensor.
 fn linear3(x: &Tensor, w: &Tensor, b: &Tensor) -> candle_core::Result<Tensor> {
     x.broadcast_matmul(&w.t()?)?.broadcast_add(b)
 }

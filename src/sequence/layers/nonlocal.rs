@@ -1,0 +1,329 @@
+//! Non-local blocks (Wang et al. 2018; thesis §5.3.6, Table 6.5) on the frames' feature
+//! maps before SeqVLAD. Each block is the embedded-Gaussian form
+//! `z_i = x_i + r · W_z Σ_j softmax_j(θ(x_i)·φ(x_j)) g(x_j)`, with θ, φ, g pointwise
+//! `C → C'` projections (1×1 / 1×1×1 convolutions: the channel bottleneck), `W_z` back to
+//! `C`, and `r` the residual weight. What `j` ranges over is the block's kind:
+//!
+//! - spatial (`2d`): the locations of the same frame;
+//! - temporal: the same location in every frame of the sequence (`2d+t` is a spatial block
+//!   then a temporal one);
+//! - spatio-temporal (`3d`): every location of every frame.
+//!
+//! No positional encoding: every kind is equivariant to the frames' order, so SeqVLAD after
+//! it stays order-free. `W_z` starts at zero (Wang et al. zero the BatchNorm after it), so
+//! an untrained block is the identity and training starts from plain SeqVLAD.
+
+use anyhow::{ensure, Result};
+use faer::MatRef;
+use serde::{Deserialize, Serialize};
+
+use crate::aggregate::{matmul, matmul_abt, Linear};
+use crate::model::FeatureMap;
+
+cli_enum! {
+    /// Which non-local blocks run before SeqVLAD.
+    NonLocalMode {
+        /// One spatial block.
+        Spatial = "2d",
+        /// A spatial block, then a temporal one.
+        SpatialTemporal = "2d+t",
+        /// One block over all locations of all frames.
+        SpatioTemporal = "3d",
+    }
+}
+
+cli_enum! {
+    /// The positions one block attends over.
+    Attend {
+        /// The locations of the same frame.
+        Spatial = "spatial",
+        /// The same location across the frames.
+        Temporal = "temporal",
+        /// Every location of every frame.
+        All = "all",
+    }
+}
+
+impl NonLocalMode {
+    /// Its blocks' kinds, in the order they run.
+    pub fn attends(self) -> &'static [Attend] {
+        match self {
+            NonLocalMode::Spatial => &[Attend::Spatial],
+            NonLocalMode::SpatialTemporal => &[Attend::Spatial, Attend::Temporal],
+            NonLocalMode::SpatioTemporal => &[Attend::All],
+        }
+    }
+}
+
+/// One embedded-Gaussian non-local block.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct NonLocalBlock {
+    /// What it attends over.
+    pub attend: Attend,
+    /// `C → C'` queries.
+    pub theta: Linear,
+    /// `C → C'` keys.
+    pub phi: Linear,
+    /// `C → C'` values.
+    pub g: Linear,
+    /// `C' → C` back to the map's channels (`W_z`).
+    pub out: Linear,
+    /// The residual weight `r` (fixed, not trained; Table 6.5's 1 or 2).
+    pub residual: f32,
+}
+
+/// The non-local blocks of one [`NonLocalMode`], in the order they run.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct NonLocal {
+    /// Which blocks.
+    pub mode: NonLocalMode,
+    /// The blocks.
+    pub blocks: Vec<NonLocalBlock>,
+}
+
+impl NonLocalBlock {
+    fn new(
+        attend: Attend,
+        channels: usize,
+        inner: usize,
+        residual: f32,
+        seed: u64,
+    ) -> Result<Self> {
+        let mut out = Linear::init(inner, channels, seed + 3)?;
+        out.weight.iter_mut().for_each(|w| *w = 0.0);
+        out.bias.iter_mut().for_each(|b| *b = 0.0);
+        Ok(NonLocalBlock {
+            attend,
+            theta: Linear::init(channels, inner, seed)?,
+            phi: Linear::init(channels, inner, seed + 1)?,
+            g: Linear::init(channels, inner, seed + 2)?,
+            out,
+            residual,
+        })
+    }
+
+    /// Map channels C.
+    pub fn channels(&self) -> usize {
+        self.theta.in_dim
+    }
+
+    /// Bottleneck channels C'.
+    pub fn inner(&self) -> usize {
+        self.theta.out_dim
+    }
+
+    fn check(&self) -> Result<()> {
+        let (c, k) = (self.channels(), self.inner());
+        self.theta.check(c)?;
+        self.phi.check(c)?;
+        self.g.check(c)?;
+        self.out.check(k)?;
+        ensure!(
+            [self.phi.out_dim, self.g.out_dim, self.out.in_dim] == [k; 3] && self.out.out_dim == c,
+            "a non-local block's projections disagree on its channels"
+        );
+        ensure!(self.residual.is_finite(), "a non-finite residual weight");
+        Ok(())
+    }
+
+    /// The block over `x`: F·L tokens of C values, frame-major (row `f·L + l`).
+    fn forward(&self, x: &[f32], frames: usize, locs: usize) -> Vec<f32> {
+        let (c, k, n) = (self.channels(), self.inner(), frames * locs);
+        let project = |lin: &Linear| {
+            let mut y = matmul_abt(x, n, c, &lin.weight, k);
+            y.chunks_exact_mut(k)
+                .for_each(|row| row.iter_mut().zip(&lin.bias).for_each(|(v, b)| *v += b));
+            y
+        };
+        let (theta, phi, g) = (project(&self.theta), project(&self.phi), project(&self.g));
+        let groups: Vec<Vec<usize>> = match self.attend {
+            Attend::Spatial => (0..frames)
+                .map(|f| (f * locs..(f + 1) * locs).collect())
+                .collect(),
+            Attend::Temporal => (0..locs)
+                .map(|l| (0..frames).map(|f| f * locs + l).collect())
+                .collect(),
+            Attend::All => vec![(0..n).collect()],
+        };
+        let mut y = vec![0f32; n * k];
+        for rows in groups {
+            let gather = |m: &[f32]| -> Vec<f32> {
+                rows.iter()
+                    .flat_map(|&r| &m[r * k..(r + 1) * k])
+                    .copied()
+                    .collect()
+            };
+            let p = rows.len();
+            let mut s = matmul_abt(&gather(&theta), p, k, &gather(&phi), p);
+            for row in s.chunks_exact_mut(p) {
+                let top = row.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+                row.iter_mut().for_each(|v| *v = (*v - top).exp());
+                let sum: f32 = row.iter().sum();
+                row.iter_mut().for_each(|v| *v /= sum);
+            }
+            let gv = gather(&g);
+            let att = matmul(
+                MatRef::from_row_major_slice(&s, p, p),
+                MatRef::from_row_major_slice(&gv, p, k),
+            );
+            for (i, &r) in rows.iter().enumerate() {
+                y[r * k..(r + 1) * k].copy_from_slice(&att[i * k..(i + 1) * k]);
+            }
+        }
+        let mut z = matmul_abt(&y, n, k, &self.out.weight, c);
+        for (zr, xr) in z.chunks_exact_mut(c).zip(x.chunks_exact(c)) {
+            for ((v, b), xv) in zr.iter_mut().zip(&self.out.bias).zip(xr) {
+                *v = xv + self.residual * (*v + b);
+            }
+        }
+        z
+    }
+
+    fn parts(&self, i: usize) -> Vec<(String, Vec<usize>, &[f32])> {
+        [
+            ("theta", &self.theta),
+            ("phi", &self.phi),
+            ("g", &self.g),
+            ("out", &self.out),
+        ]
+        .into_iter()
+        .flat_map(|(name, l)| {
+            [
+                (
+                    format!("nl{i}.{name}.weight"),
+                    vec![l.out_dim, l.in_dim],
+                    l.weight.as_slice(),
+                ),
+                (format!("nl{i}.{name}.bias"), vec![l.out_dim], &l.bias),
+            ]
+        })
+        .collect()
+    }
+
+    fn parts_mut(&mut self) -> Vec<&mut [f32]> {
+        let NonLocalBlock {
+            theta, phi, g, out, ..
+        } = self;
+        [theta, phi, g, out]
+            .into_iter()
+            .flat_map(|l| [l.weight.as_mut_slice(), l.bias.as_mut_slice()])
+            .collect()
+    }
+}
+
+impl NonLocal {
+    /// The blocks of `mode` for maps of `channels`, bottleneck `inner`, residual weight
+    /// `residual`; θ, φ, g drawn from `seed` (PyTorch's default), `W_z` zero.
+    pub fn new(
+        mode: NonLocalMode,
+        channels: usize,
+        inner: usize,
+        residual: f32,
+        seed: u64,
+    ) -> Result<NonLocal> {
+        ensure!(
+            channels >= 1 && (1..=channels).contains(&inner),
+            "the non-local bottleneck must have 1 to {channels} channels (the map's), got {inner}"
+        );
+        ensure!(
+            residual.is_finite(),
+            "the non-local residual weight must be finite"
+        );
+        let blocks = (mode.attends().iter().enumerate())
+            .map(|(i, &a)| NonLocalBlock::new(a, channels, inner, residual, seed + 10 * i as u64))
+            .collect::<Result<_>>()?;
+        Ok(NonLocal { mode, blocks })
+    }
+
+    /// Map channels C.
+    pub fn channels(&self) -> usize {
+        self.blocks.first().map_or(0, NonLocalBlock::channels)
+    }
+
+    /// Checks the blocks against the mode and each other.
+    pub fn check(&self) -> Result<()> {
+        let got: Vec<Attend> = self.blocks.iter().map(|b| b.attend).collect();
+        ensure!(
+            got == self.mode.attends(),
+            "{} non-local blocks attend {got:?}",
+            self.mode
+        );
+        for b in &self.blocks {
+            b.check()?;
+            ensure!(
+                b.channels() == self.channels(),
+                "non-local blocks disagree on channels"
+            );
+        }
+        Ok(())
+    }
+
+    /// The name in reports and `/v1/info`.
+    pub fn describe(&self) -> String {
+        let b = &self.blocks[0];
+        format!(
+            "non-local {} ({}→{} channels, residual weight {})",
+            self.mode,
+            b.channels(),
+            b.inner(),
+            b.residual
+        )
+    }
+
+    /// The maps after the blocks, one per frame, in the frames' order. Every frame must
+    /// have the same shape (the temporal and 3D blocks pair locations across frames).
+    pub fn apply(&self, maps: &[&FeatureMap]) -> Result<Vec<FeatureMap>> {
+        ensure!(!maps.is_empty(), "a sequence needs at least one frame");
+        let (c, h, w) = (maps[0].channels, maps[0].height, maps[0].width);
+        ensure!(
+            maps.iter()
+                .all(|m| (m.channels, m.height, m.width) == (c, h, w)),
+            "non-local blocks need frames of one map shape"
+        );
+        ensure!(
+            c == self.channels(),
+            "the non-local blocks take {}-channel maps, got {c}",
+            self.channels()
+        );
+        let (f, l) = (maps.len(), h * w);
+        // Tokens, frame-major: row f·L + loc holds that location's C channels.
+        let mut x = vec![0f32; f * l * c];
+        for (fi, m) in maps.iter().enumerate() {
+            for ch in 0..c {
+                for loc in 0..l {
+                    x[(fi * l + loc) * c + ch] = m.data[ch * l + loc];
+                }
+            }
+        }
+        for b in &self.blocks {
+            x = b.forward(&x, f, l);
+        }
+        (0..f)
+            .map(|fi| {
+                let mut data = vec![0f32; c * l];
+                for loc in 0..l {
+                    for ch in 0..c {
+                        data[ch * l + loc] = x[(fi * l + loc) * c + ch];
+                    }
+                }
+                FeatureMap::new(c, h, w, data)
+            })
+            .collect()
+    }
+
+    /// The weights as (name, shape, values), block after block: θ, φ, g, `W_z` (weight,
+    /// bias each).
+    pub fn parts(&self) -> Vec<(String, Vec<usize>, &[f32])> {
+        (self.blocks.iter().enumerate())
+            .flat_map(|(i, b)| b.parts(i))
+            .collect()
+    }
+
+    /// The weights, mutably, in [`parts`](Self::parts)' order.
+    pub fn parts_mut(&mut self) -> Vec<&mut [f32]> {
+        self.blocks
+            .iter_mut()
+            .flat_map(NonLocalBlock::parts_mut)
+            .collect()
+    }
+}

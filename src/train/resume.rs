@@ -1,0 +1,54 @@
+//! `vgloc train --resume`: the state next to `--out`, refused when it was trained on
+//! another model or on other units than the job asks for.
+
+use anyhow::{ensure, Context, Result};
+
+use super::run::TrainState;
+use super::{state_path, TrainJob};
+use crate::sequence::layers::{NonLocalMode, SeqLayer};
+
+/// The saved state of `job`'s run, trained on the model of `sha`.
+pub fn load(job: &TrainJob, sha: &str) -> Result<TrainState> {
+    let path = state_path(&job.out);
+    let text = std::fs::read_to_string(&path)
+        .with_context(|| format!("--resume: reading {}", path.display()))?;
+    let (model_sha, state): (String, TrainState) = serde_json::from_str(&text)
+        .with_context(|| format!("--resume: {} is not a training state", path.display()))?;
+    ensure!(
+        model_sha == sha,
+        "--resume: {} was trained on another model (sha256 {model_sha})",
+        path.display()
+    );
+    let want = job.seq.as_ref().map(|s| (s.aggregator, s.window.len));
+    ensure!(
+        state.seq == want,
+        "--resume: {} was trained {}, not {}",
+        path.display(),
+        seq_label(state.seq),
+        seq_label(want)
+    );
+    let nonlocal = |m: Option<NonLocalMode>| m.map_or("no".to_string(), |m| m.to_string());
+    let (want, got) = (
+        job.seq.as_ref().and_then(|s| s.nonlocal).map(|n| n.0),
+        match &state.layer {
+            Some(SeqLayer::NonLocal(nl)) => Some(nl.mode),
+            _ => None,
+        },
+    );
+    ensure!(
+        want == got,
+        "--resume: {} has {} non-local blocks, not {}",
+        path.display(),
+        nonlocal(got),
+        nonlocal(want)
+    );
+    Ok(state)
+}
+
+/// `trained on single images` or `trained on F-frame AGG sequences`.
+fn seq_label(seq: Option<(crate::sequence::SeqAggregator, usize)>) -> String {
+    match seq {
+        None => "on single images".into(),
+        Some((k, f)) => format!("on {f}-frame {k} sequences"),
+    }
+}
