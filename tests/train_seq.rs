@@ -99,7 +99,9 @@ fn each_sequence_aggregator_trains_indexes_evaluates_and_serves() {
         if name == "nonlocal" {
             // Named with its parameters in the report; order-free and of any F, as SeqVLAD.
             assert!(
-                eval.contains("seqvlad + non-local 2d+t (112→8 channels"),
+                eval.contains(
+                    "seqvlad + non-local 2d+t (64→8 channels, residual weight 1), 4272 parameters"
+                ),
                 "{eval}"
             );
             let rev = ok(&[
@@ -238,7 +240,7 @@ fn impossible_sequence_training_is_refused_before_anything_is_written() {
                 "--seq-nl-channels",
                 "500",
             ],
-            "bottleneck must have 1 to 112 channels",
+            "bottleneck must have 1 to 64 channels (the map's), got 500",
         ),
         (
             &["--aggregator", "netvlad", "--augment", "hflip=0.5"],

@@ -123,8 +123,12 @@ pub struct LayerCost {
 impl SeqEvalReport {
     /// A fixed-width table for terminals.
     pub fn table(&self) -> String {
+        let layer = match &self.seq_layer {
+            Some(l) => format!(" + {}, {} parameters", l.name, l.params),
+            None => String::new(),
+        };
         let mut s = format!(
-            "{} · {} over {} · model {} · dim {}\n",
+            "{} · {}{layer} over {} · model {} · dim {}\n",
             self.mode, self.seq_aggregator, self.aggregator, self.model, self.descriptor_dim
         );
         s +=
