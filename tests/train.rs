@@ -203,6 +203,7 @@ fn loop_opts(seed: u64) -> LoopOptions {
         optim: OptimKind::Adam,
         lr: 1e-2,
         backbone_lr: 1e-5,
+        seq_lr: None,
         epochs_num: 4,
         patience: 10,
         queries_per_epoch: 48,

@@ -154,6 +154,10 @@ pub struct SeqTrainArgs {
     /// Non-local bottleneck channels (the thesis's best: 32).
     #[arg(long, value_name = "C", default_value_t = 32)]
     pub seq_nl_channels: usize,
+    /// Learning rate of the sequence layer (fc, transformer, non-local blocks) [default:
+    /// --lr]. A large layer over a small head moves far at the head's rate.
+    #[arg(long, value_name = "LR")]
+    pub seq_lr: Option<f32>,
     /// Non-local residual weight (Table 6.5: 1 or 2).
     #[arg(long, value_name = "R", default_value_t = 1.0)]
     pub seq_nl_weight: f32,
@@ -168,7 +172,8 @@ impl SeqTrainArgs {
                     && self.seq_aggregator.is_none()
                     && self.seq_fc_dim.is_none()
                     && self.seq_ff.is_none()
-                    && self.seq_nonlocal.is_none(),
+                    && self.seq_nonlocal.is_none()
+                    && self.seq_lr.is_none(),
                 "sequence flags (--seq-aggregator, --seq-order-field, ...) need --seq-len F"
             );
             return Ok(None);
@@ -228,6 +233,7 @@ pub fn job(a: &TrainArgs) -> Result<TrainJob> {
             optim: a.optim,
             lr,
             backbone_lr: a.backbone_lr,
+            seq_lr: a.seq.seq_lr,
             epochs_num: a.epochs_num,
             patience: a.patience,
             queries_per_epoch: a.queries_per_epoch,

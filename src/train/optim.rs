@@ -27,10 +27,10 @@ pub struct Optimizer {
     pub kind: OptimKind,
     /// Learning rate.
     pub lr: f32,
-    /// Parameters from this index on (a fine-tuned backbone's, after the head's) and their
-    /// learning rate.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub lr_from: Option<(usize, f32)>,
+    /// Parameters from each index on (a sequence layer's after the head's, a fine-tuned
+    /// backbone's after those) and their learning rate, in increasing index order.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub lr_from: Vec<(usize, f32)>,
     /// Steps taken.
     pub steps: u64,
     /// First moments (Adam) or momentum buffer (SGD).
@@ -45,7 +45,7 @@ impl Optimizer {
         Optimizer {
             kind,
             lr,
-            lr_from: None,
+            lr_from: Vec::new(),
             steps: 0,
             m: vec![0.0; n],
             v: if kind == OptimKind::Adam {
@@ -56,17 +56,16 @@ impl Optimizer {
         }
     }
 
-    /// The same, with parameters `from..` at learning rate `lr`.
+    /// The same, with parameters `from..` (up to the next such index) at learning rate `lr`.
     pub fn with_lr_from(mut self, from: usize, lr: f32) -> Self {
-        self.lr_from = Some((from, lr));
+        self.lr_from.push((from, lr));
         self
     }
 
     fn lr_of(&self, i: usize) -> f32 {
-        match self.lr_from {
-            Some((from, lr)) if i >= from => lr,
-            _ => self.lr,
-        }
+        (self.lr_from.iter().rev())
+            .find(|(from, _)| i >= *from)
+            .map_or(self.lr, |(_, lr)| *lr)
     }
 
     /// One update of `params` along `grad`.
@@ -131,6 +130,17 @@ mod tests {
         let mut two = Optimizer::new(OptimKind::Adam, 0.1, 3).with_lr_from(1, 0.01);
         two.step(&mut r, &[1.0, 1.0, -1.0]);
         let want = [0.9, 0.99, 1.01];
+        assert!(
+            r.iter().zip(want).all(|(a, b)| (a - b).abs() < 1e-6),
+            "{r:?}"
+        );
+        // A sequence layer between them at a third rate.
+        let mut r = [1.0f32; 4];
+        let mut three = Optimizer::new(OptimKind::Adam, 0.1, 4)
+            .with_lr_from(1, 0.05)
+            .with_lr_from(3, 0.01);
+        three.step(&mut r, &[1.0, 1.0, -1.0, 1.0]);
+        let want = [0.9, 0.95, 1.05, 0.99];
         assert!(
             r.iter().zip(want).all(|(a, b)| (a - b).abs() < 1e-6),
             "{r:?}"

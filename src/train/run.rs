@@ -38,6 +38,10 @@ pub struct LoopOptions {
     /// Learning rate of a fine-tuned backbone tail (DVGB's 1e-5).
     #[serde(default = "default_backbone_lr")]
     pub backbone_lr: f32,
+    /// Learning rate of the sequence layer (`fc`, `transformer`, non-local blocks) when not
+    /// the head's.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub seq_lr: Option<f32>,
     /// Most epochs.
     pub epochs_num: usize,
     /// Epochs without a better validation R@5 before stopping (3).
@@ -168,7 +172,8 @@ impl TrainState {
             Some((kind, f, layer)) => (Some((kind, f)), layer),
             None => (None, None),
         };
-        let n_head = params(&head).len() + layer.as_ref().map_or(0, |l| l.params().len());
+        let n_own = params(&head).len();
+        let n_head = n_own + layer.as_ref().map_or(0, |l| l.params().len());
         let n = n_head + values.as_ref().map_or(0, Vec::len);
         let net = Net {
             head: &head,
@@ -188,6 +193,7 @@ impl TrainState {
             best_r1: initial.0,
             not_improved: 0,
             optimizer: Optimizer::new(opts.optim, opts.lr, n)
+                .with_lr_from(n_own, opts.seq_lr.unwrap_or(opts.lr))
                 .with_lr_from(n_head, opts.backbone_lr),
             neg_cache: vec![Vec::new(); queries],
             initial,
@@ -225,7 +231,11 @@ pub fn train(
         "--queries-per-epoch ({}) must be a multiple of --cache-refresh-rate ({rate})",
         opts.queries_per_epoch
     );
-    for (flag, lr) in [("--lr", opts.lr), ("--backbone-lr", opts.backbone_lr)] {
+    for (flag, lr) in [
+        ("--lr", opts.lr),
+        ("--backbone-lr", opts.backbone_lr),
+        ("--seq-lr", opts.seq_lr.unwrap_or(opts.lr)),
+    ] {
         ensure!(
             lr.is_finite() && lr > 0.0,
             "{flag} must be finite and > 0, got {lr}"
