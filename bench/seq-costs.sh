@@ -20,7 +20,7 @@ shift || true
 frames=("${@:-3 7}")
 read -r -a frames <<<"${frames[*]}"
 py=python3
-[ -x .venv-bench/bin/python ] && py=.venv-bench/bin/python
+[ -x .venv-bench/bin/python ] && py=$PWD/.venv-bench/bin/python
 cargo build --release -q
 vg=$PWD/target/release/vgloc
 mkdir -p "$work"
@@ -73,14 +73,15 @@ for f in "${frames[@]}"; do
   [ -f "models/timesformer-f$f.onnx" ] || { $vg models build timesformer-b16 --frames "$f" --out "ts$f" >/dev/null &&
     mv "ts$f/timesformer-b16.onnx" "models/timesformer-f$f.onnx" && mv "ts$f/timesformer-b16.json" "models/timesformer-f$f.json"; }
   # The trained layers' heads (one short epoch: what they cost does not depend on training).
-  T=(--dataset city "${W[@]}" --epochs-num 1 --queries-per-epoch 8 --no-test --negs-num-per-query 2)
+  T=(--dataset city "${W[@]}" --epochs-num 1 --queries-per-epoch 8 --cache-refresh-rate 8 --no-test --negs-num-per-query 2)
   for spec in "nl2d:--aggregator netvlad --seq-nonlocal 2d" "nl3d:--aggregator netvlad --seq-nonlocal 3d" \
               "fc:--aggregator netvlad --clusters 8 --seq-aggregator fc" \
               "tr:--aggregator netvlad --clusters 8 --seq-aggregator transformer --seq-blocks 2 --seq-ff 896" \
               "trgem:--aggregator gem --seq-aggregator transformer"; do
     name=${spec%%:*}
     # shellcheck disable=SC2086
-    [ -f "$name-$f.head.json" ] || $vg train --model $lite "${T[@]}" ${spec#*:} --out "$name-$f.head.json" >/dev/null 2>&1
+    [ -f "$name-$f.head.json" ] || $vg train --model $lite "${T[@]}" ${spec#*:} --out "$name-$f.head.json" >train.log 2>&1 ||
+      { grep -m1 error train.log; exit 1; }
   done
   echo
   echo "F = $f"
@@ -104,8 +105,11 @@ for f in "${frames[@]}"; do
   for row in "${rows[@]}"; do
     IFS='|' read -r name model iflags tflags <<<"$row"
     # shellcheck disable=SC2086
-    $vg index --model "$model" $iflags --database city "${W[@]}" --out s.vgdb >/dev/null 2>&1
-    $vg eval --db s.vgdb --queries city "${W[@]}" --json e.json >/dev/null 2>&1
+    if ! { $vg index --model "$model" $iflags --database city "${W[@]}" --out s.vgdb &&
+           $vg eval --db s.vgdb --queries city "${W[@]}" --json e.json; } >row.log 2>&1; then
+      echo "| $name | failed: $(grep -m1 error row.log) |"
+      continue
+    fi
     dim=$(q e.json "r['descriptor_dim']")
     ext=$(q e.json "'%.1f' % r['extraction_ms_per_query']")
     mat=$(matching "$dim")

@@ -100,6 +100,34 @@ fn bench_train_times_steps_and_forward_passes_on_the_cut() {
         "{v}"
     );
     assert!(v["step_s"].as_f64().unwrap() > 0.0 && v["describe_s_per_map"].as_f64().unwrap() > 0.0);
-    let e = fails(&[&args[..], &["--train-backbone", "none"]].concat());
-    assert!(e.contains("no tail to time"), "{e}");
+    // The frozen backbone's own maps (no tail), and units of F = 3 frames through
+    // non-local blocks: what one sequence triplet costs (Tables 6.7 / 6.8).
+    let seq = [
+        "--train-backbone",
+        "none",
+        "--seq-len",
+        "3",
+        "--seq-nonlocal",
+        "2d",
+    ];
+    let out = ok(&[&args[..], &seq, &["--seq-nl-channels", "8"]].concat());
+    let v: serde_json::Value = serde_json::from_str(out.trim()).unwrap();
+    assert_eq!(v["from"], "none (frozen backbone)");
+    assert_eq!(v["frames"], 3);
+    assert_eq!(v["maps_per_step"], 48 * 3);
+    assert_eq!(v["params"][0], 0, "{v}");
+    assert!(
+        (v["sequence"].as_str().unwrap()).starts_with("seqvlad + non-local 2d"),
+        "{v}"
+    );
+    assert!(v["step_peak_mb"].as_f64().unwrap() >= 0.0, "{v}");
+    let e = fails(
+        &[
+            &args[..],
+            &seq[..4],
+            &["--seq-nonlocal", "3d", "--seq-aggregator", "fc"],
+        ]
+        .concat(),
+    );
+    assert!(e.contains("--seq-nonlocal runs before SeqVLAD"), "{e}");
 }

@@ -13,8 +13,10 @@ pub struct Linear {
     /// Output dimension (the descriptor size).
     pub out_dim: usize,
     /// `out_dim × in_dim` weights, row-major.
+    #[serde(with = "super::packed")]
     pub weight: Vec<f32>,
     /// `out_dim` biases.
+    #[serde(with = "super::packed")]
     pub bias: Vec<f32>,
 }
 

@@ -10,6 +10,7 @@ pub mod crn;
 pub mod fc;
 pub mod kmeans;
 pub mod netvlad;
+pub mod packed;
 pub mod pca;
 pub mod pooling;
 pub mod rrm;
