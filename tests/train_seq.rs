@@ -78,6 +78,11 @@ fn each_sequence_aggregator_trains_indexes_evaluates_and_serves() {
         assert_eq!(h["sequence"]["aggregator"], kind, "{name}");
         assert_eq!(h["sequence"]["frames"], 3, "{name}");
         assert_eq!(h["sequence"]["layer"].is_object(), name != "seqvlad");
+        if name == "fc" {
+            // Weights are written packed (base64 of their float32 bytes), not as numbers.
+            let w = &h["sequence"]["layer"]["linear"]["weight"];
+            assert!(w.as_str().unwrap().starts_with("f32le:"), "{w}");
+        }
         let log =
             std::fs::read_to_string(root.join(format!("{name}.head.json.log.jsonl"))).unwrap();
         let first: serde_json::Value = serde_json::from_str(log.lines().next().unwrap()).unwrap();
