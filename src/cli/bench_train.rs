@@ -178,13 +178,11 @@ pub fn measure(a: &BenchTrainArgs) -> Result<TrainSpeed> {
         ..Net::head(&head)
     };
     let warm = (32 * frames).min(many.len());
-    let describe = |m: &[FeatureMap]| match tail {
-        Some(_) => engine::describe_through_tail(net, m).map(drop),
-        None => engine::describe(&engine::Trainee::new(net)?, m).map(drop),
-    };
-    describe(&many[..warm])?;
+    // The engine's forward, with or without a tail (what mining and validation run when
+    // one trains; without one, training describes with the service's code).
+    engine::describe_through_tail(net, &many[..warm])?;
     let started = Instant::now();
-    describe(&many)?;
+    engine::describe_through_tail(net, &many)?;
     let describe = started.elapsed().as_secs_f64() / many.len() as f64;
     Ok(TrainSpeed {
         from: cut.node,

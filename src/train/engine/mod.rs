@@ -126,7 +126,8 @@ pub fn run_tail(tail: &Tail, values: &[f32], maps: &[FeatureMap]) -> Result<Vec<
 }
 
 /// Unit descriptors, row after row, of `maps` (units of `net.frames()` maps, unit-major)
-/// under `net` (which has a tail: without one the service's forward code is used).
+/// under `net`, through the engine (with a tail; training describes without one by the
+/// service's forward code).
 pub fn describe_through_tail(net: Net, maps: &[FeatureMap]) -> Result<Vec<f32>> {
     let net = Trainee::new(net)?;
     let mut out = Vec::new();
