@@ -2,7 +2,10 @@
 # Thesis Tables 6.7 / 6.8 on this machine (issue #24): for each sequence model at F = 3 and 7,
 #   - the descriptor dimension,
 #   - extraction ms per query sequence (`vgloc eval` on a small synthetic city: decoding,
-#     the backbone over F frames or one clip, the aggregator and the sequence layer),
+#     the backbone over the frames or one clip per window, the aggregator and the sequence
+#     layer; windows overlap, so eval describes a frame once for several sequences) and an
+#     upper bound of what one sequence alone costs (that × query windows / query frames ×
+#     F: F frames, the aggregator counted F times too),
 #   - matching ms per query against 10^5 database sequences (exact search: `vgloc bench
 #     index --spec Flat` on random unit descriptors of that dimension, 100 queries; where
 #     10^5 rows would pass 4 GB, 10^4 rows and the time × 10, marked),
@@ -86,8 +89,8 @@ for f in "${frames[@]}"; do
   echo
   echo "F = $f"
   echo
-  echo "| model | dim | extraction ms/seq | matching ms (10⁵ db) | inference ms | train MB/triplet, frozen backbone | train MB/triplet, last stage fine-tuned |"
-  echo "|---|---:|---:|---:|---:|---:|---:|"
+  echo "| model | dim | extraction ms/query seq (windows share frames) | one sequence alone, ms (upper bound) | matching ms (10⁵ db) | inference ms (alone + matching) | train MB/triplet, frozen backbone | train MB/triplet, last stage fine-tuned |"
+  echo "|---|---:|---:|---:|---:|---:|---:|---:|"
   rows=(
     "Lite0 - GeM - CAT|$lite|--aggregator gem --seq-aggregator cat|--aggregator gem --seq-aggregator cat"
     "Lite0 - NetVLAD - CAT|$lite|--aggregator netvlad --seq-aggregator cat|--aggregator netvlad --seq-aggregator cat"
@@ -112,11 +115,20 @@ for f in "${frames[@]}"; do
     fi
     dim=$(q e.json "r['descriptor_dim']")
     ext=$(q e.json "'%.1f' % r['extraction_ms_per_query']")
+    # eval describes each frame once and windows overlap by F - 1 frames; one sequence on
+    # its own costs F frames (a clip model runs each window whole either way). Scaling the
+    # whole per-window time counts the aggregator F times: an upper bound.
+    nq=$(q e.json "r['num_queries']")
+    nf=$(find city/images/test/queries -name '*.jpg' | wc -l)
+    case $name in
+      TimeSformer*) alone=$ext ;;
+      *) alone=$($py -c "print('%.0f' % ($ext * $nq / $nf * $f))") ;;
+    esac
     mat=$(matching "$dim")
-    inf=$($py -c "print('%.1f' % ($ext + float('${mat%% *}')))")
+    inf=$($py -c "print('%.0f' % ($alone + float('${mat%% *}')))")
     mem="– | –"
     # shellcheck disable=SC2086
     [ -n "$tflags" ] && mem=$(memory "$f" $tflags)
-    echo "| $name | $dim | $ext | $mat | $inf | $mem |"
+    echo "| $name | $dim | $ext | $alone | $mat | $inf | $mem |"
   done
 done
