@@ -120,8 +120,18 @@ pub fn reset_peak_rss() {
 
 /// This process's peak resident set size since start or [`reset_peak_rss`] (Linux only).
 pub fn peak_rss_bytes() -> Option<usize> {
+    status_bytes("VmHWM:")
+}
+
+/// This process's resident set size now (Linux only).
+pub fn rss_bytes() -> Option<usize> {
+    status_bytes("VmRSS:")
+}
+
+/// A `kB` field of `/proc/self/status`, in bytes.
+fn status_bytes(field: &str) -> Option<usize> {
     let s = std::fs::read_to_string("/proc/self/status").ok()?;
-    let kb = s.lines().find_map(|l| l.strip_prefix("VmHWM:"))?;
+    let kb = s.lines().find_map(|l| l.strip_prefix(field))?;
     Some(
         kb.trim()
             .trim_end_matches("kB")

@@ -12,6 +12,8 @@ use std::path::PathBuf;
 use std::time::Instant;
 
 use super::args::{AggregatorArgs, PreprocessArgs};
+use super::bench_stream::{peak_rss_bytes, reset_peak_rss, rss_bytes};
+use crate::aggregate::Aggregator;
 use crate::model::runtime::{BackboneOutput, RuntimeOptions, Threads};
 use crate::model::FeatureMap;
 use crate::rng::Rng;
@@ -21,6 +23,8 @@ use crate::train::finetune::{self, TrainBackbone};
 use crate::train::net::{Net, SeqNet};
 use crate::train::optim::{OptimKind, Optimizer};
 use crate::train::params::{params, set_params};
+use crate::train::sequences::SeqTraining;
+use crate::train::tail::Tail;
 
 /// `vgloc bench train` arguments.
 #[derive(Debug, Clone, Args)]
@@ -97,8 +101,9 @@ pub fn measure(a: &BenchTrainArgs) -> Result<TrainSpeed> {
         a.steps >= 1 && a.describe >= 1,
         "--steps and --describe must be ≥ 1"
     );
-    let seq = a.seq.training()?;
-    let frames = seq.as_ref().map_or(1, |s| s.window.len);
+    let training = a.seq.training()?;
+    let seq = training.as_ref();
+    let frames = seq.map_or(1, |s| s.window.len);
     let cut = Cut::load(a)?;
     let (c, h, w) = cut.shape;
     let per_query = 2 + a.negs_num_per_query;
@@ -117,9 +122,9 @@ pub fn measure(a: &BenchTrainArgs) -> Result<TrainSpeed> {
         None => maps.clone(),
     };
     let mut head = a.aggregator.spec()?.build(&through)?;
-    let mut layer = match &seq {
+    let mut layer = match seq {
         Some(s) => {
-            s.check(matches!(head, crate::aggregate::Aggregator::Netvlad(_)))?;
+            s.check(matches!(head, Aggregator::Netvlad(_)))?;
             let dim = crate::train::sequences::frame_dim(&head, &through[0])?;
             s.initial_layer(dim, through[0].channels, a.aggregator.seed)?
         }
@@ -135,20 +140,17 @@ pub fn measure(a: &BenchTrainArgs) -> Result<TrainSpeed> {
     let n_layer = layer.as_ref().map_or(0, |l| l.params().len());
     let mut optimizer = Optimizer::new(OptimKind::Adam, 1e-3, n_head + n_layer + values.len())
         .with_lr_from(n_head + n_layer, 1e-5);
-    let before = memory::resident_mb();
-    memory::reset_peak();
+    let before = rss_bytes();
+    reset_peak_rss();
     let mut times = Vec::new();
     for i in 0..a.steps + 2 {
         let started = Instant::now();
-        let net = Net {
-            tail: tail.map(|t| (t, values.as_slice())),
-            seq: seq.as_ref().map(|s| SeqNet {
-                kind: s.aggregator,
-                frames,
-                layer: layer.as_ref(),
-            }),
-            ..Net::head(&head)
-        };
+        let net = net_of(
+            &head,
+            tail.map(|t| (t, values.as_slice())),
+            seq,
+            layer.as_ref(),
+        );
         let (_, grad) = engine::loss_and_grad(net, &maps, &slots, 0.1, slots.len())?;
         let mut p = params(&head);
         p.extend(layer.iter().flat_map(SeqLayer::params));
@@ -163,20 +165,19 @@ pub fn measure(a: &BenchTrainArgs) -> Result<TrainSpeed> {
             times.push(started.elapsed().as_secs_f64());
         }
     }
-    let step_peak_mb = memory::peak_mb().zip(before).map(|(p, b)| p - b);
+    let step_peak_mb = peak_rss_bytes()
+        .zip(before)
+        .map(|(p, b)| (p as f64 - b as f64) / (1 << 20) as f64);
     times.sort_by(f64::total_cmp);
     let many: Vec<FeatureMap> = (0..a.describe * frames)
         .map(|_| random_map(&mut rng))
         .collect::<Result<_>>()?;
-    let net = Net {
-        tail: tail.map(|t| (t, values.as_slice())),
-        seq: seq.as_ref().map(|s| SeqNet {
-            kind: s.aggregator,
-            frames,
-            layer: layer.as_ref(),
-        }),
-        ..Net::head(&head)
-    };
+    let net = net_of(
+        &head,
+        tail.map(|t| (t, values.as_slice())),
+        seq,
+        layer.as_ref(),
+    );
     let warm = (32 * frames).min(many.len());
     // The engine's forward, with or without a tail (what mining and validation run when
     // one trains; without one, training describes with the service's code).
@@ -190,7 +191,7 @@ pub fn measure(a: &BenchTrainArgs) -> Result<TrainSpeed> {
         params: [values.len(), n_head + n_layer],
         maps_per_step: n,
         frames,
-        sequence: seq.as_ref().map(|s| match &layer {
+        sequence: seq.map(|s| match &layer {
             Some(l) => format!("{} + {}", s.aggregator, l.describe()),
             None => s.aggregator.to_string(),
         }),
@@ -199,6 +200,24 @@ pub fn measure(a: &BenchTrainArgs) -> Result<TrainSpeed> {
         describe_s_per_map: describe,
         threads: rayon::current_num_threads(),
     })
+}
+
+/// What a step trains: the head, after the tail at `tail`'s values, over `seq`'s units.
+fn net_of<'a>(
+    head: &'a Aggregator,
+    tail: Option<(&'a Tail, &'a [f32])>,
+    seq: Option<&SeqTraining>,
+    layer: Option<&'a SeqLayer>,
+) -> Net<'a> {
+    Net {
+        head,
+        tail,
+        seq: seq.map(|s| SeqNet {
+            kind: s.aggregator,
+            frames: s.window.len,
+            layer,
+        }),
+    }
 }
 
 /// Where the engine's input comes from: the cut of a fine-tuned backbone (its tail trains)
@@ -246,30 +265,5 @@ impl Cut {
             split,
             shape: (m.channels, m.height, m.width),
         })
-    }
-}
-
-/// The process's resident memory from `/proc/self` (Linux).
-mod memory {
-    fn status_mb(field: &str) -> Option<f64> {
-        let s = std::fs::read_to_string("/proc/self/status").ok()?;
-        let line = s.lines().find(|l| l.starts_with(field))?;
-        let kb: f64 = line.split_whitespace().nth(1)?.parse().ok()?;
-        Some(kb / 1024.0)
-    }
-
-    /// Resident memory now.
-    pub fn resident_mb() -> Option<f64> {
-        status_mb("VmRSS:")
-    }
-
-    /// Resident memory's peak since [`reset_peak`].
-    pub fn peak_mb() -> Option<f64> {
-        status_mb("VmHWM:")
-    }
-
-    /// Restarts the peak at the current resident memory (`clear_refs` 5).
-    pub fn reset_peak() {
-        let _ = std::fs::write("/proc/self/clear_refs", "5");
     }
 }

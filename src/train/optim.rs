@@ -62,10 +62,17 @@ impl Optimizer {
         self
     }
 
-    fn lr_of(&self, i: usize) -> f32 {
-        (self.lr_from.iter().rev())
-            .find(|(from, _)| i >= *from)
-            .map_or(self.lr, |(_, lr)| *lr)
+    /// The index ranges of `n` parameters and their learning rates, in order (looked up
+    /// once a step, not once a parameter).
+    fn ranges(&self, n: usize) -> Vec<(std::ops::Range<usize>, f32)> {
+        let mut starts = vec![(0, self.lr)];
+        starts.extend(self.lr_from.iter().map(|&(from, lr)| (from.min(n), lr)));
+        (0..starts.len())
+            .map(|k| {
+                let end = starts.get(k + 1).map_or(n, |s| s.0);
+                (starts[k].0..end.max(starts[k].0), starts[k].1)
+            })
+            .collect()
     }
 
     /// One update of `params` along `grad`.
@@ -76,25 +83,29 @@ impl Optimizer {
                 let (b1, b2) = ADAM_BETAS;
                 let t = self.steps as i32;
                 let (c1, c2) = (1.0 - b1.powi(t), 1.0 - b2.powi(t));
-                for i in 0..params.len() {
-                    let step = self.lr_of(i) / c1;
-                    let g = grad[i];
-                    self.m[i] = b1 * self.m[i] + (1.0 - b1) * g;
-                    self.v[i] = b2 * self.v[i] + (1.0 - b2) * g * g;
-                    let denom = (self.v[i] / c2).sqrt() + ADAM_EPS;
-                    params[i] -= step * self.m[i] / denom;
+                for (range, lr) in self.ranges(params.len()) {
+                    let step = lr / c1;
+                    for i in range {
+                        let g = grad[i];
+                        self.m[i] = b1 * self.m[i] + (1.0 - b1) * g;
+                        self.v[i] = b2 * self.v[i] + (1.0 - b2) * g * g;
+                        let denom = (self.v[i] / c2).sqrt() + ADAM_EPS;
+                        params[i] -= step * self.m[i] / denom;
+                    }
                 }
             }
             OptimKind::Sgd => {
-                for i in 0..params.len() {
-                    let g = grad[i] + SGD_WEIGHT_DECAY * params[i];
-                    // PyTorch: the first step's buffer is the gradient itself.
-                    self.m[i] = if self.steps == 1 {
-                        g
-                    } else {
-                        SGD_MOMENTUM * self.m[i] + g
-                    };
-                    params[i] -= self.lr_of(i) * self.m[i];
+                for (range, lr) in self.ranges(params.len()) {
+                    for i in range {
+                        let g = grad[i] + SGD_WEIGHT_DECAY * params[i];
+                        // PyTorch: the first step's buffer is the gradient itself.
+                        self.m[i] = if self.steps == 1 {
+                            g
+                        } else {
+                            SGD_MOMENTUM * self.m[i] + g
+                        };
+                        params[i] -= lr * self.m[i];
+                    }
                 }
             }
         }

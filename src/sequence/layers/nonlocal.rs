@@ -327,3 +327,24 @@ impl NonLocal {
             .collect()
     }
 }
+
+#[cfg(test)]
+impl NonLocal {
+    /// Blocks whose `W_z` is drawn too: the start's zero `W_z` is the identity and leaves
+    /// θ, φ and g without a gradient, which tests of the forward and backward need.
+    pub(crate) fn drawn(mode: NonLocalMode, channels: usize, seed: u64) -> NonLocal {
+        let mut nl = NonLocal::new(mode, channels, 2, 1.5, seed).expect("a valid shape");
+        let mut r = crate::rng::Rng::new(seed + 1);
+        for b in &mut nl.blocks {
+            b.out
+                .weight
+                .iter_mut()
+                .for_each(|v| *v = r.range_f32(-1.0, 1.0));
+            b.out
+                .bias
+                .iter_mut()
+                .for_each(|v| *v = r.range_f32(-0.5, 0.5));
+        }
+        nl
+    }
+}

@@ -159,23 +159,6 @@ fn maps(n: usize, c: usize, h: usize, w: usize, seed: u64) -> Vec<crate::model::
         .collect()
 }
 
-/// Non-local blocks whose `W_z` is drawn too (the start's is zero: the identity).
-fn trained_nonlocal(mode: NonLocalMode, c: usize, seed: u64) -> NonLocal {
-    let mut nl = NonLocal::new(mode, c, 2, 1.5, seed).unwrap();
-    let mut r = Rng::new(seed + 1);
-    for b in &mut nl.blocks {
-        b.out
-            .weight
-            .iter_mut()
-            .for_each(|v| *v = r.range_f32(-1.0, 1.0));
-        b.out
-            .bias
-            .iter_mut()
-            .for_each(|v| *v = r.range_f32(-1.0, 1.0));
-    }
-    nl
-}
-
 const MODES: [NonLocalMode; 3] = [
     NonLocalMode::Spatial,
     NonLocalMode::SpatialTemporal,
@@ -229,7 +212,7 @@ fn nonlocal_starts_as_the_identity_and_computes_the_embedded_gaussian() {
 fn nonlocal_blocks_follow_the_frames_order_and_attend_where_their_kind_says() {
     let m = maps(3, 4, 2, 3, 2);
     for mode in MODES {
-        let nl = trained_nonlocal(mode, 4, 3);
+        let nl = NonLocal::drawn(mode, 4, 3);
         let out = nl.apply(&m.iter().collect::<Vec<_>>()).unwrap();
         let rev = nl.apply(&m.iter().rev().collect::<Vec<_>>()).unwrap();
         for (a, b) in out.iter().zip(rev.iter().rev()) {

@@ -29,24 +29,6 @@ fn encoder(shape: EncoderShape, init: SeqInit, seed: u64) -> SeqLayer {
     SeqLayer::Transformer(e)
 }
 
-/// Non-local blocks with a drawn `W_z` (the start's zero one would leave θ, φ and g
-/// without a gradient to check).
-fn nonlocal(mode: NonLocalMode, c: usize, seed: u64) -> SeqLayer {
-    let mut nl = NonLocal::new(mode, c, 2, 1.5, seed).unwrap();
-    let mut r = crate::rng::Rng::new(seed);
-    for b in &mut nl.blocks {
-        b.out
-            .weight
-            .iter_mut()
-            .for_each(|v| *v = r.range_f32(-1.0, 1.0));
-        b.out
-            .bias
-            .iter_mut()
-            .for_each(|v| *v = r.range_f32(-0.5, 0.5));
-    }
-    SeqLayer::NonLocal(nl)
-}
-
 /// Every sequence set-up: the head, the aggregator and its layer.
 fn setups(c: usize) -> Vec<(Aggregator, SeqAggregator, Option<SeqLayer>)> {
     let shape = EncoderShape {
@@ -61,17 +43,29 @@ fn setups(c: usize) -> Vec<(Aggregator, SeqAggregator, Option<SeqLayer>)> {
         (
             netvlad(c),
             SeqAggregator::Seqvlad,
-            Some(nonlocal(NonLocalMode::Spatial, c, 8)),
+            Some(SeqLayer::NonLocal(NonLocal::drawn(
+                NonLocalMode::Spatial,
+                c,
+                8,
+            ))),
         ),
         (
             netvlad(c),
             SeqAggregator::Seqvlad,
-            Some(nonlocal(NonLocalMode::SpatialTemporal, c, 9)),
+            Some(SeqLayer::NonLocal(NonLocal::drawn(
+                NonLocalMode::SpatialTemporal,
+                c,
+                9,
+            ))),
         ),
         (
             netvlad(c),
             SeqAggregator::Seqvlad,
-            Some(nonlocal(NonLocalMode::SpatioTemporal, c, 10)),
+            Some(SeqLayer::NonLocal(NonLocal::drawn(
+                NonLocalMode::SpatioTemporal,
+                c,
+                10,
+            ))),
         ),
         (gem(), SeqAggregator::Cat, None),
         (gem(), SeqAggregator::Mean, None),
