@@ -198,7 +198,7 @@ paths:
               schema:
                 $ref: "#/components/schemas/Error"
         "422":
-          description: "`corrupt_image`: a JPEG/PNG/WebP that is truncated or corrupt."
+          description: "`corrupt_image`: a JPEG/PNG/WebP that is truncated or corrupt. `too_many_scans`: a JPEG with more scans than `limits.max_jpeg_scans` (a progressive scan bomb), counted before any is decoded."
           content:
             application/json:
               schema:
@@ -338,7 +338,7 @@ paths:
               schema:
                 $ref: "#/components/schemas/Error"
         "422":
-          description: "`corrupt_image`: a frame is truncated or corrupt (the message names the frame)."
+          description: "`corrupt_image`: a frame is truncated or corrupt (the message names the frame). `too_many_scans`: a frame is a JPEG with more scans than `limits.max_jpeg_scans`."
           content:
             application/json:
               schema:
@@ -596,7 +596,8 @@ paths:
             (a number that is not finite, outside what a UTM zone holds, a zone or band that
             does not exist, a latitude outside −80 to 84 or a longitude outside ±180, lat/lon
             more than 25 m from the UTM position). `corrupt_image`: the image is truncated or
-            corrupt. Nothing is added.
+            corrupt. `too_many_scans`: a JPEG with more scans than `limits.max_jpeg_scans`.
+            Nothing is added.
           content:
             application/json:
               schema:
@@ -1018,8 +1019,10 @@ components:
                 - sequence_database
                 - test_method_unsupported
                 - timeout
+                - cancelled
                 - too_many_frames
                 - too_many_pixels
+                - too_many_scans
                 - unauthorized
                 - unknown_parameter
                 - unsupported_image_format
@@ -1366,6 +1369,7 @@ components:
       required:
         - max_body_bytes
         - max_image_pixels
+        - max_jpeg_scans
         - max_request_pixels
         - max_inflight_pixels
         - request_timeout_ms
@@ -1380,6 +1384,9 @@ components:
           type: integer
         max_image_pixels:
           type: integer
+        max_jpeg_scans:
+          type: integer
+          description: Most scans one JPEG may have (more, 422 `too_many_scans`).
         max_request_pixels:
           type: integer
           description: Most pixels the images of one request may decode to together.

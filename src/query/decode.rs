@@ -10,6 +10,50 @@ use thiserror::Error;
 /// Default cap on decoded pixels (width × height): 40 MP covers phone photos.
 pub const DEFAULT_MAX_PIXELS: u64 = 40_000_000;
 
+/// Default cap on the scans of one JPEG. Every scan of a progressive JPEG walks every block
+/// of the image again, so a file of a few hundred KB with thousands of near-empty scans
+/// costs minutes of a core (a scan bomb). Encoders write 1 scan (baseline), 3–4
+/// (non-interleaved) or about 10 (libjpeg's and Pillow's progression, mozjpeg's optimised
+/// ones); libjpeg-turbo's tools suggest a bound in the hundreds. 100 is ten times what
+/// real files hold; at the pixel limit it costs about what a photo of that size costs.
+pub const DEFAULT_MAX_SCANS: u32 = 100;
+
+/// A progressive JPEG with more scans than this is decoded in the heavy lane (at most
+/// all cores but one, see `server::http::backpressure`): more than encoders write.
+pub const TYPICAL_MAX_SCANS: u32 = 16;
+
+/// What decoding one image may cost: its pixels and, for a JPEG, its scans.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct DecodeLimits {
+    /// Most pixels (width × height) the header may declare.
+    pub max_pixels: u64,
+    /// Most scans a JPEG may have (`limits.max_jpeg_scans` in the server).
+    pub max_scans: u32,
+}
+
+impl DecodeLimits {
+    /// `max_pixels` with the default scan limit.
+    pub const fn pixels(max_pixels: u64) -> Self {
+        DecodeLimits {
+            max_pixels,
+            max_scans: DEFAULT_MAX_SCANS,
+        }
+    }
+}
+
+impl Default for DecodeLimits {
+    fn default() -> Self {
+        Self::pixels(DEFAULT_MAX_PIXELS)
+    }
+}
+
+/// A bare pixel count is that many pixels with the default scan limit.
+impl From<u64> for DecodeLimits {
+    fn from(max_pixels: u64) -> Self {
+        Self::pixels(max_pixels)
+    }
+}
+
 /// Longest accepted image side. Resizing works a row or column at a time: a side of
 /// 40,000,000 pixels (a 116 KB PNG of 40 MP) makes the resampler ask for tens of GB,
 /// and an allocation failure aborts the process. 16384 covers panoramas and 200 MP photos.
@@ -44,15 +88,43 @@ pub enum DecodeError {
         /// Declared height.
         height: u32,
     },
+    /// A JPEG with more scans than allowed (a progressive scan bomb).
+    #[error(
+        "the JPEG has {scans} scans, over the limit of {max} (camera and phone JPEGs have \
+         at most about 10; each scan decodes the whole image again)"
+    )]
+    TooManyScans {
+        /// Scans counted (in the file, or the one being read when the decoder stopped).
+        scans: u32,
+        /// The limit.
+        max: u32,
+    },
     /// The data is truncated or corrupt.
     #[error("corrupt or truncated image: {0}")]
     Corrupt(String),
+    /// The work was cancelled (its request timed out or went away) before it finished.
+    #[error("decoding was stopped: the request was cancelled")]
+    Cancelled,
 }
 
 /// The format and size an image's header declares, checked as [`decode_image`] checks
-/// them (format, at most `max_pixels`, sides, a JPEG that is truncated or cannot fill its
-/// size) without decoding a pixel: what a pixel budget is charged before decoding.
-pub fn image_size(bytes: &[u8], max_pixels: u64) -> Result<(ImageFormat, u32, u32), DecodeError> {
+/// them (format, at most `max_pixels`, sides, a JPEG that is truncated, cannot fill its
+/// size or has more than `max_scans` scans) without decoding a pixel: what a pixel budget
+/// is charged before decoding.
+pub fn image_size(
+    bytes: &[u8],
+    limits: impl Into<DecodeLimits>,
+) -> Result<(ImageFormat, u32, u32), DecodeError> {
+    Ok(checked(bytes, limits.into())?.header)
+}
+
+/// What [`checked`] read: the header and, for a JPEG, its scans.
+struct Checked {
+    header: (ImageFormat, u32, u32),
+    scans: u32,
+}
+
+fn checked(bytes: &[u8], limits: DecodeLimits) -> Result<Checked, DecodeError> {
     if bytes.is_empty() {
         return Err(DecodeError::Empty);
     }
@@ -72,23 +144,37 @@ pub fn image_size(bytes: &[u8], max_pixels: u64) -> Result<(ImageFormat, u32, u3
             "image has size {width}×{height}"
         )));
     }
-    if width as u64 * height as u64 > max_pixels {
+    if width as u64 * height as u64 > limits.max_pixels {
         return Err(DecodeError::TooLarge {
             width,
             height,
-            max: max_pixels,
+            max: limits.max_pixels,
         });
     }
     check_shape(width, height)?;
-    if format == ImageFormat::Jpeg && !jpeg_is_complete(bytes) {
-        return Err(DecodeError::Corrupt(
-            "the JPEG data ends before its end-of-image marker (truncated file or upload?)".into(),
-        ));
-    }
+    let mut scans = 0;
     if format == ImageFormat::Jpeg {
-        check_jpeg_fills(bytes, width, height)?;
+        let walk = decode_jpeg::jpeg_walk(bytes);
+        if !walk.complete {
+            return Err(DecodeError::Corrupt(
+                "the JPEG data ends before its end-of-image marker (truncated file or upload?)"
+                    .into(),
+            ));
+        }
+        // Counted in the walk, before any scan is decoded: a scan bomb costs a memchr pass.
+        if walk.scans > limits.max_scans {
+            return Err(DecodeError::TooManyScans {
+                scans: walk.scans,
+                max: limits.max_scans,
+            });
+        }
+        scans = walk.scans;
+        decode_jpeg::check_jpeg_fills(bytes, width, height)?;
     }
-    Ok((format, width, height))
+    Ok(Checked {
+        header: (format, width, height),
+        scans,
+    })
 }
 
 fn reader(bytes: &[u8]) -> Result<ImageReader<Cursor<&[u8]>>, DecodeError> {
@@ -100,65 +186,100 @@ fn reader(bytes: &[u8]) -> Result<ImageReader<Cursor<&[u8]>>, DecodeError> {
 /// Codec working memory allowed on top of the decoded pixels.
 const CODEC_SLACK: u64 = 64 << 20;
 
-/// The size [`decode_image_for`] decodes `bytes` to for `target`, and the pixels that
-/// decoding holds at once (what the pixel budgets charge): the declared size, or a JPEG's
-/// reduced one. A progressive JPEG holds its full-size coefficients until the last scan,
-/// so it is charged its declared size whatever the scale. Checked and read from the
-/// header as [`image_size`] does.
+/// How [`decode_image_for`] will decode an image, read from its header
+/// ([`decoded_size`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct DecodePlan {
+    /// The decoded size: the declared one, or a JPEG's reduced one.
+    pub size: (u32, u32),
+    /// The pixels decoding holds at once (what the pixel budgets charge). A progressive
+    /// JPEG holds its full-size coefficients until the last scan, so it is charged its
+    /// declared size whatever the scale.
+    pub held: u64,
+    /// A progressive JPEG with more scans than encoders write ([`TYPICAL_MAX_SCANS`]):
+    /// up to the scan limit, each scan decodes the whole image again.
+    pub heavy: bool,
+}
+
+/// The [`DecodePlan`] of `bytes` for `target`, checked and read from the header as
+/// [`image_size`] does.
 pub fn decoded_size(
     bytes: &[u8],
-    max_pixels: u64,
+    limits: impl Into<DecodeLimits>,
     target: Option<DecodeTarget>,
-) -> Result<((u32, u32), u64), DecodeError> {
-    let (format, width, height) = image_size(bytes, max_pixels)?;
+) -> Result<DecodePlan, DecodeError> {
+    let Checked {
+        header: (format, width, height),
+        scans,
+    } = checked(bytes, limits.into())?;
     let declared = width as u64 * height as u64;
     if format != ImageFormat::Jpeg {
-        return Ok(((width, height), declared));
+        return Ok(DecodePlan {
+            size: (width, height),
+            held: declared,
+            heavy: false,
+        });
     }
     let d = decode_jpeg::plan(bytes, width, height, target);
     let (w, h) = decode_jpeg::scaled_size(width, height, d);
     let progressive = decode_jpeg::jpeg_frame(bytes).is_some_and(|f| f.progressive);
-    let held = if progressive {
-        declared
-    } else {
-        w as u64 * h as u64
-    };
-    Ok(((w, h), held))
+    Ok(DecodePlan {
+        size: (w, h),
+        held: if progressive {
+            declared
+        } else {
+            w as u64 * h as u64
+        },
+        heavy: progressive && scans > TYPICAL_MAX_SCANS,
+    })
 }
 
 /// Decodes JPEG/PNG/WebP bytes to RGB, refusing images over `max_pixels` before decoding.
 /// PNG is decoded a row at a time straight to RGB ([`super::decode_png`]): 3 bytes per
 /// pixel whatever its depth; JPEG decodes to RGB directly; WebP may pass through RGBA.
-pub fn decode_image(bytes: &[u8], max_pixels: u64) -> Result<RgbImage, DecodeError> {
-    decode_image_for(bytes, max_pixels, None)
+pub fn decode_image(
+    bytes: &[u8],
+    limits: impl Into<DecodeLimits>,
+) -> Result<RgbImage, DecodeError> {
+    decode_image_for(bytes, limits, None)
 }
 
 /// As [`decode_image`], but a JPEG at least twice `target` on both sides is decoded at
 /// reduced scale ([`super::decode_jpeg`]): to the smallest of 1/8, 1/4, 1/2 of its size
 /// that keeps both sides at or above `target`, which is what the resize after it needs.
+/// Inside a [`super::cancel::scope`], a cancelled request stops the decode
+/// ([`DecodeError::Cancelled`]).
 pub fn decode_image_for(
     bytes: &[u8],
-    max_pixels: u64,
+    limits: impl Into<DecodeLimits>,
     target: Option<DecodeTarget>,
 ) -> Result<RgbImage, DecodeError> {
-    let (format, width, height) = image_size(bytes, max_pixels)?;
+    let limits = limits.into();
+    super::cancel::check()?;
+    let (format, width, height) = image_size(bytes, limits)?;
     if format == ImageFormat::Png {
         return super::decode_png::decode_png_rgb(bytes, width, height, CODEC_SLACK as usize);
     }
     if format == ImageFormat::Jpeg {
         let d = decode_jpeg::plan(bytes, width, height, target);
         if d > 1 {
-            return decode_jpeg::decode_scaled(bytes, width, height, d);
+            return decode_jpeg::decode_scaled(bytes, width, height, d, limits.max_scans);
         }
     }
     let mut r = reader(bytes)?;
-    let mut limits = Limits::default();
+    let mut limits_img = Limits::default();
     // RGBA8 is the widest buffer JPEG and WebP decode to, plus codec working memory.
-    limits.max_alloc = Some(max_pixels.saturating_mul(4).saturating_add(CODEC_SLACK));
-    r.limits(limits);
+    limits_img.max_alloc = Some(
+        limits
+            .max_pixels
+            .saturating_mul(4)
+            .saturating_add(CODEC_SLACK),
+    );
+    r.limits(limits_img);
     let img = r
         .decode()
         .map_err(|e| DecodeError::Corrupt(e.to_string()))?;
+    super::cancel::check()?;
     Ok(img.into_rgb8())
 }
 
@@ -172,96 +293,20 @@ fn check_shape(width: u32, height: u32) -> Result<(), DecodeError> {
     Ok(())
 }
 
-/// Refuses a Huffman-coded JPEG whose data is too short for its declared size: every 8×8
-/// block of the full-resolution component costs at least one bit (a Huffman code is never
-/// shorter), so a 9.7 KB file cannot hold 6000 × 6666 pixels; the decoder would fill the
-/// missing blocks with grey and the client get candidates for a grey picture.
-/// Arithmetic-coded JPEGs (which can do better) are left to the decoder.
-fn check_jpeg_fills(b: &[u8], width: u32, height: u32) -> Result<(), DecodeError> {
-    if !decode_jpeg::jpeg_frame(b).is_some_and(|f| f.huffman) {
-        return Ok(());
-    }
-    let blocks = (width as u64).div_ceil(8) * (height as u64).div_ceil(8);
-    let needed = blocks.div_ceil(8);
-    if (b.len() as u64) < needed {
-        return Err(DecodeError::Corrupt(format!(
-            "the JPEG declares {width}×{height} pixels but its {} bytes cannot hold them \
-             (at least {needed} bytes needed): the header lies about the size",
-            b.len()
-        )));
-    }
-    Ok(())
-}
-
-/// False for JPEG data that ends before its end-of-image marker. The JPEG decoder fills a
-/// truncated scan with grey instead of failing, and a client whose upload was cut must
-/// hear so rather than get candidates for half an image. Walks the marker segments (an
-/// EXIF thumbnail's own end marker sits inside a skipped segment), then each scan's
-/// entropy-coded data up to the next marker. Anything that is not JPEG passes.
-fn jpeg_is_complete(b: &[u8]) -> bool {
-    if !b.starts_with(&[0xFF, 0xD8]) {
-        return true;
-    }
-    let mut i = 2;
-    loop {
-        // Like libjpeg, skip stray bytes and fill bytes up to the marker code.
-        while i < b.len() && b[i] != 0xFF {
-            i += 1;
-        }
-        while i < b.len() && b[i] == 0xFF {
-            i += 1;
-        }
-        let Some(&marker) = b.get(i) else {
-            return false;
-        };
-        i += 1;
-        match marker {
-            0xD9 => return true,
-            0x01 | 0xD0..=0xD7 => continue,
-            _ => {}
-        }
-        let Some(len) = b
-            .get(i..i + 2)
-            .map(|l| u16::from_be_bytes([l[0], l[1]]) as usize)
-        else {
-            return false;
-        };
-        i += len;
-        if marker == 0xDA {
-            // Entropy-coded data: 0xFF is followed by a stuffed 0x00 or a restart marker,
-            // anything else is the next marker.
-            loop {
-                match b.get(i..i + 2) {
-                    None => return false,
-                    Some([0xFF, n]) if *n == 0x00 || (0xD0..=0xD7).contains(n) => i += 2,
-                    Some([0xFF, _]) => break,
-                    // Straight to the next 0xFF: this loop walks the whole scan (2.7 MB
-                    // for a phone photo), twice per request (budget, then decode).
-                    Some(_) => match memchr::memchr(0xFF, &b[i + 1..]) {
-                        Some(p) => i += 1 + p,
-                        None => return false,
-                    },
-                }
-            }
-        }
-    }
-}
-
 /// Reads and decodes an image file; errors name the file.
-pub fn open_image(path: &Path, max_pixels: u64) -> anyhow::Result<RgbImage> {
-    open_image_for(path, max_pixels, None)
+pub fn open_image(path: &Path, limits: impl Into<DecodeLimits>) -> anyhow::Result<RgbImage> {
+    open_image_for(path, limits, None)
 }
 
 /// Reads and decodes an image file as [`decode_image_for`] does; errors name the file.
 pub fn open_image_for(
     path: &Path,
-    max_pixels: u64,
+    limits: impl Into<DecodeLimits>,
     target: Option<DecodeTarget>,
 ) -> anyhow::Result<RgbImage> {
     let bytes =
         std::fs::read(path).map_err(|e| anyhow::anyhow!("reading {}: {e}", path.display()))?;
-    decode_image_for(&bytes, max_pixels, target)
-        .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))
+    decode_image_for(&bytes, limits, target).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))
 }
 
 #[cfg(test)]
@@ -380,18 +425,5 @@ mod tests {
             "{} bytes",
             flat.len()
         );
-    }
-
-    #[test]
-    fn truncated_jpegs_are_caught() {
-        let full = jpeg(64, 48);
-        assert!(jpeg_is_complete(&full));
-        // Bytes after the end marker are tolerated, as decoders do.
-        assert!(jpeg_is_complete(&[full.as_slice(), b"trailer"].concat()));
-        for cut in [3, 20, full.len() / 2, full.len() - 1] {
-            assert!(!jpeg_is_complete(&full[..cut]), "cut at {cut}");
-        }
-        assert!(jpeg_is_complete(b"\x89PNG anything"));
-        assert!(jpeg_is_complete(b""));
     }
 }

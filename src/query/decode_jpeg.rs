@@ -94,51 +94,111 @@ pub(crate) fn plan(bytes: &[u8], width: u32, height: u32, target: Option<DecodeT
     }
 }
 
-/// Decodes a JPEG at 1/`d` of its `width × height` (d = 2, 4 or 8) to RGB. libjpeg's
-/// fatal errors unwind out of the C code (mozjpeg's error manager) and come back here as
-/// [`DecodeError::Corrupt`].
+/// Decodes a JPEG at 1/`d` of its `width × height` (d = 2, 4 or 8) to RGB, through libjpeg
+/// ([`super::libjpeg`]): at most `max_scans` scans, stopped when the request is cancelled;
+/// libjpeg's fatal errors become [`DecodeError::Corrupt`].
 pub(crate) fn decode_scaled(
     bytes: &[u8],
     width: u32,
     height: u32,
     d: u32,
+    max_scans: u32,
 ) -> Result<RgbImage, DecodeError> {
-    let (w, h) = scaled_size(width, height, d);
-    let run = || -> std::io::Result<Vec<u8>> {
-        let mut dec = mozjpeg::Decompress::new_mem(bytes)?;
-        if dec.size() != (width as usize, height as usize) {
-            return Err(std::io::Error::other(
-                "the JPEG header changed between reads",
-            ));
-        }
-        dec.scale((8 / d) as u8);
-        let mut started = dec.rgb()?;
-        if (started.width(), started.height()) != (w as usize, h as usize) {
-            return Err(std::io::Error::other("unexpected scaled JPEG size"));
-        }
-        let mut rgb = vec![0u8; w as usize * h as usize * 3];
-        let rows = started.read_scanlines_into(&mut rgb)?.len();
-        if rows != rgb.len() {
-            return Err(std::io::Error::other(
-                "the JPEG has fewer rows than its height",
-            ));
-        }
-        started.finish()?;
-        Ok(rgb)
-    };
-    let rgb = match std::panic::catch_unwind(std::panic::AssertUnwindSafe(run)) {
-        Ok(Ok(rgb)) => rgb,
-        Ok(Err(e)) => return Err(DecodeError::Corrupt(e.to_string())),
-        Err(payload) => {
-            let msg = payload
-                .downcast_ref::<String>()
-                .cloned()
-                .or_else(|| payload.downcast_ref::<&str>().map(|s| s.to_string()))
-                .unwrap_or_else(|| "the JPEG decoder failed".into());
-            return Err(DecodeError::Corrupt(msg));
-        }
-    };
+    let ((w, h), rgb) = super::libjpeg::decode(bytes, (width, height), d, max_scans)?;
     RgbImage::from_raw(w, h, rgb).ok_or_else(|| DecodeError::Corrupt("JPEG buffer size".into()))
+}
+
+/// Refuses a Huffman-coded JPEG whose data is too short for its declared size: every 8×8
+/// block of the full-resolution component costs at least one bit (a Huffman code is never
+/// shorter), so a 9.7 KB file cannot hold 6000 × 6666 pixels; the decoder would fill the
+/// missing blocks with grey and the client get candidates for a grey picture.
+/// Arithmetic-coded JPEGs (which can do better) are left to the decoder.
+pub(crate) fn check_jpeg_fills(b: &[u8], width: u32, height: u32) -> Result<(), DecodeError> {
+    if !jpeg_frame(b).is_some_and(|f| f.huffman) {
+        return Ok(());
+    }
+    let blocks = (width as u64).div_ceil(8) * (height as u64).div_ceil(8);
+    let needed = blocks.div_ceil(8);
+    if (b.len() as u64) < needed {
+        return Err(DecodeError::Corrupt(format!(
+            "the JPEG declares {width}×{height} pixels but its {} bytes cannot hold them \
+             (at least {needed} bytes needed): the header lies about the size",
+            b.len()
+        )));
+    }
+    Ok(())
+}
+
+/// What [`jpeg_walk`] saw of a JPEG's segments.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) struct JpegWalk {
+    /// False for JPEG data that ends before its end-of-image marker. The JPEG decoder
+    /// fills a truncated scan with grey instead of failing, and a client whose upload was
+    /// cut must hear so rather than get candidates for half an image.
+    pub complete: bool,
+    /// Start-of-scan markers up to the end (or the cut).
+    pub scans: u32,
+}
+
+/// Walks the marker segments of a JPEG (an EXIF thumbnail's own end marker sits inside a
+/// skipped segment), then each scan's entropy-coded data up to the next marker, counting
+/// the scans. Anything that is not JPEG is complete with no scans.
+pub(crate) fn jpeg_walk(b: &[u8]) -> JpegWalk {
+    let mut walk = JpegWalk {
+        complete: false,
+        scans: 0,
+    };
+    if !b.starts_with(&[0xFF, 0xD8]) {
+        walk.complete = true;
+        return walk;
+    }
+    let mut i = 2;
+    loop {
+        // Like libjpeg, skip stray bytes and fill bytes up to the marker code.
+        while i < b.len() && b[i] != 0xFF {
+            i += 1;
+        }
+        while i < b.len() && b[i] == 0xFF {
+            i += 1;
+        }
+        let Some(&marker) = b.get(i) else {
+            return walk;
+        };
+        i += 1;
+        match marker {
+            0xD9 => {
+                walk.complete = true;
+                return walk;
+            }
+            0x01 | 0xD0..=0xD7 => continue,
+            _ => {}
+        }
+        let Some(len) = b
+            .get(i..i + 2)
+            .map(|l| u16::from_be_bytes([l[0], l[1]]) as usize)
+        else {
+            return walk;
+        };
+        i += len;
+        if marker == 0xDA {
+            walk.scans += 1;
+            // Entropy-coded data: 0xFF is followed by a stuffed 0x00 or a restart marker,
+            // anything else is the next marker.
+            loop {
+                match b.get(i..i + 2) {
+                    None => return walk,
+                    Some([0xFF, n]) if *n == 0x00 || (0xD0..=0xD7).contains(n) => i += 2,
+                    Some([0xFF, _]) => break,
+                    // Straight to the next 0xFF: this loop walks the whole scan (2.7 MB
+                    // for a phone photo), twice per request (budget, then decode).
+                    Some(_) => match memchr::memchr(0xFF, &b[i + 1..]) {
+                        Some(p) => i += 1 + p,
+                        None => return walk,
+                    },
+                }
+            }
+        }
+    }
 }
 
 #[cfg(test)]
@@ -208,19 +268,38 @@ mod tests {
     #[test]
     fn scaled_decoding_gives_the_scaled_size_and_corrupt_data_an_error() {
         let b = jpeg(64, 48);
-        let img = decode_scaled(&b, 64, 48, 4).unwrap();
+        let img = decode_scaled(&b, 64, 48, 4, 100).unwrap();
         assert_eq!(img.dimensions(), (16, 12));
         // The block averages of a smooth ramp: close to the full image's pixels there.
         assert!(img.get_pixel(8, 0).0[0].abs_diff((8 * 4 * 7 + 14) as u8) < 12);
         // A header that disagrees with the caller's size, and no image at all: errors.
-        assert!(decode_scaled(&b, 65, 48, 2).is_err());
-        assert!(decode_scaled(b"\xFF\xD8 not a jpeg", 64, 48, 2).is_err());
+        assert!(decode_scaled(&b, 65, 48, 2, 100).is_err());
+        assert!(decode_scaled(b"\xFF\xD8 not a jpeg", 64, 48, 2, 100).is_err());
         // Entropy-coded data cut and followed by garbage: libjpeg's own error or its
         // grey fill (the truncation check runs before, in `image_size`), never a panic.
         let mut bad = b[..b.len() / 2].to_vec();
         bad.extend([0xFF, 0x00, 0x17, 0xFF, 0xC4, 0x00, 0x02, 0xFF, 0xD9]);
-        if let Ok(img) = decode_scaled(&bad, 64, 48, 2) {
+        if let Ok(img) = decode_scaled(&bad, 64, 48, 2, 100) {
             assert_eq!(img.dimensions(), (32, 24));
         }
+    }
+
+    #[test]
+    fn truncated_jpegs_are_caught() {
+        let full = jpeg(64, 48);
+        assert_eq!(
+            jpeg_walk(&full),
+            JpegWalk {
+                complete: true,
+                scans: 1
+            }
+        );
+        // Bytes after the end marker are tolerated, as decoders do.
+        assert!(jpeg_walk(&[full.as_slice(), b"trailer"].concat()).complete);
+        for cut in [3, 20, full.len() / 2, full.len() - 1] {
+            assert!(!jpeg_walk(&full[..cut]).complete, "cut at {cut}");
+        }
+        assert!(jpeg_walk(b"\x89PNG anything").complete);
+        assert!(jpeg_walk(b"").complete);
     }
 }

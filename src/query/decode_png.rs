@@ -81,6 +81,10 @@ pub fn decode_png_rgb(
             }
         }
         rows += 1;
+        // A large PNG takes a while: a cancelled request stops it between row batches.
+        if rows.is_multiple_of(64) {
+            super::cancel::check()?;
+        }
     }
     // A truncated image data stream fails in `next_interlaced_row`; the row count is a
     // second check that every line arrived.

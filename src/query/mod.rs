@@ -3,17 +3,19 @@
 //! search time, from the [`PipelineConfig`] stored in the database.
 
 pub mod build;
+pub mod cancel;
 pub mod crops;
 pub mod decode;
 pub mod decode_jpeg;
 pub mod decode_png;
 pub mod describe;
 pub mod extract;
+mod libjpeg;
 pub mod test_time;
 
 pub use decode::{
     decode_image, decode_image_for, decoded_size, image_size, open_image, open_image_for,
-    DecodeError, DEFAULT_MAX_PIXELS,
+    DecodeError, DecodeLimits, DecodePlan, DEFAULT_MAX_PIXELS, DEFAULT_MAX_SCANS,
 };
 pub use decode_jpeg::DecodeTarget;
 

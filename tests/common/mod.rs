@@ -8,6 +8,8 @@
 pub mod child;
 /// The service tests' HTTP client, forms, raw sockets and metrics (`tests/server*.rs`).
 pub mod http;
+/// Progressive JPEGs and scan bombs made from them.
+pub mod jpeg_scans;
 /// The Milvus tests' helpers (`tests/milvus*.rs`).
 pub mod milvus;
 /// The service tests' fixture and servers.

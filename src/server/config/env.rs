@@ -94,6 +94,7 @@ impl Limits {
     pub fn apply_env(&mut self, env: &dyn Fn(&str) -> Option<String>) -> Result<()> {
         env_value(env, "VGLOC_MAX_BODY_BYTES", &mut self.max_body_bytes)?;
         env_value(env, "VGLOC_MAX_IMAGE_PIXELS", &mut self.max_image_pixels)?;
+        env_value(env, "VGLOC_MAX_JPEG_SCANS", &mut self.max_jpeg_scans)?;
         env_value(
             env,
             "VGLOC_MAX_REQUEST_PIXELS",

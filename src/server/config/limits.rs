@@ -13,6 +13,10 @@ pub struct Limits {
     pub max_body_bytes: usize,
     /// Largest image, in pixels (width × height), checked from the header before decoding.
     pub max_image_pixels: u64,
+    /// Most scans one JPEG may have, counted before any is decoded (a progressive scan
+    /// bomb repeats near-empty scans that each decode the whole image again); over it:
+    /// 422 `too_many_scans`.
+    pub max_jpeg_scans: u32,
     /// Most pixels the images of one request may decode to together (the frames of a
     /// sequence), read from their headers before any is decoded; over it: 413
     /// `too_many_pixels`. At least `max_image_pixels`.
@@ -42,6 +46,7 @@ impl Default for Limits {
         Limits {
             max_body_bytes: 16 << 20,
             max_image_pixels: image,
+            max_jpeg_scans: crate::query::DEFAULT_MAX_SCANS,
             max_request_pixels: 4 * image,
             max_inflight_pixels: 2 * image,
             request_timeout_ms: 30_000,
@@ -65,6 +70,9 @@ impl Limits {
         }
         if self.max_image_pixels == 0 {
             bail!("limits.max_image_pixels must be at least 1");
+        }
+        if self.max_jpeg_scans == 0 {
+            bail!("limits.max_jpeg_scans must be at least 1 (a baseline JPEG has one scan)");
         }
         for (key, v) in [
             ("max_request_pixels", self.max_request_pixels),
@@ -115,6 +123,14 @@ impl Limits {
             self.max_concurrent
         } else {
             std::thread::available_parallelism().map_or(1, |n| n.get())
+        }
+    }
+
+    /// What decoding one image of a request may cost.
+    pub fn decode(&self) -> crate::query::DecodeLimits {
+        crate::query::DecodeLimits {
+            max_pixels: self.max_image_pixels,
+            max_scans: self.max_jpeg_scans,
         }
     }
 

@@ -3,16 +3,23 @@
 //! after the upload, awaited). Admitting before the upload bounds the memory of buffered
 //! bodies to `(max_concurrent + queue) × max_body_bytes` and refuses an overloaded request
 //! before its bytes are received.
+//!
+//! A *heavy lane* sits in front of extraction: a request whose decode costs far more than
+//! its pixels say (a progressive JPEG with more scans than encoders write, up to
+//! `limits.max_jpeg_scans`) first takes one of `max_concurrent − 1` heavy slots (at least
+//! one), so however many such uploads arrive, one extraction slot and its core stay free
+//! for ordinary photos.
 
 use super::errors::ApiError;
 use super::metrics::{GaugeGuard, Metrics};
 use std::sync::Arc;
 use tokio::sync::{OwnedSemaphorePermit, Semaphore};
 
-/// The two semaphores.
+/// The semaphores.
 pub struct Backpressure {
     admission: Arc<Semaphore>,
     extraction: Arc<Semaphore>,
+    heavy: Arc<Semaphore>,
     slots: usize,
 }
 
@@ -25,6 +32,7 @@ pub struct Admitted {
 /// A running extraction; gives its slot back when dropped.
 pub struct Extracting {
     _permit: OwnedSemaphorePermit,
+    _heavy: Option<OwnedSemaphorePermit>,
     _gauge: GaugeGuard,
 }
 
@@ -35,6 +43,7 @@ impl Backpressure {
         Backpressure {
             admission: Arc::new(Semaphore::new(concurrency + queue)),
             extraction: Arc::new(Semaphore::new(concurrency)),
+            heavy: Arc::new(Semaphore::new((concurrency - 1).max(1))),
             slots: concurrency + queue,
         }
     }
@@ -51,8 +60,18 @@ impl Backpressure {
     }
 
     /// Waits for an extraction slot (at most `queue` requests wait here; the request
-    /// timeout bounds the wait).
-    pub async fn extraction_slot(&self, metrics: &Metrics) -> Result<Extracting, ApiError> {
+    /// timeout bounds the wait), for a `heavy` decode first for a heavy slot.
+    pub async fn extraction_slot(
+        &self,
+        metrics: &Metrics,
+        heavy: bool,
+    ) -> Result<Extracting, ApiError> {
+        let heavy = if heavy {
+            let p = self.heavy.clone().acquire_owned().await;
+            Some(p.map_err(ApiError::internal)?)
+        } else {
+            None
+        };
         let p = self
             .extraction
             .clone()
@@ -61,6 +80,7 @@ impl Backpressure {
             .map_err(ApiError::internal)?;
         Ok(Extracting {
             _permit: p,
+            _heavy: heavy,
             _gauge: GaugeGuard::new(&metrics.extracting),
         })
     }
@@ -82,10 +102,31 @@ mod tests {
         assert_eq!(m.admitted.get(), 2);
         drop(a);
         let _c = bp.admit(&m).unwrap();
-        let x = bp.extraction_slot(&m).await.unwrap();
+        let x = bp.extraction_slot(&m, false).await.unwrap();
         assert_eq!(m.extracting.get(), 1);
         drop((b, x));
         assert_eq!(m.extracting.get(), 0);
         assert_eq!(m.admitted.get(), 1);
+    }
+
+    #[tokio::test]
+    async fn heavy_decodes_leave_a_slot_for_the_others() {
+        let m = Metrics::new();
+        let bp = Backpressure::new(2, 8);
+        let h1 = bp.extraction_slot(&m, true).await.unwrap();
+        // A second heavy decode waits although an extraction slot is free...
+        let wait = tokio::time::timeout(
+            std::time::Duration::from_millis(50),
+            bp.extraction_slot(&m, true),
+        );
+        assert!(wait.await.is_err(), "a second heavy decode got in");
+        // ...which an ordinary one gets at once.
+        let plain = bp.extraction_slot(&m, false).await.unwrap();
+        drop(h1);
+        drop(plain);
+        let _h2 = bp.extraction_slot(&m, true).await.unwrap();
+        // One slot in all: the heavy lane is that slot.
+        let one = Backpressure::new(1, 0);
+        let _only = one.extraction_slot(&m, true).await.unwrap();
     }
 }

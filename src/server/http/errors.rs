@@ -145,11 +145,18 @@ impl From<DecodeError> for ApiError {
             DecodeError::TooLarge { .. } | DecodeError::SideTooLong { .. } => {
                 (StatusCode::PAYLOAD_TOO_LARGE, "image_too_large")
             }
+            DecodeError::TooManyScans { .. } => {
+                (StatusCode::UNPROCESSABLE_ENTITY, "too_many_scans")
+            }
             DecodeError::Corrupt(_) => (StatusCode::UNPROCESSABLE_ENTITY, "corrupt_image"),
+            // Seen only by a request that already timed out or went away.
+            DecodeError::Cancelled => (StatusCode::SERVICE_UNAVAILABLE, "cancelled"),
         };
         let mut message = e.to_string();
-        if matches!(e, DecodeError::TooLarge { .. }) {
-            message.push_str(" (limits.max_image_pixels)");
+        match e {
+            DecodeError::TooLarge { .. } => message.push_str(" (limits.max_image_pixels)"),
+            DecodeError::TooManyScans { .. } => message.push_str(" (limits.max_jpeg_scans)"),
+            _ => {}
         }
         Self::new(status, code, message)
     }
@@ -221,9 +228,17 @@ mod tests {
                 height: 9,
                 max: 1,
             },
+            DecodeError::TooManyScans { scans: 9, max: 1 },
             DecodeError::Corrupt("x".into()),
         ];
         let mapped: Vec<ApiError> = all.into_iter().map(ApiError::from).collect();
+        let scans: serde_json::Value = serde_json::from_str(&mapped[3].body()).unwrap();
+        assert_eq!(scans["error"]["code"], "too_many_scans");
+        let msg = scans["error"]["message"].as_str().unwrap();
+        assert!(
+            msg.contains("9 scans") && msg.contains("limits.max_jpeg_scans"),
+            "{msg}"
+        );
         for (i, a) in mapped.iter().enumerate() {
             assert!(a.status.is_client_error());
             for b in &mapped[i + 1..] {

@@ -102,12 +102,15 @@ pub async fn add_image(State(st): State<AppState>, req: Request) -> Result<Respo
         })?;
         let target = Some(svc.decode_target(TestMethod::HardResize));
         let px = super::budget::charge(&[&image], limits, target)?;
-        let slot = st.backpressure.extraction_slot(&st.metrics).await?;
+        let slot = st
+            .backpressure
+            .extraction_slot(&st.metrics, px.heavy)
+            .await?;
         let held = st.pixels.hold(px.largest, &st.metrics).await?;
-        let max_pixels = limits.max_image_pixels;
+        let decode_limits = limits.decode();
         let svc2 = svc.clone();
         st.run_blocking((admitted, slot, held), move || {
-            svc2.add_image(position, name, &image, max_pixels)
+            svc2.add_image(position, name, &image, decode_limits)
         })
         .await
     };

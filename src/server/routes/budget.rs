@@ -15,10 +15,13 @@ pub struct RequestPixels {
     pub total: u64,
     /// The largest image (what the request holds decoded at once).
     pub largest: u64,
+    /// Some image is a heavy decode ([`crate::query::DecodePlan::heavy`]): the request
+    /// takes the heavy lane of the extraction slots.
+    pub heavy: bool,
 }
 
 /// Reads the size of every image from its header (each checked as decoding checks it,
-/// up to `limits.max_image_pixels` declared; an error names the 1-based image when there
+/// up to `limits.max_image_pixels` declared and `limits.max_jpeg_scans`; an error names the 1-based image when there
 /// are several), counts the pixels each holds decoded for `target`
 /// ([`crate::query::decoded_size`]: a baseline JPEG at least twice `target` at 1/2, 1/4
 /// or 1/8),
@@ -32,17 +35,19 @@ pub fn charge<B: AsRef<[u8]>>(
     let mut px = RequestPixels {
         total: 0,
         largest: 0,
+        heavy: false,
     };
     for (i, b) in images.iter().enumerate() {
-        let (_, n) = decoded_size(b.as_ref(), limits.max_image_pixels, target).map_err(|e| {
+        let plan = decoded_size(b.as_ref(), limits.decode(), target).map_err(|e| {
             let mut err = ApiError::from(e);
             if images.len() > 1 {
                 err.message = format!("frame {} of {}: {}", i + 1, images.len(), err.message);
             }
             err
         })?;
-        px.total += n;
-        px.largest = px.largest.max(n);
+        px.total += plan.held;
+        px.largest = px.largest.max(plan.held);
+        px.heavy |= plan.heavy;
     }
     if px.total > limits.max_request_pixels {
         return Err(ApiError::new(
@@ -84,7 +89,8 @@ mod tests {
             px,
             RequestPixels {
                 total: 150,
-                largest: 100
+                largest: 100,
+                heavy: false
             }
         );
         let e = charge(&[png(10, 10), png(10, 10), png(10, 6)], &limits, None).unwrap_err();

@@ -105,12 +105,15 @@ pub async fn localize(State(st): State<AppState>, req: Request) -> Result<Respon
         let bytes = read_image(req, kind, limits.max_body_bytes).await?;
         let target = Some(svc.decode_target(tt.method));
         let px = super::budget::charge(&[&bytes], limits, target)?;
-        let slot = st.backpressure.extraction_slot(&st.metrics).await?;
+        let slot = st
+            .backpressure
+            .extraction_slot(&st.metrics, px.heavy)
+            .await?;
         let held = st.pixels.hold(px.largest, &st.metrics).await?;
-        let max_pixels = limits.max_image_pixels;
+        let decode_limits = limits.decode();
         let svc2 = svc.clone();
         st.run_blocking((admitted, slot, held), move || {
-            let (d, times) = svc2.describe_with(&bytes, max_pixels, tt.method)?;
+            let (d, times) = svc2.describe_with(&bytes, decode_limits, tt.method)?;
             let (candidates, match_ms) =
                 svc2.candidates_with(&d, k, &tt, &search, prior.as_ref())?;
             Ok((candidates, times, match_ms))

@@ -124,13 +124,16 @@ pub async fn localize_seq(State(st): State<AppState>, req: Request) -> Result<Re
         svc.check_frame_count(frames.len())?;
         let target = Some(svc.decode_target(TestMethod::HardResize));
         let px = super::budget::charge(&frames, limits, target)?;
-        let slot = st.backpressure.extraction_slot(&st.metrics).await?;
+        let slot = st
+            .backpressure
+            .extraction_slot(&st.metrics, px.heavy)
+            .await?;
         // One frame is decoded at a time: the largest one is what is held.
         let held = st.pixels.hold(px.largest, &st.metrics).await?;
-        let max_pixels = limits.max_image_pixels;
+        let decode_limits = limits.decode();
         let svc2 = svc.clone();
         st.run_blocking((admitted, slot, held), move || {
-            let (d, times) = svc2.describe_frames(&frames, max_pixels)?;
+            let (d, times) = svc2.describe_frames(&frames, decode_limits)?;
             let (candidates, match_ms) = svc2.seq_candidates(&d, k, &search, prior.as_ref())?;
             Ok((candidates, times, match_ms))
         })

@@ -12,6 +12,7 @@ pub mod service;
 pub mod updates;
 pub mod versions;
 
+use crate::query::cancel::{self, CancelToken};
 use crate::server::config::ServerConfig;
 use crate::server::http::backpressure::Backpressure;
 use crate::server::http::errors::ApiError;
@@ -102,7 +103,9 @@ impl AppState {
 
     /// Runs CPU-heavy `f` on tokio's blocking pool, holding `permits` until it returns
     /// (even if the request is cancelled or times out meanwhile, so the slot counts stay
-    /// true). A panic in `f` becomes a 500.
+    /// true). `f` runs in a [`cancel::scope`] that the request's cancellation ends: its
+    /// decodes stop early ([`crate::query::DecodeError::Cancelled`]). A panic in `f`
+    /// becomes a 500.
     pub async fn run_blocking<T, P>(
         &self,
         permits: P,
@@ -112,9 +115,14 @@ impl AppState {
         T: Send + 'static,
         P: Send + 'static,
     {
+        // Dropping this future (the request timed out, or its client went away) cancels
+        // the token, and the decoders stop within a row of work instead of running on
+        // for nobody with the slot held.
+        let token = CancelToken::new();
+        let _cancel = token.cancel_on_drop();
         tokio::task::spawn_blocking(move || {
             let _held = permits;
-            f()
+            cancel::scope(token, f)
         })
         .await
         .map_err(|e| ApiError::internal(format!("worker task failed: {e}")))?

@@ -4,8 +4,8 @@
 use super::service::{ms, Service, StageTimes};
 use crate::index::{GeoPrior, SearchParams};
 use crate::query::crops::resize_to;
-use crate::query::decode_image_for;
 use crate::query::test_time::TestMethod;
+use crate::query::{decode_image_for, DecodeLimits};
 use crate::sequence::{describe_sequence, SeqAggregator, SeqMeta};
 use crate::server::http::errors::ApiError;
 use axum::http::StatusCode;
@@ -93,14 +93,14 @@ impl Service {
         Ok(())
     }
 
-    /// Decodes the frames one at a time (at most `max_pixels` each; an error names the
+    /// Decodes the frames one at a time (each within `limits`; an error names the
     /// 1-based frame), reducing each to the model's input size before the next is decoded
     /// (so a sequence never holds more than one full-size frame), and describes them as
     /// one sequence. CPU-heavy.
     pub fn describe_frames(
         &self,
         frames: &[axum::body::Bytes],
-        max_pixels: u64,
+        limits: DecodeLimits,
     ) -> Result<(Vec<f32>, StageTimes), ApiError> {
         let meta = self.seq_meta()?;
         let (kind, layer) = (meta.aggregator, meta.layer.as_ref());
@@ -109,7 +109,7 @@ impl Service {
         let mut images = Vec::with_capacity(frames.len());
         for (i, b) in frames.iter().enumerate() {
             let target = Some(self.decode_target(TestMethod::HardResize));
-            let full = decode_image_for(b, max_pixels, target).map_err(|e| {
+            let full = decode_image_for(b, limits, target).map_err(|e| {
                 let mut err = ApiError::from(e);
                 err.message = format!("frame {} of {}: {}", i + 1, frames.len(), err.message);
                 err
@@ -118,6 +118,8 @@ impl Service {
             images.push(resize_to(&full, p.height, p.width));
         }
         let decode = ms(t);
+        // A request that timed out while decoding does not go on to extraction.
+        crate::query::cancel::check()?;
         let t = Instant::now();
         let d = describe_sequence(&self.pipeline, kind, layer, &images)
             .map_err(|e| ApiError::internal(format!("describing the sequence: {e:#}")))?;

@@ -9,7 +9,7 @@ use crate::model::runtime::{RuntimeOptions, Threads};
 use crate::query::crops::{decode_target, shorter_side_size};
 use crate::query::describe::{PipelineCache, QueryDescriber};
 use crate::query::test_time::TestMethod;
-use crate::query::{decode_image_for, DecodeTarget, Pipeline};
+use crate::query::{decode_image_for, DecodeLimits, DecodeTarget, Pipeline};
 use crate::sequence::descriptors::check_pipeline;
 use crate::sequence::{describe_sequence, load_sidecar, SeqMeta};
 use crate::server::http::errors::ApiError;
@@ -244,17 +244,19 @@ impl Service {
         decode_target(method, p.height, p.width)
     }
 
-    /// Decodes `bytes` (at most `max_pixels`; a large JPEG at reduced scale) and describes
+    /// Decodes `bytes` (within `limits`; a large JPEG at reduced scale) and describes
     /// the image. CPU-heavy.
     pub fn describe(
         &self,
         bytes: &[u8],
-        max_pixels: u64,
+        limits: DecodeLimits,
     ) -> Result<(Vec<f32>, StageTimes), ApiError> {
         let t = Instant::now();
         let target = self.decode_target(TestMethod::HardResize);
-        let img = decode_image_for(bytes, max_pixels, Some(target))?;
+        let img = decode_image_for(bytes, limits, Some(target))?;
         let decode = ms(t);
+        // A request that timed out while decoding does not go on to extraction.
+        crate::query::cancel::check()?;
         let t = Instant::now();
         let d = match &self.seq {
             None => self.pipeline.describe_image(&img),
@@ -276,24 +278,26 @@ impl Service {
         ))
     }
 
-    /// Decodes `bytes` (at most `max_pixels`) and describes the image with test method
+    /// Decodes `bytes` (within `limits`) and describes the image with test method
     /// `method`: one descriptor, or five for the per-crop methods (`nearest_crop`,
     /// `majority_voting`). The crops and sizes are those of `vgloc eval --test-method`.
     /// CPU-heavy.
     pub fn describe_with(
         &self,
         bytes: &[u8],
-        max_pixels: u64,
+        limits: DecodeLimits,
         method: TestMethod,
     ) -> Result<(Vec<Vec<f32>>, StageTimes), ApiError> {
         if method == TestMethod::HardResize {
-            let (d, times) = self.describe(bytes, max_pixels)?;
+            let (d, times) = self.describe(bytes, limits)?;
             return Ok((vec![d], times));
         }
         self.check_test_method(method)?;
         let t = Instant::now();
-        let img = decode_image_for(bytes, max_pixels, Some(self.decode_target(method)))?;
+        let img = decode_image_for(bytes, limits, Some(self.decode_target(method)))?;
         let decode = ms(t);
+        // A request that timed out while decoding does not go on to extraction.
+        crate::query::cancel::check()?;
         self.check_resized_size(&img, method)?;
         let t = Instant::now();
         let d = QueryDescriber::with_cache(&self.pipeline, method, &self.sized)

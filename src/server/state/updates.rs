@@ -5,8 +5,8 @@
 use super::service::Service;
 use crate::dataset::utm::Utm;
 use crate::dataset::{standard_zone, GeoTag, ImageRecord, UtmZone};
-use crate::query::decode_image_for;
 use crate::query::test_time::TestMethod;
+use crate::query::{decode_image_for, DecodeLimits};
 use crate::server::http::errors::ApiError;
 use axum::http::StatusCode;
 use serde::Serialize;
@@ -104,7 +104,7 @@ fn tag_of_lat_lon(
 }
 
 impl Service {
-    /// Describes `bytes` (at most `max_pixels`, hard-resized as the database images were)
+    /// Describes `bytes` (within `limits`, hard-resized as the database images were)
     /// and adds it to the database with geotag `tag`, recorded as `uploaded/NAME` (default
     /// name: `ROW.EXT`). CPU-heavy; adds run one at a time, searches never wait for them.
     /// 409 on a sequence database, 409 `zone_mismatch` when the UTM zone differs from the
@@ -114,11 +114,13 @@ impl Service {
         position: Position,
         name: Option<String>,
         bytes: &[u8],
-        max_pixels: u64,
+        limits: DecodeLimits,
     ) -> Result<Added, ApiError> {
         self.check_addable()?;
         let target = Some(self.decode_target(TestMethod::HardResize));
-        let img = decode_image_for(bytes, max_pixels, target)?;
+        let img = decode_image_for(bytes, limits, target)?;
+        // An add that timed out while decoding stores nothing.
+        crate::query::cancel::check()?;
         let ext = match image::guess_format(bytes) {
             Ok(image::ImageFormat::Png) => "png",
             Ok(image::ImageFormat::WebP) => "webp",

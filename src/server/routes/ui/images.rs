@@ -4,7 +4,7 @@
 //! number, so `..`, absolute paths and anything else that is not one get 404.
 
 use super::super::params::{once, pairs, shown, unknown};
-use crate::query::decode_image;
+use crate::query::{decode_image, DecodeLimits};
 use crate::server::http::errors::ApiError;
 use crate::server::state::service::search_error;
 use crate::server::state::AppState;
@@ -83,8 +83,8 @@ fn media_type(bytes: &[u8]) -> Option<&'static str> {
 }
 
 /// The image at most `side` pixels on its longer side (never enlarged), as a JPEG.
-fn thumbnail(bytes: &[u8], side: u32, max_pixels: u64) -> Result<Vec<u8>, ApiError> {
-    let img = decode_image(bytes, max_pixels)?;
+fn thumbnail(bytes: &[u8], side: u32, limits: DecodeLimits) -> Result<Vec<u8>, ApiError> {
+    let img = decode_image(bytes, limits)?;
     let (w, h) = img.dimensions();
     let img = if w.max(h) > side {
         image::DynamicImage::ImageRgb8(img)
@@ -143,7 +143,7 @@ pub async fn image(
     }
     let admitted = st.backpressure.admit(&st.metrics)?;
     let limits = &st.config.limits;
-    let max_pixels = limits.max_image_pixels;
+    let decode_limits = limits.decode();
     let (media, bytes) = st
         .run_blocking((), move || {
             let bytes = tries
@@ -171,7 +171,7 @@ pub async fn image(
             let px = super::super::budget::charge(&[&bytes], limits, None)?;
             let held = st.pixels.hold(px.largest, &st.metrics).await?;
             let jpeg = st
-                .run_blocking(held, move || thumbnail(&bytes, s, max_pixels))
+                .run_blocking(held, move || thumbnail(&bytes, s, decode_limits))
                 .await?;
             ("image/jpeg", jpeg)
         }
