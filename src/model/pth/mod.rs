@@ -8,9 +8,19 @@
 //! `torch._utils._rebuild_tensor_v2(storage, offset, size, stride, ...)` honouring offsets
 //! and strides. Anything else — truncation, unknown opcodes, foreign pickles, unsupported
 //! dtypes — is an error that names the problem.
+//!
+//! [`load_checkpoint`] opens any checkpoint layout by its first bytes: these two, Lightning
+//! `.ckpt` files (the weights under `state_dict`) and `.safetensors`.
 
+mod checkpoint;
 mod pickle;
+mod safetensors;
 mod zip;
+
+pub use checkpoint::{
+    detect, load_checkpoint, parse_checkpoint, unwrap_state_dict, CheckpointFormat, WRAPPERS,
+};
+pub use safetensors::parse_safetensors;
 
 use anyhow::{anyhow, bail, Context, Result};
 use pickle::{unpickle, Reader, TensorRef, Val};
@@ -306,5 +316,7 @@ fn to_state_dict<'a>(
     }
     Ok(w.out)
 }
+#[cfg(test)]
+pub(crate) mod checkpoint_tests;
 #[cfg(test)]
 mod tests;
