@@ -13,12 +13,14 @@ pub enum ModelsCommand {
     /// Build an architecture (random He weights unless --weights) as ONNX + sidecar JSON.
     Build {
         /// tiny, vgg16, resnet18-conv4, resnet18-conv5, resnet50-conv4, resnet50-conv5,
-        /// resnet101-conv4, resnet101-conv5, or a clip backbone: vit-b16, timesformer-b16,
-        /// cct-14-7x2.
+        /// resnet101-conv4, resnet101-conv5, a clip backbone: vit-b16, timesformer-b16,
+        /// cct-14-7x2, or DINOv2: dinov2-vits14, dinov2-vitb14, dinov2-vitl14, dinov2-vitg14
+        /// (with registers: dinov2-vitb14-reg, …).
         arch: String,
         /// A torchvision state dict or a benchmark (DVGB) checkpoint (.pth) instead of random
         /// weights; for the transformers a PyTorch checkpoint with timm's names (vit-b16) or
-        /// the original repositories' (timesformer-b16, cct-14-7x2).
+        /// the original repositories' (timesformer-b16, cct-14-7x2); for DINOv2 a .pth, a
+        /// Lightning .ckpt or a .safetensors with DINOv2's names.
         #[arg(long)]
         weights: Option<PathBuf>,
         /// Output folder.
@@ -42,6 +44,18 @@ pub enum ModelsCommand {
         /// cct-14-7x2: end with SeqPool (one descriptor per image) instead of the tokens.
         #[arg(long)]
         seqpool: bool,
+        /// DINOv2: prefix of the backbone's names in --weights (SALAD `backbone.model.`,
+        /// MegaLoc `backbone.`, BoQ `backbone.dino.`; default: found from
+        /// `patch_embed.proj.weight`).
+        #[arg(long)]
+        prefix: Option<String>,
+        /// DINOv2: patches (the N×D×H/14×W/14 map), cls (the class token) or both (the map,
+        /// and the class token as a second output `cls`).
+        #[arg(long, default_value = "patches")]
+        dinov2_output: String,
+        /// DINOv2: leave out the final layer norm (BoQ).
+        #[arg(long)]
+        no_final_norm: bool,
         /// Transformer width (small test models).
         #[arg(long, hide = true)]
         width: Option<usize>,
@@ -137,6 +151,9 @@ pub fn run(cmd: ModelsCommand) -> Result<()> {
             blocks,
             frames,
             seqpool,
+            prefix,
+            dinov2_output,
+            no_final_norm,
             width,
             heads,
         } => {
@@ -157,6 +174,11 @@ pub fn run(cmd: ModelsCommand) -> Result<()> {
                     heads,
                     seqpool,
                 },
+                dinov2: zoo::dinov2::DinoOptions {
+                    prefix,
+                    output: dinov2_output.parse()?,
+                    skip_final_norm: no_final_norm,
+                },
             };
             let path = zoo::build_to(arch, &opts, &out)?;
             writeln!(
@@ -169,7 +191,30 @@ pub fn run(cmd: ModelsCommand) -> Result<()> {
                 let published = blocks.is_none() && width.is_none() && heads.is_none();
                 super::models_clip::report_cost(&mut stdout, &path, published)?;
             }
-            if let Some(w) = &weights {
+            if let Arch::Dinov2(d) = arch {
+                let published = blocks.is_none() && width.is_none() && heads.is_none();
+                let e = d.encoder();
+                let n = zoo::dinov2::dinov2_params(
+                    &e,
+                    d.register_count(),
+                    zoo::dinov2::GRID,
+                    d.swiglu(),
+                );
+                writeln!(
+                    stdout,
+                    "checkpoint: {:.2} M parameters with the 37×37 position grid{}",
+                    n as f64 / 1e6,
+                    match published {
+                        true => format!(" (DINOv2 publishes {} M)", d.published_params_m()),
+                        false => String::new(),
+                    }
+                )?;
+            }
+            // DINOv2 checkpoints carry no DVGB head (and may not be torch files at all).
+            let dvgb = weights
+                .as_ref()
+                .filter(|_| !matches!(arch, Arch::Dinov2(_)));
+            if let Some(w) = dvgb {
                 if let Some(head) = import_head(w, &path)? {
                     writeln!(
                         stdout,

@@ -7,9 +7,14 @@
 //! * [`efficientnet`]: EfficientNet-Lite0/1/2 with the pretrained weights published on PyPI;
 //! * clip backbones (transformers, [`tblocks`]): [`vit`] ViT-B/16 and [`cct`] CCT-14/7x2
 //!   (per-frame tokens), [`timesformer`] TimeSformer-B (one descriptor per clip), random
-//!   weights or a PyTorch checkpoint with the original repositories' names.
+//!   weights or a PyTorch checkpoint with the original repositories' names;
+//! * [`dinov2`]: DINOv2 ViT-S/B/L/g/14 with or without registers (SALAD's, MegaLoc's and
+//!   BoQ's backbone), from any checkpoint layout ([`crate::model::pth::load_checkpoint`]).
 
 pub mod cct;
+pub mod dinov2;
+mod dinov2_graph;
+pub mod dinov2_pos;
 pub mod efficientnet;
 mod params;
 pub mod resnet;
@@ -52,7 +57,7 @@ impl BuiltModel {
 }
 
 /// The architectures `vgloc models build` knows.
-pub const ARCHITECTURES: [&str; 11] = [
+pub const ARCHITECTURES: [&str; 19] = [
     "tiny",
     "vgg16",
     "resnet18-conv4",
@@ -64,6 +69,14 @@ pub const ARCHITECTURES: [&str; 11] = [
     "vit-b16",
     "timesformer-b16",
     "cct-14-7x2",
+    "dinov2-vits14",
+    "dinov2-vitb14",
+    "dinov2-vitl14",
+    "dinov2-vitg14",
+    "dinov2-vits14-reg",
+    "dinov2-vitb14-reg",
+    "dinov2-vitl14-reg",
+    "dinov2-vitg14-reg",
 ];
 
 /// An architecture for `vgloc models build`.
@@ -86,6 +99,8 @@ pub enum Arch {
     Timesformer,
     /// [`cct`]: CCT-14/7x2, per-frame tokens (or SeqPool).
     Cct,
+    /// [`dinov2`]: a DINOv2 ViT/14, patch map and/or class token.
+    Dinov2(dinov2::DinoArch),
 }
 
 impl std::str::FromStr for Arch {
@@ -98,6 +113,9 @@ impl std::str::FromStr for Arch {
             "vit-b16" => Arch::Vit,
             "timesformer-b16" => Arch::Timesformer,
             "cct-14-7x2" => Arch::Cct,
+            other if dinov2::DinoArch::parse(other).is_some() => {
+                Arch::Dinov2(dinov2::DinoArch::parse(other).expect("just parsed"))
+            }
             other => match other
                 .strip_prefix("resnet")
                 .and_then(|r| r.split_once("-conv"))
@@ -128,12 +146,16 @@ impl Arch {
             Arch::Vit => "vit-b16".into(),
             Arch::Timesformer => "timesformer-b16".into(),
             Arch::Cct => "cct-14-7x2".into(),
+            Arch::Dinov2(d) => d.name(),
         }
     }
 
     /// Whether it is a transformer (clip) backbone, built by [`build`] at 224×224 by default.
     pub fn is_transformer(&self) -> bool {
-        matches!(self, Arch::Vit | Arch::Timesformer | Arch::Cct)
+        matches!(
+            self,
+            Arch::Vit | Arch::Timesformer | Arch::Cct | Arch::Dinov2(_)
+        )
     }
 }
 
@@ -150,6 +172,8 @@ pub struct BuildOptions {
     pub seed: u64,
     /// Blocks, frames, width… of the transformer backbones.
     pub transformer: tblocks::TransformerOptions,
+    /// Prefix, output and final norm of the DINOv2 backbones.
+    pub dinov2: dinov2::DinoOptions,
 }
 
 /// Builds `arch` in memory.
@@ -160,9 +184,19 @@ pub fn build(arch: Arch, opts: &BuildOptions) -> Result<BuiltModel> {
             arch.name()
         );
     }
+    let is_dino = matches!(arch, Arch::Dinov2(_));
+    if !is_dino && opts.dinov2 != dinov2::DinoOptions::default() {
+        bail!(
+            "--prefix, --dinov2-output and --no-final-norm apply to the DINOv2 backbones, not to {}",
+            arch.name()
+        );
+    }
     let loaded = match &opts.weights {
         Some(p) => {
-            let sd = crate::model::pth::load_pth(p)?;
+            let sd = match is_dino {
+                true => crate::model::pth::load_checkpoint(p)?,
+                false => crate::model::pth::load_pth(p)?,
+            };
             let sd = match arch.is_transformer() {
                 true => sd,
                 false => dvgb_to_torchvision(sd, arch),
@@ -187,6 +221,10 @@ pub fn build(arch: Arch, opts: &BuildOptions) -> Result<BuiltModel> {
         Arch::ResNet { depth, conv5 } => {
             resnet::build_resnet(&mut params, depth, conv5, opts.size.unwrap_or((480, 640)))?
         }
+        Arch::Dinov2(d) => {
+            let size = opts.size.unwrap_or((224, 224));
+            dinov2::build_dinov2(d, &mut params, size, &opts.transformer, &opts.dinov2)?
+        }
         Arch::Vit | Arch::Timesformer | Arch::Cct => {
             let (size, t) = (opts.size.unwrap_or((224, 224)), &opts.transformer);
             match arch {
@@ -197,7 +235,9 @@ pub fn build(arch: Arch, opts: &BuildOptions) -> Result<BuiltModel> {
         }
     };
     if let Some((_, path, sha)) = loaded {
-        let source = if arch.is_transformer() {
+        let source = if is_dino {
+            "checkpoint"
+        } else if arch.is_transformer() {
             "PyTorch checkpoint"
         } else {
             "torchvision state dict"
