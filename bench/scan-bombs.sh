@@ -32,7 +32,7 @@ serve() { # env assignments..., then runs the bench mode "$mode"
 stop() { kill -TERM "$pid"; wait "$pid" 2>/dev/null || true; trap - EXIT; }
 
 echo "## default config (limits.max_jpeg_scans = 100)"
-serve VGLOC_LOG=warn
+serve VGLOC_REQUEST_TIMEOUT_MS=30000
 python3 bench/scan_bombs.py refuse "$url" "$photo"
 stop
 echo "## VGLOC_MAX_JPEG_SCANS=1000000 VGLOC_REQUEST_TIMEOUT_MS=3000"

@@ -75,11 +75,19 @@ impl Linear {
 
     /// `W·x + b` (x must have `in_dim` values; see [`check`](Self::check)).
     pub fn apply(&self, x: &[f32]) -> Vec<f32> {
-        self.weight
-            .chunks_exact(self.in_dim)
-            .zip(&self.bias)
-            .map(|(row, b)| b + row.iter().zip(x).map(|(w, v)| w * v).sum::<f32>())
-            .collect()
+        self.apply_rows(x, 1)
+    }
+
+    /// `X·Wᵀ + b` for the `rows` row-major rows of `x` (each `in_dim` values): one faer
+    /// matrix product for all of them (a transformer's tokens, a non-local block's
+    /// locations), not a dot product per output on one thread.
+    pub fn apply_rows(&self, x: &[f32], rows: usize) -> Vec<f32> {
+        debug_assert_eq!(x.len(), rows * self.in_dim);
+        let mut y = super::matmul_abt(x, rows, self.in_dim, &self.weight, self.out_dim);
+        for row in y.chunks_exact_mut(self.out_dim) {
+            row.iter_mut().zip(&self.bias).for_each(|(v, b)| *v += b);
+        }
+        y
     }
 }
 
@@ -96,6 +104,11 @@ mod tests {
             bias: vec![0.5, 0.0],
         };
         assert_eq!(fc.apply(&[1.0, 2.0]), vec![5.5, 0.0]);
+        // Rows at once: each row as on its own.
+        assert_eq!(
+            fc.apply_rows(&[1.0, 2.0, 0.0, -2.0], 2),
+            vec![5.5, 0.0, -3.5, -1.0]
+        );
         assert!(fc.check(2).is_ok());
         let e = fc.check(3).unwrap_err().to_string();
         assert!(

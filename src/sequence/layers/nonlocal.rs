@@ -129,12 +129,7 @@ impl NonLocalBlock {
     /// The block over `x`: F·L tokens of C values, frame-major (row `f·L + l`).
     fn forward(&self, x: &[f32], frames: usize, locs: usize) -> Vec<f32> {
         let (c, k, n) = (self.channels(), self.inner(), frames * locs);
-        let project = |lin: &Linear| {
-            let mut y = matmul_abt(x, n, c, &lin.weight, k);
-            y.chunks_exact_mut(k)
-                .for_each(|row| row.iter_mut().zip(&lin.bias).for_each(|(v, b)| *v += b));
-            y
-        };
+        let project = |lin: &Linear| lin.apply_rows(x, n);
         let (theta, phi, g) = (project(&self.theta), project(&self.phi), project(&self.g));
         let groups: Vec<Vec<usize>> = match self.attend {
             Attend::Spatial => (0..frames)

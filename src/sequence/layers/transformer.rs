@@ -198,17 +198,21 @@ impl Encoder {
             .zip(self.pos.chunks_exact(d))
             .map(|(t, p)| t.iter().zip(p).map(|(a, b)| a + b).collect())
             .collect();
+        let t = x.len();
+        // Each Linear runs once over all T tokens (one matrix product).
+        let add_rows = |x: &mut [Vec<f32>], y: &[f32]| {
+            x.iter_mut()
+                .zip(y.chunks_exact(d))
+                .for_each(|(r, y)| add(r, y));
+        };
         for b in &self.blocks {
-            let h: Vec<Vec<f32>> = x.iter().map(|r| normed(&b.ln1, r)).collect();
-            let ctx = attention(&h, &b.qkv, self.shape.heads);
-            for (row, c) in x.iter_mut().zip(&ctx) {
-                add(row, &b.out.apply(c));
-            }
-            for row in &mut x {
-                let mut hidden = b.ff1.apply(&normed(&b.ln2, row));
-                hidden.iter_mut().for_each(|v| *v = v.max(0.0));
-                add(row, &b.ff2.apply(&hidden));
-            }
+            let h: Vec<f32> = x.iter().flat_map(|r| normed(&b.ln1, r)).collect();
+            let ctx = attention(&h, t, &b.qkv, self.shape.heads);
+            add_rows(&mut x, &b.out.apply_rows(&ctx, t));
+            let h: Vec<f32> = x.iter().flat_map(|r| normed(&b.ln2, r)).collect();
+            let mut hidden = b.ff1.apply_rows(&h, t);
+            hidden.iter_mut().for_each(|v| *v = v.max(0.0));
+            add_rows(&mut x, &b.ff2.apply_rows(&hidden, t));
         }
         x.swap_remove(0)
     }
@@ -272,28 +276,35 @@ fn add(x: &mut [f32], y: &[f32]) {
     x.iter_mut().zip(y).for_each(|(a, b)| *a += b);
 }
 
-/// Multi-head scaled dot-product self-attention of the rows `h` (T×D), the heads
-/// concatenated (before the output projection).
-fn attention(h: &[Vec<f32>], qkv: &Linear, heads: usize) -> Vec<Vec<f32>> {
+/// Multi-head scaled dot-product self-attention of the `t` rows of `h` (T×D, row-major),
+/// the heads concatenated (before the output projection), row-major T×D.
+fn attention(h: &[f32], t: usize, qkv: &Linear, heads: usize) -> Vec<f32> {
     let d = qkv.in_dim;
     let dh = d / heads;
-    let proj: Vec<Vec<f32>> = h.iter().map(|r| qkv.apply(r)).collect();
+    let proj = qkv.apply_rows(h, t);
     let scale = 1.0 / (dh as f32).sqrt();
-    let mut ctx = vec![vec![0.0f32; d]; h.len()];
+    let mut ctx = vec![0.0f32; t * d];
+    let at = |i: usize, part: usize, head: usize| {
+        let s = i * 3 * d + part * d + head * dh;
+        &proj[s..s + dh]
+    };
     for head in 0..heads {
-        let q = |i: usize| &proj[i][head * dh..(head + 1) * dh];
-        let k = |j: usize| &proj[j][d + head * dh..d + (head + 1) * dh];
-        let v = |j: usize| &proj[j][2 * d + head * dh..2 * d + (head + 1) * dh];
-        for (i, out) in ctx.iter_mut().enumerate() {
-            let logits: Vec<f32> = (0..h.len())
-                .map(|j| scale * q(i).iter().zip(k(j)).map(|(a, b)| a * b).sum::<f32>())
+        for (i, out) in ctx.chunks_exact_mut(d).enumerate() {
+            let logits: Vec<f32> = (0..t)
+                .map(|j| {
+                    let (q, k) = (at(i, 0, head), at(j, 1, head));
+                    scale * q.iter().zip(k).map(|(a, b)| a * b).sum::<f32>()
+                })
                 .collect();
             let top = logits.iter().copied().fold(f32::NEG_INFINITY, f32::max);
             let e: Vec<f32> = logits.iter().map(|l| (l - top).exp()).collect();
             let total: f32 = e.iter().sum();
             for (j, w) in e.iter().enumerate() {
                 let w = w / total;
-                for (o, x) in out[head * dh..(head + 1) * dh].iter_mut().zip(v(j)) {
+                for (o, x) in out[head * dh..(head + 1) * dh]
+                    .iter_mut()
+                    .zip(at(j, 2, head))
+                {
                     *o += w * x;
                 }
             }
