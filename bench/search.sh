@@ -40,6 +40,6 @@ bench --database "$W/syn100k/database.npy" --queries "$W/syn100k/queries.npy" --
   --spec IVF1024,PQ32 --nprobe 16,64,256,1024 --json "$W/syn100k-l2.json" | tee "$W/syn100k-l2.txt"
 
 mkdir -p docs
-python3 bench/plot.py --out docs/search-recall-vs-time.svg \
+$V bench plot --out docs/search-recall-vs-time.svg \
   --title "NetVLAD-64 7168-d, 5000 images (geo R@1)" --title "synthetic clustered 100k × 256 (recall of exact top-10)" \
   "$W/netvlad-ip.json" "$W/syn100k-ip.json"

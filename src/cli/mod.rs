@@ -1,33 +1,8 @@
 //! The `vgloc` command line. Each subcommand has its own argument struct and file; shared
 //! groups of flags (model preprocessing, extraction) are flattened structs, not a global bag.
 
-/// `print!` that returns the write error instead of panicking when stdout is closed
-/// (`vgloc eval ... | head`); `main` ends quietly on a broken pipe.
-macro_rules! out {
-    ($($arg:tt)*) => {{
-        use std::io::Write as _;
-        write!(std::io::stdout().lock(), $($arg)*)
-    }};
-}
-
-/// `println!` likewise.
-macro_rules! outln {
-    ($($arg:tt)*) => {{
-        use std::io::Write as _;
-        writeln!(std::io::stdout().lock(), $($arg)*)
-    }};
-}
-
 mod args;
 mod bench;
-mod bench_extract;
-mod bench_faiss;
-mod bench_report;
-mod bench_run;
-mod bench_store;
-mod bench_store_data;
-mod bench_stream;
-mod bench_train;
 mod check;
 mod db;
 mod demo;

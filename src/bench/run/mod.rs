@@ -27,7 +27,6 @@ mod grid;
 mod log;
 mod plot;
 mod report;
-mod svg;
 pub use grid::{Grid, ParsedGrid};
 use log::{read_log, LogEntry};
 pub use log::{Row, Skip};

@@ -4,7 +4,8 @@
 //! and QPS of single-query searches sent one after another by 1, 2, ... clients at once
 //! (each Milvus client on its own connection, as separate `vgloc serve` replicas are).
 
-use super::bench_store_data::{clustered, from_files, BenchData, ClusterShape};
+mod data;
+
 use crate::dataset::positives_within;
 use crate::index::{
     open_store, push_to, Database, DbMeta, DescriptorStore, IndexOptions, IndexSpec, Metric,
@@ -12,6 +13,7 @@ use crate::index::{
 };
 use anyhow::{ensure, Context, Result};
 use clap::Args;
+use data::{clustered, from_files, BenchData, ClusterShape};
 use serde::Serialize;
 use std::path::PathBuf;
 use std::sync::Arc;

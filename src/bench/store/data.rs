@@ -62,8 +62,8 @@ pub fn from_files(
     );
     let positions = if dc.is_file() && qc.is_file() {
         let (dp, qp) = (
-            super::db::read_positions(&dc)?,
-            super::db::read_positions(&qc)?,
+            crate::bench::positions::read_positions(&dc)?,
+            crate::bench::positions::read_positions(&qc)?,
         );
         ensure!(
             dp.len() == db.rows && qp.len() >= q.rows,

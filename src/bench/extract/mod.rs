@@ -7,7 +7,8 @@
 //! round (its median over rounds is immune to drift between minutes); `--parallel` adds each runtime's throughput layout
 //! (`--threads` single-threaded runs at once).
 
-use crate::model::runtime::RuntimeKind;
+use crate::model::runtime::{RuntimeChoice, RuntimeKind};
+use crate::model::ModelCard;
 use anyhow::{ensure, Context, Result};
 use std::time::Instant;
 
@@ -75,15 +76,22 @@ fn input_batch(len: usize, seed: u64) -> Vec<f32> {
     (0..len).map(|_| rng.normal()).collect()
 }
 
-/// Runs `vgloc bench extract` and returns the report.
-pub fn run(a: BenchExtractArgs) -> Result<ExtractReport> {
+/// Runs `vgloc bench extract` on `a.model` and returns the report. `card` (the sidecar with
+/// the preprocessing flags applied) and `runtime` (the runtimes to time) resolve the flags
+/// the CLI shares with other commands; the harness calls each when it needs it, so errors
+/// come in the same order as when it read those flags itself.
+pub fn run(
+    a: BenchExtractArgs,
+    card: impl FnOnce() -> Result<ModelCard>,
+    runtime: impl FnOnce() -> Result<RuntimeChoice>,
+) -> Result<ExtractReport> {
     ensure!(a.batch > 0, "--batch must be positive");
     ensure!(a.rounds > 0, "--rounds must be positive");
     ensure!(
         a.min_time.is_finite() && a.min_time >= 0.0,
         "--min-time must be a number of seconds ≥ 0"
     );
-    let card = a.pre.card_for(&a.model)?;
+    let card = card()?;
     let py = python(&a);
     if a.compare_onnxruntime {
         check_python(&py)?;
@@ -109,7 +117,7 @@ pub fn run(a: BenchExtractArgs) -> Result<ExtractReport> {
         a.rounds
     );
     let input = input_batch(b * p.input_len(), a.seed);
-    let kinds = runtimes(&a)?;
+    let kinds = runtimes(runtime()?);
     let mut engines = Vec::new();
     for &k in &kinds {
         engines.push(load_engine(&a, &card, k, (1, threads), &input)?);

@@ -11,11 +11,11 @@ use serde::Serialize;
 use std::path::PathBuf;
 use std::time::Instant;
 
-use super::args::{AggregatorArgs, PreprocessArgs};
-use super::bench_stream::{peak_rss_bytes, reset_peak_rss, rss_bytes};
-use crate::aggregate::Aggregator;
+use crate::aggregate::{Aggregator, AggregatorSpec};
+use crate::bench::stream::{peak_rss_bytes, reset_peak_rss, rss_bytes};
 use crate::model::runtime::{BackboneOutput, RuntimeOptions, Threads};
 use crate::model::FeatureMap;
+use crate::model::ModelCard;
 use crate::rng::Rng;
 use crate::sequence::layers::SeqLayer;
 use crate::train::engine::{self, TripletSlots};
@@ -26,7 +26,9 @@ use crate::train::params::{params, set_params};
 use crate::train::sequences::SeqTraining;
 use crate::train::tail::Tail;
 
-/// `vgloc bench train` arguments.
+/// `vgloc bench train`'s own arguments; the flags it shares with `vgloc train` (the
+/// preprocessing, the aggregator, the sequence units) are the CLI's, passed in resolved as
+/// [`Shared`].
 #[derive(Debug, Clone, Args)]
 pub struct BenchTrainArgs {
     /// ONNX backbone.
@@ -38,10 +40,6 @@ pub struct BenchTrainArgs {
     /// A node to cut at instead (`vgloc train --train-from`).
     #[arg(long, value_name = "NODE")]
     pub train_from: Option<String>,
-    #[command(flatten)]
-    pub preprocess: PreprocessArgs,
-    #[command(flatten)]
-    pub aggregator: AggregatorArgs,
     /// Triplets (query, positive, negatives) per step.
     #[arg(long, default_value_t = 4)]
     pub train_batch_size: usize,
@@ -54,10 +52,24 @@ pub struct BenchTrainArgs {
     /// Maps described forward-only (timed once, after one untimed batch).
     #[arg(long, default_value_t = 256)]
     pub describe: usize,
-    /// Sequence units (`--seq-len F`, the sequence aggregator and its layer), as `vgloc
-    /// train`.
-    #[command(flatten)]
-    pub seq: super::train::SeqTrainArgs,
+}
+
+/// A value the CLI resolves from its flags when the harness asks for it.
+pub type Lazy<T> = Box<dyn FnOnce() -> Result<T>>;
+
+/// What `vgloc bench train` takes from the flags it shares with `vgloc train`, resolved by
+/// the CLI when the harness needs each (after the engine's and the step counts' checks,
+/// the model's cut before the aggregator), so errors and warnings come in the same order as
+/// when the harness read the flags itself.
+pub struct Shared {
+    /// The model card: the sidecar with the preprocessing flags applied.
+    pub card: Lazy<ModelCard>,
+    /// The head (`--aggregator` and its options).
+    pub head: Lazy<AggregatorSpec>,
+    /// The seed of the random maps and of the initial weights (`--seed`).
+    pub seed: u64,
+    /// Sequence units (`--seq-len F`, the sequence aggregator and its layer), if any.
+    pub seq: Lazy<Option<SeqTraining>>,
 }
 
 /// What `vgloc bench train` measured.
@@ -88,28 +100,28 @@ pub struct TrainSpeed {
 }
 
 /// Runs `vgloc bench train`.
-pub fn run(a: BenchTrainArgs) -> Result<()> {
-    let r = measure(&a)?;
+pub fn run(a: BenchTrainArgs, shared: Shared) -> Result<()> {
+    let r = measure(&a, shared)?;
     outln!("{}", serde_json::to_string(&r)?)?;
     Ok(())
 }
 
 /// Measures the steps and descriptors `a` describes.
-pub fn measure(a: &BenchTrainArgs) -> Result<TrainSpeed> {
+pub fn measure(a: &BenchTrainArgs, shared: Shared) -> Result<TrainSpeed> {
     engine::available()?;
     ensure!(
         a.steps >= 1 && a.describe >= 1,
         "--steps and --describe must be ≥ 1"
     );
-    let training = a.seq.training()?;
+    let training = (shared.seq)()?;
     let seq = training.as_ref();
     let frames = seq.map_or(1, |s| s.window.len);
-    let cut = Cut::load(a)?;
+    let cut = Cut::load(a, shared.card)?;
     let (c, h, w) = cut.shape;
     let per_query = 2 + a.negs_num_per_query;
     let units = a.train_batch_size * per_query;
     let n = units * frames;
-    let mut rng = Rng::new(a.aggregator.seed);
+    let mut rng = Rng::new(shared.seed);
     let random_map =
         |rng: &mut Rng| FeatureMap::new(c, h, w, (0..c * h * w).map(|_| rng.normal()).collect());
     let maps: Vec<FeatureMap> = (0..n)
@@ -121,12 +133,12 @@ pub fn measure(a: &BenchTrainArgs) -> Result<TrainSpeed> {
         Some(t) => engine::run_tail(t, &values, &maps)?,
         None => maps.clone(),
     };
-    let mut head = a.aggregator.spec()?.build(&through)?;
+    let mut head = (shared.head)()?.build(&through)?;
     let mut layer = match seq {
         Some(s) => {
             s.check(matches!(head, Aggregator::Netvlad(_)))?;
             let dim = crate::train::sequences::frame_dim(&head, &through[0])?;
-            s.initial_layer(dim, through[0].channels, a.aggregator.seed)?
+            s.initial_layer(dim, through[0].channels, shared.seed)?
         }
         None => None,
     };
@@ -229,10 +241,10 @@ struct Cut {
 }
 
 impl Cut {
-    fn load(a: &BenchTrainArgs) -> Result<Cut> {
+    fn load(a: &BenchTrainArgs, card: Lazy<ModelCard>) -> Result<Cut> {
         let model = finetune::read_model(&a.model)?;
         let node = finetune::cut_node(&model, a.train_backbone, a.train_from.as_deref())?;
-        let card = a.preprocess.card_for(&a.model)?;
+        let card = card()?;
         let opts = RuntimeOptions {
             choice: Default::default(),
             threads: Threads::fixed(0),
@@ -244,7 +256,7 @@ impl Cut {
                     &split,
                     &std::env::temp_dir().join(format!("vgloc-bench-train-{}", std::process::id())),
                 )?;
-                let card = crate::model::ModelCard {
+                let card = ModelCard {
                     channels: None,
                     stride: None,
                     ..card

@@ -1,5 +1,6 @@
-//! Line charts as plain SVG text, panels side by side with a legend column each: a
-//! plotting crate would be a big dependency for three kinds of line chart.
+//! Line charts as plain SVG text, panels side by side with a legend column each: the one
+//! plotter of the harness (`bench run`'s figures, `bench plot`'s). A plotting crate would be
+//! a big dependency for four kinds of line chart.
 
 use std::fmt::Write as _;
 

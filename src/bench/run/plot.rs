@@ -3,7 +3,7 @@
 //! descriptor dimension (PCA).
 
 use super::log::Row;
-use super::svg::{figure, Chart, Point, Series};
+use crate::bench::svg::{figure, Chart, Point, Series};
 use anyhow::Result;
 use std::path::Path;
 

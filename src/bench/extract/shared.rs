@@ -1,22 +1,19 @@
 //! What `vgloc bench extract`, its engines and its Python side share: the arguments, the
 //! report they fill, and the shape of an output.
 
-use crate::cli::args::PreprocessArgs;
-use crate::cli::runtime::RuntimeArgs;
 use crate::model::BackboneOutput;
 use clap::Args;
 use serde::Serialize;
 use std::path::PathBuf;
 
-/// `vgloc bench extract` arguments (intra-op threads: the global `--threads`).
+/// `vgloc bench extract`'s own arguments (intra-op threads: the global `--threads`); the
+/// preprocessing and `--runtime` flags it shares with other commands are the CLI's, which
+/// resolves them into the model card and runtime choice [`super::run`] takes.
 #[derive(Debug, Clone, Args)]
 pub struct BenchExtractArgs {
     /// The ONNX model (its sidecar `M.json` gives the input size unless `--resize`).
     #[arg(long)]
     pub model: PathBuf,
-    /// Preprocessing overrides (only the input size matters for timing).
-    #[command(flatten)]
-    pub pre: PreprocessArgs,
     /// Images per run.
     #[arg(long, default_value_t = 1)]
     pub batch: usize,
@@ -29,10 +26,6 @@ pub struct BenchExtractArgs {
     /// Seed of the synthetic input batch.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
-    /// Which vgloc runtimes to time: tract, onnxruntime, or auto (tract, and onnxruntime
-    /// when its library is found).
-    #[command(flatten)]
-    pub runtime: RuntimeArgs,
     /// Also time each runtime's throughput layout: `--threads` single-threaded runs at once.
     #[arg(long)]
     pub parallel: bool,

@@ -25,8 +25,8 @@ pub(super) struct Engine {
 }
 
 /// The vgloc runtimes `--runtime` asks to time.
-pub(super) fn runtimes(a: &BenchExtractArgs) -> Result<Vec<RuntimeKind>> {
-    Ok(match a.runtime.given()?.unwrap_or_default() {
+pub(super) fn runtimes(choice: RuntimeChoice) -> Vec<RuntimeKind> {
+    match choice {
         RuntimeChoice::Tract => vec![RuntimeKind::Tract],
         RuntimeChoice::Onnxruntime => vec![RuntimeKind::Onnxruntime],
         RuntimeChoice::Auto => match library::open() {
@@ -36,7 +36,7 @@ pub(super) fn runtimes(a: &BenchExtractArgs) -> Result<Vec<RuntimeKind>> {
                 vec![RuntimeKind::Tract]
             }
         },
-    })
+    }
 }
 
 /// Loads `card`'s model on `kind` with `threads` per run and runs it once.

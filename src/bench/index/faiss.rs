@@ -1,14 +1,14 @@
 //! The FAISS side of `vgloc bench index --compare-faiss` (`bench/faiss_bench.py` in a
 //! Python venv), and the geographic positives both engines are scored against.
 
-use super::bench::{BenchIndexArgs, Job};
-use super::bench_report::{Report, Row};
+use super::jobs::{BenchIndexArgs, Job};
+use crate::bench::report::{Report, Row};
 use crate::index::{npy, SearchParams};
 use anyhow::{bail, Context, Result};
 use std::path::{Path, PathBuf};
 
 /// The FAISS side, run by `--compare-faiss`.
-const FAISS_SCRIPT: &str = include_str!("../../bench/faiss_bench.py");
+const FAISS_SCRIPT: &str = include_str!("../../../bench/faiss_bench.py");
 
 /// Geographic positives of each query, when `X.csv` files sit next to both `.npy` files.
 pub fn geo_positives(
@@ -22,8 +22,8 @@ pub fn geo_positives(
         return Ok(None);
     }
     let (dp, qp) = (
-        super::db::read_positions(&dc)?,
-        super::db::read_positions(&qc)?,
+        crate::bench::positions::read_positions(&dc)?,
+        crate::bench::positions::read_positions(&qc)?,
     );
     Ok(Some(
         qp.iter()
