@@ -11,4 +11,4 @@ if [ ! -x "$venv/bin/milvus-server" ]; then
     "$venv/bin/pip" install --quiet --disable-pip-version-check milvus==2.3.5
 fi
 MILVUS_VENV=$venv nice -n 5 deploy/milvus-netns.sh \
-    cargo test --release --offline --test milvus --test milvus_recovery -- --test-threads 2
+    cargo test --release --offline --test milvus -- --test-threads 2

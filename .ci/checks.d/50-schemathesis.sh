@@ -104,7 +104,7 @@ contract() { # name url [schemathesis options...]
 
 # The admin token is configured on every server: "no token" is a client without it (401).
 # (A server with none answers 403 admin_disabled, which schemathesis' check of a missing
-# Authorization header does not allow; tests/server_admin.rs covers that answer.)
+# Authorization header does not allow; tests/server/server_admin.rs covers that answer.)
 token=$(head -c 24 /dev/urandom | base64 | tr -d '/+=')
 serve VGLOC_DB=image.vgdb VGLOC_UI_SERVE_IMAGES=true VGLOC_ADMIN_TOKEN="$token"
 contract "image database, no token" "$url"

@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The onnxruntime library for the runtime tests (tests/runtime.rs, tests/bench_extract.rs),
+# The onnxruntime library for the runtime tests (tests/models/runtime.rs, tests/models/bench_extract.rs),
 # installed the way a user installs it, so that they run here instead of skipping. The
 # binary is built with the tests' profile (release), so `cargo test --release` reuses it.
 set -euo pipefail

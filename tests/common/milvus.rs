@@ -1,9 +1,10 @@
-//! The Milvus tests' helpers (`tests/milvus*.rs`): the test Milvus (`VGLOC_TEST_MILVUS`,
+//! The Milvus tests' helpers (`tests/milvus/`): the test Milvus (`VGLOC_TEST_MILVUS`,
 //! started by `deploy/milvus-netns.sh`), collection URLs, pushes, and comparing what a
 //! collection answers with what the `.vgdb` file it came from answers.
 
 use super::server::fixture;
 use std::path::PathBuf;
+use std::sync::{RwLock, RwLockReadGuard, RwLockWriteGuard};
 use vgloc::dataset::ImageRecord;
 use vgloc::eval::run::{evaluate_with, EvalOptions};
 use vgloc::eval::store::evaluate_store;
@@ -19,11 +20,27 @@ pub fn milvus() -> Option<String> {
             eprintln!(
                 "SKIP: VGLOC_TEST_MILVUS is not set, so no Milvus is reachable for the Milvus \
                  backend tests (run them with deploy/milvus-netns.sh cargo test --release \
-                 --test milvus --test milvus_recovery)"
+                 --test milvus)"
             );
             None
         }
     }
+}
+
+/// Turns at the one test Milvus. `milvus_recovery`'s tests stop Milvus or cut the
+/// connection to it, which would fail whichever other Milvus test runs at the time: they
+/// hold this for writing (alone), the others for reading (beside each other, as when the
+/// two files were separate binaries run one after the other).
+static TURNS: RwLock<()> = RwLock::new(());
+
+/// A turn beside the other tests that leave Milvus running.
+pub fn shared_turn() -> RwLockReadGuard<'static, ()> {
+    TURNS.read().unwrap_or_else(|e| e.into_inner())
+}
+
+/// A turn alone, for a test that stops Milvus or cuts the connection to it.
+pub fn own_turn() -> RwLockWriteGuard<'static, ()> {
+    TURNS.write().unwrap_or_else(|e| e.into_inner())
 }
 
 /// `milvus://ADDR/NAME` as a path (how `--db` takes it).

@@ -6,9 +6,9 @@
 
 /// The real server binary as a child process (requests that might kill it, its memory).
 pub mod child;
-/// The service tests' HTTP client, forms, raw sockets and metrics (`tests/server*.rs`).
+/// The service tests' HTTP client, forms, raw sockets and metrics (`tests/server/`).
 pub mod http;
-/// The Milvus tests' helpers (`tests/milvus*.rs`).
+/// The Milvus tests' helpers (`tests/milvus/`).
 pub mod milvus;
 /// The service tests' fixture and servers.
 pub mod server;
@@ -17,7 +17,18 @@ pub mod spec;
 
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
+use std::sync::{Mutex, MutexGuard};
 use vgloc::model::zoo::{import_efficientnet, ImportOptions, LiteVariant};
+
+/// One at a time among the tests that hold it. The tests of several former `tests/*.rs`
+/// binaries now share a process, so tests that time a server against deadlines (draining,
+/// grace periods, a snapshot held open, kills at random moments, peak memory under load)
+/// would otherwise meet each other's load, which they never did as separate binaries run
+/// one after another. A test that fails while holding it does not block the others.
+pub fn alone() -> MutexGuard<'static, ()> {
+    static ALONE: Mutex<()> = Mutex::new(());
+    ALONE.lock().unwrap_or_else(|e| e.into_inner())
+}
 
 /// Runs the `vgloc` binary with `args`.
 pub fn vgloc(args: &[&str]) -> Output {
@@ -111,10 +122,17 @@ pub fn train_args<'a>(model: &'a Path, city: &'a Path, head: &'a Path) -> [&'a s
     ]
 }
 
-/// A fresh, empty temporary folder for `name`, unique to this test target and process.
+/// A fresh, empty temporary folder for `name`, unique to this test target, the calling
+/// file and the process: a test binary holds several former test targets (one file each),
+/// which may use the same names.
+#[track_caller]
 pub fn tmp(name: &str) -> PathBuf {
+    let file = Path::new(std::panic::Location::caller().file())
+        .file_stem()
+        .and_then(|f| f.to_str())
+        .unwrap_or_default();
     fresh_dir(std::env::temp_dir().join(format!(
-        "vgloc-{}-{name}-{}",
+        "vgloc-{}-{file}-{name}-{}",
         env!("CARGO_CRATE_NAME"),
         std::process::id()
     )))

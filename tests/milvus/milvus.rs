@@ -6,9 +6,9 @@
 //! images in `../shared`) are pushed into collections: FLAT gives the rankings and the
 //! Recall@N of the file, HNSW a Recall@N within 1 point; the geographic prior holds; `vgloc
 //! serve` replicas on 127.0.0.1 see each other's adds; bad collections fail at start-up
-//! with the reason. `tests/milvus_recovery.rs` kills replicas and stops Milvus.
+//! with the reason. `tests/milvus/milvus_recovery.rs` kills replicas and stops Milvus.
 
-mod common;
+use crate::common;
 
 use common::{http::*, milvus::*, server::*};
 use std::path::Path;
@@ -31,6 +31,7 @@ fn descriptor(q: &Path) -> Vec<f32> {
 #[test]
 fn flat_in_milvus_ranks_as_the_file_and_the_prior_holds() {
     let Some(addr) = milvus() else { return };
+    let _turn = shared_turn();
     let f = fixture();
     let (_, store) = pushed(&addr, "vgloc_t_flat", Some("Flat"));
     assert_eq!(store.count().unwrap(), f.db.len());
@@ -100,6 +101,7 @@ fn check_recalls(addr: &str, name: &str, db: &Database, queries: &[ImageRecord])
 #[test]
 fn the_synthetic_city_has_the_files_recall_through_milvus() {
     let Some(addr) = milvus() else { return };
+    let _turn = shared_turn();
     let f = fixture();
     let queries = load_images(&f.dir.join("city"), Role::Queries, &LoadOptions::default()).unwrap();
     check_recalls(&addr, "vgloc_t_city", &f.db, &queries);
@@ -108,6 +110,7 @@ fn the_synthetic_city_has_the_files_recall_through_milvus() {
 #[test]
 fn the_corridor_has_the_files_recall_through_milvus() {
     let Some(addr) = milvus() else { return };
+    let _turn = shared_turn();
     let Some(root) = common::shared(
         "data/corridor/derived_gmberton_pseudo_utm/images/test",
         Path::is_dir,
@@ -128,6 +131,7 @@ fn the_corridor_has_the_files_recall_through_milvus() {
 #[test]
 fn hnsw_in_milvus_finds_nearly_the_exact_neighbours() {
     let Some(addr) = milvus() else { return };
+    let _turn = shared_turn();
     let f = fixture();
     let (_, store) = pushed(&addr, "vgloc_t_hnsw", Some("HNSW16"));
     assert_eq!(store.facts().index_type, "HNSW16");
@@ -155,6 +159,7 @@ fn hnsw_in_milvus_finds_nearly_the_exact_neighbours() {
 #[test]
 fn two_replicas_share_one_collection_and_see_each_others_adds() {
     let Some(addr) = milvus() else { return };
+    let _turn = shared_turn();
     let f = fixture();
     let (u, _) = pushed(&addr, "vgloc_t_replicas", Some("Flat"));
     let a = admin_server(&u);
@@ -260,6 +265,7 @@ fn load_error(db: &Path) -> String {
 #[test]
 fn bad_collections_fail_at_start_up_with_the_reason() {
     let Some(addr) = milvus() else { return };
+    let _turn = shared_turn();
     let f = fixture();
     // Nothing listens on port 9 of this host.
     let e = load_error(Path::new("milvus://127.0.0.1:9/city"));
@@ -316,6 +322,7 @@ fn bad_collections_fail_at_start_up_with_the_reason() {
 #[test]
 fn impossible_geotags_never_enter_a_collection() {
     let Some(addr) = milvus() else { return };
+    let _turn = shared_turn();
     let f = fixture();
     let (_, mut store) = pushed(&addr, "vgloc_t_rules", Some("Flat"));
     let n = store.count().unwrap();

@@ -3,21 +3,19 @@
 //! with SIGKILL right after an add loses nothing (the other replica and a restarted one
 //! find the image), Milvus stopped and started again loses nothing either, and meanwhile
 //! `/readyz` and `/localize` answer 503 while `/healthz` stays 200. Also the same with
-//! the connection to Milvus cut by a forwarder. The tests take turns (one lock): stopping
-//! Milvus would fail whichever other test runs at the time.
+//! the connection to Milvus cut by a forwarder. The tests take turns, alone (`own_turn`, also
+//! against `milvus.rs`'s tests in this binary): stopping Milvus would fail whichever other
+//! test runs at the time.
 //!
 //! Without `VGLOC_TEST_MILVUS` every test prints why it skips and passes.
 
-mod common;
+use crate::common;
 
 use common::child::ChildServer;
 use common::{http::*, milvus::*, server::*};
 use std::net::SocketAddr;
 use std::sync::Mutex;
 use std::time::{Duration, Instant};
-
-/// One test at a time.
-static TURN: Mutex<()> = Mutex::new(());
 
 /// Polls `/readyz` until it answers `status` (bounded).
 fn readyz_becomes(addr: SocketAddr, status: u16) -> Reply {
@@ -74,7 +72,7 @@ fn killing_a_replica_or_restarting_milvus_loses_nothing() {
         eprintln!("SKIP: VGLOC_TEST_MILVUS_CTL is not set (deploy/milvus-netns.sh sets it)");
         return;
     };
-    let _turn = TURN.lock().unwrap_or_else(|e| e.into_inner());
+    let _turn = own_turn();
     let f = fixture();
     let (u, _) = pushed(&addr, "vgloc_t_kill", Some("Flat"));
     let dir = common::tmp("kill");
@@ -209,7 +207,7 @@ impl Forwarder {
 #[test]
 fn readyz_is_503_while_the_connection_is_cut_and_200_when_it_is_back() {
     let Some(addr) = milvus() else { return };
-    let _turn = TURN.lock().unwrap_or_else(|e| e.into_inner());
+    let _turn = own_turn();
     let f = fixture();
     pushed(&addr, "vgloc_t_away", Some("Flat"));
     let fwd = Forwarder::to(&addr);

@@ -3,7 +3,7 @@
 //! thresholds; onnxruntime is not needed, except by the tests that skip (saying so) without
 //! its library or a Python that imports it.
 
-mod common;
+use crate::common;
 
 use common::{build_tiny, fails, ok, s, tmp};
 use serde_json::Value;

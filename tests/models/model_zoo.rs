@@ -845,6 +845,7 @@ fn efficientnet_lite_matches_the_numpy_reference() {
 #[test]
 #[ignore]
 fn efficientnet_lite0_timing() {
+    let _alone = crate::common::alone();
     let Some(pth_path) = lite_weights(LiteVariant::Lite0) else {
         return;
     };

@@ -6,7 +6,7 @@
 //! The onnxruntime parts SKIP with a message when its library is absent (set VGLOC_ORT_LIB
 //! or run `vgloc runtime install onnxruntime`; CI does, in .ci/setup.d/20-onnxruntime.sh).
 
-mod common;
+use crate::common;
 
 use common::http::get;
 use common::server::{fixture, start, test_config};

@@ -1,7 +1,7 @@
 //! End-to-end runs of the real `vgloc` binary: synthetic city → tiny ONNX model run by
 //! tract → index → eval, and the errors a user gets for bad input.
 
-mod common;
+use crate::common;
 
 use common::{build_tiny, fails, ok, s, synth, tmp};
 

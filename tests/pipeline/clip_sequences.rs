@@ -4,7 +4,7 @@
 //! over a small synthetic city; a frame count the clip model does not take is a clear
 //! error on the command line and a 400 on the server.
 
-mod common;
+use crate::common;
 
 use common::http::*;
 use common::server::{start, test_config_for};
@@ -217,7 +217,7 @@ fn clip_models_build_index_and_evaluate_from_the_cli() {
         s(&out),
     ]);
     assert!(e.contains("transformer backbones"), "{e}");
-    // A user's checkpoint (timm names; the fixture of tests/clip_runtime.rs) from the CLI.
+    // A user's checkpoint (timm names; the fixture of tests/models/clip_runtime.rs) from the CLI.
     let weights = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/clip/vit-b16.pth");
     let loaded = f.dir.join("loaded");
     let mut args = vec![

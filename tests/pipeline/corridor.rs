@@ -3,7 +3,7 @@
 //! values come from a PyTorch + FAISS run of the same model on the same images (issue #2).
 //! Skips with a message when the data or the weights package cannot be had.
 
-mod common;
+use crate::common;
 
 use std::path::{Path, PathBuf};
 use vgloc::aggregate::{AggregatorKind, AggregatorSpec, L2Mode};

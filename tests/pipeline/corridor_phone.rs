@@ -10,7 +10,7 @@
 //! difference of the network inputs is printed and bounded (BENCHMARKS.md).
 //! Skips with a message when ../shared or the weights package is absent.
 
-mod common;
+use crate::common;
 
 use image::codecs::jpeg::JpegEncoder;
 use image::imageops::FilterType;

@@ -2,7 +2,7 @@
 //! moments (loading, describing, writing, renaming), and FILE must always load as the
 //! complete old database or the complete new one, never a corrupt or missing file.
 
-mod common;
+use crate::common;
 
 use common::server::fixture;
 use std::process::Command;
@@ -17,6 +17,7 @@ const KILLS: usize = 24;
 
 #[test]
 fn sigkill_during_a_write_leaves_the_old_or_the_new_database() {
+    let _alone = common::alone();
     let f = fixture();
     let dir = common::fresh_dir(f.dir.join("crash"));
     // The base: the fixture's database and many more rows (copies of its geotags).

@@ -3,7 +3,7 @@
 //! written, and the demo ends with the command that serves the best database, which exists.
 //! Skips when EfficientNet-Lite0 cannot be imported (no pip or no PyPI).
 
-mod common;
+use crate::common;
 
 use common::{fresh_dir, lite0, ok, s, tmp};
 

@@ -2,7 +2,7 @@
 //! order, with the features a single-image run gives (decoding groups and backbone
 //! batches are independent, so their edges must line up).
 
-mod common;
+use crate::common;
 
 use common::{build_tiny, synth, tmp};
 use vgloc::dataset::{load_images, LoadOptions, Role};

@@ -1,10 +1,10 @@
 //! The geotag rules on the ways in that are not a form: file names at `vgloc index` / `add`
 //! (an error naming the file and the rule, or a counted skip), and a database written before
 //! the rules with a bad row: it loads and serves with a warning, `vgloc check` lists the
-//! row and writes a copy without it. The form's cases: tests/server_admin.rs; Milvus adds:
-//! tests/milvus.rs.
+//! row and writes a copy without it. The form's cases: tests/server/server_admin.rs; Milvus adds:
+//! tests/milvus/milvus.rs.
 
-mod common;
+use crate::common;
 
 use common::child::ChildServer;
 use common::http::{localize_ok, read};

@@ -2,7 +2,7 @@
 //! tiny random model (always runs), and the corridor (VPR-Bench layout, original ground
 //! truth, EfficientNet-Lite0 at 120×160) when `../shared` and the weights are available.
 
-mod common;
+use crate::common;
 
 use common::{tmp, vg};
 use std::path::{Path, PathBuf};

@@ -2,7 +2,7 @@
 //! random model: each run succeeds and its JSON carries the test method, the localisation
 //! errors and the cost report.
 
-mod common;
+use crate::common;
 
 use common::{build_tiny, fails, ok, s, synth, tmp};
 

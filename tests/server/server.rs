@@ -4,9 +4,9 @@
 //! (`tests/common/server.rs`). Every answer is checked against `openapi.yaml`
 //! (`tests/common/spec.rs`). This file: answers, metrics, info and the route list; errors,
 //! limits, sequences, test-time methods and the admin endpoints have their own
-//! `tests/server_*.rs`.
+//! modules in `tests/server/`.
 
-mod common;
+use crate::common;
 
 use common::{http::*, server::*, spec::*};
 

@@ -1,9 +1,9 @@
 //! The admin endpoints `POST /v1/images` and `POST /v1/snapshot`, through real HTTP on
 //! 127.0.0.1 with the tiny model and a small synthetic city: bearer-token checks, refused
 //! uploads that leave the database as it was, and sequence databases (409). Successful adds
-//! and snapshots: `tests/server_admin_add.rs`.
+//! and snapshots: `tests/server/server_admin_add.rs`.
 
-mod common;
+use crate::common;
 
 use common::{http::*, server::*, spec::conforms};
 use std::path::PathBuf;

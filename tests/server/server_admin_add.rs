@@ -3,7 +3,7 @@
 //! with its geotag (Flat and HNSW, no rebuild), live counts in `/v1/info` and `/metrics`, and
 //! an atomic snapshot read back with the library, also while adds run.
 
-mod common;
+use crate::common;
 
 use common::{http::*, server::*, spec::conforms};
 use serde_json::Value;

@@ -5,7 +5,7 @@
 //! `limits.max_inflight_pixels` decoded pixels. The bounds checked are memory bounds:
 //! the fixture's server idles near 50 MB, a decoded 40 MP frame is 120 MB of RGB.
 
-mod common;
+use crate::common;
 
 use common::child::ChildServer;
 use common::{http::*, server::*, spec::*};
@@ -62,6 +62,7 @@ fn server(db: &std::path::Path, name: &str, env: &[(&str, &str)]) -> ChildServer
 
 #[test]
 fn sixteen_40_megapixel_frames_are_refused_from_their_headers() {
+    let _alone = common::alone();
     let (seq_db, _) = seq_database(SeqAggregator::Mean, 3);
     let mut s = server(&seq_db, "budget-seq16", &[]);
     let frame = forty_mp(png::ColorType::Grayscale, png::BitDepth::Eight);
@@ -91,6 +92,7 @@ fn sixteen_40_megapixel_frames_are_refused_from_their_headers() {
 
 #[test]
 fn a_sequence_within_the_budget_is_decoded_one_frame_at_a_time() {
+    let _alone = common::alone();
     let (seq_db, _) = seq_database(SeqAggregator::Mean, 3);
     let mut s = server(&seq_db, "budget-seq3", &[("VGLOC_MAX_CONCURRENT", "1")]);
     let frame = forty_mp(png::ColorType::Rgb, png::BitDepth::Eight);
@@ -113,6 +115,7 @@ fn a_sequence_within_the_budget_is_decoded_one_frame_at_a_time() {
 
 #[test]
 fn a_16_bit_rgba_40_megapixel_png_decodes_without_a_16_bit_copy() {
+    let _alone = common::alone();
     let f = fixture();
     let mut s = server(&f.db_path, "budget-png16", &[("VGLOC_MAX_CONCURRENT", "1")]);
     let body = forty_mp(png::ColorType::Rgba, png::BitDepth::Sixteen);
@@ -136,6 +139,7 @@ fn a_16_bit_rgba_40_megapixel_png_decodes_without_a_16_bit_copy() {
 
 #[test]
 fn concurrent_requests_share_the_in_flight_pixel_budget() {
+    let _alone = common::alone();
     let f = fixture();
     let env = [
         ("VGLOC_MAX_CONCURRENT", "4"),

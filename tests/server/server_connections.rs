@@ -2,7 +2,7 @@
 //! sockets on 127.0.0.1: header-read and idle timeouts, the bound on open connections,
 //! prompt shutdown, hyper's own framing errors and early answers to large uploads.
 
-mod common;
+use crate::common;
 
 use common::child::ChildServer;
 use common::{http::*, server::*};
@@ -101,6 +101,7 @@ fn open_fds(pid: u32) -> usize {
 
 #[test]
 fn half_sent_silent_and_idle_keep_alive_connections_are_closed() {
+    let _alone = common::alone();
     let f = fixture();
     let env = [
         ("VGLOC_HEADER_READ_TIMEOUT_MS", "400"),
@@ -141,6 +142,7 @@ fn half_sent_silent_and_idle_keep_alive_connections_are_closed() {
 
 #[test]
 fn connections_past_the_bound_wait_and_descriptors_stay_bounded() {
+    let _alone = common::alone();
     let f = fixture();
     let env = [("VGLOC_MAX_CONNECTIONS", "4")];
     let mut s = ChildServer::start(&f.db_path, &env, &f.dir.join("bound.log"));
@@ -189,6 +191,7 @@ fn connections_past_the_bound_wait_and_descriptors_stay_bounded() {
 
 #[test]
 fn sigterm_closes_idle_connections_at_once_and_finishes_requests_in_flight() {
+    let _alone = common::alone();
     let f = fixture();
     // The grace period is the request timeout plus 5 s: 125 s here.
     let grace = Duration::from_secs(125);
@@ -234,6 +237,7 @@ fn sigterm_closes_idle_connections_at_once_and_finishes_requests_in_flight() {
 
 #[test]
 fn hypers_own_framing_errors_are_an_empty_400_and_a_closed_connection() {
+    let _alone = common::alone();
     // Documented in the README: hyper answers these before any route runs, with no hook
     // for a body, and closes (RFC 9112 section 6.3: the message framing is unknown).
     let f = fixture();
@@ -274,6 +278,7 @@ fn send_large(c: &mut TcpStream, path: &str, headers: &str, len: usize) {
 
 #[test]
 fn early_errors_to_large_uploads_are_read_by_the_client() {
+    let _alone = common::alone();
     let f = fixture();
     let env = [
         ("VGLOC_MAX_BODY_BYTES", "8388608"),

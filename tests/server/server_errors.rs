@@ -1,7 +1,7 @@
 //! Bad requests to `POST /localize` get the documented error (status, code, schema) and
 //! leave the server answering; oversize bodies are refused before or while reading.
 
-mod common;
+use crate::common;
 
 use common::{http::*, server::*, spec::*};
 use std::io::Write;

@@ -2,7 +2,7 @@
 //! same on `/localize-seq` answer only database images (sequences) within R of the point,
 //! ranked as the library ranks them, and bad priors get a 400.
 
-mod common;
+use crate::common;
 
 use common::{http::*, server::*, spec::*};
 use vgloc::index::GeoPrior;

@@ -1,7 +1,7 @@
 //! Requests written by an attacker against the real `vgloc serve` binary (a child process:
 //! a request that aborts the server fails its test instead of ending the test run).
 
-mod common;
+use crate::common;
 
 use common::child::ChildServer;
 use common::{http::*, server::*, spec::*};

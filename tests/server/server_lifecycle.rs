@@ -2,7 +2,7 @@
 //! model that panics or fails to load ends the process with the reason, a token file
 //! others can read is refused, and every answer carries a request id that is in the log.
 
-mod common;
+use crate::common;
 
 use common::child::{serve_command, ChildServer};
 use common::{http::*, server::*};
@@ -38,6 +38,7 @@ fn serve_until_exit(args: &[&str], env: &[(&str, &str)], log: &Path) -> (bool, S
 
 #[test]
 fn a_model_that_panics_the_loader_ends_the_process_with_the_reason() {
+    let _alone = common::alone();
     let f = fixture();
     // A real ONNX file a hostile party could hand over: a convolution with stride 0, on
     // which tract divides by zero while analysing the graph.
@@ -80,6 +81,7 @@ fn a_model_that_panics_the_loader_ends_the_process_with_the_reason() {
 
 #[test]
 fn a_token_file_others_can_read_stops_the_start_with_the_fix() {
+    let _alone = common::alone();
     use std::os::unix::fs::PermissionsExt;
     let f = fixture();
     let token = f.dir.join("open-token");
@@ -135,6 +137,7 @@ fn with_id(addr: std::net::SocketAddr, path: &str, id: &str, post: bool) -> Repl
 
 #[test]
 fn every_answer_has_a_request_id_and_the_log_lines_carry_it() {
+    let _alone = common::alone();
     let f = fixture();
     let log = f.dir.join("ids.log");
     let env = [("VGLOC_ADMIN_TOKEN", TOKEN)];

@@ -1,7 +1,7 @@
 //! Backpressure and lifecycle of the service: 429 when every slot is taken, 504 for a
 //! stalled upload, and SIGTERM (on the real binary) letting the in-flight request finish.
 
-mod common;
+use crate::common;
 
 use common::{http::*, server::*, spec::*};
 use std::io::Write;

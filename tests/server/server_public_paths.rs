@@ -2,7 +2,7 @@
 //! fixture's database records absolute image paths (it is built under the temporary
 //! folder), and every route is asked, with good and bad requests, on a real server.
 
-mod common;
+use crate::common;
 
 use common::{http::*, server::*};
 use std::net::SocketAddr;

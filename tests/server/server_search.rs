@@ -1,7 +1,7 @@
 //! Search knobs through the service: `[search]` defaults and per-request `nprobe` /
 //! `ef_search` on approximate indexes, checked against the library's answer.
 
-mod common;
+use crate::common;
 
 use common::{http::*, server::*, spec::*};
 use vgloc::index::{Database, SearchParams};

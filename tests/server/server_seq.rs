@@ -1,7 +1,7 @@
 //! `POST /localize-seq` and single images on sequence databases (`cat` and `mean`, F = 3,
 //! over the shared synthetic city).
 
-mod common;
+use crate::common;
 
 use common::{http::*, server::*, spec::*};
 use std::net::SocketAddr;

@@ -4,7 +4,7 @@
 //! `vgloc serve` binary, a child process (its temporary snapshot file name is known from
 //! its pid).
 
-mod common;
+use crate::common;
 
 use common::child::ChildServer;
 use common::{http::*, server::*};
@@ -40,6 +40,7 @@ fn big_database(path: &std::path::Path, n: usize) -> Database {
 
 #[test]
 fn searches_are_answered_while_a_snapshot_is_written_and_an_add_waits() {
+    let _alone = common::alone();
     let f = fixture();
     let dir = common::fresh_dir(f.dir.join("snapshot-reads"));
     let db_path = dir.join("big.vgdb");
@@ -156,6 +157,7 @@ fn searches_are_answered_while_a_snapshot_is_written_and_an_add_waits() {
 /// server from 47 to 591 MiB.
 #[test]
 fn adds_to_a_large_database_do_not_grow_memory_per_add() {
+    let _alone = common::alone();
     let f = fixture();
     let dir = common::fresh_dir(f.dir.join("adds-memory"));
     let db_path = dir.join("big.vgdb");

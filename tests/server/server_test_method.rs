@@ -3,7 +3,7 @@
 //! ranking must be the evaluation library's for the same image, and the backbones compiled
 //! for other input sizes must be cached (and the cache bounded).
 
-mod common;
+use crate::common;
 
 use common::{http::*, server::*, spec::conforms};
 use std::path::Path;

@@ -3,7 +3,7 @@
 //! database's own rows and be off by default. (The page itself is driven in a real browser
 //! by `.ci/checks.d/60-browser.sh`.)
 
-mod common;
+use crate::common;
 
 use common::{http::*, server::*, spec::conforms};
 use std::io::Write;

@@ -3,7 +3,7 @@
 //! checkpoint's own formula, and the CLI end to end on a tiny synthetic city with the `tiny`
 //! ONNX backbone: train, resume, `index --head`, `eval`, and the errors.
 
-mod common;
+use crate::common;
 
 use common::{fails, ok, s, synth, tiny_training_setup, tmp, train_args, vg, TRAIN_SMALL};
 use std::path::Path;

@@ -4,7 +4,7 @@
 //! the run, and a bad spec is refused before anything is written. The transforms against
 //! torchvision: src/train/augment/tests.rs.
 
-mod common;
+use crate::common;
 
 use common::{fails, fresh_dir, ok, tiny_training_setup, tmp, train_args, TRAIN_SMALL};
 use std::path::{Path, PathBuf};

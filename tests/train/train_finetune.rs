@@ -3,7 +3,7 @@
 //! head, the head names it, `index` and `eval` take the pair, and `vgloc serve` answers
 //! `/localize` with it. The engine's tail against tract: src/train/engine/tail_tests.rs.
 
-mod common;
+use crate::common;
 
 use common::child::ChildServer;
 use common::http::localize_ok;

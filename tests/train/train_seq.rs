@@ -2,7 +2,7 @@
 //! the tiny city's sequences, then `index --head` → `eval` seq2seq → `/localize-seq`, and the
 //! flags that cannot work refused before anything is written.
 
-mod common;
+use crate::common;
 
 use common::{fails, ok, s, tiny_training_setup, tmp, train_args, TRAIN_SMALL};
 
