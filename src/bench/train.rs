@@ -18,13 +18,13 @@ use crate::model::FeatureMap;
 use crate::model::ModelCard;
 use crate::rng::Rng;
 use crate::sequence::layers::SeqLayer;
+use crate::train::backbone_cut::Tail;
 use crate::train::engine::{self, TripletSlots};
 use crate::train::finetune::{self, TrainBackbone};
 use crate::train::net::{Net, SeqNet};
 use crate::train::optim::{OptimKind, Optimizer};
 use crate::train::params::{params, set_params};
 use crate::train::sequences::SeqTraining;
-use crate::train::tail::Tail;
 
 /// `vgloc bench train`'s own arguments; the flags it shares with `vgloc train` (the
 /// preprocessing, the aggregator, the sequence units) are the CLI's, passed in resolved as

@@ -27,5 +27,5 @@ pub use state::AppState;
 // The paths these modules had before `server/` was split into folders (used by tests/ and
 // fuzz/).
 pub use routes::localize_seq as seq_route;
-pub use routes::{handlers, params, position, upload};
+pub use routes::{params, position, request_body, upload};
 pub use state::service;

@@ -11,7 +11,7 @@ use prost::Message;
 use std::path::{Path, PathBuf};
 use tract_onnx::pb::ModelProto;
 
-use super::tail::{split, Tail};
+use super::backbone_cut::{split, Tail};
 use crate::model::onnx_build::save_model;
 use crate::model::ModelCard;
 
@@ -141,7 +141,7 @@ pub fn write_prefix(split: &Split, out: &Path) -> Result<PathBuf> {
 /// input, mean and std; provenance saying what it is) beside `out`; returns its SHA-256.
 pub fn save(split: &Split, values: &[f32], card: &ModelCard, out: &Path) -> Result<String> {
     let path = backbone_path(out);
-    let model = super::tail::export(&split.model, &split.tail, values)?;
+    let model = super::backbone_cut::export(&split.model, &split.tail, values)?;
     let tmp = path.with_extension("onnx.tmp");
     save_model(&model, &tmp)?;
     std::fs::rename(&tmp, &path).with_context(|| format!("writing {}", path.display()))?;

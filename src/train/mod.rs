@@ -1,14 +1,18 @@
-//! `vgloc train`: an aggregation head (NetVLAD, GeM with a trainable p and an optional FC)
-//! trained with the triplet loss on a frozen backbone, as DVGB's `train.py` does.
+//! `vgloc train`: aggregation heads (NetVLAD, GeM with a trainable p and an optional FC,
+//! CRN, RRM), sequence layers (SeqVLAD, FC, the Transformer encoder, non-local blocks) and,
+//! with `--train-backbone`, the backbone's last stages, trained with the triplet loss as
+//! DVGB's `train.py` does, with optional augmentation.
 //!
-//! The backbone runs once per image ([`cache`]); training then only costs the head, on a CPU:
-//! [`mining`] picks triplets with descriptors under the current weights, the autodiff
-//! [`engine`] gives the triplet loss's gradient in [`params`]'s layout, [`optim`] steps,
+//! The frozen part of the backbone runs once per image ([`cache`]; [`backbone_cut`] splits
+//! the ONNX model where the trainable tail starts, [`augmented_maps`] the maps of augmented
+//! queries); [`mining`] picks triplets with descriptors under the current weights, the
+//! autodiff [`engine`] gives the loss's gradient in [`params`]'s layout, [`optim`] steps,
 //! [`run`] is the loop with validation and early stopping, [`file`] the head file
 //! `index --head` reads.
 
 pub mod augment;
-pub mod augmented;
+pub mod augmented_maps;
+pub mod backbone_cut;
 pub mod cache;
 #[cfg(not(feature = "train"))]
 #[path = "engine/absent.rs"]
@@ -27,7 +31,6 @@ mod resume;
 pub mod run;
 pub mod sequences;
 mod splits;
-pub mod tail;
 pub mod units;
 
 use crate::model::runtime::RuntimeOptions;
@@ -330,7 +333,7 @@ pub fn train(job: &TrainJob) -> Result<TrainOutcome> {
         false => Some((state.head.clone(), state.layer.clone())),
     };
     let augmented = match job.augment {
-        Some(a) => Some(augmented::Augmented::new(
+        Some(a) => Some(augmented_maps::Augmented::new(
             a,
             backbone.as_ref(),
             &train.db_records,
@@ -364,7 +367,7 @@ pub fn train(job: &TrainJob) -> Result<TrainOutcome> {
     ) {
         (true, Some((initial, initial_layer))) => {
             let test = load_maps(job, "test", &mut cached)?;
-            let start = tail.map(tail::Tail::initial);
+            let start = tail.map(backbone_cut::Tail::initial);
             let initial_net = Net {
                 head: &initial,
                 tail: tail.zip(start.as_deref()),

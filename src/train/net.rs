@@ -11,7 +11,7 @@ use crate::model::FeatureMap;
 use crate::sequence::descriptors::{combine_descriptors, seqvlad_map};
 use crate::sequence::layers::SeqLayer;
 use crate::sequence::SeqAggregator;
-use crate::train::tail::Tail;
+use crate::train::backbone_cut::Tail;
 
 /// The sequence part of a [`Net`].
 #[derive(Clone, Copy)]

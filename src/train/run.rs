@@ -9,13 +9,13 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use std::time::Instant;
 
-use super::augmented::{Augmented, Source};
+use super::augmented_maps::{Augmented, Source};
+use super::backbone_cut::Tail;
 use super::engine::{self, TripletSlots};
 use super::mining::{mine, Described, MiningOptions, MiningSet, Triplet};
 use super::net::{Net, SeqNet};
 use super::optim::{OptimKind, Optimizer};
 use super::params::{check_trainable, params, set_params};
-use super::tail::Tail;
 pub use super::units::{describe, recalls, SplitMaps};
 use crate::aggregate::Aggregator;
 use crate::rng::Rng;

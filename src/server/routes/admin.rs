@@ -4,8 +4,8 @@
 //! disk. Both need `Authorization: Bearer TOKEN` ([`crate::server::config::Admin`]); without a
 //! configured token they answer 403.
 
-use super::handlers::{body_kind, BodyKind};
 use super::position::geotag_and_name;
+use super::request_body::{body_kind, BodyKind};
 use super::upload::read_add_form;
 use crate::query::test_time::TestMethod;
 use crate::server::http::errors::ApiError;

@@ -1,8 +1,8 @@
 //! `POST /localize`, built from reusable steps — [`parse_localize`], [`read_image`],
 //! [`AppState::run_blocking`] — that `POST /localize-seq` and `POST /v1/images` share.
 
-use super::handlers::{body_kind, read_image};
 use super::params::{parse_localize, Route};
+use super::request_body::{body_kind, read_image};
 use crate::server::http::errors::ApiError;
 use crate::server::state::search::Candidate;
 use crate::server::state::service::StageTimes;

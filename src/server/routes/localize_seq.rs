@@ -1,9 +1,9 @@
 //! `POST /localize-seq`: an ordered sequence of frames in, ranked database sequences out,
 //! built from the same steps as `POST /localize` (parameters, limits, backpressure).
 
-use super::handlers::{bad_multipart, body_kind, multipart_of, BodyKind};
 use super::localize::{Estimate, Timings};
 use super::params::{parse_localize, shown, Route};
+use super::request_body::{bad_multipart, body_kind, multipart_of, BodyKind};
 use crate::query::test_time::TestMethod;
 use crate::server::http::errors::ApiError;
 use crate::server::state::seq::SeqCandidate;
@@ -74,7 +74,7 @@ pub async fn read_frames(
         ));
     }
     if let Some(name) = other {
-        return Err(super::handlers::unknown_part(&name, "frame"));
+        return Err(super::request_body::unknown_part(&name, "frame"));
     }
     if count > max_frames {
         return Err(ApiError::new(

@@ -2,18 +2,18 @@
 //! form of [`upload`] and its [`position`]), [`ui`] (the page, its assets and the database images) and
 //! [`status`] (health, readiness, info, metrics) — each handler taking the state it needs
 //! as an argument; what they share to read a request: [`params`] (query strings),
-//! [`handlers`] (body kinds, images, multipart forms), [`limits`] (the body limit) and
+//! [`request_body`] (body kinds, images, multipart forms), [`limits`] (the body limit) and
 //! [`budget`] (the pixels of one request). [`router`] lists them all and adds the layers
 //! every route shares.
 
 pub mod admin;
 pub mod budget;
-pub mod handlers;
 pub mod limits;
 pub mod localize;
 pub mod localize_seq;
 pub mod params;
 pub mod position;
+pub mod request_body;
 pub mod status;
 pub mod ui;
 pub mod upload;

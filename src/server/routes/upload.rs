@@ -32,8 +32,8 @@ pub struct AddForm {
 pub async fn read_add_form(req: Request, max_body: usize) -> Result<AddForm, ApiError> {
     let (parts, body) = req.into_parts();
     let bytes = super::limits::read_limited(body, max_body).await?;
-    let bad = super::handlers::bad_multipart;
-    let mut multipart = super::handlers::multipart_of(parts, bytes).await?;
+    let bad = super::request_body::bad_multipart;
+    let mut multipart = super::request_body::multipart_of(parts, bytes).await?;
     let mut form = AddForm::default();
     while let Some(field) = multipart
         .next_field()

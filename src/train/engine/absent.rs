@@ -4,8 +4,8 @@
 use anyhow::{bail, Result};
 
 use crate::model::FeatureMap;
+use crate::train::backbone_cut::Tail;
 use crate::train::net::Net;
-use crate::train::tail::Tail;
 
 /// Fails as [`available`] does.
 pub fn describe_through_tail(_net: Net, _maps: &[FeatureMap]) -> Result<Vec<f32>> {

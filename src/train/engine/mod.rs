@@ -16,8 +16,8 @@ use candle_core::{Device, Tensor, Var};
 
 use crate::model::FeatureMap;
 use crate::sequence::SeqAggregator;
+use crate::train::backbone_cut::Tail;
 use crate::train::net::{Net, SeqNet};
-use crate::train::tail::Tail;
 pub use heads::HeadNet;
 use seq::SeqLayerNet;
 

@@ -1,4 +1,4 @@
-//! A backbone tail ([`crate::train::tail::Tail`]) as a candle graph.
+//! A backbone tail ([`crate::train::backbone_cut::Tail`]) as a candle graph.
 
 use anyhow::{ensure, Result};
 use candle_core::Tensor;
@@ -6,7 +6,7 @@ use candle_core::Tensor;
 use super::kernels::bias::bias_add;
 use super::kernels::clip::clip;
 use super::kernels::depthwise::depthwise_conv;
-use crate::train::tail::{Op, Pads, Tail};
+use crate::train::backbone_cut::{Op, Pads, Tail};
 
 /// `(top, left, bottom, right)` padding of a `kernel` window at `stride` over `h`×`w`.
 fn padding(pads: Pads, kernel: [usize; 2], stride: usize, h: usize, w: usize) -> [usize; 4] {

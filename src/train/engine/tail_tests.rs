@@ -7,7 +7,7 @@ use tract_onnx::prelude::*;
 use super::tail::forward;
 use crate::model::onnx_build::{BatchNorm, Builder, Conv2d, ConvSpec, InputShape};
 use crate::rng::Rng;
-use crate::train::tail::{export, split, Tail};
+use crate::train::backbone_cut::{export, split, Tail};
 
 const SHAPE: [usize; 4] = [2, 4, 6, 7];
 
