@@ -18,7 +18,7 @@ vg=target/release/vgloc
 [ -f "$work/efficientnet-lite0.onnx" ] || $vg models import efficientnet-lite0 --out "$work"
 [ -f "$work/db.vgdb" ] || $vg index --model "$work/efficientnet-lite0.onnx" \
   --database "$data/database" --aggregator gem --out "$work/db.vgdb" 2>/dev/null
-photo=$(find "$data/queries" -name '*.jpg' | sort | head -1)
+photo=$(find "$data/queries" -name '*.jpg' | sort | sed -n 1p)
 
 serve() { # env assignments..., then runs the bench mode "$mode"
   env "$@" $vg serve --db "$work/db.vgdb" --bind 127.0.0.1:0 >"$work/serve.out" \

@@ -95,6 +95,26 @@ def in_parallel(url, bodies, during=None):
     return out, extra
 
 
+def in_parallel_now(url, bodies, photo):
+    """Posts `bodies` and `photo` at the same moment; the photo's latency."""
+    out, got = [None] * len(bodies), {}
+    go = threading.Barrier(len(bodies) + 1)
+
+    def run(i):
+        go.wait()
+        out[i] = post(url, bodies[i])
+
+    ts = [threading.Thread(target=run, args=(i,)) for i in range(len(bodies))]
+    for t in ts:
+        t.start()
+    go.wait()
+    status, got["ms"], text = post(url, photo)
+    assert status == 200, text
+    for t in ts:
+        t.join()
+    return out, got["ms"]
+
+
 def cpu_s(pid):
     f = open(f"/proc/{pid}/stat").read().rsplit(")", 1)[1].split()
     return (int(f[11]) + int(f[12])) / os.sysconf("SC_CLK_TCK")
@@ -132,6 +152,22 @@ def refuse(url, photo_path):
     print(f"normal photo beside 3 bomb senders ({len(worst)} bombs, statuses {codes}, "
           f"slowest bomb {max(ms for _, ms in worst):.1f} ms): median {loaded:.1f} ms "
           f"= {loaded / idle:.2f}x idle")
+    # Exactly three at once with the photo, fifteen times: the photo's median latency.
+    three = []
+    for _ in range(15):
+        res, ms = in_parallel_now(url, [b, b, b], photo)
+        assert all(s == 422 for s, _, _ in res), [s for s, _, _ in res]
+        three.append(ms)
+    t3 = statistics.median(three)
+    print(f"normal photo sent with 3 bombs at once (x15): median {t3:.1f} ms = "
+          f"{t3 / idle:.2f}x idle")
+    # At the limit: 100 scans of a 40 MP grey image, the most a file may cost.
+    worst = bomb(100, side=6320)
+    status, ms, _ = post(url, worst)
+    print(f"a 40 MP bomb at the limit (100 scans, {len(worst)} bytes): {status} in {ms:.0f} ms")
+    res, loaded = in_parallel(url, [worst] * 3, lambda: median_ms(url, photo, 5))
+    print("three of them at once: " + ", ".join(f"{s} in {ms / 1e3:.2f} s" for s, ms, _ in res)
+          + f"; a normal photo meanwhile: median {loaded:.1f} ms = {loaded / idle:.2f}x idle")
     img = Image.open(photo_path).convert("RGB").resize((4032, 3024), Image.BICUBIC)
     big = progressive(img)
     base = io.BytesIO()
