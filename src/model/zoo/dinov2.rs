@@ -51,20 +51,9 @@ pub struct DinoArch {
     pub registers: bool,
 }
 
-/// The names `vgloc models build` takes, as [`DinoArch::name`] writes them.
-pub const NAMES: [&str; 8] = [
-    "dinov2-vits14",
-    "dinov2-vitb14",
-    "dinov2-vitl14",
-    "dinov2-vitg14",
-    "dinov2-vits14-reg",
-    "dinov2-vitb14-reg",
-    "dinov2-vitl14-reg",
-    "dinov2-vitg14-reg",
-];
-
 impl DinoArch {
-    /// Parses one of [`NAMES`] (`None` for any other name).
+    /// Parses `dinov2-vit{s,b,l,g}14[-reg]` (`None` for any other name), the DINOv2 names of
+    /// [`super::ARCHITECTURES`].
     pub fn parse(name: &str) -> Option<Self> {
         let rest = name.strip_prefix("dinov2-vit")?;
         let (rest, registers) = match rest.strip_suffix("-reg") {

@@ -231,7 +231,12 @@ fn parameter_counts_are_the_published_ones() {
     assert_eq!(n("dinov2-vits14"), 22_056_192);
     assert_eq!(n("dinov2-vitb14-reg") - n("dinov2-vitb14"), 4 * 768);
     assert_eq!(swiglu_hidden(4 * 1536), 4096);
-    for name in NAMES {
+    let names: Vec<&str> = zoo::ARCHITECTURES
+        .into_iter()
+        .filter(|n| n.starts_with("dinov2-"))
+        .collect();
+    assert_eq!(names.len(), 8, "{names:?}");
+    for name in names {
         assert_eq!(DinoArch::parse(name).unwrap().name(), name);
         assert_eq!(name.parse::<Arch>().unwrap().name(), name);
     }
