@@ -10,7 +10,8 @@
 //! descriptors and layers, their Recall@N); [`server`] is the HTTP service; [`bench`] is the
 //! benchmark harness behind `vgloc bench`; [`cli`] parses the command line and calls them;
 //! [`synth`] generates the embedded synthetic city; [`rng`] is the seeded generator they
-//! share.
+//! share; [`trainable`] is what every trainable layer shares (named parameters, their
+//! layout in one vector, the training graph's variables), below the stages that define them.
 
 /// `print!` that returns the write error instead of panicking when stdout is closed
 /// (`vgloc eval ... | head`); `main` ends quietly on a broken pipe. Defined before the
@@ -43,3 +44,4 @@ pub mod sequence;
 pub mod server;
 pub mod synth;
 pub mod train;
+pub mod trainable;

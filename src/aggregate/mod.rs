@@ -8,6 +8,7 @@
 pub mod cost;
 pub mod crn;
 pub mod fc;
+pub mod head;
 pub mod kmeans;
 pub mod netvlad;
 pub mod packed;
@@ -24,15 +25,16 @@ use faer::{Accum, MatMut, MatRef};
 use serde::{Deserialize, Serialize};
 
 use crate::model::FeatureMap;
+pub use crate::trainable::NORM_EPS;
+use crate::trainable::{Array, Layer, Param};
 pub use cost::HeadCost;
 pub use crn::Crn;
 pub use fc::Linear;
+pub use head::Head;
 pub use netvlad::{sample_local_features, NetVlad, DEFAULT_ASSIGNMENT_SCALE};
 pub use pca::Pca;
+pub use pooling::{Gem, Mac, Rmac, Spoc};
 pub use rrm::Rrm;
-
-/// Floor on a norm before dividing, as `torch.nn.functional.normalize` does.
-pub const NORM_EPS: f32 = 1e-12;
 
 /// Divides `v` by its L2 norm in place; a zero vector stays zero.
 pub fn l2_normalize(v: &mut [f32]) {
@@ -130,41 +132,41 @@ named_enum! {
     }
 }
 
-/// A ready-to-use aggregator; stored as JSON inside the descriptor database.
+/// A ready-to-use aggregator; stored as JSON inside the descriptor database (`kind` names
+/// the variant, the head's own fields follow).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(tag = "kind", rename_all = "snake_case")]
 pub enum Aggregator {
-    /// Generalised mean pooling with exponent `p`, optionally followed by a trained FC layer.
-    Gem {
-        /// The GeM exponent (3 in DVGB; trainable).
-        p: f32,
-        /// Normalisation around the pooling.
-        l2: L2Mode,
-        /// DVGB's `--fc_output_dim` layer (Linear + L2), when trained or imported with one.
-        #[serde(default, skip_serializing_if = "Option::is_none")]
-        fc: Option<Linear>,
-    },
+    /// Generalised mean pooling, optionally followed by a trained FC layer.
+    Gem(Gem),
     /// Max pooling.
-    Mac {
-        /// Normalisation around the pooling.
-        l2: L2Mode,
-    },
+    Mac(Mac),
     /// Average (sum) pooling.
-    Spoc {
-        /// Normalisation around the pooling.
-        l2: L2Mode,
-    },
+    Spoc(Spoc),
     /// Regional max pooling over 3 scales.
-    Rmac {
-        /// Normalisation around the pooling.
-        l2: L2Mode,
-    },
+    Rmac(Rmac),
     /// NetVLAD with fitted clusters.
     Netvlad(NetVlad),
     /// NetVLAD reweighted by a contextual mask (CRN).
     Crn(Crn),
     /// The residual retrieval module (RRM).
     Rrm(Rrm),
+}
+
+/// `$body` with `$h` bound to the head inside whichever variant `$agg` is: the one list of
+/// variants every method of [`Aggregator`] goes through.
+macro_rules! each_head {
+    ($agg:expr, $h:ident => $body:expr) => {
+        match $agg {
+            Aggregator::Gem($h) => $body,
+            Aggregator::Mac($h) => $body,
+            Aggregator::Spoc($h) => $body,
+            Aggregator::Rmac($h) => $body,
+            Aggregator::Netvlad($h) => $body,
+            Aggregator::Crn($h) => $body,
+            Aggregator::Rrm($h) => $body,
+        }
+    };
 }
 
 /// Checks that a map has locations and channels and that its data has the stated size.
@@ -188,76 +190,113 @@ pub fn check_map(map: &FeatureMap) -> Result<()> {
 }
 
 impl Aggregator {
+    /// The head inside.
+    pub fn head(&self) -> &dyn Head {
+        each_head!(self, h => h)
+    }
+
+    /// The head inside, mutably.
+    pub fn head_mut(&mut self) -> &mut dyn Head {
+        each_head!(self, h => h)
+    }
+
     /// The L2-normalised global descriptor of `map`; fails on an empty or inconsistent
-    /// map, or one whose channels differ from what NetVLAD was fitted on.
+    /// map, or one whose channels differ from what the head's weights fix.
     pub fn aggregate(&self, map: &FeatureMap) -> Result<Vec<f32>> {
         check_map(map)?;
-        Ok(match self {
-            Aggregator::Gem { p, l2, fc } => {
-                if let Some(fc) = fc {
-                    fc.check(map.channels)?;
-                }
-                pooling::gem_traced(map, *p, *l2, fc.as_ref()).out
-            }
-            Aggregator::Mac { l2 } => pooling::mac(map, *l2),
-            Aggregator::Spoc { l2 } => pooling::spoc(map, *l2),
-            Aggregator::Rmac { l2 } => pooling::rmac(map, *l2),
-            Aggregator::Netvlad(vlad) => vlad.forward(map)?,
-            Aggregator::Crn(crn) => crn.forward(map)?,
-            Aggregator::Rrm(rrm) => rrm.forward(map)?,
-        })
+        self.head().aggregate(map)
     }
 
     /// Which method this is.
     pub fn kind(&self) -> AggregatorKind {
-        match self {
-            Aggregator::Gem { .. } => AggregatorKind::Gem,
-            Aggregator::Mac { .. } => AggregatorKind::Mac,
-            Aggregator::Spoc { .. } => AggregatorKind::Spoc,
-            Aggregator::Rmac { .. } => AggregatorKind::Rmac,
-            Aggregator::Netvlad(_) => AggregatorKind::Netvlad,
-            Aggregator::Crn(_) => AggregatorKind::Crn,
-            Aggregator::Rrm(_) => AggregatorKind::Rrm,
-        }
+        self.head().kind()
     }
 
     /// The channel count its weights fix, if any (pooling without FC takes any).
     pub fn channels(&self) -> Option<usize> {
-        match self {
-            Aggregator::Netvlad(vlad) => Some(vlad.channels),
-            Aggregator::Crn(crn) => Some(crn.vlad.channels),
-            Aggregator::Rrm(rrm) => Some(rrm.channels()),
-            Aggregator::Gem { fc: Some(fc), .. } => Some(fc.in_dim),
-            _ => None,
-        }
+        self.head().channels()
     }
 
     /// Descriptor length for maps with `channels` channels (NetVLAD: its own K·C).
     pub fn output_dim(&self, channels: usize) -> usize {
-        match self {
-            Aggregator::Netvlad(vlad) => vlad.clusters * vlad.channels,
-            Aggregator::Crn(crn) => crn.vlad.clusters * crn.vlad.channels,
-            Aggregator::Rrm(rrm) => rrm.channels(),
-            Aggregator::Gem { fc: Some(fc), .. } => fc.out_dim,
-            _ => channels,
-        }
+        self.head().output_dim(channels)
     }
 
-    /// A short description for logs and metrics, e.g. `gem(p=3,l2=before_pool)`.
-    pub fn name(&self) -> String {
-        match self {
-            Aggregator::Gem { p, l2, fc: None } => format!("gem(p={p},l2={l2})"),
-            Aggregator::Gem {
-                p,
-                l2,
-                fc: Some(fc),
-            } => format!("gem(p={p},l2={l2},fc={})", fc.out_dim),
-            Aggregator::Mac { l2 } => format!("mac(l2={l2})"),
-            Aggregator::Spoc { l2 } => format!("spoc(l2={l2})"),
-            Aggregator::Rmac { l2 } => format!("rmac(l2={l2})"),
-            Aggregator::Netvlad(vlad) => format!("netvlad(k={})", vlad.clusters),
-            Aggregator::Crn(crn) => format!("crn(k={})", crn.vlad.clusters),
-            Aggregator::Rrm(_) => "rrm".into(),
+    /// The head's cost on a `channels`×`height`×`width` map.
+    pub fn cost(&self, channels: usize, height: usize, width: usize) -> HeadCost {
+        self.head().cost(channels, height, width)
+    }
+
+    /// A short label for logs and metrics, e.g. `gem(p=3,l2=before_pool)`.
+    pub fn label(&self) -> String {
+        self.head().label()
+    }
+
+    /// Whether it has parameters to train.
+    pub fn is_trainable(&self) -> bool {
+        !self.head().params().is_empty()
+    }
+
+    /// Refuses a head without parameters to train.
+    pub fn check_trainable(&self) -> Result<()> {
+        ensure!(
+            self.is_trainable(),
+            "{} has no parameters to train: train one of {}",
+            self.label(),
+            AggregatorKind::TRAINABLE
+                .iter()
+                .map(|k| k.as_str())
+                .collect::<Vec<_>>()
+                .join(", ")
+        );
+        Ok(())
+    }
+}
+
+impl Layer for Aggregator {
+    fn label(&self) -> String {
+        self.head().label()
+    }
+
+    fn params(&self) -> Vec<Param<'_>> {
+        self.head().params()
+    }
+
+    fn params_mut(&mut self) -> Vec<&mut [f32]> {
+        self.head_mut().params_mut()
+    }
+
+    fn forward_batch(&self, x: &Array) -> Result<Array> {
+        self.head().forward_batch(x)
+    }
+
+    #[cfg(feature = "train")]
+    fn graph(
+        &self,
+        vars: &crate::trainable::graph::Vars,
+        x: &candle_core::Tensor,
+    ) -> Result<candle_core::Tensor> {
+        self.head().graph(vars, x)
+    }
+}
+
+#[cfg(test)]
+impl Aggregator {
+    /// Heads of `kind` on `channels`-channel maps for the tests every head gets (every
+    /// trainable kind must give one: a kind missing here does not compile).
+    pub(crate) fn examples(kind: AggregatorKind, channels: usize) -> Vec<Aggregator> {
+        let l2 = L2Mode::BeforePool;
+        match kind {
+            AggregatorKind::Gem => Gem::examples(channels)
+                .into_iter()
+                .map(Aggregator::Gem)
+                .collect(),
+            AggregatorKind::Mac => vec![Aggregator::Mac(Mac { l2 })],
+            AggregatorKind::Spoc => vec![Aggregator::Spoc(Spoc { l2 })],
+            AggregatorKind::Rmac => vec![Aggregator::Rmac(Rmac { l2 })],
+            AggregatorKind::Netvlad => vec![Aggregator::Netvlad(NetVlad::example(channels))],
+            AggregatorKind::Crn => vec![Aggregator::Crn(Crn::example(channels))],
+            AggregatorKind::Rrm => vec![Aggregator::Rrm(Rrm::example(channels))],
         }
     }
 }
@@ -280,6 +319,16 @@ named_enum! {
         /// RRM: pooling, LayerNorm and a residual MLP (needs a map for its size).
         Rrm = "rrm",
     }
+}
+
+impl AggregatorKind {
+    /// The methods with parameters to train.
+    pub const TRAINABLE: &'static [AggregatorKind] = &[
+        AggregatorKind::Gem,
+        AggregatorKind::Netvlad,
+        AggregatorKind::Crn,
+        AggregatorKind::Rrm,
+    ];
 }
 
 /// What the user asks for, before fitting (NetVLAD needs data).
@@ -354,11 +403,11 @@ impl AggregatorSpec {
                     p.is_finite() && p > 0.0,
                     "GeM p must be finite and > 0, got {p}"
                 );
-                Aggregator::Gem { p, l2, fc: None }
+                Aggregator::Gem(Gem { p, l2, fc: None })
             }
-            AggregatorKind::Mac => Aggregator::Mac { l2 },
-            AggregatorKind::Spoc => Aggregator::Spoc { l2 },
-            AggregatorKind::Rmac => Aggregator::Rmac { l2 },
+            AggregatorKind::Mac => Aggregator::Mac(Mac { l2 }),
+            AggregatorKind::Spoc => Aggregator::Spoc(Spoc { l2 }),
+            AggregatorKind::Rmac => Aggregator::Rmac(Rmac { l2 }),
             AggregatorKind::Netvlad => Aggregator::Netvlad(self.fit_netvlad(training_maps)?),
             AggregatorKind::Crn => {
                 Aggregator::Crn(Crn::new(self.fit_netvlad(training_maps)?, self.seed))
@@ -404,6 +453,23 @@ mod tests {
     }
 
     #[test]
+    fn every_kind_has_examples_and_the_trainable_ones_are_listed() {
+        for &kind in AggregatorKind::ALL {
+            let heads = Aggregator::examples(kind, 5);
+            assert!(!heads.is_empty(), "{kind}: no example head");
+            for mut head in heads {
+                assert_eq!(head.kind(), kind);
+                assert_eq!(
+                    head.is_trainable(),
+                    AggregatorKind::TRAINABLE.contains(&kind),
+                    "{kind}: AggregatorKind::TRAINABLE disagrees with its parameters"
+                );
+                crate::trainable::checks::params_round_trip(&mut head);
+            }
+        }
+    }
+
+    #[test]
     fn l2_normalize_and_names() {
         let (mut v, mut z) = ([3.0, 4.0], [0.0; 3]);
         l2_normalize(&mut v);
@@ -429,14 +495,14 @@ mod tests {
         let json = serde_json::to_string(&a).unwrap();
         assert_eq!(json, r#"{"kind":"gem","p":3.0,"l2":"before_pool"}"#);
         assert_eq!(serde_json::from_str::<Aggregator>(&json).unwrap(), a);
-        assert_eq!(a.name(), "gem(p=3,l2=before_pool)");
+        assert_eq!(a.label(), "gem(p=3,l2=before_pool)");
         let maps: Vec<_> = (0..3).map(|s| random_map(4, 3, 3, s)).collect();
         assert!(spec(AggregatorKind::Netvlad).needs_training());
         let v = spec(AggregatorKind::Netvlad).build(&maps).unwrap();
         let json = serde_json::to_string(&v).unwrap();
         assert!(json.starts_with(r#"{"kind":"netvlad","#), "{json}");
         assert_eq!(serde_json::from_str::<Aggregator>(&json).unwrap(), v);
-        assert_eq!((v.name().as_str(), v.output_dim(4)), ("netvlad(k=2)", 8));
+        assert_eq!((v.label().as_str(), v.output_dim(4)), ("netvlad(k=2)", 8));
         assert_eq!(v.aggregate(&maps[0]).unwrap().len(), 8);
     }
 
@@ -454,7 +520,7 @@ mod tests {
                 let v = a.aggregate(&map).unwrap();
                 assert_eq!(v.len(), a.output_dim(6));
                 let norm: f32 = v.iter().map(|x| x * x).sum::<f32>().sqrt();
-                assert!((norm - 1.0).abs() < 1e-5, "{}: {norm}", a.name());
+                assert!((norm - 1.0).abs() < 1e-5, "{}: {norm}", a.label());
             }
         }
     }
@@ -481,7 +547,7 @@ mod tests {
         assert!(err_of(vlad.build(&mixed)).contains("disagree on channels: 3 vs 2"));
         let empty = FeatureMap::new(2, 0, 3, vec![]).unwrap();
         assert!(err_of(vlad.build(std::slice::from_ref(&empty))).contains("empty"));
-        let mac = Aggregator::Mac { l2: L2Mode::None };
+        let mac = Aggregator::Mac(Mac { l2: L2Mode::None });
         assert!(err_of(mac.aggregate(&empty)).contains("empty"));
         let bad = FeatureMap {
             data: vec![0.0; 3],

@@ -5,9 +5,12 @@
 use anyhow::{ensure, Result};
 use serde::{Deserialize, Serialize};
 
+use super::cost::HeadCost;
 use super::fc::Linear;
-use super::l2_normalize;
+use super::head::{self, Head};
+use super::{l2_normalize, AggregatorKind};
 use crate::model::FeatureMap;
+use crate::trainable::{Array, Layer, Param};
 
 /// nn.LayerNorm's default ε.
 pub const LAYER_NORM_EPS: f32 = 1e-5;
@@ -114,6 +117,95 @@ impl Rrm {
         self.ln2.apply(&mut out);
         l2_normalize(&mut out);
         Ok(out)
+    }
+}
+
+impl Layer for Rrm {
+    fn label(&self) -> String {
+        "rrm".into()
+    }
+
+    fn params(&self) -> Vec<Param<'_>> {
+        let c = self.channels();
+        vec![
+            Param::new("ln1.weight", &[c], &self.ln1.weight),
+            Param::new("ln1.bias", &[c], &self.ln1.bias),
+            Param::new("fc1.weight", &[c, c], &self.fc1.weight),
+            Param::new("fc1.bias", &[c], &self.fc1.bias),
+            Param::new("fc2.weight", &[c, c], &self.fc2.weight),
+            Param::new("fc2.bias", &[c], &self.fc2.bias),
+            Param::new("ln2.weight", &[c], &self.ln2.weight),
+            Param::new("ln2.bias", &[c], &self.ln2.bias),
+        ]
+    }
+
+    fn params_mut(&mut self) -> Vec<&mut [f32]> {
+        vec![
+            &mut self.ln1.weight,
+            &mut self.ln1.bias,
+            &mut self.fc1.weight,
+            &mut self.fc1.bias,
+            &mut self.fc2.weight,
+            &mut self.fc2.bias,
+            &mut self.ln2.weight,
+            &mut self.ln2.bias,
+        ]
+    }
+
+    fn forward_batch(&self, x: &Array) -> Result<Array> {
+        head::forward_batch(self, x)
+    }
+
+    #[cfg(feature = "train")]
+    fn graph(
+        &self,
+        vars: &crate::trainable::graph::Vars,
+        x: &candle_core::Tensor,
+    ) -> Result<candle_core::Tensor> {
+        use crate::trainable::graph::ops::{l2_normalize, layer_norm, linear};
+        let (b, c, h, w) = x.dims4()?;
+        let v = |name: &str| vars.get(name);
+        let eps = f64::from(LAYER_NORM_EPS);
+        let pooled = x.reshape((b, c, h * w))?.mean(2)?;
+        let x = layer_norm(&pooled, v("ln1.weight")?, v("ln1.bias")?, eps)?;
+        let hidden = linear(&x, v("fc1.weight")?, Some(v("fc1.bias")?))?.relu()?;
+        let out = (linear(&hidden, v("fc2.weight")?, Some(v("fc2.bias")?))? + x)?;
+        let out = layer_norm(&out, v("ln2.weight")?, v("ln2.bias")?, eps)?;
+        Ok(l2_normalize(&out, 1)?)
+    }
+}
+
+impl Head for Rrm {
+    fn kind(&self) -> AggregatorKind {
+        AggregatorKind::Rrm
+    }
+
+    fn aggregate(&self, map: &FeatureMap) -> Result<Vec<f32>> {
+        self.forward(map)
+    }
+
+    fn channels(&self) -> Option<usize> {
+        Some(Rrm::channels(self))
+    }
+
+    fn output_dim(&self, _channels: usize) -> usize {
+        Rrm::channels(self)
+    }
+
+    fn cost(&self, _channels: usize, _height: usize, _width: usize) -> HeadCost {
+        let c = Rrm::channels(self) as u64;
+        HeadCost::new(self.parameter_count(), 2 * c * c)
+    }
+}
+
+#[cfg(test)]
+impl Rrm {
+    /// An RRM whose norms are not the identity.
+    pub(crate) fn example(channels: usize) -> Rrm {
+        let mut r = Rrm::new(channels, 6).expect("a valid size");
+        r.ln1.weight[0] = 1.3;
+        r.ln2.bias[1] = -0.2;
+        r
     }
 }
 

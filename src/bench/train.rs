@@ -21,10 +21,10 @@ use crate::sequence::layers::SeqLayer;
 use crate::train::backbone_cut::Tail;
 use crate::train::engine::{self, TripletSlots};
 use crate::train::finetune::{self, TrainBackbone};
-use crate::train::net::{Net, SeqNet};
+use crate::train::net::{Net, NetMut, SeqNet};
 use crate::train::optim::{OptimKind, Optimizer};
-use crate::train::params::{params, set_params};
 use crate::train::sequences::SeqTraining;
+use crate::trainable::Layer;
 
 /// `vgloc bench train`'s own arguments; the flags it shares with `vgloc train` (the
 /// preprocessing, the aggregator, the sequence units) are the CLI's, passed in resolved as
@@ -148,10 +148,16 @@ pub fn measure(a: &BenchTrainArgs, shared: Shared) -> Result<TrainSpeed> {
                 .map(move |k| [t * per_query, t * per_query + 1, t * per_query + 2 + k])
         })
         .collect();
-    let n_head = params(&head).len();
-    let n_layer = layer.as_ref().map_or(0, |l| l.params().len());
-    let mut optimizer = Optimizer::new(OptimKind::Adam, 1e-3, n_head + n_layer + values.len())
-        .with_lr_from(n_head + n_layer, 1e-5);
+    let layout = net_of(
+        &head,
+        tail.map(|t| (t, values.as_slice())),
+        seq,
+        layer.as_ref(),
+    )
+    .layout();
+    let trained = layout.len() - layout.group("tail").len();
+    let mut optimizer =
+        Optimizer::new(OptimKind::Adam, 1e-3, layout.clone()).with_group_lr("tail", 1e-5);
     let before = rss_bytes();
     reset_peak_rss();
     let mut times = Vec::new();
@@ -163,16 +169,15 @@ pub fn measure(a: &BenchTrainArgs, shared: Shared) -> Result<TrainSpeed> {
             seq,
             layer.as_ref(),
         );
+        let mut p = net.values();
         let (_, grad) = engine::loss_and_grad(net, &maps, &slots, 0.1, slots.len())?;
-        let mut p = params(&head);
-        p.extend(layer.iter().flat_map(SeqLayer::params));
-        p.extend_from_slice(&values);
-        optimizer.step(&mut p, &grad);
-        set_params(&mut head, &p[..n_head])?;
-        if let Some(l) = layer.as_mut() {
-            l.set_params(&p[n_head..n_head + n_layer])?;
+        optimizer.step(&layout, &mut p, &grad)?;
+        NetMut {
+            head: &mut head,
+            layer: layer.as_mut(),
+            tail: tail.is_some().then_some(&mut values),
         }
-        values.copy_from_slice(&p[n_head + n_layer..]);
+        .set(&layout, &p)?;
         if i >= 2 {
             times.push(started.elapsed().as_secs_f64());
         }
@@ -200,11 +205,11 @@ pub fn measure(a: &BenchTrainArgs, shared: Shared) -> Result<TrainSpeed> {
     Ok(TrainSpeed {
         from: cut.node,
         cut: [c, h, w],
-        params: [values.len(), n_head + n_layer],
+        params: [values.len(), trained],
         maps_per_step: n,
         frames,
         sequence: seq.map(|s| match &layer {
-            Some(l) => format!("{} + {}", s.aggregator, l.describe()),
+            Some(l) => format!("{} + {}", s.aggregator, l.label()),
             None => s.aggregator.to_string(),
         }),
         step_s: times[times.len() / 2],

@@ -260,7 +260,7 @@ pub fn run(a: TrainArgs) -> Result<()> {
     let best = s.history.iter().rfind(|l| l.best);
     outln!(
         "{}: {} epochs, validation R@1/R@5 {:.1}/{:.1} before, {} → {} (log {}, state {})",
-        s.best_head.name(),
+        s.best_head.label(),
         s.epochs_done,
         s.initial.0,
         s.initial.1,

@@ -148,7 +148,7 @@ pub fn evaluate_near(
             .config
             .aggregator
             .as_ref()
-            .map_or("none (model descriptor)".into(), |a| a.name())
+            .map_or("none (model descriptor)".into(), |a| a.label())
             + &pipeline
                 .config
                 .pca

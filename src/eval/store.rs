@@ -102,7 +102,7 @@ pub fn evaluate_store(
         aggregator: config
             .aggregator
             .as_ref()
-            .map_or("none (model descriptor)".into(), |a| a.name())
+            .map_or("none (model descriptor)".into(), |a| a.label())
             + &config
                 .pca
                 .as_ref()

@@ -22,6 +22,8 @@ macro_rules! cli_enum {
         #[derive(Debug, Clone, Copy, PartialEq, Eq, ::serde::Serialize, ::serde::Deserialize)]
         pub enum $name { $($(#[$vm])* #[serde(rename = $s)] $var,)+ }
         impl $name {
+            /// Every value, in declaration order.
+            pub const ALL: &'static [$name] = &[$($name::$var,)+];
             /// The CLI name.
             pub fn as_str(self) -> &'static str { match self { $($name::$var => $s,)+ } }
         }

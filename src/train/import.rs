@@ -13,7 +13,7 @@ use anyhow::{bail, ensure, Result};
 
 use crate::aggregate::crn::Conv;
 use crate::aggregate::rrm::LayerNorm;
-use crate::aggregate::{Aggregator, Crn, L2Mode, Linear, NetVlad, Rrm};
+use crate::aggregate::{Aggregator, Crn, Gem, L2Mode, Linear, NetVlad, Rrm};
 use crate::model::pth::{StateDict, Tensor};
 
 /// The head of a DVGB checkpoint, or `None` when it has no `aggregation.*` parameters.
@@ -59,11 +59,11 @@ pub fn head_from_state_dict(sd: &StateDict) -> Result<Option<Aggregator>> {
         } else {
             None
         };
-        return Ok(Some(Aggregator::Gem {
+        return Ok(Some(Aggregator::Gem(Gem {
             p: p.data[0],
             l2,
             fc,
-        }));
+        })));
     }
     let keys: Vec<&String> = sd.keys().filter(|k| k.starts_with(&prefix)).collect();
     bail!(

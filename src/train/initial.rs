@@ -4,7 +4,7 @@ use anyhow::{bail, ensure, Context, Result};
 
 use super::cache::MapCache;
 use super::FcInit;
-use crate::aggregate::{Aggregator, AggregatorKind, AggregatorSpec, Linear};
+use crate::aggregate::{Aggregator, AggregatorKind, AggregatorSpec, Gem, Linear};
 
 /// Local features sampled per image for the NetVLAD k-means initialisation (as DVGB).
 const FEATURES_PER_IMAGE: usize = 100;
@@ -40,10 +40,10 @@ pub fn initial_head(
                     FcInit::Random => Linear::init(database.channels(), d, spec.seed),
                 })
                 .transpose()?;
-            let Aggregator::Gem { p, l2, .. } = spec.build(&[])? else {
+            let Aggregator::Gem(gem) = spec.build(&[])? else {
                 unreachable!("a GeM spec builds GeM")
             };
-            Aggregator::Gem { p, l2, fc }
+            Aggregator::Gem(Gem { fc, ..gem })
         }
         other => {
             bail!("--aggregator {other} has no parameters to train: use netvlad, crn, rrm or gem")

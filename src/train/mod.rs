@@ -6,8 +6,9 @@
 //! The frozen part of the backbone runs once per image ([`cache`]; [`backbone_cut`] splits
 //! the ONNX model where the trainable tail starts, [`augmented_maps`] the maps of augmented
 //! queries); [`mining`] picks triplets with descriptors under the current weights, the
-//! autodiff [`engine`] gives the loss's gradient in [`params`]'s layout, [`optim`] steps,
-//! [`run`] is the loop with validation and early stopping, [`file`] the head file
+//! autodiff [`engine`] gives the loss's gradient in the net's parameter layout
+//! ([`crate::trainable::Layout`]; each layer's graph lives beside its service forward),
+//! [`optim`] steps, [`run`] is the loop with validation and early stopping, [`file`] the head file
 //! `index --head` reads.
 
 pub mod augment;
@@ -26,7 +27,6 @@ mod initial;
 pub mod mining;
 pub mod net;
 pub mod optim;
-pub mod params;
 mod resume;
 pub mod run;
 pub mod sequences;
@@ -230,7 +230,7 @@ pub fn train(job: &TrainJob) -> Result<TrainOutcome> {
         job.cache_mb
     );
     let state = if job.resume {
-        resume::load(job, &sha)?
+        resume::load(job, &sha, tail)?
     } else {
         let (head, first) = match tail {
             // The head starts on what the tail gives at its initial values.
@@ -266,7 +266,7 @@ pub fn train(job: &TrainJob) -> Result<TrainOutcome> {
         None => cut_channels,
     };
     tracing::info!(
-        head = %state.head.name(),
+        head = %state.head.label(),
         "initial validation R@1 {:.1}, R@5 {:.1}",
         state.initial.0,
         state.initial.1

@@ -12,6 +12,7 @@ use crate::sequence::descriptors::{combine_descriptors, seqvlad_map};
 use crate::sequence::layers::SeqLayer;
 use crate::sequence::SeqAggregator;
 use crate::train::backbone_cut::Tail;
+use crate::trainable::{Layer, Layout};
 
 /// The sequence part of a [`Net`].
 #[derive(Clone, Copy)]
@@ -46,6 +47,33 @@ impl<'a> Net<'a> {
         }
     }
 
+    /// Where each trained parameter sits in the one vector the optimiser, the resume file
+    /// and the engine's gradient share: the head's (`head.*`), the sequence layer's
+    /// (`seq.*`), then the tail's (`tail.*`, by ONNX initializer name).
+    pub fn layout(&self) -> Layout {
+        let mut out = Layout::default();
+        out.append("head", &self.head.layout());
+        if let Some(layer) = self.seq.and_then(|s| s.layer) {
+            out.append("seq", &layer.layout());
+        }
+        if let Some((tail, _)) = self.tail {
+            out.append("tail", &tail.layout());
+        }
+        out
+    }
+
+    /// The current values of every trained parameter, in [`layout`](Self::layout)'s order.
+    pub fn values(&self) -> Vec<f32> {
+        let mut out = self.head.flat_params();
+        if let Some(layer) = self.seq.and_then(|s| s.layer) {
+            out.extend(layer.flat_params());
+        }
+        if let Some((_, values)) = self.tail {
+            out.extend_from_slice(values);
+        }
+        out
+    }
+
     /// Maps per unit: F for sequences, else 1.
     pub fn frames(&self) -> usize {
         self.seq.map_or(1, |s| s.frames)
@@ -78,5 +106,38 @@ impl<'a> Net<'a> {
                 combine_descriptors(s.kind, s.layer, &refs)
             }
         }
+    }
+}
+
+/// The trained parts of a net, to write a step's values back into.
+pub struct NetMut<'a> {
+    /// The head.
+    pub head: &'a mut Aggregator,
+    /// The sequence layer, when it has one.
+    pub layer: Option<&'a mut SeqLayer>,
+    /// The tail's values, when fine-tuning.
+    pub tail: Option<&'a mut Vec<f32>>,
+}
+
+impl NetMut<'_> {
+    /// Writes `values` (laid out as `layout`, a [`Net::layout`]) back, each group into its
+    /// part; a vector or layout that does not fit is an error naming the part.
+    pub fn set(self, layout: &Layout, values: &[f32]) -> Result<()> {
+        layout.check_len(values, "the parameter vector")?;
+        self.head.set_flat_params(&values[layout.group("head")])?;
+        if let Some(layer) = self.layer {
+            layer.set_flat_params(&values[layout.group("seq")])?;
+        }
+        if let Some(tail) = self.tail {
+            let now = &values[layout.group("tail")];
+            ensure!(
+                now.len() == tail.len(),
+                "{} values for a tail of {}",
+                now.len(),
+                tail.len()
+            );
+            tail.copy_from_slice(now);
+        }
+        Ok(())
     }
 }

@@ -3,12 +3,15 @@
 
 use anyhow::{ensure, Context, Result};
 
+use super::backbone_cut::Tail;
+use super::net::Net;
 use super::run::TrainState;
 use super::{state_path, TrainJob};
 use crate::sequence::layers::{NonLocalMode, SeqLayer};
 
-/// The saved state of `job`'s run, trained on the model of `sha`.
-pub fn load(job: &TrainJob, sha: &str) -> Result<TrainState> {
+/// The saved state of `job`'s run, trained on the model of `sha` (over `tail`, when the
+/// job fine-tunes the backbone).
+pub fn load(job: &TrainJob, sha: &str, tail: Option<&Tail>) -> Result<TrainState> {
     let path = state_path(&job.out);
     let text = std::fs::read_to_string(&path)
         .with_context(|| format!("--resume: reading {}", path.display()))?;
@@ -42,6 +45,23 @@ pub fn load(job: &TrainJob, sha: &str) -> Result<TrainState> {
         nonlocal(got),
         nonlocal(want)
     );
+    let fine_tuned = |yes: bool| match yes {
+        true => "with a fine-tuned backbone tail",
+        false => "on a frozen backbone",
+    };
+    ensure!(
+        state.tail.is_some() == tail.is_some(),
+        "--resume: {} was trained {}, not {}",
+        path.display(),
+        fine_tuned(state.tail.is_some()),
+        fine_tuned(tail.is_some())
+    );
+    let net = Net::of(&state, tail, false);
+    let layout = net.layout();
+    layout
+        .check_len(&net.values(), "the saved weights")
+        .and_then(|()| state.optimizer.check(&layout))
+        .with_context(|| format!("--resume: {}", path.display()))?;
     Ok(state)
 }
 

@@ -13,9 +13,8 @@ use super::augmented_maps::{Augmented, Source};
 use super::backbone_cut::Tail;
 use super::engine::{self, TripletSlots};
 use super::mining::{mine, Described, MiningOptions, MiningSet, Triplet};
-use super::net::{Net, SeqNet};
+use super::net::{Net, NetMut, SeqNet};
 use super::optim::{OptimKind, Optimizer};
-use super::params::{check_trainable, params, set_params};
 pub use super::units::{describe, recalls, SplitMaps};
 use crate::aggregate::Aggregator;
 use crate::rng::Rng;
@@ -166,15 +165,12 @@ impl TrainState {
         val: &SplitMaps,
         opts: &LoopOptions,
     ) -> Result<Self> {
-        check_trainable(&head)?;
+        head.check_trainable()?;
         let values = tail.map(Tail::initial);
         let (seq, layer) = match seq {
             Some((kind, f, layer)) => (Some((kind, f)), layer),
             None => (None, None),
         };
-        let n_own = params(&head).len();
-        let n_head = n_own + layer.as_ref().map_or(0, |l| l.params().len());
-        let n = n_head + values.as_ref().map_or(0, Vec::len);
         let net = Net {
             head: &head,
             tail: tail.zip(values.as_deref()),
@@ -185,6 +181,9 @@ impl TrainState {
             }),
         };
         let initial = recalls(net, val)?;
+        let optimizer = Optimizer::new(opts.optim, opts.lr, net.layout())
+            .with_group_lr("seq", opts.seq_lr.unwrap_or(opts.lr))
+            .with_group_lr("tail", opts.backbone_lr);
         Ok(TrainState {
             epochs_done: 0,
             best_head: head.clone(),
@@ -192,9 +191,7 @@ impl TrainState {
             best_r5: initial.1,
             best_r1: initial.0,
             not_improved: 0,
-            optimizer: Optimizer::new(opts.optim, opts.lr, n)
-                .with_lr_from(n_own, opts.seq_lr.unwrap_or(opts.lr))
-                .with_lr_from(n_head, opts.backbone_lr),
+            optimizer,
             neg_cache: vec![Vec::new(); queries],
             initial,
             history: Vec::new(),
@@ -414,19 +411,14 @@ fn step(
         .collect();
     let count = batch.len() * opts.mining.negs_num_per_query;
     let net = Net::of(state, tail, false);
+    let (layout, mut p) = (net.layout(), net.values());
     let (loss, grad) = engine::loss_and_grad(net, &maps, &slots, opts.margin, count)?;
-    let mut p = params(&state.head);
-    let n_head = p.len();
-    p.extend(state.layer.iter().flat_map(SeqLayer::params));
-    let n_layer = p.len() - n_head;
-    p.extend(state.tail.iter().flatten());
-    state.optimizer.step(&mut p, &grad);
-    set_params(&mut state.head, &p[..n_head])?;
-    if let Some(l) = state.layer.as_mut() {
-        l.set_params(&p[n_head..n_head + n_layer])?;
+    state.optimizer.step(&layout, &mut p, &grad)?;
+    NetMut {
+        head: &mut state.head,
+        layer: state.layer.as_mut(),
+        tail: state.tail.as_mut(),
     }
-    if let Some(t) = state.tail.as_mut() {
-        t.copy_from_slice(&p[n_head + n_layer..]);
-    }
+    .set(&layout, &p)?;
     Ok(loss)
 }

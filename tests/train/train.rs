@@ -7,7 +7,7 @@ use crate::common;
 
 use common::{fails, ok, s, synth, tiny_training_setup, tmp, train_args, vg, TRAIN_SMALL};
 use std::path::Path;
-use vgloc::aggregate::{Aggregator, AggregatorKind, AggregatorSpec, L2Mode};
+use vgloc::aggregate::{Aggregator, AggregatorKind, AggregatorSpec, Gem, L2Mode};
 use vgloc::dataset::{GeoTag, ImageRecord};
 use vgloc::model::pth::load_pth;
 use vgloc::model::FeatureMap;
@@ -16,9 +16,9 @@ use vgloc::train::cache::MapCache;
 use vgloc::train::import::head_from_state_dict;
 use vgloc::train::mining::{mine, Described, Mining, MiningOptions, MiningSet};
 use vgloc::train::optim::OptimKind;
-use vgloc::train::params::params;
 use vgloc::train::run::{train, LoopOptions, SplitMaps, TrainState};
 use vgloc::train::{initial_head, FcInit};
+use vgloc::trainable::Layer;
 
 fn rec(east: f64) -> ImageRecord {
     let name = format!("@{east}@0@.jpg");
@@ -245,15 +245,15 @@ fn loss_decreases_and_a_seed_gives_identical_weights() {
         assert!(losses[3] < 0.8 * losses[0], "{kind:?}: loss {losses:?}");
         let b = run_loop(kind, fc, 7);
         assert_eq!(
-            params(&a.head),
-            params(&b.head),
+            a.head.flat_params(),
+            b.head.flat_params(),
             "{kind:?}: same seed, other weights"
         );
         assert_eq!(a.history.len(), b.history.len());
         let c = run_loop(kind, fc, 8);
         assert_ne!(
-            params(&a.head),
-            params(&c.head),
+            a.head.flat_params(),
+            c.head.flat_params(),
             "{kind:?}: the seed changes nothing"
         );
     }
@@ -278,8 +278,8 @@ fn training_never_returns_a_head_that_validates_worse_than_its_start() {
     );
     assert!(!epoch.best);
     let start = run_loop_with(AggregatorKind::Netvlad, None, opts(0));
-    assert_eq!(params(&s.best_head), params(&start.head));
-    assert_ne!(params(&s.head), params(&start.head));
+    assert_eq!(s.best_head.flat_params(), start.head.flat_params());
+    assert_ne!(s.head.flat_params(), start.head.flat_params());
 }
 
 // ---------------------------------------------------------------- imported heads
@@ -326,7 +326,10 @@ fn imported_heads_give_the_checkpoint_formula() {
     // GeM + FC (before_pool): L2Norm, GeM p=2.5, Linear, L2Norm.
     let sd = load_pth(&fixture("dvgb_gemfc.pth")).unwrap();
     let head = head_from_state_dict(&sd).unwrap().expect("a head");
-    let Aggregator::Gem { p, l2, fc: Some(_) } = &head else {
+    let Aggregator::Gem(Gem {
+        p, l2, fc: Some(_), ..
+    }) = &head
+    else {
         panic!("{head:?}")
     };
     assert_eq!((*p, *l2), (2.5, L2Mode::BeforePool));
@@ -408,6 +411,22 @@ fn train_resume_index_with_the_head_and_errors() {
     let log = lines(&log_path);
     let third: serde_json::Value = serde_json::from_str(log.last().unwrap()).unwrap();
     assert_eq!(third["epoch"], 3, "{log:?}");
+    // A state whose optimiser moments belong to other parameters is refused, naming the
+    // first that differs, and nothing is trained or written.
+    let state_path = vgloc::train::state_path(&head);
+    let saved = std::fs::read_to_string(&state_path).unwrap();
+    let mut state: serde_json::Value = serde_json::from_str(&saved).unwrap();
+    state[1]["optimizer"]["layout"]["slots"][0]["name"] = "head.renamed".into();
+    std::fs::write(&state_path, state.to_string()).unwrap();
+    let head_before = std::fs::read(&head).unwrap();
+    let e = fails(&more);
+    assert!(
+        e.contains("--resume")
+            && e.contains("parameter 0 is head.renamed there, head.assignment here"),
+        "{e}"
+    );
+    assert_eq!(std::fs::read(&head).unwrap(), head_before);
+    std::fs::write(&state_path, saved).unwrap();
     // The head builds a database that eval and the sequence commands use as they are.
     let db = root.join("nv.vgdb");
     index_and_eval_with_head(&model, &head, &city, &db);

@@ -71,7 +71,7 @@ fn conv(x: &[f64], c: usize, h: usize, w: usize, wt: &[f64], b: &[f64], k: usize
 fn an_imported_crn_gives_the_benchmarks_forward() {
     let sd = fixture("dvgb_crn.pth");
     let head = head_from_state_dict(&sd).unwrap().expect("a head");
-    assert_eq!(head.name(), "crn(k=3)");
+    assert_eq!(head.label(), "crn(k=3)");
     let p = |k: &str| values(&sd, &format!("model_state_dict.aggregation.{k}"));
     let (k, c, h, w) = (3usize, 4usize, 4usize, 6usize);
     let m = map(c, h, w, 3);
@@ -168,7 +168,7 @@ fn an_imported_crn_gives_the_benchmarks_forward() {
 fn an_imported_rrm_gives_the_benchmarks_forward() {
     let sd = fixture("dvgb_rrm.pth");
     let head = head_from_state_dict(&sd).unwrap().expect("a head");
-    assert_eq!(head.name(), "rrm");
+    assert_eq!(head.label(), "rrm");
     let p = |k: &str| values(&sd, &format!("model_state_dict.aggregation.{k}"));
     let c = 4;
     let m = map(c, 3, 5, 4);

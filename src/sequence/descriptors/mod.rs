@@ -21,6 +21,7 @@ use crate::model::{BackboneOutput, FeatureMap, ModelCard, OutputKind};
 use crate::query::build::{assemble, fitted_pipeline, BuildOptions};
 use crate::query::extract::{for_each_output, ExtractOptions};
 use crate::query::Pipeline;
+use crate::trainable::Layer;
 use anyhow::{bail, ensure, Context, Result};
 use image::RgbImage;
 use std::cmp::Ordering;
@@ -50,7 +51,7 @@ pub fn check_pipeline(pipeline: &Pipeline, kind: SeqAggregator) -> Result<()> {
                 .config
                 .aggregator
                 .as_ref()
-                .map_or("no aggregator".into(), |a| a.name())
+                .map_or("no aggregator".into(), |a| a.label())
         );
     }
     Ok(())
@@ -131,7 +132,7 @@ pub fn seqvlad_map(layer: Option<&SeqLayer>, maps: &[&FeatureMap]) -> Result<Fea
         Some(SeqLayer::NonLocal(nl)) => concat_maps(&nl.apply(maps)?.iter().collect::<Vec<_>>()),
         Some(other) => bail!(
             "seqvlad takes non-local blocks, not a {} layer",
-            other.describe()
+            other.label()
         ),
     }
 }

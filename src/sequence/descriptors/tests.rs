@@ -117,9 +117,9 @@ fn seqvlad_is_netvlad_over_all_locations_and_order_free_to_the_bit() {
 
 #[test]
 fn cat_keeps_order_and_mean_does_not() {
-    let p = pipeline(Aggregator::Mac {
+    let p = pipeline(Aggregator::Mac(crate::aggregate::Mac {
         l2: crate::aggregate::L2Mode::None,
-    });
+    }));
     let mut frames = Vec::new();
     for s in 0..3u64 {
         let mut v: Vec<f32> = (0..4)

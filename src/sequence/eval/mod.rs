@@ -18,6 +18,7 @@ use crate::eval::recall_at;
 use crate::index::{Database, SearchParams};
 use crate::query::extract::ExtractOptions;
 use crate::query::Pipeline;
+use crate::trainable::Layer;
 use anyhow::{bail, ensure, Context, Result};
 use serde::Serialize;
 use std::collections::{BTreeMap, HashMap};
@@ -376,10 +377,10 @@ pub fn evaluate_sequences(
             .config
             .aggregator
             .as_ref()
-            .map_or("none (model descriptor)".into(), |a| a.name()),
+            .map_or("none (model descriptor)".into(), |a| a.label()),
         seq_layer: layer.map(|l| LayerCost {
-            name: l.describe(),
-            params: l.params().len(),
+            name: l.label(),
+            params: l.flat_params().len(),
         }),
     };
     Ok(SeqEvaluation {

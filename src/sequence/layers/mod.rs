@@ -21,6 +21,7 @@ use serde::{Deserialize, Serialize};
 
 use super::SeqAggregator;
 use crate::aggregate::{l2_normalize, Linear};
+use crate::trainable::{Array, Layer, Param};
 pub use nonlocal::{NonLocal, NonLocalMode};
 pub use transformer::{Encoder, EncoderBlock, EncoderShape};
 
@@ -71,18 +72,6 @@ impl SeqLayer {
         Ok(SeqLayer::Fc { frames, linear })
     }
 
-    /// The name in reports and `/v1/info` (`fc 336→112`, `transformer 6×16 heads`).
-    pub fn describe(&self) -> String {
-        match self {
-            SeqLayer::Fc { linear, .. } => format!("fc {}→{}", linear.in_dim, linear.out_dim),
-            SeqLayer::Transformer(e) => format!(
-                "transformer {} blocks × {} heads, d {}, ff {}",
-                e.shape.blocks, e.shape.heads, e.shape.dim, e.shape.ff
-            ),
-            SeqLayer::NonLocal(nl) => nl.describe(),
-        }
-    }
-
     /// The sequence aggregator the layer belongs to.
     pub fn aggregator(&self) -> SeqAggregator {
         match self {
@@ -108,7 +97,7 @@ impl SeqLayer {
         ensure!(
             self.aggregator() == kind,
             "the trained {} layer belongs to --seq-aggregator {}, not {kind}",
-            self.describe(),
+            self.label(),
             self.aggregator()
         );
         if let Some(f) = self.frames() {
@@ -168,70 +157,91 @@ impl SeqLayer {
             ensure!(
                 count == f,
                 "this {} layer takes sequences of exactly {f} frames, got {count}",
-                self.describe()
+                self.label()
             );
         }
         ensure!(
             dim == self.frame_dim(),
             "this {} layer takes frame descriptors of {} dimensions, got {dim}",
-            self.describe(),
+            self.label(),
             self.frame_dim()
         );
         Ok(())
     }
+}
 
-    /// The weights as (name, shape, values), in one fixed order: the layout training's flat
-    /// parameter vector uses.
-    pub fn parts(&self) -> Vec<(String, Vec<usize>, &[f32])> {
+impl Layer for SeqLayer {
+    /// The name in reports and `/v1/info` (`fc 336→112`, `transformer 6 blocks × 16
+    /// heads…`).
+    fn label(&self) -> String {
         match self {
-            SeqLayer::Fc { linear, .. } => vec![
-                (
-                    "fc.weight".into(),
-                    vec![linear.out_dim, linear.in_dim],
-                    &linear.weight,
-                ),
-                ("fc.bias".into(), vec![linear.out_dim], &linear.bias),
-            ],
-            SeqLayer::Transformer(e) => e.parts(),
-            SeqLayer::NonLocal(nl) => nl.parts(),
+            SeqLayer::Fc { linear, .. } => format!("fc {}→{}", linear.in_dim, linear.out_dim),
+            SeqLayer::Transformer(e) => e.label(),
+            SeqLayer::NonLocal(nl) => nl.label(),
         }
     }
 
-    /// The weights, mutably, in [`parts`](Self::parts)' order.
-    pub fn parts_mut(&mut self) -> Vec<&mut [f32]> {
+    fn params(&self) -> Vec<Param<'_>> {
+        match self {
+            SeqLayer::Fc { linear: l, .. } => vec![
+                Param::new("fc.weight", &[l.out_dim, l.in_dim], &l.weight),
+                Param::new("fc.bias", &[l.out_dim], &l.bias),
+            ],
+            SeqLayer::Transformer(e) => e.params(),
+            SeqLayer::NonLocal(nl) => nl.params(),
+        }
+    }
+
+    fn params_mut(&mut self) -> Vec<&mut [f32]> {
         match self {
             SeqLayer::Fc { linear, .. } => vec![&mut linear.weight, &mut linear.bias],
-            SeqLayer::Transformer(e) => e.parts_mut(),
-            SeqLayer::NonLocal(nl) => nl.parts_mut(),
+            SeqLayer::Transformer(e) => e.params_mut(),
+            SeqLayer::NonLocal(nl) => nl.params_mut(),
         }
     }
 
-    /// All weights in one vector.
-    pub fn params(&self) -> Vec<f32> {
-        self.parts()
-            .iter()
-            .flat_map(|(_, _, v)| v.iter())
-            .copied()
-            .collect()
+    /// `fc` and `transformer`: B×F×D frame descriptors → B×out unit descriptors
+    /// (L2-normalised); non-local blocks: B×F×C×H×W maps → the same.
+    fn forward_batch(&self, x: &Array) -> Result<Array> {
+        if let SeqLayer::NonLocal(nl) = self {
+            return nl.forward_batch(x);
+        }
+        let [b, f, d] = x.shape[..] else {
+            bail!(
+                "{} takes B×F×D frame descriptors, got {:?}",
+                self.label(),
+                x.shape
+            )
+        };
+        let mut rows = Vec::with_capacity(b);
+        for unit in x.data.chunks_exact(f * d) {
+            let frames: Vec<&[f32]> = unit.chunks_exact(d).collect();
+            rows.push(self.forward(&frames)?);
+        }
+        let out = rows.first().map_or(0, Vec::len);
+        Array::new(&[b, out], rows.concat())
     }
 
-    /// Writes `values` (laid out as [`params`](Self::params)) back.
-    pub fn set_params(&mut self, values: &[f32]) -> Result<()> {
-        let n: usize = self.parts().iter().map(|p| p.2.len()).sum();
-        ensure!(
-            values.len() == n,
-            "{} values for a sequence layer of {n}",
-            values.len()
-        );
-        let mut rest = values;
-        for part in self.parts_mut() {
-            let (now, later) = rest.split_at(part.len());
-            part.copy_from_slice(now);
-            rest = later;
-        }
-        Ok(())
+    #[cfg(feature = "train")]
+    fn graph(
+        &self,
+        vars: &crate::trainable::graph::Vars,
+        x: &candle_core::Tensor,
+    ) -> Result<candle_core::Tensor> {
+        use crate::trainable::graph::ops::{l2_normalize, linear};
+        self.check()?;
+        let out = match self {
+            SeqLayer::NonLocal(nl) => return nl.graph(vars, x),
+            SeqLayer::Fc { .. } => {
+                let (b, f, d) = x.dims3()?;
+                let (w, bias) = (vars.get("fc.weight")?, vars.get("fc.bias")?);
+                linear(&x.reshape((b, f * d))?, w, Some(bias))?
+            }
+            SeqLayer::Transformer(e) => e.graph(vars, x)?,
+        };
+        Ok(l2_normalize(&out, 1)?)
     }
 }
 
 #[cfg(test)]
-mod tests;
+pub(crate) mod tests;

@@ -19,6 +19,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::aggregate::{matmul, matmul_abt, Linear};
 use crate::model::FeatureMap;
+use crate::trainable::{Array, Layer, Param};
 
 cli_enum! {
     /// Which non-local blocks run before SeqVLAD.
@@ -174,35 +175,14 @@ impl NonLocalBlock {
         z
     }
 
-    fn parts(&self, i: usize) -> Vec<(String, Vec<usize>, &[f32])> {
+    /// Its projections by name: θ, φ, g, `W_z`.
+    fn linears(&self) -> [(&'static str, &Linear); 4] {
         [
             ("theta", &self.theta),
             ("phi", &self.phi),
             ("g", &self.g),
             ("out", &self.out),
         ]
-        .into_iter()
-        .flat_map(|(name, l)| {
-            [
-                (
-                    format!("nl{i}.{name}.weight"),
-                    vec![l.out_dim, l.in_dim],
-                    l.weight.as_slice(),
-                ),
-                (format!("nl{i}.{name}.bias"), vec![l.out_dim], &l.bias),
-            ]
-        })
-        .collect()
-    }
-
-    fn parts_mut(&mut self) -> Vec<&mut [f32]> {
-        let NonLocalBlock {
-            theta, phi, g, out, ..
-        } = self;
-        [theta, phi, g, out]
-            .into_iter()
-            .flat_map(|l| [l.weight.as_mut_slice(), l.bias.as_mut_slice()])
-            .collect()
     }
 }
 
@@ -253,18 +233,6 @@ impl NonLocal {
         Ok(())
     }
 
-    /// The name in reports and `/v1/info`.
-    pub fn describe(&self) -> String {
-        let b = &self.blocks[0];
-        format!(
-            "non-local {} ({}→{} channels, residual weight {})",
-            self.mode,
-            b.channels(),
-            b.inner(),
-            b.residual
-        )
-    }
-
     /// The maps after the blocks, one per frame, in the frames' order. Every frame must
     /// have the same shape (the temporal and 3D blocks pair locations across frames).
     pub fn apply(&self, maps: &[&FeatureMap]) -> Result<Vec<FeatureMap>> {
@@ -305,21 +273,125 @@ impl NonLocal {
             })
             .collect()
     }
+}
 
-    /// The weights as (name, shape, values), block after block: θ, φ, g, `W_z` (weight,
-    /// bias each).
-    pub fn parts(&self) -> Vec<(String, Vec<usize>, &[f32])> {
-        (self.blocks.iter().enumerate())
-            .flat_map(|(i, b)| b.parts(i))
-            .collect()
+impl Layer for NonLocal {
+    fn label(&self) -> String {
+        let b = &self.blocks[0];
+        format!(
+            "non-local {} ({}→{} channels, residual weight {})",
+            self.mode,
+            b.channels(),
+            b.inner(),
+            b.residual
+        )
     }
 
-    /// The weights, mutably, in [`parts`](Self::parts)' order.
-    pub fn parts_mut(&mut self) -> Vec<&mut [f32]> {
-        self.blocks
-            .iter_mut()
-            .flat_map(NonLocalBlock::parts_mut)
-            .collect()
+    /// Block after block (`nl{i}.`): θ, φ, g, `W_z`, weight then bias each.
+    fn params(&self) -> Vec<Param<'_>> {
+        let mut out = Vec::new();
+        for (i, b) in self.blocks.iter().enumerate() {
+            for (name, l) in b.linears() {
+                let shape = [l.out_dim, l.in_dim];
+                out.push(Param::new(
+                    format!("nl{i}.{name}.weight"),
+                    &shape,
+                    &l.weight,
+                ));
+                out.push(Param::new(
+                    format!("nl{i}.{name}.bias"),
+                    &[l.out_dim],
+                    &l.bias,
+                ));
+            }
+        }
+        out
+    }
+
+    fn params_mut(&mut self) -> Vec<&mut [f32]> {
+        let mut out: Vec<&mut [f32]> = Vec::new();
+        for b in &mut self.blocks {
+            for l in [&mut b.theta, &mut b.phi, &mut b.g, &mut b.out] {
+                out.push(&mut l.weight);
+                out.push(&mut l.bias);
+            }
+        }
+        out
+    }
+
+    /// B×F×C×H×W maps (B units of F frames) → the same after the blocks.
+    fn forward_batch(&self, x: &Array) -> Result<Array> {
+        let [_, f, c, h, w] = x.shape[..] else {
+            anyhow::bail!("non-local blocks take B×F×C×H×W maps, got {:?}", x.shape)
+        };
+        let mut out = Vec::with_capacity(x.data.len());
+        for unit in x.data.chunks_exact(f * c * h * w) {
+            let maps = (unit.chunks_exact(c * h * w))
+                .map(|m| FeatureMap::new(c, h, w, m.to_vec()))
+                .collect::<Result<Vec<_>>>()?;
+            for m in self.apply(&maps.iter().collect::<Vec<_>>())? {
+                out.extend(m.data);
+            }
+        }
+        Array::new(&x.shape, out)
+    }
+
+    #[cfg(feature = "train")]
+    fn graph(
+        &self,
+        vars: &crate::trainable::graph::Vars,
+        x: &candle_core::Tensor,
+    ) -> Result<candle_core::Tensor> {
+        use crate::trainable::graph::ops::softmax;
+        let (b, frames, c, h, w) = x.dims5()?;
+        let l = h * w;
+        // Tokens (B, F, L, C), frame-major like the service's.
+        let mut t = x
+            .reshape((b, frames, c, l))?
+            .transpose(2, 3)?
+            .contiguous()?;
+        for (i, block) in self.blocks.iter().enumerate() {
+            let project = |name: &str, x: &candle_core::Tensor| -> Result<candle_core::Tensor> {
+                let weight = vars.get(&format!("nl{i}.{name}.weight"))?;
+                let bias = vars.get(&format!("nl{i}.{name}.bias"))?;
+                Ok(x.broadcast_matmul(&weight.t()?)?.broadcast_add(bias)?)
+            };
+            let k = block.inner();
+            let (theta, phi, g) = (
+                project("theta", &t)?,
+                project("phi", &t)?,
+                project("g", &t)?,
+            );
+            // Each group of positions that attend to each other becomes one batch row.
+            let (groups, group, back) = match block.attend {
+                Attend::Spatial => (b * frames, l, false),
+                Attend::Temporal => (b * l, frames, true),
+                Attend::All => (b, frames * l, false),
+            };
+            let arrange = |m: candle_core::Tensor| -> candle_core::Result<candle_core::Tensor> {
+                let m = if back {
+                    m.transpose(1, 2)?.contiguous()?
+                } else {
+                    m
+                };
+                m.reshape((groups, group, k))
+            };
+            let (theta, phi, g) = (arrange(theta)?, arrange(phi)?, arrange(g)?);
+            let att = softmax(&theta.matmul(&phi.transpose(1, 2)?.contiguous()?)?, 2)?;
+            let y = att.matmul(&g)?;
+            let y = match back {
+                true => y
+                    .reshape((b, l, frames, k))?
+                    .transpose(1, 2)?
+                    .contiguous()?,
+                false => y.reshape((b, frames, l, k))?,
+            };
+            let z = project("out", &y)?;
+            t = (t + z.affine(f64::from(block.residual), 0.0)?)?;
+        }
+        Ok(t.transpose(2, 3)?
+            .contiguous()?
+            .reshape((b, frames, c, h, w))?)
     }
 }
 

@@ -128,13 +128,13 @@ fn params_round_trip_and_bad_shapes_are_refused() {
         ff: 3,
     };
     let mut t = SeqLayer::Transformer(Encoder::new(shape, SeqInit::Random, 1).unwrap());
-    let mut p = t.params();
+    let mut p = t.flat_params();
     let per_block = 4 * 4 + (3 * 16 + 12) + (16 + 4) + (12 + 3) + (12 + 4);
     assert_eq!(p.len(), 4 + 3 * 4 + 2 * per_block);
     p[0] = 9.0;
-    t.set_params(&p).unwrap();
-    assert_eq!(t.params(), p);
-    assert!(t.set_params(&p[1..]).is_err());
+    t.set_flat_params(&p).unwrap();
+    assert_eq!(t.flat_params(), p);
+    assert!(t.set_flat_params(&p[1..]).is_err());
     let e = Encoder::new(EncoderShape { heads: 3, ..shape }, SeqInit::Mean, 0)
         .unwrap_err()
         .to_string();
@@ -146,7 +146,7 @@ fn params_round_trip_and_bad_shapes_are_refused() {
     assert!(bad.check().is_err());
     let json = serde_json::to_string(&SeqLayer::fc(2, 3, 2, SeqInit::Mean, 0).unwrap()).unwrap();
     let back: SeqLayer = serde_json::from_str(&json).unwrap();
-    assert_eq!(back.describe(), "fc 6→2");
+    assert_eq!(back.label(), "fc 6→2");
 }
 
 fn maps(n: usize, c: usize, h: usize, w: usize, seed: u64) -> Vec<crate::model::FeatureMap> {
@@ -257,12 +257,96 @@ fn nonlocal_refuses_what_it_cannot_take() {
     let back: SeqLayer = serde_json::from_str(&serde_json::to_string(&layer).unwrap()).unwrap();
     assert_eq!(back, layer);
     assert_eq!(
-        back.describe(),
+        back.label(),
         "non-local 3d (4→2 channels, residual weight 1)"
     );
     let mut bad = nl;
     bad.blocks[0].attend = nonlocal::Attend::Spatial;
     assert!(SeqLayer::NonLocal(bad).check().is_err());
-    let p = layer.params();
+    let p = layer.flat_params();
     assert_eq!(p.len(), 3 * (4 * 2 + 2) + (2 * 4 + 4));
+}
+
+/// An encoder whose CLS token and positions are of unit size: LayerNorm of a near-zero row
+/// (as both starts have) has a slope of up to 1/√ε, where a finite difference of any useful
+/// step is not the derivative.
+fn unit_token_encoder(shape: EncoderShape, init: SeqInit, seed: u64) -> SeqLayer {
+    let mut e = Encoder::new(shape, init, seed).unwrap();
+    let mut r = Rng::new(seed);
+    e.cls.iter_mut().for_each(|v| *v = r.range_f32(-1.0, 1.0));
+    e.pos.iter_mut().for_each(|v| *v = r.range_f32(-1.0, 1.0));
+    SeqLayer::Transformer(e)
+}
+
+/// The layers (none where the aggregator has none) the tests every sequence aggregator
+/// gets run for `kind`, over `frames` frame descriptors of `dim` values from maps of
+/// `channels` channels. An aggregator missing here does not compile.
+pub(crate) fn examples(
+    kind: SeqAggregator,
+    frames: usize,
+    dim: usize,
+    channels: usize,
+) -> Vec<Option<SeqLayer>> {
+    let shape = EncoderShape {
+        frames,
+        dim,
+        heads: 2,
+        blocks: 2,
+        ff: 5,
+    };
+    match kind {
+        SeqAggregator::Seqvlad => std::iter::once(None)
+            .chain((NonLocalMode::ALL.iter().enumerate()).map(|(i, &mode)| {
+                Some(SeqLayer::NonLocal(NonLocal::drawn(
+                    mode,
+                    channels,
+                    8 + i as u64,
+                )))
+            }))
+            .collect(),
+        SeqAggregator::Cat | SeqAggregator::Mean => vec![None],
+        SeqAggregator::Fc => {
+            let out = if dim == channels { 3 } else { 2 };
+            vec![Some(
+                SeqLayer::fc(frames, dim, out, SeqInit::Random, 4).unwrap(),
+            )]
+        }
+        SeqAggregator::Transformer => vec![
+            Some(unit_token_encoder(shape, SeqInit::Random, 6)),
+            Some(unit_token_encoder(shape, SeqInit::Mean, 7)),
+        ],
+        // Clip descriptors come from a whole-clip model: nothing here to train.
+        SeqAggregator::Clip => Vec::new(),
+    }
+}
+
+/// Each trainable sequence layer's graph against its service forward, and its parameter
+/// order, for every aggregator of [`SeqAggregator::ALL`].
+#[cfg(feature = "train")]
+#[test]
+fn every_sequence_layer_graph_equals_its_forward() {
+    use crate::trainable::checks;
+    let (b, f, c) = (2, 3, 4);
+    let mut r = Rng::new(3);
+    let mut draw = |n: usize| -> Vec<f32> { (0..n).map(|_| r.range_f32(-1.0, 1.0)).collect() };
+    for &kind in SeqAggregator::ALL.iter() {
+        for layer in examples(kind, f, c, c).into_iter().flatten() {
+            let x = match layer {
+                SeqLayer::NonLocal(_) => Array::new(&[b, f, c, 2, 3], draw(b * f * c * 6)),
+                _ => Array::new(&[b, f, c], draw(b * f * c)),
+            }
+            .unwrap();
+            checks::graph_equals_forward(&layer, &x, 1e-5);
+        }
+    }
+}
+
+/// Every example layer's parameters, tensor for tensor, for every aggregator.
+#[test]
+fn every_sequence_layer_lists_its_parameters_once_in_order() {
+    for &kind in SeqAggregator::ALL.iter() {
+        for mut layer in examples(kind, 3, 4, 4).into_iter().flatten() {
+            crate::trainable::checks::params_round_trip(&mut layer);
+        }
+    }
 }

@@ -15,6 +15,7 @@ use super::SeqInit;
 use crate::aggregate::rrm::LayerNorm;
 use crate::aggregate::Linear;
 use crate::rng::Rng;
+use crate::trainable::{Array, Layer, Param};
 
 /// The sizes of an encoder.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -216,19 +217,28 @@ impl Encoder {
         }
         x.swap_remove(0)
     }
+}
 
-    /// The weights as (name, shape, values): CLS, positions, then per block ln1, qkv, out,
-    /// ln2, ff1, ff2 (each weight then bias).
-    pub fn parts(&self) -> Vec<(String, Vec<usize>, &[f32])> {
+impl Layer for Encoder {
+    fn label(&self) -> String {
+        let s = self.shape;
+        format!(
+            "transformer {} blocks × {} heads, d {}, ff {}",
+            s.blocks, s.heads, s.dim, s.ff
+        )
+    }
+
+    /// CLS, positions, then per block ln1, ln2, qkv, out, ff1, ff2 (each weight then bias).
+    fn params(&self) -> Vec<Param<'_>> {
         let d = self.shape.dim;
-        let mut out: Vec<(String, Vec<usize>, &[f32])> = vec![
-            ("cls".into(), vec![d], &self.cls),
-            ("pos".into(), vec![self.shape.frames + 1, d], &self.pos),
+        let mut out = vec![
+            Param::new("cls", &[d], &self.cls),
+            Param::new("pos", &[self.shape.frames + 1, d], &self.pos),
         ];
         for (i, b) in self.blocks.iter().enumerate() {
             for (name, ln) in [("ln1", &b.ln1), ("ln2", &b.ln2)] {
-                out.push((format!("{i}.{name}.weight"), vec![d], &ln.weight));
-                out.push((format!("{i}.{name}.bias"), vec![d], &ln.bias));
+                out.push(Param::new(format!("{i}.{name}.weight"), &[d], &ln.weight));
+                out.push(Param::new(format!("{i}.{name}.bias"), &[d], &ln.bias));
             }
             for (name, l) in [
                 ("qkv", &b.qkv),
@@ -236,19 +246,19 @@ impl Encoder {
                 ("ff1", &b.ff1),
                 ("ff2", &b.ff2),
             ] {
-                out.push((
-                    format!("{i}.{name}.weight"),
-                    vec![l.out_dim, l.in_dim],
-                    &l.weight,
+                let shape = [l.out_dim, l.in_dim];
+                out.push(Param::new(format!("{i}.{name}.weight"), &shape, &l.weight));
+                out.push(Param::new(
+                    format!("{i}.{name}.bias"),
+                    &[l.out_dim],
+                    &l.bias,
                 ));
-                out.push((format!("{i}.{name}.bias"), vec![l.out_dim], &l.bias));
             }
         }
         out
     }
 
-    /// The weights, mutably, in [`parts`](Self::parts)' order.
-    pub fn parts_mut(&mut self) -> Vec<&mut [f32]> {
+    fn params_mut(&mut self) -> Vec<&mut [f32]> {
         let mut out: Vec<&mut [f32]> = vec![&mut self.cls, &mut self.pos];
         for b in &mut self.blocks {
             out.extend([
@@ -263,6 +273,86 @@ impl Encoder {
             }
         }
         out
+    }
+
+    /// B×F×D frame descriptors → B×D CLS outputs (not normalised).
+    fn forward_batch(&self, x: &Array) -> Result<Array> {
+        let [b, f, d] = x.shape[..] else {
+            anyhow::bail!(
+                "an encoder takes B×F×D frame descriptors, got {:?}",
+                x.shape
+            )
+        };
+        self.check()?;
+        ensure!(
+            (f, d) == (self.shape.frames, self.shape.dim),
+            "this encoder takes {}×{} frames, got {f}×{d}",
+            self.shape.frames,
+            self.shape.dim
+        );
+        let mut out = Vec::with_capacity(b * d);
+        for unit in x.data.chunks_exact(f * d) {
+            let frames: Vec<&[f32]> = unit.chunks_exact(d).collect();
+            out.extend(self.forward(&frames));
+        }
+        Array::new(&[b, d], out)
+    }
+
+    #[cfg(feature = "train")]
+    fn graph(
+        &self,
+        vars: &crate::trainable::graph::Vars,
+        x: &candle_core::Tensor,
+    ) -> Result<candle_core::Tensor> {
+        use crate::aggregate::rrm::LAYER_NORM_EPS;
+        use crate::trainable::graph::ops::{layer_norm, softmax};
+        let linear = |x: &candle_core::Tensor, name: &str| -> Result<candle_core::Tensor> {
+            let (w, b) = (
+                vars.get(&format!("{name}.weight"))?,
+                vars.get(&format!("{name}.bias"))?,
+            );
+            Ok(x.broadcast_matmul(&w.t()?)?.broadcast_add(b)?)
+        };
+        let norm = |x: &candle_core::Tensor, name: &str| -> Result<candle_core::Tensor> {
+            let (w, b) = (
+                vars.get(&format!("{name}.weight"))?,
+                vars.get(&format!("{name}.bias"))?,
+            );
+            Ok(layer_norm(x, w, b, f64::from(LAYER_NORM_EPS))?)
+        };
+        let (b, f, d) = x.dims3()?;
+        let (heads, t) = (self.shape.heads, f + 1);
+        let dh = d / heads;
+        let cls = vars
+            .get("cls")?
+            .reshape((1, 1, d))?
+            .broadcast_as((b, 1, d))?;
+        let pos = vars.get("pos")?.reshape((1, t, d))?;
+        let mut h = candle_core::Tensor::cat(&[&cls.contiguous()?, x], 1)?.broadcast_add(&pos)?;
+        let scale = 1.0 / (dh as f64).sqrt();
+        for blk in 0..self.shape.blocks {
+            let qkv = linear(&norm(&h, &format!("{blk}.ln1"))?, &format!("{blk}.qkv"))?;
+            let split = |i: usize| -> candle_core::Result<candle_core::Tensor> {
+                qkv.narrow(2, i * d, d)?
+                    .reshape((b, t, heads, dh))?
+                    .transpose(1, 2)?
+                    .contiguous()
+            };
+            let (q, k, val) = (split(0)?, split(1)?, split(2)?);
+            let logits = q
+                .matmul(&k.transpose(2, 3)?.contiguous()?)?
+                .affine(scale, 0.0)?;
+            let ctx = softmax(&logits, 3)?
+                .matmul(&val)?
+                .transpose(1, 2)?
+                .contiguous()?
+                .reshape((b, t, d))?;
+            h = (h + linear(&ctx, &format!("{blk}.out"))?)?;
+            let hidden =
+                linear(&norm(&h, &format!("{blk}.ln2"))?, &format!("{blk}.ff1"))?.relu()?;
+            h = (h + linear(&hidden, &format!("{blk}.ff2"))?)?;
+        }
+        Ok(h.narrow(1, 0, 1)?.squeeze(1)?.contiguous()?)
     }
 }
 

@@ -13,6 +13,7 @@ use crate::query::{decode_image_for, DecodeLimits, DecodeTarget, Pipeline};
 use crate::sequence::descriptors::check_pipeline;
 use crate::sequence::{describe_sequence, load_sidecar, SeqMeta};
 use crate::server::http::errors::ApiError;
+use crate::trainable::Layer;
 use anyhow::{ensure, Context, Result};
 use axum::http::StatusCode;
 use image::RgbImage;
@@ -168,7 +169,7 @@ impl Service {
                 .config
                 .aggregator
                 .as_ref()
-                .map_or_else(|| "none".to_string(), |a| a.name()),
+                .map_or_else(|| "none".to_string(), |a| a.label()),
             aggregator_params: pipeline
                 .config
                 .aggregator
@@ -191,7 +192,7 @@ impl Service {
             },
             sequence: seq.as_ref().map(|s| SeqInfo {
                 aggregator: s.aggregator.to_string(),
-                layer: s.layer.as_ref().map(|l| l.describe()),
+                layer: s.layer.as_ref().map(|l| l.label()),
                 frames_per_sequence: s.window.len,
                 query_frames: match s.aggregator.fixed_frames() {
                     true => format!("exactly {}", s.window.len),

@@ -10,11 +10,17 @@
 //! explicit `BatchNormalization` node trains its scale and bias, its mean and variance fixed.
 
 mod attrs;
+#[cfg(feature = "train")]
+pub mod graph;
+#[cfg(feature = "train")]
+mod kernels;
 
 use anyhow::{bail, ensure, Context, Result};
 use serde::{Deserialize, Serialize};
 use std::collections::HashMap;
 use tract_onnx::pb::{ModelProto, TensorProto, ValueInfoProto};
+
+use crate::trainable::Layout;
 
 pub use attrs::floats;
 use attrs::{float, int, ints, pads};
@@ -157,6 +163,16 @@ impl Tail {
     /// Whether it has no trainable values.
     pub fn is_empty(&self) -> bool {
         self.len() == 0
+    }
+
+    /// Its parameters' names (the ONNX initializers') and shapes: how a vector of its
+    /// values ([`initial`](Self::initial), a training state's) is laid out.
+    pub fn layout(&self) -> Layout {
+        let mut out = Layout::default();
+        for p in &self.params {
+            out.push(&p.name, &p.shape);
+        }
+        out
     }
 }
 
@@ -301,10 +317,25 @@ pub fn split(model: &ModelProto, from: &str) -> Result<(ModelProto, Tail)> {
                     "tail node {}: only square max pools can be trained",
                     n.name
                 );
+                // candle 0.11 back-propagates through non-overlapping, unpadded windows only.
+                let pads = pads(n)?;
+                ensure!(
+                    k[0] == s[0] && pads == Pads::Explicit([0; 4]),
+                    "tail node {}: a max pool of kernel {} at stride {}{} cannot be trained \
+                     (the engine trains unpadded pools whose stride is their kernel): cut later",
+                    n.name,
+                    k[0],
+                    s[0],
+                    if pads == Pads::Explicit([0; 4]) {
+                        ""
+                    } else {
+                        ", padded"
+                    }
+                );
                 let op = Op::MaxPool {
                     kernel: k[0] as usize,
                     stride: s[0] as usize,
-                    pads: pads(n)?,
+                    pads,
                 };
                 (op, vec![slot(data[0])?])
             }
@@ -386,3 +417,6 @@ pub fn export(model: &ModelProto, tail: &Tail, values: &[f32]) -> Result<ModelPr
     }
     Ok(out)
 }
+
+#[cfg(all(test, feature = "train"))]
+mod graph_tests;

@@ -1,119 +1,154 @@
-//! The training engine: every trained layer is a candle graph, and candle's reverse-mode
-//! autodiff gives the gradient (no hand-written backward pass).
+//! The training engine: every trained layer is a candle graph (each layer's own, beside its
+//! service forward: [`crate::trainable::Layer::graph`]), and candle's reverse-mode autodiff
+//! gives the gradient (no hand-written backward pass).
 //!
-//! [`ops`] holds the small differentiable operations, [`heads`] the trainable heads built
-//! from them, [`loss`] the triplet loss; [`loss_and_grad`] is one optimiser step's work.
+//! [`Trainee`] puts a [`Net`]'s layers together (tail, head, sequence aggregator) over
+//! variables looked up by name, [`loss`] holds the triplet loss, and [`loss_and_grad`] is
+//! one optimiser step's work, its gradient in the net's [`Layout`].
 
-pub mod heads;
-mod kernels;
 pub mod loss;
-pub mod ops;
-pub mod seq;
-pub mod tail;
 
-use anyhow::{ensure, Context, Result};
+use anyhow::{bail, ensure, Result};
 use candle_core::{Device, Tensor, Var};
 
+use crate::aggregate::Aggregator;
 use crate::model::FeatureMap;
 use crate::sequence::SeqAggregator;
-use crate::train::backbone_cut::Tail;
-use crate::train::net::{Net, SeqNet};
-pub use heads::HeadNet;
-use seq::SeqLayerNet;
+use crate::train::backbone_cut::{self, Tail};
+use crate::train::net::Net;
+use crate::trainable::graph::ops::l2_normalize;
+use crate::trainable::graph::Vars;
+use crate::trainable::{Layer, Layout};
 
 /// Maps described per engine batch outside training steps (mining, validation).
 const DESCRIBE_BATCH: usize = 32;
 
-/// What a step trains: the head, the sequence layer when units are sequences, and a
-/// backbone tail with its current values when the backbone is fine-tuned.
+/// What a step trains, as variables: the head's, the sequence layer's when units are
+/// sequences with one, and a fine-tuned backbone tail's.
 pub struct Trainee<'a> {
-    head: HeadNet,
-    seq: Option<(SeqNet<'a>, Option<SeqLayerNet>)>,
-    tail: Option<(&'a Tail, Vec<Var>)>,
+    net: Net<'a>,
+    head: Vars,
+    seq: Option<Vars>,
+    tail: Option<Vars>,
 }
 
 impl<'a> Trainee<'a> {
     /// Variables for what `net` describes with, at its current values.
     pub fn new(net: Net<'a>) -> Result<Trainee<'a>> {
-        let tail = match net.tail {
-            Some((t, values)) => {
-                let vars = t
-                    .split_values(values)?
-                    .into_iter()
-                    .map(|(p, now)| {
-                        Var::from_slice(now, p.shape.as_slice(), &Device::Cpu)
-                            .with_context(|| format!("the engine's copy of {}", p.name))
-                    })
-                    .collect::<Result<Vec<_>>>()?;
-                Some((t, vars))
-            }
-            None => None,
-        };
+        net.head.check_trainable()?;
         let seq = match net.seq {
-            Some(s) if s.kind == SeqAggregator::Seqvlad && s.layer.is_none() => Some((s, None)),
-            Some(s) => Some((s, Some(SeqLayerNet::new(s.kind, s.layer)?))),
+            Some(s) if s.kind == SeqAggregator::Clip => {
+                bail!("clip descriptors come from a clip model, not trained")
+            }
+            Some(s) if s.kind == SeqAggregator::Seqvlad => {
+                ensure!(
+                    matches!(net.head, Aggregator::Netvlad(_)),
+                    "seqvlad trains a NetVLAD head (--aggregator netvlad)"
+                );
+                s.layer
+            }
+            Some(s) if matches!(s.kind, SeqAggregator::Fc | SeqAggregator::Transformer) => {
+                match s.layer {
+                    Some(l) => Some(l),
+                    None => bail!("{} needs its layer", s.kind),
+                }
+            }
+            _ => None,
+        };
+        let seq = match (net.seq, seq) {
+            (Some(s), Some(layer)) => {
+                layer.fits(s.kind, s.frames, "the training units")?;
+                Some(Vars::new(&layer.label(), &layer.params())?)
+            }
+            _ => None,
+        };
+        let tail = match net.tail {
+            Some((t, values)) => Some(Vars::from_layout("the backbone tail", &t.layout(), values)?),
             None => None,
         };
         Ok(Trainee {
-            head: HeadNet::new(net.head)?,
+            head: Vars::new(&net.head.label(), &net.head.params())?,
             seq,
             tail,
+            net,
         })
     }
 
     /// Maps per unit.
     pub fn frames(&self) -> usize {
-        self.seq.as_ref().map_or(1, |(s, _)| s.frames)
+        self.net.frames()
     }
 
     /// Unit descriptors (B×D) of the maps `x` (B units of F maps, unit-major:
     /// (B·F)×C×H×W; the cut tensor with a tail).
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let x = match &self.tail {
-            Some((t, vars)) => {
-                let params: Vec<Tensor> = vars.iter().map(|v| v.as_tensor().clone()).collect();
-                tail::forward(t, &params, x)?
-            }
-            None => x.clone(),
+        let x = match (self.net.tail, &self.tail) {
+            (Some((t, _)), Some(vars)) => backbone_cut::graph::forward(t, vars, x)?,
+            _ => x.clone(),
         };
-        match &self.seq {
-            None => self.head.forward(&x),
-            Some((s, None)) => self.head.forward_seqvlad(&x, s.frames),
-            Some((s, Some(layer))) if s.kind == SeqAggregator::Seqvlad => self
-                .head
-                .forward_seqvlad(&layer.forward_maps(&x, s.frames)?, s.frames),
-            Some((s, Some(layer))) => {
-                let per_frame = self.head.forward(&x)?;
-                let (bf, d) = per_frame.dims2()?;
-                layer.forward(&per_frame.reshape((bf / s.frames, s.frames, d))?)
-            }
+        let head = self.net.head;
+        let Some(s) = self.net.seq else {
+            return head.graph(&self.head, &x);
+        };
+        let (bf, c, h, w) = x.dims4()?;
+        let f = s.frames;
+        ensure!(
+            f >= 1 && bf.is_multiple_of(f),
+            "{bf} maps are not units of {f} frames"
+        );
+        let b = bf / f;
+        if s.kind == SeqAggregator::Seqvlad {
+            let x = match (s.layer, &self.seq) {
+                (Some(layer), Some(vars)) => layer.graph(vars, &x.reshape((b, f, c, h, w))?)?,
+                _ => x,
+            };
+            // SeqVLAD (thesis §5.3.7): NetVLAD over every location of the unit's F frames,
+            // frame after frame, as the service's concatenated map lays them out.
+            let locals = x
+                .reshape((b, f, c, h * w))?
+                .transpose(1, 2)?
+                .contiguous()?
+                .reshape((b, c, f * h * w))?;
+            return crate::aggregate::netvlad::vlad_graph(&locals, &self.head, None);
+        }
+        let per_frame = head.graph(&self.head, &x)?;
+        let d = per_frame.dims2()?.1;
+        let frames = per_frame.reshape((b, f, d))?;
+        match (s.kind, s.layer, &self.seq) {
+            (SeqAggregator::Cat, ..) => Ok(l2_normalize(&frames.reshape((b, f * d))?, 1)?),
+            // The service sums too and normalises after: the same direction.
+            (SeqAggregator::Mean, ..) => Ok(l2_normalize(&frames.sum(1)?, 1)?),
+            (_, Some(layer), Some(vars)) => layer.graph(vars, &frames),
+            (kind, ..) => bail!("{kind} has no trainable graph"),
         }
     }
 
-    /// Every variable: the head's, the sequence layer's, then the tail's (the optimiser's
-    /// layout).
-    pub fn vars(&self) -> Vec<&Var> {
-        let mut v: Vec<&Var> = self.head.vars().iter().collect();
-        if let Some((_, Some(l))) = &self.seq {
-            v.extend(l.vars());
-        }
-        if let Some((_, t)) = &self.tail {
-            v.extend(t.iter());
-        }
-        v
+    /// Every variable with its name in the net's layout (`head.*`, `seq.*`, `tail.*`), in
+    /// that order.
+    fn named_vars(&self) -> Vec<(String, &Var)> {
+        let groups = [
+            ("head", Some(&self.head)),
+            ("seq", self.seq.as_ref()),
+            ("tail", self.tail.as_ref()),
+        ];
+        groups
+            .into_iter()
+            .filter_map(|(g, v)| v.map(|v| (g, v)))
+            .flat_map(|(g, vars)| {
+                vars.named()
+                    .iter()
+                    .map(move |(n, v)| (format!("{g}.{n}"), v))
+            })
+            .collect()
     }
 }
 
 /// The feature maps `tail` (at `values`) makes of the cut maps `maps`.
 pub fn run_tail(tail: &Tail, values: &[f32], maps: &[FeatureMap]) -> Result<Vec<FeatureMap>> {
-    let params = tail
-        .split_values(values)?
-        .into_iter()
-        .map(|(p, now)| Tensor::from_slice(now, p.shape.as_slice(), &Device::Cpu))
-        .collect::<candle_core::Result<Vec<_>>>()?;
+    let vars = Vars::from_layout("the backbone tail", &tail.layout(), values)?;
     let mut out = Vec::with_capacity(maps.len());
     for m in maps {
-        let y = tail::forward(tail, &params, &stack(&[m])?)?;
+        let y = backbone_cut::graph::forward(tail, &vars, &stack(&[m])?)?;
         let (_, c, h, w) = y.dims4()?;
         out.push(FeatureMap::new(
             c,
@@ -214,8 +249,8 @@ pub fn describe(net: &Trainee, maps: &[FeatureMap]) -> Result<Tensor> {
 }
 
 /// The triplet loss of `net` over `triplets` (slots of units of `maps`: `net.frames()`
-/// maps each, unit-major), summed and divided by `count`, and its gradient: the head's in
-/// [`crate::train::params`]'s layout, the sequence layer's, then the tail's.
+/// maps each, unit-major), summed and divided by `count`, and its gradient in
+/// [`Net::layout`]'s layout.
 pub fn loss_and_grad(
     net: Net,
     maps: &[FeatureMap],
@@ -223,13 +258,20 @@ pub fn loss_and_grad(
     margin: f32,
     count: usize,
 ) -> Result<(f64, Vec<f32>)> {
+    let layout = net.layout();
     let net = Trainee::new(net)?;
     let desc = describe(&net, maps)?;
     let total = loss::triplet(&desc, triplets, margin)?;
     let mean = total.affine(1.0 / count.max(1) as f64, 0.0)?;
     let grads = mean.backward()?;
-    let mut flat = Vec::new();
-    for var in net.vars() {
+    let vars = net.named_vars();
+    let mut engine = Layout::default();
+    for (name, var) in &vars {
+        engine.push(name, var.dims());
+    }
+    layout.expect_same(&engine, "the engine's variables")?;
+    let mut flat = Vec::with_capacity(layout.len());
+    for (_, var) in vars {
         match grads.get(var) {
             Some(g) => flat.extend(g.flatten_all()?.to_vec1::<f32>()?),
             None => flat.extend(std::iter::repeat_n(0.0, var.elem_count())),
@@ -240,7 +282,5 @@ pub fn loss_and_grad(
 
 #[cfg(test)]
 mod seq_tests;
-#[cfg(test)]
-mod tail_tests;
 #[cfg(test)]
 mod tests;

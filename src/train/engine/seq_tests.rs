@@ -4,92 +4,40 @@
 
 use super::tests::{netvlad, random_map, triplet_loss_f64};
 use super::*;
-use crate::aggregate::{Aggregator, L2Mode};
-use crate::sequence::layers::{Encoder, EncoderShape, NonLocal, NonLocalMode, SeqInit, SeqLayer};
-use crate::train::params::{params, set_params};
+use crate::aggregate::{Aggregator, Gem, L2Mode};
+use crate::sequence::layers::tests::examples;
+use crate::sequence::layers::SeqLayer;
+use crate::train::net::SeqNet;
+use crate::trainable::Layer;
 
 const F: usize = 3;
 
 fn gem() -> Aggregator {
-    Aggregator::Gem {
+    Aggregator::Gem(Gem {
         p: 3.0,
         l2: L2Mode::BeforePool,
         fc: None,
-    }
+    })
 }
 
-/// An encoder whose CLS token and positions are of unit size: LayerNorm of a near-zero row
-/// (as both starts have) has a slope of up to 1/√ε, where a finite difference of any useful
-/// step is not the derivative.
-fn encoder(shape: EncoderShape, init: SeqInit, seed: u64) -> SeqLayer {
-    let mut e = Encoder::new(shape, init, seed).unwrap();
-    let mut r = crate::rng::Rng::new(seed);
-    e.cls.iter_mut().for_each(|v| *v = r.range_f32(-1.0, 1.0));
-    e.pos.iter_mut().for_each(|v| *v = r.range_f32(-1.0, 1.0));
-    SeqLayer::Transformer(e)
-}
-
-/// Every sequence set-up: the head, the aggregator and its layer.
+/// Every sequence set-up, for every aggregator of [`SeqAggregator::ALL`]: the head, the
+/// aggregator and each of its example layers.
 fn setups(c: usize) -> Vec<(Aggregator, SeqAggregator, Option<SeqLayer>)> {
-    let shape = EncoderShape {
-        frames: F,
-        dim: c,
-        heads: 2,
-        blocks: 2,
-        ff: 5,
-    };
-    vec![
-        (netvlad(c), SeqAggregator::Seqvlad, None),
-        (
-            netvlad(c),
-            SeqAggregator::Seqvlad,
-            Some(SeqLayer::NonLocal(NonLocal::drawn(
-                NonLocalMode::Spatial,
-                c,
-                8,
-            ))),
-        ),
-        (
-            netvlad(c),
-            SeqAggregator::Seqvlad,
-            Some(SeqLayer::NonLocal(NonLocal::drawn(
-                NonLocalMode::SpatialTemporal,
-                c,
-                9,
-            ))),
-        ),
-        (
-            netvlad(c),
-            SeqAggregator::Seqvlad,
-            Some(SeqLayer::NonLocal(NonLocal::drawn(
-                NonLocalMode::SpatioTemporal,
-                c,
-                10,
-            ))),
-        ),
-        (gem(), SeqAggregator::Cat, None),
-        (gem(), SeqAggregator::Mean, None),
-        (
-            gem(),
-            SeqAggregator::Fc,
-            Some(SeqLayer::fc(F, c, 3, SeqInit::Random, 4).unwrap()),
-        ),
-        (
-            netvlad(c),
-            SeqAggregator::Fc,
-            Some(SeqLayer::fc(F, 3 * c, 2, SeqInit::Random, 5).unwrap()),
-        ),
-        (
-            gem(),
-            SeqAggregator::Transformer,
-            Some(encoder(shape, SeqInit::Random, 6)),
-        ),
-        (
-            gem(),
-            SeqAggregator::Transformer,
-            Some(encoder(shape, SeqInit::Mean, 7)),
-        ),
-    ]
+    let mut out = Vec::new();
+    for &kind in SeqAggregator::ALL.iter() {
+        let heads = match kind {
+            SeqAggregator::Seqvlad => vec![netvlad(c)],
+            SeqAggregator::Fc => vec![gem(), netvlad(c)],
+            _ => vec![gem()],
+        };
+        for head in heads {
+            let dim = head.output_dim(c);
+            for layer in examples(kind, F, dim, c) {
+                out.push((head.clone(), kind, layer));
+            }
+        }
+    }
+    out
 }
 
 fn net<'a>(head: &'a Aggregator, kind: SeqAggregator, layer: Option<&'a SeqLayer>) -> Net<'a> {
@@ -137,7 +85,7 @@ fn sequence_graphs_equal_the_service_forward() {
             assert!(
                 err < 1e-5,
                 "{kind} on {}: engine vs service {err}",
-                head.name()
+                head.label()
             );
         }
     }
@@ -156,8 +104,8 @@ fn every_sequence_gradient_matches_central_finite_differences() {
         let (loss, grad) = loss_and_grad(n, &maps, &triplets, 1.0, triplets.len()).unwrap();
         let want = service_loss(n, &maps, &triplets);
         assert!((loss - want).abs() < 1e-4, "{kind}: loss {loss} vs {want}");
-        let base_head = params(&head);
-        let base_layer = layer.as_ref().map_or(Vec::new(), SeqLayer::params);
+        let base_head = head.flat_params();
+        let base_layer = layer.as_ref().map_or(Vec::new(), SeqLayer::flat_params);
         assert_eq!(grad.len(), base_head.len() + base_layer.len(), "{kind}");
         let scale = grad.iter().fold(0.0f64, |m, g| m.max(f64::from(g.abs())));
         assert!(scale > 0.0, "{kind}: zero gradient");
@@ -174,11 +122,11 @@ fn every_sequence_gradient_matches_central_finite_differences() {
                 if i < base_head.len() {
                     let mut p = base_head.clone();
                     p[i] += d;
-                    set_params(&mut hd, &p).unwrap();
+                    hd.set_flat_params(&p).unwrap();
                 } else {
                     let mut p = base_layer.clone();
                     p[i - base_head.len()] += d;
-                    ly.as_mut().unwrap().set_params(&p).unwrap();
+                    ly.as_mut().unwrap().set_flat_params(&p).unwrap();
                 }
                 service_loss(net(&hd, kind, ly.as_ref()), &maps, &triplets)
             };
@@ -187,7 +135,7 @@ fn every_sequence_gradient_matches_central_finite_differences() {
             assert!(
                 err <= 2e-2 * scale,
                 "{kind} on {} parameter {i}: finite difference {fd} vs engine {}",
-                head.name(),
+                head.label(),
                 grad[i]
             );
         }

@@ -1,9 +1,9 @@
 //! The engine against the service's forward code and against central finite differences.
 
 use super::*;
-use crate::aggregate::{Aggregator, AggregatorKind, AggregatorSpec, L2Mode, Linear};
+use crate::aggregate::{Aggregator, AggregatorKind};
 use crate::rng::Rng;
-use crate::train::params::{params, set_params};
+use crate::trainable::Layer;
 
 pub(super) fn random_map(c: usize, h: usize, w: usize, seed: u64, positive: bool) -> FeatureMap {
     let mut rng = Rng::new(seed);
@@ -20,59 +20,32 @@ pub(super) fn random_map(c: usize, h: usize, w: usize, seed: u64, positive: bool
     FeatureMap::new(c, h, w, data).unwrap()
 }
 
+/// A NetVLAD head of 3 clusters fitted on `c`-channel maps.
 pub(super) fn netvlad(c: usize) -> Aggregator {
-    let maps: Vec<_> = (0..4).map(|s| random_map(c, 3, 4, s, false)).collect();
-    AggregatorSpec {
-        kind: AggregatorKind::Netvlad,
-        clusters: 3,
-        sample_size: 48,
-        ..Default::default()
-    }
-    .build(&maps)
-    .unwrap()
+    Aggregator::Netvlad(crate::aggregate::NetVlad::example(c))
 }
 
-fn gem_heads(c: usize) -> Vec<Aggregator> {
-    let mut out = Vec::new();
-    for l2 in [L2Mode::BeforePool, L2Mode::AfterPool, L2Mode::None] {
-        out.push(Aggregator::Gem {
-            p: 2.5,
-            l2,
-            fc: None,
-        });
-        out.push(Aggregator::Gem {
-            p: 3.0,
-            l2,
-            fc: Some(Linear::init(c, 4, 3).unwrap()),
-        });
-    }
-    out
-}
-
-fn crn(c: usize) -> Aggregator {
-    let Aggregator::Netvlad(v) = netvlad(c) else {
-        unreachable!()
-    };
-    let mut crn = crate::aggregate::Crn::new(v, 4);
-    // Biases that keep the context ReLUs away from their kink (where a finite difference
-    // of step h across it is not the derivative) and exercise the bias gradients.
-    for f in &mut crn.filters {
-        f.bias.iter_mut().for_each(|b| *b = 0.5);
-    }
-    Aggregator::Crn(crn)
-}
-
-fn rrm(c: usize) -> Aggregator {
-    let mut r = crate::aggregate::Rrm::new(c, 6).unwrap();
-    r.ln1.weight[0] = 1.3;
-    r.ln2.bias[1] = -0.2;
-    Aggregator::Rrm(r)
-}
-
+/// Every head with parameters to train, from every kind of [`AggregatorKind::ALL`].
 fn all_heads(c: usize) -> Vec<Aggregator> {
-    let mut heads = vec![netvlad(c), crn(c), rrm(c)];
-    heads.extend(gem_heads(c));
-    heads
+    (AggregatorKind::ALL.iter())
+        .flat_map(|&k| Aggregator::examples(k, c))
+        .filter(Aggregator::is_trainable)
+        .collect()
+}
+
+/// Each head's own graph (the [`crate::trainable::Layer`] of its unit) against its service
+/// forward, on a batch of maps of two sizes.
+#[test]
+fn every_head_graph_equals_its_forward() {
+    use crate::trainable::{checks, Array};
+    for (h, w) in [(3, 4), (5, 6)] {
+        let maps: Vec<_> = (0..3).map(|s| random_map(5, h, w, 30 + s, true)).collect();
+        let data: Vec<f32> = maps.iter().flat_map(|m| m.data.iter().copied()).collect();
+        let x = Array::new(&[3, 5, h, w], data).unwrap();
+        for head in all_heads(5) {
+            checks::graph_equals_forward(&head, &x, 1e-5);
+        }
+    }
 }
 
 /// The service's forward pass of the loss [`loss_and_grad`] trains, in f64 on its output.
@@ -110,7 +83,7 @@ fn forward_equals_the_service_forward() {
                 .zip(row)
                 .map(|(a, b)| (a - b).abs())
                 .fold(0.0, f32::max);
-            assert!(err < 1e-5, "{}: engine vs service {err}", head.name());
+            assert!(err < 1e-5, "{}: engine vs service {err}", head.label());
         }
     }
 }
@@ -147,18 +120,18 @@ fn every_gradient_matches_central_finite_differences() {
         assert!(
             (loss - want).abs() < 1e-4,
             "{}: loss {loss} vs {want}",
-            head.name()
+            head.label()
         );
-        let base = params(&head);
+        let base = head.flat_params();
         let scale = grad.iter().fold(0.0f64, |m, g| m.max(f64::from(g.abs())));
-        assert!(scale > 0.0, "{}: zero gradient", head.name());
+        assert!(scale > 0.0, "{}: zero gradient", head.label());
         let h = 1e-2f32;
         for i in 0..base.len() {
             let at = |d: f32| {
                 let mut moved = head.clone();
                 let mut p = base.clone();
                 p[i] += d;
-                set_params(&mut moved, &p).unwrap();
+                moved.set_flat_params(&p).unwrap();
                 service_loss(&moved, &maps, &triplets, 1.0)
             };
             let fd = (at(h) - at(-h)) / (2.0 * f64::from(h));
@@ -166,7 +139,7 @@ fn every_gradient_matches_central_finite_differences() {
             assert!(
                 err <= 1e-2 * scale,
                 "{} parameter {i}: finite difference {fd} vs engine {}",
-                head.name(),
+                head.label(),
                 grad[i]
             );
         }

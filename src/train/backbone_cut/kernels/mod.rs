@@ -1,10 +1,10 @@
 //! The engine's own candle operations, where candle 0.11's general ones cost too much on a
-//! backbone tail (see each file): a depthwise convolution, a clip, a per-channel bias. Each
+//! backbone tail (see each file): a depthwise convolution, a clamp (ONNX Clip and ReLU), a per-channel bias. Each
 //! has a forward kernel and a backward pass of more such kernels; the tests check them
 //! against candle's general operations and central finite differences.
 
 pub mod bias;
-pub mod clip;
+pub mod clamp;
 pub mod depthwise;
 
 use candle_core::{CpuStorage, Error, Layout, Result, WithDType};

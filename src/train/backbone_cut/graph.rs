@@ -1,12 +1,14 @@
-//! A backbone tail ([`crate::train::backbone_cut::Tail`]) as a candle graph.
+//! A backbone tail ([`Tail`]) as a candle graph over its parameters by their initializer
+//! names: the training side of the tail whose service forward is the ONNX model itself.
 
 use anyhow::{ensure, Result};
 use candle_core::Tensor;
 
 use super::kernels::bias::bias_add;
-use super::kernels::clip::clip;
+use super::kernels::clamp::clamp;
 use super::kernels::depthwise::depthwise_conv;
-use crate::train::backbone_cut::{Op, Pads, Tail};
+use super::{Op, Pads, Tail};
+use crate::trainable::graph::Vars;
 
 /// `(top, left, bottom, right)` padding of a `kernel` window at `stride` over `h`×`w`.
 fn padding(pads: Pads, kernel: [usize; 2], stride: usize, h: usize, w: usize) -> [usize; 4] {
@@ -53,7 +55,7 @@ fn channels_first(x: &Tensor, f: impl FnOnce(&Tensor) -> Result<Tensor>) -> Resu
 /// A convolution of the channels-last `a` (see [`Op::Conv`]). Depthwise ones run on the
 /// engine's kernel and 1×1 ones as one matrix product (candle's convolution backward is far
 /// slower than both); the rest on candle's convolution.
-fn conv(a: &Tensor, params: &[Tensor], op: &Op) -> Result<Tensor> {
+fn conv<'v>(a: &Tensor, param: impl Fn(usize) -> Result<&'v Tensor>, op: &Op) -> Result<Tensor> {
     let Op::Conv {
         weight,
         bias,
@@ -67,7 +69,7 @@ fn conv(a: &Tensor, params: &[Tensor], op: &Op) -> Result<Tensor> {
     };
     let (_, h, w, c) = a.dims4()?;
     let pads = padding(*pads, *kernel, *stride, h, w);
-    let wt = &params[*weight];
+    let wt = param(*weight)?;
     let (out, ..) = wt.dims4()?;
     let y = if *group == c && *group > 1 && out == c {
         // The kernel reads the padding as zeros itself: no padded copy.
@@ -93,26 +95,39 @@ fn conv(a: &Tensor, params: &[Tensor], op: &Op) -> Result<Tensor> {
         }
     };
     Ok(match bias {
-        Some(b) => bias_add(&y, &params[*b])?,
+        Some(b) => bias_add(&y, param(*b)?)?,
         None => y,
     })
 }
 
-/// The tail's output (B×C×H×W) for the cut tensor `x` (B×C×H×W), its parameters `params`
-/// (variables to train, or constants), laid out as [`Tail::params`]. It runs channels-last
-/// inside, where the depthwise and 1×1 convolutions are contiguous over channels.
-pub fn forward(tail: &Tail, params: &[Tensor], x: &Tensor) -> Result<Tensor> {
-    ensure!(
-        params.len() == tail.params.len(),
-        "tail parameters do not match the tail"
-    );
+/// A `k`×`k` max pool at stride `k` of the channels-last `x` (B×H×W×C; the rows and columns
+/// past the last whole window dropped, as ONNX's floor mode does), as a maximum over each
+/// window's cells. Not candle's `max_pool2d`: its backward (0.11) multiplies the gradient by
+/// the share of maxima in the window instead of dividing by their count, k² too small for
+/// a window with one maximum.
+fn max_pool(x: &Tensor, k: usize) -> Result<Tensor> {
+    let (b, h, w, c) = x.dims4()?;
+    let (oh, ow) = (h / k, w / k);
+    Ok(x.narrow(1, 0, oh * k)?
+        .narrow(2, 0, ow * k)?
+        .contiguous()?
+        .reshape((b, oh, k, ow, k, c))?
+        .max(4)?
+        .max(2)?)
+}
+
+/// The tail's output (B×C×H×W) for the cut tensor `x` (B×C×H×W), its parameters read from
+/// `vars` by their initializer names. It runs channels-last inside, where the depthwise and
+/// 1×1 convolutions are contiguous over channels.
+pub fn forward(tail: &Tail, vars: &Vars, x: &Tensor) -> Result<Tensor> {
+    let param = |i: usize| vars.get(&tail.params[i].name);
     let mut values: Vec<Tensor> = vec![x.permute((0, 2, 3, 1))?.contiguous()?];
     for n in &tail.nodes {
         let a = &values[n.inputs[0]];
         let y = match &n.op {
-            op @ Op::Conv { .. } => conv(a, params, op)?,
-            Op::Relu => clip(a, 0.0, f32::INFINITY)?,
-            Op::Clip { lo, hi } => clip(a, *lo, *hi)?,
+            op @ Op::Conv { .. } => conv(a, param, op)?,
+            Op::Relu => clamp(a, 0.0, f32::INFINITY)?,
+            Op::Clip { lo, hi } => clamp(a, *lo, *hi)?,
             Op::Add => (a + &values[n.inputs[1]])?,
             Op::BatchNorm {
                 scale,
@@ -128,8 +143,8 @@ pub fn forward(tail: &Tail, params: &[Tensor], x: &Tensor) -> Result<Tensor> {
                 let scaled = a
                     .broadcast_sub(&constant(mean)?)?
                     .broadcast_mul(&constant(&inv)?)?
-                    .broadcast_mul(&params[*scale])?;
-                bias_add(&scaled, &params[*bias])?
+                    .broadcast_mul(param(*scale)?)?;
+                bias_add(&scaled, param(*bias)?)?
             }
             Op::MaxPool {
                 kernel,
@@ -137,11 +152,12 @@ pub fn forward(tail: &Tail, params: &[Tensor], x: &Tensor) -> Result<Tensor> {
                 pads,
             } => {
                 ensure!(
-                    *pads == Pads::Explicit([0; 4]),
-                    "tail node {}: padded max pools cannot be trained",
+                    *pads == Pads::Explicit([0; 4]) && kernel == stride,
+                    "tail node {}: only unpadded max pools whose stride is their kernel can be \
+                     trained",
                     n.name
                 );
-                channels_first(a, |x| Ok(x.max_pool2d_with_stride(*kernel, *stride)?))?
+                max_pool(a, *kernel)?
             }
         };
         values.push(y);

@@ -1,13 +1,14 @@
 //! A backbone tail in the engine against tract on the same ONNX graph, the exported model,
 //! the errors of a bad cut, and every tail gradient against central finite differences.
 
-use candle_core::{DType, Device, Tensor, Var};
+use candle_core::{DType, Device, Tensor};
 use tract_onnx::prelude::*;
 
-use super::tail::forward;
-use crate::model::onnx_build::{BatchNorm, Builder, Conv2d, ConvSpec, InputShape};
+use super::graph::forward;
+use crate::model::onnx_build::{BatchNorm, Builder, Conv2d, ConvSpec, InputShape, Padding};
 use crate::rng::Rng;
-use crate::train::backbone_cut::{export, split, Tail};
+use crate::train::backbone_cut::{export, split, Op, Tail};
+use crate::trainable::graph::Vars;
 
 const SHAPE: [usize; 4] = [2, 4, 6, 7];
 
@@ -20,7 +21,8 @@ fn conv(rng: &mut Rng, out: usize, inp: usize, k: usize, group: usize, bias: boo
 }
 
 /// stem (prefix) → cut → 1×1 + ReLU6 → depthwise 3×3 → BatchNorm → ReLU → 1×1 → + cut →
-/// 3×3 stride 2 SAME_UPPER (asymmetric padding) → 3×3 stride 2 padding 1.
+/// 3×3 stride 2 SAME_UPPER (asymmetric padding) → 3×3 stride 2 padding 1 → 2×2 max pool:
+/// every kind of tail operator ([`every_operator_kind_is_in_the_test_tail`]).
 fn model() -> tract_onnx::pb::ModelProto {
     let mut rng = Rng::new(11);
     let mut b = Builder::new("t", InputShape::nchw(None, 4, Some(6), Some(7)));
@@ -71,8 +73,30 @@ fn model() -> tract_onnx::pb::ModelProto {
         &conv(&mut rng, 6, 6, 3, 1, true),
         &ConvSpec::new(3, 2, 1),
     );
+    let y = b.max_pool(&y, 2, 2, Padding::Valid);
     b.output(&y, Some(6));
     b.finish()
+}
+
+/// The test tail has a node of every [`Op`] variant, so that the parity and gradient tests
+/// cover them all (a new variant does not compile here until it is counted).
+#[test]
+fn every_operator_kind_is_in_the_test_tail() {
+    let m = model();
+    let (_, tail) = split(&m, &cut_name(&m)).unwrap();
+    let mut seen = [false; 6];
+    for n in &tail.nodes {
+        let i = match n.op {
+            Op::Conv { .. } => 0,
+            Op::Relu => 1,
+            Op::Clip { .. } => 2,
+            Op::Add => 3,
+            Op::BatchNorm { .. } => 4,
+            Op::MaxPool { .. } => 5,
+        };
+        seen[i] = true;
+    }
+    assert!(seen.iter().all(|&s| s), "operator kinds seen: {seen:?}");
 }
 
 fn input() -> Vec<f32> {
@@ -111,9 +135,9 @@ fn cut_name(m: &tract_onnx::pb::ModelProto) -> String {
 }
 
 fn engine(tail: &Tail, values: &[f32], cut: &[f32], dims: &[usize]) -> Vec<f32> {
-    let params = params(tail, values, DType::F32);
+    let vars = Vars::of_tensors("tail", params(tail, values, DType::F32)).unwrap();
     let x = Tensor::from_slice(cut, dims, &Device::Cpu).unwrap();
-    forward(tail, &params, &x)
+    forward(tail, &vars, &x)
         .unwrap()
         .flatten_all()
         .unwrap()
@@ -121,15 +145,17 @@ fn engine(tail: &Tail, values: &[f32], cut: &[f32], dims: &[usize]) -> Vec<f32> 
         .unwrap()
 }
 
-fn params(tail: &Tail, values: &[f32], dtype: DType) -> Vec<Tensor> {
+/// The tail's parameters at `values`, by name, as tensors of `dtype`.
+fn params(tail: &Tail, values: &[f32], dtype: DType) -> Vec<(String, Tensor)> {
     tail.split_values(values)
         .unwrap()
         .into_iter()
         .map(|(p, now)| {
-            Tensor::from_slice(now, p.shape.as_slice(), &Device::Cpu)
+            let t = Tensor::from_slice(now, p.shape.as_slice(), &Device::Cpu)
                 .unwrap()
                 .to_dtype(dtype)
-                .unwrap()
+                .unwrap();
+            (p.name.clone(), t)
         })
         .collect()
 }
@@ -149,10 +175,10 @@ fn prefix_then_engine_tail_equals_the_whole_model_and_its_export() {
     let m = model();
     let x = input();
     let (prefix, tail) = split(&m, &cut_name(&m)).unwrap();
-    assert_eq!(tail.nodes.len(), 9);
+    assert_eq!(tail.nodes.len(), 10);
     let (cut_dims, cut) = tract_run(&prefix, &x);
     let (out_dims, want) = tract_run(&m, &x);
-    assert_eq!(out_dims, [2, 6, 2, 2]);
+    assert_eq!(out_dims, [2, 6, 1, 1]);
     let got = engine(&tail, &tail.initial(), &cut, &cut_dims);
     assert!(
         max_rel(&got, &want) < 1e-4,
@@ -217,6 +243,28 @@ fn a_bad_cut_says_what_is_wrong() {
         e.contains("GlobalAveragePool") && e.contains("cannot train"),
         "{e}"
     );
+    // A max pool whose windows overlap has no backward in the engine: refused at the cut,
+    // not at the first training step.
+    for (kernel, stride, padding) in [(3, 2, Padding::Valid), (2, 2, Padding::Explicit([1; 4]))] {
+        let mut b = Builder::new("t", InputShape::nchw(None, 4, Some(6), Some(5)));
+        let x = b.input_name();
+        let y = b.conv(
+            "c",
+            &x,
+            &conv(&mut rng, 4, 4, 1, 1, false),
+            &ConvSpec::new(1, 1, 0),
+        );
+        let y = b.max_pool(&y, kernel, stride, padding);
+        b.output(&y, Some(4));
+        let m = b.finish();
+        let c = m.graph.as_ref().unwrap().node[0].name.clone();
+        let e = split(&m, &c).unwrap_err().to_string();
+        assert!(
+            e.contains(&format!("max pool of kernel {kernel} at stride {stride}"))
+                && e.contains("cannot be trained"),
+            "{e}"
+        );
+    }
 }
 
 /// Every tail parameter's f32 gradient against central differences of an f64 forward.
@@ -230,20 +278,17 @@ fn every_tail_gradient_matches_central_finite_differences() {
     let mut rng = Rng::new(2);
     let (_, probe) = tract_run(&m, &input());
     let r: Vec<f32> = probe.iter().map(|_| rng.range_f32(-1.0, 1.0)).collect();
-    let r32 = Tensor::from_slice(&r, (2, 6, 2, 2), &Device::Cpu).unwrap();
-    let vars: Vec<Var> = params(&tail, &base, DType::F32)
-        .into_iter()
-        .map(|t| Var::from_tensor(&t).unwrap())
-        .collect();
-    let ts: Vec<Tensor> = vars.iter().map(|v| v.as_tensor().clone()).collect();
-    let loss = (forward(&tail, &ts, &x).unwrap() * &r32)
+    let r32 = Tensor::from_slice(&r, (2, 6, 1, 1), &Device::Cpu).unwrap();
+    let vars = Vars::of_tensors("tail", params(&tail, &base, DType::F32)).unwrap();
+    let loss = (forward(&tail, &vars, &x).unwrap() * &r32)
         .unwrap()
         .sum_all()
         .unwrap();
     let grads = loss.backward().unwrap();
     let grad: Vec<f32> = vars
+        .named()
         .iter()
-        .flat_map(|v| {
+        .flat_map(|(_, v)| {
             grads
                 .get(v)
                 .unwrap()
@@ -265,10 +310,11 @@ fn every_tail_gradient_matches_central_finite_differences() {
             off -= tail.params[k].init.len();
             k += 1;
         }
-        let mut v = ps[k].flatten_all().unwrap().to_vec1::<f64>().unwrap();
+        let mut v = ps[k].1.flatten_all().unwrap().to_vec1::<f64>().unwrap();
         v[off] += d;
-        ps[k] = Tensor::from_slice(&v, ps[k].shape(), &Device::Cpu).unwrap();
-        (forward(&tail, &ps, &x64).unwrap() * &r64)
+        ps[k].1 = Tensor::from_slice(&v, ps[k].1.shape(), &Device::Cpu).unwrap();
+        let vars = Vars::of_tensors("tail", ps).unwrap();
+        (forward(&tail, &vars, &x64).unwrap() * &r64)
             .unwrap()
             .sum_all()
             .unwrap()

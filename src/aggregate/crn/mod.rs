@@ -13,10 +13,13 @@
 use anyhow::{ensure, Result};
 use serde::{Deserialize, Serialize};
 
-use super::matmul_abt;
+use super::cost::HeadCost;
+use super::head::{self, Head};
 use super::netvlad::NetVlad;
+use super::{matmul_abt, AggregatorKind};
 use crate::model::FeatureMap;
 use crate::rng::Rng;
+use crate::trainable::{Array, Layer, Param};
 
 /// The context filters' (kernel size, output channels), the benchmark's.
 pub const CONTEXT_FILTERS: [(usize, usize); 3] = [(3, 32), (5, 32), (7, 20)];
@@ -273,39 +276,135 @@ impl Crn {
     }
 }
 
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn pooling_and_upsampling_matrices_follow_pytorch() {
-        // ceil_mode windows of 3 at stride 2 over 5 cells: [0,3), [2,5); over 6: + [4,6).
-        let (r, m) = pool_matrix(5);
-        assert_eq!(r, 2);
-        assert_eq!(&m[..5], &[1.0 / 3.0, 1.0 / 3.0, 1.0 / 3.0, 0.0, 0.0]);
-        let (r, m) = pool_matrix(6);
-        assert_eq!(r, 3);
-        assert_eq!(&m[12..], &[0.0, 0.0, 0.0, 0.0, 0.5, 0.5]);
-        // 2 → 4 (scale 2): sources -0.25→0, 0.25, 0.75, 1.25→ clamped to the last.
-        let u = upsample_matrix(4, 2);
-        assert_eq!(u, [1.0, 0.0, 0.75, 0.25, 0.25, 0.75, 0.0, 1.0]);
+impl Layer for Crn {
+    fn label(&self) -> String {
+        format!("crn(k={})", self.vlad.clusters)
     }
 
-    #[test]
-    fn the_parameter_count_is_the_benchmarks() {
-        // CRN(clusters_num=K, dim=C): NetVLAD's conv (K·C) and centroids (K·C), the filters
-        // C·32·9+32, C·32·25+32, C·20·49+20, and acc_w 84+1.
-        let (k, c) = (4usize, 6usize);
-        let vlad = NetVlad {
-            clusters: k,
-            channels: c,
-            centroids: vec![0.0; k * c],
-            alpha: 1.0,
-            assignment: vec![0.0; k * c],
-        };
-        let crn = Crn::new(vlad, 1);
-        crn.check().unwrap();
-        let want = 2 * k * c + (c * 32 * 9 + 32) + (c * 32 * 25 + 32) + (c * 20 * 49 + 20) + 85;
-        assert_eq!(crn.parameter_count(), want);
+    /// NetVLAD's, then each context filter's (the 1×1 fusion stays fixed, as the benchmark
+    /// freezes it).
+    fn params(&self) -> Vec<Param<'_>> {
+        let mut out = self.vlad.params();
+        for (i, f) in self.filters.iter().enumerate() {
+            let k = f.kernel;
+            let shape = [f.out_channels, f.in_channels, k, k];
+            out.push(Param::new(format!("filters.{i}.weight"), &shape, &f.weight));
+            out.push(Param::new(
+                format!("filters.{i}.bias"),
+                &[f.out_channels],
+                &f.bias,
+            ));
+        }
+        out
+    }
+
+    fn params_mut(&mut self) -> Vec<&mut [f32]> {
+        let mut out = self.vlad.params_mut();
+        for f in &mut self.filters {
+            out.push(&mut f.weight);
+            out.push(&mut f.bias);
+        }
+        out
+    }
+
+    fn forward_batch(&self, x: &Array) -> Result<Array> {
+        head::forward_batch(self, x)
+    }
+
+    #[cfg(feature = "train")]
+    fn graph(
+        &self,
+        vars: &crate::trainable::graph::Vars,
+        x: &candle_core::Tensor,
+    ) -> Result<candle_core::Tensor> {
+        self.check()?;
+        let (b, c, h, w) = x.dims4()?;
+        let mask = self.mask_graph(x, vars)?.reshape((b, h * w))?;
+        super::netvlad::vlad_graph(&x.reshape((b, c, h * w))?, vars, Some(&mask))
     }
 }
+
+#[cfg(feature = "train")]
+impl Crn {
+    /// The mask (B×1×H×W) of the maps `x` (B×C×H×W): pool, the context filters of `vars`,
+    /// ReLU, the fixed fusion, ReLU, bilinear upsampling.
+    fn mask_graph(
+        &self,
+        x: &candle_core::Tensor,
+        vars: &crate::trainable::graph::Vars,
+    ) -> Result<candle_core::Tensor> {
+        use crate::trainable::graph::ops::{constant, l2_normalize};
+        let (_, _, h, w) = x.dims4()?;
+        let xn = l2_normalize(x, 1)?;
+        let (ph, py) = pool_matrix(h);
+        let (pw, px) = pool_matrix(w);
+        let py = constant(&py, &[ph, h])?;
+        let pxt = constant(&px, &[pw, w])?.t()?;
+        let pooled = py.broadcast_matmul(&xn)?.broadcast_matmul(&pxt)?;
+        let mut context = Vec::with_capacity(self.filters.len());
+        for (i, f) in self.filters.iter().enumerate() {
+            let weight = vars.get(&format!("filters.{i}.weight"))?;
+            let bias = vars
+                .get(&format!("filters.{i}.bias"))?
+                .reshape((1, (), 1, 1))?;
+            let y = pooled.conv2d(weight, f.kernel / 2, 1, 1, 1)?;
+            context.push(y.broadcast_add(&bias)?);
+        }
+        let g = candle_core::Tensor::cat(&context, 1)?.relu()?;
+        let fusion = constant(&self.fusion.weight, &[1, self.fusion.in_channels, 1, 1])?;
+        let small = g
+            .conv2d(&fusion, 0, 1, 1, 1)?
+            .affine(1.0, f64::from(self.fusion.bias[0]))?
+            .relu()?;
+        let uy = constant(&upsample_matrix(h, ph), &[h, ph])?;
+        let uxt = constant(&upsample_matrix(w, pw), &[w, pw])?.t()?;
+        Ok(uy.broadcast_matmul(&small)?.broadcast_matmul(&uxt)?)
+    }
+}
+
+impl Head for Crn {
+    fn kind(&self) -> AggregatorKind {
+        AggregatorKind::Crn
+    }
+
+    fn aggregate(&self, map: &FeatureMap) -> Result<Vec<f32>> {
+        self.forward(map)
+    }
+
+    fn channels(&self) -> Option<usize> {
+        Some(self.vlad.channels)
+    }
+
+    fn output_dim(&self, _channels: usize) -> usize {
+        self.vlad.clusters * self.vlad.channels
+    }
+
+    fn cost(&self, channels: usize, height: usize, width: usize) -> HeadCost {
+        let (ph, _) = pool_matrix(height);
+        let (pw, _) = pool_matrix(width);
+        let small = (ph * pw) as u64;
+        let filters: u64 = (self.filters.iter())
+            .chain(std::iter::once(&self.fusion))
+            .map(|f| (f.in_channels * f.out_channels * f.kernel * f.kernel) as u64)
+            .sum();
+        let vlad = self.vlad.cost(channels, height, width);
+        HeadCost::new(self.parameter_count(), vlad.flops / 2 + small * filters)
+    }
+}
+
+#[cfg(test)]
+impl Crn {
+    /// A CRN over [`NetVlad::example`] whose context biases keep the ReLUs away from their
+    /// kink (where a finite difference across it is not the derivative) and exercise the
+    /// bias gradients.
+    pub(crate) fn example(channels: usize) -> Crn {
+        let mut crn = Crn::new(NetVlad::example(channels), 4);
+        for f in &mut crn.filters {
+            f.bias.iter_mut().for_each(|b| *b = 0.5);
+        }
+        crn
+    }
+}
+
+#[cfg(test)]
+mod tests;

@@ -13,13 +13,13 @@ use rayon::prelude::*;
 use super::contiguous;
 
 /// The operation's name in errors.
-const OP: &str = "clip";
+const OP: &str = "clamp";
 
 /// Elements per parallel chunk.
 const CHUNK: usize = 1 << 14;
 
-/// `x` clipped to `lo..=hi`, differentiable.
-pub fn clip(x: &Tensor, lo: f32, hi: f32) -> Result<Tensor> {
+/// `x` clamped to `lo..=hi` (ONNX Clip, ReLU), differentiable.
+pub fn clamp(x: &Tensor, lo: f32, hi: f32) -> Result<Tensor> {
     x.contiguous()?.apply_op1(Clip { lo, hi })
 }
 
@@ -68,14 +68,14 @@ impl Clip {
 
 impl CustomOp1 for Clip {
     fn name(&self) -> &'static str {
-        "clip"
+        "clamp"
     }
 
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
         let out = match s.dtype() {
             DType::F32 => CpuStorage::F32(self.forward(contiguous::<f32>(s, l, OP)?)),
             DType::F64 => CpuStorage::F64(self.forward(contiguous::<f64>(s, l, OP)?)),
-            d => candle_core::bail!("clip: unsupported dtype {d:?}"),
+            d => candle_core::bail!("clamp: unsupported dtype {d:?}"),
         };
         Ok((out, l.shape().clone()))
     }
@@ -89,7 +89,7 @@ impl CustomOp1 for Clip {
 
 impl CustomOp2 for ClipGrad {
     fn name(&self) -> &'static str {
-        "clip-grad"
+        "clamp-grad"
     }
 
     fn cpu_fwd(
@@ -100,7 +100,7 @@ impl CustomOp2 for ClipGrad {
         l2: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
         if l1.shape() != l2.shape() {
-            candle_core::bail!("clip: gradient {:?} for input {:?}", l1.dims(), l2.dims());
+            candle_core::bail!("clamp: gradient {:?} for input {:?}", l1.dims(), l2.dims());
         }
         let out = match (s1.dtype(), s2.dtype()) {
             (DType::F32, DType::F32) => CpuStorage::F32(
@@ -111,7 +111,7 @@ impl CustomOp2 for ClipGrad {
                 self.0
                     .backward(contiguous(s1, l1, OP)?, contiguous(s2, l2, OP)?),
             ),
-            (a, b) => candle_core::bail!("clip: unsupported dtypes {a:?}, {b:?}"),
+            (a, b) => candle_core::bail!("clamp: unsupported dtypes {a:?}, {b:?}"),
         };
         Ok((out, l1.shape().clone()))
     }

@@ -8,10 +8,13 @@ use anyhow::{ensure, Result};
 use faer::MatRef;
 use serde::{Deserialize, Serialize};
 
+use super::cost::HeadCost;
+use super::head::{self, Head};
 use super::kmeans::kmeans;
-use super::{check_map, l2_normalize, matmul, matmul_abt};
+use super::{check_map, l2_normalize, matmul, matmul_abt, AggregatorKind};
 use crate::model::FeatureMap;
 use crate::rng::Rng;
+use crate::trainable::{Array, Layer, Param};
 
 /// Locations DVGB samples from each image for clustering.
 const LOCATIONS_PER_IMAGE: usize = 100;
@@ -279,6 +282,103 @@ impl NetVlad {
     }
 }
 
+impl Layer for NetVlad {
+    fn label(&self) -> String {
+        format!("netvlad(k={})", self.clusters)
+    }
+
+    fn params(&self) -> Vec<Param<'_>> {
+        let kc = [self.clusters, self.channels];
+        vec![
+            Param::new("assignment", &kc, &self.assignment),
+            Param::new("centroids", &kc, &self.centroids),
+        ]
+    }
+
+    fn params_mut(&mut self) -> Vec<&mut [f32]> {
+        vec![&mut self.assignment, &mut self.centroids]
+    }
+
+    fn forward_batch(&self, x: &Array) -> Result<Array> {
+        head::forward_batch(self, x)
+    }
+
+    #[cfg(feature = "train")]
+    fn graph(
+        &self,
+        vars: &crate::trainable::graph::Vars,
+        x: &candle_core::Tensor,
+    ) -> Result<candle_core::Tensor> {
+        let (b, c, h, w) = x.dims4()?;
+        vlad_graph(&x.reshape((b, c, h * w))?, vars, None)
+    }
+}
+
+/// NetVLAD over the locals (B×C×L) with `vars`' `assignment` and `centroids`: assignment
+/// logits `x̂·w_k`, softmax over clusters (each location's weights times `mask` when given,
+/// B×L), residual sums to the centroids, intra- and final L2 normalisation; B×(K·C),
+/// k-major. CRN and SeqVLAD run it on their own locals.
+#[cfg(feature = "train")]
+pub fn vlad_graph(
+    locals: &candle_core::Tensor,
+    vars: &crate::trainable::graph::Vars,
+    mask: Option<&candle_core::Tensor>,
+) -> Result<candle_core::Tensor> {
+    use crate::trainable::graph::ops::{l2_normalize, softmax};
+    let (assignment, centroids) = (vars.get("assignment")?, vars.get("centroids")?);
+    let (b, c, _) = locals.dims3()?;
+    let (k, kc) = assignment.dims2()?;
+    ensure!(
+        kc == c,
+        "feature maps have {c} channels but NetVLAD was fitted on {kc}"
+    );
+    let x = l2_normalize(locals, 1)?;
+    let logits = assignment.broadcast_matmul(&x)?; // B×K×L
+    let mut a = softmax(&logits, 1)?;
+    if let Some(m) = mask {
+        a = a.broadcast_mul(&m.unsqueeze(1)?)?;
+    }
+    let sums = a.matmul(&x.transpose(1, 2)?)?; // B×K×C
+    let mass = a.sum_keepdim(2)?; // B×K×1
+    let v = sums.sub(&mass.broadcast_mul(&centroids.unsqueeze(0)?)?)?;
+    let v = l2_normalize(&v, 2)?.reshape((b, k * c))?;
+    Ok(l2_normalize(&v, 1)?)
+}
+
+impl Head for NetVlad {
+    fn kind(&self) -> AggregatorKind {
+        AggregatorKind::Netvlad
+    }
+
+    fn aggregate(&self, map: &FeatureMap) -> Result<Vec<f32>> {
+        self.forward(map)
+    }
+
+    fn channels(&self) -> Option<usize> {
+        Some(self.channels)
+    }
+
+    fn output_dim(&self, _channels: usize) -> usize {
+        self.clusters * self.channels
+    }
+
+    fn cost(&self, channels: usize, height: usize, width: usize) -> HeadCost {
+        // Assignment logits and residual sums: two L×C by C×K products.
+        let (l, c) = ((height * width) as u64, channels as u64);
+        HeadCost::new(2 * self.centroids.len(), 2 * l * c * self.clusters as u64)
+    }
+}
+
 #[cfg(test)]
-#[path = "netvlad_tests.rs"]
+impl NetVlad {
+    /// A NetVLAD of 3 clusters fitted on random `channels`-channel maps.
+    pub(crate) fn example(channels: usize) -> NetVlad {
+        let maps: Vec<_> = (0..4)
+            .map(|s| super::pooling::tests::random_map(channels, 3, 4, s))
+            .collect();
+        NetVlad::fit_maps(&maps, 3, 100, 48, 0, DEFAULT_ASSIGNMENT_SCALE).expect("a fit")
+    }
+}
+
+#[cfg(test)]
 mod tests;

@@ -1,12 +1,12 @@
 //! The small differentiable operations the trainable layers are made of, on candle tensors,
-//! each written to give what the service's forward code (crate::aggregate) computes.
+//! each written to give what the service's forward code computes.
 
 use candle_core::{Result, Tensor, D};
 
 /// Squared-norm floor: `sqrt(s + NORM_EPS²)` stands for `max(sqrt(s), NORM_EPS)`; the two
 /// agree to rounding, and the first has a finite gradient at zero (a ReLU map can have an
 /// all-zero location, where `max(sqrt(0), ε)` would back-propagate 0·∞).
-const NORM_EPS_SQ: f64 = (crate::aggregate::NORM_EPS as f64) * (crate::aggregate::NORM_EPS as f64);
+const NORM_EPS_SQ: f64 = (crate::trainable::NORM_EPS as f64) * (crate::trainable::NORM_EPS as f64);
 
 /// L2-normalises `x` along `dim` (F.normalize).
 pub fn l2_normalize(x: &Tensor, dim: usize) -> Result<Tensor> {

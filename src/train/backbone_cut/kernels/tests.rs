@@ -1,10 +1,10 @@
-//! The engine's own candle operations (depthwise convolution, clip, bias) against candle's
+//! The engine's own candle operations (depthwise convolution, clamp, bias) against candle's
 //! general ones, and their gradients against central finite differences.
 
 use candle_core::{DType, Device, Tensor, Var};
 
 use super::bias::bias_add;
-use super::clip::clip;
+use super::clamp::clamp;
 use super::depthwise::depthwise_conv;
 use crate::rng::Rng;
 
@@ -166,12 +166,12 @@ fn depthwise_refuses_taps_that_do_not_fit() {
 }
 
 #[test]
-fn clip_equals_clamp_and_passes_gradient_strictly_inside() {
+fn clamp_equals_candles_clamp_and_passes_gradient_strictly_inside() {
     let x = Tensor::new(&[-1.0f64, 0.0, 0.5, 5.9, 6.0, 7.5], &Device::Cpu).unwrap();
-    let y = clip(&x, 0.0, 6.0).unwrap();
+    let y = clamp(&x, 0.0, 6.0).unwrap();
     assert_eq!(values(&y), values(&x.clamp(0.0, 6.0).unwrap()));
     let var = Var::from_tensor(&x).unwrap();
-    let g = clip(var.as_tensor(), 0.0, 6.0)
+    let g = clamp(var.as_tensor(), 0.0, 6.0)
         .unwrap()
         .sum_all()
         .unwrap()
@@ -179,7 +179,7 @@ fn clip_equals_clamp_and_passes_gradient_strictly_inside() {
         .unwrap();
     // PyTorch's hardtanh: the gradient flows where lo < x < hi, not at the bounds.
     assert_eq!(values(g.get(&var).unwrap()), [0.0, 0.0, 1.0, 1.0, 0.0, 0.0]);
-    let relu = clip(&x, 0.0, f32::INFINITY).unwrap();
+    let relu = clamp(&x, 0.0, f32::INFINITY).unwrap();
     assert_eq!(values(&relu), values(&x.relu().unwrap()));
 }
 

@@ -1,0 +1,77 @@
+//! A layer's graph side: its parameters as candle variables looked up by name ([`Vars`]),
+//! and the small differentiable operations graphs are made of ([`ops`]).
+
+pub mod ops;
+
+use anyhow::{Context, Result};
+use candle_core::{Device, Tensor, Var};
+
+use super::{Layout, Param};
+
+/// One layer's parameters as variables (or constants), by name.
+pub struct Vars {
+    /// Whose they are, for messages.
+    owner: String,
+    /// Name, variable, in the layer's parameter order.
+    vars: Vec<(String, Var)>,
+}
+
+impl Vars {
+    /// Variables holding `params`' current values (`owner` names the layer in errors).
+    pub fn new(owner: &str, params: &[Param]) -> Result<Vars> {
+        let vars = params
+            .iter()
+            .map(|p| {
+                let v = Var::from_slice(p.values, p.shape.as_slice(), &Device::Cpu)
+                    .with_context(|| format!("the engine's copy of {owner}'s {}", p.name))?;
+                Ok((p.name.clone(), v))
+            })
+            .collect::<Result<_>>()?;
+        Ok(Vars {
+            owner: owner.to_string(),
+            vars,
+        })
+    }
+
+    /// Variables for `values` laid out as `layout` (a tail's values, kept apart from it).
+    pub fn from_layout(owner: &str, layout: &Layout, values: &[f32]) -> Result<Vars> {
+        layout.check_len(values, owner)?;
+        let params: Vec<Param> = layout
+            .slots()
+            .iter()
+            .map(|s| Param::new(s.name.clone(), &s.shape, &values[s.range()]))
+            .collect();
+        Vars::new(owner, &params)
+    }
+
+    /// Variables holding `tensors` (name, value; of any float type), in that order.
+    pub fn of_tensors(owner: &str, tensors: Vec<(String, Tensor)>) -> Result<Vars> {
+        let vars = tensors
+            .into_iter()
+            .map(|(name, t)| Ok((name, Var::from_tensor(&t)?)))
+            .collect::<Result<_>>()?;
+        Ok(Vars {
+            owner: owner.to_string(),
+            vars,
+        })
+    }
+
+    /// The parameter named `name`.
+    pub fn get(&self, name: &str) -> Result<&Tensor> {
+        match self.vars.iter().find(|(n, _)| n == name) {
+            Some((_, v)) => Ok(v.as_tensor()),
+            None => {
+                let names: Vec<&str> = self.vars.iter().map(|(n, _)| n.as_str()).collect();
+                anyhow::bail!(
+                    "{}'s graph reads a parameter {name} it does not have (it has {names:?})",
+                    self.owner
+                )
+            }
+        }
+    }
+
+    /// Every variable with its name, in the layer's parameter order.
+    pub fn named(&self) -> &[(String, Var)] {
+        &self.vars
+    }
+}
