@@ -233,12 +233,9 @@ fn run_loop_with(kind: AggregatorKind, fc: Option<usize>, o: LoopOptions) -> Tra
 
 #[test]
 fn loss_decreases_and_a_seed_gives_identical_weights() {
-    for (kind, fc) in [
-        (AggregatorKind::Netvlad, None),
-        (AggregatorKind::Gem, Some(6)),
-        (AggregatorKind::Crn, None),
-        (AggregatorKind::Rrm, None),
-    ] {
+    // Every head with parameters; GeM with its FC layer.
+    for &kind in AggregatorKind::TRAINABLE {
+        let fc = (kind == AggregatorKind::Gem).then_some(6);
         let a = run_loop(kind, fc, 7);
         let losses: Vec<f64> = a.history.iter().map(|l| l.loss).collect();
         assert_eq!(losses.len(), 4);
