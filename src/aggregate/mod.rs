@@ -5,11 +5,13 @@
 //! ([`rrm`]) and PCA post-processing ([`pca`]). Every aggregator's output is L2-normalised, since the
 //! index searches unit vectors.
 
+pub mod convap;
 pub mod cost;
 pub mod crn;
 pub mod fc;
 pub mod head;
 pub mod kmeans;
+pub mod mixvpr;
 pub mod netvlad;
 pub mod packed;
 pub mod pca;
@@ -27,10 +29,12 @@ use serde::{Deserialize, Serialize};
 use crate::model::FeatureMap;
 pub use crate::trainable::NORM_EPS;
 use crate::trainable::{Array, Layer, Param};
+pub use convap::ConvAp;
 pub use cost::HeadCost;
 pub use crn::Crn;
 pub use fc::Linear;
 pub use head::Head;
+pub use mixvpr::{MixVpr, MixVprShape};
 pub use netvlad::{sample_local_features, NetVlad, DEFAULT_ASSIGNMENT_SCALE};
 pub use pca::Pca;
 pub use pooling::{Gem, Mac, Rmac, Spoc};
@@ -151,6 +155,10 @@ pub enum Aggregator {
     Crn(Crn),
     /// The residual retrieval module (RRM).
     Rrm(Rrm),
+    /// Conv-AP (GSV-Cities): 1×1 convolution, adaptive average pooling.
+    Convap(ConvAp),
+    /// MixVPR: feature mixers over each channel's locations, channel and row projections.
+    Mixvpr(MixVpr),
 }
 
 /// `$body` with `$h` bound to the head inside whichever variant `$agg` is: the one list of
@@ -165,6 +173,8 @@ macro_rules! each_head {
             Aggregator::Netvlad($h) => $body,
             Aggregator::Crn($h) => $body,
             Aggregator::Rrm($h) => $body,
+            Aggregator::Convap($h) => $body,
+            Aggregator::Mixvpr($h) => $body,
         }
     };
 }
@@ -297,6 +307,8 @@ impl Aggregator {
             AggregatorKind::Netvlad => vec![Aggregator::Netvlad(NetVlad::example(channels))],
             AggregatorKind::Crn => vec![Aggregator::Crn(Crn::example(channels))],
             AggregatorKind::Rrm => vec![Aggregator::Rrm(Rrm::example(channels))],
+            AggregatorKind::Convap => vec![Aggregator::Convap(ConvAp::example(channels))],
+            AggregatorKind::Mixvpr => vec![Aggregator::Mixvpr(MixVpr::example(channels))],
         }
     }
 }
@@ -318,6 +330,12 @@ named_enum! {
         Crn = "crn",
         /// RRM: pooling, LayerNorm and a residual MLP (needs a map for its size).
         Rrm = "rrm",
+        /// Conv-AP: a 1×1 convolution and adaptive average pooling (needs a map for its
+        /// channels).
+        Convap = "convap",
+        /// MixVPR: feature mixers, channel and row projections (needs a map for its size;
+        /// fixed to that map size).
+        Mixvpr = "mixvpr",
     }
 }
 
@@ -328,6 +346,8 @@ impl AggregatorKind {
         AggregatorKind::Netvlad,
         AggregatorKind::Crn,
         AggregatorKind::Rrm,
+        AggregatorKind::Convap,
+        AggregatorKind::Mixvpr,
     ];
 }
 
@@ -352,9 +372,22 @@ pub struct AggregatorSpec {
     /// NetVLAD's initial assignment weights are `scale·α·ĉ` (DVGB: 1; vgloc before: 2).
     #[serde(default = "default_assignment_scale")]
     pub assignment_scale: f32,
+    /// Conv-AP's and MixVPR's output channels (default: Conv-AP 512, MixVPR 1024).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub out_channels: Option<usize>,
+    /// Conv-AP's pooled grid, rows × columns.
+    #[serde(default = "default_cells")]
+    pub cells: [usize; 2],
+    /// MixVPR's sizes (its `out_channels` is overridden by [`out_channels`](Self::out_channels)).
+    #[serde(default)]
+    pub mixvpr: MixVprShape,
     /// A trained or imported head: [`build`](Self::build) returns it as it is.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub trained: Option<Aggregator>,
+}
+
+fn default_cells() -> [usize; 2] {
+    [convap::DEFAULT_CELLS; 2]
 }
 
 fn default_assignment_scale() -> f32 {
@@ -374,6 +407,9 @@ impl Default for AggregatorSpec {
             sample_size: 50_000,
             seed: 0,
             assignment_scale: DEFAULT_ASSIGNMENT_SCALE,
+            out_channels: None,
+            cells: default_cells(),
+            mixvpr: MixVprShape::default(),
             trained: None,
         }
     }
@@ -385,7 +421,11 @@ impl AggregatorSpec {
         self.trained.is_none()
             && matches!(
                 self.kind,
-                AggregatorKind::Netvlad | AggregatorKind::Crn | AggregatorKind::Rrm
+                AggregatorKind::Netvlad
+                    | AggregatorKind::Crn
+                    | AggregatorKind::Rrm
+                    | AggregatorKind::Convap
+                    | AggregatorKind::Mixvpr
             )
     }
 
@@ -413,10 +453,22 @@ impl AggregatorSpec {
                 Aggregator::Crn(Crn::new(self.fit_netvlad(training_maps)?, self.seed))
             }
             AggregatorKind::Rrm => {
-                let Some(map) = training_maps.first() else {
-                    anyhow::bail!("RRM needs a feature map for its channel count")
+                Aggregator::Rrm(Rrm::new(first(training_maps)?.channels, self.seed)?)
+            }
+            AggregatorKind::Convap => {
+                let [s1, s2] = self.cells;
+                let out = self.out_channels.unwrap_or(convap::DEFAULT_OUT);
+                let c = first(training_maps)?.channels;
+                Aggregator::Convap(ConvAp::new(c, out, s1, s2, self.seed)?)
+            }
+            AggregatorKind::Mixvpr => {
+                let map = first(training_maps)?;
+                let shape = MixVprShape {
+                    out_channels: self.out_channels.unwrap_or(self.mixvpr.out_channels),
+                    ..self.mixvpr
                 };
-                Aggregator::Rrm(Rrm::new(map.channels, self.seed)?)
+                let (c, h, w) = (map.channels, map.height, map.width);
+                Aggregator::Mixvpr(MixVpr::new(c, h, w, shape, self.seed)?)
             }
         })
     }
@@ -431,6 +483,12 @@ impl AggregatorSpec {
             self.assignment_scale,
         )
     }
+}
+
+/// The first of the maps a head is sized on.
+fn first(maps: &[FeatureMap]) -> Result<&FeatureMap> {
+    maps.first()
+        .ok_or_else(|| anyhow::anyhow!("this head needs a feature map for its size"))
 }
 
 #[cfg(test)]

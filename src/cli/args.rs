@@ -95,7 +95,7 @@ impl PreprocessArgs {
 pub struct AggregatorArgs {
     /// Aggregation of the feature map into a global descriptor (required unless `index`
     /// gets a trained --head).
-    #[arg(long, value_parser = ["gem", "mac", "spoc", "rmac", "netvlad", "crn", "rrm"])]
+    #[arg(long, value_parser = ["gem", "mac", "spoc", "rmac", "netvlad", "crn", "rrm", "convap", "mixvpr"])]
     pub aggregator: Option<String>,
     /// NetVLAD (and CRN) clusters.
     #[arg(long, default_value_t = 64)]
@@ -122,15 +122,30 @@ pub struct AggregatorArgs {
     /// 2 the 2α·ĉ vgloc used before.
     #[arg(long, value_name = "S", default_value_t = crate::aggregate::DEFAULT_ASSIGNMENT_SCALE)]
     pub netvlad_alpha_scale: f32,
+    /// Conv-AP's and MixVPR's output channels [default: Conv-AP 512, MixVPR 1024].
+    #[arg(long, value_name = "N")]
+    pub out_channels: Option<usize>,
+    /// Conv-AP's pooled grid, rows and columns.
+    #[arg(long, num_args = 2, value_names = ["S1", "S2"], default_values_t = [2, 2])]
+    pub convap_cells: Vec<usize>,
+    /// MixVPR's row projection size (its descriptor is out-channels × rows).
+    #[arg(long, value_name = "N", default_value_t = 4)]
+    pub mixvpr_rows: usize,
+    /// MixVPR's feature mixers.
+    #[arg(long, value_name = "N", default_value_t = 4)]
+    pub mixvpr_depth: usize,
+    /// MixVPR's mixer hidden size as a multiple of the map's locations.
+    #[arg(long, value_name = "R", default_value_t = 1.0)]
+    pub mixvpr_ratio: f32,
 }
 
 impl AggregatorArgs {
     /// The aggregator specification these flags describe.
     pub fn spec(&self) -> Result<AggregatorSpec> {
-        let kind = self
-            .aggregator
-            .as_deref()
-            .context("--aggregator is required (gem, mac, spoc, rmac, netvlad, crn or rrm)")?;
+        let kind = self.aggregator.as_deref().with_context(|| {
+            let names: Vec<&str> = AggregatorKind::ALL.iter().map(|k| k.as_str()).collect();
+            format!("--aggregator is required ({})", names.join(", "))
+        })?;
         Ok(AggregatorSpec {
             kind: kind.parse::<AggregatorKind>()?,
             gem_p: self.gem_p,
@@ -140,6 +155,14 @@ impl AggregatorArgs {
             sample_size: self.netvlad_sample,
             seed: self.seed,
             assignment_scale: self.netvlad_alpha_scale,
+            out_channels: self.out_channels,
+            cells: [self.convap_cells[0], self.convap_cells[1]],
+            mixvpr: crate::aggregate::MixVprShape {
+                out_channels: crate::aggregate::MixVprShape::default().out_channels,
+                out_rows: self.mixvpr_rows,
+                depth: self.mixvpr_depth,
+                mlp_ratio: self.mixvpr_ratio,
+            },
             trained: None,
         })
     }

@@ -26,6 +26,15 @@ pub fn graph_output(layer: &dyn Layer, x: &Array) -> Array {
     Array::new(y.dims(), data).unwrap()
 }
 
+/// Whether the graph of `layer` refuses `x`.
+#[cfg(feature = "train")]
+pub fn graph_fails(layer: &dyn Layer, x: &Array) -> bool {
+    use candle_core::{Device, Tensor};
+    let vars = super::graph::Vars::new(&layer.label(), &layer.params()).expect("variables");
+    let t = Tensor::from_slice(&x.data, x.shape.as_slice(), &Device::Cpu).expect("input");
+    layer.graph(&vars, &t).is_err()
+}
+
 /// The graph gives what the service's forward gives, within `tol`, of the same shape.
 #[cfg(feature = "train")]
 pub fn graph_equals_forward(layer: &dyn Layer, x: &Array, tol: f32) {

@@ -38,13 +38,25 @@ fn all_heads(c: usize) -> Vec<Aggregator> {
 #[test]
 fn every_head_graph_equals_its_forward() {
     use crate::trainable::{checks, Array};
-    for (h, w) in [(3, 4), (5, 6)] {
-        let maps: Vec<_> = (0..3).map(|s| random_map(5, h, w, 30 + s, true)).collect();
-        let data: Vec<f32> = maps.iter().flat_map(|m| m.data.iter().copied()).collect();
-        let x = Array::new(&[3, 5, h, w], data).unwrap();
-        for head in all_heads(5) {
+    for head in all_heads(5) {
+        let mut ran = 0;
+        for (h, w) in [(3, 4), (5, 6)] {
+            let maps: Vec<_> = (0..3).map(|s| random_map(5, h, w, 30 + s, true)).collect();
+            let data: Vec<f32> = maps.iter().flat_map(|m| m.data.iter().copied()).collect();
+            let x = Array::new(&[3, 5, h, w], data).unwrap();
+            if head.forward_batch(&x).is_err() {
+                // A head fixed to one map size (MixVPR) refuses the others in both.
+                assert!(
+                    checks::graph_fails(&head, &x),
+                    "{}: graph takes {h}×{w}",
+                    head.label()
+                );
+                continue;
+            }
             checks::graph_equals_forward(&head, &x, 1e-5);
+            ran += 1;
         }
+        assert!(ran > 0, "{}: no map size runs", head.label());
     }
 }
 
@@ -72,7 +84,7 @@ pub(super) fn triplet_loss_f64(d: &[Vec<f32>], t: &[TripletSlots], margin: f32) 
 
 #[test]
 fn forward_equals_the_service_forward() {
-    let maps: Vec<_> = (0..3).map(|s| random_map(5, 3, 4, 10 + s, true)).collect();
+    let maps: Vec<_> = (0..3).map(|s| random_map(5, 5, 6, 10 + s, true)).collect();
     for head in all_heads(5) {
         let net = Trainee::new(Net::head(&head)).unwrap();
         let got = describe(&net, &maps).unwrap().to_vec2::<f32>().unwrap();
