@@ -10,7 +10,8 @@
 //! descriptors and layers, their Recall@N); [`server`] is the HTTP service; [`bench`] is the
 //! benchmark harness behind `vgloc bench`; [`cli`] parses the command line and calls them;
 //! [`synth`] generates the embedded synthetic city; [`rng`] is the seeded generator they
-//! share.
+//! share, and [`names`] the `named_enum!` macro that gives each enum of names (aggregators,
+//! modes, formats) one set of names for serde, parsing and the command line.
 
 /// `print!` that returns the write error instead of panicking when stdout is closed
 /// (`vgloc eval ... | head`); `main` ends quietly on a broken pipe. Defined before the
@@ -29,6 +30,9 @@ macro_rules! outln {
         writeln!(std::io::stdout().lock(), $($arg)*)
     }};
 }
+
+#[macro_use]
+pub mod names;
 
 pub mod aggregate;
 pub mod bench;

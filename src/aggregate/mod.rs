@@ -15,9 +15,6 @@ pub mod pca;
 pub mod pooling;
 pub mod rrm;
 
-use std::fmt;
-use std::str::FromStr;
-
 use anyhow::{ensure, Result};
 use faer::linalg::matmul::matmul as faer_matmul;
 use faer::{Accum, MatMut, MatRef};
@@ -67,51 +64,6 @@ pub fn matmul_abt(a: &[f32], m: usize, k: usize, b: &[f32], n: usize) -> Vec<f32
         MatRef::from_row_major_slice(a, m, k),
         MatRef::from_row_major_slice(b, n, k).transpose(),
     )
-}
-
-/// Error for a name that is not one of a fixed set (CLI flags, config files).
-#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
-#[error("unknown {what} '{got}': expected one of {valid}")]
-pub struct ParseNameError {
-    what: &'static str,
-    got: String,
-    valid: String,
-}
-
-/// A unit enum with serde/CLI names: `ALL`, `as_str`, `Display`, and a `FromStr` whose
-/// error lists the valid names.
-macro_rules! named_enum {
-    ($(#[$meta:meta])* $name:ident ($what:literal) { $($(#[$vmeta:meta])* $var:ident = $s:literal,)+ }) => {
-        $(#[$meta])*
-        #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-        pub enum $name { $($(#[$vmeta])* #[serde(rename = $s)] $var,)+ }
-
-        impl $name {
-            /// Every value, in declaration order.
-            pub const ALL: &'static [$name] = &[$($name::$var,)+];
-            /// The serde/CLI name.
-            pub fn as_str(self) -> &'static str {
-                match self { $($name::$var => $s,)+ }
-            }
-        }
-
-        impl fmt::Display for $name {
-            fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-                f.write_str(self.as_str())
-            }
-        }
-
-        impl FromStr for $name {
-            type Err = ParseNameError;
-            fn from_str(s: &str) -> Result<Self, Self::Err> {
-                Self::ALL.iter().copied().find(|v| v.as_str() == s).ok_or_else(|| ParseNameError {
-                    what: $what,
-                    got: s.to_string(),
-                    valid: Self::ALL.iter().map(|v| v.as_str()).collect::<Vec<_>>().join(", "),
-                })
-            }
-        }
-    };
 }
 
 named_enum! {
@@ -389,7 +341,7 @@ mod tests {
     use super::pooling::tests::random_map;
     use super::*;
 
-    fn err_of<T: fmt::Debug>(r: Result<T>) -> String {
+    fn err_of<T: std::fmt::Debug>(r: Result<T>) -> String {
         format!("{:#}", r.unwrap_err())
     }
 

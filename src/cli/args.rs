@@ -6,9 +6,10 @@
 use super::runtime::RuntimeArgs;
 use crate::aggregate::{AggregatorKind, AggregatorSpec, L2Mode};
 use crate::dataset::LoadOptions;
+use crate::index::Metric;
 use crate::model::{ChannelOrder, ModelCard, OutputKind, Preprocess};
 use crate::query::extract::ExtractOptions;
-use crate::sequence::{FrameOrder, WindowOptions};
+use crate::sequence::{EvalMode, FrameOrder, Reorder, SeqAggregator, WindowOptions};
 use anyhow::{bail, Context, Result};
 use clap::Args;
 use std::path::{Path, PathBuf};
@@ -26,11 +27,11 @@ pub struct PreprocessArgs {
     #[arg(long, num_args = 3, value_names = ["R", "G", "B"])]
     pub std: Option<Vec<f32>>,
     /// Channel order the model expects.
-    #[arg(long, value_parser = ["rgb", "bgr"])]
-    pub channel_order: Option<String>,
+    #[arg(long, value_enum)]
+    pub channel_order: Option<ChannelOrder>,
     /// What the model outputs, when there is no sidecar.
-    #[arg(long, value_parser = ["feature_map", "descriptor"])]
-    pub model_output: Option<String>,
+    #[arg(long, value_enum)]
+    pub model_output: Option<OutputKind>,
 }
 
 impl PreprocessArgs {
@@ -75,15 +76,11 @@ impl PreprocessArgs {
         if let Some(s) = &self.std {
             p.std = [s[0], s[1], s[2]];
         }
-        if let Some(o) = &self.channel_order {
-            p.channel_order = o.parse::<ChannelOrder>()?;
+        if let Some(o) = self.channel_order {
+            p.channel_order = o;
         }
-        if let Some(o) = &self.model_output {
-            card.output = if o == "descriptor" {
-                OutputKind::Descriptor
-            } else {
-                OutputKind::FeatureMap
-            };
+        if let Some(o) = self.model_output {
+            card.output = o;
         }
         card.preprocess.validate()?;
         Ok(card)
@@ -95,8 +92,8 @@ impl PreprocessArgs {
 pub struct AggregatorArgs {
     /// Aggregation of the feature map into a global descriptor (required unless `index`
     /// gets a trained --head).
-    #[arg(long, value_parser = ["gem", "mac", "spoc", "rmac", "netvlad", "crn", "rrm"])]
-    pub aggregator: Option<String>,
+    #[arg(long, value_enum)]
+    pub aggregator: Option<AggregatorKind>,
     /// NetVLAD (and CRN) clusters.
     #[arg(long, default_value_t = 64)]
     pub clusters: usize,
@@ -104,8 +101,8 @@ pub struct AggregatorArgs {
     #[arg(long, default_value_t = 3.0)]
     pub gem_p: f32,
     /// L2 normalisation of local features for the pooling aggregators.
-    #[arg(long, default_value = "before_pool", value_parser = ["before_pool", "after_pool", "none"])]
-    pub l2: String,
+    #[arg(long, value_enum, default_value_t = L2Mode::BeforePool)]
+    pub l2: L2Mode,
     /// Reduce descriptors to D dimensions with whitened PCA fitted on the database.
     #[arg(long, value_name = "D")]
     pub pca: Option<usize>,
@@ -127,14 +124,16 @@ pub struct AggregatorArgs {
 impl AggregatorArgs {
     /// The aggregator specification these flags describe.
     pub fn spec(&self) -> Result<AggregatorSpec> {
-        let kind = self
-            .aggregator
-            .as_deref()
-            .context("--aggregator is required (gem, mac, spoc, rmac, netvlad, crn or rrm)")?;
+        let kind = self.aggregator.with_context(|| {
+            format!(
+                "--aggregator is required ({})",
+                crate::names::or_list(AggregatorKind::ALL, AggregatorKind::as_str)
+            )
+        })?;
         Ok(AggregatorSpec {
-            kind: kind.parse::<AggregatorKind>()?,
+            kind,
             gem_p: self.gem_p,
-            l2: self.l2.parse::<L2Mode>()?,
+            l2: self.l2,
             clusters: self.clusters,
             kmeans_iters: self.kmeans_iters,
             sample_size: self.netvlad_sample,
@@ -200,8 +199,8 @@ pub struct IndexArgs {
     #[command(flatten)]
     pub dataset: DatasetArgs,
     /// Similarity: inner product (ip) or L2.
-    #[arg(long, default_value = "ip", value_parser = ["ip", "l2"])]
-    pub metric: String,
+    #[arg(long, value_enum, default_value_t = Metric::InnerProduct)]
+    pub metric: Metric,
     /// Output database: a file, or a Milvus collection `milvus://HOST:PORT/COLLECTION`
     /// (rewritten when it exists).
     #[arg(long)]
@@ -308,12 +307,12 @@ pub struct SeqIndexArgs {
     /// (timesformer-b16), else seqvlad]. `fc` and `transformer` are trained layers: they
     /// need a --head from `vgloc train --seq-len F --seq-aggregator ...`; `clip` is the
     /// descriptor a clip model gives for the whole window.
-    #[arg(long, value_parser = ["seqvlad", "cat", "mean", "fc", "transformer", "clip"])]
-    pub seq_aggregator: Option<String>,
+    #[arg(long, value_enum)]
+    pub seq_aggregator: Option<SeqAggregator>,
     /// Describe each database sequence with its frames in this order instead of their own
     /// (thesis Table 6.11: order-free aggregators give the same database).
-    #[arg(long, value_name = "ORDER", value_parser = ["normal", "reverse", "shuffle"])]
-    pub seq_db_order: Option<String>,
+    #[arg(long, value_name = "ORDER", value_enum)]
+    pub seq_db_order: Option<Reorder>,
 }
 
 impl SeqIndexArgs {
@@ -337,12 +336,12 @@ pub struct SeqEvalArgs {
     /// Sequence matching: query sequences vs database sequences, single query images vs
     /// database sequences, or query sequences vs single database images [default: seq2seq
     /// for a sequence database].
-    #[arg(long, value_parser = ["seq2seq", "im2seq", "seq2im"])]
-    pub mode: Option<String>,
+    #[arg(long, value_enum)]
+    pub mode: Option<EvalMode>,
     /// Frame order of the query sequences (same database): tests order sensitivity (the
     /// database's own: `index --seq-db-order`).
-    #[arg(long, default_value = "normal", value_parser = ["normal", "reverse", "shuffle"])]
-    pub order: String,
+    #[arg(long, value_enum, default_value_t = Reorder::Normal)]
+    pub order: Reorder,
     /// Seed of --order shuffle.
     #[arg(long, default_value_t = 0)]
     pub order_seed: u64,
@@ -350,6 +349,6 @@ pub struct SeqEvalArgs {
     pub window: SeqWindowArgs,
     /// Sequence aggregator of the queries (seq2im; a sequence database fixes its own)
     /// [default: seqvlad].
-    #[arg(long, value_parser = ["seqvlad", "cat", "mean", "clip"])]
-    pub seq_aggregator: Option<String>,
+    #[arg(long, value_parser = crate::names::subset::<SeqAggregator>(|a| !a.needs_layer()))]
+    pub seq_aggregator: Option<SeqAggregator>,
 }

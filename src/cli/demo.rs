@@ -146,8 +146,8 @@ fn train_netvlad(
         argv.extend([flag.to_string(), value]);
     }
     argv.extend(["--resize".into(), text(&size.0), text(&size.1)]);
-    if let Some(r) = &a.runtime.runtime {
-        argv.extend(["--runtime".into(), r.clone()]);
+    if let Some(r) = a.runtime.runtime {
+        argv.extend(["--runtime".into(), r.to_string()]);
     }
     let line = <Line as clap::Parser>::try_parse_from(&argv).context("the demo's train flags")?;
     let t = Instant::now();

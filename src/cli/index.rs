@@ -3,7 +3,7 @@
 use super::args::aggregator_spec;
 pub use super::args::IndexArgs;
 use crate::dataset::{load_images, Role};
-use crate::index::{Database, IndexOptions, IndexSpec, Metric};
+use crate::index::{Database, IndexOptions, IndexSpec};
 use crate::query::build::{build_database, BuildOptions};
 use anyhow::{Context, Result};
 use std::time::Instant;
@@ -29,7 +29,7 @@ pub fn run(a: IndexArgs) -> Result<Database> {
     let opts = BuildOptions {
         aggregator: aggregator_spec(&a.aggregator, a.head.as_deref(), &a.model, &card)?,
         pca_dim: a.aggregator.pca,
-        metric: a.metric.parse::<Metric>()?,
+        metric: a.metric,
         extract: a.dataset.extract("")?,
     };
     let t = Instant::now();

@@ -17,6 +17,7 @@ mod serve;
 mod synth;
 mod train;
 
+use crate::server::config::LogFormat;
 use anyhow::Result;
 use clap::{Parser, Subcommand};
 
@@ -26,8 +27,8 @@ use clap::{Parser, Subcommand};
 #[command(name = "vgloc", version, about)]
 pub struct Cli {
     /// Log format on stderr.
-    #[arg(long, global = true, default_value = "human", value_parser = ["human", "json"])]
-    pub log_format: String,
+    #[arg(long, global = true, value_enum, default_value_t = LogFormat::Human)]
+    pub log_format: LogFormat,
     /// Cores for the backbone and search (0: all): extraction runs this many images at a
     /// time, a lone server request or `bench extract` this many intra-op threads.
     #[arg(long, global = true, default_value_t = 0)]
@@ -73,13 +74,13 @@ pub enum Command {
     Runtime(runtime::RuntimeCommand),
 }
 
-fn init_logging(format: &str) {
+fn init_logging(format: LogFormat) {
     let filter = tracing_subscriber::EnvFilter::try_from_env("VGLOC_LOG")
         .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
     let builder = tracing_subscriber::fmt()
         .with_env_filter(filter)
         .with_writer(std::io::stderr);
-    let _ = if format == "json" {
+    let _ = if format == LogFormat::Json {
         builder.json().try_init()
     } else {
         builder.try_init()
@@ -89,7 +90,7 @@ fn init_logging(format: &str) {
 /// Parses the process arguments and runs the command.
 pub fn main() -> Result<()> {
     let cli = Cli::parse();
-    init_logging(&cli.log_format);
+    init_logging(cli.log_format);
     crate::model::runtime::tract::init_threads(cli.threads);
     if cli.threads > 0 {
         // Also size rayon's pool (decoding, aggregation, search); ignore if already built.

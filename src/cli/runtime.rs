@@ -1,7 +1,8 @@
 //! The backbone runtime on the command line: the `--runtime` flag group every command that
 //! runs a backbone flattens, and `vgloc runtime install|info`.
 
-use crate::model::runtime::{library, RuntimeChoice, RuntimeOptions, Threads};
+use crate::model::runtime::library::{self, Installable};
+use crate::model::runtime::{RuntimeChoice, RuntimeOptions, Threads};
 use anyhow::{Context, Result};
 use clap::{Args, Subcommand};
 use std::path::PathBuf;
@@ -15,15 +16,15 @@ pub struct RuntimeArgs {
     /// Backbone runtime: tract (built in), onnxruntime (its library: `vgloc runtime install
     /// onnxruntime` or VGLOC_ORT_LIB) or auto (onnxruntime when its library is found, else
     /// tract) [default: VGLOC_RUNTIME, else auto].
-    #[arg(long, value_name = "RUNTIME", value_parser = ["tract", "onnxruntime", "auto"])]
-    pub runtime: Option<String>,
+    #[arg(long, value_name = "RUNTIME", value_enum)]
+    pub runtime: Option<RuntimeChoice>,
 }
 
 impl RuntimeArgs {
     /// The flag, else `VGLOC_RUNTIME`, else `None`.
     pub fn given(&self) -> Result<Option<RuntimeChoice>> {
-        if let Some(r) = &self.runtime {
-            return r.parse().map(Some);
+        if let Some(r) = self.runtime {
+            return Ok(Some(r));
         }
         match std::env::var(RUNTIME_ENV) {
             Ok(v) if !v.trim().is_empty() => v
@@ -57,8 +58,8 @@ pub enum RuntimeCommand {
 #[derive(Debug, Args)]
 pub struct InstallArgs {
     /// The runtime to install.
-    #[arg(value_parser = ["onnxruntime"])]
-    pub runtime: String,
+    #[arg(value_enum)]
+    pub runtime: Installable,
     /// onnxruntime version (the PyPI `onnxruntime` wheel).
     #[arg(long, default_value = library::DEFAULT_VERSION)]
     pub version: String,
@@ -71,6 +72,8 @@ pub struct InstallArgs {
 pub fn run(c: RuntimeCommand) -> Result<()> {
     match c {
         RuntimeCommand::Install(a) => {
+            // The only one: another would need its own installer here.
+            let Installable::Onnxruntime = a.runtime;
             let path = library::install(&a.python, Some(&a.version))?;
             // Opened once here so that a library this machine cannot run fails now.
             std::env::set_var("VGLOC_ORT_LIB", &path);

@@ -11,11 +11,11 @@ use super::args::{aggregator_spec, IndexArgs};
 use super::eval::EvalArgs;
 use crate::dataset::{load_images, ImageRecord, Role};
 use crate::eval::parse_recall_list;
-use crate::index::{Database, IndexOptions, IndexSpec, Metric, SearchParams};
+use crate::index::{Database, IndexOptions, IndexSpec, SearchParams};
 use crate::query::build::BuildOptions;
 use crate::query::Pipeline;
 use crate::sequence::descriptors::SeqHead;
-use crate::sequence::eval::{evaluate_sequences, EvalMode, Reorder, SeqEvalOptions, Truth};
+use crate::sequence::eval::{evaluate_sequences, EvalMode, SeqEvalOptions, Truth};
 use crate::sequence::vprbench::{is_vprbench, VprBench};
 use crate::sequence::{
     build_sequence_database, build_sequences, load_sidecar, sidecar_path, SeqAggregator,
@@ -63,8 +63,8 @@ pub fn run_index(a: IndexArgs) -> Result<Database> {
         Some(h) => crate::train::file::HeadFile::load(h)?.sequence,
         None => None,
     };
-    let kind: SeqAggregator = match (a.seq.seq_aggregator.as_deref(), &trained) {
-        (Some(k), _) => k.parse()?,
+    let kind: SeqAggregator = match (a.seq.seq_aggregator, &trained) {
+        (Some(k), _) => k,
         (None, Some(t)) => t.aggregator,
         (None, None) => crate::sequence::clip::default_aggregator(&card),
     };
@@ -82,7 +82,7 @@ pub fn run_index(a: IndexArgs) -> Result<Database> {
     let head = SeqHead {
         aggregator: kind,
         layer,
-        db_order: a.seq.seq_db_order.as_deref().map(str::parse).transpose()?,
+        db_order: a.seq.seq_db_order,
     };
     let index = IndexOptions {
         spec: a.index.parse::<IndexSpec>()?,
@@ -100,7 +100,7 @@ pub fn run_index(a: IndexArgs) -> Result<Database> {
             aggregator_spec(&a.aggregator, a.head.as_deref(), &a.model, &card)?
         },
         pca_dim: a.aggregator.pca,
-        metric: a.metric.parse::<Metric>()?,
+        metric: a.metric,
         extract: a.dataset.extract("")?,
     };
     let t = Instant::now();
@@ -137,8 +137,8 @@ pub fn run_eval(a: EvalArgs) -> Result<()> {
     }
     let db = Database::load(&a.db)?;
     let seq = load_sidecar(&a.db, &db)?;
-    let mode: EvalMode = match (&a.seq.mode, &seq) {
-        (Some(m), _) => m.parse()?,
+    let mode: EvalMode = match (a.seq.mode, &seq) {
+        (Some(m), _) => m,
         (None, Some(_)) => EvalMode::Seq2Seq,
         (None, None) => bail!("--mode is needed for a single-image database (seq2im)"),
     };
@@ -171,18 +171,13 @@ pub fn run_eval(a: EvalArgs) -> Result<()> {
     };
     let opts = SeqEvalOptions {
         mode,
-        order: a.seq.order.parse::<Reorder>()?,
+        order: a.seq.order,
         seed: a.seq.order_seed,
         truth,
         recall_at: parse_recall_list(&a.recall)?,
         extract: a.dataset.extract("queries")?,
         window: a.seq.window.window(len),
-        aggregator: a
-            .seq
-            .seq_aggregator
-            .as_deref()
-            .map(str::parse::<SeqAggregator>)
-            .transpose()?,
+        aggregator: a.seq.seq_aggregator,
         params: SearchParams {
             nprobe: a.nprobe,
             ef_search: a.ef_search,

@@ -51,7 +51,7 @@ pub fn run(a: ServeArgs) -> Result<()> {
         db: a.db,
         model: a.model,
         bind: a.bind,
-        runtime: a.runtime.runtime.as_deref().map(str::parse).transpose()?,
+        runtime: a.runtime.runtime,
     };
     let cfg = ServerConfig::resolve(a.config.as_deref(), &env, &overrides)?;
     let log = log_dispatch(&cfg);

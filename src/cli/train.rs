@@ -7,7 +7,8 @@ use std::path::PathBuf;
 
 use super::args::{AggregatorArgs, PreprocessArgs};
 use crate::model::runtime::{RuntimeOptions, Threads};
-use crate::sequence::layers::SeqInit;
+use crate::sequence::layers::{NonLocalMode, SeqInit};
+use crate::sequence::SeqAggregator;
 use crate::train::finetune::TrainBackbone;
 use crate::train::mining::{Mining, MiningOptions};
 use crate::train::optim::OptimKind;
@@ -124,11 +125,9 @@ pub struct SeqTrainArgs {
     #[command(flatten)]
     pub window: super::args::SeqWindowArgs,
     /// How a sequence's frames become one descriptor, trained with the head (with
-    /// --seq-len) [default: seqvlad]: seqvlad (NetVLAD over every frame's locations), cat,
-    /// mean, fc (CAT then a fully connected layer), transformer (an encoder over the frame
-    /// descriptors, CLS output).
-    #[arg(long, value_parser = ["seqvlad", "cat", "mean", "fc", "transformer"])]
-    pub seq_aggregator: Option<String>,
+    /// --seq-len) [default: seqvlad]; transformer's output is its CLS token.
+    #[arg(long, value_parser = crate::names::subset::<SeqAggregator>(|a| a.trains()))]
+    pub seq_aggregator: Option<SeqAggregator>,
     /// fc: output dimension [default: the frame descriptor's].
     #[arg(long, value_name = "D")]
     pub seq_fc_dim: Option<usize>,
@@ -149,8 +148,8 @@ pub struct SeqTrainArgs {
     /// seqvlad: non-local blocks on the frames' maps before it (thesis Table 6.5): 2d
     /// (within each frame), 2d+t (then across frames at each location) or 3d (over every
     /// location of every frame). They start as the identity.
-    #[arg(long, value_name = "KIND", value_parser = ["2d", "2d+t", "3d"])]
-    pub seq_nonlocal: Option<String>,
+    #[arg(long, value_name = "KIND", value_enum)]
+    pub seq_nonlocal: Option<NonLocalMode>,
     /// Non-local bottleneck channels (the thesis's best: 32).
     #[arg(long, value_name = "C", default_value_t = 32)]
     pub seq_nl_channels: usize,
@@ -180,20 +179,15 @@ impl SeqTrainArgs {
         };
         Ok(Some(SeqTraining {
             window: self.window.window(len),
-            aggregator: self
-                .seq_aggregator
-                .as_deref()
-                .unwrap_or("seqvlad")
-                .parse()?,
+            aggregator: self.seq_aggregator.unwrap_or(SeqAggregator::Seqvlad),
             fc_dim: self.seq_fc_dim,
             heads: self.seq_heads,
             blocks: self.seq_blocks,
             ff: self.seq_ff,
             init: self.seq_init,
-            nonlocal: match self.seq_nonlocal.as_deref() {
-                Some(k) => Some((k.parse()?, self.seq_nl_channels, self.seq_nl_weight)),
-                None => None,
-            },
+            nonlocal: self
+                .seq_nonlocal
+                .map(|k| (k, self.seq_nl_channels, self.seq_nl_weight)),
         }))
     }
 }

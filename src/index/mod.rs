@@ -51,13 +51,23 @@ pub enum Metric {
     L2,
 }
 
+// The command line's names; serde keeps `inner_product`, and `FromStr` also takes it and
+// `cosine`.
+named_enum!(impl Metric {
+    InnerProduct = "ip",
+    L2 = "l2",
+});
+
 impl std::str::FromStr for Metric {
     type Err = anyhow::Error;
     fn from_str(s: &str) -> anyhow::Result<Self> {
         match s {
             "ip" | "inner_product" | "cosine" => Ok(Metric::InnerProduct),
             "l2" => Ok(Metric::L2),
-            other => anyhow::bail!("unknown metric {other:?}: expected ip or l2"),
+            other => anyhow::bail!(
+                "unknown metric {other:?}: expected {}",
+                crate::names::or_list(Self::ALL, Self::as_str)
+            ),
         }
     }
 }

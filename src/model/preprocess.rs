@@ -6,25 +6,15 @@ use image::RgbImage;
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 
-/// Channel order the network expects.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
-#[serde(rename_all = "lowercase")]
-pub enum ChannelOrder {
-    /// Red, green, blue (torchvision, timm).
-    #[default]
-    Rgb,
-    /// Blue, green, red (Caffe-era models).
-    Bgr,
-}
-
-impl std::str::FromStr for ChannelOrder {
-    type Err = anyhow::Error;
-    fn from_str(s: &str) -> Result<Self> {
-        match s.to_ascii_lowercase().as_str() {
-            "rgb" => Ok(ChannelOrder::Rgb),
-            "bgr" => Ok(ChannelOrder::Bgr),
-            other => bail!("unknown channel order {other:?}: expected rgb or bgr"),
-        }
+named_enum! {
+    /// Channel order the network expects.
+    #[derive(Default)]
+    ChannelOrder("channel order") {
+        /// Red, green, blue (torchvision, timm).
+        #[default]
+        Rgb = "rgb",
+        /// Blue, green, red (Caffe-era models).
+        Bgr = "bgr",
     }
 }
 
@@ -116,15 +106,16 @@ impl Preprocess {
     }
 }
 
-/// What the network's output is.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
-#[serde(rename_all = "snake_case")]
-pub enum OutputKind {
-    /// `N×C×H×W` local features, aggregated by vgloc.
-    #[default]
-    FeatureMap,
-    /// `N×D` global descriptors (aggregation is inside the model).
-    Descriptor,
+named_enum! {
+    /// What the network's output is.
+    #[derive(Default)]
+    OutputKind("model output") {
+        /// `N×C×H×W` local features, aggregated by vgloc.
+        #[default]
+        FeatureMap = "feature_map",
+        /// `N×D` global descriptors (aggregation is inside the model).
+        Descriptor = "descriptor",
+    }
 }
 
 /// The sidecar written next to a model: how to feed it, what it returns, where it came from.

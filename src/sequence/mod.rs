@@ -15,31 +15,6 @@
 //! sequence `i`, recorded by its centre frame, plus a sidecar `DB.seq.json` ([`SeqMeta`])
 //! holding every frame and the frames of each row.
 
-/// A unit enum with CLI names: `as_str`, `Display`, `FromStr` (the error lists the names).
-macro_rules! cli_enum {
-    ($(#[$m:meta])* $name:ident { $($(#[$vm:meta])* $var:ident = $s:literal,)+ }) => {
-        $(#[$m])*
-        #[derive(Debug, Clone, Copy, PartialEq, Eq, ::serde::Serialize, ::serde::Deserialize)]
-        pub enum $name { $($(#[$vm])* #[serde(rename = $s)] $var,)+ }
-        impl $name {
-            /// The CLI name.
-            pub fn as_str(self) -> &'static str { match self { $($name::$var => $s,)+ } }
-        }
-        impl ::std::fmt::Display for $name {
-            fn fmt(&self, f: &mut ::std::fmt::Formatter<'_>) -> ::std::fmt::Result { f.write_str(self.as_str()) }
-        }
-        impl ::std::str::FromStr for $name {
-            type Err = ::anyhow::Error;
-            fn from_str(s: &str) -> ::anyhow::Result<Self> {
-                match s {
-                    $($s => Ok($name::$var),)+
-                    _ => ::anyhow::bail!("unknown {} {s:?}: expected {}", stringify!($name).to_lowercase(), [$($s),+].join(", ")),
-                }
-            }
-        }
-    };
-}
-
 pub mod clip;
 pub mod descriptors;
 pub mod eval;
@@ -56,52 +31,29 @@ use crate::dataset::ImageRecord;
 use crate::index::{Database, SearchParams};
 use anyhow::{bail, ensure, Context, Result};
 use serde::{Deserialize, Serialize};
-use std::fmt;
 use std::path::{Path, PathBuf};
-use std::str::FromStr;
 
-/// How the frames of a sequence become one descriptor.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum SeqAggregator {
-    /// NetVLAD over the local features of all frames together (order-free, K·C dims).
-    Seqvlad,
-    /// Concatenated per-frame descriptors (order-sensitive, F·D dims).
-    Cat,
-    /// Mean of the per-frame descriptors (order-free, D dims).
-    Mean,
-    /// CAT followed by a trained fully connected layer ([`layers::SeqLayer::Fc`]).
-    Fc,
-    /// A trained Transformer encoder over the frame descriptors
-    /// ([`layers::SeqLayer::Transformer`]).
-    Transformer,
-    /// The descriptor a clip model gives for the whole clip of exactly its F frames
-    /// ([`clip`]).
-    Clip,
+named_enum! {
+    /// How the frames of a sequence become one descriptor. (The variants' docs are the
+    /// `--help` of `--seq-aggregator`: plain text, no links.)
+    SeqAggregator("sequence aggregator") {
+        /// NetVLAD over the local features of all frames together (order-free, K·C dims).
+        Seqvlad = "seqvlad",
+        /// Concatenated per-frame descriptors (order-sensitive, F·D dims).
+        Cat = "cat",
+        /// Mean of the per-frame descriptors (order-free, D dims).
+        Mean = "mean",
+        /// CAT followed by a trained fully connected layer (`SeqLayer::Fc`).
+        Fc = "fc",
+        /// A trained Transformer encoder over the frame descriptors (`SeqLayer::Transformer`).
+        Transformer = "transformer",
+        /// The descriptor a whole-clip model (TimeSformer) gives for the clip of exactly its
+        /// F frames (`sequence::clip`).
+        Clip = "clip",
+    }
 }
 
 impl SeqAggregator {
-    /// Every value.
-    pub const ALL: [SeqAggregator; 6] = [
-        Self::Seqvlad,
-        Self::Cat,
-        Self::Mean,
-        Self::Fc,
-        Self::Transformer,
-        Self::Clip,
-    ];
-    /// The CLI name.
-    pub fn as_str(self) -> &'static str {
-        match self {
-            Self::Seqvlad => "seqvlad",
-            Self::Cat => "cat",
-            Self::Mean => "mean",
-            Self::Fc => "fc",
-            Self::Transformer => "transformer",
-            Self::Clip => "clip",
-        }
-    }
-
     /// Whether its descriptors are laid out per frame position, so that a query sequence
     /// must have exactly the database's F frames (`seqvlad` and `mean` take any number).
     pub fn fixed_frames(self) -> bool {
@@ -112,25 +64,11 @@ impl SeqAggregator {
     pub fn needs_layer(self) -> bool {
         matches!(self, Self::Fc | Self::Transformer)
     }
-}
 
-impl fmt::Display for SeqAggregator {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        f.write_str(self.as_str())
-    }
-}
-
-impl FromStr for SeqAggregator {
-    type Err = anyhow::Error;
-    fn from_str(s: &str) -> Result<Self> {
-        Self::ALL
-            .into_iter()
-            .find(|k| k.as_str() == s)
-            .with_context(|| {
-                format!(
-                    "unknown sequence aggregator {s:?}: expected seqvlad, cat, mean, fc, transformer or clip"
-                )
-            })
+    /// Whether `vgloc train --seq-len F` trains a head with it: all but `clip`, whose
+    /// descriptor is the whole-clip model's own.
+    pub fn trains(self) -> bool {
+        self != Self::Clip
     }
 }
 

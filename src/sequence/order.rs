@@ -4,11 +4,13 @@
 
 use crate::rng::Rng;
 
-cli_enum! {
+named_enum! {
     /// Frame order of the query sequences at evaluation (of the database sequences at
     /// `index --seq-db-order`).
-    Reorder {
+    #[derive(Default)]
+    Reorder("frame order") {
         /// As built.
+        #[default]
         Normal = "normal",
         /// Last frame first.
         Reverse = "reverse",

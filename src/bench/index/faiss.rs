@@ -76,7 +76,7 @@ pub fn faiss(
         ("--batch", a.batch.to_string()),
         ("--min-time", a.min_time.to_string()),
         ("--best-of", a.best_of.to_string()),
-        ("--metric", a.metric.clone()),
+        ("--metric", a.metric.as_str().to_string()),
         (
             "--max-queries",
             a.max_queries.unwrap_or(usize::MAX).to_string(),
@@ -107,10 +107,14 @@ pub fn faiss(
             eprintln!("FAISS could not build {spec}: {e}");
             continue;
         }
-        if job["metric"].as_str().is_some_and(|m| m != a.metric) {
+        if job["metric"]
+            .as_str()
+            .is_some_and(|m| m != a.metric.as_str())
+        {
             eprintln!(
                 "note: FAISS ran {spec} with metric {} (it has no {} version)",
-                job["metric"], a.metric
+                job["metric"],
+                a.metric.as_str()
             );
         }
         for run in job["runs"].as_array().context("FAISS job has no runs")? {

@@ -1,7 +1,7 @@
 //! What `vgloc bench index` times: its arguments, and the jobs (a spec and its knob values)
 //! they expand to, which the FAISS side runs too.
 
-use crate::index::{IndexSpec, SearchParams};
+use crate::index::{IndexSpec, Metric, SearchParams};
 use clap::Args;
 use std::path::PathBuf;
 
@@ -28,8 +28,8 @@ pub struct BenchIndexArgs {
     #[arg(long, default_value_t = 10)]
     pub k: usize,
     /// Similarity.
-    #[arg(long, default_value = "ip", value_parser = ["ip", "l2"])]
-    pub metric: String,
+    #[arg(long, value_enum, default_value_t = Metric::InnerProduct)]
+    pub metric: Metric,
     /// Shards of our indexes (FAISS runs unsharded).
     #[arg(long, default_value_t = 1)]
     pub shards: usize,

@@ -7,7 +7,7 @@ mod jobs;
 
 use crate::bench::report::{membw, print_table, Report, Row};
 use crate::bench::stream::{peak_rss_bytes, reset_peak_rss, Source};
-use crate::index::{npy, IndexOptions, Metric};
+use crate::index::{npy, IndexOptions};
 use anyhow::{ensure, Context, Result};
 use faiss::{faiss, geo_positives};
 use jobs::knobs;
@@ -17,7 +17,7 @@ use std::time::Instant;
 /// Runs `vgloc bench index` and returns the report.
 pub fn run_index(a: BenchIndexArgs) -> Result<Report> {
     ensure!(a.k > 0 && a.batch > 0, "--k and --batch must be positive");
-    let metric: Metric = a.metric.parse()?;
+    let metric = a.metric;
     let db = Source::open(&a.database, a.stream_rows)?;
     let mut q = npy::read_f32(&a.queries)?;
     let (n, dim) = db.shape();
@@ -55,7 +55,7 @@ pub fn run_index(a: BenchIndexArgs) -> Result<Report> {
         n,
         nq,
         dim,
-        &a.metric,
+        metric.as_str(),
         a.k,
         a.batch,
         threads,

@@ -25,6 +25,14 @@ pub const INSTALLED_NAME: &str = "libonnxruntime.so";
 pub const INSTALL_HINT: &str =
     "run `vgloc runtime install onnxruntime`, or set VGLOC_ORT_LIB to a libonnxruntime.so (onnxruntime ≥ 1.17)";
 
+named_enum! {
+    /// What `vgloc runtime install` fetches (tract is built in).
+    Installable("installable runtime") {
+        /// The onnxruntime library, from the PyPI wheel.
+        Onnxruntime = "onnxruntime",
+    }
+}
+
 /// An opened onnxruntime library and its environment (one per process).
 pub struct OrtLibrary {
     /// The file that was opened.

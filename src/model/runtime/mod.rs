@@ -70,18 +70,25 @@ impl std::str::FromStr for RuntimeChoice {
             "tract" => Ok(RuntimeChoice::Tract),
             "onnxruntime" | "ort" => Ok(RuntimeChoice::Onnxruntime),
             "auto" => Ok(RuntimeChoice::Auto),
-            other => bail!("unknown runtime {other:?}: expected tract, onnxruntime or auto"),
+            other => bail!(
+                "unknown runtime {other:?}: expected {}",
+                crate::names::or_list(Self::ALL, Self::as_str)
+            ),
         }
     }
 }
 
+// `FromStr` also takes `ort` and surrounding blanks (for `VGLOC_RUNTIME`); the flag takes
+// these names only.
+named_enum!(impl RuntimeChoice {
+    Tract = "tract",
+    Onnxruntime = "onnxruntime",
+    Auto = "auto",
+});
+
 impl std::fmt::Display for RuntimeChoice {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str(match self {
-            RuntimeChoice::Tract => "tract",
-            RuntimeChoice::Onnxruntime => "onnxruntime",
-            RuntimeChoice::Auto => "auto",
-        })
+        f.write_str(self.as_str())
     }
 }
 

@@ -24,9 +24,9 @@ use std::collections::{BTreeMap, HashMap};
 use std::path::PathBuf;
 use std::time::Instant;
 
-cli_enum! {
+named_enum! {
     /// What is matched against what.
-    EvalMode {
+    EvalMode("evaluation mode") {
         /// Query sequences vs database sequences.
         Seq2Seq = "seq2seq",
         /// Single query images vs database sequences.

@@ -20,9 +20,9 @@ use serde::{Deserialize, Serialize};
 use crate::aggregate::{matmul, matmul_abt, Linear};
 use crate::model::FeatureMap;
 
-cli_enum! {
+named_enum! {
     /// Which non-local blocks run before SeqVLAD.
-    NonLocalMode {
+    NonLocalMode("non-local mode") {
         /// One spatial block.
         Spatial = "2d",
         /// A spatial block, then a temporal one.
@@ -32,9 +32,9 @@ cli_enum! {
     }
 }
 
-cli_enum! {
+named_enum! {
     /// The positions one block attends over.
-    Attend {
+    Attend("attention span") {
         /// The locations of the same frame.
         Spatial = "spatial",
         /// The same location across the frames.

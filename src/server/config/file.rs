@@ -44,15 +44,16 @@ pub struct ServerConfig {
     pub connections: Connections,
 }
 
-/// Log format on stderr.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
-#[serde(rename_all = "lowercase")]
-pub enum LogFormat {
-    /// One readable line per event.
-    #[default]
-    Human,
-    /// One JSON object per event.
-    Json,
+named_enum! {
+    /// Log format on stderr.
+    #[derive(Default)]
+    LogFormat("log format") {
+        /// One readable line per event.
+        #[default]
+        Human = "human",
+        /// One JSON object per event.
+        Json = "json",
+    }
 }
 
 /// Logging settings.
