@@ -13,7 +13,7 @@
 #     positive and 10 negative sequences; the steps' peak resident memory above what the
 #     process held before them), on the frozen backbone's maps (what `vgloc train` does by
 #     default) and with Lite0's last stage fine-tuned.
-# The clip models (ViT, TimeSformer, CCT) have no training graph in vgloc: no memory column.
+# The transformer backbones (ViT, TimeSformer, CCT) have no training graph in vgloc: no memory column.
 # Usage: bench/seq-costs.sh [WORK_DIR] [FRAMES...]   (default runs/seq-costs, 3 7; needs
 # numpy: .venv-bench/bin/python if present). Prints a Markdown table per F.
 set -euo pipefail
@@ -116,7 +116,7 @@ for f in "${frames[@]}"; do
     dim=$(q e.json "r['descriptor_dim']")
     ext=$(q e.json "'%.1f' % r['extraction_ms_per_query']")
     # eval describes each frame once and windows overlap by F - 1 frames; one sequence on
-    # its own costs F frames (a clip model runs each window whole either way). Scaling the
+    # its own costs F frames (a whole-clip model runs each window whole either way). Scaling the
     # whole per-window time counts the aggregator F times: an upper bound.
     nq=$(q e.json "r['num_queries']")
     nf=$(find city/images/test/queries -name '*.jpg' | wc -l)

@@ -184,7 +184,7 @@ fn meta(n: usize, dim: usize) -> DbMeta {
         stride: Some(16),
         provenance: Some("seed corpus".into()),
         weights_sha256: None,
-        clip: None,
+        transformer: None,
     };
     let records = (0..n)
         .map(|i| {
@@ -278,7 +278,7 @@ fn modelcards() -> Vec<(String, Vec<u8>)> {
         stride: Some(32),
         provenance: Some("random weights, seed 1".into()),
         weights_sha256: Some("ab".repeat(32)),
-        clip: None,
+        transformer: None,
     };
     let json = serde_json::to_vec_pretty(&card).expect("a card serialises");
     let bgr = String::from_utf8_lossy(&json).replace("\"rgb\"", "\"bgr\"");

@@ -62,7 +62,7 @@ impl PreprocessArgs {
                     stride: None,
                     provenance: None,
                     weights_sha256: None,
-                    clip: None,
+                    transformer: None,
                 }
             }
         };
@@ -303,10 +303,10 @@ pub struct SeqIndexArgs {
     #[command(flatten)]
     pub window: SeqWindowArgs,
     /// How a sequence's frames become one descriptor (with --seq-len) [default: the --head's
-    /// when it was trained on sequences, clip for a clip model that describes whole clips
-    /// (timesformer-b16), else seqvlad]. `fc` and `transformer` are trained layers: they
-    /// need a --head from `vgloc train --seq-len F --seq-aggregator ...`; `clip` is the
-    /// descriptor a clip model gives for the whole window.
+    /// when it was trained on sequences, clip for a whole-clip model (timesformer-b16), else
+    /// seqvlad]. `fc` and `transformer` are trained layers: they need a --head from `vgloc
+    /// train --seq-len F --seq-aggregator ...`; `clip` is the descriptor a whole-clip model
+    /// gives for the whole window.
     #[arg(long, value_enum)]
     pub seq_aggregator: Option<SeqAggregator>,
     /// Describe each database sequence with its frames in this order instead of their own

@@ -9,7 +9,7 @@ mod demo;
 mod eval;
 mod index;
 pub mod models;
-pub mod models_clip;
+pub mod models_cost;
 mod push;
 mod runtime;
 mod seq;

@@ -13,8 +13,8 @@ pub enum ModelsCommand {
     /// Build an architecture (random He weights unless --weights) as ONNX + sidecar JSON.
     Build {
         /// tiny, vgg16, resnet18-conv4, resnet18-conv5, resnet50-conv4, resnet50-conv5,
-        /// resnet101-conv4, resnet101-conv5, a clip backbone: vit-b16, timesformer-b16,
-        /// cct-14-7x2, or DINOv2: dinov2-vits14, dinov2-vitb14, dinov2-vitl14, dinov2-vitg14
+        /// resnet101-conv4, resnet101-conv5, a transformer: vit-b16, timesformer-b16 (whole
+        /// clips), cct-14-7x2, or DINOv2: dinov2-vits14, dinov2-vitb14, dinov2-vitl14, dinov2-vitg14
         /// (with registers: dinov2-vitb14-reg, …).
         arch: String,
         /// A torchvision state dict or a benchmark (DVGB) checkpoint (.pth) instead of random
@@ -189,7 +189,7 @@ pub fn run(cmd: ModelsCommand) -> Result<()> {
             )?;
             if arch.is_transformer() {
                 let published = blocks.is_none() && width.is_none() && heads.is_none();
-                super::models_clip::report_cost(&mut stdout, &path, published)?;
+                super::models_cost::report_cost(&mut stdout, &path, published)?;
             }
             if let Arch::Dinov2(d) = arch {
                 let published = blocks.is_none() && width.is_none() && heads.is_none();

@@ -93,7 +93,7 @@ pub fn run_index(a: IndexArgs) -> Result<Database> {
     let frames = database_frames(&a.database, &a)?;
     let seqs = build_sequences(frames, &window)?;
     let opts = BuildOptions {
-        // A clip model's descriptor needs no aggregator: --aggregator may be left out.
+        // A whole-clip model's descriptor needs no aggregator: --aggregator may be left out.
         aggregator: if kind == SeqAggregator::Clip && a.aggregator.aggregator.is_none() {
             Default::default()
         } else {

@@ -4,18 +4,18 @@
 //! The engine sits behind the [`Backbone`] trait: [`runtime`] holds tract (built in) and
 //! onnxruntime (opened at run time), and picks one.
 
-pub mod clip;
 pub mod info;
 pub mod onnx_build;
 pub mod preprocess;
 pub mod pth;
 pub mod resize;
 pub mod runtime;
+pub mod transformer;
 pub mod zoo;
 
-pub use clip::{ClipOutput, ClipSpec};
 pub use preprocess::{ChannelOrder, ModelCard, OutputKind, Preprocess};
 pub use runtime::{Backbone, BackboneOutput};
+pub use transformer::{TransformerOutput, TransformerSpec};
 
 /// Local features of one image, channel-major (`data[c * h * w + y * w + x]`), as an
 /// ONNX `N×C×H×W` output is laid out for each batch item.

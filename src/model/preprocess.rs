@@ -140,10 +140,11 @@ pub struct ModelCard {
     /// SHA-256 of the weights file the model was built from.
     #[serde(default)]
     pub weights_sha256: Option<String>,
-    /// A clip backbone (several frames per run, or per-frame tokens); `None` for an
-    /// image backbone (older sidecars have no such field).
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub clip: Option<super::clip::ClipSpec>,
+    /// A transformer backbone's run layout (per-frame tokens, or whole clips of F frames);
+    /// `None` for a backbone fed and read as a CNN (older sidecars have no such field). The
+    /// sidecar calls it `clip`.
+    #[serde(rename = "clip", default, skip_serializing_if = "Option::is_none")]
+    pub transformer: Option<super::transformer::TransformerSpec>,
 }
 
 impl ModelCard {
@@ -169,8 +170,8 @@ impl ModelCard {
     pub fn parse(text: &str) -> Result<ModelCard> {
         let card: ModelCard = serde_json::from_str(text).context("parsing the JSON")?;
         card.preprocess.validate()?;
-        if let Some(c) = &card.clip {
-            c.validate()?;
+        if let Some(t) = &card.transformer {
+            t.validate()?;
         }
         Ok(card)
     }

@@ -246,7 +246,13 @@ impl Pipeline {
         paths: &[PathBuf],
         opts: &extract::ExtractOptions,
     ) -> Result<Vec<f32>> {
-        if let Some(f) = self.config.model.card.clip.and_then(|c| c.fixed_frames()) {
+        if let Some(f) = self
+            .config
+            .model
+            .card
+            .transformer
+            .and_then(|t| t.clip_frames())
+        {
             anyhow::bail!(
                 "model {} describes clips of {f} frames, not single images: build a sequence database with `vgloc index --seq-len {f}` (see --seq-aggregator clip)",
                 self.config.model.card.name

@@ -1,5 +1,5 @@
-//! Sequences with a clip backbone that describes a whole clip itself (a sidecar with
-//! `clip.output = descriptor`, e.g. `vgloc models build timesformer-b16`): the sequence
+//! Sequences with a whole-clip model, a backbone that describes a clip of F frames itself (a
+//! sidecar with `clip.output = descriptor`, e.g. `vgloc models build timesformer-b16`): the sequence
 //! aggregator `clip` runs the model once per window of exactly its F frames and keeps its
 //! descriptor (L2-normalised, as any model descriptor). Per-frame tokens models (ViT, CCT)
 //! need nothing here: their tokens are local features, and `seqvlad` / `cat` / `mean` take
@@ -16,13 +16,13 @@ use anyhow::{bail, ensure, Result};
 use image::RgbImage;
 use std::path::{Path, PathBuf};
 
-/// The fixed frame count of a descriptor clip model (`None` for any other model).
+/// The fixed frame count of a whole-clip model (`None` for any other model).
 pub fn clip_frames(card: &ModelCard) -> Option<usize> {
-    card.clip.and_then(|c| c.fixed_frames())
+    card.transformer.and_then(|t| t.clip_frames())
 }
 
-/// The sequence aggregator a model implies when none is asked for: `clip` for a descriptor
-/// clip model, else `seqvlad`.
+/// The sequence aggregator a model implies when none is asked for: `clip` for a whole-clip
+/// model, else `seqvlad`.
 pub fn default_aggregator(card: &ModelCard) -> SeqAggregator {
     match clip_frames(card) {
         Some(_) => SeqAggregator::Clip,
@@ -30,8 +30,8 @@ pub fn default_aggregator(card: &ModelCard) -> SeqAggregator {
     }
 }
 
-/// Checks that `kind` and the model fit: `clip` needs a descriptor clip model, and a
-/// descriptor clip model only makes `clip` descriptors.
+/// Checks that `kind` and the model fit: `clip` needs a whole-clip model, and a whole-clip
+/// model only makes `clip` descriptors.
 pub fn check_aggregator(card: &ModelCard, kind: SeqAggregator) -> Result<()> {
     match (kind, clip_frames(card)) {
         (SeqAggregator::Clip, None) => bail!(

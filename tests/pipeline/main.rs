@@ -2,14 +2,14 @@
 //! geotag rules, test-time methods, sequences and the corridor.
 //!
 //! One test binary for what were `tests/NAME.rs` files (issue 32): each module here is one of
-//! them, under its old name, so `tests/common` and the library are linked once for all of them.
+//! them, under its old name (`transformer_sequences` was `clip_sequences`), so `tests/common`
+//! and the library are linked once for all of them.
 //! Filter one as before with `cargo test --release --test pipeline NAME::`.
 
 #[path = "../common/mod.rs"]
 mod common;
 
 mod cli;
-mod clip_sequences;
 mod corridor;
 mod corridor_phone;
 mod crash_safe_writes;
@@ -20,3 +20,4 @@ mod geotag_rules;
 mod index;
 mod sequence;
 mod test_time;
+mod transformer_sequences;

@@ -100,9 +100,11 @@ pub fn run(
     let threads = rayon::current_num_threads();
     let input_shape = vec![b, 3, p.height, p.width];
     let gflops = match crate::model::info::model_info(&a.model, Some((p.height, p.width))) {
-        // A clip model's count is per clip of F frames: per image, its share.
+        // A whole-clip model's count is per clip of F frames: per image, its share.
         Ok(i) => Some(
-            i.flops as f64 / 1e9 / card.clip.and_then(|c| c.fixed_frames()).unwrap_or(1) as f64,
+            i.flops as f64
+                / 1e9
+                / card.transformer.and_then(|t| t.clip_frames()).unwrap_or(1) as f64,
         ),
         Err(e) => {
             eprintln!("note: no FLOP count for this model ({e:#}); GFLOP/s not shown");

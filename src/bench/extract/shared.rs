@@ -113,7 +113,7 @@ pub struct ExtractReport {
 
 /// The batch's outputs as one tensor: its shape and row-major values.
 pub(super) fn flatten(outs: &[BackboneOutput]) -> (Vec<usize>, Vec<f32>) {
-    // One row per output: per image, or per clip of a clip model.
+    // One row per output: per image, or per clip of a whole-clip model.
     let mut shape = vec![outs.len()];
     let mut data = Vec::new();
     for o in outs {

@@ -7,10 +7,10 @@
 //! many images (index, eval, a loaded server) run `cores / per_run` of them in parallel, so
 //! the cores stay busy without oversubscription.
 
-mod clip_io;
 pub mod library;
 pub mod onnxruntime;
 pub mod tract;
+mod transformer_io;
 
 use super::{FeatureMap, ModelCard, OutputKind, Preprocess};
 use anyhow::{bail, Result};

@@ -5,7 +5,7 @@
 //! sessions from a [`super::Stock`] keyed by batch and threads and give them back.
 
 use super::library::OrtLibrary;
-use super::{check_input, clip_io, Backbone, BackboneOutput, InFlight, RuntimeKind};
+use super::{check_input, transformer_io, Backbone, BackboneOutput, InFlight, RuntimeKind};
 use super::{Stock, Threads};
 use crate::model::{ModelCard, Preprocess};
 use anyhow::{bail, Context, Result};
@@ -67,7 +67,7 @@ impl OrtBackbone {
             sessions: Stock::new(),
         };
         backbone
-            .warm_up(clip_io::min_batch(&backbone.card))
+            .warm_up(transformer_io::min_batch(&backbone.card))
             .with_context(|| format!("model {} in onnxruntime", path.display()))?;
         Ok(backbone)
     }
@@ -79,7 +79,7 @@ impl OrtBackbone {
 
     fn session(&self, batch: usize, threads: usize) -> Result<Session> {
         let p = &self.card.preprocess;
-        let (shape, _) = clip_io::input_shape(&self.card, batch)?;
+        let (shape, _) = transformer_io::input_shape(&self.card, batch)?;
         let mut model = self.model.clone();
         declare_input_shape(&mut model, &shape)?;
         Session::builder(&self.lib.env)
@@ -112,7 +112,7 @@ impl OrtBackbone {
         input: &[f32],
         batch: usize,
     ) -> Result<Vec<BackboneOutput>> {
-        let (in_shape, n_out) = clip_io::input_shape(&self.card, batch)?;
+        let (in_shape, n_out) = transformer_io::input_shape(&self.card, batch)?;
         let tensor = TensorRef::from_array_view((in_shape, input)).map_err(ort_err)?;
         let outputs = session
             .run(ort::inputs![tensor])
@@ -123,7 +123,7 @@ impl OrtBackbone {
             .map_err(ort_err)
             .context("the model's first output is not a float32 tensor")?;
         let shape: Vec<usize> = shape.iter().map(|&d| d.max(0) as usize).collect();
-        clip_io::split(&self.card, &shape, data, n_out)
+        transformer_io::split(&self.card, &shape, data, n_out)
             .with_context(|| format!("model {}", self.path.display()))
     }
 }

@@ -3,7 +3,7 @@
 //! calling thread (the throughput layout: one plan per worker, batch-1 inputs in
 //! parallel), more take a private thread pool of that size from a [`super::Stock`].
 
-use super::{check_input, clip_io, Backbone, BackboneOutput, InFlight, RuntimeKind};
+use super::{check_input, transformer_io, Backbone, BackboneOutput, InFlight, RuntimeKind};
 use super::{Stock, Threads};
 use crate::model::{ModelCard, Preprocess};
 use anyhow::{bail, Context, Result};
@@ -77,7 +77,7 @@ impl TractBackbone {
             in_flight: InFlight::default(),
             pools: Stock::new(),
         };
-        backbone.plan(clip_io::min_batch(&backbone.card))?;
+        backbone.plan(transformer_io::min_batch(&backbone.card))?;
         Ok(backbone)
     }
 
@@ -95,7 +95,7 @@ impl TractBackbone {
         if let Some(p) = self.plans.lock().expect("plan cache poisoned").get(&batch) {
             return Ok(p.clone());
         }
-        let (shape, outputs) = clip_io::input_shape(&self.card, batch)?;
+        let (shape, outputs) = transformer_io::input_shape(&self.card, batch)?;
         let typed = self
             .model
             .clone()
@@ -114,7 +114,7 @@ impl TractBackbone {
             .iter()
             .map(|d| d.as_i64().and_then(|v| usize::try_from(v).ok()))
             .collect();
-        clip_io::check_output(&self.card, &dims, outputs)
+        transformer_io::check_output(&self.card, &dims, outputs)
             .with_context(|| format!("model {}", self.path.display()))?;
         let plan = typed
             .into_runnable()
@@ -168,7 +168,7 @@ impl Backbone for TractBackbone {
 
     fn run(&self, input: &[f32], batch: usize) -> Result<Vec<BackboneOutput>> {
         check_input(&self.card.preprocess, input, batch)?;
-        let (shape, n_out) = clip_io::input_shape(&self.card, batch)?;
+        let (shape, n_out) = transformer_io::input_shape(&self.card, batch)?;
         let plan = self.plan(batch)?;
         let tensor = Tensor::from_shape(&shape, input).map_err(|e| anyhow::anyhow!("{e}"))?;
         let (_slot, threads) = self.in_flight.enter(self.threads);
@@ -178,6 +178,6 @@ impl Backbone for TractBackbone {
             .map_err(|e| anyhow::anyhow!("{e}"))?;
         let shape = out.shape().to_vec();
         let data: Vec<f32> = out.iter().copied().collect();
-        clip_io::split(&self.card, &shape, &data, n_out)
+        transformer_io::split(&self.card, &shape, &data, n_out)
     }
 }

@@ -14,7 +14,7 @@
 use super::tblocks::{array, attention, layer_norm, linear, mlp, Encoder, TransformerOptions};
 use super::{BuiltModel, Params};
 use crate::model::onnx_build::{Builder, ConvSpec, InputShape, Padding};
-use crate::model::{ClipSpec, ModelCard, OutputKind, Preprocess};
+use crate::model::{ModelCard, OutputKind, Preprocess, TransformerSpec};
 use anyhow::{ensure, Result};
 
 /// The published CCT-14/7x2 geometry.
@@ -94,14 +94,17 @@ pub fn build_cct(
     }
     let norm = layer_norm(&mut b, p, "classifier.norm", e.dim, e.eps)?;
     let x = b.apply_layer_norm(&x, &norm);
-    let (output, clip) = if opts.seqpool {
+    let (output, transformer) = if opts.seqpool {
         let pool = linear(&mut b, p, "classifier.attention_pool", [1, e.dim], true)?;
         let y = b.seq_pool(&x, &pool, e.dim);
         b.output_2d(&y, Some(e.dim));
         (OutputKind::Descriptor, None)
     } else {
         b.output_3d(&x, Some(t), Some(e.dim));
-        (OutputKind::FeatureMap, Some(ClipSpec::tokens(t)))
+        (
+            OutputKind::FeatureMap,
+            Some(TransformerSpec::frame_tokens(t)),
+        )
     };
     let card = ModelCard {
         name: "cct-14-7x2".into(),
@@ -115,7 +118,7 @@ pub fn build_cct(
         stride: Some(16),
         provenance: None,
         weights_sha256: None,
-        clip,
+        transformer,
     };
     Ok(BuiltModel {
         model: b.finish(),

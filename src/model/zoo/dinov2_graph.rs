@@ -121,7 +121,7 @@ pub fn build_dinov2(
         stride: (output == OutputKind::FeatureMap).then_some(PATCH),
         provenance: None,
         weights_sha256: None,
-        clip: None,
+        transformer: None,
     };
     Ok(BuiltModel { model, card })
 }

@@ -5,8 +5,9 @@
 //!   geo-localization benchmark (ResNet-18/50/101 cut after `layer3` = conv4 or `layer4` =
 //!   conv5, VGG-16 convolutional features), random He weights or a torchvision state dict;
 //! * [`efficientnet`]: EfficientNet-Lite0/1/2 with the pretrained weights published on PyPI;
-//! * clip backbones (transformers, [`tblocks`]): [`vit`] ViT-B/16 and [`cct`] CCT-14/7x2
-//!   (per-frame tokens), [`timesformer`] TimeSformer-B (one descriptor per clip), random
+//! * transformer backbones ([`tblocks`]): [`vit`] ViT-B/16 and [`cct`] CCT-14/7x2 (one frame
+//!   at a time: per-frame tokens), [`timesformer`] TimeSformer-B (a whole-clip model: one
+//!   descriptor per clip of F frames), random
 //!   weights or a PyTorch checkpoint with the original repositories' names;
 //! * [`dinov2`]: DINOv2 ViT-S/B/L/g/14 with or without registers (SALAD's, MegaLoc's and
 //!   BoQ's backbone), from any checkpoint layout ([`crate::model::pth::load_checkpoint`]).
@@ -150,7 +151,8 @@ impl Arch {
         }
     }
 
-    /// Whether it is a transformer (clip) backbone, built by [`build`] at 224×224 by default.
+    /// Whether it is a transformer backbone (ViT, TimeSformer, CCT, DINOv2), built by
+    /// [`build`] at 224×224 by default.
     pub fn is_transformer(&self) -> bool {
         matches!(
             self,

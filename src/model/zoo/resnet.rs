@@ -177,7 +177,7 @@ pub fn build_resnet(
         stride: Some(if conv5 { 32 } else { 16 }),
         provenance: None,
         weights_sha256: None,
-        clip: None,
+        transformer: None,
     };
     Ok(BuiltModel {
         model: b.finish(),

@@ -21,7 +21,7 @@ use super::tblocks::{Encoder, TransformerOptions, INIT_STD};
 use super::vit::{PATCH, VIT_B16};
 use super::{BuiltModel, Params};
 use crate::model::onnx_build::Builder;
-use crate::model::{ClipSpec, ModelCard, OutputKind, Preprocess};
+use crate::model::{ModelCard, OutputKind, Preprocess, TransformerSpec};
 use anyhow::{bail, Result};
 
 /// Default frames per clip.
@@ -112,7 +112,7 @@ pub fn build_timesformer(
         stride: None,
         provenance: None,
         weights_sha256: None,
-        clip: Some(ClipSpec::descriptor(frames)),
+        transformer: Some(TransformerSpec::whole_clip(frames)),
     };
     Ok(BuiltModel {
         model: b.finish(),

@@ -56,7 +56,7 @@ pub fn tiny_model(seed: u64, height: usize, width: usize) -> BuiltModel {
         stride: Some(TINY_STRIDE),
         provenance: Some(format!("random weights, seed {seed}")),
         weights_sha256: None,
-        clip: None,
+        transformer: None,
     };
     BuiltModel {
         model: tiny_builder(seed, height, width).finish(),

@@ -51,7 +51,7 @@ pub fn build_vgg16(p: &mut Params, size: (usize, usize)) -> Result<BuiltModel> {
         stride: Some(16),
         provenance: None,
         weights_sha256: None,
-        clip: None,
+        transformer: None,
     };
     Ok(BuiltModel {
         model: b.finish(),

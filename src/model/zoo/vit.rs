@@ -11,7 +11,7 @@ use super::tblocks::{array, layer_norm, patch_embed, patches, vit_block, Encoder
 use super::tblocks::{TransformerOptions, INIT_STD};
 use super::{BuiltModel, Params};
 use crate::model::onnx_build::{Builder, InputShape};
-use crate::model::{ClipSpec, ModelCard, OutputKind, Preprocess};
+use crate::model::{ModelCard, OutputKind, Preprocess, TransformerSpec};
 use anyhow::Result;
 
 /// The published ViT-B/16 geometry.
@@ -71,7 +71,7 @@ pub fn build_vit(
         stride: Some(PATCH),
         provenance: None,
         weights_sha256: None,
-        clip: Some(ClipSpec::tokens(np)),
+        transformer: Some(TransformerSpec::frame_tokens(np)),
     };
     Ok(BuiltModel {
         model: b.finish(),

@@ -44,7 +44,7 @@ fn pipeline(agg: Aggregator) -> Pipeline {
         stride: None,
         provenance: None,
         weights_sha256: None,
-        clip: None,
+        transformer: None,
     };
     Pipeline::new(
         PipelineConfig {

@@ -69,7 +69,7 @@ impl Service {
 
     /// Checks that `n` query frames can be matched against this sequence database:
     /// `seqvlad` and `mean` take any number; `cat`, `fc` and `transformer` exactly the
-    /// database's F, `clip` exactly the F its clip model takes (400 `wrong_frame_count`
+    /// database's F, `clip` exactly the F its whole-clip model takes (400 `wrong_frame_count`
     /// otherwise).
     pub fn check_frame_count(&self, n: usize) -> Result<(), ApiError> {
         let s = self.seq_meta()?;

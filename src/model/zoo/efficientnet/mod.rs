@@ -157,7 +157,7 @@ pub fn efficientnet_model(
         stride,
         provenance: Some(provenance),
         weights_sha256: Some(sha256),
-        clip: None,
+        transformer: None,
     };
     card.preprocess.validate()?;
     Ok(BuiltModel { model, card })

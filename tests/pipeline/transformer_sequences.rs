@@ -1,7 +1,7 @@
-//! Clip backbones end to end (issue #24): small ViT, CCT and TimeSformer variants (32×32,
+//! Transformer backbones end to end (issue #24): small ViT, CCT and TimeSformer variants (32×32,
 //! 2 blocks, width 32) built with `vgloc models build`, indexed with `vgloc index
 //! --seq-len 3`, evaluated with `vgloc eval` (seq2seq) and served on `POST /localize-seq`,
-//! over a small synthetic city; a frame count the clip model does not take is a clear
+//! over a small synthetic city; a frame count the whole-clip model does not take is a clear
 //! error on the command line and a 400 on the server.
 
 use crate::common;
@@ -15,7 +15,7 @@ use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
 use vgloc::sequence::SeqDatabase;
 
-/// The small-variant flags of every clip model here.
+/// The small-variant flags of every transformer here.
 const SMALL: [&str; 8] = [
     "--size", "32", "--blocks", "2", "--width", "32", "--heads", "2",
 ];
@@ -34,7 +34,7 @@ struct Fixture {
 fn fixture() -> &'static Fixture {
     static F: OnceLock<Fixture> = OnceLock::new();
     F.get_or_init(|| {
-        let dir = tmp("clip-seq");
+        let dir = tmp("transformer-seq");
         let city = dir.join("city");
         synth(&city, "24", ["48", "64"], "2");
         let models = dir.join("models");
@@ -58,7 +58,7 @@ fn fixture() -> &'static Fixture {
                 "cct-14-7x2",
                 &["--aggregator", "gem", "--seq-aggregator", "cat"],
             ),
-            // A clip descriptor model: the aggregator defaults to clip, none is needed.
+            // A whole-clip model: the aggregator defaults to clip, none is needed.
             ("timesformer-b16", &[]),
         ];
         let mut dbs = Vec::new();
@@ -87,7 +87,7 @@ fn db_of(arch: &str) -> &'static Path {
 }
 
 #[test]
-fn clip_models_build_index_and_evaluate_from_the_cli() {
+fn transformers_build_index_and_evaluate_from_the_cli() {
     let f = fixture();
     let models = f.dir.join("models");
     // The sidecars say what each model is.
@@ -130,7 +130,7 @@ fn clip_models_build_index_and_evaluate_from_the_cli() {
         let r10 = r["recall_at"]["10"].as_f64().unwrap();
         assert!((0.0..=r10).contains(&r1) && r10 <= 100.0, "{r}");
     }
-    // Frame counts and aggregators a clip model does not take, named.
+    // Frame counts and aggregators a whole-clip model does not take, named.
     let ts = models.join("timesformer-b16.onnx");
     let index = |extra: &[&str]| {
         let out = f.dir.join("bad.vgdb");
@@ -217,8 +217,9 @@ fn clip_models_build_index_and_evaluate_from_the_cli() {
         s(&out),
     ]);
     assert!(e.contains("transformer backbones"), "{e}");
-    // A user's checkpoint (timm names; the fixture of tests/models/clip_runtime.rs) from the CLI.
-    let weights = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/clip/vit-b16.pth");
+    // A user's checkpoint (timm names; the fixture of tests/models/transformer_runtime.rs) from the CLI.
+    let weights =
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/transformers/vit-b16.pth");
     let loaded = f.dir.join("loaded");
     let mut args = vec![
         "models",
@@ -267,7 +268,7 @@ fn post_frames(addr: SocketAddr, frames: &[&vgloc::dataset::ImageRecord]) -> Rep
 }
 
 #[test]
-fn clip_sequence_databases_answer_localize_seq() {
+fn transformer_sequence_databases_answer_localize_seq() {
     for arch in ["timesformer-b16", "vit-b16"] {
         let sdb = SeqDatabase::load(db_of(arch)).unwrap();
         let addr = server(arch);

@@ -1,4 +1,4 @@
-//! Clip backbones (issue #24) on both runtimes: small TimeSformer, ViT and CCT variants
+//! Transformer backbones (issue #24) on both runtimes: small TimeSformer, ViT and CCT variants
 //! run clips (`N×F×3×H×W`, whole clips only) and per-frame tokens on tract, batch-size
 //! independent, and give the same numbers on onnxruntime (when its library is found).
 
@@ -58,7 +58,7 @@ fn run_all(b: &dyn Backbone, input: &[f32], frames: usize) -> Vec<BackboneOutput
 
 #[test]
 fn tract_and_onnxruntime_run_clips_and_tokens_alike() {
-    let dir = std::env::temp_dir().join(format!("vgloc-clip-rt-{}", std::process::id()));
+    let dir = std::env::temp_dir().join(format!("vgloc-transformer-rt-{}", std::process::id()));
     let mut rng = Rng::new(9);
     let input: Vec<f32> = (0..6 * 3 * 32 * 32).map(|_| rng.normal()).collect();
     let ort = onnxruntime_found();
@@ -127,7 +127,7 @@ fn tract_and_onnxruntime_run_clips_and_tokens_alike() {
     std::fs::remove_dir_all(&dir).unwrap();
 }
 
-/// The input of `tests/fixtures/clip/make_clip_fixtures.py`: `n` frames 3×32×32.
+/// The input of `tests/fixtures/transformers/make_transformer_fixtures.py`: `n` frames 3×32×32.
 fn fixture_frames(n: usize) -> Vec<f32> {
     (0..n * 3 * 32 * 32)
         .map(|i| ((i as u64 * 7919) % 1000) as f32 / 500.0 - 1.0)
@@ -146,11 +146,12 @@ fn rows(outs: &[BackboneOutput]) -> Vec<f32> {
 
 #[test]
 fn pytorch_checkpoints_give_pytorchs_outputs() {
-    let fixtures = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/clip");
+    let fixtures =
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/transformers");
     let expected: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(fixtures.join("expected.json")).unwrap())
             .unwrap();
-    let dir = std::env::temp_dir().join(format!("vgloc-clip-pt-{}", std::process::id()));
+    let dir = std::env::temp_dir().join(format!("vgloc-transformer-pt-{}", std::process::id()));
     let input = fixture_frames(6);
     // (arch, key in expected.json, options): TimeSformer's 8-frame time embedding is
     // resized to the model's 3 frames, as the original does.

@@ -1,4 +1,4 @@
-//! Clip backbones (issue #24): the full-size ViT-B/16, TimeSformer-B and CCT-14/7x2 graphs
+//! Transformer backbones (issue #24): the full-size ViT-B/16, TimeSformer-B and CCT-14/7x2 graphs
 //! against their published parameter counts and multiply-adds, the counts of truncated
 //! variants, checkpoints with the original repositories' names landing in the graph, and
 //! the sidecar's `clip` field.
@@ -7,7 +7,7 @@ use vgloc::model::info::proto_info;
 use vgloc::model::pth::{StateDict, Tensor};
 use vgloc::model::zoo::tblocks::TransformerOptions;
 use vgloc::model::zoo::{self, cct, timesformer, vit, Arch, BuildOptions, Params};
-use vgloc::model::{ClipOutput, ModelCard};
+use vgloc::model::{ModelCard, TransformerOutput};
 use vgloc::rng::Rng;
 
 fn build(arch: &str, size: usize, t: TransformerOptions) -> zoo::BuiltModel {
@@ -294,7 +294,7 @@ fn checkpoints_with_the_original_names_land_in_the_graph() {
         init(&built.model, "blocks.1.temporal_fc.weight_t").1,
         transposed(w, 32, 32)
     );
-    assert_eq!(built.card.clip.unwrap().fixed_frames(), Some(3));
+    assert_eq!(built.card.transformer.unwrap().clip_frames(), Some(3));
 
     // CCT's names (no qkv bias, MLP ratio 3, SeqPool).
     let mut k = vec![
@@ -344,21 +344,21 @@ fn checkpoints_with_the_original_names_land_in_the_graph() {
         sd["tokenizer.conv_layers.1.0.weight"].data
     );
     assert!(
-        built.card.clip.is_none(),
+        built.card.transformer.is_none(),
         "SeqPool gives an image descriptor"
     );
 }
 
 #[test]
-fn the_sidecar_says_what_a_clip_model_is_and_old_sidecars_still_load() {
-    let dir = std::env::temp_dir().join(format!("vgloc-clip-card-{}", std::process::id()));
+fn the_sidecar_says_what_a_transformer_is_and_old_sidecars_still_load() {
+    let dir = std::env::temp_dir().join(format!("vgloc-transformer-card-{}", std::process::id()));
     let built = build("cct-14-7x2", 32, SMALL);
     let path = built.save(&dir).unwrap();
     let card = ModelCard::load_for(&path).unwrap().unwrap();
-    let clip = card.clip.unwrap();
+    let spec = card.transformer.unwrap();
     assert_eq!(
-        (clip.output, clip.tokens, clip.frames),
-        (ClipOutput::Tokens, Some(4), None)
+        (spec.output, spec.tokens, spec.frames),
+        (TransformerOutput::FrameTokens, Some(4), None)
     );
     let text = std::fs::read_to_string(path.with_extension("json")).unwrap();
     assert!(
@@ -367,8 +367,8 @@ fn the_sidecar_says_what_a_clip_model_is_and_old_sidecars_still_load() {
     );
     // A sidecar without the field (every older one) is an image model.
     let old = r#"{"name":"x","preprocess":{"height":8,"width":8,"mean":[0,0,0],"std":[1,1,1]}}"#;
-    assert_eq!(ModelCard::parse(old).unwrap().clip, None);
-    // A descriptor clip model without its frame count is refused with the reason.
+    assert_eq!(ModelCard::parse(old).unwrap().transformer, None);
+    // A whole-clip model without its frame count is refused with the reason.
     let bad = old.replace("}}", "},\"clip\":{\"output\":\"descriptor\"}}");
     let e = format!("{:#}", ModelCard::parse(&bad).unwrap_err());
     assert!(e.contains("clip.frames"), "{e}");

@@ -1,5 +1,5 @@
-//! What `vgloc models build` prints after building a transformer (clip) backbone: its
-//! parameters and FLOPs beside the published figures.
+//! What `vgloc models build` prints after building a transformer backbone (ViT, TimeSformer,
+//! CCT): its parameters and FLOPs beside the published figures.
 
 use crate::model::info::model_info;
 use crate::model::{zoo, ModelCard};
@@ -59,7 +59,7 @@ pub fn report_cost(out: &mut impl Write, path: &Path, published_geometry: bool) 
     };
     let info = model_info(path, None)?;
     let m = |n: f64| n / 1e6;
-    let unit = match card.clip.and_then(|c| c.fixed_frames()) {
+    let unit = match card.transformer.and_then(|t| t.clip_frames()) {
         Some(f) => format!("clip of {f} frames"),
         None => "frame".into(),
     };

@@ -1,25 +1,25 @@
-//! The shapes of clip backbones ([`crate::model::ClipSpec`]) on either runtime: the input of
-//! a run of frames (`N×3×H×W`, or `N×F×3×H×W` clips) and per-frame tokens (`N×T×D`) handed
-//! on as `D×1×T` feature maps.
+//! The shapes of transformer backbones ([`crate::model::TransformerSpec`]) on either runtime:
+//! the input of a run of frames (`N×3×H×W`, or `N×F×3×H×W` clips of a whole-clip model) and
+//! per-frame tokens (`N×T×D`) handed on as `D×1×T` feature maps.
 
 use super::{check_output_shape, split_outputs, BackboneOutput};
-use crate::model::clip::run_shape;
-use crate::model::{ClipOutput, FeatureMap, ModelCard};
+use crate::model::transformer::run_shape;
+use crate::model::{FeatureMap, ModelCard, TransformerOutput};
 use anyhow::{bail, Result};
 
 /// Input shape and number of outputs of a run of `batch` frames with `card`.
 pub(crate) fn input_shape(card: &ModelCard, batch: usize) -> Result<(Vec<usize>, usize)> {
     let p = &card.preprocess;
-    run_shape(card.clip.as_ref(), batch, p.height, p.width)
+    run_shape(card.transformer.as_ref(), batch, p.height, p.width)
 }
 
-/// Frames of the smallest run the model takes (F for a descriptor clip model, else 1).
+/// Frames of the smallest run the model takes (F for a whole-clip model, else 1).
 pub(crate) fn min_batch(card: &ModelCard) -> usize {
-    card.clip.and_then(|c| c.fixed_frames()).unwrap_or(1)
+    card.transformer.and_then(|t| t.clip_frames()).unwrap_or(1)
 }
 
 fn is_tokens(card: &ModelCard) -> bool {
-    matches!(card.clip, Some(c) if c.output == ClipOutput::Tokens)
+    matches!(card.transformer, Some(t) if t.output == TransformerOutput::FrameTokens)
 }
 
 /// [`check_output_shape`] for `outputs` outputs, or for a tokens model a fixed `N×T×D`.
@@ -81,7 +81,7 @@ pub(crate) fn split(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::model::ClipSpec;
+    use crate::model::TransformerSpec;
 
     #[test]
     fn tokens_become_channel_major_maps_and_bad_shapes_are_named() {
@@ -89,7 +89,7 @@ mod tests {
             r#"{"name":"t","preprocess":{"height":8,"width":8,"mean":[0,0,0],"std":[1,1,1]}}"#,
         )
         .unwrap();
-        card.clip = Some(ClipSpec::tokens(2));
+        card.transformer = Some(TransformerSpec::frame_tokens(2));
         // 2 frames × 2 tokens × 3 dims.
         let data: Vec<f32> = (0..12).map(|v| v as f32).collect();
         let out = split(&card, &[2, 2, 3], &data, 2).unwrap();
@@ -101,7 +101,7 @@ mod tests {
         let e = split(&card, &[2, 6], &data, 2).unwrap_err().to_string();
         assert!(e.contains("N×T×D"), "{e}");
         assert_eq!(min_batch(&card), 1);
-        card.clip = Some(ClipSpec::descriptor(4));
+        card.transformer = Some(TransformerSpec::whole_clip(4));
         assert_eq!(min_batch(&card), 4);
         assert_eq!(input_shape(&card, 8).unwrap().0, vec![2, 4, 3, 8, 8]);
     }
