@@ -34,18 +34,26 @@ fn grew(by: usize) {
     }
 }
 
+// SAFETY: every method hands its arguments unchanged to `System`'s and returns what it
+// returns, so the memory keeps `System`'s guarantees; the counting beside it only touches
+// atomics, and past the limit `report` saves the input and aborts the process.
 unsafe impl GlobalAlloc for Guarded {
     unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
         grew(layout.size());
-        System.alloc(layout)
+        // SAFETY: the caller keeps `alloc`'s contract (a non-zero-sized layout), which is
+        // `System`'s.
+        unsafe { System.alloc(layout) }
     }
     unsafe fn alloc_zeroed(&self, layout: Layout) -> *mut u8 {
         grew(layout.size());
-        System.alloc_zeroed(layout)
+        // SAFETY: as in `alloc`.
+        unsafe { System.alloc_zeroed(layout) }
     }
     unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
         LIVE.fetch_sub(layout.size(), SeqCst);
-        System.dealloc(ptr, layout)
+        // SAFETY: `ptr` came from this allocator with `layout`, hence from `System` with
+        // it (every allocation above is `System`'s).
+        unsafe { System.dealloc(ptr, layout) }
     }
     unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
         if new_size > layout.size() {
@@ -53,7 +61,9 @@ unsafe impl GlobalAlloc for Guarded {
         } else {
             LIVE.fetch_sub(layout.size() - new_size, SeqCst);
         }
-        System.realloc(ptr, layout, new_size)
+        // SAFETY: as in `dealloc` for `ptr` and `layout`; `new_size` is the caller's,
+        // under `realloc`'s contract.
+        unsafe { System.realloc(ptr, layout, new_size) }
     }
 }
 
@@ -84,8 +94,9 @@ pub fn report(why: &str) -> ! {
     eprintln!("vgloc-fuzz: {why}");
     let ptr = INPUT_PTR.load(SeqCst);
     if let (Some(dir), false) = (FINDINGS.get(), ptr.is_null()) {
-        // SAFETY: the driver keeps the slice alive while it is the current input; it is
-        // only read here, just before the process ends.
+        // SAFETY: `set_current_input` stored this pointer and length from one live slice,
+        // and the driver keeps that slice alive (unchanged) until `clear_current_input`
+        // nulls the pointer; it is only read here, just before the process ends.
         let data = unsafe { std::slice::from_raw_parts(ptr, INPUT_LEN.load(SeqCst)) };
         let path = dir.join(format!("{kind}-{}", crate::hex_digest(data)));
         match std::fs::write(&path, data) {

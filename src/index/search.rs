@@ -295,15 +295,18 @@ impl Index {
 fn add_into(out: &mut [f32], a: &[f32], b: &[f32]) {
     #[cfg(target_arch = "x86_64")]
     if std::arch::is_x86_feature_detected!("avx2") {
-        // SAFETY: the CPU supports AVX2 (checked just above).
+        // SAFETY: the CPU supports AVX2 (checked just above), the only requirement of a
+        // safe function compiled for it.
         return unsafe { add_into_avx2(out, a, b) };
     }
     add_body(out, a, b)
 }
 
+/// [`add_body`] compiled for AVX2: safe code, callable (unsafely) once the CPU is known to
+/// have AVX2.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
-unsafe fn add_into_avx2(out: &mut [f32], a: &[f32], b: &[f32]) {
+fn add_into_avx2(out: &mut [f32], a: &[f32], b: &[f32]) {
     add_body(out, a, b)
 }
 

@@ -9,12 +9,14 @@ pub fn dot(a: &[f32], b: &[f32]) -> f32 {
     #[cfg(target_arch = "x86_64")]
     {
         if std::arch::is_x86_feature_detected!("avx512f") {
-            // SAFETY: the CPU supports AVX-512F (checked just above).
+            // SAFETY: the CPU supports AVX-512F (checked just above), the kernel's one
+            // precondition: it reads only within both slices.
             return unsafe { x86::dot_avx512(a, b) };
         }
         if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
         {
-            // SAFETY: the CPU supports AVX2 and FMA (checked just above).
+            // SAFETY: the CPU supports AVX2 and FMA (checked just above), the kernel's one
+            // precondition: it reads only within both slices.
             return unsafe { x86::dot_avx2(a, b) };
         }
     }
@@ -28,12 +30,14 @@ pub fn l2sq(a: &[f32], b: &[f32]) -> f32 {
     #[cfg(target_arch = "x86_64")]
     {
         if std::arch::is_x86_feature_detected!("avx512f") {
-            // SAFETY: the CPU supports AVX-512F (checked just above).
+            // SAFETY: the CPU supports AVX-512F (checked just above), the kernel's one
+            // precondition: it reads only within both slices.
             return unsafe { x86::l2_avx512(a, b) };
         }
         if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
         {
-            // SAFETY: the CPU supports AVX2 and FMA (checked just above).
+            // SAFETY: the CPU supports AVX2 and FMA (checked just above), the kernel's one
+            // precondition: it reads only within both slices.
             return unsafe { x86::l2_avx2(a, b) };
         }
     }
@@ -47,7 +51,8 @@ pub fn dot4(q: &[f32], r: [&[f32]; 4]) -> [f32; 4] {
     debug_assert!(r.iter().all(|x| x.len() == q.len()));
     #[cfg(target_arch = "x86_64")]
     if std::arch::is_x86_feature_detected!("avx512f") {
-        // SAFETY: the CPU supports AVX-512F (checked just above).
+        // SAFETY: the CPU supports AVX-512F (checked just above), the kernel's one
+        // precondition: it reads only within the five slices.
         return unsafe { x86::dot4_avx512(q, r) };
     }
     r.map(|x| dot(q, x))
@@ -59,7 +64,8 @@ pub fn l2sq4(q: &[f32], r: [&[f32]; 4]) -> [f32; 4] {
     debug_assert!(r.iter().all(|x| x.len() == q.len()));
     #[cfg(target_arch = "x86_64")]
     if std::arch::is_x86_feature_detected!("avx512f") {
-        // SAFETY: the CPU supports AVX-512F (checked just above).
+        // SAFETY: the CPU supports AVX-512F (checked just above), the kernel's one
+        // precondition: it reads only within the five slices.
         return unsafe { x86::l2_4_avx512(q, r) };
     }
     r.map(|x| l2sq(q, x))
@@ -101,46 +107,65 @@ fn l2_portable(a: &[f32], b: &[f32]) -> f32 {
     acc.iter().sum::<f32>() + tail
 }
 
+// Every kernel reads `a`, `b` (or `q`, `r`) only below `n`, the shortest length, so each is
+// sound on any slices; the CPU feature it is compiled for is its one precondition.
 #[cfg(target_arch = "x86_64")]
 mod x86 {
     use std::arch::x86_64::*;
 
+    /// The mask of the first `k < 16` lanes.
+    #[inline]
+    fn first_lanes(k: usize) -> __mmask16 {
+        debug_assert!(k < 16);
+        ((1u32 << k) - 1) as __mmask16
+    }
+
     macro_rules! kernel512 {
         ($name:ident, |$s:ident, $x:ident, $y:ident| $body:expr) => {
+            /// # Safety
+            /// The CPU must support AVX-512F.
             #[target_feature(enable = "avx512f")]
             pub unsafe fn $name(a: &[f32], b: &[f32]) -> f32 {
                 let n = a.len().min(b.len());
                 let (pa, pb) = (a.as_ptr(), b.as_ptr());
                 let mut acc = [_mm512_setzero_ps(); 4];
                 let mut i = 0;
-                // SAFETY (all loads): i + 16·j + 16 ≤ n for every load below.
                 while i + 64 <= n {
                     for (j, s) in acc.iter_mut().enumerate() {
-                        let ($s, $x, $y) = (
-                            *s,
-                            _mm512_loadu_ps(pa.add(i + 16 * j)),
-                            _mm512_loadu_ps(pb.add(i + 16 * j)),
-                        );
+                        // SAFETY: j < 4 and i + 64 ≤ n, so the 16 floats at i + 16·j lie
+                        // within both slices; `loadu` takes any alignment.
+                        let ($x, $y) = unsafe {
+                            (
+                                _mm512_loadu_ps(pa.add(i + 16 * j)),
+                                _mm512_loadu_ps(pb.add(i + 16 * j)),
+                            )
+                        };
+                        let $s = *s;
                         *s = $body;
                     }
                     i += 64;
                 }
                 while i + 16 <= n {
-                    let ($s, $x, $y) = (
-                        acc[0],
-                        _mm512_loadu_ps(pa.add(i)),
-                        _mm512_loadu_ps(pb.add(i)),
-                    );
+                    // SAFETY: i + 16 ≤ n ≤ a.len(): the 16 floats at i lie within a.
+                    let $x = unsafe { _mm512_loadu_ps(pa.add(i)) };
+                    // SAFETY: i + 16 ≤ n ≤ b.len(), as for a.
+                    let $y = unsafe { _mm512_loadu_ps(pb.add(i)) };
+                    let $s = acc[0];
                     acc[0] = $body;
                     i += 16;
                 }
                 if i < n {
-                    let mask: __mmask16 = (1u32 << (n - i)).wrapping_sub(1) as __mmask16;
-                    let ($s, $x, $y) = (
-                        acc[1],
-                        _mm512_maskz_loadu_ps(mask, pa.add(i)),
-                        _mm512_maskz_loadu_ps(mask, pb.add(i)),
-                    );
+                    let mask = first_lanes(n - i);
+                    // SAFETY: i < n, so `add(i)` stays within both slices, and the masked
+                    // load reads only the n − i < 16 lanes of `mask`, all below n; masked-off
+                    // lanes are not accessed (AVX-512 suppresses their faults).
+                    let ($x, $y) = unsafe {
+                        (
+                            _mm512_maskz_loadu_ps(mask, pa.add(i)),
+                            _mm512_maskz_loadu_ps(mask, pb.add(i)),
+                        )
+                    };
+                    let $s = acc[1];
                     acc[1] = $body;
                 }
                 let s = _mm512_add_ps(_mm512_add_ps(acc[0], acc[1]), _mm512_add_ps(acc[2], acc[3]));
@@ -151,6 +176,8 @@ mod x86 {
 
     macro_rules! kernel512x4 {
         ($name:ident, |$s:ident, $x:ident, $y:ident| $body:expr) => {
+            /// # Safety
+            /// The CPU must support AVX-512F.
             #[target_feature(enable = "avx512f")]
             pub unsafe fn $name(q: &[f32], r: [&[f32]; 4]) -> [f32; 4] {
                 let n = r.iter().fold(q.len(), |m, x| m.min(x.len()));
@@ -158,20 +185,26 @@ mod x86 {
                 let pr = r.map(|x| x.as_ptr());
                 let mut acc = [_mm512_setzero_ps(); 4];
                 let mut i = 0;
-                // SAFETY (all loads): i + 16 ≤ n, or masked to the n − i valid lanes.
                 while i + 16 <= n {
-                    let $x = _mm512_loadu_ps(pq.add(i));
+                    // SAFETY: i + 16 ≤ n ≤ q.len(): the 16 floats at i lie within q.
+                    let $x = unsafe { _mm512_loadu_ps(pq.add(i)) };
                     for j in 0..4 {
-                        let ($s, $y) = (acc[j], _mm512_loadu_ps(pr[j].add(i)));
+                        // SAFETY: i + 16 ≤ n ≤ r[j].len(), as for q.
+                        let $y = unsafe { _mm512_loadu_ps(pr[j].add(i)) };
+                        let $s = acc[j];
                         acc[j] = $body;
                     }
                     i += 16;
                 }
                 if i < n {
-                    let mask: __mmask16 = (1u32 << (n - i)).wrapping_sub(1) as __mmask16;
-                    let $x = _mm512_maskz_loadu_ps(mask, pq.add(i));
+                    let mask = first_lanes(n - i);
+                    // SAFETY: i < n ≤ q.len(), and only the n − i lanes of `mask` are read
+                    // (masked-off lanes are not accessed).
+                    let $x = unsafe { _mm512_maskz_loadu_ps(mask, pq.add(i)) };
                     for j in 0..4 {
-                        let ($s, $y) = (acc[j], _mm512_maskz_loadu_ps(mask, pr[j].add(i)));
+                        // SAFETY: i < n ≤ r[j].len(), the same masked read as for q.
+                        let $y = unsafe { _mm512_maskz_loadu_ps(mask, pr[j].add(i)) };
+                        let $s = acc[j];
                         acc[j] = $body;
                     }
                 }
@@ -192,8 +225,9 @@ mod x86 {
         _mm512_fmadd_ps(d, d, s)
     });
 
+    /// The sum of the 8 lanes (register arithmetic only: safe within an AVX2 kernel).
     #[target_feature(enable = "avx2,fma")]
-    unsafe fn hsum256(v: __m256) -> f32 {
+    fn hsum256(v: __m256) -> f32 {
         let s = _mm_add_ps(_mm256_castps256_ps128(v), _mm256_extractf128_ps(v, 1));
         let s = _mm_add_ps(s, _mm_movehl_ps(s, s));
         let s = _mm_add_ss(s, _mm_shuffle_ps(s, s, 1));
@@ -202,30 +236,35 @@ mod x86 {
 
     macro_rules! kernel256 {
         ($name:ident, |$s:ident, $x:ident, $y:ident| $body:expr, $scalar:expr) => {
+            /// # Safety
+            /// The CPU must support AVX2 and FMA.
             #[target_feature(enable = "avx2,fma")]
             pub unsafe fn $name(a: &[f32], b: &[f32]) -> f32 {
                 let n = a.len().min(b.len());
                 let (pa, pb) = (a.as_ptr(), b.as_ptr());
                 let mut acc = [_mm256_setzero_ps(); 4];
                 let mut i = 0;
-                // SAFETY (all loads): i + 8·j + 8 ≤ n for every load below.
                 while i + 32 <= n {
                     for (j, s) in acc.iter_mut().enumerate() {
-                        let ($s, $x, $y) = (
-                            *s,
-                            _mm256_loadu_ps(pa.add(i + 8 * j)),
-                            _mm256_loadu_ps(pb.add(i + 8 * j)),
-                        );
+                        // SAFETY: j < 4 and i + 32 ≤ n, so the 8 floats at i + 8·j lie within
+                        // both slices; `loadu` takes any alignment.
+                        let ($x, $y) = unsafe {
+                            (
+                                _mm256_loadu_ps(pa.add(i + 8 * j)),
+                                _mm256_loadu_ps(pb.add(i + 8 * j)),
+                            )
+                        };
+                        let $s = *s;
                         *s = $body;
                     }
                     i += 32;
                 }
                 while i + 8 <= n {
-                    let ($s, $x, $y) = (
-                        acc[0],
-                        _mm256_loadu_ps(pa.add(i)),
-                        _mm256_loadu_ps(pb.add(i)),
-                    );
+                    // SAFETY: i + 8 ≤ n ≤ a.len(): the 8 floats at i lie within a.
+                    let $x = unsafe { _mm256_loadu_ps(pa.add(i)) };
+                    // SAFETY: i + 8 ≤ n ≤ b.len(), as for a.
+                    let $y = unsafe { _mm256_loadu_ps(pb.add(i)) };
+                    let $s = acc[0];
                     acc[0] = $body;
                     i += 8;
                 }
@@ -296,7 +335,8 @@ mod tests {
             if std::arch::is_x86_feature_detected!("avx2")
                 && std::arch::is_x86_feature_detected!("fma")
             {
-                // SAFETY: features checked.
+                // SAFETY: the CPU supports AVX2 and FMA (checked just above), the kernels'
+                // one precondition.
                 let (x, y) = unsafe { (x86::dot_avx2(&a, &b), x86::l2_avx2(&a, &b)) };
                 assert!((x as f64 - d).abs() < tol && (y as f64 - l).abs() < tol);
             }

@@ -142,19 +142,28 @@ fn open_file(path: &Path, from: &str) -> Result<OrtLibrary> {
 /// The version the library reports (`OrtGetApiBase()->GetVersionString()`); opening it
 /// again returns the handle `ort` already holds.
 fn version_string(path: &Path) -> Option<String> {
-    // SAFETY: the library was just opened by `ort` and checked to export OrtGetApiBase,
-    // whose C signature this is; the returned string is static in the library.
-    unsafe {
-        let lib = libloading::Library::new(path).ok()?;
-        let get: libloading::Symbol<unsafe extern "system" fn() -> *const ort::sys::OrtApiBase> =
-            lib.get(b"OrtGetApiBase").ok()?;
-        let base = get();
-        if base.is_null() {
-            return None;
-        }
-        let v = ((*base).GetVersionString)();
-        (!v.is_null()).then(|| std::ffi::CStr::from_ptr(v).to_string_lossy().into_owned())
+    // SAFETY: `ort` has just loaded this file and initialised it, so opening it again runs
+    // no initialiser: the loader hands back the handle it holds.
+    let lib = unsafe { libloading::Library::new(path) }.ok()?;
+    // SAFETY: `ort` checked that the library exports OrtGetApiBase, declared in
+    // onnxruntime_c_api.h as `const OrtApiBase* ORT_API_CALL OrtGetApiBase(void)`: the
+    // type named here (ORT_API_CALL is the system ABI).
+    let get: libloading::Symbol<unsafe extern "system" fn() -> *const ort::sys::OrtApiBase> =
+        unsafe { lib.get(b"OrtGetApiBase") }.ok()?;
+    // SAFETY: it takes nothing and returns a pointer to the library's static OrtApiBase.
+    let base = unsafe { get() };
+    if base.is_null() {
+        return None;
     }
+    // SAFETY: `base` is non-null and points to that static struct, whose GetVersionString
+    // takes nothing and returns a static NUL-terminated string.
+    let v = unsafe { ((*base).GetVersionString)() };
+    if v.is_null() {
+        return None;
+    }
+    // SAFETY: `v` is that string, non-null, kept loaded by `lib` while it is copied here.
+    let text = unsafe { std::ffi::CStr::from_ptr(v) };
+    Some(text.to_string_lossy().into_owned())
 }
 
 /// The ELF machine number of this build's architecture (`None`: not checked here).

@@ -46,7 +46,8 @@ pub fn open_file_limit() -> Option<u64> {
             rlim_cur: 0,
             rlim_max: 0,
         };
-        // SAFETY: getrlimit only writes the struct it is given.
+        // SAFETY: `lim` is a live, writable `rlimit`, the only memory getrlimit writes, and
+        // RLIMIT_NOFILE is a resource it knows (else it returns −1, handled below).
         let rc = unsafe { libc::getrlimit(libc::RLIMIT_NOFILE, &mut lim) };
         if rc == 0 && lim.rlim_cur != libc::RLIM_INFINITY {
             return Some(lim.rlim_cur);
