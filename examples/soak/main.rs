@@ -208,6 +208,42 @@ fn report(
         samples.len(),
         samples.len() as f64 / wall
     );
+    print_latencies(samples);
+    for t in rss {
+        println!("{}", t.summary());
+    }
+    let agree = metrics_agree(a, agent, samples, before);
+    let added = metric(agent, &a.url, "vgloc_database_images_added").unwrap_or(0.0) - added_before;
+    let created = samples
+        .iter()
+        .filter(|s| s.kind == Kind::Add && s.status == 201)
+        .count();
+    println!("images added: server vgloc_database_images_added +{added}, client 201s {created}");
+    let db_bytes = metric(agent, &a.url, "vgloc_database_memory_bytes").unwrap_or(0.0);
+    println!(
+        "image database in memory: {:.2} MiB -> {:.2} MiB (the added images; part of the image server's RSS growth)",
+        db_bytes_before / (1 << 20) as f64,
+        db_bytes / (1 << 20) as f64
+    );
+    let ok = n5xx == 0 && conn == 0 && wrong == 0 && agree && added as usize == created;
+    println!(
+        "soak: {}",
+        if ok {
+            "PASS (0 5xx, every request answered as expected, /metrics agrees)"
+        } else {
+            "FAIL"
+        }
+    );
+    if !ok {
+        for s in samples.iter().filter(|s| !s.as_expected()).take(10) {
+            println!("  unexpected: {} -> {} {}", s.kind.name(), s.status, s.body);
+        }
+        std::process::exit(1);
+    }
+}
+
+/// Latency percentiles and statuses per kind of request, and over all of them.
+fn print_latencies(samples: &[Sample]) {
     println!(
         "{:<22} {:>8} {:>9} {:>9} {:>9}  statuses",
         "kind", "requests", "p50 ms", "p99 ms", "max ms"
@@ -242,10 +278,16 @@ fn report(
         percentile(&all, 0.99),
         percentile(&all, 1.0)
     );
-    for t in rss {
-        println!("{}", t.summary());
-    }
-    // The servers' own counts, less those before the run, against the client's.
+}
+
+/// Prints each server's own request counts during the run (its /metrics, less those
+/// before) beside the client's; whether they agree.
+fn metrics_agree(
+    a: &Args,
+    agent: &ureq::Agent,
+    samples: &[Sample],
+    before: &[BTreeMap<(String, u16), u64>],
+) -> bool {
     let urls: Vec<&String> = [Some(&a.url), a.seq_url.as_ref()]
         .into_iter()
         .flatten()
@@ -290,31 +332,5 @@ fn report(
             println!("  {r}");
         }
     }
-    let added = metric(agent, &a.url, "vgloc_database_images_added").unwrap_or(0.0) - added_before;
-    let created = samples
-        .iter()
-        .filter(|s| s.kind == Kind::Add && s.status == 201)
-        .count();
-    println!("images added: server vgloc_database_images_added +{added}, client 201s {created}");
-    let db_bytes = metric(agent, &a.url, "vgloc_database_memory_bytes").unwrap_or(0.0);
-    println!(
-        "image database in memory: {:.2} MiB -> {:.2} MiB (the added images; part of the image server's RSS growth)",
-        db_bytes_before / (1 << 20) as f64,
-        db_bytes / (1 << 20) as f64
-    );
-    let ok = n5xx == 0 && conn == 0 && wrong == 0 && agree && added as usize == created;
-    println!(
-        "soak: {}",
-        if ok {
-            "PASS (0 5xx, every request answered as expected, /metrics agrees)"
-        } else {
-            "FAIL"
-        }
-    );
-    if !ok {
-        for s in samples.iter().filter(|s| !s.as_expected()).take(10) {
-            println!("  unexpected: {} -> {} {}", s.kind.name(), s.status, s.body);
-        }
-        std::process::exit(1);
-    }
+    agree
 }

@@ -159,6 +159,14 @@ fn panel(c: &Chart, x0: f64, out: &mut String) {
         );
         return;
     };
+    draw_axes(c, &f, x0, out);
+    for (i, s) in c.series.iter().enumerate() {
+        draw_series(s, i, &f, x0, out);
+    }
+}
+
+/// The grid with its tick labels, the plot's border and the axis labels.
+fn draw_axes(c: &Chart, f: &Frame, x0: f64, out: &mut String) {
     let (left, right, top, bottom) = (x0 + ML, x0 + W - MR, MT, H - MB);
     let xt = if c.x_log {
         log_ticks(f.x.0, f.x.1)
@@ -204,59 +212,61 @@ fn panel(c: &Chart, x0: f64, out: &mut String) {
         (top + bottom) / 2.0,
         esc(&c.y_label)
     );
-    for (i, s) in c.series.iter().enumerate() {
-        let color = PALETTE[i % PALETTE.len()];
-        // Past ten series the colours repeat, dashed.
-        let dash = if (i / PALETTE.len()) % 2 == 1 {
-            r#" stroke-dasharray="6,3""#
-        } else {
-            ""
-        };
-        let mut pts = s.points.clone();
-        pts.sort_by(|a, b| a.x.total_cmp(&b.x));
-        if pts.len() > 1 {
-            let path: Vec<String> = pts
-                .iter()
-                .map(|p| format!("{:.1},{:.1}", f.px(p.x), f.py(p.y)))
-                .collect();
-            let _ = writeln!(
-                out,
-                r#"<polyline points="{}" fill="none" stroke="{color}" stroke-width="1.5"{dash}/>"#,
-                path.join(" ")
-            );
-        }
-        for (j, p) in pts.iter().enumerate() {
-            let (x, y) = (f.px(p.x), f.py(p.y));
-            let _ = writeln!(
-                out,
-                r#"<circle cx="{x:.1}" cy="{y:.1}" r="3" fill="{color}"><title>{}: {} ({}, {:.1})</title></circle>"#,
-                esc(&s.name),
-                esc(&p.label),
-                tick_text(p.x),
-                p.y
-            );
-            if !p.label.is_empty() {
-                // Slanted, and alternately above and below the line, so that the labels of
-                // neighbouring markers (indexes of similar speed) overlap less.
-                let (lx, ly) = (x + 3.0, if j % 2 == 0 { y - 5.0 } else { y + 12.0 });
-                let _ = writeln!(
-                    out,
-                    r#"<text x="{lx:.1}" y="{ly:.1}" font-size="8" fill="{color}" transform="rotate(-25 {lx:.1} {ly:.1})">{}</text>"#,
-                    esc(&p.label)
-                );
-            }
-        }
-        let ly = MT + 8.0 + 13.0 * i as f64;
-        let lx = x0 + W + 4.0;
+}
+
+/// Series `i`: its line, its markers (with tooltips and labels) and its legend entry.
+fn draw_series(s: &Series, i: usize, f: &Frame, x0: f64, out: &mut String) {
+    let color = PALETTE[i % PALETTE.len()];
+    // Past ten series the colours repeat, dashed.
+    let dash = if (i / PALETTE.len()) % 2 == 1 {
+        r#" stroke-dasharray="6,3""#
+    } else {
+        ""
+    };
+    let mut pts = s.points.clone();
+    pts.sort_by(|a, b| a.x.total_cmp(&b.x));
+    if pts.len() > 1 {
+        let path: Vec<String> = pts
+            .iter()
+            .map(|p| format!("{:.1},{:.1}", f.px(p.x), f.py(p.y)))
+            .collect();
         let _ = writeln!(
             out,
-            r#"<line x1="{lx:.1}" y1="{ly:.1}" x2="{:.1}" y2="{ly:.1}" stroke="{color}" stroke-width="2"{dash}/><text x="{:.1}" y="{:.1}" font-size="9">{}</text>"#,
-            lx + 18.0,
-            lx + 22.0,
-            ly + 3.0,
-            esc(&legend_text(&s.name))
+            r#"<polyline points="{}" fill="none" stroke="{color}" stroke-width="1.5"{dash}/>"#,
+            path.join(" ")
         );
     }
+    for (j, p) in pts.iter().enumerate() {
+        let (x, y) = (f.px(p.x), f.py(p.y));
+        let _ = writeln!(
+            out,
+            r#"<circle cx="{x:.1}" cy="{y:.1}" r="3" fill="{color}"><title>{}: {} ({}, {:.1})</title></circle>"#,
+            esc(&s.name),
+            esc(&p.label),
+            tick_text(p.x),
+            p.y
+        );
+        if !p.label.is_empty() {
+            // Slanted, and alternately above and below the line, so that the labels of
+            // neighbouring markers (indexes of similar speed) overlap less.
+            let (lx, ly) = (x + 3.0, if j % 2 == 0 { y - 5.0 } else { y + 12.0 });
+            let _ = writeln!(
+                out,
+                r#"<text x="{lx:.1}" y="{ly:.1}" font-size="8" fill="{color}" transform="rotate(-25 {lx:.1} {ly:.1})">{}</text>"#,
+                esc(&p.label)
+            );
+        }
+    }
+    let ly = MT + 8.0 + 13.0 * i as f64;
+    let lx = x0 + W + 4.0;
+    let _ = writeln!(
+        out,
+        r#"<line x1="{lx:.1}" y1="{ly:.1}" x2="{:.1}" y2="{ly:.1}" stroke="{color}" stroke-width="2"{dash}/><text x="{:.1}" y="{:.1}" font-size="9">{}</text>"#,
+        lx + 18.0,
+        lx + 22.0,
+        ly + 3.0,
+        esc(&legend_text(&s.name))
+    );
 }
 
 /// `name`, cut to [`LEGEND_CHARS`] characters.

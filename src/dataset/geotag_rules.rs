@@ -283,10 +283,12 @@ mod tests {
             .unwrap();
     }
 
-    #[test]
-    fn each_rule_names_its_field() {
-        let p = Utm::from_lat_lon(41.8902, 12.4922, 33);
-        let cases = [
+    /// A tag that breaks one rule, the field the error names and a phrase of its message.
+    type Case = (GeoTag, GeoField, &'static str);
+
+    /// Broken positions and zones.
+    fn utm_cases() -> Vec<Case> {
+        vec![
             (
                 tag(f64::NAN, 1.0, "", None, None),
                 GeoField::UtmEast,
@@ -343,6 +345,12 @@ mod tests {
                 GeoField::UtmZone,
                 "band letter",
             ),
+        ]
+    }
+
+    /// Broken latitudes and longitudes, beside the real position `p` (33T).
+    fn lat_lon_cases(p: &Utm) -> Vec<Case> {
+        vec![
             (
                 tag(5e5, 4e6, "33T", Some(85.0), Some(12.0)),
                 GeoField::Lat,
@@ -410,7 +418,13 @@ mod tests {
                 GeoField::UtmEast,
                 "zone-less",
             ),
-        ];
+        ]
+    }
+
+    #[test]
+    fn each_rule_names_its_field() {
+        let p = Utm::from_lat_lon(41.8902, 12.4922, 33);
+        let cases = utm_cases().into_iter().chain(lat_lon_cases(&p));
         for (t, field, needle) in cases {
             let (f, msg) = broken_field(&t);
             assert_eq!(f, field, "{t:?}: {msg}");

@@ -107,6 +107,31 @@ fn triangle_inputs(phone: &[ImageRecord], dir: &Path, w: u32, h: u32) -> Vec<Ima
         .collect()
 }
 
+/// The network inputs themselves: reduced-scale decode + resize against full decode +
+/// resize, over every query: the mean and largest |Δ| per sample, and the reduced size.
+fn input_difference(phone: &[ImageRecord], h: usize, w: usize) -> (f64, u8, (u32, u32)) {
+    let target = decode_target(TestMethod::HardResize, h, w);
+    let (mut sum, mut n, mut worst, mut scaled) = (0u64, 0u64, 0u8, (0, 0));
+    for q in phone {
+        let bytes = std::fs::read(&q.path).unwrap();
+        let small = decode_image_for(&bytes, DEFAULT_MAX_PIXELS, Some(target)).unwrap();
+        scaled = small.dimensions();
+        let a = resize_rgb(&small, w as u32, h as u32);
+        let b = resize_rgb(
+            &decode_image(&bytes, DEFAULT_MAX_PIXELS).unwrap(),
+            w as u32,
+            h as u32,
+        );
+        for (x, y) in a.as_raw().iter().zip(b.as_raw()) {
+            let d = x.abs_diff(*y);
+            sum += d as u64;
+            n += 1;
+            worst = worst.max(d);
+        }
+    }
+    (sum as f64 / n as f64, worst, scaled)
+}
+
 #[test]
 fn phone_size_queries_rank_as_with_a_full_decode() {
     let Some(root) = corridor() else { return };
@@ -172,28 +197,7 @@ fn phone_size_queries_rank_as_with_a_full_decode() {
         rows.push((kind, reduced, full, flips));
     }
 
-    // The network inputs themselves: reduced-scale decode + resize against full decode +
-    // resize, over every query.
-    let target = decode_target(TestMethod::HardResize, h, w);
-    let (mut sum, mut n, mut worst, mut scaled) = (0u64, 0u64, 0u8, (0, 0));
-    for q in &phone {
-        let bytes = std::fs::read(&q.path).unwrap();
-        let small = decode_image_for(&bytes, DEFAULT_MAX_PIXELS, Some(target)).unwrap();
-        scaled = small.dimensions();
-        let a = resize_rgb(&small, w as u32, h as u32);
-        let b = resize_rgb(
-            &decode_image(&bytes, DEFAULT_MAX_PIXELS).unwrap(),
-            w as u32,
-            h as u32,
-        );
-        for (x, y) in a.as_raw().iter().zip(b.as_raw()) {
-            let d = x.abs_diff(*y);
-            sum += d as u64;
-            n += 1;
-            worst = worst.max(d);
-        }
-    }
-    let mean = sum as f64 / n as f64;
+    let (mean, worst, scaled) = input_difference(&phone, h, w);
     eprintln!(
         "inputs {w}×{h} from {}×{} decoded against full decode + resize: mean |Δ| {mean:.2} \
          of 255, worst {worst}",

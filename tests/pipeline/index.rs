@@ -449,13 +449,27 @@ fn cli_index_add_eval_export_and_bench() {
         Some(back.memory_bytes() as u64)
     );
 
+    let exp = export_matches_the_database(&dir, &db, &city, &back);
+    bench_index_scores_the_export(&dir, &exp);
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+/// `vgloc export` of `db` (and the city's queries) into `dir/export`: the descriptors and
+/// positions of every row; returns the folder.
+fn export_matches_the_database(
+    dir: &std::path::Path,
+    db: &std::path::Path,
+    city: &std::path::Path,
+    back: &Database,
+) -> std::path::PathBuf {
+    let s = |p: &std::path::Path| p.to_str().unwrap().to_string();
     let exp = dir.join("export");
     vgloc(&[
         "export",
         "--db",
-        &s(&db),
+        &s(db),
         "--queries",
-        &s(&city),
+        &s(city),
         "--out",
         &s(&exp),
     ]);
@@ -471,7 +485,13 @@ fn cli_index_add_eval_export_and_bench() {
             .rows,
         12
     );
+    exp
+}
 
+/// `vgloc bench index` on the exported descriptors: exact Flat and IVF at nprobe = nlist,
+/// geographic recall from the exported positions, and the memory bandwidth probe.
+fn bench_index_scores_the_export(dir: &std::path::Path, exp: &std::path::Path) {
+    let s = |p: &std::path::Path| p.to_str().unwrap().to_string();
     let bench = dir.join("bench.json");
     vgloc(&[
         "--threads",
@@ -508,7 +528,6 @@ fn cli_index_add_eval_export_and_bench() {
     // Positions come from the exported CSVs: geographic recall is reported, 100 % at R@1.
     assert_eq!(rows[0]["geo_recall_at_1"].as_f64(), Some(100.0));
     assert!(v["membw"]["read_gbps"].as_f64().unwrap() > 0.0);
-    std::fs::remove_dir_all(&dir).unwrap();
 }
 
 /// Memory as the issue states it: N × d × 4 bytes for Flat, N × M bytes of codes for PQ plus

@@ -193,29 +193,37 @@ fn p_of(s: &SeqDatabase) -> Pipeline {
     Pipeline::open(s.db.meta.pipeline.clone(), None).unwrap()
 }
 
+/// `vgloc index` flags of a small NetVLAD database of `city`: the first 12 make a
+/// single-image one, the last 4 order the frames into routes.
+fn index_flags(model: &Path, city: &Path) -> Vec<String> {
+    let s = |p: &Path| p.to_str().unwrap().to_string();
+    [
+        "--model",
+        &s(model),
+        "--database",
+        &s(city),
+        "--aggregator",
+        "netvlad",
+        "--clusters",
+        "8",
+        "--netvlad-sample",
+        "3000",
+        "--kmeans-iters",
+        "20",
+        "--seq-order-field",
+        "7",
+        "--seq-max-gap",
+        "40",
+    ]
+    .map(String::from)
+    .to_vec()
+}
+
 #[test]
 fn cli_builds_and_evaluates_sequences() {
     let (dir, city, model) = city("cli");
-    let s = |p: &Path| p.to_str().unwrap().to_string();
     let db = dir.join("seq.vgdb");
-    let common = [
-        "--model".to_string(),
-        s(&model),
-        "--database".into(),
-        s(&city),
-        "--aggregator".into(),
-        "netvlad".into(),
-        "--clusters".into(),
-        "8".into(),
-        "--netvlad-sample".into(),
-        "3000".into(),
-        "--kmeans-iters".into(),
-        "20".into(),
-        "--seq-order-field".into(),
-        "7".into(),
-        "--seq-max-gap".into(),
-        "40".into(),
-    ];
+    let common = index_flags(&model, &city);
     let index = |extra: &[&str], out: &Path| {
         let mut args: Vec<&str> = vec!["index"];
         args.extend(common.iter().map(String::as_str));

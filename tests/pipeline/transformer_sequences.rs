@@ -86,51 +86,9 @@ fn db_of(arch: &str) -> &'static Path {
     &f.dbs.iter().find(|(a, ..)| *a == arch).unwrap().1
 }
 
-#[test]
-fn transformers_build_index_and_evaluate_from_the_cli() {
-    let f = fixture();
-    let models = f.dir.join("models");
-    // The sidecars say what each model is.
-    let card = |arch: &str| -> serde_json::Value {
-        let p = models.join(format!("{arch}.json"));
-        serde_json::from_str(&std::fs::read_to_string(p).unwrap()).unwrap()
-    };
-    assert_eq!(card("timesformer-b16")["clip"]["output"], "descriptor");
-    assert_eq!(card("timesformer-b16")["clip"]["frames"], 3);
-    assert_eq!(card("vit-b16")["clip"]["output"], "tokens");
-    assert_eq!(card("vit-b16")["clip"]["tokens"], 4);
-    let info = ok(&["models", "info", s(&models.join("timesformer-b16.onnx"))]);
-    assert!(
-        info.contains("1×3×3×32×32") && info.contains("output:     1×32"),
-        "{info}"
-    );
-    // (arch, sequence aggregator, descriptor dimension).
-    for (arch, kind, dim) in [
-        ("vit-b16", "seqvlad", 4 * 32),
-        ("cct-14-7x2", "cat", 3 * 32),
-        ("timesformer-b16", "clip", 32),
-    ] {
-        let (_, db, printed) = f.dbs.iter().find(|(a, ..)| *a == arch).unwrap();
-        assert!(printed.contains(&format!("{kind} sequences")), "{printed}");
-        let json = f.dir.join(format!("{arch}.json"));
-        let mut args = vec!["eval", "--db", s(db), "--queries", s(&f.city)];
-        args.extend(WINDOW);
-        args.extend(["--json", s(&json)]);
-        ok(&args);
-        let r: serde_json::Value =
-            serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
-        assert_eq!(r["seq_aggregator"], kind, "{r}");
-        assert_eq!(
-            (r["query_frames"].as_u64(), r["descriptor_dim"].as_u64()),
-            (Some(3), Some(dim)),
-            "{r}"
-        );
-        assert!(r["num_queries"].as_u64().unwrap() > 5, "{r}");
-        let r1 = r["recall_at"]["1"].as_f64().unwrap();
-        let r10 = r["recall_at"]["10"].as_f64().unwrap();
-        assert!((0.0..=r10).contains(&r1) && r10 <= 100.0, "{r}");
-    }
-    // Frame counts and aggregators a whole-clip model does not take, named.
+/// Frame counts and aggregators a whole-clip model does not take, and transformer flags on a
+/// CNN: each refused with what to do.
+fn whole_clip_misuse_is_named(f: &Fixture, models: &Path) {
     let ts = models.join("timesformer-b16.onnx");
     let index = |extra: &[&str]| {
         let out = f.dir.join("bad.vgdb");
@@ -217,7 +175,11 @@ fn transformers_build_index_and_evaluate_from_the_cli() {
         s(&out),
     ]);
     assert!(e.contains("transformer backbones"), "{e}");
-    // A user's checkpoint (timm names; the fixture of tests/models/transformer_runtime.rs) from the CLI.
+}
+
+/// A user's checkpoint (timm names; the fixture of tests/models/transformer_runtime.rs)
+/// from the CLI, and one of the wrong width refused naming the tensor.
+fn user_checkpoints_load(f: &Fixture) {
     let weights =
         Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/transformers/vit-b16.pth");
     let loaded = f.dir.join("loaded");
@@ -247,6 +209,54 @@ fn transformers_build_index_and_evaluate_from_the_cli() {
         e.contains("patch_embed.proj.weight") && e.contains("[768, 3, 16, 16]"),
         "{e}"
     );
+}
+
+#[test]
+fn transformers_build_index_and_evaluate_from_the_cli() {
+    let f = fixture();
+    let models = f.dir.join("models");
+    // The sidecars say what each model is.
+    let card = |arch: &str| -> serde_json::Value {
+        let p = models.join(format!("{arch}.json"));
+        serde_json::from_str(&std::fs::read_to_string(p).unwrap()).unwrap()
+    };
+    assert_eq!(card("timesformer-b16")["clip"]["output"], "descriptor");
+    assert_eq!(card("timesformer-b16")["clip"]["frames"], 3);
+    assert_eq!(card("vit-b16")["clip"]["output"], "tokens");
+    assert_eq!(card("vit-b16")["clip"]["tokens"], 4);
+    let info = ok(&["models", "info", s(&models.join("timesformer-b16.onnx"))]);
+    assert!(
+        info.contains("1×3×3×32×32") && info.contains("output:     1×32"),
+        "{info}"
+    );
+    // (arch, sequence aggregator, descriptor dimension).
+    for (arch, kind, dim) in [
+        ("vit-b16", "seqvlad", 4 * 32),
+        ("cct-14-7x2", "cat", 3 * 32),
+        ("timesformer-b16", "clip", 32),
+    ] {
+        let (_, db, printed) = f.dbs.iter().find(|(a, ..)| *a == arch).unwrap();
+        assert!(printed.contains(&format!("{kind} sequences")), "{printed}");
+        let json = f.dir.join(format!("{arch}.json"));
+        let mut args = vec!["eval", "--db", s(db), "--queries", s(&f.city)];
+        args.extend(WINDOW);
+        args.extend(["--json", s(&json)]);
+        ok(&args);
+        let r: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+        assert_eq!(r["seq_aggregator"], kind, "{r}");
+        assert_eq!(
+            (r["query_frames"].as_u64(), r["descriptor_dim"].as_u64()),
+            (Some(3), Some(dim)),
+            "{r}"
+        );
+        assert!(r["num_queries"].as_u64().unwrap() > 5, "{r}");
+        let r1 = r["recall_at"]["1"].as_f64().unwrap();
+        let r10 = r["recall_at"]["10"].as_f64().unwrap();
+        assert!((0.0..=r10).contains(&r1) && r10 <= 100.0, "{r}");
+    }
+    whole_clip_misuse_is_named(f, &models);
+    user_checkpoints_load(f);
 }
 
 fn server(arch: &str) -> SocketAddr {

@@ -86,135 +86,7 @@ fn bad_uploads_are_refused_and_change_nothing() {
     let truncated = &jpeg[..jpeg.len() / 3];
     let zone = zone();
     let z = zone.clone().unwrap_or_default();
-    let cases: Vec<(Vec<Part>, u16, &str, &str)> = vec![
-        (
-            vec![Part::File("image", "plain.jpg", &jpeg)],
-            400,
-            "invalid_field",
-            "no position",
-        ),
-        (
-            vec![
-                Part::Text("utm_east", "500005"),
-                Part::File("image", "a.jpg", &jpeg),
-            ],
-            400,
-            "invalid_field",
-            "both required",
-        ),
-        (
-            vec![
-                Part::Text("utm_east", "NaN"),
-                Part::Text("utm_north", "4000005"),
-                Part::Text("utm_zone", &z),
-                Part::File("image", "a.jpg", &jpeg),
-            ],
-            422,
-            "invalid_geotag",
-            "finite",
-        ),
-        (
-            vec![
-                Part::Text("utm_east", "500005"),
-                Part::Text("utm_north", "inf"),
-                Part::File("image", "a.jpg", &jpeg),
-            ],
-            422,
-            "invalid_geotag",
-            "finite",
-        ),
-        (
-            vec![
-                Part::Text("utm_east", "500005"),
-                Part::Text("utm_north", "4000005"),
-                Part::Text("utm_zone", &z),
-                Part::Text("name", "../../etc/passwd"),
-                Part::File("image", "a.jpg", &jpeg),
-            ],
-            400,
-            "invalid_field",
-            "path separator",
-        ),
-        (
-            vec![
-                Part::Text("utm_east", "500005"),
-                Part::Text("utm_north", "4000005"),
-                Part::Text("utm_zone", &z),
-                Part::Text("name", "."),
-                Part::File("image", "a.jpg", &jpeg),
-            ],
-            400,
-            "invalid_field",
-            "only dots",
-        ),
-        (
-            vec![
-                Part::Text("utm_east", "500005"),
-                Part::Text("utm_north", "4000005"),
-                Part::Text("utm_zone", &z),
-                Part::Text("name", "a\u{1}b.jpg"),
-                Part::File("image", "a.jpg", &jpeg),
-            ],
-            400,
-            "invalid_field",
-            "control",
-        ),
-        (
-            vec![
-                Part::Text("utm_east", "500005"),
-                Part::Text("utm_north", "4000005"),
-                Part::Text("utm_zone", &z),
-                Part::Text("colour", "red"),
-                Part::File("image", "a.jpg", &jpeg),
-            ],
-            400,
-            "invalid_field",
-            "unknown field",
-        ),
-        (
-            vec![
-                Part::Text("utm_east", "500005"),
-                Part::Text("utm_north", "4000005"),
-                Part::Text("utm_zone", &z),
-            ],
-            400,
-            "missing_image",
-            "image",
-        ),
-        (
-            vec![
-                Part::Text("utm_east", "500005"),
-                Part::Text("utm_north", "4000005"),
-                Part::Text("utm_zone", "1"),
-                Part::File("image", "a.jpg", &jpeg),
-            ],
-            409,
-            "zone_mismatch",
-            "zone",
-        ),
-        (
-            vec![
-                Part::Text("utm_east", "500005"),
-                Part::Text("utm_north", "4000005"),
-                Part::Text("utm_zone", &z),
-                Part::File("image", "a.jpg", truncated),
-            ],
-            422,
-            "corrupt_image",
-            "",
-        ),
-        (
-            vec![
-                Part::Text("utm_east", "500005"),
-                Part::Text("utm_north", "4000005"),
-                Part::Text("utm_zone", &z),
-                Part::File("image", "a.jpg", b"not an image at all"),
-            ],
-            415,
-            "unsupported_image_format",
-            "",
-        ),
-    ];
+    let cases = bad_forms(&jpeg, truncated, &z);
     for (parts, status, code, needle) in &cases {
         let r = add(addr, parts);
         assert_eq!(
@@ -338,82 +210,7 @@ fn impossible_geotags_are_refused_on_the_form() {
         known.lat.unwrap().to_string(),
         known.lon.unwrap().to_string(),
     );
-    let cases: Vec<(Vec<Part>, u16, &str, &str)> = vec![
-        (
-            vec![
-                Part::Text("utm_east", "-6.01e16"),
-                Part::Text("utm_north", "1.7976931348623157e308"),
-                Part::Text("lat", "1.4e-45"),
-                Part::Text("lon", "37.5"),
-            ],
-            422,
-            "invalid_geotag",
-            "utm_east = -60100000000000000: a zone-less easting",
-        ),
-        (
-            vec![
-                Part::Text("utm_east", &east),
-                Part::Text("utm_north", &north),
-                Part::Text("utm_zone", ""),
-            ],
-            422,
-            "invalid_geotag",
-            "utm_zone = \\\"\\\": must look like 33T",
-        ),
-        (
-            vec![
-                Part::Text("utm_east", &east),
-                Part::Text("utm_north", &north),
-                Part::Text("utm_zone", &z),
-                Part::Text("lat", "0"),
-                Part::Text("lon", "0"),
-            ],
-            422,
-            "invalid_geotag",
-            "must agree within 25 m",
-        ),
-        (
-            vec![
-                Part::Text("utm_east", "50000"),
-                Part::Text("utm_north", &north),
-                Part::Text("utm_zone", &z),
-            ],
-            422,
-            "invalid_geotag",
-            "utm_east = 50000: a UTM easting lies in 100000..=900000",
-        ),
-        (
-            vec![
-                Part::Text("utm_east", &east),
-                Part::Text("utm_north", "-5"),
-                Part::Text("utm_zone", &z),
-            ],
-            422,
-            "invalid_geotag",
-            "utm_north = -5",
-        ),
-        (
-            vec![Part::Text("lat", "84.5"), Part::Text("lon", "12")],
-            422,
-            "invalid_geotag",
-            "lat = 84.5: a latitude where UTM applies",
-        ),
-        (
-            vec![],
-            422,
-            "invalid_geotag",
-            "the name's geotag: utm_east = 1",
-        ),
-        (
-            vec![
-                Part::Text("utm_east", &east),
-                Part::Text("utm_north", &north),
-            ],
-            409,
-            "zone_mismatch",
-            "no zone",
-        ),
-    ];
+    let cases = impossible_geotags(&east, &north, &z);
     for (mut parts, status, code, needle) in cases {
         let file = if parts.is_empty() {
             "@1@2@33@T@@@.jpg"
@@ -449,4 +246,223 @@ fn impossible_geotags_are_refused_on_the_form() {
     );
     assert!((e - known.east).hypot(nn - known.north) < 0.5, "{v}");
     assert_eq!(images(addr), n + 1);
+}
+
+/// A refused upload: its form, and the status, error code and a phrase of the answer.
+type Case<'a> = (Vec<Part<'a>>, u16, &'static str, &'static str);
+
+/// Forms that must be refused: missing or broken positions, unsafe names, unknown fields,
+/// no image, the wrong zone, a truncated JPEG, not an image.
+#[allow(
+    clippy::too_many_lines,
+    reason = "a table: one refused form per entry, each a few lines"
+)]
+fn bad_forms<'a>(jpeg: &'a [u8], truncated: &'a [u8], z: &'a str) -> Vec<Case<'a>> {
+    vec![
+        (
+            vec![Part::File("image", "plain.jpg", jpeg)],
+            400,
+            "invalid_field",
+            "no position",
+        ),
+        (
+            vec![
+                Part::Text("utm_east", "500005"),
+                Part::File("image", "a.jpg", jpeg),
+            ],
+            400,
+            "invalid_field",
+            "both required",
+        ),
+        (
+            vec![
+                Part::Text("utm_east", "NaN"),
+                Part::Text("utm_north", "4000005"),
+                Part::Text("utm_zone", z),
+                Part::File("image", "a.jpg", jpeg),
+            ],
+            422,
+            "invalid_geotag",
+            "finite",
+        ),
+        (
+            vec![
+                Part::Text("utm_east", "500005"),
+                Part::Text("utm_north", "inf"),
+                Part::File("image", "a.jpg", jpeg),
+            ],
+            422,
+            "invalid_geotag",
+            "finite",
+        ),
+        (
+            vec![
+                Part::Text("utm_east", "500005"),
+                Part::Text("utm_north", "4000005"),
+                Part::Text("utm_zone", z),
+                Part::Text("name", "../../etc/passwd"),
+                Part::File("image", "a.jpg", jpeg),
+            ],
+            400,
+            "invalid_field",
+            "path separator",
+        ),
+        (
+            vec![
+                Part::Text("utm_east", "500005"),
+                Part::Text("utm_north", "4000005"),
+                Part::Text("utm_zone", z),
+                Part::Text("name", "."),
+                Part::File("image", "a.jpg", jpeg),
+            ],
+            400,
+            "invalid_field",
+            "only dots",
+        ),
+        (
+            vec![
+                Part::Text("utm_east", "500005"),
+                Part::Text("utm_north", "4000005"),
+                Part::Text("utm_zone", z),
+                Part::Text("name", "a\u{1}b.jpg"),
+                Part::File("image", "a.jpg", jpeg),
+            ],
+            400,
+            "invalid_field",
+            "control",
+        ),
+        (
+            vec![
+                Part::Text("utm_east", "500005"),
+                Part::Text("utm_north", "4000005"),
+                Part::Text("utm_zone", z),
+                Part::Text("colour", "red"),
+                Part::File("image", "a.jpg", jpeg),
+            ],
+            400,
+            "invalid_field",
+            "unknown field",
+        ),
+        (
+            vec![
+                Part::Text("utm_east", "500005"),
+                Part::Text("utm_north", "4000005"),
+                Part::Text("utm_zone", z),
+            ],
+            400,
+            "missing_image",
+            "image",
+        ),
+        (
+            vec![
+                Part::Text("utm_east", "500005"),
+                Part::Text("utm_north", "4000005"),
+                Part::Text("utm_zone", "1"),
+                Part::File("image", "a.jpg", jpeg),
+            ],
+            409,
+            "zone_mismatch",
+            "zone",
+        ),
+        (
+            vec![
+                Part::Text("utm_east", "500005"),
+                Part::Text("utm_north", "4000005"),
+                Part::Text("utm_zone", z),
+                Part::File("image", "a.jpg", truncated),
+            ],
+            422,
+            "corrupt_image",
+            "",
+        ),
+        (
+            vec![
+                Part::Text("utm_east", "500005"),
+                Part::Text("utm_north", "4000005"),
+                Part::Text("utm_zone", z),
+                Part::File("image", "a.jpg", b"not an image at all"),
+            ],
+            415,
+            "unsupported_image_format",
+            "",
+        ),
+    ]
+}
+
+/// Positions no database should hold, and a zone-less one for this zoned database (the
+/// empty form is filled from the file name `@1@2@33@T@@@.jpg`).
+fn impossible_geotags<'a>(east: &'a str, north: &'a str, z: &'a str) -> Vec<Case<'a>> {
+    vec![
+        (
+            vec![
+                Part::Text("utm_east", "-6.01e16"),
+                Part::Text("utm_north", "1.7976931348623157e308"),
+                Part::Text("lat", "1.4e-45"),
+                Part::Text("lon", "37.5"),
+            ],
+            422,
+            "invalid_geotag",
+            "utm_east = -60100000000000000: a zone-less easting",
+        ),
+        (
+            vec![
+                Part::Text("utm_east", east),
+                Part::Text("utm_north", north),
+                Part::Text("utm_zone", ""),
+            ],
+            422,
+            "invalid_geotag",
+            "utm_zone = \\\"\\\": must look like 33T",
+        ),
+        (
+            vec![
+                Part::Text("utm_east", east),
+                Part::Text("utm_north", north),
+                Part::Text("utm_zone", z),
+                Part::Text("lat", "0"),
+                Part::Text("lon", "0"),
+            ],
+            422,
+            "invalid_geotag",
+            "must agree within 25 m",
+        ),
+        (
+            vec![
+                Part::Text("utm_east", "50000"),
+                Part::Text("utm_north", north),
+                Part::Text("utm_zone", z),
+            ],
+            422,
+            "invalid_geotag",
+            "utm_east = 50000: a UTM easting lies in 100000..=900000",
+        ),
+        (
+            vec![
+                Part::Text("utm_east", east),
+                Part::Text("utm_north", "-5"),
+                Part::Text("utm_zone", z),
+            ],
+            422,
+            "invalid_geotag",
+            "utm_north = -5",
+        ),
+        (
+            vec![Part::Text("lat", "84.5"), Part::Text("lon", "12")],
+            422,
+            "invalid_geotag",
+            "lat = 84.5: a latitude where UTM applies",
+        ),
+        (
+            vec![],
+            422,
+            "invalid_geotag",
+            "the name's geotag: utm_east = 1",
+        ),
+        (
+            vec![Part::Text("utm_east", east), Part::Text("utm_north", north)],
+            409,
+            "zone_mismatch",
+            "no zone",
+        ),
+    ]
 }

@@ -37,16 +37,15 @@ fn huge_png() -> Vec<u8> {
 /// name, query string, Content-Type, body, expected status, expected code.
 type BadCase<'a> = (&'a str, &'a str, Option<&'a str>, Vec<u8>, u16, &'a str);
 
-#[test]
-fn bad_input_gets_the_documented_error_and_the_server_keeps_answering() {
-    let f = fixture();
-    let addr = main_server();
-    let jpeg = read(&f.db_images[0]);
-    let (mp_ct, mp_no_image) = multipart(&[("photo", &jpeg)]);
-    // A parameter sent as a form field is refused, not dropped (it was ignored before).
-    let (mp_k_ct, mp_k) = multipart(&[("k", b"3"), ("image", &jpeg)]);
-    let (mp_two_ct, mp_two) = multipart(&[("image", &jpeg), ("image", &jpeg)]);
-    let cases: Vec<BadCase> = vec![
+/// The bad requests, with `forms` the multipart bodies (content type, bytes) without an
+/// image, with a `k` field beside the image, and with two images.
+#[allow(
+    clippy::too_many_lines,
+    reason = "a table: one bad request per entry, each a few lines"
+)]
+fn bad_cases<'a>(jpeg: &[u8], forms: &'a [(String, Vec<u8>); 3]) -> Vec<BadCase<'a>> {
+    let [no_image, with_k, two] = forms;
+    vec![
         (
             "empty body",
             "",
@@ -83,7 +82,7 @@ fn bad_input_gets_the_documented_error_and_the_server_keeps_answering() {
             "wrong content type",
             "",
             Some("text/plain"),
-            jpeg.clone(),
+            jpeg.to_vec(),
             415,
             "unsupported_media_type",
         ),
@@ -91,7 +90,7 @@ fn bad_input_gets_the_documented_error_and_the_server_keeps_answering() {
             "no content type",
             "",
             None,
-            jpeg.clone(),
+            jpeg.to_vec(),
             415,
             "unsupported_media_type",
         ),
@@ -99,7 +98,7 @@ fn bad_input_gets_the_documented_error_and_the_server_keeps_answering() {
             "k=0",
             "?k=0",
             Some("image/jpeg"),
-            jpeg.clone(),
+            jpeg.to_vec(),
             400,
             "invalid_parameter",
         ),
@@ -107,7 +106,7 @@ fn bad_input_gets_the_documented_error_and_the_server_keeps_answering() {
             "k=100000",
             "?k=100000",
             Some("image/jpeg"),
-            jpeg.clone(),
+            jpeg.to_vec(),
             400,
             "invalid_parameter",
         ),
@@ -115,7 +114,7 @@ fn bad_input_gets_the_documented_error_and_the_server_keeps_answering() {
             "k=abc",
             "?k=abc",
             Some("image/jpeg"),
-            jpeg.clone(),
+            jpeg.to_vec(),
             400,
             "invalid_parameter",
         ),
@@ -123,31 +122,31 @@ fn bad_input_gets_the_documented_error_and_the_server_keeps_answering() {
             "unknown parameter",
             "?top=3",
             Some("image/jpeg"),
-            jpeg.clone(),
+            jpeg.to_vec(),
             400,
             "unknown_parameter",
         ),
         (
             "multipart without image",
             "",
-            Some(&mp_ct),
-            mp_no_image,
+            Some(no_image.0.as_str()),
+            no_image.1.clone(),
             400,
             "missing_image",
         ),
         (
             "multipart with another part",
             "",
-            Some(&mp_k_ct),
-            mp_k,
+            Some(with_k.0.as_str()),
+            with_k.1.clone(),
             400,
             "invalid_field",
         ),
         (
             "multipart with two images",
             "",
-            Some(&mp_two_ct),
-            mp_two,
+            Some(two.0.as_str()),
+            two.1.clone(),
             400,
             "invalid_field",
         ),
@@ -155,19 +154,33 @@ fn bad_input_gets_the_documented_error_and_the_server_keeps_answering() {
             "multipart without boundary",
             "",
             Some("multipart/form-data"),
-            jpeg.clone(),
+            jpeg.to_vec(),
             400,
             "bad_multipart",
         ),
         (
             "garbage multipart",
             "",
-            Some(&mp_ct),
+            Some(no_image.0.as_str()),
             b"--nope\r\n\r\n".to_vec(),
             400,
             "bad_multipart",
         ),
+    ]
+}
+
+#[test]
+fn bad_input_gets_the_documented_error_and_the_server_keeps_answering() {
+    let f = fixture();
+    let addr = main_server();
+    let jpeg = read(&f.db_images[0]);
+    // A parameter sent as a form field is refused, not dropped (it was ignored before).
+    let forms = [
+        multipart(&[("photo", &jpeg)]),
+        multipart(&[("k", b"3"), ("image", &jpeg)]),
+        multipart(&[("image", &jpeg), ("image", &jpeg)]),
     ];
+    let cases = bad_cases(&jpeg, &forms);
     for (name, query, ct, body, status, code) in cases {
         let r = post(addr, &format!("/localize{query}"), ct, &body);
         assert_eq!(

@@ -104,6 +104,105 @@ type SeqBadCase<'a> = (
     Vec<&'a str>,
 );
 
+/// The bad sequence requests, with `forms` the multipart bodies (content type, bytes): an
+/// image but no frame, a frame and a `k` field, too many frames, two frames, a corrupt
+/// frame, a frame that is no image.
+fn seq_bad_cases<'a>(jpeg: &[u8], forms: &'a [(String, Vec<u8>); 6]) -> Vec<SeqBadCase<'a>> {
+    let [none, extra, many, two, bad, garb] = forms;
+    vec![
+        (
+            "no frames",
+            "",
+            Some(none.0.as_str()),
+            none.1.clone(),
+            400,
+            "missing_frames",
+            vec!["\"frame\""],
+        ),
+        (
+            "a part other than frame",
+            "",
+            Some(extra.0.as_str()),
+            extra.1.clone(),
+            400,
+            "invalid_field",
+            vec!["\"k\"", "query string"],
+        ),
+        (
+            "too many frames",
+            "",
+            Some(many.0.as_str()),
+            many.1.clone(),
+            400,
+            "too_many_frames",
+            vec!["at most 5", "got 7"],
+        ),
+        (
+            "wrong count for cat",
+            "",
+            Some(two.0.as_str()),
+            two.1.clone(),
+            400,
+            "wrong_frame_count",
+            vec!["exactly 3", "got 2"],
+        ),
+        (
+            "corrupt frame",
+            "",
+            Some(bad.0.as_str()),
+            bad.1.clone(),
+            422,
+            "corrupt_image",
+            vec!["frame 2 of 3"],
+        ),
+        (
+            "not an image",
+            "",
+            Some(garb.0.as_str()),
+            garb.1.clone(),
+            415,
+            "unsupported_image_format",
+            vec!["frame 3 of 3"],
+        ),
+        (
+            "raw image body",
+            "",
+            Some("image/jpeg"),
+            jpeg.to_vec(),
+            415,
+            "unsupported_media_type",
+            vec!["multipart"],
+        ),
+        (
+            "no content type",
+            "",
+            None,
+            jpeg.to_vec(),
+            415,
+            "unsupported_media_type",
+            vec![],
+        ),
+        (
+            "not multipart",
+            "",
+            Some(two.0.as_str()),
+            b"just some text".to_vec(),
+            400,
+            "bad_multipart",
+            vec![],
+        ),
+        (
+            "k=0",
+            "?k=0",
+            Some(none.0.as_str()),
+            vec![],
+            400,
+            "invalid_parameter",
+            vec![],
+        ),
+    ]
+}
+
 #[test]
 fn bad_sequences_get_the_documented_error_and_the_server_keeps_answering() {
     let (_, sdb) = seq_fixture();
@@ -114,105 +213,16 @@ fn bad_sequences_get_the_documented_error_and_the_server_keeps_answering() {
     corrupt[1] = jpeg[..jpeg.len() / 2].to_vec();
     let mut garbage = good.clone();
     garbage[2] = random_bytes(500);
-    let (ct_none, no_frames) = multipart(&[("image", &jpeg)]);
     // Another part beside the frames is refused (it was ignored before).
-    let (ct_extra, extra) = multipart(&[("frame", &jpeg), ("k", b"3")]);
-    let (ct_many, many) = frames_form(&vec![jpeg.clone(); SEQ_MAX_FRAMES + 2]);
-    let (ct_two, two) = frames_form(&good[..2]);
-    let (ct_bad, bad) = frames_form(&corrupt);
-    let (ct_garb, garb) = frames_form(&garbage);
-    let cases: Vec<SeqBadCase> = vec![
-        (
-            "no frames",
-            "",
-            Some(&ct_none),
-            no_frames,
-            400,
-            "missing_frames",
-            vec!["\"frame\""],
-        ),
-        (
-            "a part other than frame",
-            "",
-            Some(&ct_extra),
-            extra,
-            400,
-            "invalid_field",
-            vec!["\"k\"", "query string"],
-        ),
-        (
-            "too many frames",
-            "",
-            Some(&ct_many),
-            many,
-            400,
-            "too_many_frames",
-            vec!["at most 5", "got 7"],
-        ),
-        (
-            "wrong count for cat",
-            "",
-            Some(&ct_two),
-            two,
-            400,
-            "wrong_frame_count",
-            vec!["exactly 3", "got 2"],
-        ),
-        (
-            "corrupt frame",
-            "",
-            Some(&ct_bad),
-            bad,
-            422,
-            "corrupt_image",
-            vec!["frame 2 of 3"],
-        ),
-        (
-            "not an image",
-            "",
-            Some(&ct_garb),
-            garb,
-            415,
-            "unsupported_image_format",
-            vec!["frame 3 of 3"],
-        ),
-        (
-            "raw image body",
-            "",
-            Some("image/jpeg"),
-            jpeg.clone(),
-            415,
-            "unsupported_media_type",
-            vec!["multipart"],
-        ),
-        (
-            "no content type",
-            "",
-            None,
-            jpeg.clone(),
-            415,
-            "unsupported_media_type",
-            vec![],
-        ),
-        (
-            "not multipart",
-            "",
-            Some(&ct_two),
-            b"just some text".to_vec(),
-            400,
-            "bad_multipart",
-            vec![],
-        ),
-        (
-            "k=0",
-            "?k=0",
-            Some(&ct_none),
-            vec![],
-            400,
-            "invalid_parameter",
-            vec![],
-        ),
+    let forms = [
+        multipart(&[("image", &jpeg)]),
+        multipart(&[("frame", &jpeg), ("k", b"3")]),
+        frames_form(&vec![jpeg.clone(); SEQ_MAX_FRAMES + 2]),
+        frames_form(&good[..2]),
+        frames_form(&corrupt),
+        frames_form(&garbage),
     ];
+    let cases = seq_bad_cases(&jpeg, &forms);
     for (name, query, ct, body, status, code, words) in cases {
         let r = post(addr, &format!("/localize-seq{query}"), ct, &body);
         assert_eq!(

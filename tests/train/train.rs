@@ -411,7 +411,15 @@ fn train_resume_index_with_the_head_and_errors() {
     // The head builds a database that eval and the sequence commands use as they are.
     let db = root.join("nv.vgdb");
     index_and_eval_with_head(&model, &head, &city, &db);
-    // A head trained on single images is SeqVLAD's head for sequences (thesis §6.8).
+    head_describes_sequences(&model, &head, &city, &root);
+    gem_fc_trains_and_indexes(&model, &city, &root);
+    training_and_head_errors(&model, &city, &root, &head, &base);
+    let _ = std::fs::remove_dir_all(&root);
+}
+
+/// A head trained on single images is SeqVLAD's head for sequences (thesis §6.8): the
+/// sequence database carries its centroids, and eval matches sequences with it.
+fn head_describes_sequences(model: &Path, head: &Path, city: &Path, root: &Path) {
     let seq = root.join("nv-seq.vgdb");
     let seq_args = [
         "--seq-len",
@@ -422,8 +430,8 @@ fn train_resume_index_with_the_head_and_errors() {
         "40",
     ];
     let index_seq = [
-        &["index", "--model", s(&model), "--head", s(&head)][..],
-        &["--database", s(&city), "--out", s(&seq)],
+        &["index", "--model", s(model), "--head", s(head)][..],
+        &["--database", s(city), "--out", s(&seq)],
         &seq_args,
     ]
     .concat();
@@ -431,7 +439,7 @@ fn train_resume_index_with_the_head_and_errors() {
     assert!(built && err.contains("seqvlad sequences"), "{err}");
     let seq_db = vgloc::sequence::SeqDatabase::load(&seq).unwrap();
     let trained: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(&head).unwrap()).unwrap();
+        serde_json::from_str(&std::fs::read_to_string(head).unwrap()).unwrap();
     let pipeline = serde_json::to_value(&seq_db.db.meta.pipeline).unwrap();
     assert!(
         pipeline
@@ -440,19 +448,22 @@ fn train_resume_index_with_the_head_and_errors() {
         "the sequence database does not carry the trained centroids"
     );
     let eval = ok(&[
-        &["eval", "--db", s(&seq), "--queries", s(&city)][..],
+        &["eval", "--db", s(&seq), "--queries", s(city)][..],
         &seq_args,
     ]
     .concat());
     assert!(eval.contains("seq2seq") && eval.contains("R@1"), "{eval}");
-    // GeM + FC.
+}
+
+/// GeM + FC trains, and its head indexes and evaluates.
+fn gem_fc_trains_and_indexes(model: &Path, city: &Path, root: &Path) {
     let gem = root.join("gem.head.json");
     let gem_args = [
         "train",
         "--model",
-        s(&model),
+        s(model),
         "--dataset",
-        s(&city),
+        s(city),
         "--out",
         s(&gem),
         "--aggregator",
@@ -467,23 +478,27 @@ fn train_resume_index_with_the_head_and_errors() {
     ok(&[
         "index",
         "--model",
-        s(&model),
+        s(model),
         "--head",
         s(&gem),
         "--database",
-        s(&city),
+        s(city),
         "--out",
         s(&gdb),
     ]);
-    assert!(ok(&["eval", "--db", s(&gdb), "--queries", s(&city)]).contains("R@1"));
+    assert!(ok(&["eval", "--db", s(&gdb), "--queries", s(city)]).contains("R@1"));
+}
 
-    // Errors. A dataset with only a test split:
+/// The errors a user can hit: no train/val splits, no hard positive, nothing to train, a
+/// head used with another backbone or other feature sizes.
+fn training_and_head_errors(model: &Path, city: &Path, root: &Path, head: &Path, base: &[&str]) {
+    // A dataset with only a test split:
     let plain = root.join("plain");
     synth(&plain, "4", ["64", "96"], "1");
     let e = fails(&[
         "train",
         "--model",
-        s(&model),
+        s(model),
         "--dataset",
         s(&plain),
         "--out",
@@ -495,7 +510,7 @@ fn train_resume_index_with_the_head_and_errors() {
     // No hard positive within 0.01 m:
     let e = fails(
         &[
-            &base[..],
+            base,
             &["--aggregator", "gem", "--train-positives-dist", "0.01"],
         ]
         .concat(),
@@ -505,7 +520,7 @@ fn train_resume_index_with_the_head_and_errors() {
         "{e}"
     );
     // A pooling without parameters:
-    let e = fails(&[&base[..], &["--aggregator", "mac"]].concat());
+    let e = fails(&[base, &["--aggregator", "mac"]].concat());
     assert!(e.contains("no parameters to train"), "{e}");
     // A head used with another backbone, or with other feature sizes:
     let other = root.join("other");
@@ -515,9 +530,9 @@ fn train_resume_index_with_the_head_and_errors() {
         "--model",
         s(&other.join("tiny.onnx")),
         "--head",
-        s(&head),
+        s(head),
         "--database",
-        s(&city),
+        s(city),
         "--out",
         s(&root.join("y.vgdb")),
     ]);
@@ -526,7 +541,7 @@ fn train_resume_index_with_the_head_and_errors() {
         "{e}"
     );
     let mut file: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(&head).unwrap()).unwrap();
+        serde_json::from_str(&std::fs::read_to_string(head).unwrap()).unwrap();
     file["model_sha256"] = serde_json::Value::Null;
     file["channels"] = 32.into();
     let vlad = &mut file["aggregator"];
@@ -540,16 +555,15 @@ fn train_resume_index_with_the_head_and_errors() {
     let e = fails(&[
         "index",
         "--model",
-        s(&model),
+        s(model),
         "--head",
         s(&bad),
         "--database",
-        s(&city),
+        s(city),
         "--out",
         s(&root.join("z.vgdb")),
     ]);
     assert!(e.contains("32") && e.contains("64 channels"), "{e}");
-    let _ = std::fs::remove_dir_all(&root);
 }
 
 /// A benchmark checkpoint (ResNet-18 conv4 + NetVLAD, written without PyTorch by

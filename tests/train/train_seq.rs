@@ -217,53 +217,55 @@ fn nonlocal_serves(db: &Path) {
     ask(&[0, 1]);
 }
 
+/// Sequence training flags that cannot work, and a phrase of the error that says why.
+const REFUSED_FLAGS: [(&[&str], &str); 5] = [
+    (&["--aggregator", "gem"], "use --aggregator netvlad"),
+    (
+        &[
+            "--aggregator",
+            "gem",
+            "--seq-aggregator",
+            "fc",
+            "--seq-nonlocal",
+            "3d",
+        ],
+        "--seq-nonlocal runs before SeqVLAD",
+    ),
+    (
+        &[
+            "--aggregator",
+            "netvlad",
+            "--seq-nonlocal",
+            "2d",
+            "--seq-nl-channels",
+            "500",
+        ],
+        "bottleneck must have 1 to 64 channels (the map's), got 500",
+    ),
+    (
+        &["--aggregator", "netvlad", "--augment", "hflip=0.5"],
+        "--augment is not available with --seq-len",
+    ),
+    (
+        &[
+            "--aggregator",
+            "gem",
+            "--seq-aggregator",
+            "transformer",
+            "--seq-heads",
+            "5",
+        ],
+        "5 attention heads do not divide",
+    ),
+];
+
 #[test]
 fn impossible_sequence_training_is_refused_before_anything_is_written() {
     let root = tmp("seq-bad");
     let (city, model) = tiny_training_setup(&root, "train,val");
     let head = root.join("bad.head.json");
     let base = train_args(&model, &city, &head);
-    let cases: [(&[&str], &str); 5] = [
-        (&["--aggregator", "gem"], "use --aggregator netvlad"),
-        (
-            &[
-                "--aggregator",
-                "gem",
-                "--seq-aggregator",
-                "fc",
-                "--seq-nonlocal",
-                "3d",
-            ],
-            "--seq-nonlocal runs before SeqVLAD",
-        ),
-        (
-            &[
-                "--aggregator",
-                "netvlad",
-                "--seq-nonlocal",
-                "2d",
-                "--seq-nl-channels",
-                "500",
-            ],
-            "bottleneck must have 1 to 64 channels (the map's), got 500",
-        ),
-        (
-            &["--aggregator", "netvlad", "--augment", "hflip=0.5"],
-            "--augment is not available with --seq-len",
-        ),
-        (
-            &[
-                "--aggregator",
-                "gem",
-                "--seq-aggregator",
-                "transformer",
-                "--seq-heads",
-                "5",
-            ],
-            "5 attention heads do not divide",
-        ),
-    ];
-    for (flags, want) in cases {
+    for (flags, want) in REFUSED_FLAGS {
         let e = fails(&[&base[..], &small(), &SEQ[..], flags].concat());
         assert!(e.contains(want), "{flags:?}: {e}");
         assert!(!head.exists(), "{flags:?} wrote a head");

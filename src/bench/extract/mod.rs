@@ -99,18 +99,7 @@ pub fn run(
     let (b, p) = (a.batch, card.preprocess.clone());
     let threads = rayon::current_num_threads();
     let input_shape = vec![b, 3, p.height, p.width];
-    let gflops = match crate::model::info::model_info(&a.model, Some((p.height, p.width))) {
-        // A whole-clip model's count is per clip of F frames: per image, its share.
-        Ok(i) => Some(
-            i.flops as f64
-                / 1e9
-                / card.transformer.and_then(|t| t.clip_frames()).unwrap_or(1) as f64,
-        ),
-        Err(e) => {
-            eprintln!("note: no FLOP count for this model ({e:#}); GFLOP/s not shown");
-            None
-        }
-    };
+    let gflops = gflops_per_image(&a, &card);
     let name = card.name.clone();
     eprintln!(
         "{name}: input {}, {threads} threads, timing ≥ {} s per engine, {} round(s)",
@@ -119,16 +108,7 @@ pub fn run(
         a.rounds
     );
     let input = input_batch(b * p.input_len(), a.seed);
-    let kinds = runtimes(runtime()?);
-    let mut engines = Vec::new();
-    for &k in &kinds {
-        engines.push(load_engine(&a, &card, k, (1, threads), &input)?);
-    }
-    if a.parallel && threads > 1 {
-        for &k in &kinds {
-            engines.push(load_engine(&a, &card, k, (threads, 1), &input)?);
-        }
-    }
+    let mut engines = load_engines(&a, &card, runtime()?, threads, &input)?;
     let first = engines[0].backbone.as_ref().expect("loaded");
     let (output_shape, _) = flatten(&first.run(&input, b)?);
     let max_abs_output = engines[0]
@@ -148,14 +128,72 @@ pub fn run(
         rows: Vec::new(),
         max_abs_output,
     };
+    let python_engine = time_rounds(&a, &py, &report, &input, &mut engines)?;
+    engines.extend(python_engine);
+    report.rows = compare(&engines, b, gflops);
+    print_table(&report)?;
+    if let Some(path) = &a.json {
+        std::fs::write(path, serde_json::to_string_pretty(&report)? + "\n")
+            .with_context(|| format!("writing {}", path.display()))?;
+    }
+    Ok(report)
+}
+
+/// The model's GFLOPs per image (a whole-clip model's count is per clip of F frames: per
+/// image, its share); `None`, with a note, when it cannot be counted.
+fn gflops_per_image(a: &BenchExtractArgs, card: &ModelCard) -> Option<f64> {
+    let p = &card.preprocess;
+    match crate::model::info::model_info(&a.model, Some((p.height, p.width))) {
+        Ok(i) => Some(
+            i.flops as f64
+                / 1e9
+                / card.transformer.and_then(|t| t.clip_frames()).unwrap_or(1) as f64,
+        ),
+        Err(e) => {
+            eprintln!("note: no FLOP count for this model ({e:#}); GFLOP/s not shown");
+            None
+        }
+    }
+}
+
+/// Each runtime of `choice` with all threads in one run, then (`--parallel`) its
+/// throughput layout.
+fn load_engines(
+    a: &BenchExtractArgs,
+    card: &ModelCard,
+    choice: RuntimeChoice,
+    threads: usize,
+    input: &[f32],
+) -> Result<Vec<Engine>> {
+    let kinds = runtimes(choice);
+    let mut engines = Vec::new();
+    for &k in &kinds {
+        engines.push(load_engine(a, card, k, (1, threads), input)?);
+    }
+    if a.parallel && threads > 1 {
+        for &k in &kinds {
+            engines.push(load_engine(a, card, k, (threads, 1), input)?);
+        }
+    }
+    Ok(engines)
+}
+
+/// Times every engine `--rounds` times, interleaved, and Python onnxruntime after each
+/// round when asked (returned as an engine of its own).
+fn time_rounds(
+    a: &BenchExtractArgs,
+    py: &std::path::Path,
+    report: &ExtractReport,
+    input: &[f32],
+    engines: &mut [Engine],
+) -> Result<Option<Engine>> {
+    let b = a.batch;
     let mut python_engine: Option<Engine> = None;
     for round in 0..a.rounds {
         for e in engines.iter_mut() {
             let backbone = e.backbone.clone().expect("loaded");
             let t = Instant::now();
-            let secs = time_streams(a.min_time, e.streams, || {
-                backbone.run(&input, b).map(|_| ())
-            })?;
+            let secs = time_streams(a.min_time, e.streams, || backbone.run(input, b).map(|_| ()))?;
             e.wall_s += t.elapsed().as_secs_f64();
             e.round_medians.push(stats(&secs).1);
             e.secs.extend(secs);
@@ -167,14 +205,14 @@ pub fn run(
             );
         }
         if a.compare_onnxruntime {
-            let run = python_onnxruntime(&a, &py, &report, &input)?;
+            let run = python_onnxruntime(a, py, report, input)?;
             let pe = python_engine.get_or_insert_with(|| Engine {
                 label: "python-onnxruntime".into(),
                 version: run.version.clone(),
                 kind: None,
                 backbone: None,
                 streams: 1,
-                threads,
+                threads: report.threads,
                 setup: (run.load_s, 0.0, run.warmup_ms),
                 secs: Vec::new(),
                 round_medians: Vec::new(),
@@ -191,7 +229,12 @@ pub fn run(
             pe.secs.extend(run.secs);
         }
     }
-    engines.extend(python_engine);
+    Ok(python_engine)
+}
+
+/// The report's rows: each engine's figures, its ratios to Python onnxruntime (single-run
+/// engines) and the largest difference of its output from tract's single run.
+fn compare(engines: &[Engine], batch: usize, gflops: Option<f64>) -> Vec<EngineRow> {
     let python = engines.iter().find(|e| e.kind.is_none());
     let python_median = python.map(|e| stats(&e.secs).1);
     let python_rounds = python.map(|e| e.round_medians.clone());
@@ -200,8 +243,9 @@ pub fn run(
         .iter()
         .find(|e| is_reference(e))
         .map(|e| e.output.clone());
-    for e in &engines {
-        let mut r = row(e, b, gflops);
+    let mut rows = Vec::new();
+    for e in engines {
+        let mut r = row(e, batch, gflops);
         if e.kind.is_some() && e.streams == 1 {
             r.median_over_python = python_median.map(|m| r.ms_per_batch_median / m);
             r.round_ratio_over_python = python_rounds
@@ -211,14 +255,9 @@ pub fn run(
         if !is_reference(e) {
             r.max_abs_diff = tract_output.as_ref().map(|t| max_abs_diff(t, &e.output));
         }
-        report.rows.push(r);
+        rows.push(r);
     }
-    print_table(&report)?;
-    if let Some(path) = &a.json {
-        std::fs::write(path, serde_json::to_string_pretty(&report)? + "\n")
-            .with_context(|| format!("writing {}", path.display()))?;
-    }
-    Ok(report)
+    rows
 }
 
 fn print_table(r: &ExtractReport) -> std::io::Result<()> {

@@ -51,39 +51,7 @@ pub fn faiss(
     let script = dir.join("faiss_bench.py");
     std::fs::write(&script, FAISS_SCRIPT)?;
     std::fs::write(dir.join("jobs.json"), serde_json::to_string(jobs)?)?;
-    let python = a.python.clone().unwrap_or_else(|| {
-        let venv = PathBuf::from(".venv-bench/bin/python");
-        if venv.exists() {
-            venv
-        } else {
-            PathBuf::from("python3")
-        }
-    });
-    let mut cmd = std::process::Command::new(&python);
-    cmd.arg(&script)
-        .arg("--database")
-        .arg(&a.database)
-        .arg("--queries")
-        .arg(&a.queries)
-        .arg("--out")
-        .arg(&dir);
-    if let Some(r) = a.stream_rows {
-        cmd.arg("--stream-rows").arg(r.to_string());
-    }
-    for (k, v) in [
-        ("--threads", threads.to_string()),
-        ("--k", a.k.to_string()),
-        ("--batch", a.batch.to_string()),
-        ("--min-time", a.min_time.to_string()),
-        ("--best-of", a.best_of.to_string()),
-        ("--metric", a.metric.as_str().to_string()),
-        (
-            "--max-queries",
-            a.max_queries.unwrap_or(usize::MAX).to_string(),
-        ),
-    ] {
-        cmd.arg(k).arg(v);
-    }
+    let (python, mut cmd) = command(a, &script, &dir, threads);
     eprintln!(
         "running FAISS with {} ({threads} threads)",
         python.display()
@@ -97,7 +65,6 @@ pub fn faiss(
     let out: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(dir.join("results.json"))?)?;
     report.faiss_version = out["faiss_version"].as_str().map(String::from);
-    let nq = gt.len();
     for job in out["jobs"]
         .as_array()
         .context("FAISS results have no jobs")?
@@ -118,37 +85,95 @@ pub fn faiss(
             );
         }
         for run in job["runs"].as_array().context("FAISS job has no runs")? {
-            let ids = npy::read_i64(&dir.join(run["ids"].as_str().unwrap_or_default()))?;
-            let rows: Vec<Vec<i64>> = ids
-                .data
-                .chunks(ids.cols.max(1))
-                .map(|r| r.to_vec())
-                .collect();
-            let p = SearchParams {
-                nprobe: run["nprobe"].as_u64().unwrap_or(0) as usize,
-                ef_search: run["ef_search"].as_u64().unwrap_or(0) as usize,
-            };
-            let secs = run["seconds"].as_f64().unwrap_or(f64::NAN);
-            let mem = job["memory_bytes"].as_u64().unwrap_or(0) as usize;
-            let mut row = Row::new(
-                "faiss",
-                spec,
-                1,
-                &p,
-                job["build_s"].as_f64().unwrap_or(f64::NAN),
-                mem,
-                nq,
-                secs,
-                &rows,
-                gt,
-                pos,
-                a.k,
-            );
-            row.peak_rss_bytes = run["peak_rss_bytes"].as_u64().map(|b| b as usize);
+            let row = run_row(a, job, run, &dir, gt, pos)?;
             eprintln!("{}", row.line());
             report.rows.push(row);
         }
     }
     let _ = std::fs::remove_dir_all(&dir);
     Ok(())
+}
+
+/// The Python that runs `script` (`--python`, else the bench venv's, else `python3`) and its
+/// command line: the same files, threads, batch and timing as our side.
+fn command(
+    a: &BenchIndexArgs,
+    script: &Path,
+    dir: &Path,
+    threads: usize,
+) -> (PathBuf, std::process::Command) {
+    let python = a.python.clone().unwrap_or_else(|| {
+        let venv = PathBuf::from(".venv-bench/bin/python");
+        if venv.exists() {
+            venv
+        } else {
+            PathBuf::from("python3")
+        }
+    });
+    let mut cmd = std::process::Command::new(&python);
+    cmd.arg(script)
+        .arg("--database")
+        .arg(&a.database)
+        .arg("--queries")
+        .arg(&a.queries)
+        .arg("--out")
+        .arg(dir);
+    if let Some(r) = a.stream_rows {
+        cmd.arg("--stream-rows").arg(r.to_string());
+    }
+    for (k, v) in [
+        ("--threads", threads.to_string()),
+        ("--k", a.k.to_string()),
+        ("--batch", a.batch.to_string()),
+        ("--min-time", a.min_time.to_string()),
+        ("--best-of", a.best_of.to_string()),
+        ("--metric", a.metric.as_str().to_string()),
+        (
+            "--max-queries",
+            a.max_queries.unwrap_or(usize::MAX).to_string(),
+        ),
+    ] {
+        cmd.arg(k).arg(v);
+    }
+    (python, cmd)
+}
+
+/// The report row of one FAISS run of `job` (its neighbour ids in `dir`), scored against
+/// the same exact neighbours `gt` and positives `pos` as ours.
+fn run_row(
+    a: &BenchIndexArgs,
+    job: &serde_json::Value,
+    run: &serde_json::Value,
+    dir: &Path,
+    gt: &[Vec<usize>],
+    pos: Option<&[Vec<usize>]>,
+) -> Result<Row> {
+    let ids = npy::read_i64(&dir.join(run["ids"].as_str().unwrap_or_default()))?;
+    let rows: Vec<Vec<i64>> = ids
+        .data
+        .chunks(ids.cols.max(1))
+        .map(|r| r.to_vec())
+        .collect();
+    let p = SearchParams {
+        nprobe: run["nprobe"].as_u64().unwrap_or(0) as usize,
+        ef_search: run["ef_search"].as_u64().unwrap_or(0) as usize,
+    };
+    let secs = run["seconds"].as_f64().unwrap_or(f64::NAN);
+    let mem = job["memory_bytes"].as_u64().unwrap_or(0) as usize;
+    let mut row = Row::new(
+        "faiss",
+        job["spec"].as_str().unwrap_or_default(),
+        1,
+        &p,
+        job["build_s"].as_f64().unwrap_or(f64::NAN),
+        mem,
+        gt.len(),
+        secs,
+        &rows,
+        gt,
+        pos,
+        a.k,
+    );
+    row.peak_rss_bytes = run["peak_rss_bytes"].as_u64().map(|b| b as usize);
+    Ok(row)
 }

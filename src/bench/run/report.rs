@@ -21,7 +21,20 @@ pub(super) fn write_all(
         dir.join("results.json"),
         serde_json::to_string_pretty(rows)? + "\n",
     )?;
-    let r_at = |r: &Row, n: usize| r.recall_at.get(&n.to_string()).copied();
+    std::fs::write(dir.join("results.csv"), csv(rows, recall))?;
+    std::fs::write(
+        dir.join("results.md"),
+        markdown(rows, skips, recall, figures),
+    )?;
+    Ok(())
+}
+
+fn r_at(r: &Row, n: usize) -> Option<f64> {
+    r.recall_at.get(&n.to_string()).copied()
+}
+
+/// `results.csv`: one line per row, every figure.
+fn csv(rows: &[Row], recall: &[usize]) -> String {
     let mut csv = String::from(
         "dataset,model,input_h,input_w,aggregator,pca_dim,index_spec,test_method,majority_weight,",
     );
@@ -69,7 +82,11 @@ pub(super) fn write_all(
             q(&r.machine)
         );
     }
-    std::fs::write(dir.join("results.csv"), csv)?;
+    csv
+}
+
+/// `results.md`: the table, the commit and machine, the skipped combinations and the figures.
+fn markdown(rows: &[Row], skips: &[Skip], recall: &[usize], figures: &[&str]) -> String {
     let mut md = String::from("| dataset | model | aggregator | index | method | dim |");
     md += &recall
         .iter()
@@ -124,6 +141,5 @@ pub(super) fn write_all(
             md += &format!("![{}]({f})\n", f.trim_end_matches(".svg"));
         }
     }
-    std::fs::write(dir.join("results.md"), md)?;
-    Ok(())
+    md
 }

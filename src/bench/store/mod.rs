@@ -113,20 +113,7 @@ pub fn run(a: BenchStoreArgs) -> Result<()> {
         !a.clients.is_empty() && a.clients.iter().all(|&c| c > 0),
         "--clients must be positive"
     );
-    let data = match (&a.database, &a.queries, a.clustered) {
-        (Some(d), Some(q), _) => from_files(d, q, a.max_queries)?,
-        _ => clustered(ClusterShape {
-            n: a.clustered
-                .context("--database and --queries, or --clustered N")?,
-            nq: a
-                .max_queries
-                .map_or(a.num_queries, |m| m.min(a.num_queries)),
-            dim: a.dim,
-            clusters: a.clusters,
-            noise: a.noise,
-            seed: a.seed,
-        })?,
-    };
+    let data = load(&a)?;
     let specs: Vec<IndexSpec> = if a.spec.is_empty() {
         vec![IndexSpec::Flat, IndexSpec::Hnsw { m: 32 }]
     } else {
@@ -156,61 +143,92 @@ pub fn run(a: BenchStoreArgs) -> Result<()> {
     let truth = Truth::new(&data, a.k, a.threshold)?;
     let mut rows = Vec::new();
     for spec in specs {
-        let t = Instant::now();
-        let meta = DbMeta {
-            vgloc_version: env!("CARGO_PKG_VERSION").into(),
-            pipeline: PipelineBlob::from_json("null".into())?,
-            metric: Metric::InnerProduct,
-            dim: data.dim,
-            records: data.records.clone(),
-        };
-        let opts = IndexOptions {
-            spec,
-            shards: 1,
-            seed: a.seed,
-        };
-        let db = Arc::new(Database::build(meta, data.database.clone(), &opts)?);
-        let import_s = t.elapsed().as_secs_f64();
-        eprintln!("in RAM {spec}: built in {import_s:.1} s");
-        measure(
-            &a,
-            &data,
-            &truth,
-            &params,
-            &mut rows,
-            "in RAM",
-            spec,
-            import_s,
-            &|| Ok(db.clone() as Arc<dyn DescriptorStore>),
-        )?;
-        if let Some(addr) = &a.milvus {
-            let name = spec.to_string().replace(',', "_");
-            let url = PathBuf::from(format!("milvus://{addr}/vgloc_bench_{name}"));
-            let t = Instant::now();
-            drop(push_to(&db, &url, Some(spec), true)?);
-            let import_s = t.elapsed().as_secs_f64();
-            eprintln!(
-                "Milvus {spec}: pushed into {} in {import_s:.1} s",
-                url.display()
-            );
-            measure(
-                &a,
-                &data,
-                &truth,
-                &params,
-                &mut rows,
-                "Milvus",
-                spec,
-                import_s,
-                &|| open_store(&url).map(Arc::from),
-            )?;
-        }
-        drop(db);
+        bench_spec(&a, &data, &truth, &params, spec, &mut rows)?;
     }
     print_rows(&rows);
     if let Some(path) = &a.json {
         std::fs::write(path, serde_json::to_string_pretty(&rows)? + "\n")
             .with_context(|| format!("writing {}", path.display()))?;
+    }
+    Ok(())
+}
+
+/// The descriptors: `--database`/`--queries` files, else the clustered synthetic set.
+fn load(a: &BenchStoreArgs) -> Result<BenchData> {
+    Ok(match (&a.database, &a.queries, a.clustered) {
+        (Some(d), Some(q), _) => from_files(d, q, a.max_queries)?,
+        _ => clustered(ClusterShape {
+            n: a.clustered
+                .context("--database and --queries, or --clustered N")?,
+            nq: a
+                .max_queries
+                .map_or(a.num_queries, |m| m.min(a.num_queries)),
+            dim: a.dim,
+            clusters: a.clusters,
+            noise: a.noise,
+            seed: a.seed,
+        })?,
+    })
+}
+
+/// Builds `spec` in RAM and measures it, then (`--milvus`) pushes it into a collection and
+/// measures that; adds their rows.
+fn bench_spec(
+    a: &BenchStoreArgs,
+    data: &BenchData,
+    truth: &Truth,
+    params: &SearchParams,
+    spec: IndexSpec,
+    rows: &mut Vec<StoreRow>,
+) -> Result<()> {
+    let t = Instant::now();
+    let meta = DbMeta {
+        vgloc_version: env!("CARGO_PKG_VERSION").into(),
+        pipeline: PipelineBlob::from_json("null".into())?,
+        metric: Metric::InnerProduct,
+        dim: data.dim,
+        records: data.records.clone(),
+    };
+    let opts = IndexOptions {
+        spec,
+        shards: 1,
+        seed: a.seed,
+    };
+    let db = Arc::new(Database::build(meta, data.database.clone(), &opts)?);
+    let import_s = t.elapsed().as_secs_f64();
+    eprintln!("in RAM {spec}: built in {import_s:.1} s");
+    measure(
+        a,
+        data,
+        truth,
+        params,
+        rows,
+        "in RAM",
+        spec,
+        import_s,
+        &|| Ok(db.clone() as Arc<dyn DescriptorStore>),
+    )?;
+    if let Some(addr) = &a.milvus {
+        let name = spec.to_string().replace(',', "_");
+        let url = PathBuf::from(format!("milvus://{addr}/vgloc_bench_{name}"));
+        let t = Instant::now();
+        drop(push_to(&db, &url, Some(spec), true)?);
+        let import_s = t.elapsed().as_secs_f64();
+        eprintln!(
+            "Milvus {spec}: pushed into {} in {import_s:.1} s",
+            url.display()
+        );
+        measure(
+            a,
+            data,
+            truth,
+            params,
+            rows,
+            "Milvus",
+            spec,
+            import_s,
+            &|| open_store(&url).map(Arc::from),
+        )?;
     }
     Ok(())
 }

@@ -14,6 +14,7 @@
 
 mod checkpoint;
 mod pickle;
+mod reader;
 mod safetensors;
 mod zip;
 
@@ -23,7 +24,8 @@ pub use checkpoint::{
 pub use safetensors::parse_safetensors;
 
 use anyhow::{anyhow, bail, Context, Result};
-use pickle::{unpickle, Reader, TensorRef, Val};
+use pickle::{unpickle, TensorRef, Val};
+use reader::Reader;
 use std::collections::{BTreeMap, HashMap};
 use std::path::Path;
 use zip::parse_zip_checkpoint;

@@ -6,6 +6,7 @@ use std::collections::HashMap;
 use std::rc::Rc;
 
 use super::elem_size;
+use super::reader::Reader;
 
 pub(super) const MAX_DEPTH: usize = 64;
 
@@ -99,47 +100,6 @@ impl Val {
         };
         memo.insert((key, cap), d);
         d
-    }
-}
-
-pub(super) struct Reader<'a> {
-    pub(super) b: &'a [u8],
-    pub(super) pos: usize,
-    /// Element size of every storage met so far (the legacy data section needs them).
-    pub(super) elems: HashMap<String, usize>,
-}
-
-impl<'a> Reader<'a> {
-    pub(super) fn take(&mut self, n: usize) -> Result<&'a [u8]> {
-        let s = self
-            .pos
-            .checked_add(n)
-            .and_then(|e| self.b.get(self.pos..e));
-        let s = s.ok_or_else(|| {
-            anyhow!(
-                "truncated file: needed {n} bytes at byte {} of {}",
-                self.pos,
-                self.b.len()
-            )
-        })?;
-        self.pos += n;
-        Ok(s)
-    }
-    pub(super) fn u8(&mut self) -> Result<u8> {
-        Ok(self.take(1)?[0])
-    }
-    pub(super) fn u32(&mut self) -> Result<usize> {
-        Ok(u32::from_le_bytes(self.take(4)?.try_into()?) as usize)
-    }
-    pub(super) fn line(&mut self) -> Result<String> {
-        let rest = &self.b[self.pos..];
-        let n = rest
-            .iter()
-            .position(|&c| c == b'\n')
-            .ok_or_else(|| anyhow!("truncated file: unterminated GLOBAL at byte {}", self.pos))?;
-        let s = String::from_utf8(rest[..n].to_vec())?;
-        self.pos += n + 1;
-        Ok(s)
     }
 }
 
@@ -254,43 +214,9 @@ impl Vm<'_, '_> {
                 }
             }
             b'G' => self.r.take(8).map(|_| Val::Opaque)?,
-            b'X' | 0x8c | b'U' | b'T' | b'C' | b'B' => {
-                let short = matches!(self.op, 0x8c | b'U' | b'C');
-                let n = if short {
-                    self.r.u8()? as usize
-                } else {
-                    self.r.u32()?
-                };
-                let b = self.r.take(n)?;
-                if matches!(self.op, b'X' | 0x8c) {
-                    let s = std::str::from_utf8(b).map_err(|_| self.malformed("invalid UTF-8"))?;
-                    Val::Str(s.to_string())
-                } else {
-                    Val::Opaque
-                }
-            }
-            b'q' | b'r' | 0x94 => {
-                let idx = match self.op {
-                    b'q' => self.r.u8()? as usize,
-                    b'r' => self.r.u32()?,
-                    _ => self.memo.len(),
-                };
-                let top = self
-                    .stack
-                    .last()
-                    .ok_or_else(|| self.malformed("stack underflow"))?;
-                self.memo.insert(idx, top.clone());
-                return Ok(None);
-            }
-            b'h' | b'j' => {
-                let idx = if self.op == b'h' {
-                    self.r.u8()? as usize
-                } else {
-                    self.r.u32()?
-                };
-                let v = self.memo.get(&idx).cloned();
-                v.ok_or_else(|| self.malformed(&format!("memo entry {idx} read before written")))?
-            }
+            b'X' | 0x8c | b'U' | b'T' | b'C' | b'B' => self.string()?,
+            b'q' | b'r' | 0x94 => return self.memo_put().map(|_| None),
+            b'h' | b'j' => self.memo_get()?,
             b'c' => Val::Global(format!("{}.{}", self.r.line()?, self.r.line()?).into()),
             0x93 => {
                 let pair = self.pop_n(2)?; // module, name
@@ -326,27 +252,74 @@ impl Vm<'_, '_> {
                 self.set_items(items)?;
                 return Ok(None);
             }
-            b'a' | b'e' => {
-                let items = if self.op == b'a' {
-                    self.pop_n(1)?
-                } else {
-                    self.since_mark()?
-                };
-                let Some(Val::List(l)) = self.stack.last() else {
-                    return Err(self.malformed("APPEND on a non-list"));
-                };
-                let mut l = l
-                    .try_borrow_mut()
-                    .map_err(|_| self.malformed("cyclic list"))?;
-                l.extend(items);
-                return Ok(None);
-            }
+            b'a' | b'e' => return self.append().map(|_| None),
             other => bail!(
                 "unsupported pickle opcode 0x{other:02x} at byte {}: not a state dict, or corrupt",
                 self.at
             ),
         };
         Ok(Some(v))
+    }
+
+    /// The string and bytes opcodes (`BINUNICODE`, `SHORT_BINUNICODE`, the byte strings):
+    /// text as a string, bytes as opaque.
+    fn string(&mut self) -> Result<Val> {
+        let short = matches!(self.op, 0x8c | b'U' | b'C');
+        let n = if short {
+            self.r.u8()? as usize
+        } else {
+            self.r.u32()?
+        };
+        let b = self.r.take(n)?;
+        Ok(if matches!(self.op, b'X' | 0x8c) {
+            let s = std::str::from_utf8(b).map_err(|_| self.malformed("invalid UTF-8"))?;
+            Val::Str(s.to_string())
+        } else {
+            Val::Opaque
+        })
+    }
+
+    /// `BINPUT`, `LONG_BINPUT`, `MEMOIZE`: the top of the stack into the memo.
+    fn memo_put(&mut self) -> Result<()> {
+        let idx = match self.op {
+            b'q' => self.r.u8()? as usize,
+            b'r' => self.r.u32()?,
+            _ => self.memo.len(),
+        };
+        let top = self
+            .stack
+            .last()
+            .ok_or_else(|| self.malformed("stack underflow"))?;
+        self.memo.insert(idx, top.clone());
+        Ok(())
+    }
+
+    /// `BINGET`, `LONG_BINGET`: a memo entry, which must have been written.
+    fn memo_get(&mut self) -> Result<Val> {
+        let idx = if self.op == b'h' {
+            self.r.u8()? as usize
+        } else {
+            self.r.u32()?
+        };
+        let v = self.memo.get(&idx).cloned();
+        v.ok_or_else(|| self.malformed(&format!("memo entry {idx} read before written")))
+    }
+
+    /// `APPEND`, `APPENDS`: items onto the list below them.
+    fn append(&mut self) -> Result<()> {
+        let items = if self.op == b'a' {
+            self.pop_n(1)?
+        } else {
+            self.since_mark()?
+        };
+        let Some(Val::List(l)) = self.stack.last() else {
+            return Err(self.malformed("APPEND on a non-list"));
+        };
+        let mut l = l
+            .try_borrow_mut()
+            .map_err(|_| self.malformed("cyclic list"))?;
+        l.extend(items);
+        Ok(())
     }
 
     pub(super) fn set_items(&mut self, items: Vec<Val>) -> Result<()> {

@@ -1,6 +1,7 @@
 //! The zip layout of PyTorch ≥ 1.6: `*/data.pkl` + `*/data/<key>`, stored uncompressed.
 
-use super::pickle::{unpickle, Reader};
+use super::pickle::unpickle;
+use super::reader::Reader;
 use super::{to_state_dict, StateDict};
 use anyhow::{anyhow, bail, Context, Result};
 use std::collections::HashMap;

@@ -35,42 +35,15 @@ pub fn build_dinov2(
         "--frames and --seqpool do not apply to {name}"
     );
     let e = arch.encoder().with(t, arch.encoder().blocks)?;
-    let (gh, gw) = (size.0 / PATCH, size.1 / PATCH);
-    let (np, regs, swiglu) = (gh * gw, arch.register_count(), arch.swiglu());
-    let mut grid = GRID;
-    if let Params::Loaded { sd, prefix } = p {
-        if let Some(pre) = &opts.prefix {
-            *prefix = pre.clone();
-        }
-        if let Some(pos) = sd.get(&format!("{prefix}pos_embed")) {
-            grid = pos_grid(&pos.shape).with_context(|| format!("{prefix}pos_embed"))?;
-        }
-        let cut = t.blocks.filter(|&n| n < arch.encoder().blocks);
-        check_strict(sd, prefix, &expected_tensors(&e, regs, grid, swiglu), cut)
-            .with_context(|| format!("loading {name}"))?;
-    }
+    let grid_hw = (size.0 / PATCH, size.1 / PATCH);
+    let (regs, swiglu) = (arch.register_count(), arch.swiglu());
+    let grid = checked_grid(arch, p, &e, t, opts)?;
     let d = e.dim;
     let mut b = Builder::new(
         "dinov2",
         InputShape::nchw(None, 3, Some(size.0), Some(size.1)),
     );
-    let x = b.input_name();
-    let x = patch_embed(&mut b, p, "patch_embed.proj", &x, PATCH, d)?;
-    let cls = array(p, "cls_token", &[1, 1, d], INIT_STD)?;
-    let cls = b.initializer("cls_token", &[1, 1, d], cls);
-    let cls = b.batch_token(&cls, &x, d);
-    let x = b.concat(&[&cls, &x], 1);
-    let pos = array(p, "pos_embed", &[1, 1 + grid * grid, d], INIT_STD)?;
-    let pos = resize_pos_embed(&pos, grid, d, (gh, gw))?;
-    let pos = b.initializer("pos_embed", &[1, 1 + np, d], pos);
-    let mut x = b.add(&x, &pos);
-    if regs > 0 {
-        let r = array(p, "register_tokens", &[1, regs, d], INIT_STD)?;
-        let r = b.initializer("register_tokens", &[1, regs, d], r);
-        let r = batch_tokens(&mut b, &r, &x, regs, d);
-        let (c, rest) = (b.slice(&x, 1, 0, 1), b.slice(&x, 1, 1, 1 + np as i64));
-        x = b.concat(&[&c, &r, &rest], 1);
-    }
+    let mut x = tokens(&mut b, p, d, grid, grid_hw, regs)?;
     for i in 0..e.blocks {
         x = block(&mut b, p, &format!("blocks.{i}"), &x, &e, swiglu)?;
     }
@@ -79,27 +52,7 @@ pub fn build_dinov2(
     if !opts.skip_final_norm {
         x = b.apply_layer_norm(&x, &norm);
     }
-    let first = 1 + regs as i64;
-    let cls = match opts.output {
-        DinoOutput::PatchMap => None,
-        _ => {
-            let c = b.slice(&x, 1, 0, 1);
-            Some(b.reshape(&c, &[0, d as i64]))
-        }
-    };
-    let output = match (opts.output, &cls) {
-        (DinoOutput::ClassToken, Some(c)) => {
-            b.output_2d(c, Some(d));
-            OutputKind::Descriptor
-        }
-        _ => {
-            let t = b.slice(&x, 1, first, first + np as i64);
-            let t = b.transpose(&t, &[0, 2, 1]);
-            let map = b.reshape(&t, &[0, 0, gh as i64, gw as i64]);
-            b.output(&map, Some(d));
-            OutputKind::FeatureMap
-        }
-    };
+    let (cls, output) = outputs(&mut b, &x, opts.output, d, regs, grid_hw);
     let mut model = b.finish();
     if let (DinoOutput::Both, Some(c)) = (opts.output, &cls) {
         add_output(&mut model, c, CLS_OUTPUT, d);
@@ -124,6 +77,98 @@ pub fn build_dinov2(
         transformer: None,
     };
     Ok(BuiltModel { model, card })
+}
+
+/// The side of the checkpoint's square position grid ([`GRID`] for random weights), after
+/// checking its tensors strictly under the prefix (`opts.prefix` when set).
+fn checked_grid(
+    arch: DinoArch,
+    p: &mut Params,
+    e: &Encoder,
+    t: &TransformerOptions,
+    opts: &DinoOptions,
+) -> Result<usize> {
+    let mut grid = GRID;
+    if let Params::Loaded { sd, prefix } = p {
+        if let Some(pre) = &opts.prefix {
+            *prefix = pre.clone();
+        }
+        if let Some(pos) = sd.get(&format!("{prefix}pos_embed")) {
+            grid = pos_grid(&pos.shape).with_context(|| format!("{prefix}pos_embed"))?;
+        }
+        let cut = t.blocks.filter(|&n| n < arch.encoder().blocks);
+        let expected = expected_tensors(e, arch.register_count(), grid, arch.swiglu());
+        check_strict(sd, prefix, &expected, cut)
+            .with_context(|| format!("loading {}", arch.name()))?;
+    }
+    Ok(grid)
+}
+
+/// The tokens entering the first block: the class token, then the registers (if any),
+/// then the patch embeddings, with the position embedding (resized from `grid` to the
+/// input's `gh × gw` patches) added to the class token and the patches.
+fn tokens(
+    b: &mut Builder,
+    p: &mut Params,
+    d: usize,
+    grid: usize,
+    (gh, gw): (usize, usize),
+    regs: usize,
+) -> Result<String> {
+    let np = gh * gw;
+    let x = b.input_name();
+    let x = patch_embed(b, p, "patch_embed.proj", &x, PATCH, d)?;
+    let cls = array(p, "cls_token", &[1, 1, d], INIT_STD)?;
+    let cls = b.initializer("cls_token", &[1, 1, d], cls);
+    let cls = b.batch_token(&cls, &x, d);
+    let x = b.concat(&[&cls, &x], 1);
+    let pos = array(p, "pos_embed", &[1, 1 + grid * grid, d], INIT_STD)?;
+    let pos = resize_pos_embed(&pos, grid, d, (gh, gw))?;
+    let pos = b.initializer("pos_embed", &[1, 1 + np, d], pos);
+    let mut x = b.add(&x, &pos);
+    if regs > 0 {
+        let r = array(p, "register_tokens", &[1, regs, d], INIT_STD)?;
+        let r = b.initializer("register_tokens", &[1, regs, d], r);
+        let r = batch_tokens(b, &r, &x, regs, d);
+        let (c, rest) = (b.slice(&x, 1, 0, 1), b.slice(&x, 1, 1, 1 + np as i64));
+        x = b.concat(&[&c, &r, &rest], 1);
+    }
+    Ok(x)
+}
+
+/// The graph's output from the final tokens `x`: the patch map `N×D×gh×gw`, or the class
+/// token `N×D` for [`DinoOutput::ClassToken`]; also the class token itself (`None` for the
+/// patch map alone), which [`DinoOutput::Both`] adds as a second output.
+fn outputs(
+    b: &mut Builder,
+    x: &str,
+    output: DinoOutput,
+    d: usize,
+    regs: usize,
+    (gh, gw): (usize, usize),
+) -> (Option<String>, OutputKind) {
+    let first = 1 + regs as i64;
+    let cls = match output {
+        DinoOutput::PatchMap => None,
+        _ => {
+            let c = b.slice(x, 1, 0, 1);
+            Some(b.reshape(&c, &[0, d as i64]))
+        }
+    };
+    let kind = match (output, &cls) {
+        (DinoOutput::ClassToken, Some(c)) => {
+            b.output_2d(c, Some(d));
+            OutputKind::Descriptor
+        }
+        _ => {
+            let t = b.slice(x, 1, first, first + (gh * gw) as i64);
+            let t = b.transpose(&t, &[0, 2, 1]);
+            let map = b.reshape(&t, &[0, 0, gh as i64, gw as i64]);
+            b.output(&map, Some(d));
+            OutputKind::FeatureMap
+        }
+    };
+    (cls, kind)
 }
 
 /// The side of a square `[1, 1 + g·g, D]` position embedding.

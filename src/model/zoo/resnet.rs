@@ -105,60 +105,13 @@ pub fn build_resnet(
             } else {
                 x.clone()
             };
-            let y = if bottleneck {
-                let y = conv_bn(
-                    &mut b,
-                    p,
-                    &x,
-                    (&k("conv1"), &k("bn1")),
-                    (inplanes, planes),
-                    ConvSpec::new(1, 1, 0),
-                    true,
-                    1.0,
-                )?;
-                let y = conv_bn(
-                    &mut b,
-                    p,
-                    &y,
-                    (&k("conv2"), &k("bn2")),
-                    (planes, planes),
-                    ConvSpec::new(3, stride, 1),
-                    true,
-                    1.0,
-                )?;
-                let spec = ConvSpec::new(1, 1, 0);
-                conv_bn(
-                    &mut b,
-                    p,
-                    &y,
-                    (&k("conv3"), &k("bn3")),
-                    (planes, planes * 4),
-                    spec,
-                    false,
-                    branch_gamma,
-                )?
-            } else {
-                let y = conv_bn(
-                    &mut b,
-                    p,
-                    &x,
-                    (&k("conv1"), &k("bn1")),
-                    (inplanes, planes),
-                    ConvSpec::new(3, stride, 1),
-                    true,
-                    1.0,
-                )?;
-                conv_bn(
-                    &mut b,
-                    p,
-                    &y,
-                    (&k("conv2"), &k("bn2")),
-                    (planes, planes),
-                    ConvSpec::new(3, 1, 1),
-                    false,
-                    branch_gamma,
-                )?
+            let shape = BlockShape {
+                pre: &pre,
+                inplanes,
+                planes,
+                stride,
             };
+            let y = branch(&mut b, p, &x, &shape, bottleneck, branch_gamma)?;
             let sum = b.add(&y, &identity);
             x = b.relu(&sum);
             inplanes = planes * expansion;
@@ -183,4 +136,81 @@ pub fn build_resnet(
         model: b.finish(),
         card,
     })
+}
+
+/// Where one residual block sits: its key prefix (`layer2.0`), input channels, planes and
+/// stride.
+struct BlockShape<'a> {
+    pre: &'a str,
+    inplanes: usize,
+    planes: usize,
+    stride: usize,
+}
+
+/// The residual branch of block `s` on `x`: bottleneck (1×1, 3×3, 1×1 to 4·planes) or basic
+/// (3×3, 3×3), its last batch norm's γ scaled by `branch_gamma`.
+fn branch(
+    b: &mut Builder,
+    p: &mut Params,
+    x: &str,
+    s: &BlockShape,
+    bottleneck: bool,
+    branch_gamma: f32,
+) -> Result<String> {
+    let k = |n: &str| format!("{}.{n}", s.pre);
+    let (inplanes, planes, stride) = (s.inplanes, s.planes, s.stride);
+    if bottleneck {
+        let y = conv_bn(
+            b,
+            p,
+            x,
+            (&k("conv1"), &k("bn1")),
+            (inplanes, planes),
+            ConvSpec::new(1, 1, 0),
+            true,
+            1.0,
+        )?;
+        let y = conv_bn(
+            b,
+            p,
+            &y,
+            (&k("conv2"), &k("bn2")),
+            (planes, planes),
+            ConvSpec::new(3, stride, 1),
+            true,
+            1.0,
+        )?;
+        let spec = ConvSpec::new(1, 1, 0);
+        conv_bn(
+            b,
+            p,
+            &y,
+            (&k("conv3"), &k("bn3")),
+            (planes, planes * 4),
+            spec,
+            false,
+            branch_gamma,
+        )
+    } else {
+        let y = conv_bn(
+            b,
+            p,
+            x,
+            (&k("conv1"), &k("bn1")),
+            (inplanes, planes),
+            ConvSpec::new(3, stride, 1),
+            true,
+            1.0,
+        )?;
+        conv_bn(
+            b,
+            p,
+            &y,
+            (&k("conv2"), &k("bn2")),
+            (planes, planes),
+            ConvSpec::new(3, 1, 1),
+            false,
+            branch_gamma,
+        )
+    }
 }

@@ -9,18 +9,22 @@
 //! listed by a ground truth such as VPR-Bench's. `--order reverse|shuffle` reorders the
 //! frames of each query sequence before describing it, on the same database.
 
+mod positives;
+pub use positives::{frame_positives, unit_positives};
+
 use super::descriptors::{extract_frames, sequence_descriptor};
 pub use super::order::{reorder, Reorder};
 use super::windows::{build_sequences, Sequences, WindowOptions};
 use super::{SeqAggregator, SeqMeta};
-use crate::dataset::{check_same_zone, positives_within, ImageRecord};
+use crate::dataset::ImageRecord;
 use crate::eval::recall_at;
 use crate::index::{Database, SearchParams};
 use crate::query::extract::ExtractOptions;
 use crate::query::Pipeline;
-use anyhow::{bail, ensure, Context, Result};
+use anyhow::{bail, ensure, Result};
 use serde::Serialize;
-use std::collections::{BTreeMap, HashMap};
+use std::borrow::Cow;
+use std::collections::BTreeMap;
 use std::path::PathBuf;
 use std::time::Instant;
 
@@ -184,76 +188,6 @@ pub struct SeqEvaluation {
     pub queries: Sequences,
 }
 
-/// Frame-level positives: for each query frame, the positive database frames (ascending).
-pub fn frame_positives(
-    db_frames: &[ImageRecord],
-    query_frames: &[ImageRecord],
-    truth: &Truth,
-) -> Result<Vec<Vec<usize>>> {
-    match truth {
-        Truth::Radius(r) => {
-            check_same_zone(db_frames.iter().chain(query_frames))?;
-            Ok(positives_within(db_frames, query_frames, *r))
-        }
-        Truth::Lists(lists) => {
-            let mut by_name: HashMap<String, usize> = HashMap::new();
-            for (i, f) in db_frames.iter().enumerate() {
-                let name = super::vprbench::file_name(&f.path);
-                if by_name.insert(name.clone(), i).is_some() {
-                    bail!("two database frames are named {name}: the ground truth's names are ambiguous");
-                }
-            }
-            query_frames
-                .iter()
-                .map(|q| {
-                    let name = super::vprbench::file_name(&q.path);
-                    let listed = lists
-                        .get(&name)
-                        .with_context(|| format!("query {name} is not in the ground truth"))?;
-                    // Listed frames the database does not hold (e.g. cut by windowing) are skipped.
-                    let mut v: Vec<usize> = listed
-                        .iter()
-                        .filter_map(|n| by_name.get(n).copied())
-                        .collect();
-                    v.sort_unstable();
-                    v.dedup();
-                    Ok(v)
-                })
-                .collect()
-        }
-    }
-}
-
-/// Unit-level positives: database row `r` is a positive of query unit `u` when a frame of
-/// `r` is a positive of a frame of `u`.
-pub fn unit_positives(
-    frame_pos: &[Vec<usize>],
-    query_units: &[Vec<usize>],
-    db_rows: &[Vec<usize>],
-    db_frames: usize,
-) -> Vec<Vec<usize>> {
-    let mut rows_of_frame: Vec<Vec<usize>> = vec![Vec::new(); db_frames];
-    for (r, frames) in db_rows.iter().enumerate() {
-        for &f in frames {
-            rows_of_frame[f].push(r);
-        }
-    }
-    query_units
-        .iter()
-        .map(|unit| {
-            let mut v: Vec<usize> = unit
-                .iter()
-                .flat_map(|&qf| &frame_pos[qf])
-                .flat_map(|&df| &rows_of_frame[df])
-                .copied()
-                .collect();
-            v.sort_unstable();
-            v.dedup();
-            v
-        })
-        .collect()
-}
-
 /// Describes the query units, searches `db` and scores them. `seq` is the database's
 /// [`SeqMeta`] (`None` for a single-image database, seq2im only).
 pub fn evaluate_sequences(
@@ -263,34 +197,8 @@ pub fn evaluate_sequences(
     query_frames: Vec<ImageRecord>,
     opts: &SeqEvalOptions,
 ) -> Result<SeqEvaluation> {
-    let singles: Vec<Vec<usize>>;
-    let (db_frames, db_rows, kind): (&[ImageRecord], &[Vec<usize>], SeqAggregator) =
-        match (opts.mode, seq) {
-            (EvalMode::Seq2Seq | EvalMode::Im2Seq, Some(s)) => {
-                if let Some(k) = opts.aggregator.filter(|k| *k != s.aggregator) {
-                    bail!(
-                        "the database sequences are {} descriptors; queries cannot be described with {k}",
-                        s.aggregator
-                    );
-                }
-                (&s.frames, &s.sequences, s.aggregator)
-            }
-            (EvalMode::Seq2Seq | EvalMode::Im2Seq, None) => bail!(
-                "{} needs a sequence database (built with `vgloc index --seq-len F`); for a single-image database use --mode seq2im",
-                opts.mode
-            ),
-            (EvalMode::Seq2Im, None) => {
-                singles = (0..db.len()).map(|i| vec![i]).collect();
-                (
-                    &db.meta.records,
-                    &singles,
-                    opts.aggregator.unwrap_or(SeqAggregator::Seqvlad),
-                )
-            }
-            (EvalMode::Seq2Im, Some(_)) => bail!(
-                "seq2im matches query sequences against single images, but this database holds sequences: use --mode seq2seq"
-            ),
-        };
+    let side = database_side(db, seq, opts)?;
+    let (db_frames, db_rows, kind) = (side.frames, &side.rows[..], side.kind);
     let db_f = db_rows.first().map_or(1, Vec::len);
     let queries = match opts.mode {
         EvalMode::Im2Seq => Sequences::singletons(query_frames),
@@ -310,31 +218,15 @@ pub fn evaluate_sequences(
     let layer = seq.and_then(|s| s.layer.as_ref());
     let paths: Vec<PathBuf> = queries.frames.iter().map(|r| r.path.clone()).collect();
     let t0 = Instant::now();
-    let units: Vec<Vec<usize>> = (queries.windows.iter().enumerate())
-        .map(|(i, unit)| reorder(unit, opts.order, opts.seed, i))
-        .collect();
-    let descs = if kind == SeqAggregator::Clip {
-        super::clip::check_pipeline(pipeline, kind)?;
-        super::clip::describe_units(pipeline, &paths, &units, &opts.extract)?
-    } else {
-        let frames = extract_frames(pipeline, kind, &paths, &opts.extract)?;
-        (units.iter())
-            .map(|order| {
-                let unit: Vec<_> = order.iter().map(|&f| &frames[f]).collect();
-                sequence_descriptor(pipeline, kind, layer, &unit)
-            })
-            .collect::<Result<Vec<_>>>()?
-    };
-    let mut qdesc = Vec::with_capacity(queries.windows.len() * db.meta.dim);
-    for d in descs {
-        ensure!(
-            d.len() == db.meta.dim,
-            "query descriptors have {} dimensions, the database {}",
-            d.len(),
-            db.meta.dim
-        );
-        qdesc.extend(d);
-    }
+    let qdesc = describe_queries(
+        pipeline,
+        kind,
+        layer,
+        &paths,
+        &queries.windows,
+        opts,
+        db.meta.dim,
+    )?;
     let extraction = t0.elapsed();
     let k = opts.recall_at.iter().copied().max().unwrap_or(1);
     let t1 = Instant::now();
@@ -388,6 +280,90 @@ pub fn evaluate_sequences(
         positives,
         queries,
     })
+}
+
+/// What the queries are matched against: the database's frames, the frames of each row,
+/// and the sequence aggregator the queries are described with.
+struct DbSide<'a> {
+    frames: &'a [ImageRecord],
+    rows: Cow<'a, [Vec<usize>]>,
+    kind: SeqAggregator,
+}
+
+/// The database side of `opts.mode`: a sequence database's sequences (its aggregator), or
+/// for seq2im a single-image database's images as one-frame rows; refuses a mode that does
+/// not fit the database.
+fn database_side<'a>(
+    db: &'a Database,
+    seq: Option<&'a SeqMeta>,
+    opts: &SeqEvalOptions,
+) -> Result<DbSide<'a>> {
+    Ok(match (opts.mode, seq) {
+        (EvalMode::Seq2Seq | EvalMode::Im2Seq, Some(s)) => {
+            if let Some(k) = opts.aggregator.filter(|k| *k != s.aggregator) {
+                bail!(
+                    "the database sequences are {} descriptors; queries cannot be described with {k}",
+                    s.aggregator
+                );
+            }
+            DbSide {
+                frames: &s.frames,
+                rows: Cow::Borrowed(&s.sequences),
+                kind: s.aggregator,
+            }
+        }
+        (EvalMode::Seq2Seq | EvalMode::Im2Seq, None) => bail!(
+            "{} needs a sequence database (built with `vgloc index --seq-len F`); for a single-image database use --mode seq2im",
+            opts.mode
+        ),
+        (EvalMode::Seq2Im, None) => DbSide {
+            frames: &db.meta.records,
+            rows: Cow::Owned((0..db.len()).map(|i| vec![i]).collect()),
+            kind: opts.aggregator.unwrap_or(SeqAggregator::Seqvlad),
+        },
+        (EvalMode::Seq2Im, Some(_)) => bail!(
+            "seq2im matches query sequences against single images, but this database holds sequences: use --mode seq2seq"
+        ),
+    })
+}
+
+/// The descriptors of the query `windows` (indices into `paths`), concatenated, each
+/// window's frames in `opts.order`; each must have the database's `dim`.
+fn describe_queries(
+    pipeline: &Pipeline,
+    kind: SeqAggregator,
+    layer: Option<&super::layers::SeqLayer>,
+    paths: &[PathBuf],
+    windows: &[Vec<usize>],
+    opts: &SeqEvalOptions,
+    dim: usize,
+) -> Result<Vec<f32>> {
+    let units: Vec<Vec<usize>> = (windows.iter().enumerate())
+        .map(|(i, unit)| reorder(unit, opts.order, opts.seed, i))
+        .collect();
+    let descs = if kind == SeqAggregator::Clip {
+        super::clip::check_pipeline(pipeline, kind)?;
+        super::clip::describe_units(pipeline, paths, &units, &opts.extract)?
+    } else {
+        let frames = extract_frames(pipeline, kind, paths, &opts.extract)?;
+        (units.iter())
+            .map(|order| {
+                let unit: Vec<_> = order.iter().map(|&f| &frames[f]).collect();
+                sequence_descriptor(pipeline, kind, layer, &unit)
+            })
+            .collect::<Result<Vec<_>>>()?
+    };
+    let mut qdesc = Vec::with_capacity(windows.len() * dim);
+    for d in descs {
+        ensure!(
+            d.len() == dim,
+            "query descriptors have {} dimensions, the database {}",
+            d.len(),
+            dim
+        );
+        qdesc.extend(d);
+    }
+    Ok(qdesc)
 }
 
 #[cfg(test)]

@@ -8,6 +8,7 @@
 //! numpy and Python lists/ints use (protocols 2–4), without Python.
 
 mod npy;
+mod pickle;
 
 pub use npy::{parse_ground_truth, read_ground_truth};
 

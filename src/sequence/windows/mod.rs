@@ -204,119 +204,11 @@ fn read_list(path: &Path) -> Result<Vec<(String, Option<String>)>> {
 pub fn build_sequences(records: Vec<ImageRecord>, opts: &WindowOptions) -> Result<Sequences> {
     opts.validate()?;
     ensure!(!records.is_empty(), "no frames to make sequences of");
-    // (record index, group, key) in route order.
-    let mut order: Vec<(usize, String)> = match &opts.order {
-        FrameOrder::Name | FrameOrder::Field(_) => {
-            let groups: Vec<String> = match opts.group_field {
-                Some(f) => records
-                    .iter()
-                    .map(|r| field_of(r, f, "group"))
-                    .collect::<Result<_>>()?,
-                None => records.iter().map(parent).collect(),
-            };
-            let ks: Vec<Key> = match &opts.order {
-                FrameOrder::Field(f) => keys(
-                    records
-                        .iter()
-                        .map(|r| field_of(r, *f, "order"))
-                        .collect::<Result<_>>()?,
-                ),
-                _ => records
-                    .iter()
-                    .map(|r| {
-                        Key::Text(
-                            r.path
-                                .file_name()
-                                .and_then(|n| n.to_str())
-                                .unwrap_or("")
-                                .to_string(),
-                        )
-                    })
-                    .collect(),
-            };
-            let mut idx: Vec<usize> = (0..records.len()).collect();
-            idx.sort_by(|&a, &b| groups[a].cmp(&groups[b]).then(compare(&ks[a], &ks[b])));
-            idx.into_iter().map(|i| (i, groups[i].clone())).collect()
-        }
-        FrameOrder::List(path) => {
-            let list = read_list(path)?;
-            let mut by_end: HashMap<String, Vec<usize>> = HashMap::new();
-            for (i, r) in records.iter().enumerate() {
-                let name = r.path.file_name().and_then(|n| n.to_str()).unwrap_or("");
-                by_end.entry(name.to_string()).or_default().push(i);
-            }
-            let mut seen = vec![false; records.len()];
-            let mut out = Vec::with_capacity(list.len());
-            for (line, (p, g)) in list.iter().enumerate() {
-                let name = Path::new(p)
-                    .file_name()
-                    .and_then(|n| n.to_str())
-                    .unwrap_or("")
-                    .to_string();
-                let candidates: Vec<usize> = by_end
-                    .get(&name)
-                    .map(|c| {
-                        c.iter()
-                            .copied()
-                            .filter(|&i| records[i].path.ends_with(p))
-                            .collect()
-                    })
-                    .unwrap_or_default();
-                let i = match candidates.as_slice() {
-                    [i] => *i,
-                    [] => bail!(
-                        "{} line {}: frame {p:?} is not among the images",
-                        path.display(),
-                        line + 1
-                    ),
-                    _ => bail!(
-                        "{} line {}: {p:?} matches several images; give a longer relative path",
-                        path.display(),
-                        line + 1
-                    ),
-                };
-                ensure!(
-                    !seen[i],
-                    "{} line {}: frame {p:?} is listed twice",
-                    path.display(),
-                    line + 1
-                );
-                seen[i] = true;
-                let group = match opts.group_field {
-                    Some(f) => field_of(&records[i], f, "group")?,
-                    None => g.clone().unwrap_or_else(|| parent(&records[i])),
-                };
-                out.push((i, group));
-            }
-            let left = seen.iter().filter(|s| !**s).count();
-            if left > 0 {
-                tracing::warn!(
-                    "{left} images are not in {} and are left out",
-                    path.display()
-                );
-            }
-            out
-        }
+    let order = match &opts.order {
+        FrameOrder::Name | FrameOrder::Field(_) => sorted_order(&records, opts)?,
+        FrameOrder::List(path) => listed_order(&records, opts, path)?,
     };
-    // Routes: maximal runs of one group, split at gaps.
-    let mut routes: Vec<Vec<usize>> = Vec::new();
-    let mut last: Option<(usize, String)> = None;
-    for (i, g) in order.drain(..) {
-        let new_route = match &last {
-            None => true,
-            Some((j, lg)) => {
-                *lg != g
-                    || opts
-                        .max_gap_m
-                        .is_some_and(|m| records[*j].tag.distance(&records[i].tag) > m)
-            }
-        };
-        if new_route {
-            routes.push(Vec::new());
-        }
-        routes.last_mut().expect("a route").push(i);
-        last = Some((i, g));
-    }
+    let routes = routes(order, &records, opts);
     let h = opts.len / 2;
     let mut seq = Sequences {
         frames: Vec::new(),
@@ -353,6 +245,134 @@ pub fn build_sequences(records: Vec<ImageRecord>, opts: &WindowOptions) -> Resul
         );
     }
     Ok(seq)
+}
+
+/// (record index, group) in route order: by group, then by file name or the order field.
+fn sorted_order(records: &[ImageRecord], opts: &WindowOptions) -> Result<Vec<(usize, String)>> {
+    let groups: Vec<String> = match opts.group_field {
+        Some(f) => records
+            .iter()
+            .map(|r| field_of(r, f, "group"))
+            .collect::<Result<_>>()?,
+        None => records.iter().map(parent).collect(),
+    };
+    let ks: Vec<Key> = match &opts.order {
+        FrameOrder::Field(f) => keys(
+            records
+                .iter()
+                .map(|r| field_of(r, *f, "order"))
+                .collect::<Result<_>>()?,
+        ),
+        _ => records
+            .iter()
+            .map(|r| {
+                Key::Text(
+                    r.path
+                        .file_name()
+                        .and_then(|n| n.to_str())
+                        .unwrap_or("")
+                        .to_string(),
+                )
+            })
+            .collect(),
+    };
+    let mut idx: Vec<usize> = (0..records.len()).collect();
+    idx.sort_by(|&a, &b| groups[a].cmp(&groups[b]).then(compare(&ks[a], &ks[b])));
+    Ok(idx.into_iter().map(|i| (i, groups[i].clone())).collect())
+}
+
+/// (record index, group) in the order of the CSV list at `path`; every listed frame must
+/// name exactly one image, once (unlisted images are left out, with a warning).
+fn listed_order(
+    records: &[ImageRecord],
+    opts: &WindowOptions,
+    path: &Path,
+) -> Result<Vec<(usize, String)>> {
+    let list = read_list(path)?;
+    let mut by_end: HashMap<String, Vec<usize>> = HashMap::new();
+    for (i, r) in records.iter().enumerate() {
+        let name = r.path.file_name().and_then(|n| n.to_str()).unwrap_or("");
+        by_end.entry(name.to_string()).or_default().push(i);
+    }
+    let mut seen = vec![false; records.len()];
+    let mut out = Vec::with_capacity(list.len());
+    for (line, (p, g)) in list.iter().enumerate() {
+        let name = Path::new(p)
+            .file_name()
+            .and_then(|n| n.to_str())
+            .unwrap_or("")
+            .to_string();
+        let candidates: Vec<usize> = by_end
+            .get(&name)
+            .map(|c| {
+                c.iter()
+                    .copied()
+                    .filter(|&i| records[i].path.ends_with(p))
+                    .collect()
+            })
+            .unwrap_or_default();
+        let i = match candidates.as_slice() {
+            [i] => *i,
+            [] => bail!(
+                "{} line {}: frame {p:?} is not among the images",
+                path.display(),
+                line + 1
+            ),
+            _ => bail!(
+                "{} line {}: {p:?} matches several images; give a longer relative path",
+                path.display(),
+                line + 1
+            ),
+        };
+        ensure!(
+            !seen[i],
+            "{} line {}: frame {p:?} is listed twice",
+            path.display(),
+            line + 1
+        );
+        seen[i] = true;
+        let group = match opts.group_field {
+            Some(f) => field_of(&records[i], f, "group")?,
+            None => g.clone().unwrap_or_else(|| parent(&records[i])),
+        };
+        out.push((i, group));
+    }
+    let left = seen.iter().filter(|s| !**s).count();
+    if left > 0 {
+        tracing::warn!(
+            "{left} images are not in {} and are left out",
+            path.display()
+        );
+    }
+    Ok(out)
+}
+
+/// Routes: maximal runs of one group in `order`, split where consecutive frames are more
+/// than `opts.max_gap_m` apart.
+fn routes(
+    order: Vec<(usize, String)>,
+    records: &[ImageRecord],
+    opts: &WindowOptions,
+) -> Vec<Vec<usize>> {
+    let mut routes: Vec<Vec<usize>> = Vec::new();
+    let mut last: Option<(usize, String)> = None;
+    for (i, g) in order {
+        let new_route = match &last {
+            None => true,
+            Some((j, lg)) => {
+                *lg != g
+                    || opts
+                        .max_gap_m
+                        .is_some_and(|m| records[*j].tag.distance(&records[i].tag) > m)
+            }
+        };
+        if new_route {
+            routes.push(Vec::new());
+        }
+        routes.last_mut().expect("a route").push(i);
+        last = Some((i, g));
+    }
+    routes
 }
 
 #[cfg(test)]
