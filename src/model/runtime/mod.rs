@@ -7,10 +7,10 @@
 //! many images (index, eval, a loaded server) run `cores / per_run` of them in parallel, so
 //! the cores stay busy without oversubscription.
 
-mod clip_io;
 pub mod library;
 pub mod onnxruntime;
 pub mod tract;
+mod transformer_io;
 
 use super::{FeatureMap, ModelCard, OutputKind, Preprocess};
 use anyhow::{bail, Result};
@@ -70,18 +70,25 @@ impl std::str::FromStr for RuntimeChoice {
             "tract" => Ok(RuntimeChoice::Tract),
             "onnxruntime" | "ort" => Ok(RuntimeChoice::Onnxruntime),
             "auto" => Ok(RuntimeChoice::Auto),
-            other => bail!("unknown runtime {other:?}: expected tract, onnxruntime or auto"),
+            other => bail!(
+                "unknown runtime {other:?}: expected {}",
+                crate::names::or_list(Self::ALL, Self::as_str)
+            ),
         }
     }
 }
 
+// `FromStr` also takes `ort` and surrounding blanks (for `VGLOC_RUNTIME`); the flag takes
+// these names only.
+named_enum!(impl RuntimeChoice {
+    Tract = "tract",
+    Onnxruntime = "onnxruntime",
+    Auto = "auto",
+});
+
 impl std::fmt::Display for RuntimeChoice {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str(match self {
-            RuntimeChoice::Tract => "tract",
-            RuntimeChoice::Onnxruntime => "onnxruntime",
-            RuntimeChoice::Auto => "auto",
-        })
+        f.write_str(self.as_str())
     }
 }
 

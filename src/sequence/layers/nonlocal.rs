@@ -21,9 +21,9 @@ use crate::aggregate::{matmul, matmul_abt, Linear};
 use crate::model::FeatureMap;
 use crate::trainable::{Array, Layer, Param};
 
-cli_enum! {
+named_enum! {
     /// Which non-local blocks run before SeqVLAD.
-    NonLocalMode {
+    NonLocalMode("non-local mode") {
         /// One spatial block.
         Spatial = "2d",
         /// A spatial block, then a temporal one.
@@ -33,9 +33,9 @@ cli_enum! {
     }
 }
 
-cli_enum! {
+named_enum! {
     /// The positions one block attends over.
-    Attend {
+    Attend("attention span") {
         /// The locations of the same frame.
         Spatial = "spatial",
         /// The same location across the frames.
