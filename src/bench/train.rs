@@ -142,12 +142,7 @@ pub fn measure(a: &BenchTrainArgs, shared: Shared) -> Result<TrainSpeed> {
         }
         None => None,
     };
-    let slots: Vec<TripletSlots> = (0..a.train_batch_size)
-        .flat_map(|t| {
-            (0..a.negs_num_per_query)
-                .map(move |k| [t * per_query, t * per_query + 1, t * per_query + 2 + k])
-        })
-        .collect();
+    let slots = triplet_slots(a.train_batch_size, a.negs_num_per_query);
     let layout = net_of(
         &head,
         tail.map(|t| (t, values.as_slice())),
@@ -195,13 +190,7 @@ pub fn measure(a: &BenchTrainArgs, shared: Shared) -> Result<TrainSpeed> {
         seq,
         layer.as_ref(),
     );
-    let warm = (32 * frames).min(many.len());
-    // The engine's forward, with or without a tail (what mining and validation run when
-    // one trains; without one, training describes with the service's code).
-    engine::describe_through_tail(net, &many[..warm])?;
-    let started = Instant::now();
-    engine::describe_through_tail(net, &many)?;
-    let describe = started.elapsed().as_secs_f64() / many.len() as f64;
+    let describe = describe_seconds(net, &many, frames)?;
     Ok(TrainSpeed {
         from: cut.node,
         cut: [c, h, w],
@@ -220,6 +209,28 @@ pub fn measure(a: &BenchTrainArgs, shared: Shared) -> Result<TrainSpeed> {
 }
 
 /// What a step trains: the head, after the tail at `tail`'s values, over `seq`'s units.
+/// A batch's triplets: `batch` units of (query, positive, negatives) in a row, one triplet
+/// per negative.
+fn triplet_slots(batch: usize, negatives: usize) -> Vec<TripletSlots> {
+    let per_query = 2 + negatives;
+    (0..batch)
+        .flat_map(|t| {
+            (0..negatives).map(move |k| [t * per_query, t * per_query + 1, t * per_query + 2 + k])
+        })
+        .collect()
+}
+
+/// Seconds per map of the engine's forward over `many` (units of `frames` maps), after a
+/// warm-up batch: with or without a tail, what mining and validation run when one trains
+/// (without one, training describes with the service's code).
+fn describe_seconds(net: Net, many: &[FeatureMap], frames: usize) -> Result<f64> {
+    let warm = (32 * frames).min(many.len());
+    engine::describe_through_tail(net, &many[..warm])?;
+    let started = Instant::now();
+    engine::describe_through_tail(net, many)?;
+    Ok(started.elapsed().as_secs_f64() / many.len() as f64)
+}
+
 fn net_of<'a>(
     head: &'a Aggregator,
     tail: Option<(&'a Tail, &'a [f32])>,

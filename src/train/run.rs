@@ -205,19 +205,13 @@ impl TrainState {
     }
 }
 
-/// Trains from `state` (over `tail`, when fine-tuning) until `epochs_num` or early stop;
-/// `on_epoch` sees the state after each epoch (to write the log and the resume file).
-#[allow(clippy::too_many_arguments)]
-pub fn train(
+/// Refuses options the loop cannot run and a state that is not this job's.
+fn check_options(
     tail: Option<&Tail>,
-    train: &SplitMaps,
     set: &MiningSet,
-    val: &SplitMaps,
     opts: &LoopOptions,
-    mut state: TrainState,
-    augmented: Option<&Augmented>,
-    on_epoch: &mut dyn FnMut(&TrainState) -> Result<()>,
-) -> Result<TrainState> {
+    state: &TrainState,
+) -> Result<()> {
     let rate = opts.mining.cache_refresh_rate;
     ensure!(
         opts.train_batch_size >= 1,
@@ -248,6 +242,24 @@ pub fn train(
         tail.map(Tail::len) == state.tail.as_ref().map(Vec::len),
         "the resume file's backbone tail does not match --train-backbone / --train-from"
     );
+    Ok(())
+}
+
+/// Trains from `state` (over `tail`, when fine-tuning) until `epochs_num` or early stop;
+/// `on_epoch` sees the state after each epoch (to write the log and the resume file).
+#[allow(clippy::too_many_arguments)]
+pub fn train(
+    tail: Option<&Tail>,
+    train: &SplitMaps,
+    set: &MiningSet,
+    val: &SplitMaps,
+    opts: &LoopOptions,
+    mut state: TrainState,
+    augmented: Option<&Augmented>,
+    on_epoch: &mut dyn FnMut(&TrainState) -> Result<()>,
+) -> Result<TrainState> {
+    check_options(tail, set, opts, &state)?;
+    let rate = opts.mining.cache_refresh_rate;
     let loops = opts.queries_per_epoch / rate;
     while state.epochs_done < opts.epochs_num && !state.finished {
         let started = Instant::now();

@@ -14,16 +14,15 @@ mod attrs;
 pub mod graph;
 #[cfg(feature = "train")]
 mod kernels;
+mod parse;
 
-use anyhow::{bail, ensure, Context, Result};
+use anyhow::{ensure, Context, Result};
 use serde::{Deserialize, Serialize};
-use std::collections::HashMap;
 use tract_onnx::pb::{ModelProto, TensorProto, ValueInfoProto};
 
 use crate::trainable::Layout;
 
 pub use attrs::floats;
-use attrs::{float, int, ints, pads};
 
 /// How a convolution or pool pads.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -176,6 +175,37 @@ impl Tail {
     }
 }
 
+/// `model` up to node `at` (exclusive), its output the cut tensor `cut`, keeping only the
+/// initializers its nodes read.
+fn prefix_model(model: &ModelProto, at: usize, cut: &str) -> ModelProto {
+    let mut prefix = model.clone();
+    let g = prefix.graph.as_mut().expect("a graph");
+    g.node.truncate(at);
+    g.output = vec![ValueInfoProto {
+        name: cut.to_string(),
+        ..g.output[0].clone()
+    }];
+    if let Some(t) = g.output[0].r#type.as_mut() {
+        // The cut tensor's shape is not stated; the runtime infers it from the input.
+        if let Some(tract_onnx::pb::type_proto::Value::TensorType(tt)) = t.value.as_mut() {
+            tt.shape = None;
+        }
+    }
+    let used: std::collections::HashSet<&str> = g
+        .node
+        .iter()
+        .flat_map(|n| n.input.iter().map(String::as_str))
+        .collect();
+    let keep: Vec<TensorProto> = g
+        .initializer
+        .iter()
+        .filter(|t| used.contains(t.name.as_str()))
+        .cloned()
+        .collect();
+    g.initializer = keep;
+    prefix
+}
+
 /// Splits `model` at node `from`: the prefix (a model whose output is `from`'s data input)
 /// and the tail from `from` to the graph's output.
 pub fn split(model: &ModelProto, from: &str) -> Result<(ModelProto, Tail)> {
@@ -198,161 +228,22 @@ pub fn split(model: &ModelProto, from: &str) -> Result<(ModelProto, Tail)> {
         "the model has {} outputs; a trainable tail needs one",
         graph.output.len()
     );
-    let inits: HashMap<&str, &TensorProto> = graph
-        .initializer
-        .iter()
-        .map(|t| (t.name.as_str(), t))
-        .collect();
     let cut = graph.node[at]
         .input
         .first()
         .cloned()
         .context("the cut node has no input")?;
-    let mut slots: HashMap<String, usize> = HashMap::from([(cut.clone(), 0)]);
-    let mut params: Vec<Param> = Vec::new();
-    let mut param_of: HashMap<String, usize> = HashMap::new();
+    let mut reader = parse::Reader::new(graph, &cut);
     let mut nodes = Vec::new();
     for (i, n) in graph.node[at..].iter().enumerate() {
-        let data: Vec<&String> = n.input.iter().filter(|x| !x.is_empty()).collect();
-        let mut param = |name: &str| -> Result<usize> {
-            if let Some(&p) = param_of.get(name) {
-                return Ok(p);
-            }
-            let t = inits.get(name).with_context(|| {
-                format!(
-                    "tail node {}: its weight {name} is not an initializer",
-                    n.name
-                )
-            })?;
-            params.push(Param {
-                name: name.into(),
-                shape: t.dims.iter().map(|&d| d as usize).collect(),
-                init: floats(t)?,
-            });
-            param_of.insert(name.into(), params.len() - 1);
-            Ok(params.len() - 1)
-        };
-        let slot = |x: &str| -> Result<usize> {
-            slots.get(x).copied().with_context(|| {
-                format!(
-                    "tail node {} reads {x}, which the prefix computes: cut at a node that \
-                     starts a branch-free stretch (e.g. the first layer of a stage)",
-                    n.name
-                )
-            })
-        };
-        let constant = |k: usize, default: f32| -> Result<f32> {
-            match data.get(k) {
-                Some(name) => {
-                    let t = inits.get(name.as_str()).with_context(|| {
-                        format!("tail node {}: {name} is not a constant initializer", n.name)
-                    })?;
-                    floats(t)?.first().copied().context("an empty Clip bound")
-                }
-                None => Ok(default),
-            }
-        };
-        let (op, inputs) = match n.op_type.as_str() {
-            "Conv" => {
-                ensure!(
-                    ints(n, "dilations").is_none_or(|d| d.iter().all(|&v| v == 1)),
-                    "tail node {}: dilated convolutions cannot be trained",
-                    n.name
-                );
-                let strides = ints(n, "strides").unwrap_or_else(|| vec![1, 1]);
-                ensure!(
-                    strides.len() == 2 && strides[0] == strides[1],
-                    "tail node {}: strides {strides:?} are not square",
-                    n.name
-                );
-                let weight = param(data.get(1).context("Conv without weight")?)?;
-                let bias = data.get(2).map(|b| param(b)).transpose()?;
-                let shape = &params[weight].shape;
-                ensure!(shape.len() == 4, "tail node {}: weight is not 4-D", n.name);
-                let kernel = [shape[2], shape[3]];
-                let op = Op::Conv {
-                    weight,
-                    bias,
-                    kernel,
-                    stride: strides[0] as usize,
-                    pads: pads(n)?,
-                    group: int(n, "group").unwrap_or(1).max(1) as usize,
-                };
-                (op, vec![slot(data[0])?])
-            }
-            "Relu" => (Op::Relu, vec![slot(data[0])?]),
-            "Clip" => {
-                let (lo, hi) = match (float(n, "min"), float(n, "max")) {
-                    (Some(lo), Some(hi)) => (lo, hi),
-                    _ => (constant(1, f32::NEG_INFINITY)?, constant(2, f32::INFINITY)?),
-                };
-                (Op::Clip { lo, hi }, vec![slot(data[0])?])
-            }
-            "Add" => (Op::Add, vec![slot(data[0])?, slot(data[1])?]),
-            "BatchNormalization" => {
-                let fixed = |k: usize| -> Result<Vec<f32>> {
-                    let name = data
-                        .get(k)
-                        .context("BatchNormalization without statistics")?;
-                    floats(
-                        inits
-                            .get(name.as_str())
-                            .context("statistics not initializers")?,
-                    )
-                };
-                let op = Op::BatchNorm {
-                    scale: param(data.get(1).context("BatchNormalization without scale")?)?,
-                    bias: param(data.get(2).context("BatchNormalization without bias")?)?,
-                    mean: fixed(3)?,
-                    var: fixed(4)?,
-                    eps: float(n, "epsilon").unwrap_or(1e-5),
-                };
-                (op, vec![slot(data[0])?])
-            }
-            "MaxPool" => {
-                let k = ints(n, "kernel_shape").unwrap_or_default();
-                let s = ints(n, "strides").unwrap_or_else(|| k.clone());
-                ensure!(
-                    k.len() == 2 && k[0] == k[1] && s.len() == 2 && s[0] == s[1],
-                    "tail node {}: only square max pools can be trained",
-                    n.name
-                );
-                // candle 0.11 back-propagates through non-overlapping, unpadded windows only.
-                let pads = pads(n)?;
-                ensure!(
-                    k[0] == s[0] && pads == Pads::Explicit([0; 4]),
-                    "tail node {}: a max pool of kernel {} at stride {}{} cannot be trained \
-                     (the engine trains unpadded pools whose stride is their kernel): cut later",
-                    n.name,
-                    k[0],
-                    s[0],
-                    if pads == Pads::Explicit([0; 4]) {
-                        ""
-                    } else {
-                        ", padded"
-                    }
-                );
-                let op = Op::MaxPool {
-                    kernel: k[0] as usize,
-                    stride: s[0] as usize,
-                    pads,
-                };
-                (op, vec![slot(data[0])?])
-            }
-            other => bail!(
-                "the tail from {from} holds node {} of type {other}, which the training \
-                 engine cannot train (it trains Conv, Relu, Clip, Add, BatchNormalization, \
-                 MaxPool): cut later",
-                n.name
-            ),
-        };
+        let (op, inputs) = reader.node(n, from)?;
         ensure!(
             n.output.len() == 1,
             "tail node {} has {} outputs",
             n.name,
             n.output.len()
         );
-        slots.insert(n.output[0].clone(), i + 1);
+        reader.wrote(&n.output[0], i + 1);
         nodes.push(Node {
             name: n.name.clone(),
             op,
@@ -361,34 +252,11 @@ pub fn split(model: &ModelProto, from: &str) -> Result<(ModelProto, Tail)> {
     }
     let out = &graph.output[0].name;
     ensure!(
-        slots.get(out) == Some(&nodes.len()),
+        reader.slot_of(out) == Some(nodes.len()),
         "the model's output {out} is not the tail's last node"
     );
-    let mut prefix = model.clone();
-    let g = prefix.graph.as_mut().expect("a graph");
-    g.node.truncate(at);
-    g.output = vec![ValueInfoProto {
-        name: cut.clone(),
-        ..g.output[0].clone()
-    }];
-    if let Some(t) = g.output[0].r#type.as_mut() {
-        // The cut tensor's shape is not stated; the runtime infers it from the input.
-        if let Some(tract_onnx::pb::type_proto::Value::TensorType(tt)) = t.value.as_mut() {
-            tt.shape = None;
-        }
-    }
-    let used: std::collections::HashSet<&str> = g
-        .node
-        .iter()
-        .flat_map(|n| n.input.iter().map(String::as_str))
-        .collect();
-    let keep: Vec<TensorProto> = g
-        .initializer
-        .iter()
-        .filter(|t| used.contains(t.name.as_str()))
-        .cloned()
-        .collect();
-    g.initializer = keep;
+    let prefix = prefix_model(model, at, &cut);
+    let params = reader.params();
     Ok((
         prefix,
         Tail {
