@@ -17,6 +17,7 @@ pub mod packed;
 pub mod pca;
 pub mod pooling;
 pub mod rrm;
+pub mod salad;
 
 use anyhow::{ensure, Result};
 use faer::linalg::matmul::matmul as faer_matmul;
@@ -36,6 +37,7 @@ pub use netvlad::{sample_local_features, NetVlad, DEFAULT_ASSIGNMENT_SCALE};
 pub use pca::Pca;
 pub use pooling::{Gem, Mac, Rmac, Spoc};
 pub use rrm::Rrm;
+pub use salad::{Salad, SaladShape};
 
 /// Divides `v` by its L2 norm in place; a zero vector stays zero.
 pub fn l2_normalize(v: &mut [f32]) {
@@ -111,6 +113,8 @@ pub enum Aggregator {
     Convap(ConvAp),
     /// MixVPR: feature mixers over each channel's locations, channel and row projections.
     Mixvpr(MixVpr),
+    /// SALAD: optimal-transport assignment to clusters with a dust bin, and a global token.
+    Salad(Salad),
 }
 
 /// `$body` with `$h` bound to the head inside whichever variant `$agg` is: the one list of
@@ -127,6 +131,7 @@ macro_rules! each_head {
             Aggregator::Rrm($h) => $body,
             Aggregator::Convap($h) => $body,
             Aggregator::Mixvpr($h) => $body,
+            Aggregator::Salad($h) => $body,
         }
     };
 }
@@ -261,6 +266,7 @@ impl Aggregator {
             AggregatorKind::Rrm => vec![Aggregator::Rrm(Rrm::example(channels))],
             AggregatorKind::Convap => vec![Aggregator::Convap(ConvAp::example(channels))],
             AggregatorKind::Mixvpr => vec![Aggregator::Mixvpr(MixVpr::example(channels))],
+            AggregatorKind::Salad => vec![Aggregator::Salad(Salad::example(channels))],
         }
     }
 }
@@ -288,6 +294,9 @@ named_enum! {
         /// MixVPR: feature mixers, channel and row projections (needs a map for its size;
         /// fixed to that map size).
         Mixvpr = "mixvpr",
+        /// SALAD: Sinkhorn assignment to --clusters with a dust bin, plus a global token (the
+        /// map's mean; needs a map for its channels).
+        Salad = "salad",
     }
 }
 
@@ -300,6 +309,7 @@ impl AggregatorKind {
         AggregatorKind::Rrm,
         AggregatorKind::Convap,
         AggregatorKind::Mixvpr,
+        AggregatorKind::Salad,
     ];
 }
 
@@ -333,6 +343,9 @@ pub struct AggregatorSpec {
     /// MixVPR's sizes (its `out_channels` is overridden by [`out_channels`](Self::out_channels)).
     #[serde(default)]
     pub mixvpr: MixVprShape,
+    /// SALAD's sizes (its `clusters` is overridden by [`clusters`](Self::clusters)).
+    #[serde(default)]
+    pub salad: SaladShape,
     /// A trained or imported head: [`build`](Self::build) returns it as it is.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub trained: Option<Aggregator>,
@@ -362,6 +375,7 @@ impl Default for AggregatorSpec {
             out_channels: None,
             cells: default_cells(),
             mixvpr: MixVprShape::default(),
+            salad: SaladShape::default(),
             trained: None,
         }
     }
@@ -378,6 +392,7 @@ impl AggregatorSpec {
                     | AggregatorKind::Rrm
                     | AggregatorKind::Convap
                     | AggregatorKind::Mixvpr
+                    | AggregatorKind::Salad
             )
     }
 
@@ -421,6 +436,14 @@ impl AggregatorSpec {
                 };
                 let (c, h, w) = (map.channels, map.height, map.width);
                 Aggregator::Mixvpr(MixVpr::new(c, h, w, shape, self.seed)?)
+            }
+            AggregatorKind::Salad => {
+                let shape = SaladShape {
+                    clusters: self.clusters,
+                    ..self.salad
+                };
+                let c = first(training_maps)?.channels;
+                Aggregator::Salad(Salad::new(c, shape, self.seed)?)
             }
         })
     }

@@ -94,7 +94,7 @@ pub struct AggregatorArgs {
     /// gets a trained --head).
     #[arg(long, value_enum)]
     pub aggregator: Option<AggregatorKind>,
-    /// NetVLAD (and CRN) clusters.
+    /// NetVLAD's (and CRN's, SALAD's) clusters.
     #[arg(long, default_value_t = 64)]
     pub clusters: usize,
     /// GeM power.
@@ -131,6 +131,15 @@ pub struct AggregatorArgs {
     /// MixVPR's feature mixers.
     #[arg(long, value_name = "N", default_value_t = 4)]
     pub mixvpr_depth: usize,
+    /// SALAD's cluster feature dimension (its clusters are --clusters).
+    #[arg(long, value_name = "L", default_value_t = 128)]
+    pub salad_cluster_dim: usize,
+    /// SALAD's global token dimension.
+    #[arg(long, value_name = "G", default_value_t = 256)]
+    pub salad_token_dim: usize,
+    /// SALAD's hidden width of its three MLPs.
+    #[arg(long, value_name = "N", default_value_t = 512)]
+    pub salad_hidden: usize,
     /// MixVPR's mixer hidden size as a multiple of the map's locations.
     #[arg(long, value_name = "R", default_value_t = 1.0)]
     pub mixvpr_ratio: f32,
@@ -161,6 +170,12 @@ impl AggregatorArgs {
                 out_rows: self.mixvpr_rows,
                 depth: self.mixvpr_depth,
                 mlp_ratio: self.mixvpr_ratio,
+            },
+            salad: crate::aggregate::SaladShape {
+                clusters: self.clusters,
+                cluster_dim: self.salad_cluster_dim,
+                token_dim: self.salad_token_dim,
+                hidden: self.salad_hidden,
             },
             trained: None,
         })

@@ -7,7 +7,7 @@ use crate::common;
 
 use common::{fails, ok, s, synth, tiny_training_setup, tmp, train_args, vg, TRAIN_SMALL};
 use std::path::Path;
-use vgloc::aggregate::{Aggregator, AggregatorKind, AggregatorSpec, Gem, L2Mode};
+use vgloc::aggregate::{Aggregator, AggregatorKind, AggregatorSpec, Gem, L2Mode, MixVprShape};
 use vgloc::dataset::{GeoTag, ImageRecord};
 use vgloc::model::pth::load_pth;
 use vgloc::model::FeatureMap;
@@ -220,10 +220,18 @@ fn run_loop(kind: AggregatorKind, fc: Option<usize>, seed: u64) -> TrainState {
 fn run_loop_with(kind: AggregatorKind, fc: Option<usize>, o: LoopOptions) -> TrainState {
     let (tr, val) = (split(24, 1), split(12, 2));
     let set = MiningSet::new(&tr.db_records, &tr.q_records, 10.0, 25.0).unwrap();
+    // Small sizes: MixVPR at its 1024 × 4 default ranks these maps without a violated
+    // triplet from the start (no loss to lower).
     let spec = AggregatorSpec {
         kind,
         clusters: 4,
         sample_size: 200,
+        out_channels: Some(8),
+        mixvpr: MixVprShape {
+            out_rows: 1,
+            depth: 1,
+            ..MixVprShape::default()
+        },
         ..Default::default()
     };
     let head = initial_head(&spec, fc, FcInit::Identity, &tr.database).unwrap();
