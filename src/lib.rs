@@ -2,7 +2,8 @@
 //!
 //! The pipeline, one module per stage:
 //! [`dataset`] (geotagged images) → [`model`] (ONNX backbone run by tract or onnxruntime,
-//! feature maps) → [`aggregate`] (GeM/MAC/SPoC/R-MAC/NetVLAD/CRN/RRM, PCA: global descriptors) →
+//! feature maps) → [`aggregate`] (GeM, MAC, SPoC, R-MAC, NetVLAD, CRN, RRM, Conv-AP, MixVPR,
+//! SALAD; PCA: global descriptors) →
 //! [`index`] (descriptor databases behind one trait: in RAM or Milvus) → [`eval`]
 //! (Recall@N). [`query`] ties the stages into the extraction pipeline (with the test-time
 //! methods) used by the CLI, the service and [`train`] (triplet training of heads and

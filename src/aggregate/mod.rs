@@ -1,9 +1,11 @@
 //! Aggregation: a backbone feature map (C×H×W local features) → one global descriptor.
 //!
-//! The methods follow the deep visual geo-localization benchmark (DVGB): GeM, MAC, SPoC,
-//! R-MAC ([`pooling`]), NetVLAD ([`netvlad`], fitted with [`kmeans`]), CRN ([`crn`]), RRM
-//! ([`rrm`]) and PCA post-processing ([`pca`]). Every aggregator's output is L2-normalised, since the
-//! index searches unit vectors.
+//! The methods of the deep visual geo-localization benchmark (DVGB): GeM, MAC, SPoC, R-MAC
+//! ([`pooling`]), NetVLAD ([`netvlad`], fitted with [`kmeans`]), CRN ([`crn`]), RRM ([`rrm`]);
+//! those trained today: Conv-AP ([`convap`]), MixVPR ([`mixvpr`]), SALAD ([`salad`]); and PCA
+//! post-processing ([`pca`]). Each method is one unit implementing [`Head`] (its forward, its
+//! training graph, its cost). Every aggregator's output is L2-normalised, since the index
+//! searches unit vectors.
 
 pub mod convap;
 pub mod cost;
