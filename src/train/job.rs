@@ -148,6 +148,7 @@ fn augmented<'a>(
 /// Refuses what the job cannot run before anything is read.
 fn check(job: &TrainJob) -> Result<()> {
     engine::available()?;
+    job.opts.check()?;
     if let Some(s) = &job.seq {
         s.check(job.head.kind == AggregatorKind::Netvlad)?;
         ensure!(

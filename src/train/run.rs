@@ -205,6 +205,35 @@ impl TrainState {
     }
 }
 
+impl LoopOptions {
+    /// Refuses options the loop cannot run (checked before any map is cached).
+    pub fn check(&self) -> Result<()> {
+        let rate = self.mining.cache_refresh_rate;
+        ensure!(
+            self.train_batch_size >= 1,
+            "--train-batch-size must be at least 1"
+        );
+        ensure!(
+            rate >= 1
+                && self.queries_per_epoch >= rate
+                && self.queries_per_epoch.is_multiple_of(rate),
+            "--queries-per-epoch ({}) must be a multiple of --cache-refresh-rate ({rate})",
+            self.queries_per_epoch
+        );
+        for (flag, lr) in [
+            ("--lr", self.lr),
+            ("--backbone-lr", self.backbone_lr),
+            ("--seq-lr", self.seq_lr.unwrap_or(self.lr)),
+        ] {
+            ensure!(
+                lr.is_finite() && lr > 0.0,
+                "{flag} must be finite and > 0, got {lr}"
+            );
+        }
+        Ok(())
+    }
+}
+
 /// Refuses options the loop cannot run and a state that is not this job's.
 fn check_options(
     tail: Option<&Tail>,
@@ -212,26 +241,7 @@ fn check_options(
     opts: &LoopOptions,
     state: &TrainState,
 ) -> Result<()> {
-    let rate = opts.mining.cache_refresh_rate;
-    ensure!(
-        opts.train_batch_size >= 1,
-        "--train-batch-size must be at least 1"
-    );
-    ensure!(
-        rate >= 1 && opts.queries_per_epoch >= rate && opts.queries_per_epoch.is_multiple_of(rate),
-        "--queries-per-epoch ({}) must be a multiple of --cache-refresh-rate ({rate})",
-        opts.queries_per_epoch
-    );
-    for (flag, lr) in [
-        ("--lr", opts.lr),
-        ("--backbone-lr", opts.backbone_lr),
-        ("--seq-lr", opts.seq_lr.unwrap_or(opts.lr)),
-    ] {
-        ensure!(
-            lr.is_finite() && lr > 0.0,
-            "{flag} must be finite and > 0, got {lr}"
-        );
-    }
+    opts.check()?;
     ensure!(
         state.neg_cache.len() == set.len(),
         "the resume file has {} training queries, the dataset {}: not the same dataset",

@@ -531,6 +531,27 @@ fn training_and_head_errors(model: &Path, city: &Path, root: &Path, head: &Path,
         "gem",
     ]);
     assert!(e.contains("needs train and val splits"), "{e}");
+    // Loop options that cannot run are refused before any map is cached: here the dataset
+    // (a test split only) is never read.
+    let e = fails(&[
+        "train",
+        "--model",
+        s(model),
+        "--dataset",
+        s(&plain),
+        "--out",
+        s(&root.join("x.json")),
+        "--aggregator",
+        "gem",
+        "--queries-per-epoch",
+        "200",
+        "--cache-refresh-rate",
+        "1000",
+    ]);
+    assert!(
+        e.contains("--queries-per-epoch (200) must be a multiple of --cache-refresh-rate (1000)"),
+        "{e}"
+    );
     // No hard positive within 0.01 m:
     let e = fails(
         &[
