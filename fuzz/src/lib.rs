@@ -13,10 +13,10 @@ use axum::http::header::CONTENT_TYPE;
 use sha2::{Digest, Sha256};
 use vgloc::dataset::GeoTag;
 use vgloc::server::config::{Limits, Search};
-use vgloc::server::request_body::{read_image, BodyKind};
 use vgloc::server::params::{parse_localize, Route};
-use vgloc::server::seq_route::read_frames;
 use vgloc::server::position::geotag_and_name;
+use vgloc::server::request_body::{read_image, BodyKind};
+use vgloc::server::seq_route::read_frames;
 use vgloc::server::upload::{check_name, read_add_form};
 
 /// Pixel cap of the decode target. The decode logic is the same for any cap; a small one

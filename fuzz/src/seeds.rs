@@ -7,7 +7,7 @@ use anyhow::{Context, Result};
 use image::{DynamicImage, ImageFormat};
 use std::io::Cursor;
 use std::path::Path;
-use vgloc::aggregate::{Aggregator, L2Mode};
+use vgloc::aggregate::{Aggregator, Gem, L2Mode};
 use vgloc::dataset::{GeoTag, ImageRecord};
 use vgloc::index::{Database, DbMeta, IndexOptions, Metric};
 use vgloc::model::{ModelCard, OutputKind, Preprocess};
@@ -203,11 +203,11 @@ fn meta(n: usize, dim: usize) -> DbMeta {
                 sha256: "00".repeat(32),
                 card,
             },
-            aggregator: Some(Aggregator::Gem {
+            aggregator: Some(Aggregator::Gem(Gem {
                 p: 3.0,
                 l2: L2Mode::BeforePool,
                 fc: None,
-            }),
+            })),
             pca: None,
         }
         .to_blob()
