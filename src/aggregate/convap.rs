@@ -8,7 +8,7 @@ use serde::{Deserialize, Serialize};
 
 use super::cost::HeadCost;
 use super::head::{self, Head};
-use super::{l2_normalize, matmul, AggregatorKind, Linear};
+use super::{l2_normalize, AggregatorKind, Linear};
 use crate::model::FeatureMap;
 use crate::trainable::{Array, Layer, Param};
 
@@ -105,11 +105,8 @@ impl Layer for ConvAp {
         use crate::trainable::graph::ops::{constant, l2_normalize};
         let (b, c, h, w) = x.dims4()?;
         let out = self.channel_pool.out_dim;
-        let weight = vars.get("channel_pool.weight")?.reshape((out, c))?;
-        let bias = vars.get("channel_pool.bias")?.reshape((1, out, 1))?;
-        let y = weight
-            .broadcast_matmul(&x.reshape((b, c, h * w))?)?
-            .broadcast_add(&bias)?
+        let y = vars
+            .conv1x1(&x.reshape((b, c, h * w))?, "channel_pool")?
             .reshape((b, out, h, w))?;
         let ph = constant(&adaptive_pool_matrix(h, self.s1), &[self.s1, h])?;
         let pwt = constant(&adaptive_pool_matrix(w, self.s2), &[self.s2, w])?.t()?;
@@ -128,15 +125,9 @@ impl Head for ConvAp {
 
     fn aggregate(&self, map: &FeatureMap) -> Result<Vec<f32>> {
         self.check(map)?;
-        let (c, h, w) = (map.channels, map.height, map.width);
+        let (h, w) = (map.height, map.width);
         let cp = &self.channel_pool;
-        let mut y = matmul(
-            faer::MatRef::from_row_major_slice(&cp.weight, cp.out_dim, c),
-            faer::MatRef::from_row_major_slice(&map.data, c, h * w),
-        );
-        for (row, b) in y.chunks_exact_mut(h * w).zip(&cp.bias) {
-            row.iter_mut().for_each(|v| *v += b);
-        }
+        let y = cp.apply_columns(&map.data, h * w);
         let (ph, pw) = (
             adaptive_pool_matrix(h, self.s1),
             adaptive_pool_matrix(w, self.s2),

@@ -78,9 +78,22 @@ impl Linear {
         self.apply_rows(x, 1)
     }
 
-    /// `X·Wᵀ + b` for the `rows` row-major rows of `x` (each `in_dim` values): one faer
-    /// matrix product for all of them (a transformer's tokens, a non-local block's
-    /// locations), not a dot product per output on one thread.
+    /// The layer on each of the `n` columns of `x` (`in_dim × n`, row-major, as a
+    /// channel-major feature map): a 1×1 convolution, `out_dim × n`.
+    pub fn apply_columns(&self, x: &[f32], n: usize) -> Vec<f32> {
+        debug_assert_eq!(x.len(), n * self.in_dim);
+        let mut y = super::matmul(
+            faer::MatRef::from_row_major_slice(&self.weight, self.out_dim, self.in_dim),
+            faer::MatRef::from_row_major_slice(x, self.in_dim, n),
+        );
+        for (row, b) in y.chunks_exact_mut(n).zip(&self.bias) {
+            row.iter_mut().for_each(|v| *v += b);
+        }
+        y
+    }
+
+    /// The layer on each of `rows` row-major input rows (`rows × in_dim` → `rows × out_dim`),
+    /// as one matrix product.
     pub fn apply_rows(&self, x: &[f32], rows: usize) -> Vec<f32> {
         debug_assert_eq!(x.len(), rows * self.in_dim);
         let mut y = super::matmul_abt(x, rows, self.in_dim, &self.weight, self.out_dim);

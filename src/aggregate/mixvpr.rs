@@ -5,13 +5,12 @@
 //! are laid out per location, so it takes maps of exactly the H×W it was built for.
 
 use anyhow::{ensure, Result};
-use faer::MatRef;
 use serde::{Deserialize, Serialize};
 
 use super::cost::HeadCost;
 use super::head::{self, Head};
 use super::rrm::LayerNorm;
-use super::{l2_normalize, matmul, AggregatorKind, Linear};
+use super::{l2_normalize, AggregatorKind, Linear};
 use crate::model::FeatureMap;
 use crate::rng::Rng;
 use crate::trainable::{Array, Layer, Param};
@@ -202,11 +201,7 @@ impl Layer for MixVpr {
     ) -> Result<candle_core::Tensor> {
         use crate::aggregate::rrm::LAYER_NORM_EPS;
         use crate::trainable::graph::ops::{l2_normalize, layer_norm};
-        let linear = |x: &candle_core::Tensor, name: &str| -> Result<candle_core::Tensor> {
-            let w = vars.get(&format!("{name}.weight"))?;
-            let b = vars.get(&format!("{name}.bias"))?;
-            Ok(x.broadcast_matmul(&w.t()?)?.broadcast_add(b)?)
-        };
+        let linear = |x: &candle_core::Tensor, name: &str| vars.linear(x, name);
         let (b, c, h, w) = x.dims4()?;
         ensure!(
             (h, w) == (self.in_h, self.in_w),
@@ -251,13 +246,7 @@ impl Head for MixVpr {
         }
         // Channel projection: out×C · C×HW, each output row plus its bias.
         let cp = &self.channel_proj;
-        let mut y = matmul(
-            MatRef::from_row_major_slice(&cp.weight, cp.out_dim, c),
-            MatRef::from_row_major_slice(&x, c, hw),
-        );
-        for (row, b) in y.chunks_exact_mut(hw).zip(&cp.bias) {
-            row.iter_mut().for_each(|v| *v += b);
-        }
+        let y = cp.apply_columns(&x, hw);
         let mut out = rows_through(&self.row_proj, &y, cp.out_dim);
         l2_normalize(&mut out);
         Ok(out)

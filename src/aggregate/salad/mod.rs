@@ -15,12 +15,11 @@
 pub mod sinkhorn;
 
 use anyhow::{ensure, Result};
-use faer::MatRef;
 use serde::{Deserialize, Serialize};
 
 use super::cost::HeadCost;
 use super::head::{self, Head};
-use super::{l2_normalize, matmul, matmul_abt, AggregatorKind, Linear};
+use super::{l2_normalize, matmul_abt, AggregatorKind, Linear};
 use crate::model::FeatureMap;
 use crate::trainable::{Array, Layer, Param};
 
@@ -62,24 +61,11 @@ pub struct Salad {
     pub dust_bin: f32,
 }
 
-/// `w · x + b` per location for `x` of `w.in_dim` channels × `n` locations (channel-major):
-/// a 1×1 convolution, `w.out_dim` × `n`.
-fn conv1x1(w: &Linear, x: &[f32], n: usize) -> Vec<f32> {
-    let mut y = matmul(
-        MatRef::from_row_major_slice(&w.weight, w.out_dim, w.in_dim),
-        MatRef::from_row_major_slice(x, w.in_dim, n),
-    );
-    for (row, b) in y.chunks_exact_mut(n).zip(&w.bias) {
-        row.iter_mut().for_each(|v| *v += b);
-    }
-    y
-}
-
 /// Two 1×1 convolutions with a ReLU between.
 fn mlp_per_location(layers: &[Linear; 2], x: &[f32], n: usize) -> Vec<f32> {
-    let mut h = conv1x1(&layers[0], x, n);
+    let mut h = layers[0].apply_columns(x, n);
     h.iter_mut().for_each(|v| *v = v.max(0.0));
-    conv1x1(&layers[1], &h, n)
+    layers[1].apply_columns(&h, n)
 }
 
 impl Salad {
@@ -176,30 +162,18 @@ impl Layer for Salad {
         vars: &crate::trainable::graph::Vars,
         x: &candle_core::Tensor,
     ) -> Result<candle_core::Tensor> {
-        use crate::trainable::graph::ops::{l2_normalize, linear};
+        use crate::trainable::graph::ops::l2_normalize;
         use candle_core::Tensor;
         let (b, c, h, w) = x.dims4()?;
         let n = h * w;
         let xs = x.reshape((b, c, n))?;
-        let conv = |x: &Tensor, name: &str| -> Result<Tensor> {
-            let weight = vars.get(&format!("{name}.weight"))?;
-            let out = weight.dims()[0];
-            let bias = vars.get(&format!("{name}.bias"))?.reshape((1, out, 1))?;
-            let w2 = weight.reshape((out, weight.dims()[1]))?;
-            Ok(w2.broadcast_matmul(x)?.broadcast_add(&bias)?)
-        };
+        let conv = |x: &Tensor, name: &str| vars.conv1x1(x, name);
         let f = conv(
             &conv(&xs, "cluster_features.0")?.relu()?,
             "cluster_features.3",
         )?;
         let s = conv(&conv(&xs, "score.0")?.relu()?, "score.3")?;
-        let lin = |x: &Tensor, name: &str| -> Result<Tensor> {
-            let (w, bias) = (
-                vars.get(&format!("{name}.weight"))?,
-                vars.get(&format!("{name}.bias"))?,
-            );
-            Ok(linear(x, w, Some(bias))?)
-        };
+        let lin = |x: &Tensor, name: &str| vars.linear(x, name);
         let t = lin(
             &lin(&xs.mean(2)?, "token_features.0")?.relu()?,
             "token_features.2",

@@ -351,11 +351,8 @@ impl Layer for NonLocal {
             .transpose(2, 3)?
             .contiguous()?;
         for (i, block) in self.blocks.iter().enumerate() {
-            let project = |name: &str, x: &candle_core::Tensor| -> Result<candle_core::Tensor> {
-                let weight = vars.get(&format!("nl{i}.{name}.weight"))?;
-                let bias = vars.get(&format!("nl{i}.{name}.bias"))?;
-                Ok(x.broadcast_matmul(&weight.t()?)?.broadcast_add(bias)?)
-            };
+            let project =
+                |name: &str, x: &candle_core::Tensor| vars.linear(x, &format!("nl{i}.{name}"));
             let k = block.inner();
             let (theta, phi, g) = (
                 project("theta", &t)?,

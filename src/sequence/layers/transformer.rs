@@ -306,13 +306,7 @@ impl Layer for Encoder {
     ) -> Result<candle_core::Tensor> {
         use crate::aggregate::rrm::LAYER_NORM_EPS;
         use crate::trainable::graph::ops::{layer_norm, softmax};
-        let linear = |x: &candle_core::Tensor, name: &str| -> Result<candle_core::Tensor> {
-            let (w, b) = (
-                vars.get(&format!("{name}.weight"))?,
-                vars.get(&format!("{name}.bias"))?,
-            );
-            Ok(x.broadcast_matmul(&w.t()?)?.broadcast_add(b)?)
-        };
+        let linear = |x: &candle_core::Tensor, name: &str| vars.linear(x, name);
         let norm = |x: &candle_core::Tensor, name: &str| -> Result<candle_core::Tensor> {
             let (w, b) = (
                 vars.get(&format!("{name}.weight"))?,

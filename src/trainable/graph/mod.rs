@@ -70,6 +70,23 @@ impl Vars {
         }
     }
 
+    /// `x · wᵀ + b` over the last dimension of `x` (…×in) with `name.weight` (out×in) and
+    /// `name.bias`: an `nn.Linear` by its name.
+    pub fn linear(&self, x: &Tensor, name: &str) -> Result<Tensor> {
+        let w = self.get(&format!("{name}.weight"))?;
+        let b = self.get(&format!("{name}.bias"))?;
+        Ok(x.broadcast_matmul(&w.t()?)?.broadcast_add(b)?)
+    }
+
+    /// A 1×1 convolution `name` (weight out×in×1×1, bias out) of `x` (B×in×L): B×out×L.
+    pub fn conv1x1(&self, x: &Tensor, name: &str) -> Result<Tensor> {
+        let w = self.get(&format!("{name}.weight"))?;
+        let out = w.dims()[0];
+        let b = self.get(&format!("{name}.bias"))?.reshape((1, out, 1))?;
+        let w = w.reshape((out, w.elem_count() / out))?;
+        Ok(w.broadcast_matmul(x)?.broadcast_add(&b)?)
+    }
+
     /// Every variable with its name, in the layer's parameter order.
     pub fn named(&self) -> &[(String, Var)] {
         &self.vars
