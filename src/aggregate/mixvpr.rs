@@ -199,8 +199,7 @@ impl Layer for MixVpr {
         vars: &crate::trainable::graph::Vars,
         x: &candle_core::Tensor,
     ) -> Result<candle_core::Tensor> {
-        use crate::aggregate::rrm::LAYER_NORM_EPS;
-        use crate::trainable::graph::ops::{l2_normalize, layer_norm};
+        use crate::trainable::graph::ops::l2_normalize;
         let linear = |x: &candle_core::Tensor, name: &str| vars.linear(x, name);
         let (b, c, h, w) = x.dims4()?;
         ensure!(
@@ -211,12 +210,7 @@ impl Layer for MixVpr {
         );
         let mut t = x.reshape((b, c, h * w))?;
         for i in 0..self.mix.len() {
-            let n = layer_norm(
-                &t,
-                vars.get(&format!("mix.{i}.mix.0.weight"))?,
-                vars.get(&format!("mix.{i}.mix.0.bias"))?,
-                f64::from(LAYER_NORM_EPS),
-            )?;
+            let n = vars.layer_norm(&t, &format!("mix.{i}.mix.0"))?;
             let hidden = linear(&n, &format!("mix.{i}.mix.1"))?.relu()?;
             t = (t + linear(&hidden, &format!("mix.{i}.mix.3"))?)?;
         }

@@ -7,6 +7,8 @@
 //! training graph, its cost). Every aggregator's output is L2-normalised, since the index
 //! searches unit vectors.
 
+pub mod attention;
+pub mod boq;
 pub mod convap;
 pub mod cost;
 pub mod crn;
@@ -29,6 +31,7 @@ use serde::{Deserialize, Serialize};
 use crate::model::FeatureMap;
 pub use crate::trainable::NORM_EPS;
 use crate::trainable::{Array, Layer, Param};
+pub use boq::{Boq, BoqShape};
 pub use convap::ConvAp;
 pub use cost::HeadCost;
 pub use crn::Crn;
@@ -117,6 +120,8 @@ pub enum Aggregator {
     Mixvpr(MixVpr),
     /// SALAD: optimal-transport assignment to clusters with a dust bin, and a global token.
     Salad(Salad),
+    /// BoQ: learned queries cross-attending to the encoded map tokens.
+    Boq(Boq),
 }
 
 /// `$body` with `$h` bound to the head inside whichever variant `$agg` is: the one list of
@@ -134,6 +139,7 @@ macro_rules! each_head {
             Aggregator::Convap($h) => $body,
             Aggregator::Mixvpr($h) => $body,
             Aggregator::Salad($h) => $body,
+            Aggregator::Boq($h) => $body,
         }
     };
 }
@@ -268,7 +274,11 @@ impl Aggregator {
             AggregatorKind::Rrm => vec![Aggregator::Rrm(Rrm::example(channels))],
             AggregatorKind::Convap => vec![Aggregator::Convap(ConvAp::example(channels))],
             AggregatorKind::Mixvpr => vec![Aggregator::Mixvpr(MixVpr::example(channels))],
-            AggregatorKind::Salad => vec![Aggregator::Salad(Salad::example(channels))],
+            AggregatorKind::Salad => vec![
+                Aggregator::Salad(Salad::example(channels)),
+                Aggregator::Salad(Salad::example_megaloc(channels)),
+            ],
+            AggregatorKind::Boq => vec![Aggregator::Boq(Boq::example(channels))],
         }
     }
 }
@@ -299,6 +309,9 @@ named_enum! {
         /// SALAD: Sinkhorn assignment to --clusters with a dust bin, plus a global token (the
         /// map's mean; needs a map for its channels).
         Salad = "salad",
+        /// BoQ: a 3×3 projection, Transformer-encoded tokens and learned queries
+        /// cross-attending to them (any map size; needs a map for its channels).
+        Boq = "boq",
     }
 }
 
@@ -312,6 +325,7 @@ impl AggregatorKind {
         AggregatorKind::Convap,
         AggregatorKind::Mixvpr,
         AggregatorKind::Salad,
+        AggregatorKind::Boq,
     ];
 }
 
@@ -348,6 +362,9 @@ pub struct AggregatorSpec {
     /// SALAD's sizes (its `clusters` is overridden by [`clusters`](Self::clusters)).
     #[serde(default)]
     pub salad: SaladShape,
+    /// BoQ's sizes.
+    #[serde(default)]
+    pub boq: BoqShape,
     /// A trained or imported head: [`build`](Self::build) returns it as it is.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub trained: Option<Aggregator>,
@@ -378,6 +395,7 @@ impl Default for AggregatorSpec {
             cells: default_cells(),
             mixvpr: MixVprShape::default(),
             salad: SaladShape::default(),
+            boq: BoqShape::default(),
             trained: None,
         }
     }
@@ -395,6 +413,7 @@ impl AggregatorSpec {
                     | AggregatorKind::Convap
                     | AggregatorKind::Mixvpr
                     | AggregatorKind::Salad
+                    | AggregatorKind::Boq
             )
     }
 
@@ -446,6 +465,10 @@ impl AggregatorSpec {
                 };
                 let c = first(training_maps)?.channels;
                 Aggregator::Salad(Salad::new(c, shape, self.seed)?)
+            }
+            AggregatorKind::Boq => {
+                let c = first(training_maps)?.channels;
+                Aggregator::Boq(Boq::new(c, self.boq, self.seed)?)
             }
         })
     }

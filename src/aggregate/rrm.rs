@@ -12,8 +12,7 @@ use super::{l2_normalize, AggregatorKind};
 use crate::model::FeatureMap;
 use crate::trainable::{Array, Layer, Param};
 
-/// nn.LayerNorm's default ε.
-pub const LAYER_NORM_EPS: f32 = 1e-5;
+pub use crate::trainable::LAYER_NORM_EPS;
 
 /// A LayerNorm over a vector: `γ (x − mean) / sqrt(var + ε) + β`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -162,15 +161,13 @@ impl Layer for Rrm {
         vars: &crate::trainable::graph::Vars,
         x: &candle_core::Tensor,
     ) -> Result<candle_core::Tensor> {
-        use crate::trainable::graph::ops::{l2_normalize, layer_norm, linear};
+        use crate::trainable::graph::ops::l2_normalize;
         let (b, c, h, w) = x.dims4()?;
-        let v = |name: &str| vars.get(name);
-        let eps = f64::from(LAYER_NORM_EPS);
         let pooled = x.reshape((b, c, h * w))?.mean(2)?;
-        let x = layer_norm(&pooled, v("ln1.weight")?, v("ln1.bias")?, eps)?;
-        let hidden = linear(&x, v("fc1.weight")?, Some(v("fc1.bias")?))?.relu()?;
-        let out = (linear(&hidden, v("fc2.weight")?, Some(v("fc2.bias")?))? + x)?;
-        let out = layer_norm(&out, v("ln2.weight")?, v("ln2.bias")?, eps)?;
+        let x = vars.layer_norm(&pooled, "ln1")?;
+        let hidden = vars.linear(&x, "fc1")?.relu()?;
+        let out = (vars.linear(&hidden, "fc2")? + x)?;
+        let out = vars.layer_norm(&out, "ln2")?;
         Ok(l2_normalize(&out, 1)?)
     }
 }

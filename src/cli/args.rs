@@ -140,6 +140,22 @@ pub struct AggregatorArgs {
     /// SALAD's hidden width of its three MLPs.
     #[arg(long, value_name = "N", default_value_t = 512)]
     pub salad_hidden: usize,
+    /// SALAD with a final Linear to D dimensions and L2: MegaLoc's head is
+    /// `--salad-cluster-dim 256 --salad-out-dim 8448`.
+    #[arg(long, value_name = "D")]
+    pub salad_out_dim: Option<usize>,
+    /// BoQ's projection channels (the tokens' width; attention heads are this / 64).
+    #[arg(long, value_name = "P", default_value_t = 512)]
+    pub boq_proj_channels: usize,
+    /// BoQ's learned queries per block.
+    #[arg(long, value_name = "Q", default_value_t = 64)]
+    pub boq_queries: usize,
+    /// BoQ's blocks.
+    #[arg(long, value_name = "N", default_value_t = 2)]
+    pub boq_layers: usize,
+    /// BoQ's output rows per channel (the descriptor has P × rows dimensions).
+    #[arg(long, value_name = "R", default_value_t = 32)]
+    pub boq_rows: usize,
     /// MixVPR's mixer hidden size as a multiple of the map's locations.
     #[arg(long, value_name = "R", default_value_t = 1.0)]
     pub mixvpr_ratio: f32,
@@ -176,6 +192,13 @@ impl AggregatorArgs {
                 cluster_dim: self.salad_cluster_dim,
                 token_dim: self.salad_token_dim,
                 hidden: self.salad_hidden,
+                out_dim: self.salad_out_dim,
+            },
+            boq: crate::aggregate::BoqShape {
+                proj_channels: self.boq_proj_channels,
+                queries: self.boq_queries,
+                layers: self.boq_layers,
+                rows: self.boq_rows,
             },
             trained: None,
         })

@@ -20,6 +20,9 @@ pub use layout::{Layout, Slot};
 /// Floor on a norm before dividing, as `torch.nn.functional.normalize` does.
 pub const NORM_EPS: f32 = 1e-12;
 
+/// nn.LayerNorm's default ε.
+pub const LAYER_NORM_EPS: f32 = 1e-5;
+
 /// One parameter tensor of a layer.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Param<'a> {
@@ -113,6 +116,41 @@ pub trait Layer {
             .iter()
             .flat_map(|p| p.values.iter().copied())
             .collect()
+    }
+
+    /// Sets every parameter from `tensors` (name, shape, row-major values; a checkpoint's
+    /// state dict after its names are mapped to the layer's), as PyTorch's
+    /// `load_state_dict(strict=True)`: a parameter missing from `tensors`, one of another
+    /// shape, or a tensor the layer has no parameter for is an error naming it, and the
+    /// layer is left unchanged.
+    fn load_named(&mut self, tensors: &[(String, Vec<usize>, Vec<f32>)]) -> Result<()> {
+        let label = self.label();
+        let params = self.params();
+        let mut values = Vec::with_capacity(params.iter().map(|p| p.values.len()).sum());
+        for p in &params {
+            let Some((_, shape, v)) = tensors.iter().find(|(n, _, _)| *n == p.name) else {
+                anyhow::bail!(
+                    "{label}: the weights have no tensor {} ({:?})",
+                    p.name,
+                    p.shape
+                )
+            };
+            ensure!(
+                *shape == p.shape && v.len() == p.values.len(),
+                "{label}: tensor {} is {shape:?} in the weights, {:?} in the head",
+                p.name,
+                p.shape
+            );
+            values.extend_from_slice(v);
+        }
+        if let Some((name, shape, _)) =
+            (tensors.iter()).find(|(n, _, _)| !params.iter().any(|p| p.name == *n))
+        {
+            let names: Vec<&str> = params.iter().map(|p| p.name.as_str()).collect();
+            anyhow::bail!("{label}: the weights have a tensor {name} {shape:?} the head does not (it has {names:?})");
+        }
+        drop(params);
+        self.set_flat_params(&values)
     }
 
     /// Writes `values` (laid out as [`flat_params`](Self::flat_params)) back.

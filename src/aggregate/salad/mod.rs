@@ -4,7 +4,9 @@
 //! a learned dust bin ([`sinkhorn`]), the assigned features summed per cluster and
 //! L2-normalised over the cluster dimension, then concatenated with the global token's
 //! features (Linear → ReLU → Linear, L2) and L2-normalised: `clusters·cluster_dim +
-//! token_dim` dimensions.
+//! token_dim` dimensions. MegaLoc's head (`gmberton/MegaLoc`, `megaloc_model.py`,
+//! `Aggregator`) is the same with a final Linear to `out_dim` and one more L2
+//! ([`SaladShape::megaloc`]).
 //!
 //! The global token is DINOv2's class token in the original. vgloc's heads see the feature
 //! map only, so the token is the map's mean over its locations (for a CNN the natural
@@ -34,6 +36,9 @@ pub struct SaladShape {
     pub token_dim: usize,
     /// Hidden width of the three MLPs (512 in the original).
     pub hidden: usize,
+    /// A final Linear to this many dimensions, then L2 (MegaLoc's 8448); none in SALAD.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub out_dim: Option<usize>,
 }
 
 impl Default for SaladShape {
@@ -44,6 +49,18 @@ impl Default for SaladShape {
             cluster_dim: 128,
             token_dim: 256,
             hidden: 512,
+            out_dim: None,
+        }
+    }
+}
+
+impl SaladShape {
+    /// MegaLoc's: 64 clusters of 256, token 256, hidden 512, then Linear 16640 → 8448.
+    pub fn megaloc() -> SaladShape {
+        SaladShape {
+            cluster_dim: 256,
+            out_dim: Some(8448),
+            ..SaladShape::default()
         }
     }
 }
@@ -59,6 +76,9 @@ pub struct Salad {
     pub score: [Linear; 2],
     /// The dust bin's score z.
     pub dust_bin: f32,
+    /// MegaLoc's final `linear` (then L2); none in SALAD.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub linear: Option<Box<Linear>>,
 }
 
 /// Two 1×1 convolutions with a ReLU between.
@@ -76,6 +96,7 @@ impl Salad {
             cluster_dim,
             token_dim,
             hidden,
+            out_dim,
         } = shape;
         let pair = |out: usize, s: u64| -> Result<[Linear; 2]> {
             Ok([
@@ -88,6 +109,14 @@ impl Salad {
             cluster: pair(cluster_dim, 2)?,
             score: pair(clusters, 4)?,
             dust_bin: 1.0,
+            linear: match out_dim {
+                Some(d) => Some(Box::new(Linear::init(
+                    clusters * cluster_dim + token_dim,
+                    d,
+                    seed + 6,
+                )?)),
+                None => None,
+            },
         })
     }
 
@@ -125,7 +154,10 @@ fn pair_params<'a>(name: &str, last: usize, l: &'a [Linear; 2], conv: bool) -> V
 impl Layer for Salad {
     fn label(&self) -> String {
         let (m, l, g) = (self.clusters(), self.cluster_dim(), self.token[1].out_dim);
-        format!("salad({m}x{l}+{g})")
+        match &self.linear {
+            None => format!("salad({m}x{l}+{g})"),
+            Some(fc) => format!("salad({m}x{l}+{g}→{})", fc.out_dim),
+        }
     }
 
     fn params(&self) -> Vec<Param<'_>> {
@@ -137,6 +169,11 @@ impl Layer for Salad {
             &[],
             std::slice::from_ref(&self.dust_bin),
         ));
+        if let Some(fc) = &self.linear {
+            let shape = [fc.out_dim, fc.in_dim];
+            out.push(Param::new("linear.weight", &shape, &fc.weight));
+            out.push(Param::new("linear.bias", &[fc.out_dim], &fc.bias));
+        }
         out
     }
 
@@ -149,6 +186,9 @@ impl Layer for Salad {
             }
         }
         out.push(std::slice::from_mut(&mut self.dust_bin));
+        if let Some(fc) = &mut self.linear {
+            out.extend([&mut fc.weight[..], &mut fc.bias]);
+        }
         out
     }
 
@@ -182,8 +222,11 @@ impl Layer for Salad {
         let agg = f.matmul(&p.transpose(1, 2)?)?; // B×l×m
         let (l, m) = (self.cluster_dim(), self.clusters());
         let agg = l2_normalize(&agg, 1)?.reshape((b, l * m))?;
-        let out = Tensor::cat(&[&l2_normalize(&t, 1)?, &agg], 1)?;
-        Ok(l2_normalize(&out, 1)?)
+        let out = l2_normalize(&Tensor::cat(&[&l2_normalize(&t, 1)?, &agg], 1)?, 1)?;
+        match self.linear {
+            None => Ok(out),
+            Some(_) => Ok(l2_normalize(&lin(&out, "linear")?, 1)?),
+        }
     }
 }
 
@@ -222,6 +265,11 @@ impl Head for Salad {
         l2_normalize(&mut t);
         t.extend(agg);
         l2_normalize(&mut t);
+        if let Some(fc) = &self.linear {
+            fc.check(t.len())?;
+            t = fc.apply(&t);
+            l2_normalize(&mut t);
+        }
         Ok(t)
     }
 
@@ -230,7 +278,10 @@ impl Head for Salad {
     }
 
     fn output_dim(&self, _channels: usize) -> usize {
-        self.clusters() * self.cluster_dim() + self.token[1].out_dim
+        match &self.linear {
+            Some(fc) => fc.out_dim,
+            None => self.clusters() * self.cluster_dim() + self.token[1].out_dim,
+        }
     }
 
     fn cost(&self, _channels: usize, height: usize, width: usize) -> HeadCost {
@@ -241,7 +292,9 @@ impl Head for Salad {
             .flat_map(|pair| pair.iter())
             .map(|l| l.weight.len() as u64)
             .sum();
-        let token: u64 = self.token.iter().map(|l| l.weight.len() as u64).sum();
+        let token: u64 = (self.token.iter().chain(self.linear.as_deref()))
+            .map(|l| l.weight.len() as u64)
+            .sum();
         let assign = (self.cluster_dim() * self.clusters()) as u64 * n;
         HeadCost::new(params, n * per_location + token + assign)
     }
@@ -258,12 +311,20 @@ impl Salad {
             cluster_dim: 4,
             token_dim: 2,
             hidden: 6,
+            out_dim: None,
         };
         let mut s = Salad::new(channels, shape, 21).expect("a valid head");
         s.dust_bin = 0.7;
         for pair in [&mut s.token, &mut s.cluster, &mut s.score] {
             pair[0].bias.iter_mut().for_each(|b| *b += 3.0);
         }
+        s
+    }
+
+    /// [`example`](Self::example) with MegaLoc's final Linear (to 5 dimensions).
+    pub(crate) fn example_megaloc(channels: usize) -> Salad {
+        let mut s = Salad::example(channels);
+        s.linear = Some(Box::new(Linear::init(14, 5, 22).expect("a linear")));
         s
     }
 }

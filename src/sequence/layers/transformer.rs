@@ -12,6 +12,7 @@ use anyhow::{ensure, Result};
 use serde::{Deserialize, Serialize};
 
 use super::SeqInit;
+use crate::aggregate::attention::scaled_dot_product;
 use crate::aggregate::rrm::LayerNorm;
 use crate::aggregate::Linear;
 use crate::rng::Rng;
@@ -304,43 +305,21 @@ impl Layer for Encoder {
         vars: &crate::trainable::graph::Vars,
         x: &candle_core::Tensor,
     ) -> Result<candle_core::Tensor> {
-        use crate::aggregate::rrm::LAYER_NORM_EPS;
-        use crate::trainable::graph::ops::{layer_norm, softmax};
+        use crate::trainable::graph::ops::attention;
         let linear = |x: &candle_core::Tensor, name: &str| vars.linear(x, name);
-        let norm = |x: &candle_core::Tensor, name: &str| -> Result<candle_core::Tensor> {
-            let (w, b) = (
-                vars.get(&format!("{name}.weight"))?,
-                vars.get(&format!("{name}.bias"))?,
-            );
-            Ok(layer_norm(x, w, b, f64::from(LAYER_NORM_EPS))?)
-        };
+        let norm = |x: &candle_core::Tensor, name: &str| vars.layer_norm(x, name);
         let (b, f, d) = x.dims3()?;
-        let (heads, t) = (self.shape.heads, f + 1);
-        let dh = d / heads;
+        let t = f + 1;
         let cls = vars
             .get("cls")?
             .reshape((1, 1, d))?
             .broadcast_as((b, 1, d))?;
         let pos = vars.get("pos")?.reshape((1, t, d))?;
         let mut h = candle_core::Tensor::cat(&[&cls.contiguous()?, x], 1)?.broadcast_add(&pos)?;
-        let scale = 1.0 / (dh as f64).sqrt();
         for blk in 0..self.shape.blocks {
             let qkv = linear(&norm(&h, &format!("{blk}.ln1"))?, &format!("{blk}.qkv"))?;
-            let split = |i: usize| -> candle_core::Result<candle_core::Tensor> {
-                qkv.narrow(2, i * d, d)?
-                    .reshape((b, t, heads, dh))?
-                    .transpose(1, 2)?
-                    .contiguous()
-            };
-            let (q, k, val) = (split(0)?, split(1)?, split(2)?);
-            let logits = q
-                .matmul(&k.transpose(2, 3)?.contiguous()?)?
-                .affine(scale, 0.0)?;
-            let ctx = softmax(&logits, 3)?
-                .matmul(&val)?
-                .transpose(1, 2)?
-                .contiguous()?
-                .reshape((b, t, d))?;
+            let part = |i: usize| qkv.narrow(2, i * d, d);
+            let ctx = attention(&part(0)?, &part(1)?, &part(2)?, self.shape.heads)?;
             h = (h + linear(&ctx, &format!("{blk}.out"))?)?;
             let hidden =
                 linear(&norm(&h, &format!("{blk}.ln2"))?, &format!("{blk}.ff1"))?.relu()?;
@@ -364,35 +343,11 @@ fn add(x: &mut [f32], y: &[f32]) {
 /// the heads concatenated (before the output projection), row-major T×D.
 fn attention(h: &[f32], t: usize, qkv: &Linear, heads: usize) -> Vec<f32> {
     let d = qkv.in_dim;
-    let dh = d / heads;
     let proj = qkv.apply_rows(h, t);
-    let scale = 1.0 / (dh as f32).sqrt();
-    let mut ctx = vec![0.0f32; t * d];
-    let at = |i: usize, part: usize, head: usize| {
-        let s = i * 3 * d + part * d + head * dh;
-        &proj[s..s + dh]
+    let part = |i: usize| -> Vec<f32> {
+        (proj.chunks_exact(3 * d))
+            .flat_map(|row| row[i * d..(i + 1) * d].iter().copied())
+            .collect()
     };
-    for head in 0..heads {
-        for (i, out) in ctx.chunks_exact_mut(d).enumerate() {
-            let logits: Vec<f32> = (0..t)
-                .map(|j| {
-                    let (q, k) = (at(i, 0, head), at(j, 1, head));
-                    scale * q.iter().zip(k).map(|(a, b)| a * b).sum::<f32>()
-                })
-                .collect();
-            let top = logits.iter().copied().fold(f32::NEG_INFINITY, f32::max);
-            let e: Vec<f32> = logits.iter().map(|l| (l - top).exp()).collect();
-            let total: f32 = e.iter().sum();
-            for (j, w) in e.iter().enumerate() {
-                let w = w / total;
-                for (o, x) in out[head * dh..(head + 1) * dh]
-                    .iter_mut()
-                    .zip(at(j, 2, head))
-                {
-                    *o += w * x;
-                }
-            }
-        }
-    }
-    ctx
+    scaled_dot_product(&part(0), &part(1), &part(2), (t, t, d), heads)
 }

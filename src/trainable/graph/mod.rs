@@ -87,6 +87,14 @@ impl Vars {
         Ok(w.broadcast_matmul(x)?.broadcast_add(&b)?)
     }
 
+    /// `nn.LayerNorm` `name` (weight and bias, PyTorch's ε) over the last dimension of `x`.
+    pub fn layer_norm(&self, x: &Tensor, name: &str) -> Result<Tensor> {
+        let w = self.get(&format!("{name}.weight"))?;
+        let b = self.get(&format!("{name}.bias"))?;
+        let eps = f64::from(super::LAYER_NORM_EPS);
+        Ok(ops::layer_norm(x, w, b, eps)?)
+    }
+
     /// Every variable with its name, in the layer's parameter order.
     pub fn named(&self) -> &[(String, Var)] {
         &self.vars

@@ -54,3 +54,23 @@ pub fn pow(x: &Tensor, p: &Tensor) -> Result<Tensor> {
 pub fn constant(values: &[f32], shape: &[usize]) -> Result<Tensor> {
     Tensor::from_slice(values, shape, &candle_core::Device::Cpu)
 }
+
+/// Multi-head scaled dot-product attention of projected queries `q` (B×Tq×D) over keys `k`
+/// and values `v` (B×Tk×D), `heads` heads side by side: B×Tq×D (before any out projection).
+pub fn attention(q: &Tensor, k: &Tensor, v: &Tensor, heads: usize) -> Result<Tensor> {
+    let (b, tq, d) = q.dims3()?;
+    let tk = k.dim(1)?;
+    let dh = d / heads;
+    let split = |x: &Tensor, t: usize| -> Result<Tensor> {
+        x.reshape((b, t, heads, dh))?.transpose(1, 2)?.contiguous()
+    };
+    let (q, k, v) = (split(q, tq)?, split(k, tk)?, split(v, tk)?);
+    let logits = q
+        .matmul(&k.transpose(2, 3)?.contiguous()?)?
+        .affine(1.0 / (dh as f64).sqrt(), 0.0)?;
+    softmax(&logits, 3)?
+        .matmul(&v)?
+        .transpose(1, 2)?
+        .contiguous()?
+        .reshape((b, tq, d))
+}
