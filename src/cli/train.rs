@@ -12,7 +12,8 @@ use crate::sequence::SeqAggregator;
 use crate::train::finetune::TrainBackbone;
 use crate::train::mining::{Mining, MiningOptions};
 use crate::train::optim::OptimKind;
-use crate::train::run::LoopOptions;
+use crate::train::pairs::MultiSimilarity;
+use crate::train::run::{default_images_per_place, LoopOptions, LossKind};
 use crate::train::sequences::SeqTraining;
 use crate::train::{default_lr, log_path, state_path, train, FcInit, TrainJob};
 
@@ -77,12 +78,33 @@ pub struct TrainArgs {
     /// Queries per epoch (a multiple of --cache-refresh-rate).
     #[arg(long, default_value_t = 5000)]
     pub queries_per_epoch: usize,
-    /// Triplets (query, positive, negatives) per optimiser step.
+    /// Triplets (query, positive, negatives) per optimiser step; with
+    /// `--loss multi-similarity`, places (P of P × K).
     #[arg(long, default_value_t = 4)]
     pub train_batch_size: usize,
     /// Triplet loss margin.
     #[arg(long, default_value_t = 0.1)]
     pub margin: f32,
+    /// The loss: DVGB's triplet loss over mined triplets, or the multi-similarity loss over
+    /// batches of places (a query and its hard positives), mined inside each batch.
+    #[arg(long, value_enum, default_value_t = LossKind::Triplet)]
+    pub loss: LossKind,
+    /// Images per place (K of P × K; the query and K − 1 hard positives) with
+    /// `--loss multi-similarity`.
+    #[arg(long, value_name = "K", default_value_t = default_images_per_place())]
+    pub images_per_place: usize,
+    /// Multi-similarity α (the positives' scale).
+    #[arg(long, default_value_t = 1.0)]
+    pub ms_alpha: f32,
+    /// Multi-similarity β (the negatives' scale).
+    #[arg(long, default_value_t = 50.0)]
+    pub ms_beta: f32,
+    /// Multi-similarity base λ (GSV-Cities' 0; the paper's 0.5).
+    #[arg(long, default_value_t = 0.0)]
+    pub ms_base: f32,
+    /// The multi-similarity miner's ε (0 keeps every pair, no mining).
+    #[arg(long, default_value_t = 0.1)]
+    pub ms_epsilon: f32,
     /// Optimiser.
     #[arg(long, value_enum, default_value_t = OptimKind::Adam)]
     pub optim: OptimKind,
@@ -234,6 +256,14 @@ pub fn job(a: &TrainArgs) -> Result<TrainJob> {
             val_positive_dist: a.val_positive_dist,
             seed: a.aggregator.seed,
             progress: true,
+            loss: a.loss,
+            ms: MultiSimilarity {
+                alpha: a.ms_alpha,
+                beta: a.ms_beta,
+                base: a.ms_base,
+                epsilon: (a.ms_epsilon > 0.0).then_some(a.ms_epsilon),
+            },
+            images_per_place: a.images_per_place,
         },
         cache_mb: a.cache_mb,
         train_backbone: a.train_backbone,

@@ -49,6 +49,10 @@ pub struct MiningSet {
     pub soft: Vec<Vec<usize>>,
     /// Queries dropped for having no hard positive.
     pub dropped: usize,
+    /// The hard-positive distance in metres (`--train-positives-dist`).
+    pub hard_dist: f64,
+    /// The soft-positive distance: farther is a negative (`--val-positive-dist`).
+    pub soft_dist: f64,
 }
 
 impl MiningSet {
@@ -62,17 +66,19 @@ impl MiningSet {
     ) -> Result<MiningSet> {
         let hard_all = positives_within(database, queries, hard_dist);
         let soft_all = positives_within(database, queries, soft_dist.max(hard_dist));
-        Self::from_positives(database.len(), hard_all, soft_all)
+        Self::from_positives(database.len(), hard_all, soft_all, (hard_dist, soft_dist))
             .with_context(|| format!("no training query has a database image within {hard_dist} m (--train-positives-dist): nothing to train on ({} queries, {} database images)", queries.len(), database.len()))
     }
 
     /// The set from each query's hard and soft positives (sorted database indices; a
     /// sequence's, for sequence training); queries without a hard positive are dropped,
-    /// and none left is an error.
+    /// and none left is an error. `dists` are the (hard, soft) distances they were found
+    /// within.
     pub fn from_positives(
         database_len: usize,
         hard_all: Vec<Vec<usize>>,
         soft_all: Vec<Vec<usize>>,
+        (hard_dist, soft_dist): (f64, f64),
     ) -> Result<MiningSet> {
         let mut set = MiningSet {
             database_len,
@@ -80,6 +86,8 @@ impl MiningSet {
             hard: Vec::new(),
             soft: Vec::new(),
             dropped: 0,
+            hard_dist,
+            soft_dist: soft_dist.max(hard_dist),
         };
         for (i, (h, s)) in hard_all.into_iter().zip(soft_all).enumerate() {
             if h.is_empty() {

@@ -28,10 +28,13 @@ mod job;
 pub mod mining;
 pub mod net;
 pub mod optim;
+pub mod pairs;
+pub mod places;
 mod resume;
 pub mod run;
 pub mod sequences;
 mod splits;
+mod steps;
 pub mod units;
 
 use crate::model::runtime::RuntimeOptions;

@@ -1,20 +1,21 @@
 //! The training loop of DVGB's `train.py` on cached feature maps: per epoch
 //! `queries_per_epoch / cache_refresh_rate` mining loops, batches of triplets, the triplet
 //! loss over the batch's (query, positive, negative) triplets divided by their number, an
-//! optimiser step; validation Recall@1/5 after each epoch, early stop on R@5.
+//! optimiser step; validation Recall@1/5 after each epoch, early stop on R@5. With
+//! `--loss multi-similarity` a loop's queries become batches of places instead
+//! ([`super::places`]) and each step minimises the multi-similarity loss over their pairs.
 
-use anyhow::{bail, ensure, Result};
-use indicatif::{ProgressBar, ProgressStyle};
-use rayon::prelude::*;
+use anyhow::{ensure, Result};
 use serde::{Deserialize, Serialize};
 use std::time::Instant;
 
-use super::augmented_maps::{Augmented, Source};
+use super::augmented_maps::Augmented;
 use super::backbone_cut::Tail;
-use super::engine::{self, TripletSlots};
-use super::mining::{mine, Described, MiningOptions, MiningSet, Triplet};
-use super::net::{Net, NetMut, SeqNet};
+use super::mining::{MiningOptions, MiningSet};
+use super::net::{Net, SeqNet};
 use super::optim::{OptimKind, Optimizer};
+use super::pairs::MultiSimilarity;
+use super::steps::{place_loop, triplet_loop, LoopCtx, Totals};
 pub use super::units::{describe, recalls, SplitMaps};
 use crate::aggregate::Aggregator;
 use crate::rng::Rng;
@@ -53,6 +54,33 @@ pub struct LoopOptions {
     pub seed: u64,
     /// Show progress bars.
     pub progress: bool,
+    /// The loss (triplet, DVGB's).
+    #[serde(default)]
+    pub loss: LossKind,
+    /// The multi-similarity loss's and miner's settings.
+    #[serde(default)]
+    pub ms: MultiSimilarity,
+    /// Images per place in a multi-similarity batch (K; 4 as GSV-Cities).
+    #[serde(default = "default_images_per_place")]
+    pub images_per_place: usize,
+}
+
+named_enum! {
+    /// What training minimises.
+    #[derive(Default)]
+    LossKind("loss") {
+        /// The triplet margin loss over mined (query, positive, negative) triplets (DVGB's).
+        #[default]
+        Triplet = "triplet",
+        /// The multi-similarity loss over batches of P places × K images, its miner inside
+        /// each batch (GSV-Cities, MixVPR, BoQ, SALAD).
+        MultiSimilarity = "multi-similarity",
+    }
+}
+
+/// GSV-Cities' images per place.
+pub fn default_images_per_place() -> usize {
+    4
 }
 
 /// Mixed into the seed for the augmentation's random stream.
@@ -72,6 +100,9 @@ pub struct EpochLog {
     pub loss: f64,
     /// Triplets trained on (query, positive, negative).
     pub triplets: usize,
+    /// Pairs the multi-similarity miner kept over the epoch (positive + negative).
+    #[serde(default)]
+    pub pairs: usize,
     /// Validation Recall@1 (%).
     pub val_r1: f64,
     /// Validation Recall@5 (%).
@@ -220,6 +251,10 @@ impl LoopOptions {
             "--queries-per-epoch ({}) must be a multiple of --cache-refresh-rate ({rate})",
             self.queries_per_epoch
         );
+        ensure!(
+            self.loss == LossKind::Triplet || self.images_per_place >= 2,
+            "--images-per-place must be at least 2 (a place needs a positive pair)"
+        );
         for (flag, lr) in [
             ("--lr", self.lr),
             ("--backbone-lr", self.backbone_lr),
@@ -275,7 +310,6 @@ pub fn train(
         let started = Instant::now();
         let epoch = state.epochs_done + 1;
         let mut rng = Rng::derive(opts.seed, epoch as u64);
-        let (mut loss_sum, mut steps, mut triplets) = (0.0f64, 0usize, 0usize);
         // Its own stream: a run without --augment draws exactly what it drew before.
         let mut aug = augmented.map(|a| {
             (
@@ -284,49 +318,24 @@ pub fn train(
                 0.0,
             )
         });
+        let mut totals = Totals::default();
         for l in 0..loops {
-            let (head, values) = (state.head.clone(), state.tail.clone());
-            let layer = state.layer.clone();
-            let net = Net {
-                head: &head,
-                tail: tail.zip(values.as_deref()),
-                seq: state.seq.map(|(kind, frames)| SeqNet {
-                    kind,
-                    frames,
-                    layer: layer.as_ref(),
-                }),
-            };
-            let mut described = |db: &[usize], q: &[usize]| -> Result<Described> {
-                let qids: Vec<usize> = q.iter().map(|&k| set.query_ids[k]).collect();
-                let database = describe(net, &train.database, &train.db_units, db)?;
-                let queries = describe(net, &train.queries, &train.q_units, &qids)?;
-                let dim = queries.len() / q.len().max(1);
-                Ok(Described {
-                    dim,
-                    database,
-                    queries,
-                })
-            };
-            let mined = mine(
+            let label = format!("epoch {epoch} loop {}/{loops}", l + 1);
+            let ctx = LoopCtx {
+                tail,
+                train,
                 set,
-                &opts.mining,
-                &mut rng,
-                &mut state.neg_cache,
-                &mut described,
-            )?;
-            let batches: Vec<&[Triplet]> = mined.chunks_exact(opts.train_batch_size).collect();
-            let bar = progress(
-                opts.progress,
-                batches.len(),
-                &format!("epoch {epoch} loop {}/{loops}", l + 1),
-            );
-            for batch in batches {
-                loss_sum += step(&mut state, tail, train, set, batch, opts, aug.as_mut())?;
-                steps += 1;
-                triplets += batch.len() * opts.mining.negs_num_per_query;
-                bar.inc(1);
+                opts,
+                label: &label,
+            };
+            match opts.loss {
+                LossKind::Triplet => {
+                    triplet_loop(&mut state, &ctx, &mut rng, aug.as_mut(), &mut totals)?
+                }
+                LossKind::MultiSimilarity => {
+                    place_loop(&mut state, &ctx, &mut rng, aug.as_mut(), &mut totals)?
+                }
             }
-            bar.finish_and_clear();
         }
         let (val_r1, val_r5) = recalls(Net::of(&state, tail, false), val)?;
         let best = val_r5 > state.best_r5 || (val_r5 == state.best_r5 && val_r1 > state.best_r1);
@@ -344,8 +353,9 @@ pub fn train(
         state.finished = state.not_improved >= opts.patience;
         state.history.push(EpochLog {
             epoch,
-            loss: loss_sum / steps.max(1) as f64,
-            triplets,
+            loss: totals.loss / totals.steps.max(1) as f64,
+            triplets: totals.triplets,
+            pairs: totals.pairs,
             val_r1,
             val_r5,
             seconds: started.elapsed().as_secs_f64(),
@@ -355,92 +365,4 @@ pub fn train(
         on_epoch(&state)?;
     }
     Ok(state)
-}
-
-fn progress(show: bool, len: usize, label: &str) -> ProgressBar {
-    if !show {
-        return ProgressBar::hidden();
-    }
-    let bar = ProgressBar::new(len as u64);
-    if let Ok(style) = ProgressStyle::with_template("{msg} [{bar:30}] {pos}/{len} steps eta {eta}")
-    {
-        bar.set_style(style.progress_chars("=> "));
-    }
-    bar.set_message(label.to_string());
-    bar
-}
-
-/// An image of a batch: a kept query or a database image.
-#[derive(Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
-enum Item {
-    Query(usize),
-    Db(usize),
-}
-
-/// One optimiser step on `batch`; returns its loss (sum over triplets / their number).
-fn step(
-    state: &mut TrainState,
-    tail: Option<&Tail>,
-    train: &SplitMaps,
-    set: &MiningSet,
-    batch: &[Triplet],
-    opts: &LoopOptions,
-    augmented: Option<&mut (&Augmented, Rng, f64)>,
-) -> Result<f64> {
-    let mut items: Vec<Item> = batch
-        .iter()
-        .flat_map(|t| {
-            std::iter::once(Item::Query(t.query))
-                .chain(std::iter::once(Item::Db(t.positive)))
-                .chain(t.negatives.iter().map(|&n| Item::Db(n)))
-        })
-        .collect();
-    items.sort_unstable();
-    items.dedup();
-    let source = |it: &Item| match *it {
-        Item::Query(q) => Source::Query(set.query_ids[q]),
-        Item::Db(d) => Source::Database(d),
-    };
-    let maps: Vec<_> = match augmented {
-        Some(_) if state.seq.is_some() => {
-            bail!("--augment is not available with --seq-len yet")
-        }
-        Some((a, rng, seconds)) => {
-            let sources: Vec<Source> = items.iter().map(source).collect();
-            let caches = (&train.database, &train.queries);
-            let (maps, took) = a.step_maps(&sources, caches, rng)?;
-            *seconds += took;
-            maps
-        }
-        None => items
-            .par_iter()
-            .flat_map_iter(|it| {
-                let (units, cache) = match source(it) {
-                    Source::Query(r) => (&train.q_units[r], &train.queries),
-                    Source::Database(d) => (&train.db_units[d], &train.database),
-                };
-                units.iter().map(|&f| cache.get(f))
-            })
-            .collect(),
-    };
-    let slot = |it: Item| items.binary_search(&it).expect("item of the batch");
-    let slots: Vec<TripletSlots> = batch
-        .iter()
-        .flat_map(|t| {
-            let (q, p) = (slot(Item::Query(t.query)), slot(Item::Db(t.positive)));
-            t.negatives.iter().map(move |&n| [q, p, slot(Item::Db(n))])
-        })
-        .collect();
-    let count = batch.len() * opts.mining.negs_num_per_query;
-    let net = Net::of(state, tail, false);
-    let (layout, mut p) = (net.layout(), net.values());
-    let (loss, grad) = engine::loss_and_grad(net, &maps, &slots, opts.margin, count)?;
-    state.optimizer.step(&layout, &mut p, &grad)?;
-    NetMut {
-        head: &mut state.head,
-        layer: state.layer.as_mut(),
-        tail: state.tail.as_mut(),
-    }
-    .set(&layout, &p)?;
-    Ok(loss)
 }

@@ -150,14 +150,16 @@ pub fn mining_set(train: &SplitMaps, hard: f64, soft: f64) -> Result<MiningSet> 
         &train.db_units,
         train.db_records.len(),
     );
-    MiningSet::from_positives(train.db_units.len(), hard_all, soft_all).map_err(|_| {
-        anyhow::anyhow!(
+    MiningSet::from_positives(train.db_units.len(), hard_all, soft_all, (hard, soft)).map_err(
+        |_| {
+            anyhow::anyhow!(
             "no training query sequence has a database sequence whose centre is within {hard} m \
              (--train-positives-dist): nothing to train on ({} query, {} database sequences)",
             train.q_units.len(),
             train.db_units.len()
         )
-    })
+        },
+    )
 }
 
 /// The frame descriptor's dimension `head` gives on `map`.

@@ -7,7 +7,9 @@ use crate::common;
 
 use common::{fails, ok, s, synth, tiny_training_setup, tmp, train_args, vg, TRAIN_SMALL};
 use std::path::Path;
-use vgloc::aggregate::{Aggregator, AggregatorKind, AggregatorSpec, Gem, L2Mode, MixVprShape};
+use vgloc::aggregate::{
+    Aggregator, AggregatorKind, AggregatorSpec, BoqShape, Gem, L2Mode, MixVprShape,
+};
 use vgloc::dataset::{GeoTag, ImageRecord};
 use vgloc::model::pth::load_pth;
 use vgloc::model::FeatureMap;
@@ -16,7 +18,8 @@ use vgloc::train::cache::MapCache;
 use vgloc::train::import::head_from_state_dict;
 use vgloc::train::mining::{mine, Described, Mining, MiningOptions, MiningSet};
 use vgloc::train::optim::OptimKind;
-use vgloc::train::run::{train, LoopOptions, SplitMaps, TrainState};
+use vgloc::train::pairs::MultiSimilarity;
+use vgloc::train::run::{train, LoopOptions, LossKind, SplitMaps, TrainState};
 use vgloc::train::{initial_head, FcInit};
 use vgloc::trainable::Layer;
 
@@ -210,11 +213,27 @@ fn loop_opts(seed: u64) -> LoopOptions {
         val_positive_dist: 25.0,
         seed,
         progress: false,
+        loss: LossKind::Triplet,
+        ms: MultiSimilarity::default(),
+        images_per_place: 4,
     }
 }
 
 fn run_loop(kind: AggregatorKind, fc: Option<usize>, seed: u64) -> TrainState {
-    run_loop_with(kind, fc, loop_opts(seed))
+    run_loop_with(kind, fc, loop_opts_for(kind, seed))
+}
+
+/// [`loop_opts`] at a rate the head trains at: attention (BoQ) diverges at 1e-2 with Adam,
+/// as transformers do.
+fn loop_opts_for(kind: AggregatorKind, seed: u64) -> LoopOptions {
+    let lr = match kind {
+        AggregatorKind::Boq => 1e-3,
+        _ => 1e-2,
+    };
+    LoopOptions {
+        lr,
+        ..loop_opts(seed)
+    }
 }
 
 fn run_loop_with(kind: AggregatorKind, fc: Option<usize>, o: LoopOptions) -> TrainState {
@@ -231,6 +250,12 @@ fn run_loop_with(kind: AggregatorKind, fc: Option<usize>, o: LoopOptions) -> Tra
             out_rows: 1,
             depth: 1,
             ..MixVprShape::default()
+        },
+        boq: BoqShape {
+            proj_channels: 64,
+            queries: 4,
+            layers: 2,
+            rows: 2,
         },
         ..Default::default()
     };
@@ -262,6 +287,29 @@ fn loss_decreases_and_a_seed_gives_identical_weights() {
             "{kind:?}: the seed changes nothing"
         );
     }
+}
+
+#[test]
+fn the_multi_similarity_loss_over_place_batches_trains_every_head() {
+    // 4 places × K (each query here has one hard positive: places of 2 images).
+    for &kind in AggregatorKind::TRAINABLE {
+        let fc = (kind == AggregatorKind::Gem).then_some(6);
+        let o = LoopOptions {
+            loss: LossKind::MultiSimilarity,
+            ..loop_opts_for(kind, 7)
+        };
+        let s = run_loop_with(kind, fc, o);
+        let losses: Vec<f64> = s.history.iter().map(|l| l.loss).collect();
+        assert!(losses[3] < losses[0], "{kind:?}: loss {losses:?}");
+        assert!(s.history.iter().all(|l| l.pairs > 0 && l.triplets == 0));
+    }
+    let bad = LoopOptions {
+        loss: LossKind::MultiSimilarity,
+        images_per_place: 1,
+        ..loop_opts(7)
+    };
+    let e = bad.check().unwrap_err().to_string();
+    assert!(e.contains("--images-per-place"), "{e}");
 }
 
 #[test]

@@ -6,6 +6,7 @@ use anyhow::{bail, Result};
 use crate::model::FeatureMap;
 use crate::train::backbone_cut::Tail;
 use crate::train::net::Net;
+use crate::train::pairs::{MultiSimilarity, PairLabels};
 
 /// Fails as [`available`] does.
 pub fn describe_through_tail(_net: Net, _maps: &[FeatureMap]) -> Result<Vec<f32>> {
@@ -37,4 +38,47 @@ pub fn loss_and_grad(
 /// Fails as [`available`] does.
 pub fn run_tail(_tail: &Tail, _values: &[f32], _maps: &[FeatureMap]) -> Result<Vec<FeatureMap>> {
     available().map(|()| Vec::new())
+}
+
+/// What a step minimises (see the engine's).
+pub enum Objective<'a> {
+    /// The triplet margin loss.
+    Triplet {
+        /// (query, positive, negative) unit slots.
+        triplets: &'a [TripletSlots],
+        /// The margin.
+        margin: f32,
+        /// The divisor.
+        count: usize,
+    },
+    /// The multi-similarity loss.
+    MultiSimilarity {
+        /// Each pair of units.
+        labels: &'a PairLabels,
+        /// Its settings.
+        ms: MultiSimilarity,
+    },
+}
+
+/// One step's loss (never made in this build).
+pub struct StepLoss {
+    /// The loss.
+    pub loss: f64,
+    /// Its gradient.
+    pub grad: Vec<f32>,
+    /// Pairs the miner kept.
+    pub pairs: (usize, usize),
+}
+
+/// Fails as [`available`] does.
+pub fn objective_and_grad(
+    _net: Net,
+    _maps: &[FeatureMap],
+    _objective: &Objective,
+) -> Result<StepLoss> {
+    available().map(|()| StepLoss {
+        loss: 0.0,
+        grad: Vec::new(),
+        pairs: (0, 0),
+    })
 }

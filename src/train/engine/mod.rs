@@ -3,10 +3,12 @@
 //! gives the gradient (no hand-written backward pass).
 //!
 //! [`Trainee`] puts a [`Net`]'s layers together (tail, head, sequence aggregator) over
-//! variables looked up by name, [`loss`] holds the triplet loss, and [`loss_and_grad`] is
-//! one optimiser step's work, its gradient in the net's [`Layout`].
+//! variables looked up by name, [`loss`] holds the triplet loss, [`multi_similarity`] the
+//! multi-similarity loss, and [`objective_and_grad`] is one optimiser step's work, its
+//! gradient in the net's [`Layout`].
 
 pub mod loss;
+pub mod multi_similarity;
 
 use anyhow::{bail, ensure, Result};
 use candle_core::{Device, Tensor, Var};
@@ -16,6 +18,7 @@ use crate::model::FeatureMap;
 use crate::sequence::SeqAggregator;
 use crate::train::backbone_cut::{self, Tail};
 use crate::train::net::Net;
+use crate::train::pairs::{MultiSimilarity, PairLabels};
 use crate::trainable::graph::ops::l2_normalize;
 use crate::trainable::graph::Vars;
 use crate::trainable::{Layer, Layout};
@@ -258,11 +261,69 @@ pub fn loss_and_grad(
     margin: f32,
     count: usize,
 ) -> Result<(f64, Vec<f32>)> {
+    let objective = Objective::Triplet {
+        triplets,
+        margin,
+        count,
+    };
+    let step = objective_and_grad(net, maps, &objective)?;
+    Ok((step.loss, step.grad))
+}
+
+/// What a step minimises over the units of its maps.
+pub enum Objective<'a> {
+    /// The triplet margin loss over `triplets`, summed and divided by `count`.
+    Triplet {
+        /// (query, positive, negative) unit slots.
+        triplets: &'a [TripletSlots],
+        /// The margin.
+        margin: f32,
+        /// The divisor (the triplets of a full batch).
+        count: usize,
+    },
+    /// The multi-similarity loss over the units' pairs, after its miner.
+    MultiSimilarity {
+        /// Each pair of units: positive, negative or ignored.
+        labels: &'a PairLabels,
+        /// The loss's and miner's settings.
+        ms: MultiSimilarity,
+    },
+}
+
+/// One step's loss, gradient and (multi-similarity) mined pairs.
+pub struct StepLoss {
+    /// The loss.
+    pub loss: f64,
+    /// Its gradient in [`Net::layout`]'s layout.
+    pub grad: Vec<f32>,
+    /// Pairs the miner kept (positive, negative); none for triplets.
+    pub pairs: (usize, usize),
+}
+
+/// `objective` of `net` over `maps` (units of `net.frames()` maps, unit-major) and its
+/// gradient in [`Net::layout`]'s layout.
+pub fn objective_and_grad(
+    net: Net,
+    maps: &[FeatureMap],
+    objective: &Objective,
+) -> Result<StepLoss> {
     let layout = net.layout();
     let net = Trainee::new(net)?;
     let desc = describe(&net, maps)?;
-    let total = loss::triplet(&desc, triplets, margin)?;
-    let mean = total.affine(1.0 / count.max(1) as f64, 0.0)?;
+    let (mean, pairs) = match objective {
+        Objective::Triplet {
+            triplets,
+            margin,
+            count,
+        } => {
+            let total = loss::triplet(&desc, triplets, *margin)?;
+            (total.affine(1.0 / (*count).max(1) as f64, 0.0)?, (0, 0))
+        }
+        Objective::MultiSimilarity { labels, ms } => {
+            let (loss, mined) = multi_similarity::multi_similarity(&desc, labels, ms)?;
+            (loss, (mined.positives.len(), mined.negatives.len()))
+        }
+    };
     let grads = mean.backward()?;
     let vars = net.named_vars();
     let mut engine = Layout::default();
@@ -277,7 +338,11 @@ pub fn loss_and_grad(
             None => flat.extend(std::iter::repeat_n(0.0, var.elem_count())),
         }
     }
-    Ok((f64::from(mean.to_scalar::<f32>()?), flat))
+    Ok(StepLoss {
+        loss: f64::from(mean.to_scalar::<f32>()?),
+        grad: flat,
+        pairs,
+    })
 }
 
 #[cfg(test)]
