@@ -1301,7 +1301,7 @@ components:
           type: integer
         aggregator:
           type: string
-          description: e.g. `gem(p=3,l2=before_pool)`, `netvlad(k=64)`, `crn(k=64)`, `rrm`, `convap(out=512,2x2)`, `mixvpr(1024x4,depth=4,15x20)`, `none`.
+          description: e.g. `gem(p=3,l2=before_pool)`, `netvlad(k=64)`, `crn(k=64)`, `rrm`, `convap(out=512,2x2)`, `mixvpr(1024x4,depth=4,15x20)`, `salad(64x128+256)`, `boq(proj=512,q=64,layers=2,rows=32)`, `none`.
         aggregator_params:
           type: integer
           minimum: 0

@@ -293,10 +293,13 @@ impl HeadSaver<'_> {
 /// The epoch's line in the log (tracing) and in `HEAD.log.jsonl`.
 fn log_epoch(job: &TrainJob, line: &run::EpochLog) -> Result<()> {
     tracing::info!(
-        "epoch {}: loss {:.4} over {} triplets, val R@1 {:.1} R@5 {:.1}{} ({:.1} s{})",
+        "epoch {}: loss {:.4} over {}, val R@1 {:.1} R@5 {:.1}{} ({:.1} s{})",
         line.epoch,
         line.loss,
-        line.triplets,
+        match job.opts.loss {
+            run::LossKind::Triplet => format!("{} triplets", line.triplets),
+            run::LossKind::MultiSimilarity => format!("{} mined pairs", line.pairs),
+        },
         line.val_r1,
         line.val_r5,
         if line.best { " (best)" } else { "" },

@@ -485,6 +485,7 @@ fn train_resume_index_with_the_head_and_errors() {
     index_and_eval_with_head(&model, &head, &city, &db);
     head_describes_sequences(&model, &head, &city, &root);
     gem_fc_trains_and_indexes(&model, &city, &root);
+    todays_heads_train_index_and_eval(&model, &city, &root);
     training_and_head_errors(&model, &city, &root, &head, &base);
     let _ = std::fs::remove_dir_all(&root);
 }
@@ -559,6 +560,99 @@ fn gem_fc_trains_and_indexes(model: &Path, city: &Path, root: &Path) {
         s(&gdb),
     ]);
     assert!(ok(&["eval", "--db", s(&gdb), "--queries", s(city)]).contains("R@1"));
+}
+
+/// The heads of issue 33 go everywhere a head goes: each trains with the multi-similarity
+/// loss over place batches, its head file indexes a database, and eval ranks with it.
+fn todays_heads_train_index_and_eval(model: &Path, city: &Path, root: &Path) {
+    let heads: [(&str, &[&str], &str); 4] = [
+        (
+            "boq",
+            &[
+                "--boq-proj-channels",
+                "64",
+                "--boq-queries",
+                "4",
+                "--boq-rows",
+                "2",
+            ],
+            "boq(proj=64,q=4,layers=2,rows=2)",
+        ),
+        (
+            "salad",
+            &[
+                "--salad-cluster-dim",
+                "8",
+                "--salad-token-dim",
+                "4",
+                "--salad-hidden",
+                "16",
+                "--salad-out-dim",
+                "12",
+            ],
+            "salad(4x8+4→12)",
+        ),
+        (
+            "mixvpr",
+            &[
+                "--out-channels",
+                "8",
+                "--mixvpr-rows",
+                "2",
+                "--mixvpr-depth",
+                "1",
+            ],
+            "mixvpr(8x2",
+        ),
+        ("convap", &["--out-channels", "8"], "convap(out=8,2x2)"),
+    ];
+    for (kind, sizes, label) in heads {
+        let head = root.join(format!("{kind}-ms.head.json"));
+        let train = [
+            &[
+                "train",
+                "--model",
+                s(model),
+                "--dataset",
+                s(city),
+                "--out",
+                s(&head),
+            ][..],
+            &[
+                "--aggregator",
+                kind,
+                "--loss",
+                "multi-similarity",
+                "--no-test",
+            ],
+            &["--train-batch-size", "2", "--images-per-place", "2"],
+            sizes,
+            &TRAIN_SMALL[..12],
+            &["--lr", "1e-3"],
+        ]
+        .concat();
+        let out = ok(&train);
+        assert!(out.contains(label), "{kind}: {out}");
+        let log = std::fs::read_to_string(format!("{}.log.jsonl", head.display())).unwrap();
+        assert!(log.contains("\"pairs\""), "{kind}: {log}");
+        let db = root.join(format!("{kind}-ms.vgdb"));
+        ok(&[
+            "index",
+            "--model",
+            s(model),
+            "--head",
+            s(&head),
+            "--database",
+            s(city),
+            "--out",
+            s(&db),
+        ]);
+        let eval = ok(&["eval", "--db", s(&db), "--queries", s(city)]);
+        assert!(
+            eval.contains("R@1") && eval.contains(label),
+            "{kind}: {eval}"
+        );
+    }
 }
 
 /// The errors a user can hit: no train/val splits, no hard positive, nothing to train, a
