@@ -8,14 +8,17 @@
 # trained head on the test split.
 # Usage: bench/heads-city.sh OUT_DIR [HEAD...]   (vgloc on PATH; heads: netvlad salad boq
 #        mixvpr convap gemfc; default all). Each run's log is OUT_DIR/NAME.out; a summary
-#        line per run goes to OUT_DIR/summary.tsv.
+#        line per run goes to OUT_DIR/summary.tsv. DATA=FOLDER trains on another dataset
+#        with train/val/test splits instead of the city (relative to OUT_DIR; the corridor's
+#        stretches: bench/corridor-splits.sh OUT_DIR/corsplit, then DATA=corsplit).
 set -uo pipefail
 OUT=${1:?output folder}; shift
 HEADS=${*:-netvlad salad boq mixvpr convap gemfc}
 mkdir -p "$OUT"; cd "$OUT"
-[ -f city/synth.json ] || vgloc synth --out city --splits train,val,test --places 200 --size 240 320
+DATA=${DATA:-city}
+[ "$DATA" != city ] || [ -f city/synth.json ] || vgloc synth --out city --splits train,val,test --places 200 --size 240 320
 [ -f models/efficientnet-lite0.onnx ] || vgloc models import efficientnet-lite0 --out models --resize 240 320
-M="--runtime tract --model models/efficientnet-lite0.onnx --dataset city --epochs-num 3 --queries-per-epoch 1000"
+M="--runtime tract --model models/efficientnet-lite0.onnx --dataset $DATA --epochs-num 3 --queries-per-epoch 1000"
 # Multi-similarity: 8 places × 4 images per step (25 steps an epoch).
 MS="--loss multi-similarity --train-batch-size 8 --images-per-place 4"
 args() {
@@ -36,7 +39,7 @@ run() {
   vgloc train $M --out $name.head.json "$@" > $name.out 2> $name.err
   rc=$?
   secs=$(( $(date +%s) - start ))
-  printf '%s\t%s\t%s\t%s\n' "$name" "$rc" "$secs" "$(grep -E 'test' $name.out | tail -2 | tr '\n' ' ')" | tee -a summary.tsv
+  printf '%s\t%s\t%s\t%s\t%s\n' "$DATA" "$name" "$rc" "$secs" "$(grep -E 'test' $name.out | tail -2 | tr '\n' ' ')" | tee -a summary.tsv
 }
 for h in $HEADS; do
   run $h-triplet $(args $h)

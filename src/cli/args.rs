@@ -144,6 +144,9 @@ pub struct AggregatorArgs {
     /// `--salad-cluster-dim 256 --salad-out-dim 8448`.
     #[arg(long, value_name = "D")]
     pub salad_out_dim: Option<usize>,
+    /// SALAD's training dropout after the cluster and score branches' first convolution.
+    #[arg(long, value_name = "P", default_value_t = 0.3)]
+    pub salad_dropout: f32,
     /// BoQ's projection channels (the tokens' width; attention heads are this / 64).
     #[arg(long, value_name = "P", default_value_t = 512)]
     pub boq_proj_channels: usize,
@@ -193,6 +196,7 @@ impl AggregatorArgs {
                 token_dim: self.salad_token_dim,
                 hidden: self.salad_hidden,
                 out_dim: self.salad_out_dim,
+                dropout: self.salad_dropout,
             },
             boq: crate::aggregate::BoqShape {
                 proj_channels: self.boq_proj_channels,

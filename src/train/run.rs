@@ -327,6 +327,7 @@ pub fn train(
                 set,
                 opts,
                 label: &label,
+                epoch,
             };
             match opts.loss {
                 LossKind::Triplet => {

@@ -43,7 +43,13 @@ pub struct LoopCtx<'a> {
     pub opts: &'a LoopOptions,
     /// The progress bar's label.
     pub label: &'a str,
+    /// The 1-based epoch (with the step, it seeds the step's dropout masks).
+    pub epoch: usize,
 }
+
+/// Mixed into the seed of each step's dropout masks (its own stream: mining and batches
+/// draw exactly what they drew before dropout existed).
+const DROPOUT_STREAM: u64 = 0xD60_F0A7;
 
 /// Augmented maps' source, its random stream and the seconds spent.
 pub type Augmenting<'a, 'b> = Option<&'b mut (&'a Augmented<'a>, Rng, f64)>;
@@ -83,7 +89,7 @@ pub fn triplet_loop(
     let batches: Vec<&[Triplet]> = mined.chunks_exact(opts.train_batch_size).collect();
     let bar = progress(opts.progress, batches.len(), ctx.label);
     for batch in batches {
-        totals.loss += triplet_step(state, ctx, batch, aug.as_deref_mut())?;
+        totals.loss += triplet_step(state, ctx, totals.steps, batch, aug.as_deref_mut())?;
         totals.steps += 1;
         totals.triplets += batch.len() * opts.mining.negs_num_per_query;
         bar.inc(1);
@@ -114,7 +120,7 @@ pub fn place_loop(
             labels: &labels,
             ms: opts.ms,
         };
-        let step = apply_step(state, ctx.tail, &maps, &objective)?;
+        let step = apply_step(state, ctx, totals.steps, &maps, &objective)?;
         totals.loss += step.loss;
         totals.steps += 1;
         totals.pairs += step.pairs.0 + step.pairs.1;
@@ -160,16 +166,19 @@ fn batch_maps(
     })
 }
 
-/// One optimiser step of `objective` over `maps` under the state's current weights.
+/// Optimiser step `n` of the epoch: `objective` over `maps` under the state's current
+/// weights.
 fn apply_step(
     state: &mut TrainState,
-    tail: Option<&Tail>,
+    ctx: &LoopCtx,
+    n: usize,
     maps: &[FeatureMap],
     objective: &Objective,
 ) -> Result<StepLoss> {
-    let net = Net::of(state, tail, false);
+    let net = Net::of(state, ctx.tail, false);
     let (layout, mut p) = (net.layout(), net.values());
-    let step = engine::objective_and_grad(net, maps, objective)?;
+    let seed = Rng::derive(ctx.opts.seed ^ DROPOUT_STREAM, (ctx.epoch << 32 | n) as u64).next_u64();
+    let step = engine::objective_and_grad(net, maps, objective, Some(seed))?;
     state.optimizer.step(&layout, &mut p, &step.grad)?;
     NetMut {
         head: &mut state.head,
@@ -184,6 +193,7 @@ fn apply_step(
 fn triplet_step(
     state: &mut TrainState,
     ctx: &LoopCtx,
+    n: usize,
     batch: &[Triplet],
     augmented: Augmenting<'_, '_>,
 ) -> Result<f64> {
@@ -211,7 +221,7 @@ fn triplet_step(
         margin: ctx.opts.margin,
         count: batch.len() * ctx.opts.mining.negs_num_per_query,
     };
-    Ok(apply_step(state, ctx.tail, &maps, &objective)?.loss)
+    Ok(apply_step(state, ctx, n, &maps, &objective)?.loss)
 }
 
 fn progress(show: bool, len: usize, label: &str) -> ProgressBar {

@@ -94,6 +94,7 @@ fn salad_equals_the_original() {
         token_dim: cfg(&f, &["token_dim"]),
         hidden: cfg(&f, &["hidden_dim"]),
         out_dim: None,
+        dropout: 0.3,
     };
     let head = Salad::new(cfg(&f, &["num_channels"]), shape, 1).unwrap();
     check("salad", Aggregator::Salad(head), same);
@@ -109,6 +110,7 @@ fn megaloc_head_equals_the_original() {
         token_dim: a("token_dim"),
         hidden: a("mlp_dim"),
         out_dim: Some(cfg(&f, &["feat_dim"])),
+        dropout: 0.3,
     };
     let head = Salad::new(a("num_channels"), shape, 1).unwrap();
     // MegaLoc's Aggregator holds SALAD's layers under `agg.` and its final `linear`.

@@ -11,8 +11,9 @@
 //! The global token is DINOv2's class token in the original. vgloc's heads see the feature
 //! map only, so the token is the map's mean over its locations (for a CNN the natural
 //! summary; a DINOv2 backbone's class token is not handed to heads yet). Dropout (0.3 in
-//! training in the original) is not applied: the service's forward and training's graph are
-//! the same function.
+//! the original) acts after the first convolution of the cluster and score branches in
+//! training steps only ([`crate::trainable::graph::Vars::dropout`]); the service's forward
+//! is the model in eval mode.
 
 pub mod sinkhorn;
 
@@ -26,7 +27,7 @@ use crate::model::FeatureMap;
 use crate::trainable::{Array, Layer, Param};
 
 /// The sizes of a SALAD head.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct SaladShape {
     /// Clusters m.
     pub clusters: usize,
@@ -39,6 +40,14 @@ pub struct SaladShape {
     /// A final Linear to this many dimensions, then L2 (MegaLoc's 8448); none in SALAD.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub out_dim: Option<usize>,
+    /// Dropout in training after the branches' first convolution (0.3 in the original).
+    #[serde(default = "default_dropout")]
+    pub dropout: f32,
+}
+
+/// SALAD's training dropout.
+fn default_dropout() -> f32 {
+    0.3
 }
 
 impl Default for SaladShape {
@@ -50,6 +59,7 @@ impl Default for SaladShape {
             token_dim: 256,
             hidden: 512,
             out_dim: None,
+            dropout: default_dropout(),
         }
     }
 }
@@ -79,6 +89,9 @@ pub struct Salad {
     /// MegaLoc's final `linear` (then L2); none in SALAD.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub linear: Option<Box<Linear>>,
+    /// Training dropout after the cluster and score branches' first convolution.
+    #[serde(default)]
+    pub dropout: f32,
 }
 
 /// Two 1×1 convolutions with a ReLU between.
@@ -97,7 +110,12 @@ impl Salad {
             token_dim,
             hidden,
             out_dim,
+            dropout,
         } = shape;
+        ensure!(
+            (0.0..1.0).contains(&dropout),
+            "SALAD's dropout must be in [0, 1), got {dropout}"
+        );
         let pair = |out: usize, s: u64| -> Result<[Linear; 2]> {
             Ok([
                 Linear::init(channels, hidden, seed.wrapping_add(s))?,
@@ -117,6 +135,7 @@ impl Salad {
                 )?)),
                 None => None,
             },
+            dropout,
         })
     }
 
@@ -208,11 +227,12 @@ impl Layer for Salad {
         let n = h * w;
         let xs = x.reshape((b, c, n))?;
         let conv = |x: &Tensor, name: &str| vars.conv1x1(x, name);
-        let f = conv(
-            &conv(&xs, "cluster_features.0")?.relu()?,
-            "cluster_features.3",
-        )?;
-        let s = conv(&conv(&xs, "score.0")?.relu()?, "score.3")?;
+        // nn.Sequential(conv, dropout, ReLU, conv): indices 0 and 3.
+        let branch = |name: &str| -> Result<Tensor> {
+            let h = vars.dropout(&conv(&xs, &format!("{name}.0"))?, self.dropout)?;
+            conv(&h.relu()?, &format!("{name}.3"))
+        };
+        let (f, s) = (branch("cluster_features")?, branch("score")?);
         let lin = |x: &Tensor, name: &str| vars.linear(x, name);
         let t = lin(
             &lin(&xs.mean(2)?, "token_features.0")?.relu()?,
@@ -312,6 +332,7 @@ impl Salad {
             token_dim: 2,
             hidden: 6,
             out_dim: None,
+            dropout: 0.3,
         };
         let mut s = Salad::new(channels, shape, 21).expect("a valid head");
         s.dust_bin = 0.7;
@@ -326,5 +347,56 @@ impl Salad {
         let mut s = Salad::example(channels);
         s.linear = Some(Box::new(Linear::init(14, 5, 22).expect("a linear")));
         s
+    }
+}
+
+#[cfg(all(test, feature = "train"))]
+mod tests {
+    use super::*;
+    use crate::trainable::graph::Vars;
+    use candle_core::{Device, Tensor};
+
+    fn graph(s: &Salad, vars: Vars, x: &Tensor) -> Vec<f32> {
+        let y = s.graph(&vars, x).unwrap();
+        y.flatten_all().unwrap().to_vec1().unwrap()
+    }
+
+    #[test]
+    fn dropout_acts_in_training_steps_only() {
+        let s = Salad::example(5);
+        let data: Vec<f32> = (0..2 * 5 * 12)
+            .map(|i| ((i * 7) % 11) as f32 * 0.1)
+            .collect();
+        let x = Tensor::from_vec(data, (2, 5, 3, 4), &Device::Cpu).unwrap();
+        let vars = || Vars::new("salad", &s.params()).unwrap();
+        let eval = graph(&s, vars(), &x);
+        let a = graph(&s, vars().training(1), &x);
+        let b = graph(&s, vars().training(1), &x);
+        let c = graph(&s, vars().training(2), &x);
+        assert_eq!(a, b, "one seed, one mask");
+        assert_ne!(a, eval, "dropout 0.3 changed nothing in training");
+        assert_ne!(a, c, "the seed changes nothing");
+        let mut none = s.clone();
+        none.dropout = 0.0;
+        assert_eq!(graph(&none, vars().training(1), &x), eval);
+        // The mask: about 30 % zeros, the rest scaled by 1 / 0.7.
+        let ones = Tensor::ones((100, 100), candle_core::DType::F32, &Device::Cpu).unwrap();
+        let m: Vec<f32> = (vars().training(3).dropout(&ones, 0.3).unwrap())
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap();
+        let zeros = m.iter().filter(|&&v| v == 0.0).count();
+        assert!((2700..3300).contains(&zeros), "{zeros} zeros of 10000");
+        assert!(m.iter().all(|&v| v == 0.0 || (v - 1.0 / 0.7).abs() < 1e-6));
+        assert!(Salad::new(
+            5,
+            SaladShape {
+                dropout: 1.0,
+                ..SaladShape::default()
+            },
+            1
+        )
+        .is_err());
     }
 }

@@ -75,6 +75,7 @@ pub fn objective_and_grad(
     _net: Net,
     _maps: &[FeatureMap],
     _objective: &Objective,
+    _dropout_seed: Option<u64>,
 ) -> Result<StepLoss> {
     available().map(|()| StepLoss {
         loss: 0.0,

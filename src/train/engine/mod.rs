@@ -77,6 +77,14 @@ impl<'a> Trainee<'a> {
         })
     }
 
+    /// The same in a training step: dropout layers draw their masks from `seed`.
+    pub fn training(self, seed: u64) -> Trainee<'a> {
+        Trainee {
+            head: self.head.training(seed),
+            ..self
+        }
+    }
+
     /// Maps per unit.
     pub fn frames(&self) -> usize {
         self.net.frames()
@@ -266,7 +274,7 @@ pub fn loss_and_grad(
         margin,
         count,
     };
-    let step = objective_and_grad(net, maps, &objective)?;
+    let step = objective_and_grad(net, maps, &objective, None)?;
     Ok((step.loss, step.grad))
 }
 
@@ -301,14 +309,19 @@ pub struct StepLoss {
 }
 
 /// `objective` of `net` over `maps` (units of `net.frames()` maps, unit-major) and its
-/// gradient in [`Net::layout`]'s layout.
+/// gradient in [`Net::layout`]'s layout; `dropout_seed` makes it a training step whose
+/// dropout layers (SALAD's) draw their masks from it (none: as in eval mode).
 pub fn objective_and_grad(
     net: Net,
     maps: &[FeatureMap],
     objective: &Objective,
+    dropout_seed: Option<u64>,
 ) -> Result<StepLoss> {
     let layout = net.layout();
-    let net = Trainee::new(net)?;
+    let net = match dropout_seed {
+        Some(seed) => Trainee::new(net)?.training(seed),
+        None => Trainee::new(net)?,
+    };
     let desc = describe(&net, maps)?;
     let (mean, pairs) = match objective {
         Objective::Triplet {

@@ -14,6 +14,9 @@ pub struct Vars {
     owner: String,
     /// Name, variable, in the layer's parameter order.
     vars: Vec<(String, Var)>,
+    /// The random stream of a training step's dropout masks; none outside training steps,
+    /// where [`Vars::dropout`] is the identity (as `model.eval()`).
+    dropout: Option<std::cell::RefCell<crate::rng::Rng>>,
 }
 
 impl Vars {
@@ -30,7 +33,31 @@ impl Vars {
         Ok(Vars {
             owner: owner.to_string(),
             vars,
+            dropout: None,
         })
+    }
+
+    /// The same variables in training mode: [`dropout`](Self::dropout) draws its masks
+    /// from `seed`.
+    pub fn training(mut self, seed: u64) -> Vars {
+        self.dropout = Some(std::cell::RefCell::new(crate::rng::Rng::new(seed)));
+        self
+    }
+
+    /// `nn.Dropout(p)` on `x`: in training mode each value is zeroed with probability `p`
+    /// and the others scaled by `1 / (1 − p)`; otherwise `x` itself.
+    pub fn dropout(&self, x: &Tensor, p: f32) -> Result<Tensor> {
+        let Some(rng) = self.dropout.as_ref().filter(|_| p > 0.0) else {
+            return Ok(x.clone());
+        };
+        anyhow::ensure!(p < 1.0, "dropout {p} zeroes everything");
+        let keep = 1.0 / (1.0 - p);
+        let mut rng = rng.borrow_mut();
+        let mask: Vec<f32> = (0..x.elem_count())
+            .map(|_| if rng.f32() < p { 0.0 } else { keep })
+            .collect();
+        let mask = Tensor::from_vec(mask, x.dims(), x.device())?;
+        Ok((x * mask)?)
     }
 
     /// Variables for `values` laid out as `layout` (a tail's values, kept apart from it).
@@ -53,6 +80,7 @@ impl Vars {
         Ok(Vars {
             owner: owner.to_string(),
             vars,
+            dropout: None,
         })
     }
 
