@@ -71,7 +71,7 @@ fn pickle(v: &V, out: &mut Vec<u8>) {
 }
 
 /// A zip archive of `entries`, stored (method 0), as `torch.save` writes it.
-fn zip(entries: &[(String, Vec<u8>)]) -> Vec<u8> {
+pub(crate) fn zip(entries: &[(String, Vec<u8>)]) -> Vec<u8> {
     let (mut out, mut central) = (Vec::new(), Vec::new());
     let u16s = |v: &mut Vec<u8>, xs: &[u16]| xs.iter().for_each(|x| v.extend(x.to_le_bytes()));
     for (name, data) in entries {

@@ -6,13 +6,16 @@
 //! (`*/data.pkl` + `*/data/<key>`, stored uncompressed). The main pickle is run by a minimal
 //! pickle VM that knows only what `torch.save` emits; tensors are rebuilt from
 //! `torch._utils._rebuild_tensor_v2(storage, offset, size, stride, ...)` honouring offsets
-//! and strides. Anything else — truncation, unknown opcodes, foreign pickles, unsupported
-//! dtypes — is an error that names the problem.
+//! and strides. Unlike `torch.load`, nothing a pickle names is ever imported or run: a global
+//! other than the tensor rebuilds, the storage types and plain containers
+//! ([`globals`]) is refused with its `module.name`. Anything else — truncation, unknown
+//! opcodes, foreign pickles, unsupported dtypes — is an error that names the problem.
 //!
 //! [`load_checkpoint`] opens any checkpoint layout by its first bytes: these two, Lightning
 //! `.ckpt` files (the weights under `state_dict`) and `.safetensors`.
 
 mod checkpoint;
+mod globals;
 mod pickle;
 mod reader;
 mod safetensors;
@@ -320,5 +323,7 @@ fn to_state_dict<'a>(
 }
 #[cfg(test)]
 pub(crate) mod checkpoint_tests;
+#[cfg(test)]
+mod refusal_tests;
 #[cfg(test)]
 mod tests;

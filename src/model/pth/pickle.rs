@@ -1,4 +1,5 @@
-//! The minimal pickle VM: only what `torch.save` emits.
+//! The minimal pickle VM: only what `torch.save` emits. It calls nothing: the globals a
+//! pickle may name, and what each stands for, are in [`super::globals`].
 
 use anyhow::{anyhow, bail, Context, Result};
 use std::cell::RefCell;
@@ -6,6 +7,7 @@ use std::collections::HashMap;
 use std::rc::Rc;
 
 use super::elem_size;
+use super::globals::{global, reduce};
 use super::reader::Reader;
 
 pub(super) const MAX_DEPTH: usize = 64;
@@ -25,7 +27,6 @@ pub(super) enum Val {
     Global(Rc<str>),
     Storage(Rc<(String, String, usize)>), // dtype, key, element offset
     Tensor(Rc<TensorRef>),
-    Object(Rc<str>),
 }
 
 #[derive(Debug)]
@@ -43,7 +44,7 @@ impl Val {
             Val::Tuple(_) => "tuple".into(),
             Val::List(_) => "list".into(),
             Val::Dict(_) => "dict".into(),
-            Val::Global(g) | Val::Object(g) => format!("object of {g}"),
+            Val::Global(g) => format!("object of {g}"),
             other => format!("{other:?}").chars().take(40).collect(),
         }
     }
@@ -217,10 +218,14 @@ impl Vm<'_, '_> {
             b'X' | 0x8c | b'U' | b'T' | b'C' | b'B' => self.string()?,
             b'q' | b'r' | 0x94 => return self.memo_put().map(|_| None),
             b'h' | b'j' => self.memo_get()?,
-            b'c' => Val::Global(format!("{}.{}", self.r.line()?, self.r.line()?).into()),
+            b'c' => {
+                let (module, name) = (self.r.line()?, self.r.line()?);
+                global(&module, &name).with_context(|| format!("GLOBAL at byte {}", self.at))?
+            }
             0x93 => {
                 let pair = self.pop_n(2)?; // module, name
-                Val::Global(format!("{}.{}", pair[0].as_str()?, pair[1].as_str()?).into())
+                let (module, name) = (pair[0].as_str()?, pair[1].as_str()?);
+                global(module, name).with_context(|| format!("STACK_GLOBAL at byte {}", self.at))?
             }
             b't' => Val::Tuple(Rc::new(self.since_mark()?)),
             0x85..=0x87 => {
@@ -364,47 +369,4 @@ impl Vm<'_, '_> {
         };
         Ok(Val::Storage(Rc::new((dtype, key, offset))))
     }
-}
-
-/// Applies a callable met in a pickle; only what state dicts use is known.
-pub(super) fn reduce(f: &Val, args: &Val) -> Result<Val> {
-    let Val::Global(name) = f else {
-        bail!("REDUCE on a {}", f.kind())
-    };
-    let Val::Tuple(a) = args else {
-        bail!(
-            "REDUCE of {name} with a {} instead of an argument tuple",
-            args.kind()
-        )
-    };
-    Ok(match (&**name, a.as_slice()) {
-        ("collections.OrderedDict", []) => Val::Dict(Rc::default()),
-        (
-            "torch._utils._rebuild_tensor_v2" | "torch._utils._rebuild_tensor",
-            [st, off, size, stride, ..],
-        ) => {
-            let Val::Storage(s) = st else {
-                bail!("{name}: first argument is a {}, not a storage", st.kind())
-            };
-            let (shape, stride) = (size.usizes()?, stride.usizes()?);
-            let offset =
-                s.2.checked_add(off.as_usize()?)
-                    .ok_or_else(|| anyhow!("{name}: storage offset overflows"))?;
-            Val::Tensor(Rc::new(TensorRef {
-                dtype: s.0.clone(),
-                key: s.1.clone(),
-                offset,
-                shape,
-                stride,
-            }))
-        }
-        (
-            "torch._utils._rebuild_parameter" | "torch._utils._rebuild_parameter_with_state",
-            [data, ..],
-        ) => data.clone(),
-        (n, _) if n.starts_with("torch._utils._rebuild") => {
-            bail!("unsupported tensor kind {n} (quantized or sparse?)")
-        }
-        (n, _) => Val::Object(n.into()),
-    })
 }
