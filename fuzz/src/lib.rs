@@ -6,6 +6,7 @@
 pub mod guard;
 pub mod mutate;
 pub mod seeds;
+pub mod torchzip;
 
 use axum::body::Body;
 use axum::extract::Request;
@@ -30,7 +31,7 @@ pub const MAX_BODY: usize = 1 << 20;
 pub const BOUNDARY: &str = "vglocfuzz";
 
 /// The targets, by name: what each parses.
-pub const TARGETS: [(&str, &str); 10] = [
+pub const TARGETS: [(&str, &str); 13] = [
     (
         "geotag",
         "the @east@north@zone@band@lat@lon@ file-name parser",
@@ -59,6 +60,15 @@ pub const TARGETS: [(&str, &str); 10] = [
         "pickle",
         "the VPR-Bench ground truth's pickle, behind a valid .npy header",
     ),
+    (
+        "checkpoint",
+        "load_checkpoint's parser: torch zip, legacy .pth, Lightning .ckpt, .safetensors",
+    ),
+    ("safetensors", "the .safetensors reader"),
+    (
+        "pthpickle",
+        "a checkpoint's data.pkl (the pickle machine and its refusals), in a valid torch zip",
+    ),
 ];
 
 /// Runs target `name` on `data`; `false` for an unknown name.
@@ -70,9 +80,10 @@ pub fn run(name: &str, data: &[u8]) -> bool {
         "params" => params(data),
         "vgdb" => vgdb(data),
         "npy" => npy(data),
-        "pth" => {
-            let _ = vgloc::model::pth::parse_pth(data);
-        }
+        "pth" => state_dict(vgloc::model::pth::parse_pth(data)),
+        "checkpoint" => state_dict(vgloc::model::pth::parse_checkpoint(data).map(|(sd, _)| sd)),
+        "safetensors" => state_dict(vgloc::model::pth::parse_safetensors(data)),
+        "pthpickle" => state_dict(vgloc::model::pth::parse_pth(&torchzip::with_pickle(data))),
         "modelcard" => {
             if let Ok(text) = std::str::from_utf8(data) {
                 let _ = vgloc::model::ModelCard::parse(text);
@@ -113,6 +124,14 @@ pub fn hex_digest(data: &[u8]) -> String {
         .take(12)
         .map(|b| format!("{b:02x}"))
         .collect()
+}
+
+/// Whatever a checkpoint reader returns holds, for every tensor, as many values as its
+/// shape says.
+fn state_dict(sd: anyhow::Result<vgloc::model::pth::StateDict>) {
+    for (name, t) in sd.iter().flatten() {
+        assert_eq!(t.data.len(), t.shape.iter().product::<usize>(), "{name}");
+    }
 }
 
 fn geotag(data: &[u8]) {

@@ -13,12 +13,15 @@ use vgloc::index::{Database, DbMeta, IndexOptions, Metric};
 use vgloc::model::{ModelCard, OutputKind, Preprocess};
 use vgloc::query::{ModelRef, PipelineConfig};
 
+/// A target's seed files: name, bytes.
+type Files = Vec<(String, Vec<u8>)>;
+
 /// Writes the seeds of every target under `out/<target>/`, reading the corridor images
 /// and ground truth from `shared` (`../shared/data/corridor`) and the checkpoint fixtures
 /// from `fixtures` (`tests/fixtures/zoo`).
 pub fn write_all(out: &Path, shared: &Path, fixtures: &Path) -> Result<()> {
     let images = images(shared)?;
-    let mut all: Vec<(&str, Vec<(String, Vec<u8>)>)> = vec![
+    let mut all: Vec<(&str, Files)> = vec![
         ("geotag", geotags()),
         ("multipart", multiparts(&images[0].1)),
         ("params", params()),
@@ -36,6 +39,7 @@ pub fn write_all(out: &Path, shared: &Path, fixtures: &Path) -> Result<()> {
         pth.push((name.into(), std::fs::read(fixtures.join(name))?));
     }
     all.push(("pth", pth));
+    all.extend(checkpoints(fixtures)?);
     all.push(("decode", images));
     for (target, files) in all {
         assert!(TARGETS.iter().any(|(t, _)| *t == target), "{target}");
@@ -46,6 +50,58 @@ pub fn write_all(out: &Path, shared: &Path, fixtures: &Path) -> Result<()> {
         }
     }
     Ok(())
+}
+
+/// The seeds of the `checkpoint`, `safetensors` and `pthpickle` targets: the PyTorch and
+/// Lightning fixtures, a safetensors file of four dtypes, and pickles asking for globals that
+/// run code (which must be refused).
+fn checkpoints(fixtures: &Path) -> Result<Vec<(&'static str, Files)>> {
+    let mut files = Vec::new();
+    for name in [
+        "legacy.pth",
+        "nested.pth",
+        "zipped.pth",
+        "torch_sd.pth",
+        "lightning.ckpt",
+    ] {
+        files.push((name.to_string(), std::fs::read(fixtures.join(name))?));
+    }
+    let mut pickles = Vec::new();
+    for (name, file) in &files {
+        if let Some(pkl) = crate::torchzip::entry(file, "data.pkl") {
+            pickles.push((format!("{name}.pkl"), pkl.to_vec()));
+        }
+    }
+    pickles.push((
+        "system-p2.pkl".into(),
+        b"\x80\x02cposix\nsystem\nX\x02\x00\x00\x00ls\x85R.".to_vec(),
+    ));
+    let frame = b"\x8c\x08builtins\x94\x8c\x04eval\x94\x93\x94\x8c\x011\x94\x85\x94R\x94.";
+    let mut p4 = b"\x80\x04\x95".to_vec();
+    p4.extend((frame.len() as u64).to_le_bytes());
+    p4.extend(frame);
+    pickles.push(("eval-p4.pkl".into(), p4));
+    let st = safetensors_file();
+    files.push(("model.safetensors".into(), st.clone()));
+    Ok(vec![
+        ("checkpoint", files),
+        ("safetensors", vec![("model.safetensors".into(), st)]),
+        ("pthpickle", pickles),
+    ])
+}
+
+/// A safetensors file written by hand: F32, F16, BF16 and an I64 scalar, with metadata.
+fn safetensors_file() -> Vec<u8> {
+    let header = r#"{"__metadata__":{"format":"pt"},"a":{"dtype":"F32","shape":[2,2],"data_offsets":[0,16]},"b":{"dtype":"F16","shape":[3],"data_offsets":[16,22]},"c":{"dtype":"BF16","shape":[1],"data_offsets":[22,24]},"n":{"dtype":"I64","shape":[],"data_offsets":[24,32]}}"#;
+    let mut out = (header.len() as u64).to_le_bytes().to_vec();
+    out.extend(header.as_bytes());
+    for v in [1.0f32, -2.0, 0.5, 3.25] {
+        out.extend(v.to_le_bytes());
+    }
+    out.extend([0x00, 0x3c, 0x00, 0xc0, 0x00, 0x38]); // f16 1, -2, 0.5
+    out.extend([0x80, 0x3f]); // bf16 1
+    out.extend(7i64.to_le_bytes());
+    out
 }
 
 fn npy_data_offset(b: &[u8]) -> usize {
