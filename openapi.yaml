@@ -1258,6 +1258,7 @@ components:
         - runtime_threads
         - input_height
         - input_width
+        - input_fit
         - aggregator
         - pca_dim
         - descriptor_dim
@@ -1299,6 +1300,23 @@ components:
           description: Network input height; images are resized to it.
         input_width:
           type: integer
+        input_fit:
+          type: object
+          description: >-
+            How an image reaches input_height × input_width: `resize` (straight to it), or
+            `round_to_multiple` (first to height × width, then each side to the nearest
+            multiple, as MegaLoc's forward rounds to 14).
+          required: [kind]
+          properties:
+            kind:
+              type: string
+              enum: [resize, round_to_multiple]
+            height:
+              type: integer
+            width:
+              type: integer
+            multiple:
+              type: integer
         aggregator:
           type: string
           description: e.g. `gem(p=3,l2=before_pool)`, `netvlad(k=64)`, `crn(k=64)`, `rrm`, `convap(out=512,2x2)`, `mixvpr(1024x4,depth=4,15x20)`, `none`.

@@ -3,6 +3,7 @@
 
 use crate::model::info::model_info;
 use crate::model::zoo::{self, Arch, BuildOptions, ImportOptions, LiteVariant};
+use crate::model::FitChoice;
 use anyhow::{bail, Result};
 use std::io::Write;
 use std::path::PathBuf;
@@ -54,6 +55,11 @@ pub struct BuildArgs {
     /// DINOv2: leave out the final layer norm (BoQ).
     #[arg(long)]
     pub no_final_norm: bool,
+    /// DINOv2: how an image reaches the input. resize: straight to --resize (a multiple
+    /// of 14; SALAD's and BoQ's 322×322); round: to --resize, then each side to the
+    /// nearest multiple of 14, as MegaLoc's forward does (--resize 240 320 runs at 238×322).
+    #[arg(long, value_enum, default_value_t = FitChoice::Resize)]
+    pub fit: FitChoice,
     /// Transformer width (small test models).
     #[arg(long, hide = true)]
     pub width: Option<usize>,
@@ -208,6 +214,7 @@ fn build(a: BuildArgs, stdout: &mut impl Write) -> Result<()> {
         prefix,
         dinov2_output,
         no_final_norm,
+        fit,
         width,
         heads,
     } = a;
@@ -232,6 +239,7 @@ fn build(a: BuildArgs, stdout: &mut impl Write) -> Result<()> {
             prefix,
             output: dinov2_output.parse()?,
             skip_final_norm: no_final_norm,
+            fit,
         },
     };
     let path = zoo::build_to(arch, &opts, &out)?;

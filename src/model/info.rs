@@ -10,7 +10,7 @@
 //!   Element-wise ops, pooling and normalisation are not counted.
 
 use crate::model::onnx_build::load_model;
-use crate::model::ModelCard;
+use crate::model::{Fit, ModelCard};
 use anyhow::{anyhow, bail, Context, Result};
 use prost::Message;
 use serde::Serialize;
@@ -41,6 +41,10 @@ pub struct ModelInfo {
     pub output_shape: Vec<usize>,
     /// Number of nodes by ONNX operator.
     pub nodes: BTreeMap<String, usize>,
+    /// How an image reaches the input, from the sidecar (`None`: measured at a size given
+    /// by hand, or without a sidecar).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub input_fit: Option<Fit>,
 }
 
 fn elem_bytes(dt: i32) -> Option<u64> {
@@ -91,11 +95,17 @@ pub fn declared_frames(model: &ModelProto) -> Option<usize> {
 /// model's declared one.
 pub fn model_info(path: &Path, size: Option<(usize, usize)>) -> Result<ModelInfo> {
     let model = load_model(path)?;
-    let size = match size {
-        Some(s) => Some(s),
-        None => ModelCard::load_for(path)?.map(|c| (c.preprocess.height, c.preprocess.width)),
+    let card = match size {
+        Some(_) => None,
+        None => ModelCard::load_for(path)?,
     };
-    proto_info(&model, size).with_context(|| format!("measuring {}", path.display()))
+    let size = size.or(card
+        .as_ref()
+        .map(|c| (c.preprocess.height, c.preprocess.width)));
+    let mut info =
+        proto_info(&model, size).with_context(|| format!("measuring {}", path.display()))?;
+    info.input_fit = card.map(|c| c.preprocess.fit);
+    Ok(info)
 }
 
 /// Info of an in-memory model at `size` (or its declared input size).
@@ -175,6 +185,7 @@ pub fn proto_info(model: &ModelProto, size: Option<(usize, usize)>) -> Result<Mo
         input_shape,
         output_shape,
         nodes,
+        input_fit: None,
     })
 }
 
@@ -187,6 +198,9 @@ impl std::fmt::Display for ModelInfo {
                 .join("×")
         };
         writeln!(f, "input:      {}", dims(&self.input_shape))?;
+        if let (Some(fit), [.., h, w]) = (self.input_fit, self.input_shape.as_slice()) {
+            writeln!(f, "fit:        {}", fit.label(*h, *w))?;
+        }
         writeln!(f, "output:     {}", dims(&self.output_shape))?;
         writeln!(
             f,

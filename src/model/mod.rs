@@ -4,6 +4,7 @@
 //! The engine sits behind the [`Backbone`] trait: [`runtime`] holds tract (built in) and
 //! onnxruntime (opened at run time), and picks one.
 
+pub mod fit;
 pub mod info;
 pub mod onnx_build;
 pub mod preprocess;
@@ -13,6 +14,7 @@ pub mod runtime;
 pub mod transformer;
 pub mod zoo;
 
+pub use fit::{Fit, FitChoice};
 pub use preprocess::{ChannelOrder, ModelCard, OutputKind, Preprocess};
 pub use runtime::{Backbone, BackboneOutput};
 pub use transformer::{TransformerOutput, TransformerSpec};

@@ -6,6 +6,8 @@ use image::RgbImage;
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 
+pub use super::fit::Fit;
+
 named_enum! {
     /// Channel order the network expects.
     #[derive(Default)]
@@ -37,6 +39,9 @@ pub struct Preprocess {
     /// Channel order of the input tensor.
     #[serde(default)]
     pub channel_order: ChannelOrder,
+    /// How an image reaches `height × width` (older sidecars: a plain resize).
+    #[serde(default)]
+    pub fit: Fit,
 }
 
 impl Default for Preprocess {
@@ -47,6 +52,7 @@ impl Default for Preprocess {
             mean: IMAGENET_MEAN,
             std: IMAGENET_STD,
             channel_order: ChannelOrder::Rgb,
+            fit: Fit::Resize,
         }
     }
 }
@@ -74,7 +80,7 @@ impl Preprocess {
         if self.mean.iter().any(|m| !m.is_finite()) {
             bail!("mean {:?} must be finite", self.mean);
         }
-        Ok(())
+        self.fit.validate(self.height, self.width)
     }
 
     /// Number of floats of one preprocessed image (3×H×W).
@@ -82,16 +88,23 @@ impl Preprocess {
         3 * self.height * self.width
     }
 
-    /// Resizes ([`super::resize::resize_rgb`]: bilinear with antialiasing, like PIL) unless already at size, and writes
-    /// the normalised planar CHW tensor into `out` (length [`Self::input_len`]).
+    /// The largest size an image passes through on its way to the input (the rounding
+    /// fit's first resize may be larger): what a decoder may reduce a large photo to.
+    pub fn largest_size(&self) -> (usize, usize) {
+        let (h, w) = self.fit.source_size(self.height, self.width);
+        (h.max(self.height), w.max(self.width))
+    }
+
+    /// `img` at the input size, reached as [`Self::fit`] says (a borrow when it is already).
+    pub fn fit_image<'a>(&self, img: &'a RgbImage) -> std::borrow::Cow<'a, RgbImage> {
+        self.fit.apply(img, self.height, self.width)
+    }
+
+    /// Resizes as [`Self::fit`] says ([`super::resize::resize_rgb`]: bilinear with
+    /// antialiasing, like PIL) unless already at size, and writes the normalised planar CHW
+    /// tensor into `out` (length [`Self::input_len`]).
     pub fn write_tensor(&self, img: &RgbImage, out: &mut [f32]) {
-        let resized;
-        let img = if img.width() as usize == self.width && img.height() as usize == self.height {
-            img
-        } else {
-            resized = super::resize::resize_rgb(img, self.width as u32, self.height as u32);
-            &resized
-        };
+        let img = self.fit_image(img);
         let hw = self.height * self.width;
         let src_channel = |c: usize| match self.channel_order {
             ChannelOrder::Rgb => c,

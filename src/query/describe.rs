@@ -182,7 +182,16 @@ impl<'a> QueryDescriber<'a> {
         let (h, w) = self.base_size();
         let side = h.min(w);
         match self.method {
-            TestMethod::HardResize => self.run(&[crops::resize_to(img, h, w)]),
+            // The backbone's own fit (a rounding fit resizes twice).
+            TestMethod::HardResize => {
+                let fitted = self
+                    .base
+                    .backbone()
+                    .preprocess()
+                    .fit_image(img)
+                    .into_owned();
+                self.run(&[fitted])
+            }
             TestMethod::SingleQuery => self.run(&[crops::resize_shorter(img, side)]),
             TestMethod::CentralCrop => self.run(&[crops::central_crop(img, h, w)]),
             TestMethod::FiveCrops => {

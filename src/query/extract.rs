@@ -83,9 +83,10 @@ pub fn for_each_output(
     mut f: impl FnMut(usize, BackboneOutput) -> Result<()>,
 ) -> Result<()> {
     let p = backbone.preprocess().clone();
+    let (h, w) = p.largest_size();
     let target = opts
         .reduced_jpeg
-        .then(|| decode_target(TestMethod::HardResize, p.height, p.width));
+        .then(|| decode_target(TestMethod::HardResize, h, w));
     let bar = progress_bar(paths.len(), &opts.progress);
     let batch = opts.batch_size.max(1);
     // Batches run at once: the cores divided by the threads of one run.

@@ -179,6 +179,8 @@ impl Pipeline {
         let mut card = self.config.model.card.clone();
         card.preprocess.height = height;
         card.preprocess.width = width;
+        // Crops are cut at this size by the caller: fed as they are.
+        card.preprocess.fit = crate::model::Fit::Resize;
         let (backbone, sha) = load_backbone(&self.model_path, card, &self.runtime)
             .with_context(|| format!("loading the backbone at input size {height}×{width}"))?;
         if sha != self.config.model.sha256 {

@@ -10,6 +10,7 @@
 mod common;
 
 mod bench_extract;
+mod input_fit;
 mod model_zoo;
 mod runtime;
 mod transformer_models;

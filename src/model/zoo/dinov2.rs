@@ -18,6 +18,7 @@
 pub use super::dinov2_graph::build_dinov2;
 
 use super::tblocks::Encoder;
+use crate::model::FitChoice;
 use anyhow::{bail, ensure, Result};
 
 /// Patch side.
@@ -167,6 +168,10 @@ pub struct DinoOptions {
     pub output: DinoOutput,
     /// Leave out the final `norm` (BoQ); its tensors must still be in the checkpoint.
     pub skip_final_norm: bool,
+    /// How an image reaches the input: the size given must be a multiple of 14
+    /// ([`FitChoice::Resize`]), or is rounded to one after a first resize to it
+    /// ([`FitChoice::Round`], MegaLoc's forward).
+    pub fit: FitChoice,
 }
 
 /// The tensors a DINOv2 of geometry `e` (`blocks` of them) with `registers` tokens and a

@@ -6,7 +6,7 @@ use super::tblocks::{array, attention, filled, layer_norm, linear, mlp, patch_em
 use super::tblocks::{Encoder, TransformerOptions, INIT_STD};
 use super::{BuiltModel, Params};
 use crate::model::onnx_build::{Builder, InputShape, LinearRef, OUTPUT_NAME};
-use crate::model::{ModelCard, OutputKind, Preprocess};
+use crate::model::{Fit, FitChoice, ModelCard, OutputKind, Preprocess};
 use anyhow::{ensure, Context, Result};
 use tract_onnx::pb::ModelProto;
 
@@ -20,12 +20,17 @@ pub fn build_dinov2(
     opts: &DinoOptions,
 ) -> Result<BuiltModel> {
     let name = arch.name();
+    let (fit, size) = match opts.fit {
+        FitChoice::Resize => (Fit::Resize, size),
+        FitChoice::Round => Fit::round(size, PATCH)?,
+    };
     ensure!(
         size.0 >= PATCH
             && size.1 >= PATCH
             && size.0.is_multiple_of(PATCH)
             && size.1.is_multiple_of(PATCH),
-        "{name} takes inputs whose sides are multiples of {PATCH} (got {}×{}); the nearest are {}",
+        "{name} takes inputs whose sides are multiples of {PATCH} (got {}×{}); the nearest are \
+         {}, or --fit round resizes to them after the size given, as MegaLoc does",
         size.0,
         size.1,
         nearest(size)
@@ -67,6 +72,7 @@ pub fn build_dinov2(
         preprocess: Preprocess {
             height: size.0,
             width: size.1,
+            fit,
             ..Default::default()
         },
         output,

@@ -113,6 +113,7 @@ fn tiny_dinov2s_in_tract_match_the_f64_forward_pass() {
             prefix: Some(prefix.into()),
             output: DinoOutput::Both,
             skip_final_norm: skip_norm,
+            ..Default::default()
         };
         let built =
             build_dinov2(arch, &mut Params::from_state_dict(&sd), SIZE, &SMALL, &opts).unwrap();

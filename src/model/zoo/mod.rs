@@ -189,7 +189,7 @@ pub fn build(arch: Arch, opts: &BuildOptions) -> Result<BuiltModel> {
     let is_dino = matches!(arch, Arch::Dinov2(_));
     if !is_dino && opts.dinov2 != dinov2::DinoOptions::default() {
         bail!(
-            "--prefix, --dinov2-output and --no-final-norm apply to the DINOv2 backbones, not to {}",
+            "--prefix, --dinov2-output, --no-final-norm and --fit apply to the DINOv2 backbones, not to {}",
             arch.name()
         );
     }

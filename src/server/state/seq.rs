@@ -3,7 +3,6 @@
 
 use super::service::{ms, Service, StageTimes};
 use crate::index::{GeoPrior, SearchParams};
-use crate::query::crops::resize_to;
 use crate::query::test_time::TestMethod;
 use crate::query::{decode_image_for, DecodeLimits};
 use crate::sequence::{describe_sequence, SeqAggregator, SeqMeta};
@@ -115,7 +114,7 @@ impl Service {
                 err
             })?;
             // The resize the backbone's preprocessing would do (same filter: same input).
-            images.push(resize_to(&full, p.height, p.width));
+            images.push(p.fit_image(&full).into_owned());
         }
         let decode = ms(t);
         // A request that timed out while decoding does not go on to extraction.

@@ -69,6 +69,10 @@ pub struct Info {
     pub input_height: usize,
     /// Network input width in pixels.
     pub input_width: usize,
+    /// How an image reaches that size: `{"kind": "resize"}`, or MegaLoc's
+    /// `{"kind": "round_to_multiple", "height", "width", "multiple"}` (a first resize, then
+    /// each side to the nearest multiple).
+    pub input_fit: crate::model::Fit,
     /// Aggregation of the feature map (`none` when the model outputs descriptors).
     pub aggregator: String,
     /// Parameters of the aggregation head.
@@ -165,6 +169,7 @@ impl Service {
             model_sha256: pipeline.config.model.sha256.clone(),
             input_height: p.height,
             input_width: p.width,
+            input_fit: p.fit,
             aggregator: pipeline
                 .config
                 .aggregator
@@ -241,8 +246,8 @@ impl Service {
     /// The smallest decoded size `method` needs on this database's input: a larger JPEG
     /// is decoded at reduced scale, and the pixel budgets are charged that size.
     pub fn decode_target(&self, method: TestMethod) -> DecodeTarget {
-        let p = self.pipeline.backbone().preprocess();
-        decode_target(method, p.height, p.width)
+        let (h, w) = self.pipeline.backbone().preprocess().largest_size();
+        decode_target(method, h, w)
     }
 
     /// Decodes `bytes` (within `limits`; a large JPEG at reduced scale) and describes
