@@ -258,14 +258,20 @@ pub fn build_to(arch: Arch, opts: &BuildOptions, out_dir: &Path) -> Result<PathB
     build(arch, opts)?.save(out_dir)
 }
 
-/// Renames a deep-visual-geo-localization-benchmark checkpoint (its backbone is an
-/// `nn.Sequential` of torchvision's children: `[module.]backbone.N.*`, possibly nested under
-/// `model_state_dict.`) to torchvision's keys; other state dicts are returned unchanged.
+/// Renames a checkpoint whose backbone is an `nn.Sequential` of torchvision's children to
+/// torchvision's keys: the deep visual geo-localization benchmark's, CosPlace's and
+/// EigenPlaces' `[module.]backbone.N.*` (possibly nested under `model_state_dict.`), and
+/// BoQ-ResNet's `backbone.net.N.*` (conv1, bn1, relu, maxpool, layer1…). Other state dicts
+/// (torchvision's own names, MixVPR's `backbone.model.*`, found by [`Params`]) are returned
+/// unchanged.
 pub fn dvgb_to_torchvision(sd: StateDict, arch: Arch) -> StateDict {
-    let Some(prefix) = sd.keys().find_map(|k| k.strip_suffix("backbone.0.weight")) else {
+    let full = sd.keys().find_map(|k| {
+        let p = k.strip_suffix("0.weight")?;
+        (p.ends_with("backbone.") || p.ends_with("backbone.net.")).then(|| p.to_string())
+    });
+    let Some(full) = full else {
         return sd;
     };
-    let full = format!("{prefix}backbone.");
     let resnet = [
         "conv1", "bn1", "relu", "maxpool", "layer1", "layer2", "layer3", "layer4",
     ];

@@ -70,6 +70,15 @@ impl<'a> Params<'a> {
         Ok(Some(t))
     }
 
+    /// The shape of `key` in the state dict (`None` for random weights or an absent key).
+    pub fn shape(&self, key: &str) -> Option<&'a [usize]> {
+        let Params::Loaded { sd, prefix } = self else {
+            return None;
+        };
+        sd.get(&format!("{prefix}{key}"))
+            .map(|t| t.shape.as_slice())
+    }
+
     /// Whether the state dict has `key` (always false for random weights).
     pub fn has(&self, key: &str) -> bool {
         matches!(self, Params::Loaded { sd, prefix } if sd.contains_key(&format!("{prefix}{key}")))

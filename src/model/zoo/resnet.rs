@@ -1,6 +1,10 @@
 //! torchvision ResNet-18/50/101 (v1.5: the stride of a bottleneck is on its 3×3 conv) cut
 //! after `layer3` (conv4_x, stride 16) or `layer4` (conv5_x, stride 32), as in the deep
-//! visual geo-localization benchmark. Batch norms are folded into the convolutions.
+//! visual geo-localization benchmark, and as MixVPR and BoQ (after `layer3`, 1024 channels)
+//! and CosPlace and EigenPlaces (after `layer4`, 2048) use ResNet-50. Batch norms are folded
+//! into the convolutions. The widths are torchvision's (64 after the stem), or a loaded
+//! checkpoint's `conv1.weight` output count with the same ratios, so that a narrow test
+//! model of the same names loads (`tests/fixtures/zoo/resnet50_w32.pth`).
 
 use super::{BuiltModel, Params};
 use crate::model::onnx_build::{Builder, ConvSpec, InputShape, Padding};
@@ -59,6 +63,10 @@ pub fn build_resnet(
     size: (usize, usize),
 ) -> Result<BuiltModel> {
     let (blocks, bottleneck) = resnet_layers(depth)?;
+    let stem = match p.shape("conv1.weight") {
+        Some(&[c, ..]) if c > 0 => c,
+        _ => 64,
+    };
     let branch_gamma = if matches!(p, Params::Random(_)) {
         0.5
     } else {
@@ -74,17 +82,17 @@ pub fn build_resnet(
         p,
         &x,
         ("conv1", "bn1"),
-        (3, 64),
+        (3, stem),
         ConvSpec::new(7, 2, 3),
         true,
         1.0,
     )?;
     let mut x = b.max_pool(&x, 3, 2, Padding::Explicit([1; 4]));
     let expansion = if bottleneck { 4 } else { 1 };
-    let mut inplanes = 64;
+    let mut inplanes = stem;
     let layers = if conv5 { 4 } else { 3 };
     for (l, &n) in blocks.iter().enumerate().take(layers) {
-        let planes = 64 << l;
+        let planes = stem << l;
         for i in 0..n {
             let stride = if i == 0 && l > 0 { 2 } else { 1 };
             let pre = format!("layer{}.{i}", l + 1);
@@ -214,3 +222,7 @@ fn branch(
         )
     }
 }
+
+#[cfg(test)]
+#[path = "resnet_tests.rs"]
+mod tests;
