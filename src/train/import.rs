@@ -6,8 +6,10 @@
 //! RRM is `aggregation.{ln1, fc1, fc2, ln2}.{weight, bias}`;
 //! GeM is `aggregation.N.p` inside `Sequential(L2Norm, GeM, Flatten)` (`before_pool`, N = 1)
 //! or `Sequential(GeM, L2Norm, Flatten)` (`after_pool`, N = 0); `--fc_output_dim` wraps that
-//! as `aggregation.0.N.p` with the layer at `aggregation.1.{weight, bias}`. A `module.`
-//! (DataParallel) or `model_state_dict.` prefix is allowed.
+//! as `aggregation.0.N.p` with the layer at `aggregation.1.{weight, bias}`. CosPlace's and
+//! EigenPlaces' GeM-FC is `Sequential(L2Norm, GeM, Flatten, Linear, L2Norm)`: `aggregation.1.p`
+//! with the layer at `aggregation.3.{weight, bias}`. A `module.` (DataParallel) or
+//! `model_state_dict.` prefix is allowed.
 
 use anyhow::{bail, ensure, Result};
 
@@ -37,11 +39,13 @@ pub fn head_from_state_dict(sd: &StateDict) -> Result<Option<Aggregator>> {
     if get("ln1.weight").is_some() {
         return rrm(&get).map(Some);
     }
+    // (p, normalisation, the FC layer's index: DVGB's `1`, CosPlace's `3`).
+    let cosplace = get("3.weight").is_some() || get("3.bias").is_some();
     for (key, l2, fc) in [
-        ("1.p", L2Mode::BeforePool, false),
-        ("0.p", L2Mode::AfterPool, false),
-        ("0.1.p", L2Mode::BeforePool, true),
-        ("0.0.p", L2Mode::AfterPool, true),
+        ("1.p", L2Mode::BeforePool, cosplace.then_some("3")),
+        ("0.p", L2Mode::AfterPool, None),
+        ("0.1.p", L2Mode::BeforePool, Some("1")),
+        ("0.0.p", L2Mode::AfterPool, Some("1")),
     ] {
         let Some(p) = get(key) else { continue };
         ensure!(
@@ -49,15 +53,18 @@ pub fn head_from_state_dict(sd: &StateDict) -> Result<Option<Aggregator>> {
             "{prefix}{key} has {} values, expected GeM's single p",
             p.data.len()
         );
-        let fc = if fc {
-            let (Some(w), Some(b)) = (get("1.weight"), get("1.bias")) else {
-                bail!(
-                    "{prefix}{key} is GeM inside an FC head, but {prefix}1.weight/bias are missing"
-                )
-            };
-            Some(linear(&format!("{prefix}1"), w, b)?)
-        } else {
-            None
+        let fc = match fc {
+            Some(at) => {
+                let (w, b) = (get(&format!("{at}.weight")), get(&format!("{at}.bias")));
+                let (Some(w), Some(b)) = (w, b) else {
+                    bail!(
+                        "{prefix}{key} is GeM inside an FC head, but {prefix}{at}.weight/bias \
+                         are missing"
+                    )
+                };
+                Some(linear(&format!("{prefix}{at}"), w, b)?)
+            }
+            None => None,
         };
         return Ok(Some(Aggregator::Gem(Gem {
             p: p.data[0],
@@ -175,4 +182,47 @@ fn netvlad(c: &Tensor, w: &Tensor) -> Result<Aggregator> {
         alpha,
         assignment: w.data.clone(),
     }))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn t(shape: &[usize]) -> Tensor {
+        let n = shape.iter().product();
+        Tensor::new(shape.to_vec(), (0..n).map(|i| i as f32 * 0.01).collect())
+    }
+
+    #[test]
+    fn cosplace_gem_fc_keeps_its_linear_layer() {
+        // CosPlace / EigenPlaces: Sequential(L2Norm, GeM, Flatten, Linear, L2Norm). The
+        // Linear at aggregation.3 was dropped: the head read as plain GeM.
+        let sd: StateDict = [
+            ("backbone.0.weight", t(&[4, 3, 7, 7])),
+            ("aggregation.1.p", Tensor::new(vec![1], vec![3.5])),
+            ("aggregation.3.weight", t(&[5, 8])),
+            ("aggregation.3.bias", t(&[5])),
+        ]
+        .into_iter()
+        .map(|(k, v)| (k.to_string(), v))
+        .collect();
+        let Some(Aggregator::Gem(g)) = head_from_state_dict(&sd).unwrap() else {
+            panic!("not GeM")
+        };
+        assert_eq!((g.p, g.l2), (3.5, L2Mode::BeforePool));
+        let fc = g.fc.expect("the FC layer");
+        assert_eq!((fc.out_dim, fc.in_dim), (5, 8));
+        assert_eq!(fc.bias, t(&[5]).data);
+        // Without its bias the layer is an error naming the keys, not a plain GeM.
+        let mut no_bias = sd.clone();
+        no_bias.remove("aggregation.3.bias");
+        let e = head_from_state_dict(&no_bias).unwrap_err().to_string();
+        assert!(e.contains("aggregation.3.weight/bias are missing"), "{e}");
+        // DVGB's plain GeM (aggregation.1.p alone) stays plain.
+        let plain: StateDict = sd.into_iter().filter(|(k, _)| !k.contains(".3.")).collect();
+        let Some(Aggregator::Gem(g)) = head_from_state_dict(&plain).unwrap() else {
+            panic!("not GeM")
+        };
+        assert!(g.fc.is_none());
+    }
 }

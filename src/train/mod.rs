@@ -23,6 +23,7 @@ pub mod engine;
 pub mod file;
 pub mod finetune;
 pub mod import;
+pub mod import_method;
 mod initial;
 mod job;
 pub mod mining;
