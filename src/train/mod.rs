@@ -24,6 +24,7 @@ pub mod file;
 pub mod finetune;
 pub mod import;
 pub mod import_method;
+pub mod import_mixvpr;
 mod initial;
 mod job;
 pub mod mining;
