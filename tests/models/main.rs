@@ -11,6 +11,7 @@ mod common;
 
 mod bench_extract;
 mod head_parity;
+mod input_fit;
 mod model_zoo;
 mod runtime;
 mod transformer_models;
