@@ -563,7 +563,8 @@ fn gem_fc_trains_and_indexes(model: &Path, city: &Path, root: &Path) {
 }
 
 /// The heads of issue 33 go everywhere a head goes: each trains with the multi-similarity
-/// loss over place batches, its head file indexes a database, and eval ranks with it.
+/// loss over place batches, its head file indexes a database (of images, and of sequences
+/// by CAT or the mean of its frame descriptors), and eval ranks with it.
 fn todays_heads_train_index_and_eval(model: &Path, city: &Path, root: &Path) {
     let heads: [(&str, &[&str], &str); 4] = [
         (
@@ -651,6 +652,44 @@ fn todays_heads_train_index_and_eval(model: &Path, city: &Path, root: &Path) {
         assert!(
             eval.contains("R@1") && eval.contains(label),
             "{kind}: {eval}"
+        );
+        // Its frame descriptors make sequence descriptors (CAT or the mean) too.
+        let seq_agg = if kind == "boq" || kind == "mixvpr" {
+            "cat"
+        } else {
+            "mean"
+        };
+        let seq_args = [
+            "--seq-len",
+            "3",
+            "--seq-order-field",
+            "7",
+            "--seq-max-gap",
+            "40",
+        ];
+        let seq_db = root.join(format!("{kind}-ms-seq.vgdb"));
+        ok(&[
+            &[
+                "index",
+                "--model",
+                s(model),
+                "--head",
+                s(&head),
+                "--database",
+                s(city),
+            ][..],
+            &["--out", s(&seq_db), "--seq-aggregator", seq_agg],
+            &seq_args,
+        ]
+        .concat());
+        let eval = ok(&[
+            &["eval", "--db", s(&seq_db), "--queries", s(city)][..],
+            &seq_args,
+        ]
+        .concat());
+        assert!(
+            eval.contains("seq2seq") && eval.contains("R@1"),
+            "{kind} {seq_agg}: {eval}"
         );
     }
 }
