@@ -653,45 +653,50 @@ fn todays_heads_train_index_and_eval(model: &Path, city: &Path, root: &Path) {
             eval.contains("R@1") && eval.contains(label),
             "{kind}: {eval}"
         );
-        // Its frame descriptors make sequence descriptors (CAT or the mean) too.
-        let seq_agg = if kind == "boq" || kind == "mixvpr" {
-            "cat"
-        } else {
-            "mean"
-        };
-        let seq_args = [
-            "--seq-len",
-            "3",
-            "--seq-order-field",
-            "7",
-            "--seq-max-gap",
-            "40",
-        ];
-        let seq_db = root.join(format!("{kind}-ms-seq.vgdb"));
-        ok(&[
-            &[
-                "index",
-                "--model",
-                s(model),
-                "--head",
-                s(&head),
-                "--database",
-                s(city),
-            ][..],
-            &["--out", s(&seq_db), "--seq-aggregator", seq_agg],
-            &seq_args,
-        ]
-        .concat());
-        let eval = ok(&[
-            &["eval", "--db", s(&seq_db), "--queries", s(city)][..],
-            &seq_args,
-        ]
-        .concat());
-        assert!(
-            eval.contains("seq2seq") && eval.contains("R@1"),
-            "{kind} {seq_agg}: {eval}"
-        );
+        frames_make_sequences(model, &head, city, root, kind);
     }
+}
+
+/// `head`'s frame descriptors make sequence descriptors (CAT for BoQ and MixVPR, the mean
+/// for the others) that `eval` matches as sequences.
+fn frames_make_sequences(model: &Path, head: &Path, city: &Path, root: &Path, kind: &str) {
+    let seq_agg = if kind == "boq" || kind == "mixvpr" {
+        "cat"
+    } else {
+        "mean"
+    };
+    let seq_args = [
+        "--seq-len",
+        "3",
+        "--seq-order-field",
+        "7",
+        "--seq-max-gap",
+        "40",
+    ];
+    let seq_db = root.join(format!("{kind}-ms-seq.vgdb"));
+    ok(&[
+        &[
+            "index",
+            "--model",
+            s(model),
+            "--head",
+            s(head),
+            "--database",
+            s(city),
+        ][..],
+        &["--out", s(&seq_db), "--seq-aggregator", seq_agg],
+        &seq_args,
+    ]
+    .concat());
+    let eval = ok(&[
+        &["eval", "--db", s(&seq_db), "--queries", s(city)][..],
+        &seq_args,
+    ]
+    .concat());
+    assert!(
+        eval.contains("seq2seq") && eval.contains("R@1"),
+        "{kind} {seq_agg}: {eval}"
+    );
 }
 
 /// The errors a user can hit: no train/val splits, no hard positive, nothing to train, a
