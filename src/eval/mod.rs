@@ -107,6 +107,60 @@ pub struct MethodReport {
     pub localization: estimate::LocalizationReport,
     /// Model FLOPs, parameters and size, and the database memory estimate.
     pub cost: cost::CostReport,
+    /// How the queries were fed to the model, and which files: what a figure needs to be
+    /// compared with another tool's.
+    pub protocol: Protocol,
+}
+
+/// The evaluation protocol behind a result (besides the threshold and the query and
+/// database counts, which the report has at its top level).
+#[derive(Debug, Clone, Serialize)]
+pub struct Protocol {
+    /// The network input, height × width.
+    pub input_size: [usize; 2],
+    /// How each image reaches it (`resize`, or a resize then rounding to a multiple).
+    pub fit: crate::model::fit::Fit,
+    /// The same in words.
+    pub fit_label: String,
+    /// Per-channel mean subtracted after scaling pixels to [0, 1].
+    pub mean: [f32; 3],
+    /// Per-channel standard deviation divided by.
+    pub std: [f32; 3],
+    /// SHA-256 of the ONNX model the database was built with.
+    pub model_sha256: String,
+    /// SHA-256 of the weights file the model was built from, when its sidecar records it.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub weights_sha256: Option<String>,
+}
+
+impl Protocol {
+    /// The protocol of a database built with `model`.
+    pub fn of(model: &crate::query::ModelRef) -> Protocol {
+        let p = &model.card.preprocess;
+        Protocol {
+            input_size: [p.height, p.width],
+            fit: p.fit,
+            fit_label: p.fit.label(p.height, p.width),
+            mean: p.mean,
+            std: p.std,
+            model_sha256: model.sha256.clone(),
+            weights_sha256: model.card.weights_sha256.clone(),
+        }
+    }
+
+    /// One line for terminals.
+    fn line(&self) -> String {
+        let short = |h: &str| h.chars().take(12).collect::<String>();
+        let weights = (self.weights_sha256.as_deref())
+            .map_or(String::new(), |w| format!(", weights {}", short(w)));
+        format!(
+            "protocol: {} · mean {:?} · std {:?} · model sha256 {}{weights}\n",
+            self.fit_label,
+            self.mean,
+            self.std,
+            short(&self.model_sha256)
+        )
+    }
 }
 
 /// An [`EvalReport`] and its [`MethodReport`] as one flat JSON object (`eval --json`).
@@ -186,6 +240,7 @@ impl MethodReport {
             m(l.weighted_median_m),
             m(l.weighted_p90_m)
         );
+        s += &self.protocol.line();
         let gf = |f: f64| format!("{:.2} GFLOPs", f / 1e9);
         s += &format!(
             "backbone at {}×{}: {} · {} params · {} MB · per query {} ({} backbone runs)\n",

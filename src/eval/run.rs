@@ -180,6 +180,7 @@ pub fn evaluate_near(
         near_radius_m,
         localization: localization(db, queries, &results, opts.threshold_m),
         cost,
+        protocol: super::Protocol::of(&pipeline.config.model),
     };
     Ok(Evaluation {
         report,

@@ -61,6 +61,15 @@ fn synth_index_eval_end_to_end() {
         for key in ["extraction_ms_per_image", "matching_ms_per_query"] {
             assert!(v[key].as_f64().unwrap() > 0.0, "{key}: {v}");
         }
+        // The protocol: the input the database was built at, how it was reached, the
+        // normalisation and the model file's hash.
+        let p = &v["protocol"];
+        assert_eq!(p["input_size"], serde_json::json!([96, 128]), "{p}");
+        assert_eq!(p["fit"]["kind"], "resize", "{p}");
+        assert_eq!(p["mean"].as_array().unwrap().len(), 3, "{p}");
+        let sha = vgloc::model::zoo::sha256_file(&model).unwrap();
+        assert_eq!(p["model_sha256"], sha.as_str(), "{p}");
+        assert!(table.contains("protocol: resize to 96×128"), "{table}");
         let rows = std::fs::read_to_string(&csv).unwrap();
         assert_eq!(
             rows.lines().count(),
