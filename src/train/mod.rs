@@ -29,6 +29,7 @@ mod initial;
 mod job;
 pub mod mining;
 pub mod net;
+pub mod objective;
 pub mod optim;
 pub mod pairs;
 pub mod places;

@@ -184,24 +184,23 @@ fn boq_equals_the_original() {
     boq("boq_1head");
 }
 
+/// The fixture's MixVPR sizes for 5 × `w` maps.
+fn mixvpr_5_by(w: usize) -> MixVpr {
+    let shape = MixVprShape {
+        out_channels: 8,
+        out_rows: 3,
+        depth: 2,
+        mlp_ratio: 1.0,
+    };
+    MixVpr::new(16, 5, w, shape, 1).unwrap()
+}
+
 #[test]
 fn a_checkpoint_of_another_shape_or_head_is_refused_by_name() {
     let f = fixture("mixvpr");
     let tensors = params(&f, same);
     // Built for another map size: the mixers' weights differ in shape.
-    let mut other = MixVpr::new(
-        16,
-        5,
-        6,
-        MixVprShape {
-            out_channels: 8,
-            out_rows: 3,
-            depth: 2,
-            mlp_ratio: 1.0,
-        },
-        1,
-    )
-    .unwrap();
+    let mut other = mixvpr_5_by(6);
     let before = other.clone();
     let e = format!("{:#}", other.load_named(&tensors).unwrap_err());
     assert!(
@@ -216,19 +215,7 @@ fn a_checkpoint_of_another_shape_or_head_is_refused_by_name() {
     // A tensor the head lacks.
     let mut extra = tensors.clone();
     extra.push(("aggregator.extra".into(), vec![1], vec![0.0]));
-    let mut head = MixVpr::new(
-        16,
-        5,
-        7,
-        MixVprShape {
-            out_channels: 8,
-            out_rows: 3,
-            depth: 2,
-            mlp_ratio: 1.0,
-        },
-        1,
-    )
-    .unwrap();
+    let mut head = mixvpr_5_by(7);
     let e = format!("{:#}", head.load_named(&extra).unwrap_err());
     assert!(e.contains("aggregator.extra"), "{e}");
 }

@@ -6,15 +6,12 @@ use anyhow::{bail, Result};
 use crate::model::FeatureMap;
 use crate::train::backbone_cut::Tail;
 use crate::train::net::Net;
-use crate::train::pairs::{MultiSimilarity, PairLabels};
+pub use crate::train::objective::{Objective, StepLoss, TripletSlots};
 
 /// Fails as [`available`] does.
 pub fn describe_through_tail(_net: Net, _maps: &[FeatureMap]) -> Result<Vec<f32>> {
     available().map(|()| Vec::new())
 }
-
-/// A (query, positive, negative) triplet as positions in a batch of maps.
-pub type TripletSlots = [usize; 3];
 
 /// Fails: this build has no engine.
 pub fn available() -> Result<()> {
@@ -38,36 +35,6 @@ pub fn loss_and_grad(
 /// Fails as [`available`] does.
 pub fn run_tail(_tail: &Tail, _values: &[f32], _maps: &[FeatureMap]) -> Result<Vec<FeatureMap>> {
     available().map(|()| Vec::new())
-}
-
-/// What a step minimises (see the engine's).
-pub enum Objective<'a> {
-    /// The triplet margin loss.
-    Triplet {
-        /// (query, positive, negative) unit slots.
-        triplets: &'a [TripletSlots],
-        /// The margin.
-        margin: f32,
-        /// The divisor.
-        count: usize,
-    },
-    /// The multi-similarity loss.
-    MultiSimilarity {
-        /// Each pair of units.
-        labels: &'a PairLabels,
-        /// Its settings.
-        ms: MultiSimilarity,
-    },
-}
-
-/// One step's loss (never made in this build).
-pub struct StepLoss {
-    /// The loss.
-    pub loss: f64,
-    /// Its gradient.
-    pub grad: Vec<f32>,
-    /// Pairs the miner kept.
-    pub pairs: (usize, usize),
 }
 
 /// Fails as [`available`] does.

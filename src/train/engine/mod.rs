@@ -18,7 +18,7 @@ use crate::model::FeatureMap;
 use crate::sequence::SeqAggregator;
 use crate::train::backbone_cut::{self, Tail};
 use crate::train::net::Net;
-use crate::train::pairs::{MultiSimilarity, PairLabels};
+pub use crate::train::objective::{Objective, StepLoss, TripletSlots};
 use crate::trainable::graph::ops::l2_normalize;
 use crate::trainable::graph::Vars;
 use crate::trainable::{Layer, Layout};
@@ -205,9 +205,6 @@ fn keep_freed_memory() {
     }
 }
 
-/// A (query, positive, negative) triplet as positions in a batch of maps.
-pub type TripletSlots = [usize; 3];
-
 /// Stacks maps of one shape into a B×C×H×W tensor.
 pub fn stack(maps: &[&FeatureMap]) -> Result<Tensor> {
     let first = maps.first().expect("a non-empty group");
@@ -276,36 +273,6 @@ pub fn loss_and_grad(
     };
     let step = objective_and_grad(net, maps, &objective, None)?;
     Ok((step.loss, step.grad))
-}
-
-/// What a step minimises over the units of its maps.
-pub enum Objective<'a> {
-    /// The triplet margin loss over `triplets`, summed and divided by `count`.
-    Triplet {
-        /// (query, positive, negative) unit slots.
-        triplets: &'a [TripletSlots],
-        /// The margin.
-        margin: f32,
-        /// The divisor (the triplets of a full batch).
-        count: usize,
-    },
-    /// The multi-similarity loss over the units' pairs, after its miner.
-    MultiSimilarity {
-        /// Each pair of units: positive, negative or ignored.
-        labels: &'a PairLabels,
-        /// The loss's and miner's settings.
-        ms: MultiSimilarity,
-    },
-}
-
-/// One step's loss, gradient and (multi-similarity) mined pairs.
-pub struct StepLoss {
-    /// The loss.
-    pub loss: f64,
-    /// Its gradient in [`Net::layout`]'s layout.
-    pub grad: Vec<f32>,
-    /// Pairs the miner kept (positive, negative); none for triplets.
-    pub pairs: (usize, usize),
 }
 
 /// `objective` of `net` over `maps` (units of `net.frames()` maps, unit-major) and its
