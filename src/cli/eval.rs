@@ -1,22 +1,41 @@
 //! `vgloc eval`: Recall@N of a query folder against a database.
 
-use super::args::{DatasetArgs, SeqEvalArgs};
+use super::args::{aggregator_spec, AggregatorArgs, DatasetArgs, PreprocessArgs, SeqEvalArgs};
 use crate::dataset::{load_images, Role};
+use crate::eval::pictures::{write_pictures, PictureOptions};
 use crate::eval::run::{evaluate_near, EvalOptions, Evaluation};
 use crate::eval::{parse_recall_list, write_predictions, DEFAULT_THRESHOLD_M};
-use crate::index::{Database, SearchParams};
+use crate::index::{Database, Metric, SearchParams};
+use crate::query::build::{build_database, BuildOptions};
 use crate::query::test_time::{TestMethod, TestTimeOptions, DEFAULT_MAJORITY_WEIGHT};
 use crate::query::Pipeline;
 use anyhow::{bail, Context, Result};
 use clap::Args;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 /// `vgloc eval` arguments.
 #[derive(Debug, Clone, Args)]
 pub struct EvalArgs {
-    /// Database file written by `vgloc index`.
-    #[arg(long)]
-    pub db: PathBuf,
+    /// Database file written by `vgloc index`, or a Milvus collection
+    /// `milvus://HOST:PORT/COLLECTION`.
+    #[arg(long, required_unless_present = "database")]
+    pub db: Option<PathBuf>,
+    /// Database images instead of --db: described in memory with --model and --head (or
+    /// the --aggregator flags), searched exactly; nothing is written.
+    #[arg(long, conflicts_with = "db", requires = "model")]
+    pub database: Option<PathBuf>,
+    /// A trained or imported head for --database (instead of --aggregator).
+    #[arg(
+        long,
+        value_name = "HEAD",
+        requires = "database",
+        conflicts_with = "aggregator"
+    )]
+    pub head: Option<PathBuf>,
+    #[command(flatten)]
+    pub preprocess: PreprocessArgs,
+    #[command(flatten)]
+    pub aggregator: AggregatorArgs,
     /// Query images: a dataset root, a split folder or a bare folder.
     #[arg(long)]
     pub queries: PathBuf,
@@ -32,9 +51,23 @@ pub struct EvalArgs {
     /// Write per-query predictions as CSV.
     #[arg(long, value_name = "OUT.csv")]
     pub predictions: Option<PathBuf>,
-    /// Use this model file instead of the path recorded in the database (same hash required).
+    /// Use this model file instead of the path recorded in the database (same hash
+    /// required); with --database, the model that describes both sides.
     #[arg(long)]
     pub model: Option<PathBuf>,
+    /// Write prediction pictures here: each query beside its top predictions, framed green
+    /// (positive) or red, with a text file of the paths (VPR-methods-evaluation's).
+    #[arg(long, value_name = "DIR")]
+    pub pictures: Option<PathBuf>,
+    /// Predictions in each picture.
+    #[arg(long, value_name = "K", default_value_t = 5)]
+    pub pictures_top: usize,
+    /// Pictures of at most this many queries (the first ones).
+    #[arg(long, value_name = "N", default_value_t = 100)]
+    pub pictures_limit: usize,
+    /// Pictures of the queries whose first prediction is wrong only.
+    #[arg(long)]
+    pub pictures_only_wrong: bool,
     /// Inverted lists visited per query (IVF / IMI indexes).
     #[arg(long, default_value_t = SearchParams::default().nprobe)]
     pub nprobe: usize,
@@ -58,14 +91,46 @@ pub struct EvalArgs {
     pub seq: SeqEvalArgs,
 }
 
+impl EvalArgs {
+    /// The `--db` path (empty with `--database`, which no path test matches).
+    pub fn db_path(&self) -> &Path {
+        self.db.as_deref().unwrap_or(Path::new(""))
+    }
+
+    /// Refuses the flags that only an in-memory database (--database) uses, given with --db.
+    pub fn check_in_memory_flags(&self) -> Result<()> {
+        if self.database.is_none()
+            && (self.aggregator.aggregator.is_some() || self.preprocess.resize.is_some())
+        {
+            bail!("--aggregator and --resize describe a database in memory: they need --database DIR (a --db file keeps its own)");
+        }
+        if self.database.is_some() && (self.seq.mode.is_some() || self.seq.window.seq_len.is_some())
+        {
+            bail!("sequence evaluations need a sequence database file (--db), not --database");
+        }
+        Ok(())
+    }
+
+    /// The selection of prediction pictures, when asked for.
+    fn pictures(&self) -> Option<(&Path, PictureOptions)> {
+        let opts = PictureOptions {
+            top_k: self.pictures_top,
+            limit: self.pictures_limit,
+            only_wrong: self.pictures_only_wrong,
+        };
+        self.pictures.as_deref().map(|d| (d, opts))
+    }
+}
+
 /// `vgloc eval --db milvus://...`: Recall@N through the collection (hard_resize queries;
 /// no predictions CSV), printed and optionally written as JSON.
 pub fn run_on_engine(a: EvalArgs) -> Result<()> {
     let opts = options(&a)?;
-    if a.test_method != TestMethod::HardResize || a.predictions.is_some() {
-        bail!("with a Milvus database, vgloc eval takes --test-method hard_resize and no --predictions");
+    a.check_in_memory_flags()?;
+    if a.test_method != TestMethod::HardResize || a.predictions.is_some() || a.pictures.is_some() {
+        bail!("with a Milvus database, vgloc eval takes --test-method hard_resize and no --predictions or --pictures");
     }
-    let store = crate::index::open_store(&a.db)?;
+    let store = crate::index::open_store(a.db_path())?;
     let queries = load_images(&a.queries, Role::Queries, &a.dataset.load())?;
     let pipeline = Pipeline::open_with(
         store.facts().pipeline,
@@ -120,13 +185,20 @@ fn options(a: &EvalArgs) -> Result<EvalOptions> {
 /// Runs `vgloc eval`, printing the table on stdout.
 pub fn run(a: EvalArgs) -> Result<Evaluation> {
     let opts = options(&a)?;
-    let db = Database::load(&a.db)?;
-    let queries = load_images(&a.queries, Role::Queries, &a.dataset.load())?;
-    let pipeline = Pipeline::open_with(
-        db.meta.pipeline.clone(),
-        a.model.as_deref(),
-        &opts.extract.runtime,
-    )?;
+    a.check_in_memory_flags()?;
+    let load_queries = || load_images(&a.queries, Role::Queries, &a.dataset.load());
+    let (db, queries, model) = match (&a.database, &a.model) {
+        // Queries first: a typo in their folder fails before the database is described.
+        (Some(dir), Some(model)) => {
+            let queries = load_queries()?;
+            (in_memory_database(&a, dir, model)?, queries, None)
+        }
+        _ => {
+            let db = Database::load(a.db_path())?;
+            (db, load_queries()?, a.model.as_deref())
+        }
+    };
+    let pipeline = Pipeline::open_with(db.meta.pipeline.clone(), model, &opts.extract.runtime)?;
     let params = SearchParams {
         nprobe: a.nprobe,
         ef_search: a.ef_search,
@@ -144,5 +216,36 @@ pub fn run(a: EvalArgs) -> Result<Evaluation> {
     if let Some(path) = &a.predictions {
         write_predictions(path, &queries, &db.meta.records, &ev.results, &ev.positives)?;
     }
+    if let Some((dir, opts)) = a.pictures() {
+        let n = write_pictures(
+            dir,
+            &queries,
+            &db.meta.records,
+            &ev.results,
+            &ev.positives,
+            opts,
+        )?;
+        eprintln!("wrote {n} prediction pictures to {}", dir.display());
+    }
     Ok(ev)
+}
+
+/// `--database DIR` described with `--model` and `--head` or the aggregator flags, as
+/// `vgloc index` would (exact search), held in memory only.
+fn in_memory_database(a: &EvalArgs, dir: &Path, model: &Path) -> Result<Database> {
+    let card = a.preprocess.card_for(model)?;
+    let records = load_images(dir, Role::Database, &a.dataset.load())?;
+    let opts = BuildOptions {
+        aggregator: aggregator_spec(&a.aggregator, a.head.as_deref(), model, &card)?,
+        pca_dim: a.aggregator.pca,
+        metric: Metric::InnerProduct,
+        extract: a.dataset.extract("database")?,
+    };
+    let db = build_database(model, card, records, &opts)?;
+    eprintln!(
+        "described {} database images in memory (dim {})",
+        db.len(),
+        db.meta.dim
+    );
+    Ok(db)
 }

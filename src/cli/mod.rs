@@ -103,7 +103,7 @@ pub fn main() -> Result<()> {
         Command::Index(a) => index::run(a).map(|_| ()),
         Command::Train(a) => train::run(a),
         Command::Eval(a) if seq::is_seq_eval(&a) => seq::run_eval(a),
-        Command::Eval(a) if crate::index::is_milvus(&a.db) => eval::run_on_engine(a),
+        Command::Eval(a) if crate::index::is_milvus(a.db_path()) => eval::run_on_engine(a),
         Command::Eval(a) => eval::run(a).map(|_| ()),
         Command::Demo(a) => demo::run(a),
         Command::Models(c) => models::run(c),

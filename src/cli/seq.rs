@@ -27,7 +27,7 @@ use std::time::Instant;
 /// Whether `vgloc eval` is a sequence evaluation: `--mode` given, or the database has a
 /// sequence sidecar.
 pub fn is_seq_eval(a: &EvalArgs) -> bool {
-    a.seq.mode.is_some() || sidecar_path(&a.db).is_file()
+    a.database.is_none() && (a.seq.mode.is_some() || sidecar_path(a.db_path()).is_file())
 }
 
 /// Removes the sequence sidecar of a database just rewritten as a single-image one, so
@@ -126,6 +126,10 @@ pub fn run_index(a: IndexArgs) -> Result<Database> {
 
 /// `vgloc eval --mode ...`: sequence Recall@N, printed as a table.
 pub fn run_eval(a: EvalArgs) -> Result<()> {
+    a.check_in_memory_flags()?;
+    if a.pictures.is_some() {
+        bail!("--pictures is for single-image evaluations (a sequence database was given)");
+    }
     if a.near_radius.is_some() {
         bail!("--near-radius is not available for sequence evaluations (single images only)");
     }
@@ -135,8 +139,8 @@ pub fn run_eval(a: EvalArgs) -> Result<()> {
             a.threshold
         );
     }
-    let db = Database::load(&a.db)?;
-    let seq = load_sidecar(&a.db, &db)?;
+    let db = Database::load(a.db_path())?;
+    let seq = load_sidecar(a.db_path(), &db)?;
     let mode: EvalMode = match (a.seq.mode, &seq) {
         (Some(m), _) => m,
         (None, Some(_)) => EvalMode::Seq2Seq,

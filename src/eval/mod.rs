@@ -3,6 +3,7 @@
 
 pub mod cost;
 pub mod estimate;
+pub mod pictures;
 pub mod run;
 pub mod store;
 
@@ -149,7 +150,7 @@ impl Protocol {
     }
 
     /// One line for terminals.
-    fn line(&self) -> String {
+    pub fn line(&self) -> String {
         let short = |h: &str| h.chars().take(12).collect::<String>();
         let weights = (self.weights_sha256.as_deref())
             .map_or(String::new(), |w| format!(", weights {}", short(w)));

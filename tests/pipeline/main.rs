@@ -14,6 +14,7 @@ mod corridor;
 mod corridor_phone;
 mod crash_safe_writes;
 mod demo;
+mod eval_folders;
 mod extract;
 mod geo_prior;
 mod geotag_rules;

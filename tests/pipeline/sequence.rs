@@ -265,6 +265,11 @@ fn cli_builds_and_evaluates_sequences() {
         "{table}"
     );
     assert_eq!(normal["query_frames"], 3);
+    // The protocol goes with a sequence result as with a single-image one.
+    let sha = vgloc::model::zoo::sha256_file(&model).unwrap();
+    assert_eq!(normal["protocol"]["model_sha256"], sha.as_str(), "{normal}");
+    assert_eq!(normal["protocol"]["fit"]["kind"], "resize", "{normal}");
+    assert!(table.contains("protocol: resize to"), "{table}");
     for order in ["reverse", "shuffle"] {
         let (_, r) = recall(&["--mode", "seq2seq", "--order", order], &db);
         assert_eq!(r["recall_at"], normal["recall_at"], "{order}");

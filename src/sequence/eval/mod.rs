@@ -17,7 +17,7 @@ pub use super::order::{reorder, Reorder};
 use super::windows::{build_sequences, Sequences, WindowOptions};
 use super::{SeqAggregator, SeqMeta};
 use crate::dataset::ImageRecord;
-use crate::eval::recall_at;
+use crate::eval::{recall_at, Protocol};
 use crate::index::{Database, SearchParams};
 use crate::query::extract::ExtractOptions;
 use crate::query::Pipeline;
@@ -114,6 +114,8 @@ pub struct SeqEvalReport {
     /// its parameters.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub seq_layer: Option<LayerCost>,
+    /// How the frames were fed to the model, and which files (as single-image `eval`).
+    pub protocol: Protocol,
 }
 
 /// A trained sequence layer in a report.
@@ -172,7 +174,7 @@ impl SeqEvalReport {
             self.matching_ms_per_query,
             self.db_memory_bytes as f64 / 1e6
         );
-        s
+        s + &self.protocol.line()
     }
 }
 
@@ -274,6 +276,7 @@ pub fn evaluate_sequences(
             name: l.label(),
             params: l.flat_params().len(),
         }),
+        protocol: Protocol::of(&pipeline.config.model),
     };
     Ok(SeqEvaluation {
         report,
