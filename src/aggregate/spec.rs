@@ -100,8 +100,16 @@ impl AggregatorSpec {
             )
     }
 
-    /// Builds the aggregator; `training_maps` are database feature maps (only read for
-    /// NetVLAD, which must get at least one, all with the same channel count).
+    /// Whether [`build`](Self::build) clusters local features sampled from many maps
+    /// (NetVLAD's and CRN's k-means). The other heads that [`needs_training`](Self::needs_training)
+    /// read one whole map's shape: its channels, and MixVPR its height and width too.
+    pub fn needs_samples(&self) -> bool {
+        self.trained.is_none() && matches!(self.kind, AggregatorKind::Netvlad | AggregatorKind::Crn)
+    }
+
+    /// Builds the aggregator; `training_maps` are database feature maps (sampled locations
+    /// for NetVLAD and CRN, which must get at least one, all with the same channel count;
+    /// a whole map for the heads that take its shape).
     pub fn build(&self, training_maps: &[FeatureMap]) -> Result<Aggregator> {
         if let Some(head) = &self.trained {
             return Ok(head.clone());

@@ -96,7 +96,22 @@ pub(crate) fn fit_aggregator(
     opts: &BuildOptions,
 ) -> Result<Aggregator> {
     let spec = &opts.aggregator;
-    let training = if spec.needs_training() {
+    let training = if spec.needs_training() && !spec.needs_samples() {
+        // One whole map: its shape is all these heads read (MixVPR's weights are sized by
+        // its height and width, which a map of sampled locations does not have).
+        let eo = ExtractOptions {
+            progress: String::new(),
+            ..opts.extract.clone()
+        };
+        let mut first = Vec::with_capacity(1);
+        for_each_output(backbone, &paths[..1.min(paths.len())], &eo, |_, out| {
+            if let BackboneOutput::FeatureMap(fm) = out {
+                first.push(fm);
+            }
+            Ok(())
+        })?;
+        first
+    } else if spec.needs_training() {
         // As DVGB: ~sample_size features, 100 from each of ceil(sample/100) random images.
         let images = spec.sample_size.div_ceil(NETVLAD_FEATURES_PER_IMAGE).max(1);
         let mut pick = Rng::new(spec.seed).sample_indices(paths.len(), images);

@@ -13,6 +13,7 @@ use crate::common;
 use common::{http::*, milvus::*, server::*};
 use std::path::Path;
 use std::time::{Duration, Instant};
+use vgloc::aggregate::{AggregatorKind, AggregatorSpec};
 use vgloc::dataset::{load_images, GeoTag, ImageRecord, LoadOptions, Role};
 use vgloc::index::{
     open_store, push_to, Database, DbMeta, GeoPrior, IndexOptions, PipelineBlob, SearchParams,
@@ -105,6 +106,45 @@ fn the_synthetic_city_has_the_files_recall_through_milvus() {
     let f = fixture();
     let queries = load_images(&f.dir.join("city"), Role::Queries, &LoadOptions::default()).unwrap();
     check_recalls(&addr, "vgloc_t_city", &f.db, &queries);
+}
+
+/// The heads of today's methods (random, seeded: what is compared is the backend) store
+/// their descriptors in Milvus as the file does: SALAD's (16 clusters here, for the tiny
+/// model's 6×8 maps), BoQ's 16384 (proj 512 × 32 rows), MixVPR's, Conv-AP's. FLAT's Recall@1/5/10 through Milvus equals the file's.
+#[test]
+fn todays_heads_have_the_files_recall_through_milvus() {
+    let Some(addr) = milvus() else { return };
+    let _turn = shared_turn();
+    let f = fixture();
+    let city = f.dir.join("city");
+    let queries = load_images(&city, Role::Queries, &LoadOptions::default()).unwrap();
+    for kind in [
+        AggregatorKind::Salad,
+        AggregatorKind::Boq,
+        AggregatorKind::Mixvpr,
+        AggregatorKind::Convap,
+    ] {
+        let records = load_images(&city, Role::Database, &LoadOptions::default()).unwrap();
+        let mut opts = gem_options();
+        opts.aggregator = AggregatorSpec {
+            kind,
+            seed: 7,
+            // The tiny model's 6×8 maps: SALAD needs more locations than clusters.
+            clusters: 16,
+            ..Default::default()
+        };
+        let db = build_database(&f.model, f.card.clone(), records, &opts).unwrap();
+        let name = format!("vgloc_t_head_{kind}");
+        let (file, engine) = recalls_in_ram_and_in_milvus(&addr, &name, &db, &queries, "Flat");
+        eprintln!(
+            "{kind} (dim {}): R@1/5/10 in RAM {file:?}, through Milvus {engine:?}",
+            db.meta.dim
+        );
+        assert_eq!(
+            engine, file,
+            "{kind}: FLAT Recall@1/5/10 through Milvus vs the file"
+        );
+    }
 }
 
 #[test]

@@ -14,7 +14,9 @@ fn synth_index_eval_end_to_end() {
     build_tiny(&models);
     let model = models.join("tiny.onnx");
     assert!(model.exists() && models.join("tiny.json").exists());
-    for agg in ["gem", "netvlad"] {
+    // MixVPR untrained: its weights are sized by the map's height and width, which the
+    // sampled locations NetVLAD clusters once gave it (1×48) instead of 6×8.
+    for agg in ["gem", "netvlad", "mixvpr"] {
         let db = dir.join(format!("{agg}.vgdb"));
         let mut args = vec![
             "index",
