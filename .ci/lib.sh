@@ -8,14 +8,6 @@ need_vgloc() {
     [ -x "$VGLOC" ] || { echo "no $VGLOC: run cargo test --release (or cargo build --release) first"; exit 1; }
 }
 
-# Debian packages, with sudo when not root.
-apt_install() {
-    local sudo=""
-    [ "$(id -u)" = 0 ] || sudo=sudo
-    $sudo apt-get update -qq
-    DEBIAN_FRONTEND=noninteractive $sudo apt-get install -y -qq --no-install-recommends "$@" >/dev/null
-}
-
 # A scratch folder ($work) removed on exit, with every server started by `serve` stopped.
 make_work() {
     work=$(mktemp -d)

@@ -10,7 +10,8 @@
 #        mixvpr convap gemfc; default all). Each run's log is OUT_DIR/NAME.out; a summary
 #        line per run goes to OUT_DIR/summary.tsv. DATA=FOLDER trains on another dataset
 #        with train/val/test splits instead of the city (relative to OUT_DIR; the corridor's
-#        stretches: bench/corridor-splits.sh OUT_DIR/corsplit, then DATA=corsplit).
+#        stretches: bench/corridor-splits.sh OUT_DIR/corsplit, then DATA=corsplit). RUNS=
+#        "NAME..." (e.g. boq-ms-ft) runs only those of the runs the heads would make.
 set -uo pipefail
 OUT=${1:?output folder}; shift
 HEADS=${*:-netvlad salad boq mixvpr convap gemfc}
@@ -35,6 +36,8 @@ args() {
 }
 run() {
   name=$1; shift
+  # RUNS="boq-ms-ft salad-triplet ..." runs only the runs named (the others are kept).
+  case " ${RUNS:-$name} " in *" $name "*) ;; *) return ;; esac
   start=$(date +%s)
   vgloc train $M --out $name.head.json "$@" > $name.out 2> $name.err
   rc=$?

@@ -5,10 +5,7 @@
 # up to 15 s for a clean stop.
 set -euo pipefail
 cd "$(dirname "$0")/../.."
-venv=${MILVUS_VENV:-${TMPDIR:-/tmp}/vgloc-ci-milvus-venv}
-if [ ! -x "$venv/bin/milvus-server" ]; then
-    python3 -m venv "$venv"
-    "$venv/bin/pip" install --quiet --disable-pip-version-check milvus==2.3.5
-fi
-MILVUS_VENV=$venv nice -n 5 deploy/milvus-netns.sh \
+. .ci/install.sh
+install_milvus
+MILVUS_VENV=$MILVUS_VENV nice -n 5 deploy/milvus-netns.sh \
     cargo test --release --offline --test milvus -- --test-threads 2

@@ -16,35 +16,16 @@ set -euo pipefail
 cd "$(dirname "$0")/../.."
 . .ci/lib.sh
 need_vgloc
-SCHEMATHESIS_VERSION=4.32.5
-# Pillow encodes the generated photos (tests/contract/hooks.py): JPEG, PNG and WebP.
-PILLOW_VERSION=12.0.0
+# Pinned in .ci/install.sh: schemathesis, and Pillow, which encodes the generated photos
+# (tests/contract/hooks.py: JPEG, PNG and WebP); promtool from the Debian package, unpacked
+# (installing it would start a Prometheus).
+. .ci/install.sh
+install_contract_tools
+venv=$SCHEMATHESIS_VENV
+promtool=$PROMTOOL
 seed=${SCHEMATHESIS_SEED:-20261215}
 examples=${SCHEMATHESIS_MAX_EXAMPLES:-100}
-
-venv=${SCHEMATHESIS_VENV:-${TMPDIR:-/tmp}/vgloc-ci-schemathesis-venv}
-if ! "$venv/bin/schemathesis" --version 2>/dev/null | grep -qF "$SCHEMATHESIS_VERSION" ||
-    ! "$venv/bin/python" -c "import PIL; assert PIL.__version__ == '$PILLOW_VERSION'" 2>/dev/null; then
-    python3 -m venv "$venv"
-    # Wheels only: nothing is compiled on the CI machine.
-    "$venv/bin/pip" install --quiet --disable-pip-version-check --only-binary :all: \
-        "schemathesis==$SCHEMATHESIS_VERSION" "pillow==$PILLOW_VERSION"
-fi
 "$venv/bin/schemathesis" --version
-
-# promtool: from the Debian package, unpacked (installing it would start a Prometheus).
-promtool=$(command -v promtool || true)
-if [ -z "$promtool" ]; then
-    dir=${TMPDIR:-/tmp}/vgloc-ci-promtool
-    if [ ! -x "$dir/usr/bin/promtool" ]; then
-        mkdir -p "$dir"
-        sudo=""; [ "$(id -u)" = 0 ] || sudo=sudo
-        (cd "$dir" && { apt-get download prometheus >/dev/null 2>&1 ||
-            { $sudo apt-get update -qq && apt-get download prometheus >/dev/null; }; } &&
-            dpkg-deb -x prometheus_*.deb . && rm -f prometheus_*.deb)
-    fi
-    promtool=$dir/usr/bin/promtool
-fi
 "$promtool" --version | head -n 1
 
 make_work

@@ -9,14 +9,9 @@ cd "$(dirname "$0")/../.."
 . .ci/lib.sh
 need_vgloc
 
-need=()
-command -v chromium >/dev/null || need+=(chromium)
-command -v node >/dev/null || need+=(nodejs)
-command -v npm >/dev/null || need+=(npm)
-command -v curl >/dev/null || need+=(curl)
-[ ${#need[@]} -eq 0 ] || apt_install "${need[@]}"
+. .ci/install.sh
+install_browser
 chromium --version 2>/dev/null
-(cd tests/browser && npm ci --no-audit --no-fund --loglevel=error)
 
 make_work
 

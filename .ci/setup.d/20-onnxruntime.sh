@@ -4,9 +4,8 @@
 # binary is built with the tests' profile (release), so `cargo test --release` reuses it.
 set -euo pipefail
 cd "$(dirname "$0")/../.."
-if ! python3 -m pip --version >/dev/null 2>&1; then
-    apt-get update -qq && apt-get install -y -qq python3-pip >/dev/null
-fi
+. .ci/install.sh
+install_pip
 cargo build --release --bin vgloc
 lib=$(target/release/vgloc runtime install onnxruntime | tail -n 1)
 test -f "$lib"

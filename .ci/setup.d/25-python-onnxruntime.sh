@@ -5,13 +5,8 @@
 # here instead of skipping. About 30 s with pip's cache of the step before.
 set -euo pipefail
 cd "$(dirname "$0")/../.."
-version=$(sed -n 's/^pub const DEFAULT_VERSION: &str = "\(.*\)";/\1/p' src/model/runtime/library.rs)
-test -n "$version"
-venv=${ORT_PY_VENV:-${TMPDIR:-/tmp}/vgloc-ci-ort-venv}
-if ! "$venv/bin/python" -c "import numpy, onnxruntime; assert onnxruntime.__version__ == '$version'" 2>/dev/null; then
-    python3 -m venv "$venv"
-    "$venv/bin/pip" install --quiet --disable-pip-version-check --only-binary :all: \
-        "onnxruntime==$version" numpy
-fi
+. .ci/install.sh
+install_ort_python
+venv=$ORT_VENV
 "$venv/bin/python" -c "import onnxruntime; print('Python onnxruntime', onnxruntime.__version__)"
 echo "export VGLOC_TEST_PYTHON=$venv/bin/python" >> .ci/env
