@@ -2,7 +2,7 @@
 # Issue 34's cost table: the backbones of today's methods at the size each method evaluates
 # at, timed by `vgloc bench extract` on tract and on onnxruntime and by PyTorch on the CPU
 # (bench/torch_backbones.py: the original DINOv2 code, torchvision's ResNet-50), 2 threads
-# each, one after the other on the same machine; peak RSS of each process (/usr/bin/time);
+# each, in ROUNDS (default 3) rounds of each engine in turn on the same machine; peak RSS of each process (/usr/bin/time);
 # each method's head (parameters, FLOPs, dimension) from `vgloc eval`'s cost report on a
 # 2-image database at that size. Random weights: speed and cost do not depend on them.
 # Usage: DINOV2=CHECKOUT TORCH_PYTHON=PY bench/methods-costs.sh OUT_DIR   (vgloc on PATH;
@@ -19,18 +19,22 @@ mkdir -p small/db small/q
 ls city/images/test/database/*.jpg | head -2 | xargs -I{} cp {} small/db/
 ls city/images/test/queries/*.jpg | head -1 | xargs -I{} cp {} small/q/
 
-backbone() { # ARCH H W
+ROUNDS=${ROUNDS:-3}
+backbone() { # ARCH H W: ROUNDS rounds, each engine once per round in turn, so that a busy
+  # machine slows them alike; the table takes each engine's median over the rounds.
   local arch=$1 h=$2 w=$3 name=$1-$2x$3
   [ -f "models/$name/$arch.onnx" ] || vgloc models build "$arch" --out "models/$name" --resize "$h" "$w" >/dev/null
   vgloc models info "models/$name/$arch.onnx" --json > "$name.info.json"
-  for rt in tract onnxruntime; do
-    [ -f "$name.$rt.json" ] && continue
-    /usr/bin/time -f '%M' -o "$name.$rt.rss" vgloc bench extract --threads 2 --runtime "$rt" \
-      --model "models/$name/$arch.onnx" --rounds 3 --min-time 3 --json "$name.$rt.json" > "$name.$rt.out"
+  for r in $(seq "$ROUNDS"); do
+    for rt in tract onnxruntime; do
+      [ -f "$name.$rt.r$r.json" ] && continue
+      /usr/bin/time -f '%M' -o "$name.$rt.r$r.rss" vgloc bench extract --threads 2 --runtime "$rt" \
+        --model "models/$name/$arch.onnx" --min-time 3 --json "$name.$rt.r$r.json" > "$name.$rt.r$r.out"
+    done
+    [ -f "$name.torch.r$r.json" ] ||
+      "$PY" "$here/torch_backbones.py" --arch "$arch" --size "$h" "$w" --dinov2 "$DINOV2" \
+        --threads 2 --min-time 3 2>/dev/null > "$name.torch.r$r.json"
   done
-  [ -f "$name.torch.json" ] ||
-    "$PY" "$here/torch_backbones.py" --arch "$arch" --size "$h" "$w" --dinov2 "$DINOV2" \
-      --threads 2 --min-time 9 2>/dev/null > "$name.torch.json"
 }
 head_cost() { # METHOD ARCH-HxW AGGREGATOR-FLAGS...
   local method=$1 name=$2; shift 2
