@@ -23,6 +23,8 @@ pub mod engine;
 pub mod file;
 pub mod finetune;
 pub mod import;
+pub mod import_dinov2;
+pub mod import_heads;
 pub mod import_method;
 pub mod import_mixvpr;
 mod initial;

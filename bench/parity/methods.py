@@ -1,0 +1,238 @@
+#!/usr/bin/env python3
+"""End-to-end parity fixtures for `vgloc models import` (issue 34 item 4): each method's
+whole model (backbone + head) built by its ORIGINAL code from a checkout given on the
+command line (nothing of it is copied into vgloc), at small test sizes, with seeded random
+weights, saved in the method's own file format under its own names, and run on fixed
+inputs. `tests/models/method_parity.rs` imports each file with vgloc and compares the
+descriptors (tract and onnxruntime) within 1e-4.
+
+    PYTHONPATH=/path/to/torchvision python bench/parity/methods.py \
+        --dinov2 DIR --boq DIR --salad DIR --megaloc DIR --out tests/fixtures/methods
+
+What runs where:
+  boq-dinov2    Bag-of-Queries hubconf.VPRModel(backbones.DinoV2(), boq.BoQ(...)); DinoV2's
+                `torch.hub.load('facebookresearch/dinov2', ...)` answered with a small
+                dinov2 `DinoVisionTransformer` built as dinov2/hub/backbones.py builds the
+                hub models (init_values 1.0, block_chunks 0), a plain state dict (.pth).
+  boq-resnet50  the same with backbones.ResNet, whose torchvision constructor is answered
+                with bench/parity/resnet50.py's narrow ResNet-50 (widths / 32).
+  salad         salad's VPRModel as hubconf.dinov2_salad builds it (the hub's
+                backbone_args: 4 trainable blocks, norm, class token), the same small
+                DINOv2; saved as a Lightning checkpoint {"state_dict": ...} (.ckpt).
+  megaloc       MegaLoc's megaloc_model.MegaLoc with its own DINOv2 class at small sizes,
+                saved with safetensors (.safetensors).
+
+The input of every run is x[c, h, w] = sin(0.37 c + 0.11 h + 0.07 w) (already normalised:
+no mean/std), at a square and a non-square size, both multiples of 14 (MegaLoc's rounding
+of other sizes is a resize before the network, tested apart in tests/models/input_fit.rs).
+Small sizes: DINOv2 32 wide, 2 blocks, 2 heads (16 channels each: the import is told
+`--heads 2`, the published models' 64-channel heads being the default), a 7×7 position
+grid (img_size 98) that every input resizes.
+"""
+
+import argparse
+import functools
+import importlib
+import json
+import math
+import os
+import subprocess
+import sys
+import types
+
+import numpy as np
+import torch
+from torch import nn
+
+torch.set_num_threads(1)
+HERE = os.path.dirname(os.path.abspath(__file__))
+SIZES = [(56, 56), (42, 70)]
+SEED = 20261225
+
+
+def load_file(name, path):
+    spec = importlib.util.spec_from_file_location(name, path)
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[name] = mod
+    spec.loader.exec_module(mod)
+    return mod
+
+
+heads = load_file("parity_heads", os.path.join(HERE, "heads.py"))
+resnet50 = load_file("parity_resnet50", os.path.join(HERE, "resnet50.py"))
+
+
+def commit_of(directory):
+    try:
+        return subprocess.check_output(
+            ["git", "-C", directory, "rev-parse", "HEAD"], stderr=subprocess.DEVNULL, text=True
+        ).strip()
+    except Exception:
+        return None
+
+
+def the_input(h, w):
+    return resnet50.the_input(h, w)
+
+
+def small_dino(dinov2_dir):
+    """A small DINOv2 as dinov2/hub/backbones.py builds the hub's (init_values=1.0,
+    block_chunks=0, MemEffAttention blocks), 32 wide, 2 blocks, 2 heads, img_size 98."""
+    if dinov2_dir not in sys.path:
+        sys.path.insert(0, dinov2_dir)
+    from dinov2.layers import MemEffAttention
+    from dinov2.models.vision_transformer import Block, DinoVisionTransformer
+
+    return DinoVisionTransformer(
+        img_size=98, patch_size=14, embed_dim=32, depth=2, num_heads=2, mlp_ratio=4,
+        block_fn=functools.partial(Block, attn_class=MemEffAttention), init_values=1.0,
+        block_chunks=0, num_register_tokens=0, interpolate_antialias=False,
+        interpolate_offset=0.1,
+    )
+
+
+def hub_answering(model_fn):
+    """torch.hub.load answered with model_fn() (no network here): the originals load
+    DINOv2 from the hub in their constructors."""
+    def load(repo, name, *a, **k):
+        assert repo == "facebookresearch/dinov2", repo
+        return model_fn()
+    return load
+
+
+def randomize(model, seed, backbone=None):
+    """heads.fill_params over everything, LayerScale gammas 0.3-0.8 (not ~0.1, so the
+    blocks matter), or resnet50.py's init for a ResNet `backbone` module."""
+    heads.fill_params(model, seed)
+    g = torch.Generator().manual_seed(seed + 1)
+    with torch.no_grad():
+        for name, p in model.named_parameters():
+            if name.endswith(".gamma"):
+                p.copy_(0.3 + 0.5 * torch.rand(p.shape, generator=g))
+    if backbone is not None:
+        resnet50.build(backbone)
+    return model.eval()
+
+
+def run(model, call):
+    out = []
+    with torch.no_grad():
+        for h, w in SIZES:
+            out.append({"size": [h, w], "descriptor": call(model, the_input(h, w))[0].tolist()})
+    return out
+
+
+def boq(args, backbone_kind):
+    sys.path.insert(0, os.path.join(args.boq, "src"))
+    sys.path.insert(0, args.boq)
+    hub = load_file("boq_hubconf", os.path.join(args.boq, "hubconf.py"))
+    backbones = sys.modules["backbones"]
+    real = torch.hub.load
+    try:
+        if backbone_kind == "dinov2":
+            torch.hub.load = hub_answering(lambda: small_dino(args.dinov2))
+            bb = backbones.DinoV2(backbone_name="dinov2_vitb14", unfreeze_n_blocks=2)
+            cnn = None
+        else:
+            narrow = lambda weights=None: resnet50.narrow_resnet50(32)
+            backbones.ResNet.AVAILABLE_MODELS = dict(backbones.ResNet.AVAILABLE_MODELS, resnet50=narrow)
+            bb = backbones.ResNet(backbone_name="resnet50", pretrained=False, crop_last_block=True)
+            cnn = bb.net
+    finally:
+        torch.hub.load = real
+    agg = sys.modules["boq"].BoQ(in_channels=bb.out_channels, proj_channels=64, num_queries=4,
+                                 num_layers=1, row_dim=4)
+    model = randomize(hub.VPRModel(backbone=bb, aggregator=agg), 11 if cnn is None else 12, cnn)
+    sizes = SIZES if cnn is None else [(64, 96), (48, 48)]
+    name = f"boq_{backbone_kind}"
+    path = os.path.join(args.out, f"{name}.pth")
+    torch.save(model.state_dict(), path)
+    cases = []
+    with torch.no_grad():
+        for h, w in sizes:
+            cases.append({"size": [h, w], "descriptor": model(the_input(h, w))[0][0].tolist()})
+    return name, path, args.boq, cases, {"proj_channels": 64, "num_queries": 4, "num_layers": 1,
+                                         "row_dim": 4}
+
+
+def salad(args):
+    sys.path.insert(0, args.salad)
+    stubs = []
+    for n in ("faiss",):  # imported by utils.validation only, which the forward does not use
+        try:
+            importlib.import_module(n)
+        except ImportError:
+            sys.modules[n] = types.ModuleType(n)
+            stubs.append(n)
+    hub = load_file("salad_hubconf", os.path.join(args.salad, "hubconf.py"))
+    real = torch.hub.load
+    try:
+        torch.hub.load = hub_answering(lambda: small_dino(args.dinov2))
+        agg = {"num_channels": 32, "num_clusters": 8, "cluster_dim": 8, "token_dim": 8}
+        # hubconf.dinov2_salad's VPRModel, without its download (which it runs even
+        # with pretrained=False).
+        model = hub.VPRModel(backbone_arch="dinov2_vitb14",
+                             backbone_config={"num_trainable_blocks": 4, "return_token": True,
+                                              "norm_layer": True},
+                             agg_arch="SALAD", agg_config=agg)
+    finally:
+        torch.hub.load = real
+    # DINOv2.num_channels comes from its table of the published widths (768 for ViT-B).
+    model.backbone.num_channels = 32
+    model = randomize(model, 13)
+    with torch.no_grad():
+        model.aggregator.dust_bin.fill_(0.7)
+    path = os.path.join(args.out, "salad.ckpt")
+    torch.save({"state_dict": model.state_dict(), "epoch": 0}, path)
+    return "salad", path, args.salad, run(model, lambda m, x: m(x)), agg
+
+
+def megaloc(args):
+    mod = load_file("megaloc_model", os.path.join(args.megaloc, "megaloc_model.py"))
+    real = mod.DINOv2
+    mod.DINOv2 = functools.partial(real, image_size=98, embed_dim=32, depth=2, num_heads=2)
+    try:
+        cfg = {"feat_dim": 24, "num_clusters": 8, "cluster_dim": 8, "token_dim": 8, "mlp_dim": 32}
+        model = mod.MegaLoc(**cfg)
+    finally:
+        mod.DINOv2 = real
+    model = randomize(model, 14)
+    with torch.no_grad():
+        model.aggregator.agg.dust_bin.fill_(0.7)
+    from safetensors.torch import save_file
+    path = os.path.join(args.out, "megaloc.safetensors")
+    save_file({k: v.contiguous() for k, v in model.state_dict().items()}, path)
+    return "megaloc", path, args.megaloc, run(model, lambda m, x: m(x)), cfg
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    for r in ("dinov2", "boq", "salad", "megaloc"):
+        ap.add_argument(f"--{r}", required=True)
+    ap.add_argument("--out", required=True)
+    args = ap.parse_args()
+    os.makedirs(args.out, exist_ok=True)
+    torch.manual_seed(SEED)
+    made = [boq(args, "dinov2"), boq(args, "resnet50"), salad(args), megaloc(args)]
+    for name, path, source, cases, config in made:
+        doc = {
+            "method": name.replace("_", "-"),
+            "checkpoint": os.path.basename(path),
+            "source": os.path.basename(os.path.normpath(source)),
+            "commit": commit_of(source),
+            "dinov2_commit": commit_of(args.dinov2),
+            "torch": torch.__version__,
+            "heads": 2,
+            "formula": "sin(0.37 c + 0.11 h + 0.07 w)",
+            "config": config,
+            "cases": cases,
+        }
+        with open(os.path.join(args.out, f"{name}.json"), "w") as f:
+            json.dump(doc, f)
+        size = os.path.getsize(path) + os.path.getsize(os.path.join(args.out, f"{name}.json"))
+        print(f"{name}: {path} ({size // 1024} KB with its fixture), "
+              f"{len(cases[0]['descriptor'])}-d, sizes {[c['size'] for c in cases]}")
+
+
+if __name__ == "__main__":
+    main()
