@@ -20,7 +20,14 @@ pub use runtime::{Backbone, BackboneOutput};
 pub use transformer::{TransformerOutput, TransformerSpec};
 
 /// Local features of one image, channel-major (`data[c * h * w + y * w + x]`), as an
-/// ONNX `N×C×H×W` output is laid out for each batch item.
+/// ONNX `N×C×H×W` output is laid out for each batch item, and the image's global token
+/// when the backbone gives one (DINOv2's class token, the model's second output
+/// [`zoo::dinov2::CLS_OUTPUT`]): SALAD's head uses it as the original does.
+///
+/// The token travels with the map from the runtime to the heads of `index`, `eval` and
+/// `serve` (every path through [`crate::query::Pipeline`]); it is not kept where maps are
+/// stored or rebuilt: the training cache (so a SALAD head trained by `vgloc train` sees the
+/// map's mean), test-time crops and sequence maps.
 #[derive(Debug, Clone, PartialEq)]
 pub struct FeatureMap {
     /// Number of channels C (the local feature dimension).
@@ -31,6 +38,8 @@ pub struct FeatureMap {
     pub width: usize,
     /// `C*H*W` values.
     pub data: Vec<f32>,
+    /// The image's global token (C values), if the backbone gives one.
+    pub token: Option<Vec<f32>>,
 }
 
 impl FeatureMap {
@@ -51,7 +60,20 @@ impl FeatureMap {
             height,
             width,
             data,
+            token: None,
         })
+    }
+
+    /// The map with the global `token`, which must have one value per channel.
+    pub fn with_token(mut self, token: Vec<f32>) -> anyhow::Result<Self> {
+        anyhow::ensure!(
+            token.len() == self.channels,
+            "the class token has {} values, the map {} channels",
+            token.len(),
+            self.channels
+        );
+        self.token = Some(token);
+        Ok(self)
     }
 
     /// Number of spatial locations H*W.

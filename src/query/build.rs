@@ -154,6 +154,7 @@ fn keep_locations(fm: &FeatureMap, locs: &[usize]) -> FeatureMap {
         height: 1,
         width: locs.len(),
         data,
+        token: None,
     }
 }
 

@@ -70,6 +70,8 @@ impl MapCache {
             height,
             width,
             data: self.data[i].iter().map(|v| v.to_f32()).collect(),
+            // Not stored: the class token (see FeatureMap).
+            token: None,
         }
     }
 }

@@ -12,6 +12,7 @@ mod common;
 mod bench_extract;
 mod head_parity;
 mod input_fit;
+mod method_parity;
 mod model_zoo;
 mod runtime;
 mod transformer_models;

@@ -8,9 +8,12 @@
 //! `Aggregator`) is the same with a final Linear to `out_dim` and one more L2
 //! ([`SaladShape::megaloc`]).
 //!
-//! The global token is DINOv2's class token in the original. vgloc's heads see the feature
-//! map only, so the token is the map's mean over its locations (for a CNN the natural
-//! summary; a DINOv2 backbone's class token is not handed to heads yet). Dropout (0.3 in
+//! The global token is DINOv2's class token in the original: the map's
+//! [`FeatureMap::token`] when the backbone gives one (a DINOv2 built with the class token
+//! as its second output, as `models import salad|megaloc` writes it), else the map's mean
+//! over its locations (for a CNN the natural summary; also in training, whose cached maps
+//! keep no token, so a SALAD head trained by `vgloc train` is trained and served on the
+//! mean: give it a backbone without the `cls` output). Dropout (0.3 in
 //! the original) acts after the first convolution of the cluster and score branches in
 //! training steps only ([`crate::trainable::graph::Vars::dropout`]); the service's forward
 //! is the model in eval mode.
@@ -276,10 +279,13 @@ impl Head for Salad {
             let inv = 1.0 / norm.max(super::NORM_EPS);
             (0..l).for_each(|i| agg[i * m + k] *= inv);
         }
-        let mean: Vec<f32> = (map.data.chunks_exact(n))
-            .map(|plane| plane.iter().sum::<f32>() / n as f32)
-            .collect();
-        let mut hidden = self.token[0].apply(&mean);
+        let global = match &map.token {
+            Some(t) => t.clone(),
+            None => (map.data.chunks_exact(n))
+                .map(|plane| plane.iter().sum::<f32>() / n as f32)
+                .collect(),
+        };
+        let mut hidden = self.token[0].apply(&global);
         hidden.iter_mut().for_each(|v| *v = v.max(0.0));
         let mut t = self.token[1].apply(&hidden);
         l2_normalize(&mut t);
@@ -352,3 +358,7 @@ impl Salad {
 
 #[cfg(all(test, feature = "train"))]
 mod tests;
+
+#[cfg(test)]
+#[path = "token_tests.rs"]
+mod token_tests;

@@ -272,10 +272,37 @@ pub(crate) fn split_outputs(
                 height: shape[2],
                 width: shape[3],
                 data: chunk.to_vec(),
+                token: None,
             }),
             OutputKind::Descriptor => BackboneOutput::Descriptor(chunk.to_vec()),
         })
         .collect())
+}
+
+/// Hands each feature map of `outs` its row of the class-token output
+/// ([`crate::model::zoo::dinov2::CLS_OUTPUT`], `N×C` of `shape`), which SALAD's head uses.
+pub(crate) fn attach_tokens(
+    outs: Vec<BackboneOutput>,
+    shape: &[usize],
+    data: &[f32],
+) -> Result<Vec<BackboneOutput>> {
+    let n = outs.len();
+    if shape.len() != 2 || shape[0] != n || data.len() != shape.iter().product::<usize>() {
+        bail!("the class-token output has shape {shape:?}, expected [{n}, C]");
+    }
+    if data.iter().any(|v| !v.is_finite()) {
+        bail!("model produced non-finite values (NaN or inf) in its class token");
+    }
+    let rows = data.chunks(shape[1].max(1));
+    outs.into_iter()
+        .zip(rows)
+        .map(|(o, t)| match o {
+            BackboneOutput::FeatureMap(m) => {
+                Ok(BackboneOutput::FeatureMap(m.with_token(t.to_vec())?))
+            }
+            d => Ok(d),
+        })
+        .collect()
 }
 
 /// Runs in flight on one backbone; a run that starts alone gets the `solo` threads.

@@ -7,6 +7,7 @@
 use super::library::OrtLibrary;
 use super::{check_input, transformer_io, Backbone, BackboneOutput, InFlight, RuntimeKind};
 use super::{Stock, Threads};
+use crate::model::zoo::dinov2::CLS_OUTPUT;
 use crate::model::{ModelCard, Preprocess};
 use anyhow::{bail, Context, Result};
 use ort::session::builder::GraphOptimizationLevel;
@@ -123,8 +124,17 @@ impl OrtBackbone {
             .map_err(ort_err)
             .context("the model's first output is not a float32 tensor")?;
         let shape: Vec<usize> = shape.iter().map(|&d| d.max(0) as usize).collect();
-        transformer_io::split(&self.card, &shape, data, n_out)
-            .with_context(|| format!("model {}", self.path.display()))
+        let maps = transformer_io::split(&self.card, &shape, data, n_out)
+            .with_context(|| format!("model {}", self.path.display()))?;
+        let Some(cls) = outputs.get(CLS_OUTPUT) else {
+            return Ok(maps);
+        };
+        let (shape, data) = cls
+            .try_extract_tensor::<f32>()
+            .map_err(ort_err)
+            .context("the model's class-token output is not a float32 tensor")?;
+        let shape: Vec<usize> = shape.iter().map(|&d| d.max(0) as usize).collect();
+        super::attach_tokens(maps, &shape, data)
     }
 }
 

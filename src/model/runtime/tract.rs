@@ -5,6 +5,7 @@
 
 use super::{check_input, transformer_io, Backbone, BackboneOutput, InFlight, RuntimeKind};
 use super::{Stock, Threads};
+use crate::model::zoo::dinov2::CLS_OUTPUT;
 use crate::model::{ModelCard, Preprocess};
 use anyhow::{bail, Context, Result};
 use std::collections::HashMap;
@@ -21,6 +22,8 @@ pub struct TractBackbone {
     card: ModelCard,
     path: PathBuf,
     model: InferenceModel,
+    /// The index of the class-token output, if the model has one.
+    cls: Option<usize>,
     plans: Mutex<HashMap<usize, Plan>>,
     threads: Threads,
     in_flight: InFlight,
@@ -68,9 +71,12 @@ impl TractBackbone {
                 path.display()
             );
         }
+        let outlets = model.output_outlets()?;
+        let cls = (outlets.iter()).position(|o| model.outlet_label(*o) == Some(CLS_OUTPUT));
         let backbone = TractBackbone {
             card,
             path: path.to_path_buf(),
+            cls: cls.filter(|&i| i > 0),
             model,
             plans: Mutex::new(HashMap::new()),
             threads,
@@ -178,6 +184,14 @@ impl Backbone for TractBackbone {
             .map_err(|e| anyhow::anyhow!("{e}"))?;
         let shape = out.shape().to_vec();
         let data: Vec<f32> = out.iter().copied().collect();
-        transformer_io::split(&self.card, &shape, &data, n_out)
+        let maps = transformer_io::split(&self.card, &shape, &data, n_out)?;
+        let Some(cls) = self.cls.and_then(|i| outputs.get(i)) else {
+            return Ok(maps);
+        };
+        let cls = cls
+            .to_plain_array_view::<f32>()
+            .map_err(|e| anyhow::anyhow!("{e}"))?;
+        let data: Vec<f32> = cls.iter().copied().collect();
+        super::attach_tokens(maps, cls.shape(), &data)
     }
 }

@@ -73,6 +73,7 @@ pub(crate) fn split(
                 height: 1,
                 width: t,
                 data: map,
+                token: None,
             })
         })
         .collect())

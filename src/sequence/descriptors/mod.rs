@@ -121,6 +121,7 @@ pub fn concat_maps(maps: &[&FeatureMap]) -> Result<FeatureMap> {
         height: 1,
         width: total,
         data,
+        token: None,
     })
 }
 
