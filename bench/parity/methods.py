@@ -7,7 +7,8 @@ inputs. `tests/models/method_parity.rs` imports each file with vgloc and compare
 descriptors (tract and onnxruntime) within 1e-4.
 
     PYTHONPATH=/path/to/torchvision python bench/parity/methods.py \
-        --dinov2 DIR --boq DIR --salad DIR --megaloc DIR --out tests/fixtures/methods
+        --dinov2 DIR --boq DIR --salad DIR --megaloc DIR --mixvpr DIR --cosplace DIR \
+        --out tests/fixtures/methods
 
 What runs where:
   boq-dinov2    Bag-of-Queries hubconf.VPRModel(backbones.DinoV2(), boq.BoQ(...)); DinoV2's
@@ -21,6 +22,12 @@ What runs where:
                 DINOv2; saved as a Lightning checkpoint {"state_dict": ...} (.ckpt).
   megaloc       MegaLoc's megaloc_model.MegaLoc with its own DINOv2 class at small sizes,
                 saved with safetensors (.safetensors).
+  mixvpr        MixVPR's models/backbones/resnet.py ResNet (layer4 cropped) and
+                models/aggregators/mixvpr.py MixVPR under main.VPRModel's names, the narrow
+                ResNet-50 for torchvision's; a Lightning checkpoint (.ckpt), one size (its
+                row projection is made for one map size).
+  cosplace      CosPlace's cosplace_model/cosplace_network.py GeoLocalizationNet on the
+                narrow ResNet-50 (its table of last-conv channels told 64), a .pth.
 
 The input of every run is x[c, h, w] = sin(0.37 c + 0.11 h + 0.07 w) (already normalised:
 no mean/std), at a square and a non-square size, both multiples of 14 (MegaLoc's rounding
@@ -100,10 +107,11 @@ def hub_answering(model_fn):
     return load
 
 
-def randomize(model, seed, backbone=None):
-    """heads.fill_params over everything, LayerScale gammas 0.3-0.8 (not ~0.1, so the
-    blocks matter), or resnet50.py's init for a ResNet `backbone` module."""
-    heads.fill_params(model, seed)
+def randomize(model, seed, backbone=None, special=None):
+    """heads.fill_params over everything (`special`: its constants by name), LayerScale
+    gammas 0.3-0.8 (not ~0.1, so the blocks matter), and resnet50.py's init for a ResNet
+    `backbone` module."""
+    heads.fill_params(model, seed, special)
     g = torch.Generator().manual_seed(seed + 1)
     with torch.no_grad():
         for name, p in model.named_parameters():
@@ -114,10 +122,10 @@ def randomize(model, seed, backbone=None):
     return model.eval()
 
 
-def run(model, call):
+def run(model, call, sizes=SIZES):
     out = []
     with torch.no_grad():
-        for h, w in SIZES:
+        for h, w in sizes:
             out.append({"size": [h, w], "descriptor": call(model, the_input(h, w))[0].tolist()})
     return out
 
@@ -205,15 +213,79 @@ def megaloc(args):
     return "megaloc", path, args.megaloc, run(model, lambda m, x: m(x)), cfg
 
 
+def narrow_torchvision_resnet50(weights=None):
+    """bench/parity/resnet50.py's narrow ResNet-50 with torchvision's avgpool and fc
+    children, which the originals drop by position."""
+    assert weights is None, weights
+    m = resnet50.narrow_resnet50(32)
+    m.avgpool, m.fc = nn.AdaptiveAvgPool2d(1), nn.Linear(64, 10)
+    return m
+
+
+class VPRModel(nn.Module):
+    """MixVPR's main.VPRModel as far as its state dict and forward go (backbone, then
+    aggregator): main.py itself imports the GSV-Cities data module and Lightning's trainer."""
+
+    def __init__(self, backbone, aggregator):
+        super().__init__()
+        self.backbone, self.aggregator = backbone, aggregator
+
+    def forward(self, x):
+        return self.aggregator(self.backbone(x))
+
+
+def mixvpr(args):
+    import torchvision
+    res = load_file("mixvpr_resnet", os.path.join(args.mixvpr, "models/backbones/resnet.py"))
+    agg = load_file("mixvpr_agg", os.path.join(args.mixvpr, "models/aggregators/mixvpr.py"))
+    real = torchvision.models.resnet50
+    torchvision.models.resnet50 = narrow_torchvision_resnet50
+    try:
+        bb = res.ResNet(model_name="resnet50", pretrained=False, layers_to_freeze=2,
+                        layers_to_crop=[4])
+    finally:
+        torchvision.models.resnet50 = real
+    cfg = {"in_channels": 32, "in_h": 4, "in_w": 6, "out_channels": 8, "mix_depth": 2,
+           "mlp_ratio": 1, "out_rows": 2}
+    model = randomize(VPRModel(bb, agg.MixVPR(**cfg)), 15, bb.model)
+    path = os.path.join(args.out, "mixvpr.ckpt")
+    torch.save({"state_dict": model.state_dict(), "epoch": 0}, path)
+    cases = []
+    with torch.no_grad():
+        cases.append({"size": [64, 96], "descriptor": model(the_input(64, 96))[0].tolist()})
+    return "mixvpr", path, args.mixvpr, cases, cfg
+
+
+def cosplace(args):
+    import torchvision
+    sys.path.insert(0, args.cosplace)
+    net = importlib.import_module("cosplace_model.cosplace_network")
+    real = torchvision.models.resnet50
+    torchvision.models.resnet50 = narrow_torchvision_resnet50
+    net.CHANNELS_NUM_IN_LAST_CONV["ResNet50"] = 64  # the narrow ResNet's layer4
+    try:
+        # CosPlace asks for weights=ResNet50_Weights.DEFAULT; the narrow model has none.
+        net.get_pretrained_torchvision_model = lambda name: narrow_torchvision_resnet50()
+        model = net.GeoLocalizationNet("ResNet50", 8)
+    finally:
+        torchvision.models.resnet50 = real
+    model = randomize(model, 16, model.backbone, {"aggregation.1.p": 2.5})
+    path = os.path.join(args.out, "cosplace.pth")
+    torch.save(model.state_dict(), path)
+    cfg = {"backbone": "ResNet50", "fc_output_dim": 8}
+    return "cosplace", path, args.cosplace, run(model, lambda m, x: m(x), [(64, 96), (48, 48)]), cfg
+
+
 def main():
     ap = argparse.ArgumentParser()
-    for r in ("dinov2", "boq", "salad", "megaloc"):
+    for r in ("dinov2", "boq", "salad", "megaloc", "mixvpr", "cosplace"):
         ap.add_argument(f"--{r}", required=True)
     ap.add_argument("--out", required=True)
     args = ap.parse_args()
     os.makedirs(args.out, exist_ok=True)
     torch.manual_seed(SEED)
-    made = [boq(args, "dinov2"), boq(args, "resnet50"), salad(args), megaloc(args)]
+    made = [boq(args, "dinov2"), boq(args, "resnet50"), salad(args), megaloc(args),
+            mixvpr(args), cosplace(args)]
     for name, path, source, cases, config in made:
         doc = {
             "method": name.replace("_", "-"),

@@ -1,7 +1,8 @@
 //! Today's released models against their original code, end to end (issue 34 item 4): each
 //! checkpoint in `tests/fixtures/methods/` was written by `bench/parity/methods.py` from the
 //! method's own repository (its classes at small sizes, random weights, the method's own
-//! file format: BoQ's `.pth`, SALAD's Lightning `.ckpt`, MegaLoc's `.safetensors`), with the
+//! file format: BoQ's and CosPlace's `.pth`, SALAD's and MixVPR's Lightning `.ckpt`,
+//! MegaLoc's `.safetensors`), with the
 //! original's descriptors of a fixed input at a square and a non-square size. Here
 //! `vgloc models import METHOD --weights FILE` writes the backbone and the head, the backbone
 //! runs on tract and on onnxruntime (which SKIPs with a message when its library is absent),
@@ -94,7 +95,7 @@ fn check(method: &str, fixture: &str) -> (f32, Option<f32>) {
         let (h, w) = (size[0].to_string(), size[1].to_string());
         let mut args = vec!["models", "import", method, "--weights", s(&weights)];
         args.extend(["--out", s(&out), "--resize", &h, &w]);
-        if method != "boq-resnet50" {
+        if !["boq-resnet50", "mixvpr", "cosplace"].contains(&method) {
             args.extend(["--heads", "2"]);
         }
         let (ok, stdout, stderr) = vg(&args);
@@ -144,4 +145,14 @@ fn salad_equals_the_original() {
 #[test]
 fn megaloc_equals_the_original() {
     check("megaloc", "megaloc");
+}
+
+#[test]
+fn mixvpr_equals_the_original() {
+    check("mixvpr", "mixvpr");
+}
+
+#[test]
+fn cosplace_equals_the_original() {
+    check("cosplace", "cosplace");
 }
