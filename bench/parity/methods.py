@@ -35,6 +35,12 @@ of other sizes is a resize before the network, tested apart in tests/models/inpu
 Small sizes: DINOv2 32 wide, 2 blocks, 2 heads (16 channels each: the import is told
 `--heads 2`, the published models' 64-channel heads being the default), a 7×7 position
 grid (img_size 98) that every input resizes.
+
+With --published (only --dinov2, --boq, --salad needed) BoQ-DINOv2 and SALAD are built at
+their published sizes (the hub's ViT-B/14: 12 heads, 37×37 grid; the hubs' head sizes) and
+run at 322×322 and 224×308, into a folder of the same layout that
+`VGLOC_METHOD_PARITY_PUBLISHED=DIR cargo test --release --test models method_parity` checks
+(about 0.7 GB: not committed).
 """
 
 import argparse
@@ -69,7 +75,11 @@ heads = load_file("parity_heads", os.path.join(HERE, "heads.py"))
 resnet50 = load_file("parity_resnet50", os.path.join(HERE, "resnet50.py"))
 
 
-def commit_of(directory):
+def commit_of(directory, name, args):
+    repo = "dinov2" if name == "dinov2" else name.split("_")[0]
+    given = getattr(args, f"{repo}_commit", None)
+    if given:
+        return given
     try:
         return subprocess.check_output(
             ["git", "-C", directory, "rev-parse", "HEAD"], stderr=subprocess.DEVNULL, text=True
@@ -82,11 +92,15 @@ def the_input(h, w):
     return resnet50.the_input(h, w)
 
 
-def small_dino(dinov2_dir):
+def small_dino(dinov2_dir, published=False):
     """A small DINOv2 as dinov2/hub/backbones.py builds the hub's (init_values=1.0,
-    block_chunks=0, MemEffAttention blocks), 32 wide, 2 blocks, 2 heads, img_size 98."""
+    block_chunks=0, MemEffAttention blocks), 32 wide, 2 blocks, 2 heads, img_size 98; or
+    with `published` the hub's own ViT-B/14 (dinov2_vitb14, pretrained=False)."""
     if dinov2_dir not in sys.path:
         sys.path.insert(0, dinov2_dir)
+    if published:
+        from dinov2.hub.backbones import dinov2_vitb14
+        return dinov2_vitb14(pretrained=False)
     from dinov2.layers import MemEffAttention
     from dinov2.models.vision_transformer import Block, DinoVisionTransformer
 
@@ -122,6 +136,10 @@ def randomize(model, seed, backbone=None, special=None):
     return model.eval()
 
 
+def sizes_of(args):
+    return [(322, 322), (224, 308)] if args.published else SIZES
+
+
 def run(model, call, sizes=SIZES):
     out = []
     with torch.no_grad():
@@ -138,7 +156,7 @@ def boq(args, backbone_kind):
     real = torch.hub.load
     try:
         if backbone_kind == "dinov2":
-            torch.hub.load = hub_answering(lambda: small_dino(args.dinov2))
+            torch.hub.load = hub_answering(lambda: small_dino(args.dinov2, args.published))
             bb = backbones.DinoV2(backbone_name="dinov2_vitb14", unfreeze_n_blocks=2)
             cnn = None
         else:
@@ -148,10 +166,12 @@ def boq(args, backbone_kind):
             cnn = bb.net
     finally:
         torch.hub.load = real
-    agg = sys.modules["boq"].BoQ(in_channels=bb.out_channels, proj_channels=64, num_queries=4,
-                                 num_layers=1, row_dim=4)
+    cfg = {"proj_channels": 64, "num_queries": 4, "num_layers": 1, "row_dim": 4}
+    if args.published:  # hubconf.get_trained_boq's
+        cfg = {"proj_channels": 384, "num_queries": 64, "num_layers": 2, "row_dim": 32}
+    agg = sys.modules["boq"].BoQ(in_channels=bb.out_channels, **cfg)
     model = randomize(hub.VPRModel(backbone=bb, aggregator=agg), 11 if cnn is None else 12, cnn)
-    sizes = SIZES if cnn is None else [(64, 96), (48, 48)]
+    sizes = sizes_of(args) if cnn is None else [(64, 96), (48, 48)]
     name = f"boq_{backbone_kind}"
     path = os.path.join(args.out, f"{name}.pth")
     torch.save(model.state_dict(), path)
@@ -159,8 +179,7 @@ def boq(args, backbone_kind):
     with torch.no_grad():
         for h, w in sizes:
             cases.append({"size": [h, w], "descriptor": model(the_input(h, w))[0][0].tolist()})
-    return name, path, args.boq, cases, {"proj_channels": 64, "num_queries": 4, "num_layers": 1,
-                                         "row_dim": 4}
+    return name, path, args.boq, cases, cfg
 
 
 def salad(args):
@@ -175,8 +194,10 @@ def salad(args):
     hub = load_file("salad_hubconf", os.path.join(args.salad, "hubconf.py"))
     real = torch.hub.load
     try:
-        torch.hub.load = hub_answering(lambda: small_dino(args.dinov2))
+        torch.hub.load = hub_answering(lambda: small_dino(args.dinov2, args.published))
         agg = {"num_channels": 32, "num_clusters": 8, "cluster_dim": 8, "token_dim": 8}
+        if args.published:  # hubconf.dinov2_salad's
+            agg = {"num_channels": 768, "num_clusters": 64, "cluster_dim": 128, "token_dim": 256}
         # hubconf.dinov2_salad's VPRModel, without its download (which it runs even
         # with pretrained=False).
         model = hub.VPRModel(backbone_arch="dinov2_vitb14",
@@ -186,13 +207,13 @@ def salad(args):
     finally:
         torch.hub.load = real
     # DINOv2.num_channels comes from its table of the published widths (768 for ViT-B).
-    model.backbone.num_channels = 32
+    model.backbone.num_channels = agg["num_channels"]
     model = randomize(model, 13)
     with torch.no_grad():
         model.aggregator.dust_bin.fill_(0.7)
     path = os.path.join(args.out, "salad.ckpt")
     torch.save({"state_dict": model.state_dict(), "epoch": 0}, path)
-    return "salad", path, args.salad, run(model, lambda m, x: m(x)), agg
+    return "salad", path, args.salad, run(model, lambda m, x: m(x), sizes_of(args)), agg
 
 
 def megaloc(args):
@@ -279,22 +300,31 @@ def cosplace(args):
 def main():
     ap = argparse.ArgumentParser()
     for r in ("dinov2", "boq", "salad", "megaloc", "mixvpr", "cosplace"):
-        ap.add_argument(f"--{r}", required=True)
+        ap.add_argument(f"--{r}")
+        ap.add_argument(f"--{r}-commit", help="the checkout's commit (a git archive has no .git)")
     ap.add_argument("--out", required=True)
+    ap.add_argument("--published", action="store_true",
+                    help="only BoQ-DINOv2 and SALAD at their published sizes (ViT-B/14, 322x322 "
+                    "and 224x308; about 0.7 GB, not committed)")
     args = ap.parse_args()
     os.makedirs(args.out, exist_ok=True)
     torch.manual_seed(SEED)
-    made = [boq(args, "dinov2"), boq(args, "resnet50"), salad(args), megaloc(args),
-            mixvpr(args), cosplace(args)]
+    if args.published:
+        made = [boq(args, "dinov2"), salad(args)]
+    else:
+        made = [boq(args, "dinov2"), boq(args, "resnet50"), salad(args), megaloc(args),
+                mixvpr(args), cosplace(args)]
     for name, path, source, cases, config in made:
         doc = {
             "method": name.replace("_", "-"),
             "checkpoint": os.path.basename(path),
             "source": os.path.basename(os.path.normpath(source)),
-            "commit": commit_of(source),
-            "dinov2_commit": commit_of(args.dinov2),
+            "commit": commit_of(source, name, args),
+            "dinov2_commit": commit_of(args.dinov2, "dinov2", args),
             "torch": torch.__version__,
-            "heads": 2,
+            # DINOv2's heads for the import: the tensors do not give them (None: published).
+            "heads": 2 if name in ("boq_dinov2", "salad", "megaloc") and not args.published
+            else None,
             "formula": "sin(0.37 c + 0.11 h + 0.07 w)",
             "config": config,
             "cases": cases,

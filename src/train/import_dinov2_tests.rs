@@ -48,7 +48,7 @@ fn refused(d: &Path, method: Method, name: &str, bytes: &[u8]) -> String {
     std::fs::write(&weights, bytes).unwrap();
     let opts = MethodOptions {
         size: Some((56, 56)),
-        heads: Some(2),
+        heads: method.is_dinov2().then_some(2),
     };
     let out = d.join("out");
     let e = match import_method_with(method, &weights, opts) {
@@ -91,6 +91,14 @@ fn files_of_other_methods_and_truncated_files_are_refused() {
     assert!(e.contains("not a checkpoint of salad"), "{e}");
     let e = refused(&d, Method::BoqResnet50, "boq.pth", &boq);
     assert!(e.contains("it has no backbone.net.0.weight"), "{e}");
+    // The heads are DINOv2's: a ResNet-50 method refuses them.
+    let opts = MethodOptions {
+        size: None,
+        heads: Some(2),
+    };
+    let e = import_method_with(Method::BoqResnet50, &fixture("boq_resnet50.pth"), opts);
+    let e = e.err().unwrap().to_string();
+    assert!(e.contains("--heads applies to the DINOv2 methods"), "{e}");
     let e = refused(&d, Method::Salad, "cut.ckpt", &salad[..salad.len() / 2]);
     assert!(e.contains("cut.ckpt") && e.contains("truncated"), "{e}");
     let mega = std::fs::read(fixture("megaloc.safetensors")).unwrap();

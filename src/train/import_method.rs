@@ -91,6 +91,11 @@ impl Method {
         matches!(self, Method::Cosplace | Method::Eigenplaces)
     }
 
+    /// Whether its backbone is DINOv2 (else ResNet-50).
+    pub fn is_dinov2(self) -> bool {
+        self.dinov2().is_some()
+    }
+
     /// How the method runs DINOv2, `None` for the ResNet-50 methods.
     fn dinov2(self) -> Option<DinoUse> {
         let (prefix, final_norm, class_token, fit) = match self {
@@ -111,7 +116,7 @@ impl Method {
     pub fn stem(self) -> String {
         match self {
             Method::BoqDinov2 | Method::BoqResnet50 => self.to_string(),
-            m if m.dinov2().is_some() => format!("{m}-dinov2"),
+            m if m.is_dinov2() => format!("{m}-dinov2"),
             m => format!("{m}-resnet50"),
         }
     }
@@ -207,6 +212,9 @@ pub fn import_method(
 
 /// [`import_method`] with all of [`MethodOptions`].
 pub fn import_method_with(method: Method, weights: &Path, o: MethodOptions) -> Result<Imported> {
+    if o.heads.is_some() && !method.is_dinov2() {
+        bail!("--heads applies to the DINOv2 methods, not to {method} (ResNet-50)");
+    }
     let sd = load_checkpoint(weights)?;
     let what = || format!("importing {} as {method}", weights.display());
     check_names(method, &sd).with_context(what)?;

@@ -77,11 +77,17 @@ fn describe(model: &Path, head: &Path, choice: RuntimeChoice) -> Vec<f32> {
 /// Imports `method`'s fixture at each of its sizes and compares on both runtimes; returns
 /// the largest error seen on each.
 fn check(method: &str, fixture: &str) -> (f32, Option<f32>) {
+    check_in(&fixtures(), method, fixture)
+}
+
+/// [`check`] on the fixture `dir/NAME.json` (its `heads`, when set, given to the import).
+fn check_in(dir: &Path, method: &str, fixture: &str) -> (f32, Option<f32>) {
     let f: Value = serde_json::from_str(
-        &std::fs::read_to_string(fixtures().join(format!("{fixture}.json"))).unwrap(),
+        &std::fs::read_to_string(dir.join(format!("{fixture}.json"))).unwrap(),
     )
     .unwrap();
-    let weights = fixtures().join(f["checkpoint"].as_str().unwrap());
+    let weights = dir.join(f["checkpoint"].as_str().unwrap());
+    let heads = f["heads"].as_u64().map(|h| h.to_string());
     let ort = onnxruntime(method);
     let (mut tract_err, mut ort_err) = (0f32, ort.then_some(0f32));
     for case in f["cases"].as_array().unwrap() {
@@ -95,8 +101,8 @@ fn check(method: &str, fixture: &str) -> (f32, Option<f32>) {
         let (h, w) = (size[0].to_string(), size[1].to_string());
         let mut args = vec!["models", "import", method, "--weights", s(&weights)];
         args.extend(["--out", s(&out), "--resize", &h, &w]);
-        if !["boq-resnet50", "mixvpr", "cosplace"].contains(&method) {
-            args.extend(["--heads", "2"]);
+        if let Some(h) = &heads {
+            args.extend(["--heads", h]);
         }
         let (ok, stdout, stderr) = vg(&args);
         assert!(ok, "{method}: {stderr}");
@@ -155,4 +161,17 @@ fn mixvpr_equals_the_original() {
 #[test]
 fn cosplace_equals_the_original() {
     check("cosplace", "cosplace");
+}
+
+/// BoQ-DINOv2 and SALAD at their published sizes (ViT-B/14, 12 heads, 37×37 grid, 322×322
+/// and 224×308), from `bench/parity/methods.py --published --out DIR` (0.7 GB: not
+/// committed); SKIPs unless `VGLOC_METHOD_PARITY_PUBLISHED=DIR`.
+#[test]
+fn published_sizes_equal_the_original() {
+    let Some(dir) = std::env::var_os("VGLOC_METHOD_PARITY_PUBLISHED") else {
+        eprintln!("SKIP published_sizes_equal_the_original: set VGLOC_METHOD_PARITY_PUBLISHED to the folder of `bench/parity/methods.py --published`");
+        return;
+    };
+    check_in(Path::new(&dir), "boq-dinov2", "boq_dinov2");
+    check_in(Path::new(&dir), "salad", "salad");
 }
