@@ -26,8 +26,8 @@ pub use transformer::{TransformerOutput, TransformerSpec};
 ///
 /// The token travels with the map from the runtime to the heads of `index`, `eval` and
 /// `serve` (every path through [`crate::query::Pipeline`]); it is not kept where maps are
-/// stored or rebuilt: the training cache (so a SALAD head trained by `vgloc train` sees the
-/// map's mean), the maps joined for sequences, the locations sampled to fit NetVLAD.
+/// stored or rebuilt: the training cache (so `vgloc train` refuses SALAD on such a
+/// backbone), the maps joined for sequences, the locations sampled to fit NetVLAD.
 #[derive(Debug, Clone, PartialEq)]
 pub struct FeatureMap {
     /// Number of channels C (the local feature dimension).

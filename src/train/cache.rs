@@ -14,9 +14,16 @@ pub struct MapCache {
     channels: usize,
     shapes: Vec<(usize, usize)>,
     data: Vec<Vec<f16>>,
+    /// Whether a map came with a class token, which the cache does not keep.
+    tokens_dropped: bool,
 }
 
 impl MapCache {
+    /// Whether the backbone gave class tokens, which were not kept (SALAD's global token).
+    pub fn tokens_dropped(&self) -> bool {
+        self.tokens_dropped
+    }
+
     /// Adds a map; all maps must have the same channel count.
     pub fn push(&mut self, map: &FeatureMap) -> Result<()> {
         ensure!(
@@ -36,6 +43,7 @@ impl MapCache {
             map.channels,
             self.channels
         );
+        self.tokens_dropped |= map.token.is_some();
         self.shapes.push((map.height, map.width));
         self.data
             .push(map.data.iter().map(|&v| f16::from_f32(v)).collect());

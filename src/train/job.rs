@@ -38,6 +38,14 @@ pub fn train(job: &TrainJob) -> Result<TrainOutcome> {
         Ok(c)
     };
     let train = load_maps(job, "train", &mut cached)?;
+    // Trained on the map's mean, SALAD would be served on the class token: refuse.
+    ensure!(
+        !(job.head.kind == AggregatorKind::Salad && train.database.tokens_dropped()),
+        "SALAD takes DINOv2's class token (this backbone's output cls) as its global token, \
+         which vgloc train does not carry yet: train it on a backbone without that output \
+         (models build dinov2-... --dinov2-output patches), whose maps' mean it then uses in \
+         training and in serving alike"
+    );
     let val = load_maps(job, "val", &mut cached)?;
     let soft = job.opts.val_positive_dist;
     let set = match &job.seq {

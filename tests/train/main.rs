@@ -11,4 +11,5 @@ mod train;
 mod train_augment;
 mod train_finetune;
 mod train_heads;
+mod train_salad_token;
 mod train_seq;

@@ -12,8 +12,8 @@
 //! [`FeatureMap::token`] when the backbone gives one (a DINOv2 built with the class token
 //! as its second output, as `models import salad|megaloc` writes it), else the map's mean
 //! over its locations (for a CNN the natural summary; also in training, whose cached maps
-//! keep no token, so a SALAD head trained by `vgloc train` is trained and served on the
-//! mean: give it a backbone without the `cls` output). Dropout (0.3 in
+//! keep no token: `vgloc train` refuses SALAD on a backbone with the `cls` output, so that
+//! a head is served on the global token it was trained on). Dropout (0.3 in
 //! the original) acts after the first convolution of the cluster and score branches in
 //! training steps only ([`crate::trainable::graph::Vars::dropout`]); the service's forward
 //! is the model in eval mode.
