@@ -58,7 +58,28 @@ fn describe(model: &Path, head: &Path, choice: RuntimeChoice) -> Vec<f32> {
         threads: Threads::fixed(1),
     };
     let backbone = runtime::load(model, card, &opts).unwrap();
-    let out = backbone.run(&the_input(h, w), 1).unwrap();
+    let x = the_input(h, w);
+    let out = backbone.run(&x, 1).unwrap();
+    // In a batch each image keeps its own map and token: [x, −x] against −x alone.
+    let neg: Vec<f32> = x.iter().map(|v| -v).collect();
+    let pair = backbone.run(&[&x[..], &neg].concat(), 2).unwrap();
+    let alone = backbone.run(&neg, 1).unwrap();
+    let close = |a: &BackboneOutput, b: &BackboneOutput| match (a, b) {
+        (BackboneOutput::FeatureMap(a), BackboneOutput::FeatureMap(b)) => {
+            let d = |p: &[f32], q: &[f32]| p.iter().zip(q).all(|(u, v)| (u - v).abs() < 1e-5);
+            d(&a.data, &b.data)
+                && match (&a.token, &b.token) {
+                    (Some(p), Some(q)) => d(p, q),
+                    (p, q) => p.is_none() && q.is_none(),
+                }
+        }
+        _ => false,
+    };
+    assert!(
+        close(&pair[0], &out[0]) && close(&pair[1], &alone[0]),
+        "{}: batch",
+        model.display()
+    );
     let BackboneOutput::FeatureMap(map) = &out[0] else {
         panic!("{}: not a feature map", model.display())
     };
