@@ -36,9 +36,10 @@ Small sizes: DINOv2 32 wide, 2 blocks, 2 heads (16 channels each: the import is 
 `--heads 2`, the published models' 64-channel heads being the default), a 7×7 position
 grid (img_size 98) that every input resizes.
 
-With --published (only --dinov2, --boq, --salad needed) BoQ-DINOv2 and SALAD are built at
-their published sizes (the hub's ViT-B/14: 12 heads, 37×37 grid; the hubs' head sizes) and
-run at 322×322 and 224×308, into a folder of the same layout that
+With --published (only --dinov2, --boq, --salad needed; --megaloc adds MegaLoc, 1 GB more)
+BoQ-DINOv2 and SALAD are built at their published sizes (the hub's ViT-B/14: 12 heads,
+37×37 grid; the hubs' head sizes; MegaLoc() as it is) and run at 322×322 and 224×308, into
+a folder of the same layout that
 `VGLOC_METHOD_PARITY_PUBLISHED=DIR cargo test --release --test models method_parity` checks
 (about 0.7 GB: not committed).
 """
@@ -219,10 +220,11 @@ def salad(args):
 def megaloc(args):
     mod = load_file("megaloc_model", os.path.join(args.megaloc, "megaloc_model.py"))
     real = mod.DINOv2
-    mod.DINOv2 = functools.partial(real, image_size=98, embed_dim=32, depth=2, num_heads=2)
+    if not args.published:
+        mod.DINOv2 = functools.partial(real, image_size=98, embed_dim=32, depth=2, num_heads=2)
     try:
         cfg = {"feat_dim": 24, "num_clusters": 8, "cluster_dim": 8, "token_dim": 8, "mlp_dim": 32}
-        model = mod.MegaLoc(**cfg)
+        model = mod.MegaLoc(**({} if args.published else cfg))
     finally:
         mod.DINOv2 = real
     model = randomize(model, 14)
@@ -231,7 +233,7 @@ def megaloc(args):
     from safetensors.torch import save_file
     path = os.path.join(args.out, "megaloc.safetensors")
     save_file({k: v.contiguous() for k, v in model.state_dict().items()}, path)
-    return "megaloc", path, args.megaloc, run(model, lambda m, x: m(x)), cfg
+    return "megaloc", path, args.megaloc, run(model, lambda m, x: m(x), sizes_of(args)), cfg
 
 
 def narrow_torchvision_resnet50(weights=None):
@@ -310,7 +312,7 @@ def main():
     os.makedirs(args.out, exist_ok=True)
     torch.manual_seed(SEED)
     if args.published:
-        made = [boq(args, "dinov2"), salad(args)]
+        made = [boq(args, "dinov2"), salad(args)] + ([megaloc(args)] if args.megaloc else [])
     else:
         made = [boq(args, "dinov2"), boq(args, "resnet50"), salad(args), megaloc(args),
                 mixvpr(args), cosplace(args)]

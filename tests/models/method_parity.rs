@@ -66,7 +66,12 @@ fn describe(model: &Path, head: &Path, choice: RuntimeChoice) -> Vec<f32> {
     let alone = backbone.run(&neg, 1).unwrap();
     let close = |a: &BackboneOutput, b: &BackboneOutput| match (a, b) {
         (BackboneOutput::FeatureMap(a), BackboneOutput::FeatureMap(b)) => {
-            let d = |p: &[f32], q: &[f32]| p.iter().zip(q).all(|(u, v)| (u - v).abs() < 1e-5);
+            // Relative to the largest value: batched kernels sum in another order.
+            let d = |p: &[f32], q: &[f32]| {
+                let scale = q.iter().fold(1f32, |m, v| m.max(v.abs()));
+                let worst = p.iter().zip(q).fold(0f32, |m, (u, v)| m.max((u - v).abs()));
+                worst <= 1e-5 * scale
+            };
             d(&a.data, &b.data)
                 && match (&a.token, &b.token) {
                     (Some(p), Some(q)) => d(p, q),
@@ -184,15 +189,20 @@ fn cosplace_equals_the_original() {
     check("cosplace", "cosplace");
 }
 
-/// BoQ-DINOv2 and SALAD at their published sizes (ViT-B/14, 12 heads, 37×37 grid, 322×322
-/// and 224×308), from `bench/parity/methods.py --published --out DIR` (0.7 GB: not
-/// committed); SKIPs unless `VGLOC_METHOD_PARITY_PUBLISHED=DIR`.
+/// BoQ-DINOv2, SALAD (and MegaLoc) at their published sizes (ViT-B/14, 12 heads, 37×37
+/// grid, 322×322 and 224×308), from `bench/parity/methods.py --published --out DIR` (0.7 GB,
+/// 1.6 GB with MegaLoc: not committed); SKIPs unless `VGLOC_METHOD_PARITY_PUBLISHED=DIR`.
 #[test]
 fn published_sizes_equal_the_original() {
     let Some(dir) = std::env::var_os("VGLOC_METHOD_PARITY_PUBLISHED") else {
         eprintln!("SKIP published_sizes_equal_the_original: set VGLOC_METHOD_PARITY_PUBLISHED to the folder of `bench/parity/methods.py --published`");
         return;
     };
-    check_in(Path::new(&dir), "boq-dinov2", "boq_dinov2");
-    check_in(Path::new(&dir), "salad", "salad");
+    let dir = Path::new(&dir);
+    check_in(dir, "boq-dinov2", "boq_dinov2");
+    check_in(dir, "salad", "salad");
+    // MegaLoc's (1 GB) when `methods.py --published` was given --megaloc.
+    if dir.join("megaloc.json").exists() {
+        check_in(dir, "megaloc", "megaloc");
+    }
 }
