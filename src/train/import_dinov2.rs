@@ -76,7 +76,7 @@ pub fn geometry(
         (None, None) if dim % 64 == 0 => Some(dim / 64),
         (None, None) => bail!(
             "{key} is {dim} wide, not a published DINOv2 width nor a multiple of 64: give the \
-             attention heads"
+             attention heads (--heads)"
         ),
     };
     ensure!(
