@@ -16,6 +16,7 @@ mod server_connections;
 mod server_errors;
 mod server_geo;
 mod server_hardening;
+mod server_imported;
 mod server_lifecycle;
 mod server_limits;
 mod server_public_paths;
