@@ -10,6 +10,27 @@ set -euo pipefail
 cd "$(dirname "$0")/../.."
 SECONDS_PER_TARGET=${FUZZ_SECONDS_PER_TARGET:-6}
 
+# The fuzz crate's own lock must pin what the main lock pins: one version apart (zip 9.10 vs
+# 9.9 until stop 39) and the driver's build compiles that crate, candle and vgloc again
+# instead of reusing what `cargo test --release` built.
+drift=$(python3 - <<'PY'
+import tomllib
+def pins(path):
+    lock = tomllib.load(open(path, "rb"))["package"]
+    return {(p["name"], p["version"]): p.get("dependencies", []) for p in lock}
+main, fuzz = pins("Cargo.lock"), pins("fuzz/Cargo.lock")
+names = {n for n, _ in main}
+# A shared crate at another version, or one whose dependencies resolve elsewhere.
+print(" ".join(f"{n} {v}" for (n, v), deps in sorted(fuzz.items())
+               if n in names and main.get((n, v)) != deps and n != "vgloc"))
+PY
+)
+if [ -n "$drift" ]; then
+    echo "fuzz/Cargo.lock resolves these shared crates unlike Cargo.lock: $drift"
+    echo "fix: cp Cargo.lock fuzz/Cargo.lock && cargo metadata --manifest-path fuzz/Cargo.toml --format-version 1 >/dev/null"
+    exit 1
+fi
+
 t0=$SECONDS
 CARGO_TARGET_DIR="$PWD/target" cargo build --release --locked --manifest-path fuzz/Cargo.toml
 echo "fuzz: driver built in $((SECONDS - t0)) s"
