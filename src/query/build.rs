@@ -96,46 +96,42 @@ pub(crate) fn fit_aggregator(
     opts: &BuildOptions,
 ) -> Result<Aggregator> {
     let spec = &opts.aggregator;
-    let training = if spec.needs_training() && !spec.needs_samples() {
-        // One whole map: its shape is all these heads read (MixVPR's weights are sized by
-        // its height and width, which a map of sampled locations does not have).
-        let eo = ExtractOptions {
-            progress: String::new(),
-            ..opts.extract.clone()
-        };
-        let mut first = Vec::with_capacity(1);
-        for_each_output(backbone, &paths[..1.min(paths.len())], &eo, |_, out| {
-            if let BackboneOutput::FeatureMap(fm) = out {
-                first.push(fm);
-            }
-            Ok(())
-        })?;
-        first
-    } else if spec.needs_training() {
-        // As DVGB: ~sample_size features, 100 from each of ceil(sample/100) random images.
+    if !spec.needs_training() {
+        return spec.build(&[]).context("fitting the aggregator");
+    }
+    // NetVLAD's k-means, as DVGB: ~sample_size features, 100 from each of ceil(sample/100)
+    // random images. The other heads read one whole map's shape (MixVPR's weights are sized
+    // by its height and width, which a map of sampled locations does not have).
+    let (subset, label): (Vec<PathBuf>, &str) = if spec.needs_samples() {
         let images = spec.sample_size.div_ceil(NETVLAD_FEATURES_PER_IMAGE).max(1);
         let mut pick = Rng::new(spec.seed).sample_indices(paths.len(), images);
         pick.sort_unstable();
-        let subset: Vec<PathBuf> = pick.iter().map(|&i| paths[i].clone()).collect();
-        let mut maps = Vec::with_capacity(subset.len());
-        let eo = ExtractOptions {
-            progress: "clustering".into(),
-            ..opts.extract.clone()
-        };
-        let mut rng = Rng::new(spec.seed ^ 0x5eed);
-        for_each_output(backbone, &subset, &eo, |_, out| {
-            if let BackboneOutput::FeatureMap(fm) = out {
+        (
+            pick.iter().map(|&i| paths[i].clone()).collect(),
+            "clustering",
+        )
+    } else {
+        (paths.iter().take(1).cloned().collect(), "")
+    };
+    let eo = ExtractOptions {
+        progress: label.into(),
+        ..opts.extract.clone()
+    };
+    let mut training = Vec::with_capacity(subset.len());
+    let mut rng = Rng::new(spec.seed ^ 0x5eed);
+    for_each_output(backbone, &subset, &eo, |_, out| {
+        if let BackboneOutput::FeatureMap(fm) = out {
+            training.push(if spec.needs_samples() {
                 // Keep only the sampled locations: full maps of 500 images at
                 // 480×640 would hold gigabytes for a few megabytes of samples.
                 let locs = rng.sample_indices(fm.locations(), NETVLAD_FEATURES_PER_IMAGE);
-                maps.push(keep_locations(&fm, &locs));
-            }
-            Ok(())
-        })?;
-        maps
-    } else {
-        Vec::new()
-    };
+                keep_locations(&fm, &locs)
+            } else {
+                fm
+            });
+        }
+        Ok(())
+    })?;
     spec.build(&training).context("fitting the aggregator")
 }
 

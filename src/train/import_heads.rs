@@ -28,7 +28,12 @@ pub fn under(sd: &StateDict, prefix: &str) -> Vec<(String, Vec<usize>, Vec<f32>)
 }
 
 /// `prefix + name`, which must have `rank` dimensions.
-fn get<'a>(sd: &'a StateDict, prefix: &str, name: &str, rank: usize) -> Result<&'a Tensor> {
+pub(crate) fn get<'a>(
+    sd: &'a StateDict,
+    prefix: &str,
+    name: &str,
+    rank: usize,
+) -> Result<&'a Tensor> {
     let key = format!("{prefix}{name}");
     match sd.get(&key) {
         Some(t) if t.shape.len() == rank => Ok(t),

@@ -4,28 +4,19 @@
 //! there with its shape, and a tensor under `aggregator.` that MixVPR does not have is an
 //! error naming it.
 
-use anyhow::{bail, ensure, Result};
+use anyhow::{bail, ensure, Context, Result};
 use std::collections::BTreeSet;
 
+use super::import_heads::{get, under, PREFIX};
 use crate::aggregate::mixvpr::{MixVpr, MixVprShape};
 use crate::aggregate::Aggregator;
-use crate::model::pth::{StateDict, Tensor};
+use crate::model::pth::StateDict;
 use crate::trainable::Layer;
-
-/// The prefix of MixVPR's head in its checkpoint.
-pub const PREFIX: &str = "aggregator.";
-
-fn get<'a>(sd: &'a StateDict, name: &str) -> Result<&'a Tensor> {
-    match sd.get(&format!("{PREFIX}{name}")) {
-        Some(t) if t.shape.len() == 2 => Ok(t),
-        Some(t) => bail!("{PREFIX}{name} has shape {:?}, expected a matrix", t.shape),
-        None => bail!("the checkpoint has no {PREFIX}{name}"),
-    }
-}
 
 /// MixVPR's head for `channels`-channel maps of `map` = (height, width).
 pub fn mixvpr_head(sd: &StateDict, channels: usize, map: (usize, usize)) -> Result<Aggregator> {
-    let (cp, rp) = (get(sd, "channel_proj.weight")?, get(sd, "row_proj.weight")?);
+    let cp = get(sd, PREFIX, "channel_proj.weight", 2)?;
+    let rp = get(sd, PREFIX, "row_proj.weight", 2)?;
     let hw = map.0 * map.1;
     ensure!(
         cp.shape[1] == channels,
@@ -52,7 +43,7 @@ pub fn mixvpr_head(sd: &StateDict, channels: usize, map: (usize, usize)) -> Resu
         depth > 0,
         "the checkpoint has no {PREFIX}mix.0.mix.0.weight"
     );
-    let hidden = get(sd, "mix.0.mix.1.weight")?.shape[0];
+    let hidden = get(sd, PREFIX, "mix.0.mix.1.weight", 2)?.shape[0];
     let shape = MixVprShape {
         out_channels: cp.shape[0],
         out_rows: rp.shape[0],
@@ -60,36 +51,14 @@ pub fn mixvpr_head(sd: &StateDict, channels: usize, map: (usize, usize)) -> Resu
         mlp_ratio: hidden as f32 / hw as f32,
     };
     let mut head = MixVpr::new(channels, map.0, map.1, shape, 0)?;
-    let wanted: Vec<(String, Vec<usize>)> = head
-        .params()
-        .iter()
-        .map(|p| (p.name.clone(), p.shape.clone()))
-        .collect();
-    let mut values = Vec::with_capacity(wanted.len());
-    for (name, shape) in &wanted {
-        let key = format!("{PREFIX}{name}");
-        let Some(t) = sd.get(&key) else {
-            bail!("the checkpoint has no {key} (MixVPR's, shape {shape:?})")
-        };
-        ensure!(
-            &t.shape == shape,
-            "{key} has shape {:?}, expected {shape:?}",
-            t.shape
-        );
-        values.push(&t.data);
+    // A tensor of a deeper mixer stack says how deep the file is; the other checks
+    // (missing, mis-shaped) are `load_named`'s.
+    let tensors = under(sd, PREFIX);
+    let known: BTreeSet<String> = head.params().iter().map(|p| p.name.clone()).collect();
+    if let Some((extra, ..)) = tensors.iter().find(|(n, ..)| !known.contains(n)) {
+        bail!("{PREFIX}{extra} is not a tensor of MixVPR's head ({depth} mixers)");
     }
-    let known: BTreeSet<String> = wanted.iter().map(|(n, _)| format!("{PREFIX}{n}")).collect();
-    if let Some(extra) = sd
-        .keys()
-        .find(|k| k.starts_with(PREFIX) && !known.contains(*k))
-    {
-        bail!(
-            "{extra} is not a tensor of MixVPR's head ({} mixers)",
-            depth
-        );
-    }
-    for (slot, v) in head.params_mut().into_iter().zip(values) {
-        slot.copy_from_slice(v);
-    }
+    head.load_named(&tensors)
+        .with_context(|| format!("MixVPR's head under {PREFIX}"))?;
     Ok(Aggregator::Mixvpr(head))
 }
